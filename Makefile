@@ -1,0 +1,34 @@
+# Two entry points: `make demo` and `make test`. Both set up .venv first (idempotent).
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+# The CPU build of torch 2.13.0 lies on our machines' disk; elsewhere pip fetches it from the index.
+# Override for a CUDA machine, e.g. `make setup TORCH_SPEC='torch==2.13.0'` with your index URL.
+TORCH_SPEC ?= torch==2.13.0
+DEMO_DIR ?= data/demo
+# Two OpenBLAS threads fight open3d's pool on 2 cores (DESIGN.md); one thread is as fast here.
+export OPENBLAS_NUM_THREADS ?= 1
+
+.PHONY: setup test demo bench clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml Makefile
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet --disable-pip-version-check "$(TORCH_SPEC)"
+	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[prep,test]"
+	@$(PY) -m pipelines.check_env
+	@touch $@
+
+test: setup
+	$(PY) -m pytest -q tests
+
+demo: setup
+	$(VENV)/bin/tacocc-prep synth --out $(DEMO_DIR) --scenes 2 --frames 6 --sweeps 4 --seed 0
+	$(PY) -m pipelines.synth.summary $(DEMO_DIR)
+
+bench: setup
+	$(PY) benchmarks/bench_synth.py
+
+clean:
+	rm -rf $(VENV) data/demo .pytest_cache

@@ -1,0 +1,26 @@
+"""`tacocc-prep`: offline prep. Subcommands: `synth` (a synthetic world in the nuScenes layout)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import List, Optional
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tacocc-prep", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    from pipelines.synth import cli as synth_cli
+
+    synth_cli.add_parser(sub)
+    return parser
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    return int(args.run(args, parser) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
