@@ -1,0 +1,107 @@
+"""Figures in the paper's palette (``tacocc.classes.PALETTE``): a bird's-eye view of labels beside each
+run's prediction, and the per-class IoU as grouped bars. PNG via matplotlib's Agg canvas (no display,
+no global pyplot state); matplotlib is imported only when a figure is drawn."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Dict, Optional, Sequence
+
+import numpy as np
+
+from tacocc.classes import EMPTY, PALETTE, SEMANTIC_CLASSES, colorize
+from tacocc.io import atomic_path
+
+from .evaluate import RunResult
+
+
+def bev_labels(labels: np.ndarray) -> np.ndarray:
+    """(X, Y, Z) labels -> (X, Y) the label of the highest non-free voxel of each column (0 when the
+    column is free). Ignored voxels (255) count as non-free, so they show where the labels are unknown."""
+    labels = np.asarray(labels)
+    if labels.ndim != 3:
+        raise ValueError(f"labels must be (X, Y, Z), got shape {labels.shape}")
+    occupied = labels != EMPTY
+    top = labels.shape[2] - 1 - np.argmax(occupied[:, :, ::-1], axis=2)
+    bev = np.take_along_axis(labels, top[:, :, None], axis=2)[:, :, 0]
+    return np.where(occupied.any(axis=2), bev, EMPTY).astype(labels.dtype)
+
+
+def bev_image(labels: np.ndarray) -> np.ndarray:
+    """(X, Y, Z) labels -> (Y, X, 3) uint8 RGB, drawn as seen from above in the lidar frame:
+    x to the right, y (forward) up."""
+    return colorize(bev_labels(labels).T[::-1])
+
+
+def _figure(width_in: float, height_in: float):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width_in, height_in), dpi=100)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig, path: Path) -> Path:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", bbox_inches="tight")
+    return Path(path)
+
+
+def _legend_handles():
+    from matplotlib.patches import Patch
+
+    return [Patch(facecolor=np.asarray(PALETTE[i + 1]) / 255.0, edgecolor="0.5", label=name)
+            for i, name in enumerate(SEMANTIC_CLASSES)] + [Patch(facecolor="black", label="ignore (255)")]
+
+
+def save_bev(path: Path, token: str, gt: np.ndarray, predictions: Dict[str, Optional[np.ndarray]],
+             extent: Optional[Sequence[float]] = None) -> Path:
+    """One row of panels: the labels, then each run's prediction (a blank panel when it has none).
+    ``extent``: (x_min, x_max, y_min, y_max) in metres for the axes."""
+    panels = [("labels", gt)] + list(predictions.items())
+    fig = _figure(3.2 * len(panels) + 2.2, 3.6)
+    for i, (name, vol) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), i + 1)
+        if vol is None:
+            ax.text(0.5, 0.5, "no prediction", ha="center", va="center", transform=ax.transAxes)
+            ax.set_xticks([])
+            ax.set_yticks([])
+        else:
+            ax.imshow(bev_image(vol), extent=extent, interpolation="nearest")
+            if extent is not None:
+                ax.set_xlabel("x (m)")
+                if i == 0:
+                    ax.set_ylabel("y (m)")
+        ax.set_title(name, fontsize=9)
+    fig.legend(handles=_legend_handles(), loc="center right", fontsize=6, frameon=False)
+    fig.suptitle(f"sample {token} (bird's-eye view, highest occupied voxel)", fontsize=9)
+    return _save(fig, path)
+
+
+def save_class_iou_bars(path: Path, results: Sequence[RunResult], paper_row: Optional[Dict[str, float]] = None,
+                        paper_name: str = "paper") -> Path:
+    """Grouped bars of IoU (%) per class, one bar per run (and the paper's row when given); each class's
+    bars are filled with its palette colour, runs told apart by hatching."""
+    series = [(r.name, 100.0 * r.scores().class_iou) for r in results]
+    if paper_row is not None:
+        series.append((paper_name, np.asarray([paper_row[c] for c in SEMANTIC_CLASSES], dtype=np.float64)))
+    n, width = len(series), 0.8 / len(series)
+    hatches = ["", "//", "..", "xx", "\\\\", "--", "++", "oo"]
+    colors = np.asarray(PALETTE[1:], dtype=np.float64) / 255.0
+    fig = _figure(12, 4)
+    ax = fig.add_subplot(1, 1, 1)
+    x = np.arange(len(SEMANTIC_CLASSES))
+    for j, (name, values) in enumerate(series):
+        ax.bar(x - 0.4 + width * (j + 0.5), np.nan_to_num(values), width, color=colors, edgecolor="0.3",
+               linewidth=0.5, hatch=hatches[j % len(hatches)], label=name)
+    ax.set_xticks(x)
+    ax.set_xticklabels(SEMANTIC_CLASSES, rotation=45, ha="right", fontsize=8)
+    ax.set_ylabel("IoU (%)")
+    ax.set_title("Per-class IoU")
+    if n > 1:
+        legend = ax.legend(fontsize=8)
+        for handle in legend.legend_handles if hasattr(legend, "legend_handles") else legend.legendHandles:
+            handle.set_facecolor("white")
+    return _save(fig, path)
+

@@ -1,0 +1,149 @@
+"""Occupancy metrics with SurroundOcc's semantics, from confusion matrices summed over a whole split.
+
+- Voxels whose ground truth is 255 (ignore) are left out, whatever was predicted there.
+- Everything is summed over the split first and divided once at the end (not a mean of per-sample IoUs).
+- Geometry IoU: occupied (1..C-1) vs free (0). Per-class IoU for 1..C-1 from the C x C confusion
+  matrix ``cm[gt, pred]``: ``TP / (TP + FP + FN)``. mIoU is the mean over classes 1..C-1.
+- A class with no voxel in the labels and none in the predictions has no IoU (NaN); mIoU is then the mean
+  over the classes that have one, and ``Scores.num_defined`` says how many that was. On a real split every
+  class is present, so this matches SurroundOcc exactly; on a tiny test set it avoids a silent 0 or NaN.
+
+The confusion is one ``np.bincount`` over ``region * C*C + gt * C + pred`` (no per-class loops); the
+region index lets one pass fill the matrices of several nested BEV ranges (see ``ranges.py``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from tacocc.classes import IGNORE, NUM_CLASSES
+
+
+@dataclass(frozen=True)
+class Scores:
+    """IoUs from one confusion matrix, as fractions (0..1); NaN where undefined."""
+
+    geometry_iou: float
+    class_iou: np.ndarray  # (C-1,) IoU of classes 1..C-1
+    miou: float
+    num_defined: int  # classes 1..C-1 with a defined IoU (mIoU is their mean)
+
+
+class ConfusionCoder:
+    """Turns (gt, pred) voxel pairs into flat bin indices for one ``np.bincount``.
+
+    ``regions``: optional (V,) int region index per flattened voxel, 0..num_regions-1. Ignored ground
+    truth (255) and any other value outside 0..C-1 is sent to bins past ``num_bins`` and dropped.
+    """
+
+    def __init__(self, num_classes: int = NUM_CLASSES, regions: Optional[np.ndarray] = None, num_regions: int = 1):
+        if not 2 <= num_classes <= 255:
+            raise ValueError(f"num_classes must be 2..255, got {num_classes}")
+        self.num_classes = num_classes
+        self.num_regions = int(num_regions)
+        cc = num_classes * num_classes
+        self.num_bins = self.num_regions * cc
+        # gt value -> gt * C for valid classes, and past every valid bin (in any region) for the rest.
+        lut = np.full(256, 2 * self.num_bins, dtype=np.int64)
+        lut[:num_classes] = np.arange(num_classes, dtype=np.int64) * num_classes
+        self._gt_lut = lut
+        if regions is None:
+            self._region_offset = None
+        else:
+            regions = np.asarray(regions)
+            if regions.ndim != 1 or regions.size == 0 or regions.min() < 0 or regions.max() >= self.num_regions:
+                raise ValueError(f"regions must be a 1-D array of 0..{self.num_regions - 1}")
+            self._region_offset = regions.astype(np.int64) * cc
+
+    def base(self, gt: np.ndarray) -> np.ndarray:
+        """(V,) int64 codes of the ground truth (region and gt); add a prediction to get a bin."""
+        flat = np.ascontiguousarray(gt).reshape(-1)
+        if flat.dtype != np.uint8:
+            raise TypeError(f"ground truth must be uint8, got {flat.dtype}")
+        codes = self._gt_lut[flat]
+        if self._region_offset is not None:
+            if self._region_offset.size != codes.size:
+                raise ValueError(f"ground truth has {codes.size} voxels, the regions {self._region_offset.size}")
+            codes += self._region_offset
+        return codes
+
+    def count(self, base: np.ndarray, pred: Optional[np.ndarray]) -> np.ndarray:
+        """(R, C, C) int64 confusion of one sample; ``pred`` None means 'all free'.
+        ``pred`` must hold 0..C-1 only (the prediction reader checks it)."""
+        if pred is None:
+            codes = base
+        else:
+            flat = np.ascontiguousarray(pred).reshape(-1)
+            if flat.size != base.size:
+                raise ValueError(f"prediction has {flat.size} voxels, the ground truth {base.size}")
+            codes = base + flat
+        counts = np.bincount(codes, minlength=self.num_bins)[: self.num_bins]
+        return counts.reshape(self.num_regions, self.num_classes, self.num_classes)
+
+
+class ConfusionAccumulator:
+    """Streaming sum of (R, C, C) confusion matrices: memory independent of the number of samples."""
+
+    def __init__(self, num_classes: int = NUM_CLASSES, num_regions: int = 1):
+        self.matrix = np.zeros((num_regions, num_classes, num_classes), dtype=np.int64)
+        self.num_samples = 0
+
+    def add(self, confusion: np.ndarray) -> None:
+        self.matrix += confusion
+        self.num_samples += 1
+
+
+def confusion_matrix(gt: np.ndarray, pred: np.ndarray, num_classes: int = NUM_CLASSES) -> np.ndarray:
+    """(C, C) int64 confusion ``cm[gt, pred]`` of one pair of label arrays (any equal shape, uint8),
+    ground truth 255 left out."""
+    gt, pred = np.asarray(gt), np.asarray(pred)
+    if gt.shape != pred.shape:
+        raise ValueError(f"ground truth {gt.shape} and prediction {pred.shape} differ in shape")
+    if pred.size and (pred.min() < 0 or pred.max() >= num_classes):
+        raise ValueError(f"predictions must be 0..{num_classes - 1}")
+    coder = ConfusionCoder(num_classes)
+    return coder.count(coder.base(gt.astype(np.uint8)), pred.astype(np.uint8))[0]
+
+
+def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    num, den = np.asarray(num, dtype=np.float64), np.asarray(den, dtype=np.float64)
+    out = np.full(np.broadcast(num, den).shape, np.nan)
+    np.divide(num, den, out=out, where=den > 0)
+    return out
+
+
+def scores(cm: np.ndarray) -> Scores:
+    """IoUs of one (C, C) confusion matrix ``cm[gt, pred]`` (ignored voxels already left out)."""
+    cm = np.asarray(cm, dtype=np.int64)
+    if cm.ndim != 2 or cm.shape[0] != cm.shape[1]:
+        raise ValueError(f"confusion matrix must be square, got shape {cm.shape}")
+    tp = np.diag(cm)
+    gt_count, pred_count = cm.sum(axis=1), cm.sum(axis=0)
+    class_iou = _ratio(tp, gt_count + pred_count - tp)[1:]
+    occ_tp = cm[1:, 1:].sum()
+    geometry = float(_ratio(occ_tp, gt_count[1:].sum() + pred_count[1:].sum() - occ_tp))
+    defined = ~np.isnan(class_iou)
+    miou = float(class_iou[defined].mean()) if defined.any() else float("nan")
+    return Scores(geometry, class_iou, miou, int(defined.sum()))
+
+
+def reference_scores(gts, preds, num_classes: int = NUM_CLASSES) -> Scores:
+    """A slow, literal transcription of SurroundOcc's ``evaluation_semantic`` + its summation
+    (per-class loops over boolean masks, summed over samples): the check for the fast path."""
+    score = np.zeros((num_classes, 3), dtype=np.int64)  # (intersection, gt count, pred count)
+    for gt, pred in zip(gts, preds):
+        gt, pred = np.asarray(gt).reshape(-1), np.asarray(pred).reshape(-1)
+        mask = gt != IGNORE
+        g, p = gt[mask], pred[mask]
+        for j in range(num_classes):
+            if j == 0:
+                score[0] += [((g != 0) & (p != 0)).sum(), (g != 0).sum(), (p != 0).sum()]
+            else:
+                score[j] += [((g == j) & (p == j)).sum(), (g == j).sum(), (p == j).sum()]
+    iou = _ratio(score[:, 0], score[:, 1] + score[:, 2] - score[:, 0])
+    defined = ~np.isnan(iou[1:])
+    miou = float(iou[1:][defined].mean()) if defined.any() else float("nan")
+    return Scores(float(iou[0]), iou[1:], miou, int(defined.sum()))

@@ -1,0 +1,276 @@
+"""Generate a synthetic dataset in the nuScenes layout, with SurroundOcc-style labels and hidden truth.
+
+Output, under ``out``:
+
+    nuscenes/                  the dataroot, exactly as nuScenes lays it out
+      <version>/*.json         the 13 tables + splits.json (train / val scene names)
+      samples/<CHANNEL>/...    keyframes: LIDAR_TOP .pcd.bin (5 float32 columns), CAM_* .jpg
+      sweeps/LIDAR_TOP/...     the lidar sweeps between keyframes (20 Hz)
+      maps/<location>.png      a semantic prior mask per map location
+    occupancy/samples/<lidar file name>.npy   labels: (N, 4) uint8 rows x, y, z, class (lidar frame)
+    ground_truth/              what no real dataset has, for checking prep:
+      cameras/<CHANNEL>/<image stem>_class.png  per-pixel class (255 = sky)
+      cameras/<CHANNEL>/<image stem>_depth.png  uint16 z-depth in centimetres (0 = sky)
+      lidar/<pcd file name>.npy                 (N, 2) uint8 per point: flag (0 real, 1 injected noise,
+                                                2 ego body) and the class of the surface hit (255: none)
+      scenes.json                               per scene: lighting, weather, flavour, noise rate, ...
+    synth_config.json          the config; written last, so its presence means the run finished
+
+Each scene is generated from its own random stream (seed, scene index), so the bytes do not depend on
+the number of workers.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Dict, List, Optional, Tuple
+
+import numpy as np
+
+from tacocc.geometry import make_transform, matrix_to_quaternion, yaw_to_quaternion
+from tacocc.grid import nuscenes_occ_grid
+from tacocc.io import atomic_path, write_bytes_atomic, write_text_atomic
+from tacocc.occupancy import save_occupancy
+
+from .config import SynthConfig
+from .meshes import merge
+from .records import BoxRecord, MapRecord, SampleDataRecord, SampleRecord, SceneRecord
+from .rig import CAMERA_CHANNELS, LIDAR_CHANNEL, calibrations, lidar_ray_directions, lidar_to_ego, make_cameras
+from .world import KEYFRAME_INTERVAL, SWEEP_INTERVAL, World, build_world
+
+BASE_TIMESTAMP = 1_600_000_000_000_000  # microseconds
+ANNOTATION_RANGE = 60.0  # boxes are annotated when within this BEV distance of the ego
+MANAGED_DIRS = ("nuscenes", "occupancy", "ground_truth")
+CONFIG_FILE = "synth_config.json"
+
+
+@dataclass
+class ScenePaths:
+    dataroot: Path
+    occ_root: Path
+    truth: Path
+
+
+def paths_for(out: Path) -> ScenePaths:
+    return ScenePaths(out / "nuscenes", out / "occupancy", out / "ground_truth")
+
+
+def scene_name(i: int) -> str:
+    return f"scene-{i + 1:04d}"
+
+
+def log_name(cfg: SynthConfig, i: int) -> str:
+    return f"s{cfg.seed:03d}-2026-01-{(i % 28) + 1:02d}-10-00-00+0000"
+
+
+def _imwrite_atomic(path: Path, image: np.ndarray, params: Optional[list] = None) -> None:
+    import cv2
+
+    ok, buf = cv2.imencode(path.suffix, image, params or [])
+    if not ok:
+        raise RuntimeError(f"{path}: could not encode image")
+    write_bytes_atomic(path, buf.tobytes())
+
+
+def _npy_atomic(path: Path, arr: np.ndarray) -> None:
+    # .npy, not .npz: a zip member carries the time of writing, and the same seed must give the same bytes
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.save(f, arr)
+
+
+MAP_RESOLUTION = 0.1  # metres per pixel, as the devkit's MapMask assumes
+MAP_MARGIN = 50.0  # metres between the world's edge and the map's origin
+
+
+def global_offset(world: World) -> np.ndarray:
+    """Where the world's origin sits in the written global frame. The devkit's map mask puts global
+    (0, 0) at its bottom-left pixel, so the whole world must have positive coordinates, as in nuScenes."""
+    from .world import WORLD_HALF_WIDTH
+
+    return np.array([MAP_MARGIN - world.x_range[0], MAP_MARGIN + WORLD_HALF_WIDTH, 0.0])
+
+
+def _map_mask(world: World, path: Path) -> None:
+    """The drivable area (255) on 0 at 0.1 m per pixel, global (0, 0) at the bottom-left pixel."""
+    from .world import WORLD_HALF_WIDTH
+
+    x0, x1 = world.x_range
+    off = global_offset(world)
+    width = int(np.ceil((x1 - x0 + 2 * MAP_MARGIN) / MAP_RESOLUTION))
+    height = int(np.ceil((2 * WORLD_HALF_WIDTH + 2 * MAP_MARGIN) / MAP_RESOLUTION))
+    y_global = (height - 1 - np.arange(height) + 0.5) * MAP_RESOLUTION  # row 0 is the top
+    x_global = (np.arange(width) + 0.5) * MAP_RESOLUTION
+    road_rows = np.abs(y_global - off[1]) <= world.road_half
+    road_cols = (x_global - off[0] >= x0) & (x_global - off[0] <= x1)
+    img = (road_rows[:, None] & road_cols[None, :]).astype(np.uint8) * 255
+    _imwrite_atomic(path, img)
+
+
+def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, progress: Optional[Callable[[], None]] = None) -> Tuple[SceneRecord, dict]:
+    """Generate one scene's files; returns its records and its hidden-truth summary."""
+    from .labels import LabelVoxelizer
+    from .render import RayCaster, cast_lidar, pixel_rays, render_camera
+
+    paths = paths_for(out)
+    rng = np.random.default_rng([cfg.seed, index])
+    world = build_world(cfg, index, rng)
+    grid = nuscenes_occ_grid()
+    caster = RayCaster(world.static_mesh, threads=threads)
+    voxelizer = LabelVoxelizer(world, grid, cfg.fill)
+    dirs, ring = lidar_ray_directions()
+    cams = make_cameras(cfg.image_width, cfg.image_height)
+    rays = {c.channel: pixel_rays(c) for c in cams}
+    l2e = lidar_to_ego()
+    log = log_name(cfg, index)
+    base = BASE_TIMESTAMP + index * 3_600_000_000
+
+    def ts(t: float) -> int:
+        return base + int(round(t * 1e6))
+
+    offset = global_offset(world)
+
+    def ego_record(t: float):
+        E = world.ego.pose(t)
+        return tuple(float(v) for v in E[:3, 3] + offset), tuple(float(v) for v in matrix_to_quaternion(E[:3, :3]))
+
+    def dynamic(t: float):
+        return merge(a.mesh.transformed(a.pose(t)) for a in world.agents)
+
+    def lidar_file(t: float, key: bool):
+        folder = "samples" if key else "sweeps"
+        name = f"{log}__{LIDAR_CHANNEL}__{ts(t)}.pcd.bin"
+        rel = f"{folder}/{LIDAR_CHANNEL}/{name}"
+        lidar_to_global = world.ego.pose(t) @ l2e
+        sweep = cast_lidar(caster, lidar_to_global, dirs, ring, dynamic(t), world.noise_rate, cfg.ego_returns, rng)
+        write_bytes_atomic(paths.dataroot / rel, sweep.points.astype("<f4").tobytes())
+        _npy_atomic(paths.truth / "lidar" / f"{name}.npy", np.stack([sweep.flags, sweep.cls], axis=1))
+        et, er = ego_record(t)
+        return SampleDataRecord(LIDAR_CHANNEL, ts(t), rel, key, et, er), sweep, lidar_to_global
+
+    samples: List[SampleRecord] = []
+    sweeps: Dict[str, List[SampleDataRecord]] = {LIDAR_CHANNEL: []}
+    truth_frames = []
+    for k in range(cfg.frames):
+        t_key = cfg.sweeps * SWEEP_INTERVAL + k * KEYFRAME_INTERVAL
+        for j in range(cfg.sweeps, 0, -1):
+            rec, _, _ = lidar_file(t_key - j * SWEEP_INTERVAL, key=False)
+            sweeps[LIDAR_CHANNEL].append(rec)
+        lidar_rec, sweep, lidar_to_global = lidar_file(t_key, key=True)
+        key_data = {LIDAR_CHANNEL: lidar_rec}
+        dyn = dynamic(t_key)
+        E = world.ego.pose(t_key)
+        for cam in cams:
+            image = render_camera(caster, cam, E @ cam.sensor_to_ego, rays[cam.channel], dyn, world.lighting, world.sun_direction, rng)
+            stem = f"{log}__{cam.channel}__{ts(t_key)}"
+            rel = f"samples/{cam.channel}/{stem}.jpg"
+            _imwrite_atomic(paths.dataroot / rel, image.rgb[:, :, ::-1], [1, cfg.jpeg_quality])  # cv2.IMWRITE_JPEG_QUALITY
+            _imwrite_atomic(paths.truth / "cameras" / cam.channel / f"{stem}_class.png", image.cls)
+            depth_cm = np.clip(np.round(image.depth * 100.0), 0, 65535).astype(np.uint16)
+            _imwrite_atomic(paths.truth / "cameras" / cam.channel / f"{stem}_depth.png", depth_cm)
+            et, er = ego_record(t_key)
+            key_data[cam.channel] = SampleDataRecord(cam.channel, ts(t_key), rel, True, et, er, cam.width, cam.height)
+        labels = voxelizer.labels(t_key, lidar_to_global)
+        save_occupancy(paths.occ_root / "samples" / (os.path.basename(lidar_rec.filename) + ".npy"), labels)
+        boxes = []
+        ego_xy = E[:2, 3]
+        for a in world.agents:
+            c = a.center(t_key)
+            if np.hypot(*(c[:2] - ego_xy)) > ANNOTATION_RANGE:
+                continue
+            n_pts = int(np.sum(sweep.instance == int(a.instance_id.split("-")[-1])))
+            l, w, h = (float(v) for v in a.size_lwh)
+            boxes.append(BoxRecord(a.instance_id, a.category, tuple(float(v) for v in c + offset), (w, l, h),
+                                   tuple(float(v) for v in yaw_to_quaternion(a.yaw)), n_pts, a.attribute or None))
+        samples.append(SampleRecord(ts(t_key), key_data, boxes))
+        counts = np.bincount(labels.ravel(), minlength=256)
+        truth_frames.append({"lidar": os.path.basename(lidar_rec.filename), "label_counts": {int(c): int(n) for c, n in enumerate(counts[1:17], 1) if n}})
+        if progress:
+            progress()
+    location = f"synth-town-{cfg.seed:03d}-{index:04d}"
+    _map_mask(world, paths.dataroot / "maps" / f"{location}.png")
+    scene = SceneRecord(scene_name(index), f"synthetic {world.flavour}-target street, {world.lighting}, {world.weather}",
+                        location, log.split("-", 1)[1][:10], f"synth-{cfg.seed:03d}", samples, sweeps)
+    truth = {
+        "name": scene.name, "lighting": world.lighting, "weather": world.weather, "flavour": world.flavour,
+        "noise_rate": world.noise_rate, "agents": len(world.agents), "static_triangles": world.static_mesh.num_triangles,
+        "notes": world.notes, "frames": truth_frames,
+    }
+    return scene, truth
+
+
+def _worker(args):
+    cfg, index, out, threads, queue = args
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+    def tick():
+        queue.put(1)
+
+    return generate_scene(cfg, index, Path(out), threads, tick)
+
+
+def prepare_output(out: Path, overwrite: bool) -> None:
+    """Refuse to write into a directory that holds something else; clear our own earlier output."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        ours = (out / CONFIG_FILE).exists() or any((out / d).exists() for d in MANAGED_DIRS)
+        if not ours and not overwrite:
+            raise ValueError(f"--out {out}: directory is not empty and holds no synthetic dataset; pass --overwrite to write into it")
+        for d in MANAGED_DIRS:
+            shutil.rmtree(out / d, ignore_errors=True)
+        (out / CONFIG_FILE).unlink(missing_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def generate(cfg: SynthConfig, out: Path, overwrite: bool = False, show_progress: bool = True) -> dict:
+    """Generate the whole dataset; returns a summary dict (also the content of ``synth_config.json``)."""
+    from tqdm import tqdm
+
+    from .nuscenes_tables import write_tables
+
+    out = Path(out)
+    prepare_output(out, overwrite)
+    paths = paths_for(out)
+    results: Dict[int, Tuple[SceneRecord, dict]] = {}
+    bar = tqdm(total=cfg.scenes * cfg.frames, unit="frame", desc="synth", disable=not show_progress, dynamic_ncols=True)
+    workers = min(cfg.workers, cfg.scenes)
+    if workers <= 1:
+        for i in range(cfg.scenes):
+            results[i] = generate_scene(cfg, i, out, 0, lambda: bar.update(1))
+    else:
+        ctx = mp.get_context("spawn")
+        with ctx.Manager() as manager:
+            queue = manager.Queue()
+            with ctx.Pool(workers) as pool:
+                pending = pool.map_async(_worker, [(cfg, i, str(out), 1, queue) for i in range(cfg.scenes)])
+                done = 0
+                while done < cfg.scenes * cfg.frames:
+                    try:
+                        queue.get(timeout=1.0)
+                        done += 1
+                        bar.update(1)
+                    except Exception:
+                        if pending.ready():
+                            break
+                for i, r in enumerate(pending.get()):
+                    results[i] = r
+    bar.close()
+    scenes = [results[i][0] for i in range(cfg.scenes)]
+    truths = [results[i][1] for i in range(cfg.scenes)]
+    cams = make_cameras(cfg.image_width, cfg.image_height)
+    maps = [MapRecord(s.location, f"maps/{s.location}.png") for s in scenes]
+    n_val = cfg.val_scenes
+    names = [s.name for s in scenes]
+    splits = {"train": names[: len(names) - n_val] if n_val else names, "val": names[len(names) - n_val:] if n_val else []}
+    counts = write_tables(paths.dataroot, cfg.version, scenes, calibrations(cams), maps, splits, seed=cfg.seed)
+    write_text_atomic(paths.truth / "scenes.json", json.dumps(truths, indent=1, sort_keys=True))
+    summary = {"config": cfg.to_dict(), "tables": counts, "splits": splits, "dataroot": "nuscenes", "occ_root": "occupancy",
+               "ground_truth": "ground_truth", "camera_channels": list(CAMERA_CHANNELS)}
+    write_text_atomic(out / CONFIG_FILE, json.dumps(summary, indent=1, sort_keys=True))
+    return summary

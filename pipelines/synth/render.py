@@ -1,0 +1,209 @@
+"""Ray casting the world with open3d: a spinning lidar sweep and six shaded camera images.
+
+The static street is one `RaycastingScene` built once per scene; the agents, posed at each timestamp,
+go into a second, small scene, and every ray keeps the nearer of the two hits (rebuilding the static
+scene per sweep would cost more than casting it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Tuple
+
+import numpy as np
+
+from pipelines.open3d_import import import_open3d
+
+from .meshes import Mesh
+from .rig import EGO_BOX_MAX, EGO_BOX_MIN, LIDAR_MAX_RANGE, Camera
+
+MISS = 4294967295  # open3d's primitive id for no hit
+
+
+@dataclass
+class Hits:
+    t: np.ndarray  # (N,) distance along the unit ray, inf on a miss
+    cls: np.ndarray  # (N,) uint8 class, 255 on a miss
+    instance: np.ndarray  # (N,) int32, -1 static or miss
+    normal: np.ndarray  # (N, 3) unit normal facing the ray
+    albedo: np.ndarray  # (N, 3)
+
+    @property
+    def hit(self) -> np.ndarray:
+        return np.isfinite(self.t)
+
+
+def _scene(o3d, mesh: Mesh):
+    scene = o3d.t.geometry.RaycastingScene()
+    if mesh.num_triangles:
+        scene.add_triangles(
+            o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.triangles.astype(np.uint32))
+        )
+    return scene
+
+
+def _face_normals(mesh: Mesh) -> np.ndarray:
+    tri = mesh.vertices[mesh.triangles]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+class RayCaster:
+    """Casts rays against a fixed static mesh plus, per call, a mesh of posed agents."""
+
+    def __init__(self, static_mesh: Mesh, threads: int = 0) -> None:
+        self._o3d = import_open3d()
+        self.static = static_mesh
+        self._static_scene = _scene(self._o3d, static_mesh)
+        self._static_normals = _face_normals(static_mesh)
+        self.threads = threads
+
+    def _cast(self, scene, origins: np.ndarray, dirs: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        rays = self._o3d.core.Tensor(np.concatenate([origins, dirs], axis=1).astype(np.float32))
+        ans = scene.cast_rays(rays, nthreads=self.threads)
+        return ans["t_hit"].numpy().astype(np.float64), ans["primitive_ids"].numpy().astype(np.int64)
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray, dynamic: Mesh) -> Hits:
+        """(N, 3) origins and unit directions in the world frame -> nearest hits."""
+        origins = np.broadcast_to(origins, dirs.shape)
+        t_s, id_s = self._cast(self._static_scene, origins, dirs)
+        n = len(dirs)
+        t = t_s.copy()
+        cls = np.full(n, 255, np.uint8)
+        inst = np.full(n, -1, np.int32)
+        normal = np.zeros((n, 3))
+        albedo = np.zeros((n, 3))
+        hs = id_s != MISS
+        cls[hs] = self.static.tri_class[id_s[hs]]
+        normal[hs] = self._static_normals[id_s[hs]]
+        albedo[hs] = self.static.tri_albedo[id_s[hs]]
+        if dynamic.num_triangles:
+            t_d, id_d = self._cast(_scene(self._o3d, dynamic), origins, dirs)
+            hd = (id_d != MISS) & (t_d < t)
+            t[hd] = t_d[hd]
+            cls[hd] = dynamic.tri_class[id_d[hd]]
+            inst[hd] = dynamic.tri_instance[id_d[hd]]
+            normal[hd] = _face_normals(dynamic)[id_d[hd]]
+            albedo[hd] = dynamic.tri_albedo[id_d[hd]]
+        t[~(hs | (np.isfinite(t)))] = np.inf
+        flip = np.einsum("ij,ij->i", normal, dirs) > 0
+        normal[flip] *= -1
+        return Hits(t, cls, inst, normal, albedo)
+
+
+# --- lidar ---------------------------------------------------------------------------------------
+@dataclass
+class LidarSweep:
+    points: np.ndarray  # (N, 5) float32 x, y, z, intensity, ring in the LIDAR_TOP frame
+    flags: np.ndarray  # (N,) uint8: 0 real return, 1 injected spurious return (rain, dust), 2 ego body
+    cls: np.ndarray  # (N,) uint8 class of the surface hit (255 for noise / ego)
+    instance: np.ndarray  # (N,) int32
+
+
+def cast_lidar(caster: RayCaster, lidar_to_global: np.ndarray, dirs_sensor: np.ndarray, ring: np.ndarray, dynamic: Mesh,
+               noise_rate: float, ego_returns: bool, rng: np.random.Generator) -> LidarSweep:
+    R, o = lidar_to_global[:3, :3], lidar_to_global[:3, 3]
+    hits = caster.cast(o[None, :], dirs_sensor @ R.T, dynamic)
+    t = hits.t.copy()
+    valid = np.isfinite(t) & (t > 1.0) & (t < LIDAR_MAX_RANGE)
+    cos_inc = np.abs(np.einsum("ij,ij->i", hits.normal, dirs_sensor @ R.T))
+    lum = hits.albedo @ np.array([0.3, 0.59, 0.11])
+    intensity = np.clip(255 * (0.15 + 0.85 * lum) * (0.3 + 0.7 * cos_inc) * rng.uniform(0.85, 1.15, len(t)), 0, 255)
+    flags = np.zeros(len(t), np.uint8)
+    cls, inst = hits.cls.copy(), hits.instance.copy()
+    # Spurious returns: a raindrop or dust in the beam returns early; isolated points in the air.
+    spurious = rng.random(len(t)) < noise_rate
+    far = np.where(valid, np.minimum(t, 40.0), 40.0)
+    t = np.where(spurious, rng.uniform(1.5, np.maximum(far, 1.6)), t)
+    intensity = np.where(spurious, rng.uniform(0, 30, len(t)), intensity)
+    flags[spurious] = 1
+    cls[spurious], inst[spurious] = 255, -1
+    keep = valid | spurious
+    pts = dirs_sensor[keep] * t[keep, None]
+    out = [np.concatenate([pts, intensity[keep, None], ring[keep, None]], axis=1)]
+    flag_list, cls_list, inst_list = [flags[keep]], [cls[keep]], [inst[keep]]
+    if ego_returns:
+        out_e = _ego_body_points(lidar_to_global, rng)
+        out.append(out_e)
+        flag_list.append(np.full(len(out_e), 2, np.uint8))
+        cls_list.append(np.full(len(out_e), 255, np.uint8))
+        inst_list.append(np.full(len(out_e), -1, np.int32))
+    return LidarSweep(np.concatenate(out).astype(np.float32), np.concatenate(flag_list), np.concatenate(cls_list), np.concatenate(inst_list))
+
+
+def _ego_body_points(lidar_to_global: np.ndarray, rng: np.random.Generator, count: int = 40) -> np.ndarray:
+    """Returns from the ego's own roof and bonnet, in the lidar frame (as sweeps in nuScenes have)."""
+    from .rig import lidar_to_ego
+
+    lo, hi = np.asarray(EGO_BOX_MIN), np.asarray(EGO_BOX_MAX)
+    p = rng.uniform(lo, hi, (count, 3))
+    p[:, 2] = hi[2] - rng.uniform(0.0, 0.1, count)  # on the roof
+    ego_to_lidar = np.linalg.inv(lidar_to_ego())
+    pl = p @ ego_to_lidar[:3, :3].T + ego_to_lidar[:3, 3]
+    ring = np.floor(rng.uniform(0, 8, count))
+    return np.concatenate([pl, rng.uniform(0, 20, (count, 1)), ring[:, None]], axis=1)
+
+
+# --- cameras -------------------------------------------------------------------------------------
+_SKY = {  # (horizon, zenith) linear RGB
+    "day": ((0.75, 0.83, 0.95), (0.25, 0.45, 0.85)),
+    "dusk": ((0.95, 0.55, 0.3), (0.2, 0.18, 0.4)),
+    "night": ((0.03, 0.035, 0.06), (0.005, 0.007, 0.02)),
+}
+_LIGHT = {  # ambient, sun, tint
+    "day": (0.45, 0.75, (1.0, 1.0, 0.97)),
+    "dusk": (0.25, 0.6, (1.0, 0.72, 0.5)),
+    "night": (0.03, 0.0, (1.0, 0.9, 0.75)),
+}
+
+
+def _hash_noise(p: np.ndarray, scale: float) -> np.ndarray:
+    """Deterministic value noise in [0, 1) from the integer cell of each point: a cheap texture."""
+    cell = np.floor(p * scale)
+    h = np.sin(cell @ np.array([12.9898, 78.233, 37.719])) * 43758.5453
+    return h - np.floor(h)
+
+
+@dataclass
+class CameraImage:
+    rgb: np.ndarray  # (H, W, 3) uint8
+    cls: np.ndarray  # (H, W) uint8, 255 where the ray hits nothing (sky)
+    depth: np.ndarray  # (H, W) float32, z-depth in the camera frame, 0 for sky
+
+
+def pixel_rays(cam: Camera) -> np.ndarray:
+    """(H*W, 3) unit ray directions in the camera frame, through pixel centres, row-major."""
+    u, v = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+    uv1 = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3)
+    d = uv1 @ np.linalg.inv(cam.intrinsic).T
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def render_camera(caster: RayCaster, cam: Camera, cam_to_global: np.ndarray, rays_cam: np.ndarray, dynamic: Mesh,
+                  lighting: str, sun: np.ndarray, rng: np.random.Generator) -> CameraImage:
+    R, o = cam_to_global[:3, :3], cam_to_global[:3, 3]
+    dirs = rays_cam @ R.T
+    hits = caster.cast(o[None, :], dirs, dynamic)
+    hit = hits.hit
+    pts = o + dirs * np.where(hit, hits.t, 0.0)[:, None]
+    ambient, sun_k, tint = _LIGHT[lighting]
+    tex = 0.82 + 0.22 * _hash_noise(pts, 2.0) + 0.08 * _hash_noise(pts, 9.0)
+    diffuse = np.clip(hits.normal @ sun, 0.0, 1.0)
+    light = ambient + sun_k * diffuse
+    if lighting == "night":  # headlights and street light falling off with distance
+        light = light + 1.1 / (1.0 + (np.where(hit, hits.t, 1e3) / 9.0) ** 2)
+    colour = hits.albedo * tex[:, None] * light[:, None] * np.asarray(tint)
+    horizon, zenith = (np.asarray(c) for c in _SKY[lighting])
+    elev = np.clip(dirs[:, 2] * 2.5, 0.0, 1.0)[:, None]
+    sky = horizon * (1 - elev) + zenith * elev
+    if lighting == "day":  # soft clouds
+        cloud = _hash_noise(dirs * np.array([1.0, 1.0, 3.0]), 3.0)
+        sky = sky + 0.18 * np.clip(cloud - 0.55, 0, 1)[:, None] * (elev > 0.05)
+    colour = np.where(hit[:, None], colour, sky)
+    sigma = 0.012 if lighting != "night" else 0.02
+    colour = colour + rng.normal(0.0, sigma, colour.shape)
+    srgb = np.clip(colour, 0.0, 1.0) ** (1 / 2.2)
+    H, W = cam.height, cam.width
+    rgb = (srgb * 255 + 0.5).astype(np.uint8).reshape(H, W, 3)
+    depth = np.where(hit, hits.t * rays_cam[:, 2], 0.0).astype(np.float32).reshape(H, W)
+    return CameraImage(rgb, hits.cls.reshape(H, W), depth)

@@ -1,0 +1,30 @@
+"""Shared fixtures: one small synthetic dataset per test session, generated through the real CLI."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+
+SYNTH_ARGS = ["--scenes", "2", "--frames", "3", "--sweeps", "3", "--image-size", "320x180", "--seed", "7", "--quiet"]
+
+
+@pytest.fixture(scope="session")
+def synth_dir(tmp_path_factory) -> Path:
+    """A finished `tacocc-prep synth` output: 2 scenes (large- and small-target) x 3 keyframes."""
+    from pipelines.cli import main
+
+    out = tmp_path_factory.mktemp("synth") / "data"
+    assert main(["synth", "--out", str(out), *SYNTH_ARGS]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def nusc(synth_dir):
+    from nuscenes.nuscenes import NuScenes
+
+    return NuScenes(version="v1.0-trainval", dataroot=str(synth_dir / "nuscenes"), verbose=False)
