@@ -23,9 +23,11 @@ $(VENV)/.installed: pyproject.toml Makefile
 test: setup
 	$(PY) -m pytest -q tests
 
+# The main job on the embedded default: a synthetic nuScenes world, its summary and two pictures.
 demo: setup
-	$(VENV)/bin/tacocc-prep synth --out $(DEMO_DIR) --scenes 2 --frames 6 --sweeps 4 --seed 0
+	$(VENV)/bin/tacocc-prep synth --out $(DEMO_DIR) --scenes 2 --frames 6 --sweeps 9 --seed 0 --workers 2 --quiet
 	$(PY) -m pipelines.synth.summary $(DEMO_DIR)
+	$(PY) -m pipelines.synth.figures $(DEMO_DIR) --sample 8
 
 bench: setup
 	$(PY) benchmarks/bench_synth.py

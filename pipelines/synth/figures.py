@@ -58,3 +58,27 @@ def sample_pictures(dataroot: Path, occ_root: Path, version: str, sample_index: 
     save_png(cam_path, camera_montage(images))
     save_png(bev_path, bev_labels(labels), scale=2)
     return cam_path, bev_path
+
+
+def main(argv=None) -> int:
+    """`python -m pipelines.synth.figures DIR [--sample N] [--out DIR]`: the README's two pictures."""
+    import argparse
+    import json
+
+    from tacocc.grid import nuscenes_occ_grid
+
+    ap = argparse.ArgumentParser(prog="python -m pipelines.synth.figures", description=main.__doc__)
+    ap.add_argument("data", type=Path, help="a `tacocc-prep synth` output directory")
+    ap.add_argument("--sample", type=int, default=0, help="index of the keyframe in sample.json")
+    ap.add_argument("--out", type=Path, default=None, help="where to write the PNGs (default: DATA/figures)")
+    args = ap.parse_args(argv)
+    summary = json.loads((args.data / "synth_config.json").read_text())
+    paths = sample_pictures(args.data / summary["dataroot"], args.data / summary["occ_root"], summary["config"]["version"],
+                            args.sample, args.out or args.data / "figures", nuscenes_occ_grid())
+    for p in paths:
+        print(f"wrote {p}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

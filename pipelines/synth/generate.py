@@ -26,6 +26,9 @@ import json
 import multiprocessing as mp
 import os
 import shutil
+import time
+from collections import defaultdict
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Tuple
@@ -112,17 +115,26 @@ def _map_mask(world: World, path: Path) -> None:
     _imwrite_atomic(path, img)
 
 
-def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, progress: Optional[Callable[[], None]] = None) -> Tuple[SceneRecord, dict]:
-    """Generate one scene's files; returns its records and its hidden-truth summary."""
+def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, progress: Optional[Callable[[], None]] = None) -> Tuple[SceneRecord, dict, Dict[str, float]]:
+    """Generate one scene's files; returns its records, its hidden-truth summary and seconds per stage."""
     from .labels import LabelVoxelizer
     from .render import RayCaster, cast_lidar, pixel_rays, render_camera
 
+    seconds: Dict[str, float] = defaultdict(float)
+
+    @contextmanager
+    def stage(name: str):
+        t0 = time.perf_counter()
+        yield
+        seconds[name] += time.perf_counter() - t0
+
     paths = paths_for(out)
     rng = np.random.default_rng([cfg.seed, index])
-    world = build_world(cfg, index, rng)
-    grid = nuscenes_occ_grid()
-    caster = RayCaster(world.static_mesh, threads=threads)
-    voxelizer = LabelVoxelizer(world, grid, cfg.fill)
+    with stage("world"):
+        world = build_world(cfg, index, rng)
+        grid = nuscenes_occ_grid()
+        caster = RayCaster(world.static_mesh, threads=threads)
+        voxelizer = LabelVoxelizer(world, grid, cfg.fill)
     dirs, ring = lidar_ray_directions()
     cams = make_cameras(cfg.image_width, cfg.image_height)
     rays = {c.channel: pixel_rays(c) for c in cams}
@@ -147,9 +159,11 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
         name = f"{log}__{LIDAR_CHANNEL}__{ts(t)}.pcd.bin"
         rel = f"{folder}/{LIDAR_CHANNEL}/{name}"
         lidar_to_global = world.ego.pose(t) @ l2e
-        sweep = cast_lidar(caster, lidar_to_global, dirs, ring, dynamic(t), world.noise_rate, cfg.ego_returns, rng)
-        write_bytes_atomic(paths.dataroot / rel, sweep.points.astype("<f4").tobytes())
-        _npy_atomic(paths.truth / "lidar" / f"{name}.npy", np.stack([sweep.flags, sweep.cls], axis=1))
+        with stage("lidar ray casting"):
+            sweep = cast_lidar(caster, lidar_to_global, dirs, ring, dynamic(t), world.noise_rate, cfg.ego_returns, rng)
+        with stage("writing files"):
+            write_bytes_atomic(paths.dataroot / rel, sweep.points.astype("<f4").tobytes())
+            _npy_atomic(paths.truth / "lidar" / f"{name}.npy", np.stack([sweep.flags, sweep.cls], axis=1))
         et, er = ego_record(t)
         return SampleDataRecord(LIDAR_CHANNEL, ts(t), rel, key, et, er), sweep, lidar_to_global
 
@@ -166,17 +180,20 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
         dyn = dynamic(t_key)
         E = world.ego.pose(t_key)
         for cam in cams:
-            image = render_camera(caster, cam, E @ cam.sensor_to_ego, rays[cam.channel], dyn, world.lighting, world.sun_direction, rng)
+            with stage("camera rendering"):
+                image = render_camera(caster, cam, E @ cam.sensor_to_ego, rays[cam.channel], dyn, world.lighting, world.sun_direction, rng)
             stem = f"{log}__{cam.channel}__{ts(t_key)}"
             rel = f"samples/{cam.channel}/{stem}.jpg"
-            _imwrite_atomic(paths.dataroot / rel, image.rgb[:, :, ::-1], [1, cfg.jpeg_quality])  # cv2.IMWRITE_JPEG_QUALITY
-            _imwrite_atomic(paths.truth / "cameras" / cam.channel / f"{stem}_class.png", image.cls)
-            depth_cm = np.clip(np.round(image.depth * 100.0), 0, 65535).astype(np.uint16)
-            _imwrite_atomic(paths.truth / "cameras" / cam.channel / f"{stem}_depth.png", depth_cm)
+            with stage("writing files"):
+                _imwrite_atomic(paths.dataroot / rel, image.rgb[:, :, ::-1], [1, cfg.jpeg_quality])  # cv2.IMWRITE_JPEG_QUALITY
+                _imwrite_atomic(paths.truth / "cameras" / cam.channel / f"{stem}_class.png", image.cls)
+                depth_cm = np.clip(np.round(image.depth * 100.0), 0, 65535).astype(np.uint16)
+                _imwrite_atomic(paths.truth / "cameras" / cam.channel / f"{stem}_depth.png", depth_cm)
             et, er = ego_record(t_key)
             key_data[cam.channel] = SampleDataRecord(cam.channel, ts(t_key), rel, True, et, er, cam.width, cam.height)
-        labels = voxelizer.labels(t_key, lidar_to_global)
-        save_occupancy(paths.occ_root / "samples" / (os.path.basename(lidar_rec.filename) + ".npy"), labels)
+        with stage("labels"):
+            labels = voxelizer.labels(t_key, lidar_to_global)
+            save_occupancy(paths.occ_root / "samples" / (os.path.basename(lidar_rec.filename) + ".npy"), labels)
         boxes = []
         ego_xy = E[:2, 3]
         for a in world.agents:
@@ -193,7 +210,8 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
         if progress:
             progress()
     location = f"synth-town-{cfg.seed:03d}-{index:04d}"
-    _map_mask(world, paths.dataroot / "maps" / f"{location}.png")
+    with stage("writing files"):
+        _map_mask(world, paths.dataroot / "maps" / f"{location}.png")
     scene = SceneRecord(scene_name(index), f"synthetic {world.flavour}-target street, {world.lighting}, {world.weather}",
                         location, log.split("-", 1)[1][:10], f"synth-{cfg.seed:03d}", samples, sweeps)
     truth = {
@@ -201,7 +219,7 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
         "noise_rate": world.noise_rate, "agents": len(world.agents), "static_triangles": world.static_mesh.num_triangles,
         "notes": world.notes, "frames": truth_frames,
     }
-    return scene, truth
+    return scene, truth, dict(seconds)
 
 
 def _worker(args):
@@ -237,7 +255,7 @@ def generate(cfg: SynthConfig, out: Path, overwrite: bool = False, show_progress
     out = Path(out)
     prepare_output(out, overwrite)
     paths = paths_for(out)
-    results: Dict[int, Tuple[SceneRecord, dict]] = {}
+    results: Dict[int, Tuple[SceneRecord, dict, Dict[str, float]]] = {}
     bar = tqdm(total=cfg.scenes * cfg.frames, unit="frame", desc="synth", disable=not show_progress, dynamic_ncols=True)
     workers = min(cfg.workers, cfg.scenes)
     if workers <= 1:
@@ -263,14 +281,21 @@ def generate(cfg: SynthConfig, out: Path, overwrite: bool = False, show_progress
     bar.close()
     scenes = [results[i][0] for i in range(cfg.scenes)]
     truths = [results[i][1] for i in range(cfg.scenes)]
+    seconds: Dict[str, float] = defaultdict(float)
+    for i in range(cfg.scenes):
+        for k, v in results[i][2].items():
+            seconds[k] += v
     cams = make_cameras(cfg.image_width, cfg.image_height)
     maps = [MapRecord(s.location, f"maps/{s.location}.png") for s in scenes]
     n_val = cfg.val_scenes
     names = [s.name for s in scenes]
     splits = {"train": names[: len(names) - n_val] if n_val else names, "val": names[len(names) - n_val:] if n_val else []}
+    t0 = time.perf_counter()
     counts = write_tables(paths.dataroot, cfg.version, scenes, calibrations(cams), maps, splits, seed=cfg.seed)
     write_text_atomic(paths.truth / "scenes.json", json.dumps(truths, indent=1, sort_keys=True))
+    seconds["tables"] += time.perf_counter() - t0
     summary = {"config": cfg.to_dict(), "tables": counts, "splits": splits, "dataroot": "nuscenes", "occ_root": "occupancy",
                "ground_truth": "ground_truth", "camera_channels": list(CAMERA_CHANNELS)}
     write_text_atomic(out / CONFIG_FILE, json.dumps(summary, indent=1, sort_keys=True))
+    summary["seconds_by_stage"] = dict(seconds)  # cpu-seconds summed over workers; not written (not deterministic)
     return summary
