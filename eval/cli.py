@@ -20,7 +20,7 @@ from .labels import NuScenesOccLabels
 from .published import paper_method, published_tables
 from .ranges import RANGE_MODES, check_ranges
 from .render import FORMATS, render_terminal, results_document, write_outputs
-from .runs import MISSING_POLICIES, parse_run
+from .runs import MISSING_POLICIES, check_names, parse_run
 from .tables import build_tables
 
 GRIDS = ("nuscenes", "semantickitti")
@@ -87,8 +87,9 @@ def _open_source(args: argparse.Namespace, grid):
 
 def run(args: argparse.Namespace) -> int:
     grid = nuscenes_occ_grid()
-    source = _open_source(args, grid)
     runs = [parse_run(spec) for spec in args.pred]
+    check_names(runs)
+    source = _open_source(args, grid)
     unknown = sorted(set(args.bev) - set(source.tokens()))
     if unknown:
         raise DataError(None, f"--bev: {len(unknown)} tokens are not in the split, e.g. {unknown[:3]}")
@@ -127,7 +128,8 @@ def run(args: argparse.Namespace) -> int:
             if args.compare_published:
                 method = paper_method()
                 paper = next(r["per_class"] for r in published_tables()["nuscenes_val"]["rows"] if r["method"] == method)
-            written.append(save_class_iou_bars(figure_dir / "per_class_iou.png", results, paper, f"{paper_method()} (paper)"))
+            bars = save_class_iou_bars(figure_dir / "per_class_iou.png", results, paper, f"{paper_method()} (paper)")
+            written.append(bars)
         if not args.quiet:
             print(f"\nwrote {len(written)} files under {args.out}")
     return 0

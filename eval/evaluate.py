@@ -1,8 +1,8 @@
 """The streaming evaluation: one pass over the split's samples, every run scored side by side.
 
 Per sample the labels are read once; each run's prediction is read, validated and folded into that run's
-accumulators (range-ring confusion matrices, k-frequency, efficiency), then dropped. Memory does not
-grow with the number of samples.
+accumulators (range-ring confusion matrices, k-frequency, efficiency), then dropped. A reader thread
+loads the next sample meanwhile. Memory does not grow with the number of samples.
 
 Missing predictions (``missing``): ``error`` (default) stops before any work and names them; ``empty``
 scores each as an all-free prediction, as a benchmark server would; ``skip`` leaves the samples out of
@@ -11,6 +11,7 @@ that run's metrics. Every case is reported in the result.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -20,10 +21,10 @@ from tqdm import tqdm
 from tacocc.classes import NUM_CLASSES
 from tacocc.errors import DataError
 from tacocc.grid import GridSpec
-from tacocc.predictions import prediction_path, read_prediction
+from tacocc.predictions import Prediction, prediction_path, read_prediction
 
 from .efficiency import Efficiency, EfficiencySummary
-from .kfreq import KFrequency, KHist, target_counts
+from .kfreq import KFREQ_RULES, KFrequency, KHist, target_counts
 from .labels import LabelSource
 from .metrics import ConfusionAccumulator, ConfusionCoder, Scores, scores
 from .ranges import cumulative, range_rings
@@ -78,6 +79,8 @@ def evaluate(
         raise ValueError("evaluate needs at least one run")
     if config.missing not in MISSING_POLICIES:
         raise ValueError(f"missing must be one of {MISSING_POLICIES}, got {config.missing!r}")
+    if config.kfreq_rule not in KFREQ_RULES:
+        raise ValueError(f"kfreq_rule must be one of {KFREQ_RULES}, got {config.kfreq_rule!r}")
     check_names(runs)
     tokens = list(source.tokens())
     inventories = [inventory(run, tokens) for run in runs]
@@ -95,33 +98,42 @@ def evaluate(
     kfreq = [KFrequency(config.kfreq_by) for _ in runs]
     eff = [Efficiency() for _ in runs]
 
-    for token in tqdm(tokens, desc="tacocc-eval", unit="sample", disable=not progress):
+    def load(token: str) -> Tuple[np.ndarray, List[Optional[Prediction]]]:
         gt = source.labels(token)
         if gt.shape != tuple(config.grid.shape) or gt.dtype != np.uint8:
             raise DataError(None, f"labels are {gt.dtype} {gt.shape}, expected uint8 {tuple(config.grid.shape)}", token)
-        base = coder.base(gt)
-        scene = source.scene(token)
-        targets: List[Tuple[int, int]] = []  # computed at most once per sample, shared by the runs
-        seen: Dict[str, Optional[np.ndarray]] = {}
-        for i, (run, inv) in enumerate(zip(runs, inventories)):
-            pred = None
-            if token in inv.present:
-                pred = read_prediction(prediction_path(run.directory, token), config.grid, config.num_classes)
-                acc[i].add(coder.count(base, pred.labels))
-                eff[i].add(pred.latency_ms, pred.peak_memory_mb)
-            elif config.missing == "empty":
-                acc[i].add(coder.count(base, None))
-            else:
-                seen[run.name] = None
-                continue
-            has_k = pred is not None and pred.k_values is not None
-            if (has_k or kfreq[i].needs_targets_without_k) and not targets:
-                targets.append(target_counts(gt, config.kfreq_rule))
-            kfreq[i].add(scene, targets[0] if targets else None,
-                         pred.k_values if has_k else None, pred.k_counts if has_k else None)
-            seen[run.name] = None if pred is None else pred.labels
-        if observer is not None:
-            observer(token, gt, seen)
+        preds = [read_prediction(prediction_path(run.directory, token), config.grid, config.num_classes)
+                 if token in inv.present else None for run, inv in zip(runs, inventories)]
+        return gt, preds
+
+    # One thread reads and validates sample i + 1 (file reads and zlib release the GIL) while this one
+    # counts sample i: at most two samples in memory.
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending = pool.submit(load, tokens[0]) if tokens else None
+        for n, token in enumerate(tqdm(tokens, desc="tacocc-eval", unit="sample", disable=not progress)):
+            gt, preds = pending.result()
+            pending = pool.submit(load, tokens[n + 1]) if n + 1 < len(tokens) else None
+            base = coder.base(gt)
+            scene = source.scene(token)
+            targets: List[Tuple[int, int]] = []  # computed at most once per sample, shared by the runs
+            seen: Dict[str, Optional[np.ndarray]] = {}
+            for i, (run, pred) in enumerate(zip(runs, preds)):
+                if pred is not None:
+                    acc[i].add(coder.count(base, pred.labels))
+                    eff[i].add(pred.latency_ms, pred.peak_memory_mb)
+                elif config.missing == "empty":
+                    acc[i].add(coder.count(base, None))
+                else:
+                    seen[run.name] = None
+                    continue
+                has_k = pred is not None and pred.k_values is not None
+                if (has_k or kfreq[i].needs_targets_without_k) and not targets:
+                    targets.append(target_counts(gt, config.kfreq_rule))
+                kfreq[i].add(scene, targets[0] if targets else None,
+                             pred.k_values if has_k else None, pred.k_counts if has_k else None)
+                seen[run.name] = None if pred is None else pred.labels
+            if observer is not None:
+                observer(token, gt, seen)
 
     names = rings.labels if rings is not None else ("all",)
     results = []

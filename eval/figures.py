@@ -98,9 +98,9 @@ def save_class_iou_bars(path: Path, results: Sequence[RunResult], paper_row: Opt
     ax.set_xticks(x)
     ax.set_xticklabels(SEMANTIC_CLASSES, rotation=45, ha="right", fontsize=8)
     ax.set_ylabel("IoU (%)")
-    ax.set_title("Per-class IoU")
+    ax.set_title("Per-class IoU", loc="left")
     if n > 1:
-        legend = ax.legend(fontsize=8)
+        legend = ax.legend(fontsize=8, ncol=n, loc="lower right", bbox_to_anchor=(1.0, 1.0), frameon=False)
         for handle in legend.legend_handles if hasattr(legend, "legend_handles") else legend.legendHandles:
             handle.set_facecolor("white")
     return _save(fig, path)

@@ -5,15 +5,10 @@ Each prediction file may carry the histogram of the chosen k over its non-empty 
 grouped (by ``sample``, the default, or by ``scene``: all keyframes of a nuScenes scene together) and
 each group is assigned from its ground-truth labels:
 
-- small targets: pedestrian, bicycle, motorcycle, traffic_cone, barrier; large targets: car, bus, truck,
-  trailer, construction_vehicle (``tacocc.classes.SMALL_TARGETS`` / ``LARGE_TARGETS``).
-- rule ``objects`` (default): count targets, as the paper's "scenarios with more small targets" does.
-  A target is an 8-connected component, in bird's-eye view, of the voxel columns that hold one class
-  (columns of one class that touch are one object). Counting voxels instead would call nearly every
-  scene "large": one car covers about as many voxels as 30 pedestrians.
-- rule ``voxels``: compare the numbers of small-target and large-target voxels.
-- the group is ``small`` when its small count is larger, ``large`` when its large count is larger, and
-  ``tie`` otherwise (equal counts, including none of either); ``all`` holds every group.
+- the rule that calls a group small-target or large-target lives in ``tacocc/targets.py`` (shared with
+  prep, which stores the counts as cache tags): by default, more small objects than large ones (objects
+  are bird's-eye-view connected components per class) means ``small``; ``tie`` for equal counts;
+  ``all`` holds every group.
 
 Memory: grouping by sample assigns each sample at once; grouping by scene keeps one small record per
 scene until the end (never per-sample arrays).
@@ -24,50 +19,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Dict, Optional, Tuple
 
-import cv2
 import numpy as np
 
-from tacocc.classes import CLASS_INDEX, LARGE_TARGETS, SMALL_TARGETS
+from tacocc.targets import TARGET_RULES, assign, target_counts
 
-KFREQ_RULES = ("objects", "voxels")
+KFREQ_RULES = TARGET_RULES
 KFREQ_GROUPINGS = ("sample", "scene")
 BUCKETS = ("all", "small", "large", "tie")
-
-_SMALL = tuple(CLASS_INDEX[c] for c in SMALL_TARGETS)
-_LARGE = tuple(CLASS_INDEX[c] for c in LARGE_TARGETS)
-_TARGET_CLASSES = _SMALL + _LARGE
-# class value -> slot in the per-class BEV stack (0..9), or -1 for a non-target (incl. 0 and 255).
-_SLOT = np.full(256, -1, dtype=np.int64)
-_SLOT[list(_TARGET_CLASSES)] = np.arange(len(_TARGET_CLASSES))
-
-
-def target_counts(labels: np.ndarray, rule: str = "objects") -> Tuple[int, int]:
-    """(small, large) target counts of one (X, Y, Z) uint8 label volume under ``rule``."""
-    labels = np.asarray(labels)
-    if labels.ndim != 3 or labels.dtype != np.uint8:
-        raise ValueError(f"labels must be (X, Y, Z) uint8, got {labels.dtype} {labels.shape}")
-    if rule == "voxels":
-        hist = np.bincount(labels.reshape(-1), minlength=256)
-        return int(hist[list(_SMALL)].sum()), int(hist[list(_LARGE)].sum())
-    if rule != "objects":
-        raise ValueError(f"k-frequency rule must be one of {KFREQ_RULES}, got {rule!r}")
-    nx, ny, nz = labels.shape
-    flat = labels.reshape(-1)
-    slot = _SLOT[flat]
-    voxels = np.flatnonzero(slot >= 0)
-    bev = np.zeros((len(_TARGET_CLASSES), nx * ny), dtype=np.uint8)
-    bev[slot[voxels], voxels // nz] = 1  # C-order: flat index = (x * ny + y) * nz + z
-    counts = []
-    for s in range(len(_TARGET_CLASSES)):
-        plane = bev[s].reshape(nx, ny)
-        n = cv2.connectedComponents(plane, connectivity=8)[0] - 1 if plane.any() else 0
-        counts.append(int(n))
-    return sum(counts[: len(_SMALL)]), sum(counts[len(_SMALL):])
-
-
-def assign(small: int, large: int) -> str:
-    """'small', 'large' or 'tie'."""
-    return "small" if small > large else "large" if large > small else "tie"
 
 
 @dataclass

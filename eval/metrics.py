@@ -8,8 +8,9 @@
   over the classes that have one, and ``Scores.num_defined`` says how many that was. On a real split every
   class is present, so this matches SurroundOcc exactly; on a tiny test set it avoids a silent 0 or NaN.
 
-The confusion is one ``np.bincount`` over ``region * C*C + gt * C + pred`` (no per-class loops); the
-region index lets one pass fill the matrices of several nested BEV ranges (see ``ranges.py``).
+The confusion is one ``np.bincount`` over ``(gt * R + region) * C + pred`` (no per-class loops, no
+boolean mask); the region index lets one pass fill the matrices of several nested BEV ranges
+(``ranges.py``).
 """
 
 from __future__ import annotations
@@ -33,55 +34,77 @@ class Scores:
 
 
 class ConfusionCoder:
-    """Turns (gt, pred) voxel pairs into flat bin indices for one ``np.bincount``.
+    """Turns (gt, pred) voxel pairs into bin indices for one ``np.bincount`` per sample and run.
 
-    ``regions``: optional (V,) int region index per flattened voxel, 0..num_regions-1. Ignored ground
-    truth (255) and any other value outside 0..C-1 is sent to bins past ``num_bins`` and dropped.
+    ``regions``: optional (V,) region index per flattened voxel, 0..num_regions-1. The bin of a voxel is
+    ``lane * S + (g * R + region) * C + pred`` with ``g = min(gt, C)`` and ``S = (C + 1) * R * C``: every
+    valid triple lands below ``C*C*R`` within its lane and ground truth 255 in the extra row ``g = C``
+    above it, so the ignore mask is one ``np.minimum``. The lane (voxel index mod ``LANES``) spreads the
+    free/free voxels, most of a grid, over several counters: with one hot counter ``bincount`` waits on
+    itself (measured 1.7x slower). ``base`` (per sample, shared by the runs) is everything but ``pred``; a run adds its uint8 prediction.
     """
+
+    LANES = 4
 
     def __init__(self, num_classes: int = NUM_CLASSES, regions: Optional[np.ndarray] = None, num_regions: int = 1):
         if not 2 <= num_classes <= 255:
             raise ValueError(f"num_classes must be 2..255, got {num_classes}")
-        self.num_classes = num_classes
-        self.num_regions = int(num_regions)
-        cc = num_classes * num_classes
-        self.num_bins = self.num_regions * cc
-        # gt value -> gt * C for valid classes, and past every valid bin (in any region) for the rest.
-        lut = np.full(256, 2 * self.num_bins, dtype=np.int64)
-        lut[:num_classes] = np.arange(num_classes, dtype=np.int64) * num_classes
-        self._gt_lut = lut
-        if regions is None:
-            self._region_offset = None
-        else:
+        self.num_classes = c = num_classes
+        self.num_regions = r = int(num_regions)
+        self.num_bins = c * c * r
+        self._lane_stride = (c + 1) * r * c
+        self._dtype = np.uint16 if self.LANES * self._lane_stride <= 2**16 else np.uint32
+        self._regions = None
+        if regions is not None:
             regions = np.asarray(regions)
-            if regions.ndim != 1 or regions.size == 0 or regions.min() < 0 or regions.max() >= self.num_regions:
-                raise ValueError(f"regions must be a 1-D array of 0..{self.num_regions - 1}")
-            self._region_offset = regions.astype(np.int64) * cc
+            if regions.ndim != 1 or regions.size == 0 or regions.min() < 0 or regions.max() >= r:
+                raise ValueError(f"regions must be a 1-D array of 0..{r - 1}")
+            self._regions = regions.astype(np.int64)
+        elif r != 1:
+            raise ValueError("num_regions > 1 needs regions")
+        self._voxel_code: Optional[np.ndarray] = None
+
+    def _voxel_codes(self, size: int) -> np.ndarray:
+        """(V,) lane * S + region * C: the part of the bin that depends on the voxel only."""
+        if self._voxel_code is None or self._voxel_code.size != size:
+            if self._regions is not None and self._regions.size != size:
+                raise ValueError(f"ground truth has {size} voxels, the regions {self._regions.size}")
+            code = (np.arange(size, dtype=np.int64) % self.LANES) * self._lane_stride
+            if self._regions is not None:
+                code += self._regions * self.num_classes
+            self._voxel_code = code.astype(self._dtype)
+        return self._voxel_code
 
     def base(self, gt: np.ndarray) -> np.ndarray:
-        """(V,) int64 codes of the ground truth (region and gt); add a prediction to get a bin."""
+        """(V,) codes of the ground truth (and regions); uint8 labels 0..C-1 or 255."""
         flat = np.ascontiguousarray(gt).reshape(-1)
         if flat.dtype != np.uint8:
             raise TypeError(f"ground truth must be uint8, got {flat.dtype}")
-        codes = self._gt_lut[flat]
-        if self._region_offset is not None:
-            if self._region_offset.size != codes.size:
-                raise ValueError(f"ground truth has {codes.size} voxels, the regions {self._region_offset.size}")
-            codes += self._region_offset
+        c = self.num_classes
+        if ((flat >= c) & (flat != IGNORE)).any():
+            bad = np.unique(flat[(flat >= c) & (flat != IGNORE)])[:5].tolist()
+            raise ValueError(f"ground truth must be 0..{c - 1} or {IGNORE}, found {bad}")
+        codes = flat.astype(self._dtype)
+        np.minimum(codes, c, out=codes)  # 255 -> row C, dropped below
+        codes *= self.num_regions * c
+        codes += self._voxel_codes(codes.size)
         return codes
 
     def count(self, base: np.ndarray, pred: Optional[np.ndarray]) -> np.ndarray:
-        """(R, C, C) int64 confusion of one sample; ``pred`` None means 'all free'.
-        ``pred`` must hold 0..C-1 only (the prediction reader checks it)."""
+        """(R, C, C) int64 confusion ``cm[region, gt, pred]`` of one sample; ``pred`` None means all free."""
+        c, r = self.num_classes, self.num_regions
         if pred is None:
             codes = base
         else:
             flat = np.ascontiguousarray(pred).reshape(-1)
-            if flat.size != base.size:
-                raise ValueError(f"prediction has {flat.size} voxels, the ground truth {base.size}")
+            if flat.dtype != np.uint8 or flat.size != base.size:
+                raise ValueError(f"prediction must be uint8 with {base.size} voxels, got {flat.dtype} {flat.size}")
+            if flat.size and flat.max() >= c:  # would spill into the next bin row
+                raise ValueError(f"predictions must be 0..{c - 1}, found {int(flat.max())}")
             codes = base + flat
-        counts = np.bincount(codes, minlength=self.num_bins)[: self.num_bins]
-        return counts.reshape(self.num_regions, self.num_classes, self.num_classes)
+        counts = np.bincount(codes, minlength=self.LANES * self._lane_stride)
+        counts = counts[: self.LANES * self._lane_stride].reshape(self.LANES, self._lane_stride).sum(axis=0)
+        return counts[: self.num_bins].reshape(c, r, c).transpose(1, 0, 2)
 
 
 class ConfusionAccumulator:
@@ -105,7 +128,7 @@ def confusion_matrix(gt: np.ndarray, pred: np.ndarray, num_classes: int = NUM_CL
     if pred.size and (pred.min() < 0 or pred.max() >= num_classes):
         raise ValueError(f"predictions must be 0..{num_classes - 1}")
     coder = ConfusionCoder(num_classes)
-    return coder.count(coder.base(gt.astype(np.uint8)), pred.astype(np.uint8))[0]
+    return coder.count(coder.base(gt.astype(np.uint8)), pred.astype(np.uint8))[0].copy()
 
 
 def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:

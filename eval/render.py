@@ -7,6 +7,7 @@ import csv
 import io
 import json
 import math
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Dict, List, Sequence
 
@@ -47,15 +48,18 @@ def render_terminal(table: Table) -> str:
     """Aligned plain text: title, header, rule, rows (numbers right-aligned), notes."""
     header, body = list(table.columns), formatted_rows(table)
     if table.transpose_in_terminal and body:
-        header, body = [header[0]] + [row[0] for row in body], [[c] + [row[i] for row in body] for i, c in enumerate(header) if i]
+        columns = [[c] + [row[i] for row in body] for i, c in enumerate(header) if i]
+        header, body = [header[0]] + [row[0] for row in body], columns
     cols = list(zip(header, *body)) if body else [(h,) for h in header]
     widths = [max(len(c) for c in col) for col in cols]
-    right = [i > 0 and _is_numeric(list(col[1:])) for i, col in enumerate(cols)]
+    numeric_col = [i > 0 and any(_is_numeric([c]) and c != NO_VALUE for c in col[1:]) for i, col in enumerate(cols)]
 
-    def line(cells: Sequence[str]) -> str:
-        return "  ".join(c.rjust(w) if r else c.ljust(w) for c, w, r in zip(cells, widths, right)).rstrip()
+    def line(cells: Sequence[str], is_header: bool = False) -> str:
+        # numbers right-aligned, words left-aligned, cell by cell (a transposed table mixes them)
+        return "  ".join(c.rjust(w) if (numeric_col[i] if is_header else i > 0 and _is_numeric([c])) else c.ljust(w)
+                         for i, (c, w) in enumerate(zip(cells, widths))).rstrip()
 
-    out = [table.title, line(header), "  ".join("-" * w for w in widths)]
+    out = [table.title, line(header, True), "  ".join("-" * w for w in widths)]
     out += [line(row) for row in body]
     out += [f"  note: {n}" for n in table.notes]
     return "\n".join(out)
@@ -65,8 +69,8 @@ def render_markdown(tables: Sequence[Table]) -> str:
     parts = []
     for t in tables:
         rows = formatted_rows(t)
-        lines = [f"## {t.title}", "", "| " + " | ".join(t.columns) + " |",
-                 "|" + "|".join("---:" if i and _is_numeric([r[i] for r in rows]) else "---" for i in range(len(t.columns))) + "|"]
+        rule = ["---:" if i and _is_numeric([r[i] for r in rows]) else "---" for i in range(len(t.columns))]
+        lines = [f"## {t.title}", "", "| " + " | ".join(t.columns) + " |", "|" + "|".join(rule) + "|"]
         lines += ["| " + " | ".join(r) + " |" for r in rows]
         lines += [""] + [f"*{n}*" for n in t.notes]
         parts.append("\n".join(lines).rstrip() + "\n")
@@ -120,7 +124,8 @@ def _pct_or_none(x: float) -> Any:
     return None if math.isnan(x) else 100.0 * x
 
 
-def results_document(results: Sequence[RunResult], config: EvalConfig, source: str, tables: Sequence[Table]) -> Dict[str, Any]:
+def results_document(results: Sequence[RunResult], config: EvalConfig, source: str,
+                     tables: Sequence[Table]) -> Dict[str, Any]:
     """Everything as plain JSON values: settings, per-run scores, confusion matrices and the tables.
     IoUs are percentages; ``confusion[range][gt][pred]`` counts voxels (ground truth 255 left out)."""
     runs = []
@@ -138,9 +143,9 @@ def results_document(results: Sequence[RunResult], config: EvalConfig, source: s
             "name": r.name, "directory": str(r.run.directory), "samples_scored": r.samples_scored,
             "missing": list(r.inventory.missing), "extra_files": list(r.inventory.extra),
             "ranges": per_range, "samples_with_k": r.samples_with_k,
-            "kfreq": {b: {"groups": h.groups, "queries": h.queries, "counts": {str(k): n for k, n in sorted(h.counts.items())}}
-                      for b, h in r.kfreq.items()},
-            "efficiency": None if e is None else {k: _json_value(v) for k, v in e.__dict__.items()},
+            "kfreq": {b: {"groups": h.groups, "queries": h.queries,
+                          "counts": {str(k): n for k, n in sorted(h.counts.items())}} for b, h in r.kfreq.items()},
+            "efficiency": None if e is None else {k: _json_value(v) for k, v in asdict(e).items()},
         })
     return {
         "tool": "tacocc-eval",

@@ -120,12 +120,12 @@ def kfreq_table(results: Sequence[RunResult], rule: str, group_by: str, compare_
         for bucket in BUCKETS:
             h = r.kfreq[bucket]
             q = h.queries
-            t.rows.append([r.name, OURS, bucket, h.groups, q,
-                           *[v for k in ks for v in (h.counts.get(k, 0), 100.0 * h.counts.get(k, 0) / q if q else float("nan"))]])
+            cells = [v for k in ks for v in (h.counts.get(k, 0), 100.0 * h.counts.get(k, 0) / q if q else float("nan"))]
+            t.rows.append([r.name, OURS, bucket, h.groups, q, *cells])
+    counted = "BEV connected components per class" if rule == "objects" else "voxels"
     t.notes.append(f"a {group_by} is 'small' when its labels hold more small targets (pedestrian, bicycle, motorcycle, "
                    f"traffic_cone, barrier) than large ones (car, bus, truck, trailer, construction_vehicle), 'large' when "
-                   f"fewer, 'tie' when as many; counted as {'BEV connected components per class' if rule == 'objects' else 'voxels'} "
-                   f"(--kfreq-rule {rule})")
+                   f"fewer, 'tie' when as many; counted as {counted} (--kfreq-rule {rule})")
     if pub is not None:
         for bucket, key in (("small", "small_target_scenes"), ("large", "large_target_scenes")):
             q = pub[key]["queries"]

@@ -162,7 +162,8 @@ def read_prediction(path: PathLike, grid: GridSpec, num_classes: int = NUM_CLASS
     if "k_values" in data:
         k_values, k_counts = data["k_values"], data["k_counts"]
         if k_values.ndim != 1 or k_counts.shape != k_values.shape:
-            raise DataError(path, f"k_values {k_values.shape} and k_counts {k_counts.shape} must be 1-D of one length", token)
+            raise DataError(path, f"k_values {k_values.shape} and k_counts {k_counts.shape} must be 1-D of one length",
+                            token)
         if not (np.issubdtype(k_values.dtype, np.integer) and np.issubdtype(k_counts.dtype, np.integer)):
             raise DataError(path, f"k_values/k_counts must be integers, got {k_values.dtype}/{k_counts.dtype}", token)
         k_values, k_counts = k_values.astype(np.int64), k_counts.astype(np.int64)

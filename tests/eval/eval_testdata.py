@@ -1,5 +1,5 @@
-"""Test data for the evaluation suite (imported by the tests as ``eval_testdata``): tiny nuScenes-like tables (only those eval reads) with
-SurroundOcc label files, and an in-memory label source over a small grid."""
+"""Test data for the evaluation suite (imported by the tests as ``eval_testdata``): tiny nuScenes-like
+tables (only those eval reads) with SurroundOcc label files, and an in-memory label source."""
 
 from __future__ import annotations
 
@@ -71,7 +71,7 @@ def write_tiny_nuscenes(root: Path, scenes: Dict[str, Sequence[np.ndarray]], spl
         (table_dir / f"{name}.json").write_text(json.dumps(rows))
     splits = splits if splits is not None else {"val": list(scenes), "train": []}
     (table_dir / "splits.json").write_text(json.dumps(splits))
-    val = [t for name in splits["val"] for t in order[name]]
+    val = [t for name in splits.get("val", []) for t in order.get(name, [])]
     return TinyNuScenes(dataroot, occ_root, VERSION, val, scene_of, labels, lidar_file)
 
 

@@ -109,3 +109,8 @@ def test_bad_inputs_are_refused():
         confusion_matrix(np.zeros(3, np.uint8), np.zeros(4, np.uint8))
     with pytest.raises(ValueError, match="regions"):
         ConfusionCoder(regions=np.array([0, 3]), num_regions=2)
+    coder = ConfusionCoder()
+    with pytest.raises(ValueError, match=r"or 255, found \[20\]"):
+        coder.base(np.array([0, 20, 255], np.uint8))
+    with pytest.raises(ValueError, match="found 17"):
+        coder.count(coder.base(np.array([0, 1, 255], np.uint8)), np.array([0, 17, 0], np.uint8))

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tacocc.classes import CLASS_INDEX, EMPTY
+from tacocc.classes import EMPTY
 from tacocc.geometry import invert_transform, pose_matrix
 from tacocc.grid import nuscenes_occ_grid
 from tacocc.occupancy import label_path, load_occupancy
@@ -146,8 +146,8 @@ def test_label_voxels_project_onto_pixels_of_their_class(synth_dir, nusc):
 def test_every_class_and_both_flavours(synth_dir, nusc):
     """All 16 classes are labelled, and each scene's flavour matches what it holds: more small targets
     (pedestrian, bicycle, motorcycle, cone, barrier) than large ones (vehicles), or the other way round,
-    counted as annotated boxes and as connected groups of label voxels."""
-    from scipy import ndimage
+    counted as annotated boxes and by the evaluation's object rule on the labels."""
+    from tacocc.targets import target_counts
 
     truths = {t["name"]: t for t in json.loads((synth_dir / "ground_truth" / "scenes.json").read_text())}
     assert {t["flavour"] for t in truths.values()} == {"large", "small"}
@@ -156,8 +156,6 @@ def test_every_class_and_both_flavours(synth_dir, nusc):
         for f in t["frames"]:
             present |= {int(c) for c in f["label_counts"]}
     assert present == set(range(1, 17))
-    small = [CLASS_INDEX[c] for c in ("pedestrian", "bicycle", "motorcycle", "traffic_cone", "barrier")]
-    large = [CLASS_INDEX[c] for c in ("car", "bus", "truck", "trailer", "construction_vehicle")]
     small_cats = ("human.", "vehicle.bicycle", "vehicle.motorcycle", "movable_object.")
     for scene in nusc.scene:
         flavour = truths[scene["name"]]["flavour"]
@@ -166,10 +164,8 @@ def test_every_class_and_both_flavours(synth_dir, nusc):
         n_small = sum(c.startswith(small_cats) for c in cats)
         assert (n_small > len(cats) - n_small) == (flavour == "small")
         lidar = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
-        labels = load_occupancy(label_path(synth_dir / "occupancy", lidar["filename"]), GRID)
-        blobs_small = ndimage.label(np.isin(labels, small), structure=np.ones((3, 3, 3)))[1]
-        blobs_large = ndimage.label(np.isin(labels, large), structure=np.ones((3, 3, 3)))[1]
-        assert (blobs_small > blobs_large) == (flavour == "small")
+        small, large = target_counts(load_occupancy(label_path(synth_dir / "occupancy", lidar["filename"]), GRID))
+        assert (small > large) == (flavour == "small")
 
 
 def test_injected_noise_is_flagged_and_isolated(synth_dir, nusc):
