@@ -1,0 +1,65 @@
+"""Arrays <-> the bytes stored in cache cells: raw little-endian buffers, JPEG and PNG.
+
+Raw buffers carry no shape: the schema stores the shape beside them (``*_shape`` columns) so a reader
+never guesses, and a wrong length is an error, not a silent reshape.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+
+def encode_array(arr: np.ndarray, dtype: str) -> bytes:
+    """C-contiguous little-endian bytes of ``arr`` as ``dtype`` (e.g. ``"<f4"``)."""
+    return np.ascontiguousarray(arr, dtype=np.dtype(dtype)).tobytes()
+
+
+def decode_array(buf: bytes, dtype: str, shape: Sequence[int]) -> np.ndarray:
+    """The inverse of `encode_array`; raises ValueError when the byte count does not fit the shape."""
+    dt = np.dtype(dtype)
+    expected = int(np.prod(shape)) * dt.itemsize
+    if len(buf) != expected:
+        raise ValueError(f"cache cell holds {len(buf)} bytes, expected {expected} for {tuple(shape)} {dt}")
+    return np.frombuffer(buf, dtype=dt).reshape(tuple(shape))
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = 95) -> bytes:
+    """(H, W, 3) uint8 RGB -> JPEG bytes."""
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ValueError("could not encode JPEG")
+    return buf.tobytes()
+
+
+def decode_jpeg(buf: bytes) -> np.ndarray:
+    """JPEG bytes -> (H, W, 3) uint8 RGB; ValueError on a corrupt image."""
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError("corrupt JPEG")
+    return img[:, :, ::-1].copy()
+
+
+def encode_mask(mask: np.ndarray) -> bytes:
+    """(H, W) bool -> 1-bit-per-pixel PNG-compressed bytes (a grey PNG of 0 / 255)."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.where(mask, 255, 0).astype(np.uint8), [cv2.IMWRITE_PNG_COMPRESSION, 6])
+    if not ok:
+        raise ValueError("could not encode mask")
+    return buf.tobytes()
+
+
+def decode_mask(buf: bytes) -> np.ndarray:
+    """Bytes from `encode_mask` -> (H, W) bool."""
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise ValueError("corrupt mask PNG")
+    return img > 127

@@ -1,0 +1,55 @@
+"""The cache row: one keyframe per row, as a pyarrow schema with the meaning of every column.
+
+Frames: points, voxels, labels and the camera matrices are all in the keyframe's LIDAR_TOP frame, the
+frame of the SurroundOcc labels. Raw arrays are little-endian bytes with their shape in a sibling column.
+"""
+
+from __future__ import annotations
+
+import pyarrow as pa
+
+# Bumped whenever a column changes meaning; readers refuse other versions.
+CACHE_FORMAT_VERSION = 1
+
+POINT_COLUMNS = ("x", "y", "z", "intensity", "time_lag")  # lidar point features, float32
+
+SCHEMA = pa.schema(
+    [
+        pa.field("sample_token", pa.string(), nullable=False),
+        pa.field("scene_token", pa.string(), nullable=False),
+        pa.field("scene_name", pa.string(), nullable=False),
+        pa.field("split", pa.string(), nullable=False),
+        pa.field("timestamp", pa.int64(), nullable=False),  # microseconds (LIDAR_TOP keyframe)
+        # lidar: denoised multi-sweep points (N, 5) float32 x y z intensity time_lag[s]
+        pa.field("points", pa.binary(), nullable=False),
+        pa.field("num_points", pa.int32(), nullable=False),
+        # lidar voxels on the lidar grid: (V, 3) int32 x y z indices, (V,) int32 point counts,
+        # (V, 5) float32 mean of at most max_points_per_voxel points
+        pa.field("voxel_coords", pa.binary(), nullable=False),
+        pa.field("voxel_counts", pa.binary(), nullable=False),
+        pa.field("voxel_features", pa.binary(), nullable=False),
+        pa.field("num_voxels", pa.int32(), nullable=False),
+        # cameras, in CAMERA_CHANNELS order: resized / cropped JPEGs and sky masks (PNG)
+        pa.field("camera_names", pa.list_(pa.string()), nullable=False),
+        pa.field("images", pa.list_(pa.binary()), nullable=False),
+        pa.field("sky_masks", pa.list_(pa.binary()), nullable=False),
+        pa.field("image_size", pa.list_(pa.int32(), 2), nullable=False),  # height, width
+        pa.field("intrinsics", pa.binary(), nullable=False),  # (6, 3, 3) float32, for the resized images
+        pa.field("lidar_to_camera", pa.binary(), nullable=False),  # (6, 4, 4) float32
+        pa.field("lidar_to_image", pa.binary(), nullable=False),  # (6, 4, 4) float32: [K 0; 0 1] @ lidar_to_camera
+        pa.field("lidar_to_ego", pa.binary(), nullable=False),  # (4, 4) float32
+        pa.field("ego_to_global", pa.binary(), nullable=False),  # (4, 4) float64 at the keyframe
+        # labels: sparse rows (M, 4) uint16 x y z class, class 255 = ignore; every voxel not listed is free
+        pa.field("labels", pa.binary(), nullable=False),
+        pa.field("num_labels", pa.int32(), nullable=False),
+        pa.field("label_shape", pa.list_(pa.int32(), 3), nullable=False),
+        pa.field("label_counts", pa.list_(pa.int64(), 18), nullable=False),  # voxels of class 0..16, then ignore
+        # tags for the evaluation's k-frequency split (paper Tab. 5-6)
+        pa.field("small_target_objects", pa.int32(), nullable=False),
+        pa.field("large_target_objects", pa.int32(), nullable=False),
+        pa.field("target_scene", pa.string(), nullable=False),  # "small", "large" or "tie" (tacocc/targets.py)
+    ],
+    metadata={"tacocc_cache_format": str(CACHE_FORMAT_VERSION)},
+)
+
+COLUMNS = tuple(SCHEMA.names)

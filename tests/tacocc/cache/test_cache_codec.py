@@ -1,0 +1,33 @@
+"""Cache cells: raw arrays with their shapes, JPEG and mask PNG round trips."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tacocc.cache.codec import decode_array, decode_jpeg, decode_mask, encode_array, encode_jpeg, encode_mask
+
+
+def test_array_round_trip_and_wrong_length():
+    a = np.arange(12, dtype=np.float64).reshape(3, 4)
+    b = encode_array(a, "<f4")
+    assert len(b) == 48
+    assert np.array_equal(decode_array(b, "<f4", (3, 4)), a.astype(np.float32))
+    with pytest.raises(ValueError, match="48 bytes, expected 40"):
+        decode_array(b, "<f4", (2, 5))
+
+
+def test_mask_round_trip_is_exact():
+    rng = np.random.default_rng(0)
+    m = rng.random((37, 53)) < 0.3
+    assert np.array_equal(decode_mask(encode_mask(m)), m)
+
+
+def test_jpeg_round_trip_is_close_and_corrupt_bytes_fail():
+    img = np.zeros((32, 48, 3), np.uint8)
+    img[:, :24] = (200, 30, 30)  # red left half: checks the RGB order survives
+    back = decode_jpeg(encode_jpeg(img, 95))
+    assert back.shape == img.shape and np.abs(back.astype(int) - img).mean() < 4
+    assert back[16, 5, 0] > 150 and back[16, 5, 2] < 80
+    with pytest.raises(ValueError, match="corrupt JPEG"):
+        decode_jpeg(b"\xff\xd8 nope")

@@ -1,0 +1,99 @@
+"""Shards: atomic writes, sidecars that certify them, manifests derived from sidecars."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tacocc.cache.codec import encode_array, encode_jpeg, encode_mask
+from tacocc.cache.dataset import CacheDataset
+from tacocc.cache.manifest import merge_manifest, read_manifest, write_plan
+from tacocc.cache.shards import Skipped, finished_shard, open_shard, write_shard
+from tacocc.errors import DataError
+
+
+def _row(token: str, split: str = "train", n_points: int = 5):
+    pts = np.arange(n_points * 5, dtype=np.float32).reshape(n_points, 5)
+    img = np.full((8, 16, 3), 100, np.uint8)
+    labels = np.array([[1, 2, 3, 4], [0, 0, 0, 255]], np.uint16)
+    return {
+        "sample_token": token, "scene_token": "s", "scene_name": "scene-0001", "split": split, "timestamp": 1,
+        "points": encode_array(pts, "<f4"), "num_points": n_points,
+        "voxel_coords": encode_array(np.zeros((1, 3)), "<i4"), "voxel_counts": encode_array(np.ones(1), "<i4"),
+        "voxel_features": encode_array(np.zeros((1, 5)), "<f4"), "num_voxels": 1,
+        "camera_names": ["CAM_FRONT"], "images": [encode_jpeg(img)], "sky_masks": [encode_mask(np.zeros((8, 16), bool))],
+        "image_size": [8, 16], "intrinsics": encode_array(np.eye(3)[None], "<f4"),
+        "lidar_to_camera": encode_array(np.eye(4)[None], "<f4"), "lidar_to_image": encode_array(np.eye(4)[None], "<f4"),
+        "lidar_to_ego": encode_array(np.eye(4), "<f4"), "ego_to_global": encode_array(np.eye(4), "<f8"),
+        "labels": encode_array(labels, "<u2"), "num_labels": 2, "label_shape": [4, 4, 4],
+        "label_counts": [62, 0, 0, 0, 1] + [0] * 12 + [1], "small_target_objects": 0, "large_target_objects": 1,
+        "target_scene": "large",
+    }
+
+
+def _plan(cache, shards):
+    write_plan(cache, {"config": {"a": 1}, "versions": {}, "source": {}, "shards": shards,
+                       "token_split": {t: "train" for s in shards for t in s}})
+
+
+def test_write_verify_and_read_back(tmp_path):
+    _plan(tmp_path, [["a", "b", "c"], ["d"]])
+    rec = write_shard(tmp_path, 0, [_row("a"), _row("b"), _row("c")], [], row_group_size=2)
+    assert rec.samples == 3 and finished_shard(tmp_path, 0) == rec
+    assert open_shard(tmp_path / rec.file).metadata.num_row_groups == 2
+    assert merge_manifest(tmp_path) is None  # shard 1 missing
+    write_shard(tmp_path, 1, [_row("d")], [Skipped("e", "x.bin", "bad")], row_group_size=2)
+    m = merge_manifest(tmp_path)
+    assert m["counts"]["written"] == 4 and m["skipped"] == [{"token": "e", "file": "x.bin", "reason": "bad", "shard": 1}]
+    ds = CacheDataset(tmp_path)
+    assert ds.tokens == ["a", "b", "c", "d"]
+    s = ds[1]
+    assert s["points"].shape == (5, 5) and s["labels"].shape == (4, 4, 4)
+    assert s["labels"][1, 2, 3] == 4 and s["labels"][0, 0, 0] == 255 and s["labels"].sum() == 259
+
+
+def test_a_damaged_or_uncertified_shard_is_not_finished(tmp_path):
+    _plan(tmp_path, [["a"]])
+    rec = write_shard(tmp_path, 0, [_row("a")], [], 1)
+    path = tmp_path / rec.file
+    data = bytearray(path.read_bytes())
+    data[100] ^= 1
+    path.write_bytes(bytes(data))
+    assert finished_shard(tmp_path, 0) is None
+    (tmp_path / "shard-00000.json").unlink()
+    assert finished_shard(tmp_path, 0) is None
+
+
+def test_no_temporary_file_is_left_behind(tmp_path):
+    _plan(tmp_path, [["a"]])
+    write_shard(tmp_path, 0, [_row("a")], [], 1)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plan.json", "shard-00000.json", "shard-00000.parquet"]
+
+
+def test_plan_must_not_change(tmp_path):
+    _plan(tmp_path, [["a"]])
+    _plan(tmp_path, [["a"]])  # the same plan again is fine
+    with pytest.raises(DataError, match="different shards"):
+        _plan(tmp_path, [["a", "b"]])
+
+
+def test_unfinished_or_foreign_caches_are_clear_errors(tmp_path):
+    with pytest.raises(DataError, match="no manifest"):
+        read_manifest(tmp_path)
+    _plan(tmp_path, [["a"]])
+    with pytest.raises(DataError, match="prep has not finished"):
+        CacheDataset(tmp_path)
+    (tmp_path / "manifest.json").write_text(json.dumps({"format_version": 99}))
+    with pytest.raises(DataError, match="format 99"):
+        CacheDataset(tmp_path)
+
+
+def test_split_filter(tmp_path):
+    _plan(tmp_path, [["a", "b"]])
+    write_shard(tmp_path, 0, [_row("a", "train"), _row("b", "val")], [], 1)
+    merge_manifest(tmp_path)
+    assert CacheDataset(tmp_path, split="val").tokens == ["b"]
+    with pytest.raises(DataError, match="no samples of split 'test'"):
+        CacheDataset(tmp_path, split="test")
