@@ -2,10 +2,10 @@
 
     .venv/bin/python benchmarks/bench_knn.py [--n 30000] [--k 4] [--threads 2] [--repeat 3]
 
-Each measurement runs in a fresh process so that peak memory can be read from the kernel:
-"peak MiB" is the growth of the process's peak resident set size (``getrusage`` ``ru_maxrss``) over its
-value after the inputs were built, i.e. the extra memory the method needed at its high-water mark.
-Time is the median wall time of ``--repeat`` runs after one warm-up. Both methods' squared distances are
+Each method runs in a fresh process. "peak MiB" is the growth of the process's resident set size during
+one warm call (after a first call has initialised torch's kernels and thread pools) over its size just
+before that call, sampled every millisecond with psutil by a background thread: the extra memory the
+method needs at its high-water mark. Time is the median wall time of ``--repeat`` further runs. Both methods' squared distances are
 compared (the tie order of ``topk`` on floats is unspecified, the distances are not).
 """
 
@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
-import resource
+import threading
 import statistics
 import time
 
+import psutil
 import torch
 
 GRID = (128, 128, 16)  # the paper's fused volume
@@ -67,15 +68,26 @@ def _worker(args, name, scenario, queue):
     fn = {"brute force (cdist+topk)": lambda: bruteforce(query, target, args.k),
           "ours, dense table": lambda: ours(query, target, args.k, "dense"),
           "ours, sorted keys": lambda: ours(query, target, args.k, "sorted")}[name]
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    _, d2 = fn()  # warm-up; also the peak-memory run
-    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base
+    fn()  # warm-up
+    proc, peak, done = psutil.Process(), [0], threading.Event()
+    base = proc.memory_info().rss
+
+    def sample():
+        while not done.is_set():
+            peak[0] = max(peak[0], proc.memory_info().rss - base)
+            time.sleep(0.001)
+
+    sampler = threading.Thread(target=sample)
+    sampler.start()
+    _, d2 = fn()
+    done.set()
+    sampler.join()
     times = []
     for _ in range(args.repeat):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    queue.put((statistics.median(times), peak_kib / 1024.0, d2.float().numpy()))  # numpy: plain pickling
+    queue.put((statistics.median(times), peak[0] / 2**20, d2.float().numpy()))  # numpy: plain pickling
 
 
 def main() -> None:

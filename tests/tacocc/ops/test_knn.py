@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -130,3 +132,45 @@ def test_shell_offsets_partition_the_ball():
     axes = [torch.arange(-min(5, n - 1), min(5, n - 1) + 1) for n in shape]
     cube = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     assert seen.shape[0] == int(((cube * cube).sum(1) <= 25).sum())  # and together they fill the ball
+
+
+def test_distance_transform_start_keeps_results_exact(monkeypatch):
+    """Force the far-query shortcut (EDT start radius) on a case with many far queries."""
+    import tacocc.ops.knn as knn
+
+    gen = torch.Generator().manual_seed(11)
+    shape = (40, 36, 6)
+    query = random_voxels(gen, 600, 2, shape)
+    # targets in two small clusters per sample, so most queries are far from all of them
+    blob = torch.stack(torch.meshgrid(torch.arange(8), torch.arange(8), torch.arange(5), indexing="ij"), -1).reshape(-1, 3)
+    parts = [torch.cat([torch.full((blob.shape[0], 1), b), blob + torch.tensor(c)], 1)
+             for b in (0, 1) for c in ((2, 3, 0), (28, 24, 1))]
+    target = torch.cat(parts)
+    calls = []
+    real_bound = knn._distance_lower_bound
+    monkeypatch.setattr(knn, "_distance_lower_bound", lambda occ: calls.append(1) or real_bound(occ))
+    monkeypatch.setattr(knn, "_EDT_PAYOFF", 10**9)
+    idx, d2 = knn_voxels(query, target, 4, shape, batch_size=2)
+    assert calls, "the distance transform was not used"
+    ref_idx, ref_d2 = reference_knn(query, target, 4)
+    assert torch.equal(idx, ref_idx) and torch.equal(d2, ref_d2)
+
+
+def test_distance_transforms_and_ceil_sqrt():
+    from tacocc.ops.knn import _ceil_sqrt, _distance_lower_bound, _min_plus_transform
+
+    gen = torch.Generator().manual_seed(12)
+    shape = (13, 7, 6)
+    occ = torch.rand((2,) + shape, generator=gen) < 0.03
+    occ[1] = False
+    occ[1, 12, 6, 5] = True
+    cells = torch.stack(torch.meshgrid(*[torch.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
+    exact = torch.stack([((cells[:, None] - torch.nonzero(occ[b])[None]) ** 2).sum(-1).amin(1).reshape(shape)
+                         for b in range(2)])
+    sq = [(torch.arange(n)[:, None] - torch.arange(n)[None]) ** 2 for n in shape]
+    assert torch.equal(_min_plus_transform(torch.where(occ, 0, 10**6).long(), sq), exact)
+    bound = _distance_lower_bound(occ)
+    assert bool((bound <= exact).all()) and bool((bound[occ] == 0).all())
+    assert bound.float().mean() > 0.3 * exact.float().mean()  # a bound worth having, not just zeros
+    v = torch.arange(0, 2000)
+    assert torch.equal(_ceil_sqrt(v), torch.tensor([math.isqrt(x - 1) + 1 if x else 0 for x in v.tolist()]))

@@ -1,0 +1,98 @@
+"""The cascaded occupancy head (OpenOccupancy's CONet style), ending on the label grid.
+
+Stage 1 (coarse): a few residual 3D conv blocks on the fused volume and a 1x1x1 classifier give coarse
+logits at the volume resolution. Stage 2 (fine): the volume features are upsampled by ``cascade_ratio``
+(trilinear) and, only at fine voxels whose coarse parent is predicted non-empty (plus, in training, where
+the labels are occupied, so that misses are learnt), a point-wise MLP on [upsampled features, coarse
+logits] refines the class; every other fine voxel keeps the upsampled coarse logits. When the fine grid
+is not the label grid (the paper's 128 x 128 x 16 volume with ratio 2 against SurroundOcc's 200 x 200 x
+16), the fine logits are resampled to the label grid, which is where predictions are compared.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..classes import EMPTY, IGNORE, NUM_CLASSES
+
+
+@dataclass(frozen=True)
+class HeadConfig:
+    in_channels: int = 128
+    channels: int = 64
+    blocks: int = 2
+    cascade_ratio: int = 2
+    label_shape: Tuple[int, int, int] = (200, 200, 16)
+    num_classes: int = NUM_CLASSES
+    fine_hidden: int = 64
+    empty_threshold: float = 0.5  # a coarse voxel is refined when P(non-empty) exceeds this
+
+
+@dataclass
+class HeadOutput:
+    logits: Tensor  # (B, K, *label_shape): the prediction
+    coarse_logits: Tensor  # (B, K, X, Y, Z) at the volume resolution
+    refined: Tensor  # (B, *fine_shape) bool: fine voxels the MLP refined
+
+
+class _ResBlock3d(nn.Module):
+    def __init__(self, c: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv3d(c, c, 3, padding=1, bias=False)
+        self.norm1 = nn.GroupNorm(max(1, c // 16), c)
+        self.conv2 = nn.Conv3d(c, c, 3, padding=1, bias=False)
+        self.norm2 = nn.GroupNorm(max(1, c // 16), c)
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = F.relu(self.norm1(self.conv1(x)), inplace=True)
+        return F.relu(x + self.norm2(self.conv2(y)), inplace=True)
+
+
+def downsample_labels(labels: Tensor, shape: Tuple[int, int, int]) -> Tensor:
+    """(B, X, Y, Z) labels -> (B, *shape) by nearest sampling (for supervising a coarser grid)."""
+    return F.interpolate(labels[:, None].float(), size=shape, mode="nearest")[:, 0].long()
+
+
+class CascadedOccupancyHead(nn.Module):
+    def __init__(self, cfg: HeadConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        c = cfg.channels
+        self.stem = nn.Sequential(nn.Conv3d(cfg.in_channels, c, 1, bias=False), nn.GroupNorm(max(1, c // 16), c), nn.ReLU(inplace=True))
+        self.blocks = nn.Sequential(*[_ResBlock3d(c) for _ in range(cfg.blocks)])
+        self.coarse = nn.Conv3d(c, cfg.num_classes, 1)
+        self.fine = nn.Sequential(
+            nn.Linear(c + cfg.num_classes, cfg.fine_hidden), nn.ReLU(inplace=True),
+            nn.Linear(cfg.fine_hidden, cfg.fine_hidden), nn.ReLU(inplace=True),
+            nn.Linear(cfg.fine_hidden, cfg.num_classes),
+        )
+
+    def forward(self, fused: Tensor, labels: Optional[Tensor] = None) -> HeadOutput:
+        """(B, C_in, X, Y, Z) fused volume (and, in training, (B, *label_shape) labels) -> logits."""
+        x = self.blocks(self.stem(fused))
+        coarse = self.coarse(x)
+        r = self.cfg.cascade_ratio
+        fine_shape = tuple(s * r for s in coarse.shape[2:])
+        up_feat = F.interpolate(x, size=fine_shape, mode="trilinear", align_corners=False)
+        up_logits = F.interpolate(coarse, size=fine_shape, mode="trilinear", align_corners=False)
+        with torch.no_grad():
+            p_empty = torch.softmax(coarse, 1)[:, EMPTY]
+            parent = (1 - p_empty) > self.cfg.empty_threshold
+            refine = F.interpolate(parent[:, None].float(), size=fine_shape, mode="nearest")[:, 0] > 0
+            if labels is not None:
+                occupied = (labels != EMPTY) & (labels != IGNORE)
+                if tuple(occupied.shape[1:]) != fine_shape:
+                    occupied = F.interpolate(occupied[:, None].float(), size=fine_shape, mode="nearest")[:, 0] > 0
+                refine = refine | occupied
+        b, i, j, k = torch.nonzero(refine, as_tuple=True)
+        point_in = torch.cat([up_feat[b, :, i, j, k], up_logits[b, :, i, j, k]], dim=1)
+        fine = up_logits.clone()
+        fine[b, :, i, j, k] = up_logits[b, :, i, j, k] + self.fine(point_in)
+        if fine_shape != tuple(self.cfg.label_shape):
+            fine = F.interpolate(fine, size=tuple(self.cfg.label_shape), mode="trilinear", align_corners=False)
+        return HeadOutput(fine, coarse, refine)
