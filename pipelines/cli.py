@@ -1,4 +1,5 @@
-"""`tacocc-prep`: offline prep. Subcommands: `synth` (a synthetic world in the nuScenes layout)."""
+"""`tacocc-prep`: offline prep. `synth` writes a synthetic world in the nuScenes layout; `nuscenes`
+builds the Parquet cache from a nuScenes dataroot and SurroundOcc labels; `merge` writes the manifest."""
 
 from __future__ import annotations
 
@@ -10,9 +11,11 @@ from typing import List, Optional
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tacocc-prep", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    from pipelines import prep_cli
     from pipelines.synth import cli as synth_cli
 
     synth_cli.add_parser(sub)
+    prep_cli.add_parsers(sub)
     return parser
 
 

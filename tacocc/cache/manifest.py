@@ -26,6 +26,7 @@ def write_plan(cache_dir: Path, plan: dict) -> None:
     cache_dir = Path(cache_dir)
     path = cache_dir / PLAN
     text = json.dumps(plan, indent=1, sort_keys=True)
+    plan = json.loads(text)  # tuples become lists, as in the stored plan
     if path.is_file():
         old = json.loads(path.read_text())
         if old != plan:

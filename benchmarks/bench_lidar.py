@@ -1,0 +1,160 @@
+"""Benchmark: the lidar prep on a synthetic world, measured against its hidden ground truth.
+
+Issue target: the denoiser removes >= 0.90 of the injected spurious returns and keeps >= 0.99 of the
+real points (both counted inside the grid's range). Prints, per weather (``ground_truth/scenes.json``
+gives each scene's), noise recall and real kept for our range-adaptive filter and for open3d's
+one-radius and statistical filters on the same points; then ms per keyframe for reading the files (the
+floor), aggregation (which reads them), denoising and voxelization.
+
+    python benchmarks/bench_lidar.py [--data DIR | --scenes 4 --frames 4 --sweeps 9 --seed 2] [--no-compare]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Callable, Dict, List
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from pipelines.lidar import LidarConfig, aggregate_sweeps, denoise, voxelize  # noqa: E402
+from pipelines.lidar_denoise import REASONS  # noqa: E402
+from pipelines.open3d_import import import_open3d  # noqa: E402
+
+OUTLIER = 1 + REASONS.index("outlier")
+
+
+def _open3d_filter(kind: str, **kw) -> Callable[[np.ndarray], np.ndarray]:
+    """An open3d filter as (M, 3) points -> (M,) bool kept."""
+    o3d = import_open3d()
+
+    def run(xyz: np.ndarray) -> np.ndarray:
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
+        fn = cloud.remove_radius_outlier if kind == "radius" else cloud.remove_statistical_outlier
+        _, idx = fn(**kw)
+        keep = np.zeros(len(xyz), bool)
+        keep[np.asarray(idx, dtype=np.int64)] = True
+        return keep
+
+    return run
+
+
+def _median_ms(values: List[float]) -> str:
+    return f"{1e3 * float(np.median(values)):.0f}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, help="an existing `tacocc-prep synth` output (else one is generated)")
+    ap.add_argument("--scenes", type=int, default=4)
+    ap.add_argument("--frames", type=int, default=4)
+    ap.add_argument("--sweeps", type=int, default=9)
+    ap.add_argument("--seed", type=int, default=2, help="seed 2 draws all three weathers in 3 scenes")
+    ap.add_argument("--no-compare", action="store_true", help="skip open3d's own filters (the slow rows)")
+    args = ap.parse_args()
+
+    from nuscenes.nuscenes import NuScenes
+
+    tmp = None
+    data = args.data
+    if data is None:
+        from pipelines.synth.config import SynthConfig
+        from pipelines.synth.generate import generate
+
+        tmp = Path(tempfile.mkdtemp(prefix="bench_lidar_"))
+        data = tmp / "data"
+        cfg = SynthConfig(scenes=args.scenes, frames=args.frames, sweeps=args.sweeps, seed=args.seed,
+                          image_width=64, image_height=36, workers=2)
+        generate(cfg, data, show_progress=False)
+    try:
+        nusc = NuScenes(version="v1.0-trainval", dataroot=str(data / "nuscenes"), verbose=False)
+        weather = {s["name"]: (s["weather"], s["noise_rate"]) for s in json.load(open(data / "ground_truth" / "scenes.json"))}
+        cfg = LidarConfig()
+        lower, upper = np.asarray(cfg.pc_range[:3]), np.asarray(cfg.pc_range[3:])
+        others = {
+            "open3d radius r=0.1 m, 2 nb": _open3d_filter("radius", nb_points=2, radius=0.1),
+            "open3d radius r=0.3 m, 2 nb": _open3d_filter("radius", nb_points=2, radius=0.3),
+            "open3d statistical 20 nb, 2 std": _open3d_filter("statistical", nb_neighbors=20, std_ratio=2.0),
+        }
+        if args.no_compare:
+            others = {}
+        method_names = [f"ours: r = max({cfg.outlier_radius:g}, {cfg.outlier_radius_per_m:g} d), "
+                        f"{cfg.outlier_min_neighbors} nb"] + list(others)
+        # per (method, weather): removed noise, noise, kept real, real (inside the range)
+        tally: Dict[tuple, np.ndarray] = defaultdict(lambda: np.zeros(4))
+        times: Dict[str, List[float]] = defaultdict(list)
+        reasons = np.zeros(len(REASONS) + 1)
+        points_per_kf, voxels_per_kf = [], []
+        keyframes = 0
+        for sample in nusc.sample:
+            w = weather[nusc.get("scene", sample["scene_token"])["name"]][0]
+            t0 = time.perf_counter()
+            agg = aggregate_sweeps(nusc, sample["token"], cfg)
+            times["aggregate (reads + transforms)"].append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            for name in agg.files:
+                np.fromfile(os.path.join(nusc.dataroot, name), dtype="<f4")
+            times["floor: np.fromfile of the same files"].append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            res = denoise(agg, cfg)
+            times["denoise"].append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            vox = voxelize(agg.points[res.keep], cfg)
+            times["voxelize (0.1 m, 10 pts)"].append(time.perf_counter() - t0)
+            keyframes += 1
+            points_per_kf.append(len(agg.points))
+            voxels_per_kf.append(len(vox.coords))
+            reasons += np.bincount(res.reason, minlength=len(REASONS) + 1)
+
+            flags = np.empty(len(agg.points), np.uint8)
+            for f, name in enumerate(agg.files):
+                truth = np.load(data / "ground_truth" / "lidar" / (Path(name).name + ".npy"))
+                rows = agg.source_file == f
+                flags[rows] = truth[agg.source_index[rows], 0]
+            inside = np.all((agg.points[:, :3] >= lower) & (agg.points[:, :3] < upper), axis=1)
+            noise, real = (flags == 1) & inside, (flags == 0) & inside
+            # The other filters see the same points ours judges for isolation (steps 1-4 passed).
+            judged = (res.reason == 0) | (res.reason == OUTLIER)
+            kept = {method_names[0]: res.keep}
+            for name, run in others.items():
+                t0 = time.perf_counter()
+                keep = np.zeros(len(agg.points), bool)
+                keep[judged] = run(agg.points[judged, :3])
+                times[f"  ({name})"].append(time.perf_counter() - t0)
+                kept[name] = keep
+            for name, keep in kept.items():
+                for key in (w, "all"):
+                    tally[name, key] += [(noise & ~keep).sum(), noise.sum(), (real & keep).sum(), real.sum()]
+
+        rates = {w: r for w, r in weather.values()}
+        print(f"\nlidar prep: {keyframes} keyframes of {data} ({cfg.nsweeps} sweeps each, "
+              f"{np.mean(points_per_kf) / 1e3:.0f}k points, {np.mean(voxels_per_kf) / 1e3:.0f}k voxels), {os.cpu_count()} cpus")
+        print(f"\n{'method':<36} {'weather':<8} {'noise rate':>10} {'noise pts':>10} {'recall':>7} {'real kept':>10}")
+        for name in method_names:
+            for key in sorted(k for (m, k) in tally if m == name):
+                rn, n, kr, r = tally[name, key]
+                rate = f"{rates[key]:.3f}" if key in rates else ""
+                print(f"{name:<36} {key:<8} {rate:>10} {int(n):>10} {rn / n:>7.3f} {kr / r:>10.4f}")
+        print("\npoints dropped per keyframe by reason (ours): "
+              + ", ".join(f"{r} {reasons[i + 1] / keyframes:.0f}" for i, r in enumerate(REASONS))
+              + f", kept {reasons[0] / keyframes:.0f}")
+        print(f"\n{'step':<42} {'ms/keyframe (median)':>20}")
+        order = ["floor: np.fromfile of the same files", "aggregate (reads + transforms)", "denoise",
+                 "voxelize (0.1 m, 10 pts)"] + [f"  ({n})" for n in others]
+        for step in order:
+            print(f"{step:<42} {_median_ms(times[step]):>20}")
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,125 @@
+"""Benchmark: `tacocc-prep nuscenes` keyframes/s against the floor of only reading the same inputs
+(the keyframe's and its sweeps' .pcd.bin files, and decoding its six JPEGs), in the same run.
+Issue target: within 2x of the floor on 2 cores.
+
+    python benchmarks/bench_prep.py [--data DIR]   # DIR: a `tacocc-prep synth` output; default: generate one
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def floor_pass(tasks) -> float:
+    from pipelines.lidar import read_pcd_bin
+
+    t0 = time.perf_counter()
+    for t in tasks:
+        for s in t.sweeps:
+            read_pcd_bin(s.path)
+        for c in t.cameras:
+            cv2.imread(c.path, cv2.IMREAD_COLOR)
+    return time.perf_counter() - t0
+
+
+def stage_pass(tasks, cfg) -> dict:
+    """Seconds per stage of `process_sample`, run stage by stage on one core."""
+    from pipelines.cameras import camera_matrices, read_image, resize_image
+    from pipelines.lidar import aggregate_refs, denoise, voxelize
+    from pipelines.sky import sky_mask
+    from tacocc.cache.codec import encode_jpeg
+    from tacocc.grid import GridSpec
+    from tacocc.occupancy import load_occupancy
+    from tacocc.targets import target_counts
+
+    sec = defaultdict(float)
+    grid = GridSpec(tuple(cfg.label_range), tuple(cfg.label_voxel))
+    for t in tasks:
+        t0 = time.perf_counter()
+        agg = aggregate_refs(t.sweeps, t.token, cfg.lidar)
+        t1 = time.perf_counter()
+        keep = denoise(agg, cfg.lidar).keep
+        t2 = time.perf_counter()
+        voxelize(agg.points[keep], cfg.lidar)
+        t3 = time.perf_counter()
+        sec["lidar: read + aggregate"] += t1 - t0
+        sec["lidar: denoise"] += t2 - t1
+        sec["lidar: voxelize"] += t3 - t2
+        for c in t.cameras:
+            a = time.perf_counter()
+            rgb = read_image(c.path, t.token)
+            b = time.perf_counter()
+            small, geo = resize_image(rgb, (cfg.image_width, cfg.image_height), cfg.crop)
+            camera_matrices(c, t.keyframe, geo, (rgb.shape[1], rgb.shape[0]))
+            cc = time.perf_counter()
+            sky_mask(small, cfg.sky)
+            d = time.perf_counter()
+            encode_jpeg(small, cfg.jpeg_quality)
+            e = time.perf_counter()
+            sec["cameras: decode"] += b - a
+            sec["cameras: resize"] += cc - b
+            sec["cameras: sky mask"] += d - cc
+            sec["cameras: encode"] += e - d
+        a = time.perf_counter()
+        labels = load_occupancy(t.label_path, grid)
+        target_counts(labels)
+        sec["labels + tags"] += time.perf_counter() - a
+    return sec
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=None)
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    args = ap.parse_args()
+    from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
+    from pipelines.prep import run_prep
+    from pipelines.prep_config import tiny
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench_prep_"))
+    data = args.data
+    if data is None:
+        from pipelines.synth.config import SynthConfig
+        from pipelines.synth.generate import generate
+
+        data = tmp / "synth"
+        generate(SynthConfig(scenes=2, frames=8, sweeps=9, workers=2), data, show_progress=False)
+    cfg = tiny()
+    dataroot, occ = data / "nuscenes", data / "occupancy"
+    nusc = open_nuscenes(dataroot, "v1.0-trainval")
+    tasks = build_tasks(nusc, read_splits(dataroot, "v1.0-trainval"), None, occ, cfg.lidar.nsweeps)
+    n = len(tasks)
+    floor_pass(tasks)  # warm the page cache so both passes read from memory
+    floor = floor_pass(tasks)
+    rows = [("floor: read lidar files + decode JPEGs", floor)]
+    for w in args.workers:
+        out = tmp / f"cache_{w}"
+        t0 = time.perf_counter()
+        run_prep(tasks, cfg, out, {"bench": True}, workers=w, show_progress=False)
+        rows.append((f"tacocc-prep nuscenes, {w} worker(s)", time.perf_counter() - t0))
+        shutil.rmtree(out)
+    stages = stage_pass(tasks, cfg)
+    print(f"\nprep on {n} synthetic keyframes (10 lidar files, 6 cameras at 400x225 each -> 256x144), {os.cpu_count()} cpus")
+    print(f"{'':<44}{'s':>8}{'keyframes/s':>14}{'x floor':>9}")
+    for name, s in rows:
+        print(f"{name:<44}{s:>8.2f}{n / s:>14.2f}{s / floor:>9.1f}")
+    total = sum(stages.values())
+    print("\nwhere one worker's time goes:")
+    for k, v in sorted(stages.items(), key=lambda kv: -kv[1]):
+        print(f"  {k:<28}{1000 * v / n:>8.1f} ms/keyframe  {100 * v / total:>4.0f}%")
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,77 @@
+"""Camera inputs for the cache: images resized and cropped to the model's input size, intrinsics moved
+to match, and the lidar -> camera -> image matrices (lidar at the keyframe, camera at its own timestamp,
+through the global frame, so ego motion between the two is compensated)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Tuple
+
+import numpy as np
+
+from tacocc.errors import DataError
+from tacocc.geometry import invert_transform, lidar_to_image_matrix, scale_intrinsics
+
+from .nuscenes_reader import CameraRef, SweepRef
+
+CROP_MODES = ("top", "center", "bottom")
+
+
+@dataclass(frozen=True)
+class ImageGeometry:
+    """How an image of (src_w, src_h) becomes (dst_w, dst_h): scale to the target width, then crop rows."""
+
+    scale: float
+    crop_top: int
+
+    @staticmethod
+    def fit(src_w: int, src_h: int, dst_w: int, dst_h: int, crop: str) -> "ImageGeometry":
+        scale = dst_w / src_w
+        scaled_h = int(round(src_h * scale))
+        if scaled_h < dst_h:
+            raise ValueError(f"an image of {src_w}x{src_h} scaled to width {dst_w} is {scaled_h} rows, fewer than the {dst_h} asked for")
+        spare = scaled_h - dst_h
+        # 'top' removes rows from the top (mostly sky), as LSS-style pipelines do
+        top = {"top": spare, "center": spare // 2, "bottom": 0}[crop]
+        return ImageGeometry(scale, top)
+
+
+def read_image(path: str, token: str) -> np.ndarray:
+    """(H, W, 3) uint8 RGB; a missing or corrupt JPEG is an error naming the file and sample."""
+    import cv2
+
+    p = Path(path)
+    if not p.is_file():
+        raise DataError(p, "image file not found", token)
+    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DataError(p, "corrupt or unreadable image", token)
+    return img[:, :, ::-1]
+
+
+def resize_image(rgb: np.ndarray, size: Tuple[int, int], crop: str) -> Tuple[np.ndarray, ImageGeometry]:
+    """Resize (area filter) to ``size`` = (width, height) with the crop policy; returns the geometry used."""
+    import cv2
+
+    h, w = rgb.shape[:2]
+    dst_w, dst_h = size
+    geo = ImageGeometry.fit(w, h, dst_w, dst_h, crop)
+    scaled_h = int(round(h * geo.scale))
+    resized = cv2.resize(np.ascontiguousarray(rgb), (dst_w, scaled_h), interpolation=cv2.INTER_AREA if geo.scale < 1 else cv2.INTER_LINEAR)
+    return resized[geo.crop_top: geo.crop_top + dst_h], geo
+
+
+def camera_matrices(cam: CameraRef, keyframe: SweepRef, geo: ImageGeometry, src_size: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K' (3, 3) for the resized image, lidar -> camera (4, 4), lidar -> image (4, 4)).
+
+    The intrinsics in the tables belong to the file's size; when the file on disk differs (a user's
+    pre-resized copy), the intrinsics are scaled to the file first.
+    """
+    w, h = src_size
+    K = scale_intrinsics(cam.intrinsic, w / cam.width, h / cam.height) if (w, h) != (cam.width, cam.height) else cam.intrinsic
+    K2 = scale_intrinsics(K, geo.scale, geo.scale, 0.0, geo.crop_top)
+    lidar_to_global = keyframe.ego_to_global @ keyframe.sensor_to_ego
+    cam_to_global = cam.ego_to_global @ cam.sensor_to_ego
+    lidar_to_cam = invert_transform(cam_to_global) @ lidar_to_global
+    return K2, lidar_to_cam, lidar_to_image_matrix(K2, lidar_to_cam)

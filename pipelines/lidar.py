@@ -1,0 +1,288 @@
+"""Lidar prep for `tacocc-prep nuscenes`: read `.pcd.bin` files, aggregate sweeps, voxelize.
+
+The model's lidar branch takes the keyframe plus the 9 sweeps before it (``nsweeps=10``), aggregated
+into the keyframe's LIDAR_TOP frame with ego-motion compensation and a time-lag feature, then cleaned
+(``denoise``) and voxelized into a lidar grid finer than the 0.5 m label grid.
+
+- ``read_pcd_bin``: a nuScenes lidar file -> (N, 5) float32 x, y, z, intensity, ring, with the checks the
+  devkit skips (it reshapes any byte count into 5 columns and misreads a 4-column file silently).
+- ``aggregate_sweeps``: the maths of the devkit's ``LidarPointCloud.from_file_multisweep`` (sweep sensor
+  -> ego at the sweep's pose -> global -> ego at the keyframe's pose -> keyframe sensor; time lag =
+  keyframe time - sweep time in seconds), without its silent ``remove_close``, and keeping for every
+  point the file and row it came from so that ground truth (or lidarseg) can be looked up.
+  ``aggregate_refs`` does the same from plain file references (what prep's worker processes get).
+- ``denoise``: the conditional filtering of pipelines/lidar_denoise.py on an ``AggregatedSweeps``.
+- ``voxelize``: points -> the occupied voxels of the lidar grid with the mean of at most
+  ``max_points_per_voxel`` points each, vectorised.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Optional, Protocol, Sequence, Tuple
+
+import numpy as np
+
+from pipelines.lidar_denoise import REASONS, DenoiseResult, apply_transform, denoise_points
+from tacocc.errors import DataError, PathLike
+from tacocc.geometry import invert_transform, pose_matrix
+from tacocc.grid import GridSpec, Range6, Vec3, nuscenes_occ_grid
+
+__all__ = [
+    "LidarConfig", "read_pcd_bin", "LidarFileRef", "AggregatedSweeps", "aggregate_refs", "aggregate_sweeps",
+    "denoise", "DenoiseResult", "REASONS", "LidarVoxels", "voxelize", "NUSCENES_EGO_BOX_MIN", "NUSCENES_EGO_BOX_MAX",
+]
+
+LIDAR_CHANNEL = "LIDAR_TOP"
+PCD_COLUMNS = 5  # x, y, z, intensity, ring index
+POINT_FEATURES = ("x", "y", "z", "intensity", "time_lag")
+
+# The body of the nuScenes vehicle as a box in its ego frame (x forward, y left, z up from the ground the
+# ego poses sit on), in metres: the numbers of pipelines/synth/rig.py (EGO_BOX_MIN/MAX), copied because
+# production code does not import the synthetic world.
+NUSCENES_EGO_BOX_MIN: Vec3 = (-1.0, -0.95, 0.0)
+NUSCENES_EGO_BOX_MAX: Vec3 = (3.8, 0.95, 1.75)
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    """How sweeps are aggregated, cleaned and voxelized. All lengths in metres.
+
+    Outlier removal drops a point when fewer than ``outlier_min_neighbors`` other points lie within
+    ``r(d) = max(outlier_radius, outlier_radius_per_m * d)`` of it, ``d`` its distance from the keyframe
+    sensor: real returns thin out with range (the beams diverge), spurious ones are isolated at any
+    range (pipelines/lidar_denoise.py says how; benchmarks/bench_lidar.py measures it).
+    """
+
+    nsweeps: int = 10  # the keyframe and the 9 sweeps before it
+    pc_range: Range6 = nuscenes_occ_grid().pc_range  # keyframe lidar frame; points outside are dropped
+    ego_box_min: Vec3 = NUSCENES_EGO_BOX_MIN  # ego frame of the sweep the point came from
+    ego_box_max: Vec3 = NUSCENES_EGO_BOX_MAX
+    ego_box_margin: float = 0.1  # grows the box, but raises its bottom (see lidar_denoise.ego_box)
+    min_range: float = 1.0  # from the sensor of the point's own sweep (the devkit's remove_close is 1 m)
+    outlier_min_neighbors: int = 2
+    outlier_radius: float = 0.03
+    outlier_radius_per_m: float = 0.018
+    voxel_size: Vec3 = (0.1, 0.1, 0.1)  # the lidar grid (OpenOccupancy / Co-Occ use 0.1 m, 10 points)
+    max_points_per_voxel: int = 10
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.nsweeps >= 1, f"nsweeps must be >= 1, got {self.nsweeps}"),
+            (all(lo < hi for lo, hi in zip(self.ego_box_min, self.ego_box_max)),
+             f"ego_box_min {self.ego_box_min} must be below ego_box_max {self.ego_box_max}"),
+            (0 <= 2 * self.ego_box_margin < self.ego_box_max[2] - self.ego_box_min[2],
+             f"ego_box_margin must be >= 0 and below half the box height, got {self.ego_box_margin}"),
+            (self.min_range >= 0, f"min_range must be >= 0, got {self.min_range}"),
+            (self.outlier_min_neighbors >= 0, f"outlier_min_neighbors must be >= 0, got {self.outlier_min_neighbors}"),
+            (self.outlier_radius > 0, f"outlier_radius must be > 0, got {self.outlier_radius}"),
+            (self.outlier_radius_per_m >= 0, f"outlier_radius_per_m must be >= 0, got {self.outlier_radius_per_m}"),
+            (self.max_points_per_voxel >= 1, f"max_points_per_voxel must be >= 1, got {self.max_points_per_voxel}"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(f"LidarConfig: {message}")
+        self.lidar_grid  # raises when the range is not a whole number of voxels
+
+    @property
+    def lidar_grid(self) -> GridSpec:
+        """The voxel grid ``voxelize`` writes into (1000 x 1000 x 80 by default)."""
+        return GridSpec(self.pc_range, self.voxel_size)
+
+
+# --- reading ----------------------------------------------------------------------------------------
+def read_pcd_bin(path: PathLike, token: Optional[str] = None) -> np.ndarray:
+    """A nuScenes ``.pcd.bin`` -> (N, 5) float32 x, y, z, intensity, ring.
+
+    Raises ``DataError(path, ..., token)`` when the file is missing, empty, or its size is not a multiple
+    of 5 float32 (20 bytes): a truncated file or one with another column count, which the devkit's
+    ``reshape((-1, 5))`` would misread without a word.
+    """
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+    except FileNotFoundError:
+        raise DataError(p, "lidar file is missing", token) from None
+    except OSError as exc:
+        raise DataError(p, f"cannot read lidar file ({exc.strerror})", token) from None
+    row = PCD_COLUMNS * 4
+    if not p.is_file():
+        raise DataError(p, "lidar path is not a file", token)
+    if size == 0:
+        raise DataError(p, "lidar file is empty", token)
+    if size % row:
+        raise DataError(p, f"lidar file has {size} bytes, not a multiple of {row} ({PCD_COLUMNS} float32 per point): "
+                           "truncated, or not 5 columns", token)
+    try:
+        data = np.fromfile(p, dtype="<f4")
+    except OSError as exc:
+        raise DataError(p, f"cannot read lidar file ({exc.strerror})", token) from None
+    if data.size * 4 != size:  # the file was cut or rewritten while we read it
+        raise DataError(p, f"lidar file changed while being read ({data.size * 4} bytes, then {size})", token)
+    return data.reshape(-1, PCD_COLUMNS).astype(np.float32, copy=False)
+
+
+# --- aggregation ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LidarFileRef:
+    """One lidar file and where its sensor was (pipelines.nuscenes_reader.SweepRef has the same fields)."""
+
+    path: str
+    timestamp: int  # microseconds
+    sensor_to_ego: np.ndarray  # (4, 4) the calibration
+    ego_to_global: np.ndarray  # (4, 4) the ego pose at the file's timestamp
+
+
+class _FileRefLike(Protocol):
+    path: str
+    timestamp: int
+    sensor_to_ego: np.ndarray
+    ego_to_global: np.ndarray
+
+
+@dataclass(frozen=True)
+class AggregatedSweeps:
+    """The keyframe and its previous sweeps in the keyframe's LIDAR_TOP frame.
+
+    ``points`` (N, 5) float32 x, y, z, intensity, time_lag (seconds, keyframe time - sweep time, so 0 for
+    the keyframe's points); ``source_file`` (N,) int32 index into ``files``; ``source_index`` (N,) int32 row
+    of the point in that file. Per file f (keyframe first, then older sweeps): ``files[f]`` its path (the
+    sample_data filename, relative to the dataroot, from ``aggregate_sweeps``), ``time_lags[f]``,
+    ``sweep_to_keyframe[f]`` (4, 4) its sensor frame -> the keyframe's sensor frame, and
+    ``lidar_to_ego[f]`` (4, 4) its calibration (sensor -> ego).
+    """
+
+    sample_token: str
+    points: np.ndarray
+    source_file: np.ndarray
+    source_index: np.ndarray
+    files: Tuple[str, ...]
+    time_lags: np.ndarray  # (F,) float64
+    sweep_to_keyframe: np.ndarray  # (F, 4, 4) float64
+    lidar_to_ego: np.ndarray  # (F, 4, 4) float64
+
+
+def aggregate_refs(refs: Sequence[_FileRefLike], sample_token: str, cfg: LidarConfig = LidarConfig()) -> AggregatedSweeps:
+    """The first ``cfg.nsweeps`` of ``refs`` (the keyframe first, then earlier sweeps, newest first) in the
+    keyframe's sensor frame: sweep sensor -> ego -> global at the sweep's pose -> the keyframe's ego ->
+    the keyframe's sensor, as the devkit's ``from_file_multisweep``. Files are read with ``read_pcd_bin``
+    (errors name the file and ``sample_token``). No point is dropped here."""
+    refs = list(refs)[: cfg.nsweeps]
+    if not refs:
+        raise DataError(None, "no lidar file to aggregate", sample_token)
+    key = refs[0]
+    key_from_global = invert_transform(np.asarray(key.ego_to_global) @ np.asarray(key.sensor_to_ego))
+    blocks, file_ids, rows, lags, to_key = [], [], [], [], []
+    for f, ref in enumerate(refs):
+        raw = read_pcd_bin(ref.path, sample_token)
+        key_from_sweep = key_from_global @ np.asarray(ref.ego_to_global) @ np.asarray(ref.sensor_to_ego)
+        lag = (int(key.timestamp) - int(ref.timestamp)) * 1e-6
+        block = np.empty((len(raw), 5), dtype=np.float32)
+        block[:, :3] = apply_transform(key_from_sweep, raw)
+        block[:, 3] = raw[:, 3]
+        block[:, 4] = lag
+        blocks.append(block)
+        file_ids.append(np.full(len(raw), f, dtype=np.int32))
+        rows.append(np.arange(len(raw), dtype=np.int32))
+        lags.append(lag)
+        to_key.append(key_from_sweep)
+    return AggregatedSweeps(
+        sample_token=sample_token,
+        points=np.concatenate(blocks),
+        source_file=np.concatenate(file_ids),
+        source_index=np.concatenate(rows),
+        files=tuple(str(r.path) for r in refs),
+        time_lags=np.asarray(lags, dtype=np.float64),
+        sweep_to_keyframe=np.stack(to_key),
+        lidar_to_ego=np.stack([np.asarray(r.sensor_to_ego, dtype=np.float64) for r in refs]),
+    )
+
+
+def aggregate_sweeps(nusc: Any, sample_token: str, cfg: LidarConfig = LidarConfig()) -> AggregatedSweeps:
+    """``aggregate_refs`` over the keyframe of ``sample_token`` and up to ``cfg.nsweeps - 1`` sweeps before
+    it, following ``prev`` through the ``nusc.get`` tables (fewer at the start of a scene, as the devkit);
+    ``nusc`` is a ``nuscenes.nuscenes.NuScenes``. ``files`` are the sample_data filenames."""
+    try:
+        sample = nusc.get("sample", sample_token)
+    except KeyError:
+        raise DataError(None, f"sample token {sample_token!r} is not in the sample table", sample_token) from None
+    if LIDAR_CHANNEL not in sample["data"]:
+        raise DataError(None, f"sample has no {LIDAR_CHANNEL} data", sample_token)
+    records = [nusc.get("sample_data", sample["data"][LIDAR_CHANNEL])]
+    while records[-1]["prev"] and len(records) < cfg.nsweeps:
+        records.append(nusc.get("sample_data", records[-1]["prev"]))
+    refs = [
+        LidarFileRef(os.path.join(nusc.dataroot, r["filename"]), int(r["timestamp"]),
+                     pose_matrix(nusc.get("calibrated_sensor", r["calibrated_sensor_token"])),
+                     pose_matrix(nusc.get("ego_pose", r["ego_pose_token"])))
+        for r in records
+    ]
+    return replace(aggregate_refs(refs, sample_token, cfg), files=tuple(r["filename"] for r in records))
+
+
+def denoise(sweeps: AggregatedSweeps, cfg: LidarConfig = LidarConfig()) -> DenoiseResult:
+    """Which aggregated points to keep, and why the others go (``pipelines.lidar_denoise``): not finite,
+    too close to their sweep's sensor, on the vehicle (in their own sweep's ego frame), outside the grid's
+    range, or isolated."""
+    return denoise_points(sweeps.points, cfg, lidar_to_ego=sweeps.lidar_to_ego,
+                          sweep_to_keyframe=sweeps.sweep_to_keyframe, source_file=sweeps.source_file)
+
+
+# --- voxelization -----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LidarVoxels:
+    """The occupied voxels of ``grid``, ordered by (x, y, z) index.
+
+    ``coords`` (V, 3) int32 voxel indices; ``counts`` (V,) int32 points averaged into the voxel (at most
+    ``max_points_per_voxel``); ``num_points`` (V,) int32 points that fell in it before the cap;
+    ``features`` (V, C) float32 the mean of the ``counts`` points' columns (x, y, z, intensity, time_lag).
+    """
+
+    coords: np.ndarray
+    counts: np.ndarray
+    num_points: np.ndarray
+    features: np.ndarray
+    grid: GridSpec
+
+
+def voxelize(points: np.ndarray, cfg: LidarConfig = LidarConfig()) -> LidarVoxels:
+    """(N, C >= 3) points in the keyframe lidar frame -> ``LidarVoxels`` on ``cfg.lidar_grid``.
+
+    Points outside the grid (or not finite) are ignored. A voxel averages its first
+    ``cfg.max_points_per_voxel`` points in input order (the keyframe's points come first after
+    ``aggregate_sweeps``, so the freshest returns win), as mmdet3d's hard voxelization keeps the first
+    ones; the result does not depend on anything but the input.
+    """
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise ValueError(f"voxelize: points must have shape (N, >=3), got {pts.shape}")
+    grid = cfg.lidar_grid
+    xyz = pts[:, :3].astype(np.float64)
+    # GridSpec.contains_points' half-open test; NaN compares False, so non-finite points drop out too.
+    order_in = np.flatnonzero(np.all((xyz >= grid.lower) & (xyz < grid.upper), axis=1))
+    # Clipped because a point a hair below the upper bound may round up to the next index.
+    ii = np.minimum(np.floor((xyz[order_in] - grid.lower) / grid.size).astype(np.int64), np.asarray(grid.shape) - 1)
+    _, Y, Z = grid.shape
+    keys = (ii[:, 0] * Y + ii[:, 1]) * Z + ii[:, 2]
+    order = np.argsort(keys, kind="stable")  # stable: within a voxel, input order is kept
+    keys = keys[order]
+    rows = order_in[order]
+    C = pts.shape[1]
+    if len(keys) == 0:
+        empty = np.zeros(0, np.int32)
+        return LidarVoxels(np.zeros((0, 3), np.int32), empty, empty.copy(), np.zeros((0, C), np.float32), grid)
+    starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+    num_points = np.diff(np.r_[starts, len(keys)])
+    rank = np.arange(len(keys)) - np.repeat(starts, num_points)
+    used = rank < cfg.max_points_per_voxel
+    voxel_of = np.repeat(np.arange(len(starts)), num_points)[used]
+    counts = np.minimum(num_points, cfg.max_points_per_voxel)
+    chosen = pts[rows[used]]
+    features = np.empty((len(starts), C), dtype=np.float32)
+    for c in range(C):  # bincount sums in float64, several times faster than np.add.at
+        features[:, c] = np.bincount(voxel_of, weights=chosen[:, c], minlength=len(starts)) / counts
+    uk = keys[starts]
+    coords = np.stack([uk // (Y * Z), (uk // Z) % Y, uk % Z], axis=1).astype(np.int32)
+    return LidarVoxels(coords, counts.astype(np.int32), num_points.astype(np.int32), features, grid)

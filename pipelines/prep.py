@@ -1,0 +1,216 @@
+"""`tacocc-prep nuscenes`: keyframes -> denoised lidar, cameras with sky masks, labels -> Parquet shards.
+
+The run is planned first (which sample goes to which shard, in a fixed order) and the plan is written
+beside the shards; then every shard this job owns (``shard % num_shards == shard_index``) that is not
+already finished and verified is built and written atomically. Whoever finishes the plan writes the
+manifest. A killed run is rerun with the same command and ends with the same bytes.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, Iterator, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from tacocc.cache.codec import encode_array, encode_jpeg, encode_mask
+from tacocc.cache.manifest import merge_manifest, write_plan
+from tacocc.cache.shards import Skipped, finished_shard, write_empty_shard, write_shard
+from tacocc.classes import IGNORE
+from tacocc.errors import DataError
+from tacocc.grid import GridSpec
+from tacocc.occupancy import load_occupancy
+from tacocc.targets import assign, target_counts
+
+from .cameras import camera_matrices, read_image, resize_image
+from .lidar import aggregate_refs, denoise, voxelize
+from .nuscenes_reader import SampleTask
+from .prep_config import PrepConfig
+from .sky import sky_mask
+
+
+# --- one sample ------------------------------------------------------------------------------------
+def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
+    """One keyframe -> one cache row (a dict keyed by the schema's columns). Raises DataError."""
+    grid = GridSpec(tuple(cfg.label_range), tuple(cfg.label_voxel))
+    agg = aggregate_refs(task.sweeps, task.token, cfg.lidar)
+    kept = denoise(agg, cfg.lidar)
+    points = agg.points[kept.keep]
+    vox = voxelize(points, cfg.lidar)
+
+    images, masks, Ks, l2c, l2i = [], [], [], [], []
+    for cam in task.cameras:
+        rgb = read_image(cam.path, task.token)
+        small, geo = resize_image(rgb, (cfg.image_width, cfg.image_height), cfg.crop)
+        K, lidar_to_cam, lidar_to_img = camera_matrices(cam, task.keyframe, geo, (rgb.shape[1], rgb.shape[0]))
+        images.append(encode_jpeg(small, cfg.jpeg_quality))
+        masks.append(encode_mask(sky_mask(small, cfg.sky)))
+        Ks.append(K)
+        l2c.append(lidar_to_cam)
+        l2i.append(lidar_to_img)
+
+    try:
+        labels = load_occupancy(task.label_path, grid)
+    except DataError as exc:
+        raise DataError(exc.path, exc.reason, task.token) from None
+    occupied = np.argwhere(labels != 0)
+    rows = np.concatenate([occupied, labels[tuple(occupied.T)][:, None]], axis=1)
+    counts = np.bincount(labels.ravel(), minlength=256)
+    small, large = target_counts(labels)
+    n_cam = len(task.cameras)
+    return {
+        "sample_token": task.token,
+        "scene_token": task.scene_token,
+        "scene_name": task.scene_name,
+        "split": task.split,
+        "timestamp": task.timestamp,
+        "points": encode_array(points, "<f4"),
+        "num_points": len(points),
+        "voxel_coords": encode_array(vox.coords, "<i4"),
+        "voxel_counts": encode_array(vox.counts, "<i4"),
+        "voxel_features": encode_array(vox.features, "<f4"),
+        "num_voxels": len(vox.coords),
+        "camera_names": [c.channel for c in task.cameras],
+        "images": images,
+        "sky_masks": masks,
+        "image_size": [cfg.image_height, cfg.image_width],
+        "intrinsics": encode_array(np.stack(Ks) if n_cam else np.zeros((0, 3, 3)), "<f4"),
+        "lidar_to_camera": encode_array(np.stack(l2c) if n_cam else np.zeros((0, 4, 4)), "<f4"),
+        "lidar_to_image": encode_array(np.stack(l2i) if n_cam else np.zeros((0, 4, 4)), "<f4"),
+        "lidar_to_ego": encode_array(task.keyframe.sensor_to_ego, "<f4"),
+        "ego_to_global": encode_array(task.keyframe.ego_to_global, "<f8"),
+        "labels": encode_array(rows, "<u2"),
+        "num_labels": len(rows),
+        "label_shape": list(labels.shape),
+        "label_counts": [int(c) for c in counts[:17]] + [int(counts[IGNORE])],
+        "small_target_objects": small,
+        "large_target_objects": large,
+        "target_scene": assign(small, large),
+    }
+
+
+def _safe_process(args: Tuple[SampleTask, PrepConfig]):
+    task, cfg = args
+    try:
+        return task.token, process_sample(task, cfg), None
+    except DataError as exc:
+        return task.token, None, (exc.path or "", str(exc))
+
+
+def _init_worker() -> None:
+    # numpy's BLAS pool and open3d's fight on small machines (DESIGN.md)
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    try:
+        import torch  # noqa: F401  (only to pin its pool if it is already importable)
+
+        torch.set_num_threads(1)
+    except Exception:
+        pass
+
+
+# --- planning --------------------------------------------------------------------------------------
+def library_versions() -> Dict[str, str]:
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version()}
+    for dist in ("tacocc", "numpy", "pyarrow", "nuscenes-devkit", "opencv-python-headless", "open3d-cpu", "open3d", "scipy"):
+        try:
+            out[dist] = md.version(dist)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def make_plan(tasks: Sequence[SampleTask], cfg: PrepConfig, source: dict) -> dict:
+    tokens = [t.token for t in tasks]
+    shards = [tokens[i: i + cfg.samples_per_shard] for i in range(0, len(tokens), cfg.samples_per_shard)]
+    return {
+        "config": cfg.to_dict(),
+        "versions": library_versions(),
+        "source": source,
+        "shards": shards,
+        "token_split": {t.token: t.split for t in tasks},
+    }
+
+
+@dataclass
+class PrepResult:
+    written: int  # shards written by this run
+    reused: int  # shards found finished and verified
+    samples: int
+    skipped: List[Skipped]
+    manifest: Optional[dict]
+    seconds: float
+
+
+class PrepFailed(Exception):
+    """A sample failed with --on-error stop; finished shards are kept."""
+
+
+def run_prep(tasks: Sequence[SampleTask], cfg: PrepConfig, out: Path, source: dict, workers: int = 1, num_shards: int = 1,
+             shard_index: int = 0, on_error: str = "stop", show_progress: bool = True) -> PrepResult:
+    from tqdm import tqdm
+
+    if not 0 <= shard_index < num_shards:
+        raise ValueError(f"--shard-index must be in 0..{num_shards - 1}, got {shard_index}")
+    if on_error not in ("stop", "skip"):
+        raise ValueError(f"--on-error must be stop or skip, got {on_error!r}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    plan = make_plan(tasks, cfg, source)
+    write_plan(out, plan)
+    by_token = {t.token: t for t in tasks}
+    mine = [i for i in range(len(plan["shards"])) if i % num_shards == shard_index]
+    todo, reused = [], 0
+    for i in mine:
+        if finished_shard(out, i) is not None:
+            reused += 1
+        else:
+            todo.append(i)
+    total = sum(len(plan["shards"][i]) for i in todo)
+    t0 = time.perf_counter()
+    bar = tqdm(total=total, unit="sample", desc="prep", disable=not show_progress, dynamic_ncols=True)
+    skipped_all: List[Skipped] = []
+    written = samples = 0
+
+    def work() -> Iterator[Tuple[str, Optional[dict], Optional[Tuple[str, str]]]]:
+        items = [(by_token[tok], cfg) for i in todo for tok in plan["shards"][i]]
+        if workers <= 1:
+            for it in items:
+                yield _safe_process(it)
+        else:
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers, initializer=_init_worker) as pool:
+                yield from pool.imap(_safe_process, items, chunksize=1)
+
+    results = work()
+    try:
+        for i in todo:
+            rows, skipped = [], []
+            for _ in plan["shards"][i]:
+                token, row, err = next(results)
+                bar.update(1)
+                if err is not None:
+                    if on_error == "stop":
+                        raise PrepFailed(err[1])
+                    skipped.append(Skipped(token, err[0], err[1]))
+                    continue
+                rows.append(row)
+            if rows:
+                write_shard(out, i, rows, skipped, cfg.row_group_size)
+            else:
+                write_empty_shard(out, i, skipped)
+            written += 1
+            samples += len(rows)
+            skipped_all += skipped
+    finally:
+        results.close()
+        bar.close()
+    manifest = merge_manifest(out)
+    return PrepResult(written, reused, samples, skipped_all, manifest, time.perf_counter() - t0)

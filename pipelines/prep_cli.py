@@ -1,0 +1,109 @@
+"""`tacocc-prep nuscenes` and `tacocc-prep merge`: argument parsing for the cache builder."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+
+
+def _image_size(text: str):
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 256x144, got {text!r}") from None
+    return w, h
+
+
+def add_parsers(sub) -> None:
+    p = sub.add_parser(
+        "nuscenes",
+        help="build the Parquet cache from a nuScenes dataroot and SurroundOcc labels",
+        description="For every keyframe of the chosen splits: the keyframe and 9 previous lidar sweeps in the keyframe's "
+        "lidar frame, denoised and voxelized; the six images resized with their intrinsics, lidar-to-image matrices and "
+        "unsupervised sky masks; the SurroundOcc labels (noise -> 255). Written as zstd Parquet shards with a manifest. "
+        "Rerun the same command to resume: finished shards are verified and skipped.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--dataroot", type=Path, required=True, help="the nuScenes dataroot (holds samples/, sweeps/, <version>/)")
+    p.add_argument("--version", default="v1.0-trainval", help="table folder under the dataroot")
+    p.add_argument("--occ-root", type=Path, required=True, help="SurroundOcc labels: <occ-root>/samples/<lidar file>.npy")
+    p.add_argument("--out", type=Path, required=True, help="cache directory")
+    p.add_argument("--splits", nargs="+", default=None, help="split names from <dataroot>/<version>/splits.json (default: all)")
+    p.add_argument("--preset", choices=("tiny", "paper"), default="tiny", help="image size and shard sizes")
+    p.add_argument("--image-size", type=_image_size, default=None, metavar="WxH", help="override the preset's input size")
+    p.add_argument("--samples-per-shard", type=int, default=None, help="override the preset's shard size")
+    p.add_argument("--workers", type=int, default=1, help="processes")
+    p.add_argument("--num-shards", type=int, default=1, help="split the work into this many jobs (e.g. a Slurm array)")
+    p.add_argument("--shard-index", type=int, default=0, help="which job this is, 0..num-shards-1")
+    p.add_argument("--on-error", choices=("stop", "skip"), default="stop", help="stop at a bad sample, or skip and record it")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=run_nuscenes)
+
+    m = sub.add_parser("merge", help="write manifest.json once every planned shard of a cache is finished")
+    m.add_argument("--out", type=Path, required=True, help="cache directory")
+    m.set_defaults(run=run_merge)
+
+
+def run_nuscenes(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    import sys
+
+    from tacocc.errors import DataError
+
+    from .nuscenes_reader import build_tasks, open_nuscenes, read_splits
+    from .prep import PrepFailed, run_prep
+    from .prep_config import PRESETS
+
+    for name in ("workers", "num_shards"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1")
+    if not 0 <= args.shard_index < args.num_shards:
+        parser.error(f"--shard-index must be in 0..{args.num_shards - 1}")
+    cfg = PRESETS[args.preset]()
+    try:
+        if args.image_size:
+            cfg = replace(cfg, image_width=args.image_size[0], image_height=args.image_size[1])
+        if args.samples_per_shard:
+            cfg = replace(cfg, samples_per_shard=args.samples_per_shard)
+    except ValueError as exc:
+        parser.error(str(exc))
+    if not args.dataroot.is_dir():
+        parser.error(f"--dataroot {args.dataroot}: not a directory")
+    if not args.occ_root.is_dir():
+        parser.error(f"--occ-root {args.occ_root}: not a directory")
+    try:
+        splits = read_splits(args.dataroot, args.version)
+        nusc = open_nuscenes(args.dataroot, args.version)
+        tasks = build_tasks(nusc, splits, args.splits, args.occ_root, cfg.lidar.nsweeps)
+        source = {"dataroot": str(args.dataroot.resolve()), "version": args.version, "occ_root": str(args.occ_root.resolve()),
+                  "splits": args.splits or sorted(splits)}
+        result = run_prep(tasks, cfg, args.out, source, workers=args.workers, num_shards=args.num_shards,
+                          shard_index=args.shard_index, on_error=args.on_error, show_progress=not args.quiet)
+    except (DataError, PrepFailed) as exc:
+        print(f"tacocc-prep nuscenes: error: {exc}", file=sys.stderr)
+        print("finished shards are kept; fix the input (or pass --on-error skip) and rerun the same command", file=sys.stderr)
+        return 1
+    rate = result.samples / result.seconds if result.seconds > 0 else float("nan")
+    print(f"prep: {result.written} shards written, {result.reused} already finished, {result.samples} samples "
+          f"in {result.seconds:.1f} s ({rate:.2f} samples/s), {len(result.skipped)} skipped")
+    for s in result.skipped:
+        print(f"  skipped {s.token}: {s.reason}")
+    if result.manifest is None:
+        print("prep: other jobs' shards are not finished yet; the last job to finish writes manifest.json")
+    else:
+        print(f"prep: manifest {args.out / 'manifest.json'}: {result.manifest['counts']}")
+    return 0
+
+
+def run_merge(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from tacocc.cache.manifest import merge_manifest
+    from tacocc.errors import DataError
+
+    try:
+        manifest = merge_manifest(args.out)
+    except DataError as exc:
+        parser.exit(1, f"tacocc-prep merge: error: {exc}\n")
+    if manifest is None:
+        parser.exit(1, f"tacocc-prep merge: {args.out}: some planned shards are not finished; rerun their jobs\n")
+    print(f"wrote {args.out / 'manifest.json'}: {manifest['counts']}")
+    return 0

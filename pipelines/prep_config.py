@@ -1,0 +1,52 @@
+"""`PrepConfig`: what decides the bytes of a cache, and its presets (a preset is a function)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from typing import Tuple
+
+from tacocc.grid import nuscenes_occ_grid
+
+from .cameras import CROP_MODES
+from .lidar import LidarConfig
+from .sky import SkyMaskConfig
+
+
+@dataclass(frozen=True)
+class PrepConfig:
+    image_width: int = 256
+    image_height: int = 144
+    crop: str = "top"
+    jpeg_quality: int = 95
+    samples_per_shard: int = 16
+    row_group_size: int = 2  # samples per Parquet row group: the unit a reader seeks to
+    label_range: Tuple[float, ...] = nuscenes_occ_grid().pc_range
+    label_voxel: Tuple[float, ...] = nuscenes_occ_grid().voxel_size
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    sky: SkyMaskConfig = field(default_factory=SkyMaskConfig)
+
+    def __post_init__(self) -> None:
+        if self.crop not in CROP_MODES:
+            raise ValueError(f"crop must be one of {', '.join(CROP_MODES)}, got {self.crop!r}")
+        if not (16 <= self.image_width <= 8192 and 16 <= self.image_height <= 8192):
+            raise ValueError(f"--image-size must be between 16x16 and 8192x8192, got {self.image_width}x{self.image_height}")
+        if self.samples_per_shard < 1 or self.row_group_size < 1:
+            raise ValueError("samples_per_shard and row_group_size must be >= 1")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be 1..100, got {self.jpeg_quality}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def tiny() -> PrepConfig:
+    """For CPU training: 256x144 images (the `tiny` model preset)."""
+    return PrepConfig()
+
+
+def paper() -> PrepConfig:
+    """The paper's input: 1600x896 images (900-row nuScenes images scaled 1:1 and 4 top rows cropped)."""
+    return replace(PrepConfig(), image_width=1600, image_height=896, samples_per_shard=64, row_group_size=2)
+
+
+PRESETS = {"tiny": tiny, "paper": paper}
