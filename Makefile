@@ -23,11 +23,14 @@ $(VENV)/.installed: pyproject.toml Makefile
 test: setup
 	$(PY) -m pytest -q tests
 
-# The main job on the embedded default: a synthetic nuScenes world, its summary and two pictures.
+# The main job on the embedded default: a synthetic nuScenes world (summary and two pictures), then the
+# Parquet cache built from it through nuscenes-devkit, exactly as from a real dataroot.
 demo: setup
 	$(VENV)/bin/tacocc-prep synth --out $(DEMO_DIR) --scenes 2 --frames 6 --sweeps 9 --seed 0 --workers 2 --quiet
 	$(PY) -m pipelines.synth.summary $(DEMO_DIR)
 	$(PY) -m pipelines.synth.figures $(DEMO_DIR) --sample 8
+	$(VENV)/bin/tacocc-prep nuscenes --dataroot $(DEMO_DIR)/nuscenes --occ-root $(DEMO_DIR)/occupancy \
+		--out $(DEMO_DIR)/cache --workers 2
 
 bench: setup
 	$(PY) benchmarks/bench_synth.py

@@ -16,7 +16,7 @@ from tacocc.grid import nuscenes_occ_grid
 
 from .evaluate import EvalConfig, evaluate
 from .kfreq import KFREQ_GROUPINGS, KFREQ_RULES
-from .labels import NuScenesOccLabels
+from .labels import CacheLabels, NuScenesOccLabels
 from .published import paper_method, published_tables
 from .ranges import RANGE_MODES, check_ranges
 from .render import FORMATS, render_terminal, results_document, write_outputs
@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--version", help="nuScenes version folder, e.g. v1.0-trainval")
     src.add_argument("--split", default="val",
                      help="a split of <dataroot>/<version>/splits.json, or 'all' for every scene (default: val)")
-    src.add_argument("--cache", type=Path, help="a tacocc Parquet cache (not readable by tacocc-eval yet)")
+    src.add_argument("--cache", type=Path, help="a tacocc Parquet cache (tacocc-prep nuscenes --out); labels and scenes from it")
     p.add_argument("--grid", choices=GRIDS, default="nuscenes", help="label grid (default: nuscenes, 200x200x16)")
     p.add_argument("--ranges", type=float, nargs="*", default=[25.0, 50.0, 100.0], metavar="M",
                    help="BEV windows in metres for the per-range table (default: 25 50 100; none: no table)")
@@ -80,8 +80,7 @@ def _check_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> No
 
 def _open_source(args: argparse.Namespace, grid):
     if args.cache is not None:
-        raise DataError(args.cache, "reading labels from a Parquet cache is not implemented yet; "
-                                    "use --occ-root/--dataroot/--version")
+        return CacheLabels(args.cache, args.split, grid)
     return NuScenesOccLabels(args.occ_root, args.dataroot, args.version, args.split, grid)
 
 

@@ -143,3 +143,38 @@ class NuScenesOccLabels:
 
     def label_file(self, token: str) -> Path:
         return self._path[token]
+
+
+class CacheLabels:
+    """The labels stored in a tacocc Parquet cache (``tacocc-prep nuscenes --out CACHE``), one split.
+
+    Reads only the label columns of one row group at a time (``tacocc.cache.CacheDataset``), so memory
+    stays flat; split ``all`` takes every sample of the cache.
+    """
+
+    COLUMNS = ("sample_token", "scene_name", "labels", "num_labels", "label_shape")
+
+    def __init__(self, cache: PathLike, split: str, grid: GridSpec):
+        from tacocc.cache.dataset import CacheDataset
+
+        self.dataset = CacheDataset(Path(cache), split=None if split == ALL_SCENES else split, columns=self.COLUMNS)
+        self.grid = grid
+        self._row = {t: i for i, t in enumerate(self.dataset.tokens)}
+        self._scene: Dict[str, str] = {}
+        self.description = f"Parquet cache {cache} (split {split}, {len(self._row)} samples)"
+
+    def tokens(self) -> Sequence[str]:
+        return list(self.dataset.tokens)
+
+    def labels(self, token: str) -> np.ndarray:
+        sample = self.dataset[self._row[token]]
+        labels = sample["labels"]
+        if labels.shape != self.grid.shape:
+            raise DataError(self.dataset.cache_dir, f"cached labels have shape {labels.shape}, the grid is {self.grid.shape}", token)
+        self._scene[token] = str(sample["scene_name"])
+        return labels
+
+    def scene(self, token: str) -> str:
+        if token not in self._scene:
+            self.labels(token)
+        return self._scene[token]

@@ -28,3 +28,15 @@ def nusc(synth_dir):
     from nuscenes.nuscenes import NuScenes
 
     return NuScenes(version="v1.0-trainval", dataroot=str(synth_dir / "nuscenes"), verbose=False)
+
+
+@pytest.fixture(scope="session")
+def synth_cache(synth_dir, tmp_path_factory) -> Path:
+    """`tacocc-prep nuscenes` over `synth_dir` (tiny preset, 4 samples per shard): 6 samples, 2 shards."""
+    from pipelines.cli import main
+
+    out = tmp_path_factory.mktemp("cache") / "c"
+    args = ["nuscenes", "--dataroot", str(synth_dir / "nuscenes"), "--occ-root", str(synth_dir / "occupancy"),
+            "--out", str(out), "--quiet", "--samples-per-shard", "4"]
+    assert main(args) == 0
+    return out

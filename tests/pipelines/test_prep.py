@@ -41,10 +41,8 @@ def digest(cache: Path) -> dict:
 
 
 @pytest.fixture(scope="module")
-def cache(synth_dir, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("cache") / "c"
-    assert run_cli(prep_args(synth_dir, out, "--samples-per-shard", "4")) == 0
-    return out
+def cache(synth_cache) -> Path:
+    return synth_cache  # tests/conftest.py: the tiny preset, 4 samples per shard
 
 
 def test_manifest_counts_and_records_the_build(cache):
