@@ -58,6 +58,23 @@ def downsample_labels(labels: Tensor, shape: Tuple[int, int, int]) -> Tensor:
     return F.interpolate(labels[:, None].float(), size=shape, mode="nearest")[:, 0].long()
 
 
+def sample_fine(volume: Tensor, batch: Tensor, fine_idx: Tensor, fine_shape: Tuple[int, int, int]) -> Tensor:
+    """Trilinear samples of (B, C, X, Y, Z) at the centres of fine voxels (P, 3) of ``fine_shape`` -> (P, C),
+    equal to ``F.interpolate(volume, fine_shape, mode="trilinear", align_corners=False)`` at those voxels."""
+    B, C = volume.shape[:2]
+    out = volume.new_empty(batch.shape[0], C)
+    sizes = torch.tensor(fine_shape, dtype=volume.dtype, device=volume.device)
+    # normalised [-1, 1] coordinates of the fine centres; grid_sample wants (x=W, y=H, z=D) = (Z, Y, X) order
+    norm = (fine_idx.to(volume.dtype) + 0.5) / sizes * 2 - 1
+    for bi in range(B):
+        sel = batch == bi
+        if not bool(sel.any()):
+            continue
+        g = norm[sel].flip(1).view(1, 1, 1, -1, 3)
+        out[sel] = F.grid_sample(volume[bi:bi + 1], g, mode="bilinear", align_corners=False, padding_mode="border")[0, :, 0, 0].T
+    return out
+
+
 class CascadedOccupancyHead(nn.Module):
     def __init__(self, cfg: HeadConfig) -> None:
         super().__init__()
@@ -78,7 +95,6 @@ class CascadedOccupancyHead(nn.Module):
         coarse = self.coarse(x)
         r = self.cfg.cascade_ratio
         fine_shape = tuple(s * r for s in coarse.shape[2:])
-        up_feat = F.interpolate(x, size=fine_shape, mode="trilinear", align_corners=False)
         up_logits = F.interpolate(coarse, size=fine_shape, mode="trilinear", align_corners=False)
         with torch.no_grad():
             p_empty = torch.softmax(coarse, 1)[:, EMPTY]
@@ -90,7 +106,9 @@ class CascadedOccupancyHead(nn.Module):
                     occupied = F.interpolate(occupied[:, None].float(), size=fine_shape, mode="nearest")[:, 0] > 0
                 refine = refine | occupied
         b, i, j, k = torch.nonzero(refine, as_tuple=True)
-        point_in = torch.cat([up_feat[b, :, i, j, k], up_logits[b, :, i, j, k]], dim=1)
+        # features only where refined: trilinear samples of the coarse volume, the same values a full
+        # upsampling would give there, without materialising C x (fine grid) floats
+        point_in = torch.cat([sample_fine(x, b, torch.stack([i, j, k], 1), fine_shape), up_logits[b, :, i, j, k]], dim=1)
         fine = up_logits.clone()
         fine[b, :, i, j, k] = up_logits[b, :, i, j, k] + self.fine(point_in)
         if fine_shape != tuple(self.cfg.label_shape):

@@ -54,3 +54,18 @@ def test_refined_voxels_differ_from_the_upsampled_coarse_logits_only_there():
 def test_downsample_labels_nearest():
     labels = torch.arange(16).reshape(1, 4, 4, 1)
     assert torch.equal(downsample_labels(labels, (2, 2, 1))[0, :, :, 0], torch.tensor([[0, 2], [8, 10]]))
+
+
+def test_sample_fine_equals_full_trilinear_upsampling():
+    import torch.nn.functional as F
+
+    from tacocc.model.head import sample_fine
+
+    torch.manual_seed(0)
+    vol = torch.randn(2, 3, 4, 5, 3, dtype=torch.float64)
+    fine = (8, 10, 6)
+    full = F.interpolate(vol, size=fine, mode="trilinear", align_corners=False)
+    idx = torch.stack([torch.randint(0, n, (40,)) for n in fine], 1)
+    b = torch.randint(0, 2, (40,))
+    got = sample_fine(vol, b, idx, fine)
+    assert torch.allclose(got, full[b, :, idx[:, 0], idx[:, 1], idx[:, 2]], atol=1e-12)

@@ -1,0 +1,45 @@
+"""From cache samples (`tacocc.cache.CacheDataset`) to a model batch, and back to devices."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+
+@dataclass
+class Batch:
+    images: Tensor  # (B, N, 3, H, W) float in [0, 1]
+    lidar_to_image: Tensor  # (B, N, 4, 4) float32
+    points: List[Tensor]  # B x (Ni, 5) float32, keyframe lidar frame
+    labels: Optional[Tensor] = None  # (B, X, Y, Z) int64, 255 ignore
+    sky_masks: Optional[Tensor] = None  # (B, N, H, W) bool
+    tokens: List[str] = field(default_factory=list)
+    target_scene: List[str] = field(default_factory=list)
+
+    def to(self, device: torch.device) -> "Batch":
+        return Batch(
+            self.images.to(device, non_blocking=True), self.lidar_to_image.to(device), [p.to(device) for p in self.points],
+            None if self.labels is None else self.labels.to(device), None if self.sky_masks is None else self.sky_masks.to(device),
+            list(self.tokens), list(self.target_scene),
+        )
+
+    @property
+    def size(self) -> int:
+        return self.images.shape[0]
+
+
+def collate(samples: Sequence[Dict[str, object]]) -> Batch:
+    """Decoded cache samples (numpy, see `tacocc.cache.dataset.decode_row`) -> a `Batch`."""
+    if not samples:
+        raise ValueError("collate needs at least one sample")
+    images = torch.from_numpy(np.stack([s["images"] for s in samples])).permute(0, 1, 4, 2, 3).float().div_(255.0)
+    l2i = torch.from_numpy(np.stack([s["lidar_to_image"] for s in samples]).astype(np.float32))
+    points = [torch.from_numpy(np.array(s["points"], dtype=np.float32)) for s in samples]  # copy: cache buffers are read-only
+    labels = torch.from_numpy(np.stack([s["labels"] for s in samples]).astype(np.int64)) if "labels" in samples[0] else None
+    sky = torch.from_numpy(np.stack([s["sky_masks"] for s in samples])) if "sky_masks" in samples[0] else None
+    return Batch(images, l2i, points, labels, sky, [str(s["sample_token"]) for s in samples],
+                 [str(s.get("target_scene", "")) for s in samples])

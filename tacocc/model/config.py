@@ -1,0 +1,125 @@
+"""`TACOccConfig` and its presets. A preset is a function returning a config; an ablation is a function
+from a config to a config. Names map to those functions in two plain dicts, nothing more.
+
+- ``tiny``: fits a CPU (2 cores): 144 x 256 images, ResNet-18, a 100 x 100 x 8 volume (1 m x 1 m x 1 m),
+  32 channels per modality, k in 1..4, cascade 2 to the 200 x 200 x 16 label grid.
+- ``paper``: the published setting: 896 x 1600 images, ResNet-101, a 128 x 128 x 16 volume, k in 1..4,
+  cascade ratio 2 (256 x 256 x 32, resampled to 200 x 200 x 16).
+
+Ablations (paper Tab. 3 and 4): ``base`` (no fusion: Concat(F_I, F_L)), ``fix_k`` (k = 4 for every query;
+Co-Occ's fixed neighbourhood), ``dynamic_k`` (the full fuser), ``k1`` ``k2`` ``k3`` (fixed k), ``k1-2``
+``k1-3`` ``k1-4`` (dynamic k over those candidates). Rows with the rendering losses come with the
+rendering module.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from typing import Callable, Dict, Tuple
+
+from ..grid import nuscenes_occ_grid
+from .fuser import FuserConfig
+from .head import HeadConfig
+from .image_branch import ImageBranchConfig, paper_image_branch, tiny_image_branch
+from .lidar_branch import LidarBranchConfig, paper_lidar_branch, tiny_lidar_branch
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    lovasz: bool = True
+    scal: bool = False  # MonoScene's geo/sem scal terms
+    coarse_weight: float = 0.5  # the head's coarse stage, supervised at its own resolution
+    depth_weight: float = 0.0  # LSS depth supervised by the lidar (0: off)
+    lambda_pc: float = 0.2  # the paper's total loss: (1 - lambda) L_occ + lambda L_pc
+    class_weights: bool = True  # CE weights from the training split's label frequencies
+
+
+@dataclass(frozen=True)
+class TACOccConfig:
+    name: str
+    pc_range: Tuple[float, ...]
+    label_voxel: Tuple[float, ...]
+    image: ImageBranchConfig
+    lidar: LidarBranchConfig
+    fuser: FuserConfig
+    head: HeadConfig
+    loss: LossConfig = field(default_factory=LossConfig)
+
+    def __post_init__(self) -> None:
+        vol = self.image.grid.shape
+        if tuple(vol) != tuple(self.lidar.out_shape):
+            raise ValueError(f"{self.name}: image volume {vol} and lidar volume {self.lidar.out_shape} must match")
+        if self.image.context_channels != self.fuser.channels or self.lidar.out_channels != self.fuser.channels:
+            raise ValueError(f"{self.name}: image context ({self.image.context_channels}) and lidar output "
+                             f"({self.lidar.out_channels}) channels must equal the fuser's ({self.fuser.channels})")
+        if self.head.in_channels != self.fuser.out_channels:
+            raise ValueError(f"{self.name}: head input {self.head.in_channels} != fuser output {self.fuser.out_channels}")
+
+    @property
+    def volume_shape(self) -> Tuple[int, int, int]:
+        return tuple(self.lidar.out_shape)  # type: ignore[return-value]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _assemble(name: str, image: ImageBranchConfig, lidar: LidarBranchConfig, fuser: FuserConfig, head: HeadConfig, loss: LossConfig) -> TACOccConfig:
+    grid = nuscenes_occ_grid()
+    head = replace(head, in_channels=fuser.out_channels, label_shape=grid.shape)
+    return TACOccConfig(name, grid.pc_range, grid.voxel_size, image, lidar, fuser, head, loss)
+
+
+def tiny() -> TACOccConfig:
+    c = 32
+    return _assemble(
+        "tiny",
+        tiny_image_branch(context_channels=c, voxel_size=(1.0, 1.0, 1.0)),
+        replace(tiny_lidar_branch(), out_shape=(100, 100, 8), channels=(16, 32, 32), out_channels=c),
+        FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4)),
+        HeadConfig(channels=32, blocks=1, cascade_ratio=2, fine_hidden=64),
+        LossConfig(),
+    )
+
+
+def paper() -> TACOccConfig:
+    c = 128
+    return _assemble(
+        "paper",
+        paper_image_branch(context_channels=c),
+        replace(paper_lidar_branch(), out_channels=c),
+        FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4), hidden=128),
+        HeadConfig(channels=128, blocks=3, cascade_ratio=2, fine_hidden=128),
+        LossConfig(),
+    )
+
+
+def _fusion(cfg: TACOccConfig, suffix: str, **fuser) -> TACOccConfig:
+    f = replace(cfg.fuser, **fuser)
+    return replace(cfg, name=f"{cfg.name}-{suffix}", fuser=f, head=replace(cfg.head, in_channels=f.out_channels))
+
+
+ABLATIONS: Dict[str, Callable[[TACOccConfig], TACOccConfig]] = {
+    "base": lambda c: _fusion(c, "base", mode="none"),
+    "fix_k": lambda c: _fusion(c, "fix_k", mode="fixed", fixed_k=4),
+    "dynamic_k": lambda c: _fusion(c, "dynamic_k", mode="dynamic", k_candidates=(1, 2, 3, 4)),
+    "k1": lambda c: _fusion(c, "k1", mode="fixed", fixed_k=1),
+    "k2": lambda c: _fusion(c, "k2", mode="fixed", fixed_k=2),
+    "k3": lambda c: _fusion(c, "k3", mode="fixed", fixed_k=3),
+    "k1-2": lambda c: _fusion(c, "k1-2", mode="dynamic", k_candidates=(1, 2)),
+    "k1-3": lambda c: _fusion(c, "k1-3", mode="dynamic", k_candidates=(1, 2, 3)),
+    "k1-4": lambda c: _fusion(c, "k1-4", mode="dynamic", k_candidates=(1, 2, 3, 4)),
+}
+PRESETS: Dict[str, Callable[[], TACOccConfig]] = {"tiny": tiny, "paper": paper}
+
+
+def config_by_name(name: str) -> TACOccConfig:
+    """``tiny``, ``paper``, or a preset and an ablation joined by ``/`` (``tiny/fix_k``)."""
+    preset, _, ablation = name.partition("/")
+    if preset not in PRESETS:
+        raise ValueError(f"unknown config {name!r}: presets are {', '.join(PRESETS)}")
+    cfg = PRESETS[preset]()
+    if ablation:
+        if ablation not in ABLATIONS:
+            raise ValueError(f"unknown ablation {ablation!r} in {name!r}: ablations are {', '.join(ABLATIONS)}")
+        cfg = ABLATIONS[ablation](cfg)
+    return cfg

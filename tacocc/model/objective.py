@@ -1,0 +1,56 @@
+"""The training objective: the paper's total loss, assembled from the terms the model produced.
+
+``L_occ = CE + Lovasz`` (+ geo/sem scal as an option) on the label grid, plus the coarse stage at its
+own resolution and optional LSS depth supervision; with the rendering module,
+``L_total = (1 - lambda) L_occ + lambda L_pc`` (the paper's formula after the inner iterations; L_rgb
+only moves the Gaussians inside the module and is reported, not back-propagated).
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Optional
+
+import torch
+from torch import Tensor
+
+from ..ops.lss import depth_loss, lidar_depth_targets
+from .batch import Batch
+from .config import LossConfig
+from .head import downsample_labels
+from .losses.occupancy import occupancy_loss
+from .tacocc import TACOccOutput
+
+
+def training_loss(out: TACOccOutput, batch: Batch, cfg: LossConfig, class_weights: Optional[Tensor] = None,
+                  depth_bins: Optional[Tensor] = None, image_hw=None) -> Dict[str, Tensor]:
+    """Named terms and ``total`` (the one to back-propagate)."""
+    if batch.labels is None:
+        raise ValueError("training_loss needs a batch with labels")
+    terms = occupancy_loss(out.logits, batch.labels, class_weights, lovasz=cfg.lovasz, scal=cfg.scal)
+    l_occ = terms.pop("total")
+    if cfg.coarse_weight > 0:
+        coarse_labels = downsample_labels(batch.labels, tuple(out.head.coarse_logits.shape[2:]))
+        coarse = occupancy_loss(out.head.coarse_logits, coarse_labels, class_weights, lovasz=False)
+        terms["coarse_ce"] = coarse["ce"]
+        l_occ = l_occ + cfg.coarse_weight * coarse["ce"]
+    if cfg.depth_weight > 0 and depth_bins is not None:
+        logits = out.image.depth_logits
+        targets = lidar_depth_targets(batch.points, batch.lidar_to_image, tuple(logits.shape[-2:]), image_hw, depth_bins)
+        terms["depth"] = depth_loss(logits, targets)
+        l_occ = l_occ + cfg.depth_weight * terms["depth"]
+    terms["occ"] = l_occ
+    if "pc" in out.extra_losses:
+        terms.update({k: v.detach() if k == "rgb" else v for k, v in out.extra_losses.items()})
+        total = (1 - cfg.lambda_pc) * l_occ + cfg.lambda_pc * out.extra_losses["pc"]
+    else:
+        total = l_occ
+    terms["total"] = total
+    return terms
+
+
+def class_weights_from_label_counts(counts: Tensor) -> Tensor:
+    """(17,) voxel counts of a training split (the cache's ``label_counts`` summed, ignore dropped) ->
+    CE weights (OpenOccupancy / MonoScene: 1 / ln(f + 0.001))."""
+    from .losses.cross_entropy import class_weights_from_counts
+
+    return class_weights_from_counts(counts.to(torch.float64)).to(torch.float32)
