@@ -1,0 +1,1 @@
+"""Training and prediction: `tacocc-train` and `tacocc-predict`."""

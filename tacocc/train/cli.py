@@ -1,0 +1,84 @@
+"""`tacocc-train` and `tacocc-predict`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+from ..errors import DataError
+
+
+def _train_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="tacocc-train",
+        description="Train TACOcc on a tacocc Parquet cache (tacocc-prep nuscenes). Many GPUs: "
+        "torchrun --nproc-per-node N $(which tacocc-train) ... (DistributedDataParallel).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--config", default="tiny", help="model preset, optionally with an ablation: tiny, paper, tiny/fix_k, ...")
+    p.add_argument("--train-preset", choices=("tiny", "paper"), default=None, help="optimiser preset (default: the model preset's)")
+    p.add_argument("--cache", type=Path, required=True, help="the cache directory")
+    p.add_argument("--out", type=Path, required=True, help="run directory (config.json, checkpoints/, log.csv, training_curve.png)")
+    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    p.add_argument("--steps", type=int, default=None, help="override the number of steps")
+    p.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="KEY=VALUE", help="override TrainConfig fields, e.g. lr=1e-3")
+    p.add_argument("--backbone-weights", type=Path, default=None, help="a local torchvision ImageNet ResNet .pth (never downloaded)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def train_main(argv: Optional[List[str]] = None) -> int:
+    from dataclasses import replace
+
+    from ..model.config import config_by_name
+    from .config import TRAIN_PRESETS, apply_overrides
+    from .loop import TrainingDiverged, train
+
+    parser = _train_parser()
+    args = parser.parse_args(argv)
+    try:
+        model_cfg = config_by_name(args.config)
+        preset = args.train_preset or args.config.partition("/")[0]
+        train_cfg = TRAIN_PRESETS[preset if preset in TRAIN_PRESETS else "tiny"]()
+        overrides = list(args.overrides) + ([f"steps={args.steps}"] if args.steps else [])
+        train_cfg = apply_overrides(train_cfg, overrides)
+        if args.backbone_weights:
+            model_cfg = replace(model_cfg, image=replace(model_cfg.image, backbone_weights=str(args.backbone_weights)))
+    except ValueError as exc:
+        parser.error(str(exc))
+    try:
+        rows = train(model_cfg, train_cfg, args.cache, args.out, resume=args.resume, show_progress=not args.quiet)
+    except (DataError, TrainingDiverged) as exc:
+        print(f"tacocc-train: error: {exc}", file=sys.stderr)
+        return 1
+    if rows:
+        print(f"tacocc-train: step {rows[-1]['step']}, loss {rows[-1]['loss']:.4f}; run in {args.out}")
+    return 0
+
+
+def predict_main(argv: Optional[List[str]] = None) -> int:
+    from .predict import predict
+
+    p = argparse.ArgumentParser(prog="tacocc-predict", description="Write the prediction files of a trained run for one split "
+                                "(labels, chosen-k histogram, latency, peak memory), for tacocc-eval --pred.",
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--run", type=Path, required=True, help="a tacocc-train run directory")
+    p.add_argument("--cache", type=Path, required=True, help="the cache to predict on")
+    p.add_argument("--split", default="val", help="split of the cache")
+    p.add_argument("--out", type=Path, required=True, help="directory for <token>.npz files")
+    p.add_argument("--checkpoint", type=Path, default=None, help="a checkpoint file (default: the run's newest)")
+    p.add_argument("--quiet", action="store_true")
+    args = p.parse_args(argv)
+    try:
+        n = predict(args.run, args.cache, args.out, args.split, args.checkpoint, show_progress=not args.quiet)
+    except DataError as exc:
+        print(f"tacocc-predict: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"tacocc-predict: {n} predictions in {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(train_main())

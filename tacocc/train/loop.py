@@ -1,0 +1,232 @@
+"""The training loop behind `tacocc-train`.
+
+One process, or many under ``torchrun`` (DistributedDataParallel; gloo on CPU, nccl on CUDA). The data
+order is a function of (seed, step) (`data.py`), checkpoints carry the RNG states, so ``--resume``
+continues exactly. A NaN or inf loss stops the run at that step, before the optimiser touches the
+weights, and the last good checkpoint stays the newest one.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+import torch
+
+from ..cache.dataset import CacheDataset
+from ..cache.manifest import read_manifest
+from ..errors import DataError
+from ..io import write_text_atomic
+from ..model.batch import collate
+from ..model.config import TACOccConfig
+from ..model.objective import class_weights_from_label_counts, training_loss
+from ..model.tacocc import TACOcc
+from .checkpoint import latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from .config import TrainConfig
+from .data import StepBatchSampler
+
+LOG_FIELDS = ("step", "loss", "occ", "ce", "lovasz", "coarse_ce", "pc", "rgb", "lr", "samples_per_s")
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or inf; the message names the step."""
+
+
+@dataclass
+class Dist:
+    rank: int = 0
+    world_size: int = 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed() -> Dist:
+    """From torchrun's environment (WORLD_SIZE, RANK); a single process otherwise."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return Dist(dist.get_rank(), dist.get_world_size())
+
+
+def check_cache(cache_dir: Path, cfg: TACOccConfig) -> dict:
+    """The manifest, after checking the cache was built for this model (image size, label grid)."""
+    manifest = read_manifest(cache_dir)
+    built = manifest["config"]
+    want_hw = tuple(cfg.image.image_size)
+    have_hw = (built["image_height"], built["image_width"])
+    problems = []
+    if have_hw != want_hw:
+        problems.append(f"images are {have_hw[1]}x{have_hw[0]}, the {cfg.name} model takes {want_hw[1]}x{want_hw[0]} "
+                        f"(rebuild with tacocc-prep nuscenes --image-size {want_hw[1]}x{want_hw[0]})")
+    if tuple(built["label_range"]) != tuple(cfg.pc_range) or tuple(built["label_voxel"]) != tuple(cfg.label_voxel):
+        problems.append(f"labels cover {built['label_range']} at {built['label_voxel']}, the model predicts {cfg.pc_range} at {cfg.label_voxel}")
+    if problems:
+        raise DataError(Path(cache_dir) / "manifest.json", "cache built with an incompatible config: " + "; ".join(problems))
+    return manifest
+
+
+def split_class_counts(dataset: CacheDataset) -> torch.Tensor:
+    """(17,) voxel counts per class over the dataset (from the cache's per-sample label_counts)."""
+    light = CacheDataset(dataset.cache_dir, split=None, columns=("sample_token", "label_counts"))
+    wanted = set(dataset.tokens)
+    total = np.zeros(18, np.int64)
+    for i, tok in enumerate(light.tokens):
+        if tok in wanted:
+            total += light[i]["label_counts"]
+    return torch.from_numpy(total[:17])
+
+
+def lr_lambda(cfg: TrainConfig):
+    def f(step: int) -> float:
+        if step < cfg.warmup_steps:
+            return (step + 1) / cfg.warmup_steps
+        t = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+        return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, t)))
+    return f
+
+
+def build_optimizer(model: torch.nn.Module, cfg: TrainConfig):
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        (no_decay if p.ndim <= 1 else decay).append(p)  # no weight decay on biases and norms
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
+    return opt, sched
+
+
+def _autocast(device: torch.device, enabled: bool):
+    if device.type == "cuda" and enabled:
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return torch.autocast("cpu", enabled=False)
+
+
+def train(model_cfg: TACOccConfig, train_cfg: TrainConfig, cache_dir: Path, run_dir: Path, resume: bool = False,
+          device: Optional[torch.device] = None, show_progress: bool = True, stop_after: Optional[int] = None,
+          build_model=TACOcc) -> List[Dict[str, float]]:
+    """Train; returns the logged rows of this call. ``stop_after`` ends the call early at that step
+    (as an interruption would), leaving a checkpoint, so tests can resume."""
+    from tqdm import tqdm
+
+    dist = init_distributed()
+    device = device or torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0))) if torch.cuda.is_available() else torch.device("cpu")
+    run_dir = Path(run_dir)
+    manifest = check_cache(cache_dir, model_cfg)
+    dataset = CacheDataset(cache_dir, split=train_cfg.split)
+    start_step = 0
+    payload = None
+    if resume:
+        last = latest_checkpoint(run_dir)
+        if last is None:
+            raise DataError(run_dir / "checkpoints", "--resume: no checkpoint to resume from")
+        payload = load_checkpoint(last)
+        if payload["model_config"] != json.loads(json.dumps(model_cfg.to_dict())):
+            raise DataError(last, "--resume: the checkpoint was written for a different model config")
+        start_step = int(payload["step"])
+    elif (run_dir / "checkpoints").is_dir() and latest_checkpoint(run_dir) is not None:
+        raise DataError(run_dir, "holds checkpoints already: pass --resume to continue, or choose a new --out")
+
+    if train_cfg.threads > 0:
+        torch.set_num_threads(train_cfg.threads)
+    torch.manual_seed(train_cfg.seed)
+    model = build_model(model_cfg).to(device)
+    opt, sched = build_optimizer(model, train_cfg)
+    if payload is not None:
+        model.load_state_dict(payload["model"])
+        opt.load_state_dict(payload["optimizer"])
+        sched.load_state_dict(payload["scheduler"])
+        class_weights = payload["class_weights"]
+    else:
+        class_weights = class_weights_from_label_counts(split_class_counts(dataset)) if model_cfg.loss.class_weights else None
+        if dist.main:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            write_text_atomic(run_dir / "config.json", json.dumps(
+                {"model": model_cfg.to_dict(), "train": train_cfg.to_dict(), "cache": str(Path(cache_dir).resolve()),
+                 "cache_counts": manifest["counts"]}, indent=1, sort_keys=True))
+    cw = None if class_weights is None else class_weights.to(device)
+    net = model
+    if dist.world_size > 1:
+        net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
+
+    stop = train_cfg.steps if stop_after is None else min(train_cfg.steps, stop_after)
+    sampler = StepBatchSampler(len(dataset), train_cfg.seed, start_step, stop, train_cfg.batch_size, dist.rank, dist.world_size)
+    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate, num_workers=train_cfg.workers,
+                                         persistent_workers=False)
+    depth_bins = model_cfg.image.depth_bins().to(device)
+    log_path = run_dir / "log.csv"
+    rows: List[Dict[str, float]] = []
+    bar = tqdm(total=stop - start_step, initial=0, desc="train", unit="step", disable=not (show_progress and dist.main), dynamic_ncols=True)
+    model.train()
+    t_last, n_last = time.perf_counter(), 0
+
+    def checkpoint(step: int) -> None:
+        if dist.main:
+            save_checkpoint(run_dir, step, {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                                            "rng": rng_state(), "model_config": json.loads(json.dumps(model_cfg.to_dict())),
+                                            "train_config": train_cfg.to_dict(), "class_weights": class_weights})
+
+    batches = iter(loader)  # creating the iterator draws from the torch RNG: restore the state after it
+    if payload is not None:
+        set_rng_state(payload["rng"])
+    step = start_step
+    for batch in batches:
+        batch = batch.to(device)
+        with _autocast(device, train_cfg.amp):
+            out = net(batch)
+            terms = training_loss(out, batch, model_cfg.loss, cw, depth_bins, tuple(model_cfg.image.image_size))
+        loss = terms["total"]
+        if not torch.isfinite(loss):
+            bar.close()
+            raise TrainingDiverged(f"loss is {loss.item()} at step {step}; the last good checkpoint is kept "
+                                   f"({latest_checkpoint(run_dir) or 'none written yet'})")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
+        opt.step()
+        sched.step()
+        step += 1
+        n_last += batch.size * dist.world_size
+        bar.update(1)
+        if step % train_cfg.log_every == 0 or step == stop:
+            now = time.perf_counter()
+            row = {"step": step, "loss": float(loss.detach()), "lr": sched.get_last_lr()[0], "samples_per_s": n_last / max(now - t_last, 1e-9)}
+            row.update({k: float(v.detach()) for k, v in terms.items() if k in LOG_FIELDS and k != "total"})
+            t_last, n_last = now, 0
+            rows.append(row)
+            bar.set_postfix(loss=f"{row['loss']:.3f}", sps=f"{row['samples_per_s']:.2f}")
+            if dist.main:
+                _append_csv(log_path, row)
+        if step % train_cfg.checkpoint_every == 0 or step == stop:
+            checkpoint(step)
+    bar.close()
+    if dist.main and step == train_cfg.steps:
+        try:
+            from .curves import save_training_curve
+
+            save_training_curve(log_path, run_dir / "training_curve.png")
+        except Exception as exc:  # a picture must never fail a finished run
+            print(f"tacocc-train: could not draw the training curve ({exc})")
+    return rows
+
+
+def _append_csv(path: Path, row: Dict[str, float]) -> None:
+    new = not path.exists()
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=LOG_FIELDS, extrasaction="ignore")
+        if new:
+            w.writeheader()
+        w.writerow(row)

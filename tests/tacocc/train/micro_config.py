@@ -1,0 +1,25 @@
+"""A shrunken tiny model and a short training config, shared by the training tests."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from tacocc.model.config import TACOccConfig, tiny
+from tacocc.model.fuser import FuserConfig
+from tacocc.train.config import TrainConfig
+
+
+def micro(mode: str = "dynamic") -> TACOccConfig:
+    """The tiny preset shrunk for tests: a 50 x 50 x 4 volume, 16 channels."""
+    t = tiny()
+    c = 16
+    fuser = FuserConfig(channels=c, mode=mode, fixed_k=2)
+    return replace(
+        t, name="micro",
+        image=replace(t.image, voxel_size=(2.0, 2.0, 2.0), context_channels=c, neck_channels=32, depth_net_channels=32, depth_step=2.0),
+        lidar=replace(t.lidar, out_shape=(50, 50, 4), channels=(8, 16, 16), out_channels=c),
+        fuser=fuser, head=replace(t.head, in_channels=fuser.out_channels, channels=16),
+    )
+
+
+FAST = TrainConfig(steps=6, lr=3e-3, warmup_steps=1, checkpoint_every=3, log_every=1, seed=0)
