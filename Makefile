@@ -23,17 +23,25 @@ $(VENV)/.installed: pyproject.toml Makefile
 test: setup
 	$(PY) -m pytest -q tests
 
-# The main job on the embedded default: a synthetic nuScenes world (summary and two pictures), then the
-# Parquet cache built from it through nuscenes-devkit, exactly as from a real dataroot.
+# The main job on the embedded default, end to end: a synthetic nuScenes world (summary and two pictures),
+# the Parquet cache built from it through nuscenes-devkit exactly as from a real dataroot, a short `tiny`
+# training run, predictions on the held-out scenes and the evaluation tables.
+DEMO_STEPS ?= 60
 demo: setup
-	$(VENV)/bin/tacocc-prep synth --out $(DEMO_DIR) --scenes 2 --frames 6 --sweeps 9 --seed 0 --workers 2 --quiet
-	$(PY) -m pipelines.synth.summary $(DEMO_DIR)
-	$(PY) -m pipelines.synth.figures $(DEMO_DIR) --sample 8
-	$(VENV)/bin/tacocc-prep nuscenes --dataroot $(DEMO_DIR)/nuscenes --occ-root $(DEMO_DIR)/occupancy \
+	$(VENV)/bin/tacocc-prep synth --out $(DEMO_DIR)/synth --scenes 3 --frames 6 --sweeps 9 --seed 0 --workers 2 --quiet
+	$(PY) -m pipelines.synth.summary $(DEMO_DIR)/synth
+	$(PY) -m pipelines.synth.figures $(DEMO_DIR)/synth --sample 8
+	$(VENV)/bin/tacocc-prep nuscenes --dataroot $(DEMO_DIR)/synth/nuscenes --occ-root $(DEMO_DIR)/synth/occupancy \
 		--out $(DEMO_DIR)/cache --workers 2
+	rm -rf $(DEMO_DIR)/run $(DEMO_DIR)/pred
+	$(VENV)/bin/tacocc-train --config tiny --cache $(DEMO_DIR)/cache --out $(DEMO_DIR)/run --steps $(DEMO_STEPS) \
+		--set threads=1 log_every=10 checkpoint_every=30
+	$(VENV)/bin/tacocc-predict --run $(DEMO_DIR)/run --cache $(DEMO_DIR)/cache --split val --out $(DEMO_DIR)/pred
+	$(VENV)/bin/tacocc-eval --pred tiny=$(DEMO_DIR)/pred --cache $(DEMO_DIR)/cache --split val --ranges 25 50 100 \
+		--out $(DEMO_DIR)/eval --format md json --figures
 
 bench: setup
 	$(PY) benchmarks/bench_synth.py
 
 clean:
-	rm -rf $(VENV) data/demo .pytest_cache
+	rm -rf $(VENV) $(DEMO_DIR) .pytest_cache

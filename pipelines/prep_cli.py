@@ -6,13 +6,7 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-
-def _image_size(text: str):
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 256x144, got {text!r}") from None
-    return w, h
+from .argtypes import image_size
 
 
 def add_parsers(sub) -> None:
@@ -31,7 +25,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--out", type=Path, required=True, help="cache directory")
     p.add_argument("--splits", nargs="+", default=None, help="split names from <dataroot>/<version>/splits.json (default: all)")
     p.add_argument("--preset", choices=("tiny", "paper"), default="tiny", help="image size and shard sizes")
-    p.add_argument("--image-size", type=_image_size, default=None, metavar="WxH", help="override the preset's input size")
+    p.add_argument("--image-size", type=image_size, default=None, metavar="WxH", help="override the preset's input size")
     p.add_argument("--samples-per-shard", type=int, default=None, help="override the preset's shard size")
     p.add_argument("--workers", type=int, default=1, help="processes")
     p.add_argument("--num-shards", type=int, default=1, help="split the work into this many jobs (e.g. a Slurm array)")

@@ -5,17 +5,8 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
-from typing import Tuple
-
+from ..argtypes import image_size
 from .config import FILL_MODES, LIGHTINGS, SynthConfig
-
-
-def _image_size(text: str) -> Tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 400x225, got {text!r}") from None
-    return w, h
 
 
 def add_parser(sub) -> None:
@@ -32,7 +23,7 @@ def add_parser(sub) -> None:
     p.add_argument("--frames", type=int, default=d.frames, help="keyframes per scene (2 Hz)")
     p.add_argument("--sweeps", type=int, default=d.sweeps, help="lidar sweeps before each keyframe (20 Hz; 9 as in nuScenes)")
     p.add_argument("--seed", type=int, default=d.seed, help="random seed; the same seed gives identical bytes")
-    p.add_argument("--image-size", type=_image_size, default=(d.image_width, d.image_height), metavar="WxH", help="camera image size")
+    p.add_argument("--image-size", type=image_size, default=(d.image_width, d.image_height), metavar="WxH", help="camera image size")
     p.add_argument("--version", default=d.version, help="nuScenes version folder name")
     p.add_argument("--val-scenes", type=int, default=d.val_scenes, help="the last N scenes form the val split")
     p.add_argument("--fill", choices=FILL_MODES, default=d.fill, help="which solid interiors the labels fill")

@@ -102,8 +102,8 @@ def test_bad_prediction_names_the_file(world, capsys, tmp_path):
 
 def test_usage_errors(world, capsys, tmp_path):
     w, root, _ = world
-    assert main(["--pred", str(root / "noisy"), "--cache", str(tmp_path)]) == 1
-    assert "not implemented" in capsys.readouterr().err
+    assert main(["--pred", str(root / "noisy"), "--cache", str(tmp_path)]) == 1  # a folder that is no cache
+    assert f"{tmp_path / 'manifest.json'}: no manifest" in capsys.readouterr().err
     for argv in (_args(w, "--pred", str(root / "noisy"), "--grid", "semantickitti"),
                  _args(w, "--pred", str(root / "noisy"), "--format", "md"),
                  ["--pred", str(root / "noisy"), "--occ-root", str(w.occ_root)],

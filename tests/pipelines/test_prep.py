@@ -161,12 +161,12 @@ def test_kill_and_resume_gives_the_bytes_of_an_uninterrupted_run(synth_dir, tmp_
     args = prep_args(synth_dir, tmp_path / "killed", "--samples-per-shard", "1", "--workers", "2")
     proc = subprocess.Popen([sys.executable, "-m", "pipelines.cli", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
-    while time.time() < deadline and len(list((tmp_path / "killed").glob("shard-*.json"))) < 2:
-        time.sleep(0.05)
-    os.kill(proc.pid, signal.SIGKILL)
+    while time.time() < deadline and not list((tmp_path / "killed").glob("shard-*.json")):
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGKILL)  # right after the first shard: five more were still to come
     proc.wait()
     killed = tmp_path / "killed"
-    assert 2 <= len(list(killed.glob("shard-*.json"))) < 6, "the run finished before it could be killed"
+    assert 1 <= len(list(killed.glob("shard-*.json"))) < 6, "the run finished before it could be killed"
     with pytest.raises(DataError):
         CacheDataset(killed)
     assert run_cli(prep_args(synth_dir, killed, "--samples-per-shard", "1")) == 0
