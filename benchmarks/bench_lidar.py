@@ -4,7 +4,10 @@ Issue target: the denoiser removes >= 0.90 of the injected spurious returns and 
 real points (both counted inside the grid's range). Prints, per weather (``ground_truth/scenes.json``
 gives each scene's), noise recall and real kept for our range-adaptive filter and for open3d's
 one-radius and statistical filters on the same points; then ms per keyframe for reading the files (the
-floor), aggregation (which reads them), denoising and voxelization.
+floor), aggregation (which reads them), denoising and voxelization. The baselines run on the same
+keyframes in the same pass: denoising with ``outlier_search="open3d"`` (the previous search: open3d's
+kNN; it must give the same decisions, which is checked) and ``voxelize`` as it was before (a stable
+argsort; the same output, checked).
 
     python benchmarks/bench_lidar.py [--data DIR | --scenes 4 --frames 4 --sweeps 9 --seed 2] [--no-compare]
 """
@@ -18,6 +21,7 @@ import shutil
 import tempfile
 import time
 from collections import defaultdict
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Dict, List
 
@@ -25,7 +29,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from pipelines.lidar import LidarConfig, aggregate_sweeps, denoise, voxelize  # noqa: E402
+from pipelines.lidar import LidarConfig, LidarVoxels, aggregate_sweeps, denoise, voxelize  # noqa: E402
 from pipelines.lidar_denoise import REASONS  # noqa: E402
 from pipelines.open3d_import import import_open3d  # noqa: E402
 
@@ -48,7 +52,35 @@ def _open3d_filter(kind: str, **kw) -> Callable[[np.ndarray], np.ndarray]:
 
 
 def _median_ms(values: List[float]) -> str:
-    return f"{1e3 * float(np.median(values)):.0f}"
+    return f"{1e3 * float(np.median(values)):.1f}"
+
+
+def _voxelize_before(points: np.ndarray, cfg: LidarConfig) -> LidarVoxels:
+    """``voxelize`` as it was before (stable argsort, float64 copy), the baseline of its timing row."""
+    pts = np.asarray(points)
+    grid = cfg.lidar_grid
+    xyz = pts[:, :3].astype(np.float64)
+    order_in = np.flatnonzero(np.all((xyz >= grid.lower) & (xyz < grid.upper), axis=1))
+    ii = np.minimum(np.floor((xyz[order_in] - grid.lower) / grid.size).astype(np.int64), np.asarray(grid.shape) - 1)
+    _, Y, Z = grid.shape
+    keys = (ii[:, 0] * Y + ii[:, 1]) * Z + ii[:, 2]
+    order = np.argsort(keys, kind="stable")
+    keys = keys[order]
+    rows = order_in[order]
+    C = pts.shape[1]
+    starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+    num_points = np.diff(np.r_[starts, len(keys)])
+    rank = np.arange(len(keys)) - np.repeat(starts, num_points)
+    used = rank < cfg.max_points_per_voxel
+    voxel_of = np.repeat(np.arange(len(starts)), num_points)[used]
+    counts = np.minimum(num_points, cfg.max_points_per_voxel)
+    chosen = pts[rows[used]]
+    features = np.empty((len(starts), C), dtype=np.float32)
+    for c in range(C):
+        features[:, c] = np.bincount(voxel_of, weights=chosen[:, c], minlength=len(starts)) / counts
+    uk = keys[starts]
+    coords = np.stack([uk // (Y * Z), (uk // Z) % Y, uk % Z], axis=1).astype(np.int32)
+    return LidarVoxels(coords, counts.astype(np.int32), num_points.astype(np.int32), features, grid)
 
 
 def main() -> None:
@@ -78,6 +110,7 @@ def main() -> None:
         nusc = NuScenes(version="v1.0-trainval", dataroot=str(data / "nuscenes"), verbose=False)
         weather = {s["name"]: (s["weather"], s["noise_rate"]) for s in json.load(open(data / "ground_truth" / "scenes.json"))}
         cfg = LidarConfig()
+        base_cfg = replace(cfg, outlier_search="open3d")
         lower, upper = np.asarray(cfg.pc_range[:3]), np.asarray(cfg.pc_range[3:])
         others = {
             "open3d radius r=0.1 m, 2 nb": _open3d_filter("radius", nb_points=2, radius=0.1),
@@ -88,6 +121,10 @@ def main() -> None:
             others = {}
         method_names = [f"ours: r = max({cfg.outlier_radius:g}, {cfg.outlier_radius_per_m:g} d), "
                         f"{cfg.outlier_min_neighbors} nb"] + list(others)
+        DENOISE = f"denoise ({cfg.outlier_search} search)"
+        BASE_DENOISE = "  baseline: denoise, open3d search (previous)"
+        VOXELIZE = "voxelize (0.1 m, 10 pts)"
+        BASE_VOXELIZE = "  baseline: voxelize, previous (stable argsort)"
         # per (method, weather): removed noise, noise, kept real, real (inside the range)
         tally: Dict[tuple, np.ndarray] = defaultdict(lambda: np.zeros(4))
         times: Dict[str, List[float]] = defaultdict(list)
@@ -103,12 +140,31 @@ def main() -> None:
             for name in agg.files:
                 np.fromfile(os.path.join(nusc.dataroot, name), dtype="<f4")
             times["floor: np.fromfile of the same files"].append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            res = denoise(agg, cfg)
-            times["denoise"].append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            vox = voxelize(agg.points[res.keep], cfg)
-            times["voxelize (0.1 m, 10 pts)"].append(time.perf_counter() - t0)
+            # Each step and its baseline back to back, alternating which runs first (the machine is noisy).
+            first = keyframes % 2 == 0
+            for run in ((False, True) if first else (True, False)):
+                t0 = time.perf_counter()
+                if run:
+                    base = denoise(agg, base_cfg)
+                    times[BASE_DENOISE].append(time.perf_counter() - t0)
+                else:
+                    res = denoise(agg, cfg)
+                    times[DENOISE].append(time.perf_counter() - t0)
+            if not np.array_equal(base.reason, res.reason):
+                raise SystemExit(f"{sample['token']}: the open3d search decided "
+                                 f"{int((base.reason != res.reason).sum())} points differently")
+            kept_points = agg.points[res.keep]
+            for run in ((False, True) if first else (True, False)):
+                t0 = time.perf_counter()
+                if run:
+                    vox_before = _voxelize_before(kept_points, cfg)
+                    times[BASE_VOXELIZE].append(time.perf_counter() - t0)
+                else:
+                    vox = voxelize(kept_points, cfg)
+                    times[VOXELIZE].append(time.perf_counter() - t0)
+            if any(getattr(vox, f).tobytes() != getattr(vox_before, f).tobytes()
+                   for f in ("coords", "counts", "num_points", "features")):
+                raise SystemExit(f"{sample['token']}: voxelize differs from before")
             keyframes += 1
             points_per_kf.append(len(agg.points))
             voxels_per_kf.append(len(vox.coords))
@@ -146,11 +202,18 @@ def main() -> None:
         print("\npoints dropped per keyframe by reason (ours): "
               + ", ".join(f"{r} {reasons[i + 1] / keyframes:.0f}" for i, r in enumerate(REASONS))
               + f", kept {reasons[0] / keyframes:.0f}")
-        print(f"\n{'step':<42} {'ms/keyframe (median)':>20}")
-        order = ["floor: np.fromfile of the same files", "aggregate (reads + transforms)", "denoise",
-                 "voxelize (0.1 m, 10 pts)"] + [f"  ({n})" for n in others]
+        print("(the open3d search decided every point the same; voxelize matched its previous output byte for byte)")
+        print(f"\n{'step':<46} {'ms/keyframe (median)':>20}")
+        order = ["floor: np.fromfile of the same files", "aggregate (reads + transforms)", DENOISE, BASE_DENOISE,
+                 VOXELIZE, BASE_VOXELIZE] + [f"  ({n})" for n in others]
         for step in order:
-            print(f"{step:<42} {_median_ms(times[step]):>20}")
+            print(f"{step:<46} {_median_ms(times[step]):>20}")
+        lidar_now = sum(np.median(times[k]) for k in ("aggregate (reads + transforms)", DENOISE, VOXELIZE))
+        lidar_before = sum(np.median(times[k]) for k in ("aggregate (reads + transforms)", BASE_DENOISE, BASE_VOXELIZE))
+        floor = np.median(times["floor: np.fromfile of the same files"])
+        print(f"{'lidar total (aggregate + denoise + voxelize)':<46} {1e3 * lidar_now:>20.1f}"
+              f"   (baselines: {1e3 * lidar_before:.1f}, {lidar_before / lidar_now:.1f}x slower; "
+              f"{lidar_now / floor:.0f}x the floor)")
     finally:
         if tmp is not None:
             shutil.rmtree(tmp)

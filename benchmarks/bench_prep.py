@@ -2,7 +2,11 @@
 (the keyframe's and its sweeps' .pcd.bin files, and decoding its six JPEGs), in the same run.
 Issue target: within 2x of the floor on 2 cores.
 
-    python benchmarks/bench_prep.py [--data DIR]   # DIR: a `tacocc-prep synth` output; default: generate one
+The baseline rows run the same prep with ``LidarConfig.outlier_search="open3d"`` (the previous outlier
+search; the same decisions, so the same cache bytes, which is checked), interleaved with ours.
+
+    python benchmarks/bench_prep.py [--data DIR] [--workers 1 2] [--no-baseline]
+    # DIR: a `tacocc-prep synth` output; default: generate one
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ import shutil
 import tempfile
 import time
 from collections import defaultdict
+from dataclasses import replace
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -54,7 +59,7 @@ def stage_pass(tasks, cfg) -> dict:
         voxelize(agg.points[keep], cfg.lidar)
         t3 = time.perf_counter()
         sec["lidar: read + aggregate"] += t1 - t0
-        sec["lidar: denoise"] += t2 - t1
+        sec[f"lidar: denoise ({cfg.lidar.outlier_search})"] += t2 - t1
         sec["lidar: voxelize"] += t3 - t2
         for c in t.cameras:
             a = time.perf_counter()
@@ -78,10 +83,15 @@ def stage_pass(tasks, cfg) -> dict:
     return sec
 
 
+def _shard_bytes(out: Path) -> dict:
+    return {p.name: p.read_bytes() for p in sorted(out.rglob("*.parquet"))}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=None)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--no-baseline", action="store_true", help="skip the open3d-search rows")
     args = ap.parse_args()
     from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
     from pipelines.prep import run_prep
@@ -96,6 +106,8 @@ def main() -> None:
         data = tmp / "synth"
         generate(SynthConfig(scenes=2, frames=8, sweeps=9, workers=2), data, show_progress=False)
     cfg = tiny()
+    base_cfg = replace(cfg, lidar=replace(cfg.lidar, outlier_search="open3d"))
+    configs = [("", cfg)] + ([] if args.no_baseline else [(", baseline: open3d search", base_cfg)])
     dataroot, occ = data / "nuscenes", data / "occupancy"
     nusc = open_nuscenes(dataroot, "v1.0-trainval")
     tasks = build_tasks(nusc, read_splits(dataroot, "v1.0-trainval"), None, occ, cfg.lidar.nsweeps)
@@ -104,20 +116,31 @@ def main() -> None:
     floor = floor_pass(tasks)
     rows = [("floor: read lidar files + decode JPEGs", floor)]
     for w in args.workers:
-        out = tmp / f"cache_{w}"
-        t0 = time.perf_counter()
-        run_prep(tasks, cfg, out, {"bench": True}, workers=w, show_progress=False)
-        rows.append((f"tacocc-prep nuscenes, {w} worker(s)", time.perf_counter() - t0))
-        shutil.rmtree(out)
+        shards = []
+        for label, c in configs:  # ours, then the baseline, on the same warm machine
+            out = tmp / f"cache_{w}"
+            t0 = time.perf_counter()
+            run_prep(tasks, c, out, {"bench": True}, workers=w, show_progress=False)
+            rows.append((f"tacocc-prep nuscenes, {w} worker(s){label}", time.perf_counter() - t0))
+            shards.append(_shard_bytes(out))
+            shutil.rmtree(out)
+        if len(shards) == 2 and shards[0] != shards[1]:
+            raise SystemExit("the baseline wrote different shard bytes")
     stages = stage_pass(tasks, cfg)
+    base_stages = {} if args.no_baseline else stage_pass(tasks, base_cfg)
     print(f"\nprep on {n} synthetic keyframes (10 lidar files, 6 cameras at 400x225 each -> 256x144), {os.cpu_count()} cpus")
-    print(f"{'':<44}{'s':>8}{'keyframes/s':>14}{'x floor':>9}")
+    print(f"{'':<64}{'s':>8}{'keyframes/s':>14}{'x floor':>9}")
     for name, s in rows:
-        print(f"{name:<44}{s:>8.2f}{n / s:>14.2f}{s / floor:>9.1f}")
+        print(f"{name:<64}{s:>8.2f}{n / s:>14.2f}{s / floor:>9.1f}")
+    if not args.no_baseline:
+        print("(the baseline's shards are byte-identical to ours)")
     total = sum(stages.values())
     print("\nwhere one worker's time goes:")
     for k, v in sorted(stages.items(), key=lambda kv: -kv[1]):
-        print(f"  {k:<28}{1000 * v / n:>8.1f} ms/keyframe  {100 * v / total:>4.0f}%")
+        print(f"  {k:<34}{1000 * v / n:>8.1f} ms/keyframe  {100 * v / total:>4.0f}%")
+    for k, v in base_stages.items():
+        if k.startswith("lidar: denoise"):
+            print(f"  {'baseline: ' + k:<34}{1000 * v / n:>8.1f} ms/keyframe  (same pass with the open3d search)")
     shutil.rmtree(tmp, ignore_errors=True)
 
 

@@ -25,7 +25,7 @@ from typing import Any, Optional, Protocol, Sequence, Tuple
 
 import numpy as np
 
-from pipelines.lidar_denoise import REASONS, DenoiseResult, apply_transform, denoise_points
+from pipelines.lidar_denoise import OUTLIER_SEARCHES, REASONS, DenoiseResult, denoise_points, sorted_order
 from tacocc.errors import DataError, PathLike
 from tacocc.geometry import invert_transform, pose_matrix
 from tacocc.grid import GridSpec, Range6, Vec3, nuscenes_occ_grid
@@ -53,7 +53,11 @@ class LidarConfig:
     Outlier removal drops a point when fewer than ``outlier_min_neighbors`` other points lie within
     ``r(d) = max(outlier_radius, outlier_radius_per_m * d)`` of it, ``d`` its distance from the keyframe
     sensor: real returns thin out with range (the beams diverge), spurious ones are isolated at any
-    range (pipelines/lidar_denoise.py says how; benchmarks/bench_lidar.py measures it).
+    range (pipelines/lidar_denoise.py says how; benchmarks/bench_lidar.py measures it). The count is
+    exact; ``outlier_search`` only picks how it is found: ``"spherical"`` (numpy: a sort by spherical
+    rows, a pass over sort-order neighbours, and a bounded exact search for the few points that pass
+    leaves open) or ``"open3d"`` (the previous, slower implementation: open3d's kNN; kept as a reference
+    and as the benchmarks' baseline). Both give the same points.
     """
 
     nsweeps: int = 10  # the keyframe and the 9 sweeps before it
@@ -65,6 +69,7 @@ class LidarConfig:
     outlier_min_neighbors: int = 2
     outlier_radius: float = 0.03
     outlier_radius_per_m: float = 0.018
+    outlier_search: str = "spherical"  # or "open3d"; the same decisions, found faster or slower
     voxel_size: Vec3 = (0.1, 0.1, 0.1)  # the lidar grid (OpenOccupancy / Co-Occ use 0.1 m, 10 points)
     max_points_per_voxel: int = 10
 
@@ -79,6 +84,8 @@ class LidarConfig:
             (self.outlier_min_neighbors >= 0, f"outlier_min_neighbors must be >= 0, got {self.outlier_min_neighbors}"),
             (self.outlier_radius > 0, f"outlier_radius must be > 0, got {self.outlier_radius}"),
             (self.outlier_radius_per_m >= 0, f"outlier_radius_per_m must be >= 0, got {self.outlier_radius_per_m}"),
+            (self.outlier_search in OUTLIER_SEARCHES,
+             f"outlier_search must be one of {', '.join(OUTLIER_SEARCHES)}, got {self.outlier_search!r}"),
             (self.max_points_per_voxel >= 1, f"max_points_per_voxel must be >= 1, got {self.max_points_per_voxel}"),
         ]
         for ok, message in checks:
@@ -174,30 +181,38 @@ def aggregate_refs(refs: Sequence[_FileRefLike], sample_token: str, cfg: LidarCo
         raise DataError(None, "no lidar file to aggregate", sample_token)
     key = refs[0]
     key_from_global = invert_transform(np.asarray(key.ego_to_global) @ np.asarray(key.sensor_to_ego))
-    blocks, file_ids, rows, lags, to_key = [], [], [], [], []
-    for f, ref in enumerate(refs):
-        raw = read_pcd_bin(ref.path, sample_token)
+    raws = [read_pcd_bin(ref.path, sample_token) for ref in refs]
+    sizes = np.array([len(raw) for raw in raws], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    points = np.empty((int(starts[-1]), 5), dtype=np.float32)  # filled in place: no per-file blocks to join
+    lags, to_key = [], []
+    for f, (ref, raw) in enumerate(zip(refs, raws)):
         key_from_sweep = key_from_global @ np.asarray(ref.ego_to_global) @ np.asarray(ref.sensor_to_ego)
         lag = (int(key.timestamp) - int(ref.timestamp)) * 1e-6
-        block = np.empty((len(raw), 5), dtype=np.float32)
-        block[:, :3] = apply_transform(key_from_sweep, raw)
+        block = points[starts[f]: starts[f + 1]]
+        _transform_into(key_from_sweep, raw, block)
         block[:, 3] = raw[:, 3]
         block[:, 4] = lag
-        blocks.append(block)
-        file_ids.append(np.full(len(raw), f, dtype=np.int32))
-        rows.append(np.arange(len(raw), dtype=np.int32))
         lags.append(lag)
         to_key.append(key_from_sweep)
     return AggregatedSweeps(
         sample_token=sample_token,
-        points=np.concatenate(blocks),
-        source_file=np.concatenate(file_ids),
-        source_index=np.concatenate(rows),
+        points=points,
+        source_file=np.repeat(np.arange(len(refs), dtype=np.int32), sizes),
+        source_index=(np.arange(len(points), dtype=np.int64) - np.repeat(starts[:-1], sizes)).astype(np.int32),
         files=tuple(str(r.path) for r in refs),
         time_lags=np.asarray(lags, dtype=np.float64),
         sweep_to_keyframe=np.stack(to_key),
         lidar_to_ego=np.stack([np.asarray(r.sensor_to_ego, dtype=np.float64) for r in refs]),
     )
+
+
+def _transform_into(T: np.ndarray, raw: np.ndarray, out: np.ndarray) -> None:
+    """``out[:, :3] = apply_transform(T, raw)`` column by column, without the (N, 3) float64 temporary (the
+    same float64 arithmetic, so the same float32 results)."""
+    x, y, z = (raw[:, a].astype(np.float64) for a in range(3))
+    for r in range(3):
+        out[:, r] = T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3]
 
 
 def aggregate_sweeps(nusc: Any, sample_token: str, cfg: LidarConfig = LidarConfig()) -> AggregatedSweeps:
@@ -253,36 +268,51 @@ def voxelize(points: np.ndarray, cfg: LidarConfig = LidarConfig()) -> LidarVoxel
     Points outside the grid (or not finite) are ignored. A voxel averages its first
     ``cfg.max_points_per_voxel`` points in input order (the keyframe's points come first after
     ``aggregate_sweeps``, so the freshest returns win), as mmdet3d's hard voxelization keeps the first
-    ones; the result does not depend on anything but the input.
+    ones; the result does not depend on anything but the input. One sort of the linear voxel key with the
+    row index packed into its low bits (``lidar_denoise.sorted_order``) groups the voxels and keeps input
+    order inside each; sums are float64 ``bincount``s.
     """
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise ValueError(f"voxelize: points must have shape (N, >=3), got {pts.shape}")
     grid = cfg.lidar_grid
-    xyz = pts[:, :3].astype(np.float64)
-    # GridSpec.contains_points' half-open test; NaN compares False, so non-finite points drop out too.
-    order_in = np.flatnonzero(np.all((xyz >= grid.lower) & (xyz < grid.upper), axis=1))
-    # Clipped because a point a hair below the upper bound may round up to the next index.
-    ii = np.minimum(np.floor((xyz[order_in] - grid.lower) / grid.size).astype(np.int64), np.asarray(grid.shape) - 1)
-    _, Y, Z = grid.shape
-    keys = (ii[:, 0] * Y + ii[:, 1]) * Z + ii[:, 2]
-    order = np.argsort(keys, kind="stable")  # stable: within a voxel, input order is kept
-    keys = keys[order]
-    rows = order_in[order]
+    lower, upper, size, shape = grid.lower, grid.upper, grid.size, grid.shape
     C = pts.shape[1]
-    if len(keys) == 0:
+    cols = [pts[:, a].astype(np.float64) for a in range(3)]
+    # GridSpec.contains_points' half-open test; NaN compares False, so non-finite points drop out too.
+    inside = (cols[0] >= lower[0]) & (cols[0] < upper[0])
+    for a in (1, 2):
+        inside &= (cols[a] >= lower[a]) & (cols[a] < upper[a])
+    rows_in = np.flatnonzero(inside)
+    if len(rows_in) == 0:
         empty = np.zeros(0, np.int32)
         return LidarVoxels(np.zeros((0, 3), np.int32), empty, empty.copy(), np.zeros((0, C), np.float32), grid)
+    every = len(rows_in) == len(pts)  # the usual case after denoise: no gather needed
+    keys = np.zeros(len(rows_in), np.int64)
+    for a in range(3):
+        # GridSpec.world_to_index's arithmetic (the offsets are >= 0 here, so truncation is its floor);
+        # clipped because a point a hair below the upper bound may round up to the next index.
+        index = ((cols[a] if every else cols[a][rows_in]) - lower[a]) / size[a]
+        keys *= shape[a]
+        keys += np.minimum(index.astype(np.int64), shape[a] - 1)
+    order, keys = sorted_order(keys)  # stable: within a voxel, input order is kept
+    rows = rows_in[order]
     starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
     num_points = np.diff(np.r_[starts, len(keys)])
-    rank = np.arange(len(keys)) - np.repeat(starts, num_points)
-    used = rank < cfg.max_points_per_voxel
-    voxel_of = np.repeat(np.arange(len(starts)), num_points)[used]
     counts = np.minimum(num_points, cfg.max_points_per_voxel)
-    chosen = pts[rows[used]]
+    voxel_of = np.repeat(np.arange(len(starts)), counts)
+    if len(voxel_of) < len(rows):  # drop the points beyond each full voxel's first max_points_per_voxel
+        full = np.flatnonzero(num_points > cfg.max_points_per_voxel)
+        extra = num_points[full] - cfg.max_points_per_voxel
+        first_extra = np.repeat(starts[full] + cfg.max_points_per_voxel - np.cumsum(extra) + extra, extra)
+        used = np.ones(len(rows), bool)
+        used[first_extra + np.arange(len(first_extra))] = False
+        rows = rows[used]
+    chosen = np.take(pts, rows, axis=0)  # np.take: a few times faster than pts[rows] on rows of 5 floats
     features = np.empty((len(starts), C), dtype=np.float32)
-    for c in range(C):  # bincount sums in float64, several times faster than np.add.at
+    for c in range(C):  # bincount sums in float64, in input order, several times faster than np.add.at
         features[:, c] = np.bincount(voxel_of, weights=chosen[:, c], minlength=len(starts)) / counts
+    _, Y, Z = shape
     uk = keys[starts]
     coords = np.stack([uk // (Y * Z), (uk // Z) % Y, uk % Z], axis=1).astype(np.int32)
     return LidarVoxels(coords, counts.astype(np.int32), num_points.astype(np.int32), features, grid)

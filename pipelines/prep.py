@@ -106,12 +106,6 @@ def _safe_process(args: Tuple[SampleTask, PrepConfig]):
 def _init_worker() -> None:
     # numpy's BLAS pool and open3d's fight on small machines (DESIGN.md)
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
-    try:
-        import torch  # noqa: F401  (only to pin its pool if it is already importable)
-
-        torch.set_num_threads(1)
-    except Exception:
-        pass
 
 
 # --- planning --------------------------------------------------------------------------------------
