@@ -101,7 +101,9 @@ class GridSpec:
         if range_m <= 0:
             raise ValueError(f"range must be positive, got {range_m}")
         c = self.centers()
-        half = range_m / 2.0
+        # a centre on the boundary is inside; the tolerance absorbs float error in the centres
+        # (on a 0.2 m grid the centre at 5.1 m computes as 5.1000000000000005)
+        half = range_m / 2.0 + 1e-9
         x, y = c[..., 0], c[..., 1]
         if mode == "square":
             bev = (np.abs(x) <= half) & (np.abs(y) <= half)
