@@ -8,20 +8,22 @@ from a config to a config. Names map to those functions in two plain dicts, noth
 
 Ablations (paper Tab. 3 and 4): ``base`` (no fusion: Concat(F_I, F_L)), ``fix_k`` (k = 4 for every query;
 Co-Occ's fixed neighbourhood), ``dynamic_k`` (the full fuser), ``k1`` ``k2`` ``k3`` (fixed k), ``k1-2``
-``k1-3`` ``k1-4`` (dynamic k over those candidates). Rows with the rendering losses come with the
-rendering module.
+``k1-3`` ``k1-4`` (dynamic k over those candidates), ``l_rgb`` (dynamic k + the rendering module with
+L_rgb only) and ``l_pc`` (+ L_pc: the full TACOcc). ``paper`` includes the rendering module; ``tiny``
+does not (it costs about 11% of a CPU step): ``tiny/l_pc`` is the full model at the tiny size.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
-from typing import Callable, Dict, Tuple
+from typing import Callable, Dict, Optional, Tuple
 
 from ..grid import nuscenes_occ_grid
 from .fuser import FuserConfig
 from .head import HeadConfig
 from .image_branch import ImageBranchConfig, paper_image_branch, tiny_image_branch
 from .lidar_branch import LidarBranchConfig, paper_lidar_branch, tiny_lidar_branch
+from .rendering import RenderingConfig, paper_rendering, tiny_rendering
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,7 @@ class TACOccConfig:
     fuser: FuserConfig
     head: HeadConfig
     loss: LossConfig = field(default_factory=LossConfig)
+    rendering: Optional[RenderingConfig] = None  # the volume rendering module (training only); None: off
 
     def __post_init__(self) -> None:
         vol = self.image.grid.shape
@@ -63,10 +66,11 @@ class TACOccConfig:
         return asdict(self)
 
 
-def _assemble(name: str, image: ImageBranchConfig, lidar: LidarBranchConfig, fuser: FuserConfig, head: HeadConfig, loss: LossConfig) -> TACOccConfig:
+def _assemble(name: str, image: ImageBranchConfig, lidar: LidarBranchConfig, fuser: FuserConfig, head: HeadConfig, loss: LossConfig,
+              rendering: Optional[RenderingConfig] = None) -> TACOccConfig:
     grid = nuscenes_occ_grid()
     head = replace(head, in_channels=fuser.out_channels, label_shape=grid.shape)
-    return TACOccConfig(name, grid.pc_range, grid.voxel_size, image, lidar, fuser, head, loss)
+    return TACOccConfig(name, grid.pc_range, grid.voxel_size, image, lidar, fuser, head, loss, rendering)
 
 
 def tiny() -> TACOccConfig:
@@ -90,12 +94,21 @@ def paper() -> TACOccConfig:
         FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4), hidden=128),
         HeadConfig(channels=128, blocks=3, cascade_ratio=2, fine_hidden=128),
         LossConfig(),
+        paper_rendering(),
     )
 
 
 def _fusion(cfg: TACOccConfig, suffix: str, **fuser) -> TACOccConfig:
+    """A fusion row of Tab. 3 / 4: the fuser changed, no rendering module."""
     f = replace(cfg.fuser, **fuser)
-    return replace(cfg, name=f"{cfg.name}-{suffix}", fuser=f, head=replace(cfg.head, in_channels=f.out_channels))
+    return replace(cfg, name=f"{cfg.name}-{suffix}", fuser=f, head=replace(cfg.head, in_channels=f.out_channels), rendering=None)
+
+
+def _rendering(cfg: TACOccConfig, suffix: str, rgb: bool, pc: bool) -> TACOccConfig:
+    """A rendering row of Tab. 3: dynamic k plus the module with L_rgb (and L_pc)."""
+    base = _fusion(cfg, suffix, mode="dynamic", k_candidates=(1, 2, 3, 4))
+    preset = cfg.rendering or (paper_rendering() if cfg.name.startswith("paper") else tiny_rendering())
+    return replace(base, rendering=replace(preset, rgb=rgb, pc=pc))
 
 
 ABLATIONS: Dict[str, Callable[[TACOccConfig], TACOccConfig]] = {
@@ -108,6 +121,8 @@ ABLATIONS: Dict[str, Callable[[TACOccConfig], TACOccConfig]] = {
     "k1-2": lambda c: _fusion(c, "k1-2", mode="dynamic", k_candidates=(1, 2)),
     "k1-3": lambda c: _fusion(c, "k1-3", mode="dynamic", k_candidates=(1, 2, 3)),
     "k1-4": lambda c: _fusion(c, "k1-4", mode="dynamic", k_candidates=(1, 2, 3, 4)),
+    "l_rgb": lambda c: _rendering(c, "l_rgb", rgb=True, pc=False),
+    "l_pc": lambda c: _rendering(c, "l_pc", rgb=True, pc=True),
 }
 PRESETS: Dict[str, Callable[[], TACOccConfig]] = {"tiny": tiny, "paper": paper}
 

@@ -3,7 +3,8 @@
 ``L_occ = CE + Lovasz`` (+ geo/sem scal as an option) on the label grid, plus the coarse stage at its
 own resolution and optional LSS depth supervision; with the rendering module,
 ``L_total = (1 - lambda) L_occ + lambda L_pc`` (the paper's formula after the inner iterations; L_rgb
-only moves the Gaussians inside the module and is reported, not back-propagated).
+only moves the Gaussians inside the module and is reported, not back-propagated; in the "L_rgb only"
+ablation row the initial Gaussians' L_rgb takes L_pc's place).
 """
 
 from __future__ import annotations
@@ -39,9 +40,12 @@ def training_loss(out: TACOccOutput, batch: Batch, cfg: LossConfig, class_weight
         terms["depth"] = depth_loss(logits, targets)
         l_occ = l_occ + cfg.depth_weight * terms["depth"]
     terms["occ"] = l_occ
-    if "pc" in out.extra_losses:
+    # with the rendering module: L_pc after the inner loop, or, for the "L_rgb only" ablation row, the
+    # photometric loss of the initial Gaussians (rgb_init) is what flows back into the network
+    flows = next((k for k in ("pc", "rgb_init") if k in out.extra_losses), None)
+    if flows is not None:
         terms.update({k: v.detach() if k == "rgb" else v for k, v in out.extra_losses.items()})
-        total = (1 - cfg.lambda_pc) * l_occ + cfg.lambda_pc * out.extra_losses["pc"]
+        total = (1 - cfg.lambda_pc) * l_occ + cfg.lambda_pc * out.extra_losses[flows]
     else:
         total = l_occ
     terms["total"] = total

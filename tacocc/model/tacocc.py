@@ -61,6 +61,10 @@ class TACOcc(nn.Module):
         self.fuser = AdaptiveFuser(cfg.fuser)
         self.head = CascadedOccupancyHead(cfg.head)
         self.rendering: Optional[nn.Module] = None
+        if cfg.rendering is not None and cfg.rendering.enabled:
+            from .rendering import RenderingModule
+
+            self.rendering = RenderingModule(cfg.rendering, cfg.fuser.out_channels)
 
     def forward(self, batch: Batch) -> TACOccOutput:
         image = self.image(batch.images, batch.lidar_to_image)

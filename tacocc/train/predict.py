@@ -28,6 +28,7 @@ def config_from_dict(d: dict) -> TACOccConfig:
     from ..model.head import HeadConfig
     from ..model.image_branch import ImageBranchConfig
     from ..model.lidar_branch import LidarBranchConfig
+    from ..model.rendering import RenderingConfig
 
     def tup(x):
         return tuple(tup(v) for v in x) if isinstance(x, list) else x
@@ -37,7 +38,7 @@ def config_from_dict(d: dict) -> TACOccConfig:
 
     return TACOccConfig(d["name"], tup(d["pc_range"]), tup(d["label_voxel"]), make(ImageBranchConfig, d["image"]),
                         make(LidarBranchConfig, d["lidar"]), make(FuserConfig, d["fuser"]), make(HeadConfig, d["head"]),
-                        make(LossConfig, d["loss"]))
+                        make(LossConfig, d["loss"]), None if d.get("rendering") is None else make(RenderingConfig, d["rendering"]))
 
 
 def _peak_rss_mb() -> float:
