@@ -13,12 +13,10 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
-import threading
 import statistics
-import time
 
-import psutil
 import torch
+from memory import peak_rss_mib, time_calls  # benchmarks/memory.py
 
 GRID = (128, 128, 16)  # the paper's fused volume
 
@@ -69,25 +67,9 @@ def _worker(args, name, scenario, queue):
           "ours, dense table": lambda: ours(query, target, args.k, "dense"),
           "ours, sorted keys": lambda: ours(query, target, args.k, "sorted")}[name]
     fn()  # warm-up
-    proc, peak, done = psutil.Process(), [0], threading.Event()
-    base = proc.memory_info().rss
-
-    def sample():
-        while not done.is_set():
-            peak[0] = max(peak[0], proc.memory_info().rss - base)
-            time.sleep(0.001)
-
-    sampler = threading.Thread(target=sample)
-    sampler.start()
-    _, d2 = fn()
-    done.set()
-    sampler.join()
-    times = []
-    for _ in range(args.repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    queue.put((statistics.median(times), peak[0] / 2**20, d2.float().numpy()))  # numpy: plain pickling
+    peak, (_, d2) = peak_rss_mib(fn)
+    times = time_calls(fn, args.repeat)
+    queue.put((statistics.median(times), peak, d2.float().numpy()))  # numpy: plain pickling
 
 
 def main() -> None:

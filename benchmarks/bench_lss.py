@@ -23,12 +23,10 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
-import threading
-import time
 
 import numpy as np
-import psutil
 import torch
+from memory import peak_rss_mib, time_calls  # benchmarks/memory.py
 
 CAMERA_YAWS = (0.0, -55.0, 55.0, -110.0, 110.0, 180.0)  # nuScenes-like ring, degrees about +z
 
@@ -112,25 +110,8 @@ def _pool_inputs(case: str):
 
 def _measure(fn, repeat: int):
     fn()  # warm-up
-    proc, peak, done = psutil.Process(), [0], threading.Event()
-    base = proc.memory_info().rss
-
-    def sample():
-        while not done.is_set():
-            peak[0] = max(peak[0], proc.memory_info().rss - base)
-            time.sleep(0.001)
-
-    sampler = threading.Thread(target=sample)
-    sampler.start()
-    out = fn()
-    done.set()
-    sampler.join()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times), peak[0] / 2**20, out
+    peak, out = peak_rss_mib(fn)
+    return min(time_calls(fn, repeat)), peak, out
 
 
 def _pool_worker(args, case, method, queue):

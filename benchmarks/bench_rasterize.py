@@ -32,14 +32,13 @@ import argparse
 import math
 import multiprocessing as mp
 import os
-import threading
 import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
-import psutil  # noqa: E402
 import torch  # noqa: E402
+from memory import peak_rss_mib, time_calls  # noqa: E402  (benchmarks/memory.py)
 
 H, W = 72, 128
 CAMERA_YAWS = (0.0, -55.0, 55.0, -110.0, 110.0, 180.0)
@@ -91,25 +90,8 @@ def _release_freed_memory() -> None:
 def _measure(fn, repeat: int):
     fn()  # warm-up
     _release_freed_memory()
-    proc, peak, done = psutil.Process(), [0], threading.Event()
-    base = proc.memory_info().rss
-
-    def sample():
-        while not done.is_set():
-            peak[0] = max(peak[0], proc.memory_info().rss - base)
-            time.sleep(0.001)
-
-    sampler = threading.Thread(target=sample)
-    sampler.start()
-    out = fn()
-    done.set()
-    sampler.join()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times), peak[0] / 2**20, out
+    peak, out = peak_rss_mib(fn)
+    return min(time_calls(fn, repeat)), peak, out
 
 
 def _raster_worker(args, n, method, queue):
