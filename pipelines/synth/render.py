@@ -85,7 +85,6 @@ class RayCaster:
             inst[hd] = dynamic.tri_instance[id_d[hd]]
             normal[hd] = _face_normals(dynamic)[id_d[hd]]
             albedo[hd] = dynamic.tri_albedo[id_d[hd]]
-        t[~(hs | (np.isfinite(t)))] = np.inf
         flip = np.einsum("ij,ij->i", normal, dirs) > 0
         normal[flip] *= -1
         return Hits(t, cls, inst, normal, albedo)
