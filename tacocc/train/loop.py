@@ -123,7 +123,10 @@ def train(model_cfg: TACOccConfig, train_cfg: TrainConfig, cache_dir: Path, run_
     from tqdm import tqdm
 
     dist = init_distributed()
-    device = device or torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0))) if torch.cuda.is_available() else torch.device("cpu")
+    if device is None:
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0))) if torch.cuda.is_available() else torch.device("cpu")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
     run_dir = Path(run_dir)
     manifest = check_cache(cache_dir, model_cfg)
     dataset = CacheDataset(cache_dir, split=train_cfg.split)
@@ -160,7 +163,8 @@ def train(model_cfg: TACOccConfig, train_cfg: TrainConfig, cache_dir: Path, run_
     cw = None if class_weights is None else class_weights.to(device)
     net = model
     if dist.world_size > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
+        ids = [device.index] if device.type == "cuda" else None
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids, find_unused_parameters=True)
 
     stop = train_cfg.steps if stop_after is None else min(train_cfg.steps, stop_after)
     sampler = StepBatchSampler(len(dataset), train_cfg.seed, start_step, stop, train_cfg.batch_size, dist.rank, dist.world_size)
