@@ -22,11 +22,10 @@ bench_knn.py). "max |diff|": largest difference of the pooled volume from the fi
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 
 import numpy as np
 import torch
-from memory import peak_rss_mib, time_calls  # benchmarks/memory.py
+from memory import in_fresh_process, measure  # benchmarks/memory.py
 
 CAMERA_YAWS = (0.0, -55.0, 55.0, -110.0, 110.0, 180.0)  # nuScenes-like ring, degrees about +z
 
@@ -108,12 +107,6 @@ def _pool_inputs(case: str):
     return points, probs, context, GridSpec(c["rng"], c["vox"])
 
 
-def _measure(fn, repeat: int):
-    fn()  # warm-up
-    peak, out = peak_rss_mib(fn)
-    return min(time_calls(fn, repeat)), peak, out
-
-
 def _pool_worker(args, case, method, queue):
     torch.set_num_threads(args.threads)
     from tacocc.ops.lss import voxel_pool
@@ -134,7 +127,7 @@ def _pool_worker(args, case, method, queue):
             (vol * vol).sum().backward()
         return vol.detach().numpy()
 
-    t, mem, vol = _measure(run, 1 if method == "naive Python loop" else args.repeat)
+    t, mem, vol = measure(run, 1 if method == "naive Python loop" else args.repeat)
     kept = int(voxel_pool(points, probs, context, grid)[1].sum())
     queue.put((t, mem, vol, points[..., 0].numel(), kept))
 
@@ -169,18 +162,8 @@ def _branch_worker(args, mode, queue):
         out.features.square().mean().backward()
         return out.features.detach()
 
-    t, mem, _ = _measure(run, args.repeat)
+    t, mem, _ = measure(run, args.repeat)
     queue.put((t, mem))
-
-
-def _spawn(target, *a):
-    ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    p = ctx.Process(target=target, args=(*a, q))
-    p.start()
-    out = q.get()
-    p.join()
-    return out
 
 
 def main() -> None:
@@ -196,7 +179,7 @@ def main() -> None:
     for case in cases:
         baseline = "naive Python loop" if case == "small" else "plain autograd"
         methods = [baseline, "ours (voxel_pool)"]
-        rows = {m: _spawn(_pool_worker, args, case, m) for m in methods}
+        rows = {m: in_fresh_process(_pool_worker, args, case, m) for m in methods}
         t_ref, _, v_ref, _, _ = rows[methods[0]]
         for m, (t, mem, vol, n_pts, kept) in rows.items():
             pas = "fwd" if case == "small" else "fwd+bwd"
@@ -205,7 +188,7 @@ def main() -> None:
     print()
     print(f"{'tiny ImageBranch (ResNet-18, 6 x 144 x 256, batch 1)':<52} {'time s':>9} {'peak MiB':>9}")
     for mode in ("eval forward (no_grad)", "of which frustum_points + voxel_pool", "train forward + backward"):
-        t, mem = _spawn(_branch_worker, args, mode)
+        t, mem = in_fresh_process(_branch_worker, args, mode)
         print(f"{mode:<52} {t:9.3f} {mem:9.1f}")
 
 

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import multiprocessing as mp
 import os
 import time
 
@@ -38,7 +37,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from memory import peak_rss_mib, time_calls  # noqa: E402  (benchmarks/memory.py)
+from memory import in_fresh_process, peak_rss_mib, time_calls  # noqa: E402  (benchmarks/memory.py)
 
 H, W = 72, 128
 CAMERA_YAWS = (0.0, -55.0, 55.0, -110.0, 110.0, 180.0)
@@ -88,7 +87,7 @@ def _release_freed_memory() -> None:
 
 
 def _measure(fn, repeat: int):
-    fn()  # warm-up
+    fn()  # warm-up, then give the freed pages back before the peak is sampled
     _release_freed_memory()
     peak, out = peak_rss_mib(fn)
     return min(time_calls(fn, repeat)), peak, out
@@ -195,16 +194,6 @@ def _model_worker(args, with_rendering, queue):
     queue.put((t, mem))
 
 
-def _spawn(target, *a):
-    ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    p = ctx.Process(target=target, args=(*a, q))
-    p.start()
-    out = q.get()
-    p.join()
-    return out
-
-
 def make_figure(path: str, cache: str, iterations: int, threads: int) -> None:
     """Run the tiny model's branches and fuser (random weights) on the first validation sample of a cache,
     then the rendering module's inner loop for ``iterations`` steps; save real (top) vs rendered (bottom)."""
@@ -263,7 +252,7 @@ def main() -> None:
           f"{'speed-up':>9} {'max |diff|':>11}")
     for n in args.anchors:
         methods = ["dense reference", "tiled", "tiled, recompute"]
-        rows = {m: _spawn(_raster_worker, args, n, m) for m in methods}
+        rows = {m: in_fresh_process(_raster_worker, args, n, m) for m in methods}
         t_ref, _, img_ref, _, _ = rows[methods[0]]
         for m, (t, mem, img, vis, pairs) in rows.items():
             diff = float(np.abs(img - img_ref).max())
@@ -273,7 +262,7 @@ def main() -> None:
         print("RenderingModule(tiny_rendering()): forward + backward of its loss (added per training step)")
         print(f"{'mode':<26} {'anchors':>8} {'time s':>8} {'peak MiB':>9} {'L_rgb first -> final':>22}")
         for mode in ("L_rgb + L_pc (T = 3)", "L_rgb + L_pc, recompute", "L_rgb only"):
-            t, mem, info = _spawn(_step_worker, args, mode)
+            t, mem, info = in_fresh_process(_step_worker, args, mode)
             print(f"{mode:<26} {info['anchors']:8d} {t:8.3f} {mem:9.1f} {info['rgb0']:10.4f} -> {info['rgb1']:.4f}")
     if args.model_step:
         print()
@@ -281,7 +270,7 @@ def main() -> None:
         print(f"{'rendering':<26} {'time s':>8} {'peak MiB':>9}")
         base = None
         for on in (False, True):
-            t, mem = _spawn(_model_worker, args, on)
+            t, mem = in_fresh_process(_model_worker, args, on)
             base = t if base is None else base
             extra = f"  (+{t - base:.2f} s, +{100 * (t - base) / base:.0f} %)" if on else ""
             print(f"{'tiny_rendering()' if on else 'none':<26} {t:8.2f} {mem:9.1f}{extra}")

@@ -41,3 +41,24 @@ def time_calls(fn: Callable[[], Any], repeat: int) -> list:
         fn()
         times.append(time.perf_counter() - t0)
     return times
+
+
+def measure(fn: Callable[[], Any], repeat: int) -> Tuple[float, float, Any]:
+    """(best wall time of ``repeat`` calls, peak MiB of one call, that call's result); warm-up first."""
+    fn()
+    peak, out = peak_rss_mib(fn)
+    return min(time_calls(fn, repeat)), peak, out
+
+
+def in_fresh_process(target: Callable[..., None], *args: Any) -> Any:
+    """Run ``target(*args, queue)`` in a spawned process and return what it put on the queue, so each
+    measured method starts from a clean resident set."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=target, args=(*args, q))
+    p.start()
+    out = q.get()
+    p.join()
+    return out
