@@ -36,7 +36,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--steps", type=int, default=None, help="training steps per row")
     p.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="KEY=VALUE", help="TrainConfig overrides for every row")
     p.add_argument("--split", default="val", help="the split to evaluate")
-    p.add_argument("--ranges", nargs="*", type=float, default=[25, 50, 100])
+    p.add_argument("--ranges", nargs="*", type=float, default=None,
+                   help="per-range windows (default: the label set's: 25 50 100 m for nuScenes, none for SemanticKITTI)")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     try:
@@ -59,7 +60,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     except (DataError, TrainingDiverged) as exc:
         print(f"tacocc-ablate: error: {exc}", file=sys.stderr)
         return 1
-    ranges = ["--ranges", *[f"{r:g}" for r in args.ranges]] if args.ranges else []
+    ranges = [] if args.ranges is None else ["--ranges", *[f"{r:g}" for r in args.ranges]]
     return eval_main([*preds, "--cache", str(args.cache), "--split", args.split, *ranges, "--compare-published",
                       "--out", str(args.out / "tables"), "--format", "md", "json", "csv", "--figures"])
 

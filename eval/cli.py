@@ -1,7 +1,9 @@
-"""tacocc-eval: score prediction folders against SurroundOcc labels and print the paper's tables.
+"""tacocc-eval: score prediction folders against occupancy labels and print the paper's tables.
 
-Metrics follow SurroundOcc: ground truth 255 is left out, counts are summed over the whole split,
-geometry IoU is occupied vs free, mIoU is the mean IoU of classes 1..16 (docs/evaluation.md).
+nuScenes (SurroundOcc labels) and SemanticKITTI (SSC voxels) share the semantics: ground truth 255 (and
+KITTI's invalid voxels) is left out, counts are summed over the whole split, geometry (completion) IoU is
+occupied vs free, mIoU is the mean IoU of the semantic classes: 1..16 for nuScenes, 1..19 for
+SemanticKITTI (docs/evaluation.md).
 """
 
 from __future__ import annotations
@@ -12,18 +14,18 @@ from pathlib import Path
 from typing import List, Optional
 
 from tacocc.errors import DataError
-from tacocc.grid import nuscenes_occ_grid
+from tacocc.labelsets import LABELSETS, labelset_by_name
 
 from .evaluate import EvalConfig, evaluate
 from .kfreq import KFREQ_GROUPINGS, KFREQ_RULES
-from .labels import CacheLabels, NuScenesOccLabels
+from .labels import CacheLabels, NuScenesOccLabels, SemanticKittiLabels
 from .published import paper_method, published_tables
 from .ranges import RANGE_MODES, check_ranges
 from .render import FORMATS, render_terminal, results_document, write_outputs
 from .runs import MISSING_POLICIES, check_names, parse_run
 from .tables import build_tables
 
-GRIDS = ("nuscenes", "semantickitti")
+GRIDS = tuple(LABELSETS)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,10 +40,18 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--version", help="nuScenes version folder, e.g. v1.0-trainval")
     src.add_argument("--split", default="val",
                      help="a split of <dataroot>/<version>/splits.json, or 'all' for every scene (default: val)")
-    src.add_argument("--cache", type=Path, help="a tacocc Parquet cache (tacocc-prep nuscenes --out); labels and scenes from it")
-    p.add_argument("--grid", choices=GRIDS, default="nuscenes", help="label grid (default: nuscenes, 200x200x16)")
-    p.add_argument("--ranges", type=float, nargs="*", default=[25.0, 50.0, 100.0], metavar="M",
-                   help="BEV windows in metres for the per-range table (default: 25 50 100; none: no table)")
+    src.add_argument("--cache", type=Path, help="a tacocc Parquet cache (tacocc-prep nuscenes|semantickitti --out); "
+                                                "labels and scenes from it")
+    src.add_argument("--kitti-root", type=Path, help="a SemanticKITTI root: sequences/XX/voxels/*.label + *.invalid")
+    src.add_argument("--split-file", type=Path, help="with --kitti-root: JSON {split: [sequences]} (default: the SSC "
+                                                     "benchmark's, val = 08)")
+    src.add_argument("--sequences", nargs="+", metavar="XX", help="with --kitti-root: these sequences instead of --split")
+    p.add_argument("--grid", choices=GRIDS, default=None,
+                   help="label set and grid: nuscenes (200x200x16, 17 classes) or semantickitti (256x256x32, 20 "
+                        "classes); default: the cache's, semantickitti with --kitti-root, else nuscenes")
+    p.add_argument("--ranges", type=float, nargs="*", default=None, metavar="M",
+                   help="BEV windows in metres for the per-range table (default: 25 50 100 for nuScenes, none for "
+                        "SemanticKITTI; give none to drop the table)")
     p.add_argument("--range-mode", choices=RANGE_MODES, default="square",
                    help="square: |x|,|y| <= M/2 (default); radial: sqrt(x^2+y^2) <= M/2")
     p.add_argument("--missing", choices=MISSING_POLICIES, default="error",
@@ -64,36 +74,55 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _check_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     nuscenes = [args.occ_root, args.dataroot, args.version]
-    if args.cache is not None and any(v is not None for v in nuscenes):
-        parser.error("give either --cache or --occ-root/--dataroot/--version, not both")
-    if args.cache is None and not all(v is not None for v in nuscenes):
-        parser.error("the labels need --occ-root, --dataroot and --version (or --cache)")
-    if args.grid != "nuscenes":
-        parser.error(f"--grid {args.grid}: its class table is not in tacocc.classes yet; only nuscenes is scored")
+    given = [name for name, on in (("--cache", args.cache is not None), ("--kitti-root", args.kitti_root is not None),
+                                   ("--occ-root/--dataroot/--version", any(v is not None for v in nuscenes))) if on]
+    if len(given) > 1:
+        parser.error(f"give one label source, not {' and '.join(given)}")
+    if not given or (given == ["--occ-root/--dataroot/--version"] and not all(v is not None for v in nuscenes)):
+        parser.error("the labels need --cache, --kitti-root, or all of --occ-root, --dataroot and --version")
+    if (args.split_file or args.sequences) and args.kitti_root is None:
+        parser.error("--split-file and --sequences go with --kitti-root")
+    if args.kitti_root is not None and args.grid not in (None, "semantickitti"):
+        parser.error("--kitti-root holds SemanticKITTI labels: --grid semantickitti")
+    if nuscenes[0] is not None and args.grid not in (None, "nuscenes"):
+        parser.error("--occ-root holds SurroundOcc (nuScenes) labels: --grid nuscenes")
     if (args.format or args.figures or args.bev) and args.out is None:
         parser.error("--format, --figures and --bev write files: give --out")
-    try:
-        args.ranges = list(check_ranges(args.ranges, args.range_mode))
-    except ValueError as exc:
-        parser.error(f"--ranges: {exc}")
+    if args.ranges is not None:
+        try:
+            args.ranges = list(check_ranges(args.ranges, args.range_mode))
+        except ValueError as exc:
+            parser.error(f"--ranges: {exc}")
 
 
-def _open_source(args: argparse.Namespace, grid):
+def _open_source(args: argparse.Namespace):
+    """The label source and its label set (the cache says which it holds; --grid must agree)."""
     if args.cache is not None:
-        return CacheLabels(args.cache, args.split, grid)
-    return NuScenesOccLabels(args.occ_root, args.dataroot, args.version, args.split, grid)
+        from tacocc.cache.manifest import read_manifest
+
+        name = read_manifest(args.cache).get("labelset", "nuscenes")
+        if args.grid is not None and args.grid != name:
+            raise DataError(args.cache, f"the cache holds {name} labels, not --grid {args.grid}")
+        labelset = labelset_by_name(name)
+        return CacheLabels(args.cache, args.split, labelset.grid), labelset
+    if args.kitti_root is not None:
+        return SemanticKittiLabels(args.kitti_root, args.split, args.split_file, args.sequences), labelset_by_name("semantickitti")
+    labelset = labelset_by_name("nuscenes")
+    return NuScenesOccLabels(args.occ_root, args.dataroot, args.version, args.split, labelset.grid), labelset
 
 
 def run(args: argparse.Namespace) -> int:
-    grid = nuscenes_occ_grid()
     runs = [parse_run(spec) for spec in args.pred]
     check_names(runs)
-    source = _open_source(args, grid)
+    source, labelset = _open_source(args)
+    grid = labelset.grid
+    if args.ranges is None:
+        args.ranges = list(check_ranges(list(labelset.default_ranges), args.range_mode)) if labelset.default_ranges else []
     unknown = sorted(set(args.bev) - set(source.tokens()))
     if unknown:
         raise DataError(None, f"--bev: {len(unknown)} tokens are not in the split, e.g. {unknown[:3]}")
     config = EvalConfig(grid=grid, ranges=tuple(args.ranges), range_mode=args.range_mode, missing=args.missing,
-                        kfreq_rule=args.kfreq_rule, kfreq_by=args.kfreq_by)
+                        kfreq_rule=args.kfreq_rule, kfreq_by=args.kfreq_by, labelset=labelset)
 
     figure_dir = None if args.out is None else Path(args.out) / "figures"
     observer = None
@@ -105,14 +134,14 @@ def run(args: argparse.Namespace) -> int:
 
         def observer(token, gt, preds):
             if token in wanted:
-                save_bev(figure_dir / f"bev_{token}.png", token, gt, preds, extent)
+                save_bev(figure_dir / f"bev_{token}.png", token, gt, preds, extent, labelset)
 
     results = evaluate(source, runs, config, observer=observer, progress=args.progress)
     for r in results:
         for line in r.inventory.describe(r.run):
             print(f"tacocc-eval: warning: {line}", file=sys.stderr)
 
-    tables = build_tables(results, args.range_mode, args.kfreq_rule, args.kfreq_by, args.compare_published)
+    tables = build_tables(results, args.range_mode, args.kfreq_rule, args.kfreq_by, args.compare_published, labelset)
     if not args.quiet:
         print(f"labels: {source.description}")
         print("\n\n".join(render_terminal(t) for t in tables))
@@ -125,9 +154,10 @@ def run(args: argparse.Namespace) -> int:
 
             paper = None
             if args.compare_published:
-                method = paper_method()
-                paper = next(r["per_class"] for r in published_tables()["nuscenes_val"]["rows"] if r["method"] == method)
-            bars = save_class_iou_bars(figure_dir / "per_class_iou.png", results, paper, f"{paper_method()} (paper)")
+                method = paper_method(labelset.published_key)
+                paper = next(r["per_class"] for r in published_tables()[labelset.published_key]["rows"] if r["method"] == method)
+            bars = save_class_iou_bars(figure_dir / "per_class_iou.png", results, paper,
+                                       f"{paper_method(labelset.published_key)} (paper)", labelset)
             written.append(bars)
         if not args.quiet:
             print(f"\nwrote {len(written)} files under {args.out}")

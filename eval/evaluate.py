@@ -18,9 +18,9 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from tqdm import tqdm
 
-from tacocc.classes import NUM_CLASSES
 from tacocc.errors import DataError
 from tacocc.grid import GridSpec
+from tacocc.labelsets import NUSCENES, LabelSet
 from tacocc.predictions import Prediction, prediction_path, read_prediction
 
 from .efficiency import Efficiency, EfficiencySummary
@@ -42,7 +42,11 @@ class EvalConfig:
     missing: str = "error"
     kfreq_rule: str = "objects"
     kfreq_by: str = "sample"
-    num_classes: int = NUM_CLASSES
+    labelset: LabelSet = NUSCENES
+
+    @property
+    def num_classes(self) -> int:
+        return self.labelset.num_classes
 
 
 @dataclass
@@ -128,7 +132,7 @@ def evaluate(
                     continue
                 has_k = pred is not None and pred.k_values is not None
                 if (has_k or kfreq[i].needs_targets_without_k) and not targets:
-                    targets.append(target_counts(gt, config.kfreq_rule))
+                    targets.append(target_counts(gt, config.kfreq_rule, config.labelset))
                 kfreq[i].add(scene, targets[0] if targets else None,
                              pred.k_values if has_k else None, pred.k_counts if has_k else None)
                 seen[run.name] = None if pred is None else pred.labels

@@ -1,4 +1,4 @@
-"""Figures in the paper's palette (``tacocc.classes.PALETTE``): a bird's-eye view of labels beside each
+"""Figures in the label set's palette (the paper's for nuScenes): a bird's-eye view of labels beside each
 run's prediction, and the per-class IoU as grouped bars. PNG via matplotlib's Agg canvas (no display,
 no global pyplot state); matplotlib is imported only when a figure is drawn."""
 
@@ -9,8 +9,8 @@ from typing import Dict, Optional, Sequence
 
 import numpy as np
 
-from tacocc.classes import EMPTY, PALETTE, SEMANTIC_CLASSES, colorize
 from tacocc.io import atomic_path
+from tacocc.labelsets import EMPTY, IGNORE, NUSCENES, LabelSet
 
 from .evaluate import RunResult
 
@@ -27,10 +27,18 @@ def bev_labels(labels: np.ndarray) -> np.ndarray:
     return np.where(occupied.any(axis=2), bev, EMPTY).astype(labels.dtype)
 
 
-def bev_image(labels: np.ndarray) -> np.ndarray:
+def palette_lut(labelset: LabelSet = NUSCENES) -> np.ndarray:
+    """(256, 3) uint8: row i is the colour of label i; 255 (ignore) black, unused rows magenta-grey."""
+    lut = np.full((256, 3), (128, 0, 128), dtype=np.uint8)
+    lut[: labelset.num_classes] = np.asarray(labelset.palette, dtype=np.uint8)
+    lut[IGNORE] = 0
+    return lut
+
+
+def bev_image(labels: np.ndarray, labelset: LabelSet = NUSCENES) -> np.ndarray:
     """(X, Y, Z) labels -> (Y, X, 3) uint8 RGB, drawn as seen from above in the lidar frame:
-    x to the right, y (forward) up."""
-    return colorize(bev_labels(labels).T[::-1])
+    x to the right, y up (nuScenes: y forward; KITTI: x forward, y left)."""
+    return palette_lut(labelset)[bev_labels(labels).T[::-1]]
 
 
 def _figure(width_in: float, height_in: float):
@@ -48,15 +56,15 @@ def _save(fig, path: Path) -> Path:
     return Path(path)
 
 
-def _legend_handles():
+def _legend_handles(labelset: LabelSet):
     from matplotlib.patches import Patch
 
-    return [Patch(facecolor=np.asarray(PALETTE[i + 1]) / 255.0, edgecolor="0.5", label=name)
-            for i, name in enumerate(SEMANTIC_CLASSES)] + [Patch(facecolor="black", label="ignore (255)")]
+    return [Patch(facecolor=np.asarray(labelset.palette[i + 1]) / 255.0, edgecolor="0.5", label=name)
+            for i, name in enumerate(labelset.semantic_classes)] + [Patch(facecolor="black", label="ignore (255)")]
 
 
 def save_bev(path: Path, token: str, gt: np.ndarray, predictions: Dict[str, Optional[np.ndarray]],
-             extent: Optional[Sequence[float]] = None) -> Path:
+             extent: Optional[Sequence[float]] = None, labelset: LabelSet = NUSCENES) -> Path:
     """One row of panels: the labels, then each run's prediction (a blank panel when it has none).
     ``extent``: (x_min, x_max, y_min, y_max) in metres for the axes."""
     panels = [("labels", gt)] + list(predictions.items())
@@ -68,35 +76,36 @@ def save_bev(path: Path, token: str, gt: np.ndarray, predictions: Dict[str, Opti
             ax.set_xticks([])
             ax.set_yticks([])
         else:
-            ax.imshow(bev_image(vol), extent=extent, interpolation="nearest")
+            ax.imshow(bev_image(vol, labelset), extent=extent, interpolation="nearest")
             if extent is not None:
                 ax.set_xlabel("x (m)")
                 if i == 0:
                     ax.set_ylabel("y (m)")
         ax.set_title(name, fontsize=9)
-    fig.legend(handles=_legend_handles(), loc="center right", fontsize=6, frameon=False)
+    fig.legend(handles=_legend_handles(labelset), loc="center right", fontsize=6, frameon=False)
     fig.suptitle(f"sample {token} (bird's-eye view, highest occupied voxel)", fontsize=9)
     return _save(fig, path)
 
 
 def save_class_iou_bars(path: Path, results: Sequence[RunResult], paper_row: Optional[Dict[str, float]] = None,
-                        paper_name: str = "paper") -> Path:
-    """Grouped bars of IoU (%) per class, one bar per run (and the paper's row when given); each class's
-    bars are filled with its palette colour, runs told apart by hatching."""
-    series = [(r.name, 100.0 * r.scores().class_iou) for r in results]
+                        paper_name: str = "paper", labelset: LabelSet = NUSCENES) -> Path:
+    """Grouped bars of IoU (%) per class in the paper's column order, one bar per run (and the paper's
+    row when given); each class's bars are filled with its palette colour, runs told apart by hatching."""
+    names, order = labelset.table_order, [i - 1 for i in labelset.table_indices]
+    series = [(r.name, 100.0 * r.scores().class_iou[order]) for r in results]
     if paper_row is not None:
-        series.append((paper_name, np.asarray([paper_row[c] for c in SEMANTIC_CLASSES], dtype=np.float64)))
+        series.append((paper_name, np.asarray([paper_row.get(c, np.nan) for c in names], dtype=np.float64)))
     n, width = len(series), 0.8 / len(series)
     hatches = ["", "//", "..", "xx", "\\\\", "--", "++", "oo"]
-    colors = np.asarray(PALETTE[1:], dtype=np.float64) / 255.0
+    colors = np.asarray([labelset.palette[i] for i in labelset.table_indices], dtype=np.float64) / 255.0
     fig = _figure(12, 4)
     ax = fig.add_subplot(1, 1, 1)
-    x = np.arange(len(SEMANTIC_CLASSES))
+    x = np.arange(len(names))
     for j, (name, values) in enumerate(series):
         ax.bar(x - 0.4 + width * (j + 0.5), np.nan_to_num(values), width, color=colors, edgecolor="0.3",
                linewidth=0.5, hatch=hatches[j % len(hatches)], label=name)
     ax.set_xticks(x)
-    ax.set_xticklabels(SEMANTIC_CLASSES, rotation=45, ha="right", fontsize=8)
+    ax.set_xticklabels(names, rotation=45, ha="right", fontsize=8)
     ax.set_ylabel("IoU (%)")
     ax.set_title("Per-class IoU", loc="left")
     if n > 1:

@@ -34,7 +34,7 @@ class LabelSource(Protocol):
         """The split's keyframe (sample) tokens, in a fixed order."""
 
     def labels(self, token: str) -> np.ndarray:
-        """(X, Y, Z) uint8 dense labels: 0 free, 1..16, 255 ignore."""
+        """(X, Y, Z) uint8 dense labels: 0 free, 1..C-1, 255 ignore."""
 
     def scene(self, token: str) -> str:
         """The name of the scene the keyframe belongs to."""
@@ -152,12 +152,13 @@ class CacheLabels:
     stays flat; split ``all`` takes every sample of the cache.
     """
 
-    COLUMNS = ("sample_token", "scene_name", "labels", "num_labels", "label_shape")
+    COLUMNS = ("sample_token", "scene_name", "has_labels", "labels", "num_labels", "label_shape")
 
     def __init__(self, cache: PathLike, split: str, grid: GridSpec):
         from tacocc.cache.dataset import CacheDataset
 
         self.dataset = CacheDataset(Path(cache), split=None if split == ALL_SCENES else split, columns=self.COLUMNS)
+        self.labelset = self.dataset.manifest.get("labelset", "nuscenes")
         self.grid = grid
         self._row = {t: i for i, t in enumerate(self.dataset.tokens)}
         self._scene: Dict[str, str] = {}
@@ -168,6 +169,8 @@ class CacheLabels:
 
     def labels(self, token: str) -> np.ndarray:
         sample = self.dataset[self._row[token]]
+        if "labels" not in sample:
+            raise DataError(self.dataset.cache_dir, "this sample has no labels (a test split): nothing to score", token)
         labels = sample["labels"]
         if labels.shape != self.grid.shape:
             raise DataError(self.dataset.cache_dir, f"cached labels have shape {labels.shape}, the grid is {self.grid.shape}", token)
@@ -177,4 +180,55 @@ class CacheLabels:
     def scene(self, token: str) -> str:
         if token not in self._scene:
             self.labels(token)
+        return self._scene[token]
+
+
+class SemanticKittiLabels:
+    """SemanticKITTI SSC voxel labels of one split read straight from the dataset:
+    ``<root>/sequences/XX/voxels/NNNNNN.label`` remapped to the 20 classes, 255 where unlabelled or
+    ``.invalid`` (as the SSC benchmark masks them). Tokens are ``XX_NNNNNN``; the scene is the sequence."""
+
+    def __init__(self, root: PathLike, split: str, split_file: Optional[PathLike] = None,
+                 sequences: Optional[Sequence[str]] = None):
+        from tacocc import semantickitti as kitti
+
+        self.root = Path(root)
+        if sequences:
+            chosen = list(sequences)
+        else:
+            splits = dict(kitti.DEFAULT_SPLITS)
+            if split_file is not None:
+                try:
+                    splits = json.loads(Path(split_file).read_text(encoding="utf-8"))
+                except (OSError, ValueError) as exc:
+                    raise DataError(split_file, f"cannot read the split file ({type(exc).__name__}: {exc})") from None
+            if split not in splits:
+                raise DataError(split_file, f"no split {split!r} (has: {', '.join(splits)})")
+            chosen = list(splits[split])
+        self._label: Dict[str, Path] = {}
+        self._scene: Dict[str, str] = {}
+        for seq in chosen:
+            vox = self.root / "sequences" / seq / "voxels"
+            if not vox.is_dir():
+                raise DataError(vox, f"sequence {seq}: no voxels/ folder")
+            for path in sorted(vox.glob("*.label")):
+                token = kitti.frame_token(seq, int(path.stem))
+                self._label[token], self._scene[token] = path, seq
+        if not self._label:
+            raise DataError(self.root / "sequences", f"no voxels/*.label files in sequences {', '.join(chosen)} "
+                                                     "(the test set has no labels: score it on the benchmark server)")
+        self._tokens = list(self._label)
+        self.description = (f"SemanticKITTI voxel labels {self.root} (sequences {', '.join(chosen)}, "
+                            f"{len(self._tokens)} frames)")
+
+    def tokens(self) -> Sequence[str]:
+        return list(self._tokens)
+
+    def labels(self, token: str) -> np.ndarray:
+        from tacocc.semantickitti import load_ssc_labels
+
+        path = self._label[token]
+        return load_ssc_labels(path, path.with_suffix(".invalid"))
+
+    def scene(self, token: str) -> str:
         return self._scene[token]

@@ -18,7 +18,7 @@ def published_tables() -> Dict[str, Any]:
     return json.loads(text)
 
 
-def paper_method() -> str:
-    """The row name the paper gives its own method in the nuScenes table."""
-    rows = published_tables()["nuscenes_val"]["rows"]
+def paper_method(table: str = "nuscenes_val") -> str:
+    """The row name the paper gives its own method in a per-class table (nuscenes_val, semantickitti_test)."""
+    rows = published_tables()[table]["rows"]
     return next(r["method"] for r in rows if r["method"].startswith("TACOcc"))

@@ -13,7 +13,6 @@ from typing import Any, Dict, List, Sequence
 
 import numpy as np
 
-from tacocc.classes import SEMANTIC_CLASSES
 from tacocc.io import write_text_atomic
 
 from .evaluate import EvalConfig, RunResult
@@ -135,7 +134,7 @@ def results_document(results: Sequence[RunResult], config: EvalConfig, source: s
             s = r.scores(name)
             per_range[name] = {
                 "IoU": _pct_or_none(s.geometry_iou), "mIoU": _pct_or_none(s.miou), "classes_with_iou": s.num_defined,
-                "per_class": {c: _pct_or_none(v) for c, v in zip(SEMANTIC_CLASSES, s.class_iou)},
+                "per_class": {c: _pct_or_none(v) for c, v in zip(config.labelset.semantic_classes, s.class_iou)},
                 "confusion": r.confusion[i].tolist(),
             }
         e = r.efficiency

@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional, Sequence
 
-from tacocc.classes import SEMANTIC_CLASSES
+from tacocc.labelsets import NUSCENES, LabelSet
 
 from .evaluate import RunResult
 from .kfreq import BUCKETS
@@ -68,20 +68,25 @@ def summary_table(results: Sequence[RunResult]) -> Table:
     return t
 
 
-def per_class_table(results: Sequence[RunResult], compare_published: bool = False) -> Table:
-    t = Table("per_class", "Semantic occupancy on the label grid (IoU per class, %)",
-              ["method", "source", "IoU", "mIoU", *SEMANTIC_CLASSES], transpose_in_terminal=True)
+def per_class_table(results: Sequence[RunResult], compare_published: bool = False, labelset: LabelSet = NUSCENES) -> Table:
+    """IoU, mIoU and every semantic class in the paper's column order (Tab. 1 nuScenes, Tab. 2 KITTI)."""
+    names, order = labelset.table_order, [i - 1 for i in labelset.table_indices]  # class_iou starts at class 1
+    iou = "IoU" if labelset.name == "nuscenes" else "IoU (completion)"
+    t = Table("per_class", f"Semantic occupancy on the {labelset.name} label grid (IoU per class, %)",
+              ["method", "source", iou, "mIoU", *names], transpose_in_terminal=True)
     for r in results:
         s = r.scores()
-        t.rows.append([r.name, OURS, _pct(s.geometry_iou), _pct(s.miou), *[_pct(v) for v in s.class_iou]])
-        if s.num_defined < len(SEMANTIC_CLASSES):
-            t.notes.append(f"{r.name}: {len(SEMANTIC_CLASSES) - s.num_defined} classes appear in neither labels nor "
+        t.rows.append([r.name, OURS, _pct(s.geometry_iou), _pct(s.miou), *[_pct(s.class_iou[i]) for i in order]])
+        if s.num_defined < len(names):
+            t.notes.append(f"{r.name}: {len(names) - s.num_defined} classes appear in neither labels nor "
                            f"predictions (no IoU); its mIoU is the mean over the other {s.num_defined}")
     if compare_published:
-        pub = published_tables()["nuscenes_val"]
+        pub = published_tables()[labelset.published_key]
         for row in pub["rows"]:
-            t.rows.append([row["method"], PAPER, row["IoU"], row["mIoU"], *[row["per_class"][c] for c in SEMANTIC_CLASSES]])
-        t.notes.append("paper rows: nuScenes val with SurroundOcc labels, as published")
+            t.rows.append([row["method"], PAPER, row.get("IoU", float("nan")), row["mIoU"],
+                           *[row["per_class"].get(c, float("nan")) for c in names]])
+        t.notes.append("paper rows: nuScenes val with SurroundOcc labels, as published" if labelset.name == "nuscenes"
+                       else "paper rows: SemanticKITTI test set (Tab. 2), as published")
     return t
 
 
@@ -105,7 +110,8 @@ def ranges_table(results: Sequence[RunResult], range_mode: str, compare_publishe
     return t
 
 
-def kfreq_table(results: Sequence[RunResult], rule: str, group_by: str, compare_published: bool = False) -> Optional[Table]:
+def kfreq_table(results: Sequence[RunResult], rule: str, group_by: str, compare_published: bool = False,
+                labelset: LabelSet = NUSCENES) -> Optional[Table]:
     with_k = [r for r in results if r.samples_with_k]
     if not with_k and not compare_published:
         return None
@@ -123,8 +129,8 @@ def kfreq_table(results: Sequence[RunResult], rule: str, group_by: str, compare_
             cells = [v for k in ks for v in (h.counts.get(k, 0), 100.0 * h.counts.get(k, 0) / q if q else float("nan"))]
             t.rows.append([r.name, OURS, bucket, h.groups, q, *cells])
     counted = "BEV connected components per class" if rule == "objects" else "voxels"
-    t.notes.append(f"a {group_by} is 'small' when its labels hold more small targets (pedestrian, bicycle, motorcycle, "
-                   f"traffic_cone, barrier) than large ones (car, bus, truck, trailer, construction_vehicle), 'large' when "
+    t.notes.append(f"a {group_by} is 'small' when its labels hold more small targets ({', '.join(labelset.small_targets)}) "
+                   f"than large ones ({', '.join(labelset.large_targets)}), 'large' when "
                    f"fewer, 'tie' when as many; counted as {counted} (--kfreq-rule {rule})")
     if pub is not None:
         for bucket, key in (("small", "small_target_scenes"), ("large", "large_target_scenes")):
@@ -171,13 +177,15 @@ def paper_ablation_tables() -> List[Table]:
 
 
 def build_tables(results: Sequence[RunResult], range_mode: str, kfreq_rule: str, kfreq_by: str,
-                 compare_published: bool = False) -> List[Table]:
-    """Every table that has something to show, in a fixed order."""
-    tables = [summary_table(results), per_class_table(results, compare_published),
-              ranges_table(results, range_mode, compare_published),
-              kfreq_table(results, kfreq_rule, kfreq_by, compare_published),
-              efficiency_table(results, compare_published)]
-    if compare_published:
+                 compare_published: bool = False, labelset: LabelSet = NUSCENES) -> List[Table]:
+    """Every table that has something to show, in a fixed order. The paper publishes its range, k and
+    efficiency tables for nuScenes only, so a SemanticKITTI run compares its per-class table alone."""
+    nus = compare_published and labelset.name == "nuscenes"
+    tables = [summary_table(results), per_class_table(results, compare_published, labelset),
+              ranges_table(results, range_mode, nus),
+              kfreq_table(results, kfreq_rule, kfreq_by, nus, labelset),
+              efficiency_table(results, nus)]
+    if nus:
         tables += paper_ablation_tables()
     return [t for t in tables if t is not None]
 

@@ -69,7 +69,8 @@ def camera_matrices(cam: CameraRef, keyframe: SweepRef, geo: ImageGeometry, src_
     pre-resized copy), the intrinsics are scaled to the file first.
     """
     w, h = src_size
-    K = scale_intrinsics(cam.intrinsic, w / cam.width, h / cam.height) if (w, h) != (cam.width, cam.height) else cam.intrinsic
+    resized_copy = cam.width > 0 and (w, h) != (cam.width, cam.height)
+    K = scale_intrinsics(cam.intrinsic, w / cam.width, h / cam.height) if resized_copy else cam.intrinsic
     K2 = scale_intrinsics(K, geo.scale, geo.scale, 0.0, geo.crop_top)
     lidar_to_global = keyframe.ego_to_global @ keyframe.sensor_to_ego
     cam_to_global = cam.ego_to_global @ cam.sensor_to_ego

@@ -1,5 +1,6 @@
-"""`tacocc-prep`: offline prep. `synth` writes a synthetic world in the nuScenes layout; `nuscenes`
-builds the Parquet cache from a nuScenes dataroot and SurroundOcc labels; `merge` writes the manifest."""
+"""`tacocc-prep`: offline prep. `synth` writes a synthetic world in the nuScenes (or SemanticKITTI) layout;
+`nuscenes` builds the Parquet cache from a nuScenes dataroot and SurroundOcc labels; `semantickitti` from a
+SemanticKITTI SSC root; `merge` writes the manifest."""
 
 from __future__ import annotations
 

@@ -44,6 +44,11 @@ POINT_FEATURES = ("x", "y", "z", "intensity", "time_lag")
 # production code does not import the synthetic world.
 NUSCENES_EGO_BOX_MIN: Vec3 = (-1.0, -0.95, 0.0)
 NUSCENES_EGO_BOX_MAX: Vec3 = (3.8, 0.95, 1.75)
+# The KITTI recording car (a VW Passat wagon) in its velodyne frame (x forward, y left, z up; the
+# HDL-64E sits 1.73 m above the road, about 0.2 m above the roof). Prep for SemanticKITTI uses the
+# velodyne frame as the ego frame (sensor_to_ego = identity).
+KITTI_EGO_BOX_MIN: Vec3 = (-2.9, -0.95, -1.73)
+KITTI_EGO_BOX_MAX: Vec3 = (1.9, 0.95, -0.15)
 
 
 @dataclass(frozen=True)
@@ -61,6 +66,8 @@ class LidarConfig:
     """
 
     nsweeps: int = 10  # the keyframe and the 9 sweeps before it
+    point_columns: int = 5  # float32 per point in the files: nuScenes 5 (x y z intensity ring), KITTI 4
+    intensity_scale: float = 1.0  # to the cache's 0..255 intensity (KITTI's remission is 0..1: 255)
     pc_range: Range6 = nuscenes_occ_grid().pc_range  # keyframe lidar frame; points outside are dropped
     ego_box_min: Vec3 = NUSCENES_EGO_BOX_MIN  # ego frame of the sweep the point came from
     ego_box_max: Vec3 = NUSCENES_EGO_BOX_MAX
@@ -76,6 +83,7 @@ class LidarConfig:
     def __post_init__(self) -> None:
         checks = [
             (self.nsweeps >= 1, f"nsweeps must be >= 1, got {self.nsweeps}"),
+            (self.point_columns >= 4, f"point_columns must be >= 4 (x, y, z, intensity), got {self.point_columns}"),
             (all(lo < hi for lo, hi in zip(self.ego_box_min, self.ego_box_max)),
              f"ego_box_min {self.ego_box_min} must be below ego_box_max {self.ego_box_max}"),
             (0 <= 2 * self.ego_box_margin < self.ego_box_max[2] - self.ego_box_min[2],
@@ -100,12 +108,13 @@ class LidarConfig:
 
 
 # --- reading ----------------------------------------------------------------------------------------
-def read_pcd_bin(path: PathLike, token: Optional[str] = None) -> np.ndarray:
-    """A nuScenes ``.pcd.bin`` -> (N, 5) float32 x, y, z, intensity, ring.
+def read_pcd_bin(path: PathLike, token: Optional[str] = None, columns: int = PCD_COLUMNS) -> np.ndarray:
+    """A nuScenes ``.pcd.bin`` -> (N, 5) float32 x, y, z, intensity, ring (``columns=4``: a KITTI
+    velodyne ``.bin``, x, y, z, remission).
 
     Raises ``DataError(path, ..., token)`` when the file is missing, empty, or its size is not a multiple
-    of 5 float32 (20 bytes): a truncated file or one with another column count, which the devkit's
-    ``reshape((-1, 5))`` would misread without a word.
+    of ``columns`` float32 (20 bytes for nuScenes): a truncated file or one with another column count,
+    which the devkit's ``reshape((-1, 5))`` would misread without a word.
     """
     p = Path(path)
     try:
@@ -114,21 +123,21 @@ def read_pcd_bin(path: PathLike, token: Optional[str] = None) -> np.ndarray:
         raise DataError(p, "lidar file is missing", token) from None
     except OSError as exc:
         raise DataError(p, f"cannot read lidar file ({exc.strerror})", token) from None
-    row = PCD_COLUMNS * 4
+    row = columns * 4
     if not p.is_file():
         raise DataError(p, "lidar path is not a file", token)
     if size == 0:
         raise DataError(p, "lidar file is empty", token)
     if size % row:
-        raise DataError(p, f"lidar file has {size} bytes, not a multiple of {row} ({PCD_COLUMNS} float32 per point): "
-                           "truncated, or not 5 columns", token)
+        raise DataError(p, f"lidar file has {size} bytes, not a multiple of {row} ({columns} float32 per point): "
+                           f"truncated, or not {columns} columns", token)
     try:
         data = np.fromfile(p, dtype="<f4")
     except OSError as exc:
         raise DataError(p, f"cannot read lidar file ({exc.strerror})", token) from None
     if data.size * 4 != size:  # the file was cut or rewritten while we read it
         raise DataError(p, f"lidar file changed while being read ({data.size * 4} bytes, then {size})", token)
-    return data.reshape(-1, PCD_COLUMNS).astype(np.float32, copy=False)
+    return data.reshape(-1, columns).astype(np.float32, copy=False)
 
 
 # --- aggregation ------------------------------------------------------------------------------------
@@ -181,7 +190,7 @@ def aggregate_refs(refs: Sequence[_FileRefLike], sample_token: str, cfg: LidarCo
         raise DataError(None, "no lidar file to aggregate", sample_token)
     key = refs[0]
     key_from_global = invert_transform(np.asarray(key.ego_to_global) @ np.asarray(key.sensor_to_ego))
-    raws = [read_pcd_bin(ref.path, sample_token) for ref in refs]
+    raws = [read_pcd_bin(ref.path, sample_token, cfg.point_columns) for ref in refs]
     sizes = np.array([len(raw) for raw in raws], dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(sizes)])
     points = np.empty((int(starts[-1]), 5), dtype=np.float32)  # filled in place: no per-file blocks to join
@@ -191,7 +200,7 @@ def aggregate_refs(refs: Sequence[_FileRefLike], sample_token: str, cfg: LidarCo
         lag = (int(key.timestamp) - int(ref.timestamp)) * 1e-6
         block = points[starts[f]: starts[f + 1]]
         _transform_into(key_from_sweep, raw, block)
-        block[:, 3] = raw[:, 3]
+        block[:, 3] = raw[:, 3] if cfg.intensity_scale == 1.0 else raw[:, 3] * np.float32(cfg.intensity_scale)
         block[:, 4] = lag
         lags.append(lag)
         to_key.append(key_from_sweep)

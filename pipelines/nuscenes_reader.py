@@ -37,8 +37,8 @@ class CameraRef:
     channel: str
     path: str
     timestamp: int
-    intrinsic: np.ndarray  # (3, 3) for the file's own size
-    width: int
+    intrinsic: np.ndarray  # (3, 3) for an image of width x height
+    width: int  # 0: the intrinsics belong to the file whatever its size (KITTI calib.txt)
     height: int
     sensor_to_ego: np.ndarray
     ego_to_global: np.ndarray
@@ -55,7 +55,8 @@ class SampleTask:
     timestamp: int
     sweeps: List[SweepRef]  # the keyframe first, then earlier sweeps, newest first
     cameras: List[CameraRef] = field(default_factory=list)
-    label_path: str = ""
+    label_path: str = ""  # empty: an unlabelled (test) frame
+    invalid_path: str = ""  # SemanticKITTI: the voxels/*.invalid mask (empty for nuScenes)
 
     @property
     def keyframe(self) -> SweepRef:

@@ -22,10 +22,11 @@ import numpy as np
 from tacocc.cache.codec import encode_array, encode_jpeg, encode_mask
 from tacocc.cache.manifest import merge_manifest, write_plan
 from tacocc.cache.shards import Skipped, finished_shard, write_empty_shard, write_shard
-from tacocc.classes import IGNORE
 from tacocc.errors import DataError
 from tacocc.grid import GridSpec
+from tacocc.labelsets import IGNORE, labelset_by_name
 from tacocc.occupancy import load_occupancy
+from tacocc.semantickitti import load_ssc_labels
 from tacocc.targets import assign, target_counts
 
 from .cameras import camera_matrices, read_image, resize_image
@@ -55,20 +56,23 @@ def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
         l2c.append(lidar_to_cam)
         l2i.append(lidar_to_img)
 
-    try:
-        labels = load_occupancy(task.label_path, grid)
-    except DataError as exc:
-        raise DataError(exc.path, exc.reason, task.token) from None
-    occupied = np.argwhere(labels != 0)
-    rows = np.concatenate([occupied, labels[tuple(occupied.T)][:, None]], axis=1)
-    counts = np.bincount(labels.ravel(), minlength=256)
-    small, large = target_counts(labels)
+    labelset = labelset_by_name(cfg.labelset)
+    labels = _load_labels(task, cfg.labelset, grid)
+    if labels is None:  # a test frame: no labels, no tags
+        rows, counts, small, large, scene_tag = np.zeros((0, 4), np.int64), np.zeros(256, np.int64), 0, 0, ""
+    else:
+        occupied = np.argwhere(labels != 0)
+        rows = np.concatenate([occupied, labels[tuple(occupied.T)][:, None]], axis=1)
+        counts = np.bincount(labels.ravel(), minlength=256)
+        small, large = target_counts(labels, labelset=labelset)
+        scene_tag = assign(small, large)
     n_cam = len(task.cameras)
     return {
         "sample_token": task.token,
         "scene_token": task.scene_token,
         "scene_name": task.scene_name,
         "split": task.split,
+        "labelset": labelset.name,
         "timestamp": task.timestamp,
         "points": encode_array(points, "<f4"),
         "num_points": len(points),
@@ -85,14 +89,29 @@ def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
         "lidar_to_image": encode_array(np.stack(l2i) if n_cam else np.zeros((0, 4, 4)), "<f4"),
         "lidar_to_ego": encode_array(task.keyframe.sensor_to_ego, "<f4"),
         "ego_to_global": encode_array(task.keyframe.ego_to_global, "<f8"),
+        "has_labels": labels is not None,
         "labels": encode_array(rows, "<u2"),
         "num_labels": len(rows),
-        "label_shape": list(labels.shape),
-        "label_counts": [int(c) for c in counts[:17]] + [int(counts[IGNORE])],
+        "label_shape": list(grid.shape),
+        "label_counts": [int(c) for c in counts[: labelset.num_classes]] + [int(counts[IGNORE])],
         "small_target_objects": small,
         "large_target_objects": large,
-        "target_scene": assign(small, large),
+        "target_scene": scene_tag,
     }
+
+
+def _load_labels(task: SampleTask, labelset: str, grid: GridSpec) -> Optional[np.ndarray]:
+    """The keyframe's (X, Y, Z) uint8 labels (255 ignore), or None for an unlabelled frame."""
+    if not task.label_path:
+        if labelset == "nuscenes":
+            raise DataError(None, "no label file for this keyframe", task.token)
+        return None
+    try:
+        if labelset == "semantickitti":
+            return load_ssc_labels(task.label_path, task.invalid_path or None, grid.shape)
+        return load_occupancy(task.label_path, grid)
+    except DataError as exc:
+        raise DataError(exc.path, exc.reason, task.token) from None
 
 
 def _safe_process(args: Tuple[SampleTask, PrepConfig]):

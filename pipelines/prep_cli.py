@@ -1,4 +1,4 @@
-"""`tacocc-prep nuscenes` and `tacocc-prep merge`: argument parsing for the cache builder."""
+"""`tacocc-prep nuscenes`, `tacocc-prep semantickitti` and `tacocc-prep merge`: argument parsing for the cache builder."""
 
 from __future__ import annotations
 
@@ -27,54 +27,77 @@ def add_parsers(sub) -> None:
     p.add_argument("--preset", choices=("tiny", "paper"), default="tiny", help="image size and shard sizes")
     p.add_argument("--image-size", type=image_size, default=None, metavar="WxH", help="override the preset's input size")
     p.add_argument("--samples-per-shard", type=int, default=None, help="override the preset's shard size")
-    p.add_argument("--workers", type=int, default=1, help="processes")
-    p.add_argument("--num-shards", type=int, default=1, help="split the work into this many jobs (e.g. a Slurm array)")
-    p.add_argument("--shard-index", type=int, default=0, help="which job this is, 0..num-shards-1")
-    p.add_argument("--on-error", choices=("stop", "skip"), default="stop", help="stop at a bad sample, or skip and record it")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_job_options(p)
     p.set_defaults(run=run_nuscenes)
+
+    k = sub.add_parser(
+        "semantickitti",
+        help="build the Parquet cache from a SemanticKITTI SSC root (sequences/XX/...)",
+        description="For every frame with voxel data (voxels/NNNNNN.bin|.label, every 5th scan): the velodyne scan "
+        "(and --sweeps - 1 previous scans, through poses.txt) denoised and voxelized; image_2 resized with K and "
+        "lidar-to-image from calib.txt (P2, Tr) and an unsupervised sky mask; the SSC labels remapped to the 20 classes "
+        "(unlabelled and invalid voxels -> 255). Frames without .label (the test set) are cached without labels. "
+        "Same shards, manifest, resume and fault handling as `tacocc-prep nuscenes`.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    k.add_argument("--root", type=Path, required=True, help="the SemanticKITTI root (holds sequences/)")
+    k.add_argument("--out", type=Path, required=True, help="cache directory")
+    k.add_argument("--sequences", nargs="+", default=None, metavar="XX", help="only these sequences (default: all of the splits)")
+    k.add_argument("--splits", nargs="+", default=None, help="only these splits (default: all)")
+    k.add_argument("--split-file", type=Path, default=None,
+                   help="JSON {split: [sequences]} (default: the SSC benchmark's: train 00-07 09 10, val 08, test 11-21)")
+    k.add_argument("--preset", choices=("kitti", "kitti-paper"), default="kitti", help="image size and shard sizes")
+    k.add_argument("--sweeps", type=int, default=1, help="scans aggregated per frame (1: the SSC benchmark's single scan)")
+    k.add_argument("--image-size", type=image_size, default=None, metavar="WxH", help="override the preset's input size")
+    k.add_argument("--samples-per-shard", type=int, default=None, help="override the preset's shard size")
+    _add_job_options(k)
+    k.set_defaults(run=run_semantickitti)
 
     m = sub.add_parser("merge", help="write manifest.json once every planned shard of a cache is finished")
     m.add_argument("--out", type=Path, required=True, help="cache directory")
     m.set_defaults(run=run_merge)
 
 
-def run_nuscenes(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    import sys
+def _add_job_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--workers", type=int, default=1, help="processes")
+    p.add_argument("--num-shards", type=int, default=1, help="split the work into this many jobs (e.g. a Slurm array)")
+    p.add_argument("--shard-index", type=int, default=0, help="which job this is, 0..num-shards-1")
+    p.add_argument("--on-error", choices=("stop", "skip"), default="stop", help="stop at a bad sample, or skip and record it")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
 
-    from tacocc.errors import DataError
 
-    from .nuscenes_reader import build_tasks, open_nuscenes, read_splits
-    from .prep import PrepFailed, run_prep
-    from .prep_config import PRESETS
-
+def _config(args: argparse.Namespace, parser: argparse.ArgumentParser, presets: dict, **lidar):
+    """The preset with the command line's overrides; bad values are argument errors."""
     for name in ("workers", "num_shards"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
     if not 0 <= args.shard_index < args.num_shards:
         parser.error(f"--shard-index must be in 0..{args.num_shards - 1}")
-    cfg = PRESETS[args.preset]()
+    cfg = presets[args.preset]()
     try:
         if args.image_size:
             cfg = replace(cfg, image_width=args.image_size[0], image_height=args.image_size[1])
         if args.samples_per_shard:
             cfg = replace(cfg, samples_per_shard=args.samples_per_shard)
+        if lidar:
+            cfg = replace(cfg, lidar=replace(cfg.lidar, **lidar))
     except ValueError as exc:
         parser.error(str(exc))
-    if not args.dataroot.is_dir():
-        parser.error(f"--dataroot {args.dataroot}: not a directory")
-    if not args.occ_root.is_dir():
-        parser.error(f"--occ-root {args.occ_root}: not a directory")
+    return cfg
+
+
+def _report(command: str, args: argparse.Namespace, run) -> int:
+    """Run the prep and print its outcome; a DataError is one line naming the file and sample."""
+    import sys
+
+    from tacocc.errors import DataError
+
+    from .prep import PrepFailed
+
     try:
-        splits = read_splits(args.dataroot, args.version)
-        nusc = open_nuscenes(args.dataroot, args.version)
-        tasks = build_tasks(nusc, splits, args.splits, args.occ_root, cfg.lidar.nsweeps)
-        source = {"dataroot": str(args.dataroot.resolve()), "version": args.version, "occ_root": str(args.occ_root.resolve()),
-                  "splits": args.splits or sorted(splits)}
-        result = run_prep(tasks, cfg, args.out, source, workers=args.workers, num_shards=args.num_shards,
-                          shard_index=args.shard_index, on_error=args.on_error, show_progress=not args.quiet)
+        result = run()
     except (DataError, PrepFailed) as exc:
-        print(f"tacocc-prep nuscenes: error: {exc}", file=sys.stderr)
+        print(f"tacocc-prep {command}: error: {exc}", file=sys.stderr)
         print("finished shards are kept; fix the input (or pass --on-error skip) and rerun the same command", file=sys.stderr)
         return 1
     rate = result.samples / result.seconds if result.seconds > 0 else float("nan")
@@ -87,6 +110,51 @@ def run_nuscenes(args: argparse.Namespace, parser: argparse.ArgumentParser) -> i
     else:
         print(f"prep: manifest {args.out / 'manifest.json'}: {result.manifest['counts']}")
     return 0
+
+
+def run_semantickitti(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from .prep import run_prep
+    from .prep_config import KITTI_PRESETS
+    from .semantickitti_reader import build_kitti_tasks, read_split_file
+
+    if args.sweeps < 1:
+        parser.error("--sweeps must be >= 1")
+    cfg = _config(args, parser, KITTI_PRESETS, nsweeps=args.sweeps)
+    if not (args.root / "sequences").is_dir():
+        parser.error(f"--root {args.root}: no sequences/ folder in it")
+
+    def run():
+        splits = read_split_file(args.split_file)
+        tasks = build_kitti_tasks(args.root, splits, args.splits, args.sequences, cfg.lidar.nsweeps)
+        source = {"root": str(args.root.resolve()), "splits": splits, "sequences": args.sequences,
+                  "split_file": None if args.split_file is None else str(args.split_file.resolve())}
+        return run_prep(tasks, cfg, args.out, source, workers=args.workers, num_shards=args.num_shards,
+                        shard_index=args.shard_index, on_error=args.on_error, show_progress=not args.quiet)
+
+    return _report("semantickitti", args, run)
+
+
+def run_nuscenes(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from .nuscenes_reader import build_tasks, open_nuscenes, read_splits
+    from .prep import run_prep
+    from .prep_config import PRESETS
+
+    cfg = _config(args, parser, PRESETS)
+    if not args.dataroot.is_dir():
+        parser.error(f"--dataroot {args.dataroot}: not a directory")
+    if not args.occ_root.is_dir():
+        parser.error(f"--occ-root {args.occ_root}: not a directory")
+
+    def run():
+        splits = read_splits(args.dataroot, args.version)
+        nusc = open_nuscenes(args.dataroot, args.version)
+        tasks = build_tasks(nusc, splits, args.splits, args.occ_root, cfg.lidar.nsweeps)
+        source = {"dataroot": str(args.dataroot.resolve()), "version": args.version, "occ_root": str(args.occ_root.resolve()),
+                  "splits": args.splits or sorted(splits)}
+        return run_prep(tasks, cfg, args.out, source, workers=args.workers, num_shards=args.num_shards,
+                        shard_index=args.shard_index, on_error=args.on_error, show_progress=not args.quiet)
+
+    return _report("nuscenes", args, run)
 
 
 def run_merge(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:

@@ -5,15 +5,17 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from typing import Tuple
 
-from tacocc.grid import nuscenes_occ_grid
+from tacocc.grid import nuscenes_occ_grid, semantickitti_grid
+from tacocc.labelsets import LABELSETS
 
 from .cameras import CROP_MODES
-from .lidar import LidarConfig
+from .lidar import KITTI_EGO_BOX_MAX, KITTI_EGO_BOX_MIN, LidarConfig
 from .sky import SkyMaskConfig
 
 
 @dataclass(frozen=True)
 class PrepConfig:
+    labelset: str = "nuscenes"  # what the labels mean (tacocc/labelsets.py): nuscenes or semantickitti
     image_width: int = 256
     image_height: int = 144
     crop: str = "top"
@@ -26,6 +28,8 @@ class PrepConfig:
     sky: SkyMaskConfig = field(default_factory=SkyMaskConfig)
 
     def __post_init__(self) -> None:
+        if self.labelset not in LABELSETS:
+            raise ValueError(f"labelset must be one of {', '.join(LABELSETS)}, got {self.labelset!r}")
         if self.crop not in CROP_MODES:
             raise ValueError(f"crop must be one of {', '.join(CROP_MODES)}, got {self.crop!r}")
         if not (16 <= self.image_width <= 8192 and 16 <= self.image_height <= 8192):
@@ -49,4 +53,21 @@ def paper() -> PrepConfig:
     return replace(PrepConfig(), image_width=1600, image_height=896, samples_per_shard=64, row_group_size=2)
 
 
+def kitti() -> PrepConfig:
+    """SemanticKITTI for CPU training (the `kitti` model preset): image_2 (about 1241 x 376) scaled to
+    384 x 116 and cropped to 384 x 112 from the top; one velodyne scan (the SSC benchmark's input); the
+    256 x 256 x 32 label grid."""
+    grid = semantickitti_grid()
+    lidar = LidarConfig(nsweeps=1, point_columns=4, intensity_scale=255.0, pc_range=grid.pc_range,
+                        ego_box_min=KITTI_EGO_BOX_MIN, ego_box_max=KITTI_EGO_BOX_MAX)
+    return PrepConfig(labelset="semantickitti", image_width=384, image_height=112, label_range=grid.pc_range,
+                      label_voxel=grid.voxel_size, lidar=lidar)
+
+
+def kitti_paper() -> PrepConfig:
+    """SemanticKITTI at full resolution: 1216 x 352 (every KITTI image size scales to at least 367 rows)."""
+    return replace(kitti(), image_width=1216, image_height=352, samples_per_shard=64)
+
+
 PRESETS = {"tiny": tiny, "paper": paper}
+KITTI_PRESETS = {"kitti": kitti, "kitti-paper": kitti_paper}

@@ -1,7 +1,8 @@
 """Which targets a keyframe's labels hold: the rule behind the k-frequency split (paper Tab. 5-6).
 
-Small targets: pedestrian, bicycle, motorcycle, traffic_cone, barrier; large targets: car, bus, truck,
-trailer, construction_vehicle (``tacocc.classes.SMALL_TARGETS`` / ``LARGE_TARGETS``).
+nuScenes small targets: pedestrian, bicycle, motorcycle, traffic_cone, barrier; large targets: car, bus,
+truck, trailer, construction_vehicle. SemanticKITTI: person, bicyclist, motorcyclist, bicycle, motorcycle
+against car, truck, other-vehicle (``LabelSet.small_targets`` / ``large_targets``).
 
 - rule ``objects`` (default): count targets, as the paper's "scenarios with more small targets" does.
   A target is an 8-connected component, in bird's-eye view, of the voxel columns that hold one class
@@ -17,49 +18,55 @@ with this same code, so the two always agree.
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Tuple
 
 import cv2
 import numpy as np
 
-from .classes import CLASS_INDEX, LARGE_TARGETS, SMALL_TARGETS
+from .labelsets import NUSCENES, LabelSet
 
 TARGET_RULES = ("objects", "voxels")
 KFREQ_GROUPINGS = ("sample", "scene")
 BUCKETS = ("all", "small", "large", "tie")
 
-_SMALL = tuple(CLASS_INDEX[c] for c in SMALL_TARGETS)
-_LARGE = tuple(CLASS_INDEX[c] for c in LARGE_TARGETS)
-_TARGET_CLASSES = _SMALL + _LARGE
-# class value -> slot in the per-class BEV stack (0..9), or -1 for a non-target (incl. 0 and 255).
-_SLOT = np.full(256, -1, dtype=np.int64)
-_SLOT[list(_TARGET_CLASSES)] = np.arange(len(_TARGET_CLASSES))
-_LOWEST, _HIGHEST = min(_TARGET_CLASSES), max(_TARGET_CLASSES)
 
 
-def target_counts(labels: np.ndarray, rule: str = "objects") -> Tuple[int, int]:
+@lru_cache(maxsize=None)
+def _slots(labelset: LabelSet) -> Tuple[int, int, np.ndarray, int, int]:
+    small = tuple(labelset.index(c) for c in labelset.small_targets)
+    large = tuple(labelset.index(c) for c in labelset.large_targets)
+    targets = small + large
+    # class value -> slot in the per-class BEV stack, or -1 for a non-target (incl. 0 and 255).
+    slot = np.full(256, -1, dtype=np.int64)
+    slot[list(targets)] = np.arange(len(targets))
+    return len(small), len(targets), slot, min(targets), max(targets)
+
+
+def target_counts(labels: np.ndarray, rule: str = "objects", labelset: LabelSet = NUSCENES) -> Tuple[int, int]:
     """(small, large) target counts of one (X, Y, Z) uint8 label volume under ``rule``."""
     labels = np.asarray(labels)
     if labels.ndim != 3 or labels.dtype != np.uint8:
         raise ValueError(f"labels must be (X, Y, Z) uint8, got {labels.dtype} {labels.shape}")
     if rule not in TARGET_RULES:
         raise ValueError(f"target rule must be one of {TARGET_RULES}, got {rule!r}")
+    n_small, n_targets, slots, lowest, highest = _slots(labelset)
     nx, ny, nz = labels.shape
     flat = labels.reshape(-1)
-    # Targets are the rare classes 1..10: find them with uint8 compares, then work on the few voxels.
-    voxels = np.flatnonzero((flat >= _LOWEST) & (flat <= _HIGHEST))
-    slot = _SLOT[flat[voxels]]
+    # Targets are rare: find the voxels in their class range with uint8 compares, then work on few voxels.
+    voxels = np.flatnonzero((flat >= lowest) & (flat <= highest))
+    slot = slots[flat[voxels]]
     if rule == "voxels":
-        per_slot = np.bincount(slot[slot >= 0], minlength=len(_TARGET_CLASSES))
-        return int(per_slot[: len(_SMALL)].sum()), int(per_slot[len(_SMALL):].sum())
+        per_slot = np.bincount(slot[slot >= 0], minlength=n_targets)
+        return int(per_slot[:n_small].sum()), int(per_slot[n_small:].sum())
     keep = slot >= 0
-    bev = np.zeros((len(_TARGET_CLASSES), nx * ny), dtype=np.uint8)
+    bev = np.zeros((n_targets, nx * ny), dtype=np.uint8)
     bev[slot[keep], voxels[keep] // nz] = 1  # C-order: flat index = (x * ny + y) * nz + z
     counts = []
-    for s in range(len(_TARGET_CLASSES)):
+    for s in range(n_targets):
         plane = bev[s].reshape(nx, ny)
         counts.append(int(cv2.connectedComponents(plane, connectivity=8)[0]) - 1 if plane.any() else 0)
-    return sum(counts[: len(_SMALL)]), sum(counts[len(_SMALL):])
+    return sum(counts[:n_small]), sum(counts[n_small:])
 
 
 def assign(small: int, large: int) -> str:

@@ -233,11 +233,14 @@ def _worker(args):
 
 
 def prepare_output(out: Path, overwrite: bool) -> None:
-    """Refuse to write into a directory that holds something else; clear our own earlier output."""
+    """Refuse to write into a directory that holds something else; clear our own earlier output (a
+    SemanticKITTI-layout synth output in the same directory is kept, so both layouts sit side by side)."""
+    from .kitti_layout import CONFIG_FILE as KITTI_CONFIG, MANAGED as KITTI_DIRS
+
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out}: exists and is not a directory")
     if out.is_dir() and any(out.iterdir()):
-        ours = (out / CONFIG_FILE).exists() or any((out / d).exists() for d in MANAGED_DIRS)
+        ours = any((out / d).exists() for d in MANAGED_DIRS + tuple(KITTI_DIRS) + (CONFIG_FILE, KITTI_CONFIG))
         if not ours and not overwrite:
             raise ValueError(f"--out {out}: directory is not empty and holds no synthetic dataset; pass --overwrite to write into it")
         for d in MANAGED_DIRS:

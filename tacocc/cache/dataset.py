@@ -21,9 +21,9 @@ from .shards import open_shard
 
 # Columns a training step needs (the tags and bookkeeping ride along; they are small).
 DEFAULT_COLUMNS: Tuple[str, ...] = (
-    "sample_token", "scene_name", "split", "timestamp", "points", "num_points", "voxel_coords", "voxel_counts",
+    "sample_token", "scene_name", "split", "labelset", "timestamp", "points", "num_points", "voxel_coords", "voxel_counts",
     "voxel_features", "num_voxels", "camera_names", "images", "sky_masks", "image_size", "intrinsics",
-    "lidar_to_camera", "lidar_to_image", "lidar_to_ego", "ego_to_global", "labels", "num_labels", "label_shape",
+    "lidar_to_camera", "lidar_to_image", "lidar_to_ego", "ego_to_global", "has_labels", "labels", "num_labels", "label_shape",
     "label_counts", "target_scene", "small_target_objects", "large_target_objects",
 )
 
@@ -39,7 +39,8 @@ def decode_row(row: Dict[str, object], path: Optional[Path] = None) -> Dict[str,
     """One cache row (a dict of Python values) -> numpy arrays with their shapes restored."""
     token = str(row.get("sample_token", ""))
     try:
-        out: Dict[str, object] = {k: row[k] for k in ("sample_token", "scene_name", "split", "timestamp", "target_scene") if k in row}
+        out: Dict[str, object] = {k: row[k] for k in ("sample_token", "scene_name", "split", "labelset", "timestamp", "target_scene")
+                                   if k in row}
         if "points" in row:
             out["points"] = decode_array(row["points"], "<f4", (row["num_points"], 5))
         if "voxel_coords" in row:
@@ -63,7 +64,7 @@ def decode_row(row: Dict[str, object], path: Optional[Path] = None) -> Dict[str,
             out["lidar_to_ego"] = decode_array(row["lidar_to_ego"], "<f4", (4, 4))
         if "ego_to_global" in row:
             out["ego_to_global"] = decode_array(row["ego_to_global"], "<f8", (4, 4))
-        if "labels" in row:
+        if "labels" in row and row.get("has_labels", True):
             shape = tuple(row["label_shape"])
             rows = decode_array(row["labels"], "<u2", (row["num_labels"], 4))
             dense = np.zeros(shape, np.uint8)

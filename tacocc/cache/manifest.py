@@ -62,6 +62,7 @@ def merge_manifest(cache_dir: Path, verify: bool = True) -> Optional[dict]:
             splits[sp] = splits.get(sp, 0) + 1
     manifest = {
         "format_version": CACHE_FORMAT_VERSION,
+        "labelset": plan["config"].get("labelset", "nuscenes"),
         "config": plan["config"],
         "versions": plan["versions"],
         "source": plan["source"],

@@ -1,7 +1,7 @@
 """The cache row: one keyframe per row, as a pyarrow schema with the meaning of every column.
 
-Frames: points, voxels, labels and the camera matrices are all in the keyframe's LIDAR_TOP frame, the
-frame of the SurroundOcc labels. Raw arrays are little-endian bytes with their shape in a sibling column.
+Frames: points, voxels, labels and the camera matrices are all in the keyframe's lidar frame, the frame
+of its labels (nuScenes: LIDAR_TOP, SurroundOcc labels; SemanticKITTI: the velodyne, the SSC voxels). Raw arrays are little-endian bytes with their shape in a sibling column.
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from __future__ import annotations
 import pyarrow as pa
 
 # Bumped whenever a column changes meaning; readers refuse other versions.
-CACHE_FORMAT_VERSION = 1
+CACHE_FORMAT_VERSION = 2  # 2: label sets (nuScenes, SemanticKITTI), unlabelled rows
 
 POINT_COLUMNS = ("x", "y", "z", "intensity", "time_lag")  # lidar point features, float32
 
@@ -19,6 +19,7 @@ SCHEMA = pa.schema(
         pa.field("scene_token", pa.string(), nullable=False),
         pa.field("scene_name", pa.string(), nullable=False),
         pa.field("split", pa.string(), nullable=False),
+        pa.field("labelset", pa.string(), nullable=False),  # "nuscenes" or "semantickitti" (tacocc/labelsets.py)
         pa.field("timestamp", pa.int64(), nullable=False),  # microseconds (LIDAR_TOP keyframe)
         # lidar: denoised multi-sweep points (N, 5) float32 x y z intensity time_lag[s]
         pa.field("points", pa.binary(), nullable=False),
@@ -39,11 +40,13 @@ SCHEMA = pa.schema(
         pa.field("lidar_to_image", pa.binary(), nullable=False),  # (6, 4, 4) float32: [K 0; 0 1] @ lidar_to_camera
         pa.field("lidar_to_ego", pa.binary(), nullable=False),  # (4, 4) float32
         pa.field("ego_to_global", pa.binary(), nullable=False),  # (4, 4) float64 at the keyframe
-        # labels: sparse rows (M, 4) uint16 x y z class, class 255 = ignore; every voxel not listed is free
+        # labels: sparse rows (M, 4) uint16 x y z class, class 255 = ignore; every voxel not listed is free.
+        # has_labels is false for a test split without labels (then labels holds no rows).
+        pa.field("has_labels", pa.bool_(), nullable=False),
         pa.field("labels", pa.binary(), nullable=False),
         pa.field("num_labels", pa.int32(), nullable=False),
         pa.field("label_shape", pa.list_(pa.int32(), 3), nullable=False),
-        pa.field("label_counts", pa.list_(pa.int64(), 18), nullable=False),  # voxels of class 0..16, then ignore
+        pa.field("label_counts", pa.list_(pa.int64()), nullable=False),  # voxels of class 0..C-1, then ignore
         # tags for the evaluation's k-frequency split (paper Tab. 5-6)
         pa.field("small_target_objects", pa.int32(), nullable=False),
         pa.field("large_target_objects", pa.int32(), nullable=False),

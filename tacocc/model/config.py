@@ -5,6 +5,8 @@ from a config to a config. Names map to those functions in two plain dicts, noth
   32 channels per modality, k in 1..4, cascade 2 to the 200 x 200 x 16 label grid.
 - ``paper``: the published setting: 896 x 1600 images, ResNet-101, a 128 x 128 x 16 volume, k in 1..4,
   cascade ratio 2 (256 x 256 x 32, resampled to 200 x 200 x 16).
+- ``kitti`` / ``kitti-paper``: SemanticKITTI (one camera, the 256 x 256 x 32 SSC grid, 20 classes) at the
+  CPU and the published size.
 
 Ablations (paper Tab. 3 and 4): ``base`` (no fusion: Concat(F_I, F_L)), ``fix_k`` (k = 4 for every query;
 Co-Occ's fixed neighbourhood), ``dynamic_k`` (the full fuser), ``k1`` ``k2`` ``k3`` (fixed k), ``k1-2``
@@ -18,7 +20,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from typing import Callable, Dict, Optional, Tuple
 
-from ..grid import nuscenes_occ_grid
+from ..labelsets import NUSCENES, SEMANTICKITTI, LabelSet, labelset_by_name
 from .fuser import FuserConfig
 from .head import HeadConfig
 from .image_branch import ImageBranchConfig, paper_image_branch, tiny_image_branch
@@ -47,6 +49,7 @@ class TACOccConfig:
     head: HeadConfig
     loss: LossConfig = field(default_factory=LossConfig)
     rendering: Optional[RenderingConfig] = None  # the volume rendering module (training only); None: off
+    labelset: str = "nuscenes"  # the classes and label grid it predicts (tacocc/labelsets.py)
 
     def __post_init__(self) -> None:
         vol = self.image.grid.shape
@@ -55,6 +58,10 @@ class TACOccConfig:
         if self.image.context_channels != self.fuser.channels or self.lidar.out_channels != self.fuser.channels:
             raise ValueError(f"{self.name}: image context ({self.image.context_channels}) and lidar output "
                              f"({self.lidar.out_channels}) channels must equal the fuser's ({self.fuser.channels})")
+        # the grid may differ from the label set's (a custom range); the classes may not
+        ls = labelset_by_name(self.labelset)
+        if self.head.num_classes != ls.num_classes:
+            raise ValueError(f"{self.name}: the head predicts {self.head.num_classes} classes, {ls.name} labels have {ls.num_classes}")
         if self.head.in_channels != self.fuser.out_channels:
             raise ValueError(f"{self.name}: head input {self.head.in_channels} != fuser output {self.fuser.out_channels}")
 
@@ -67,10 +74,10 @@ class TACOccConfig:
 
 
 def _assemble(name: str, image: ImageBranchConfig, lidar: LidarBranchConfig, fuser: FuserConfig, head: HeadConfig, loss: LossConfig,
-              rendering: Optional[RenderingConfig] = None) -> TACOccConfig:
-    grid = nuscenes_occ_grid()
-    head = replace(head, in_channels=fuser.out_channels, label_shape=grid.shape)
-    return TACOccConfig(name, grid.pc_range, grid.voxel_size, image, lidar, fuser, head, loss, rendering)
+              rendering: Optional[RenderingConfig] = None, labelset: LabelSet = NUSCENES) -> TACOccConfig:
+    grid = labelset.grid
+    head = replace(head, in_channels=fuser.out_channels, label_shape=grid.shape, num_classes=labelset.num_classes)
+    return TACOccConfig(name, grid.pc_range, grid.voxel_size, image, lidar, fuser, head, loss, rendering, labelset.name)
 
 
 def tiny() -> TACOccConfig:
@@ -98,6 +105,37 @@ def paper() -> TACOccConfig:
     )
 
 
+def kitti() -> TACOccConfig:
+    """SemanticKITTI on a CPU: image_2 at 112 x 384, ResNet-18, a 64 x 64 x 8 volume (0.8 m voxels) over
+    the SSC range, 32 channels per modality, k in 1..4, cascade 4 to the 256 x 256 x 32 label grid."""
+    c, grid = 32, SEMANTICKITTI.grid
+    return _assemble(
+        "kitti",
+        tiny_image_branch(context_channels=c, image_size=(112, 384), pc_range=grid.pc_range, voxel_size=(0.8, 0.8, 0.8)),
+        replace(tiny_lidar_branch(), pc_range=grid.pc_range, out_shape=(64, 64, 8), channels=(16, 32, 32), out_channels=c),
+        FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4)),
+        HeadConfig(channels=32, blocks=1, cascade_ratio=4, fine_hidden=64),
+        LossConfig(),
+        labelset=SEMANTICKITTI,
+    )
+
+
+def kitti_paper() -> TACOccConfig:
+    """SemanticKITTI at the paper's model size: 352 x 1216 images, ResNet-101, a 128 x 128 x 16 volume
+    (0.4 m) over the SSC range, cascade 2 to 256 x 256 x 32, with the rendering module."""
+    c, grid = 128, SEMANTICKITTI.grid
+    return _assemble(
+        "kitti-paper",
+        paper_image_branch(context_channels=c, image_size=(352, 1216), pc_range=grid.pc_range, voxel_size=(0.4, 0.4, 0.4)),
+        replace(paper_lidar_branch(), pc_range=grid.pc_range, out_channels=c),
+        FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4), hidden=128),
+        HeadConfig(channels=128, blocks=3, cascade_ratio=2, fine_hidden=128),
+        LossConfig(),
+        paper_rendering(),
+        labelset=SEMANTICKITTI,
+    )
+
+
 def _fusion(cfg: TACOccConfig, suffix: str, **fuser) -> TACOccConfig:
     """A fusion row of Tab. 3 / 4: the fuser changed, no rendering module."""
     f = replace(cfg.fuser, **fuser)
@@ -107,7 +145,7 @@ def _fusion(cfg: TACOccConfig, suffix: str, **fuser) -> TACOccConfig:
 def _rendering(cfg: TACOccConfig, suffix: str, rgb: bool, pc: bool) -> TACOccConfig:
     """A rendering row of Tab. 3: dynamic k plus the module with L_rgb (and L_pc)."""
     base = _fusion(cfg, suffix, mode="dynamic", k_candidates=(1, 2, 3, 4))
-    preset = cfg.rendering or (paper_rendering() if cfg.name.startswith("paper") else tiny_rendering())
+    preset = cfg.rendering or (paper_rendering() if "paper" in cfg.name else tiny_rendering())
     return replace(base, rendering=replace(preset, rgb=rgb, pc=pc))
 
 
@@ -124,7 +162,7 @@ ABLATIONS: Dict[str, Callable[[TACOccConfig], TACOccConfig]] = {
     "l_rgb": lambda c: _rendering(c, "l_rgb", rgb=True, pc=False),
     "l_pc": lambda c: _rendering(c, "l_pc", rgb=True, pc=True),
 }
-PRESETS: Dict[str, Callable[[], TACOccConfig]] = {"tiny": tiny, "paper": paper}
+PRESETS: Dict[str, Callable[[], TACOccConfig]] = {"tiny": tiny, "paper": paper, "kitti": kitti, "kitti-paper": kitti_paper}
 
 
 def config_by_name(name: str) -> TACOccConfig:

@@ -13,12 +13,12 @@ from ..errors import DataError
 def _train_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="tacocc-train",
-        description="Train TACOcc on a tacocc Parquet cache (tacocc-prep nuscenes). Many GPUs: "
+        description="Train TACOcc on a tacocc Parquet cache (tacocc-prep nuscenes or semantickitti). Many GPUs: "
         "torchrun --nproc-per-node N $(which tacocc-train) ... (DistributedDataParallel).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--config", default="tiny", help="model preset, optionally with an ablation: tiny, paper, tiny/fix_k, ...")
-    p.add_argument("--train-preset", choices=("tiny", "paper"), default=None, help="optimiser preset (default: the model preset's)")
+    p.add_argument("--config", default="tiny", help="model preset, optionally with an ablation: tiny, paper, kitti, kitti-paper, tiny/fix_k, ...")
+    p.add_argument("--train-preset", choices=("tiny", "paper", "kitti", "kitti-paper"), default=None, help="optimiser preset (default: the model preset's)")
     p.add_argument("--cache", type=Path, required=True, help="the cache directory")
     p.add_argument("--out", type=Path, required=True, help="run directory (config.json, checkpoints/, log.csv, training_curve.png)")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")

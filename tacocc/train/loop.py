@@ -68,6 +68,10 @@ def check_cache(cache_dir: Path, cfg: TACOccConfig) -> dict:
     want_hw = tuple(cfg.image.image_size)
     have_hw = (built["image_height"], built["image_width"])
     problems = []
+    have_set = manifest.get("labelset", "nuscenes")
+    if have_set != cfg.labelset:
+        problems.append(f"its labels are {have_set}, the {cfg.name} model predicts {cfg.labelset} classes "
+                        f"(use a {have_set} preset, e.g. --config {'kitti' if have_set == 'semantickitti' else 'tiny'})")
     if have_hw != want_hw:
         problems.append(f"images are {have_hw[1]}x{have_hw[0]}, the {cfg.name} model takes {want_hw[1]}x{want_hw[0]} "
                         f"(rebuild with tacocc-prep nuscenes --image-size {want_hw[1]}x{want_hw[0]})")
@@ -78,15 +82,18 @@ def check_cache(cache_dir: Path, cfg: TACOccConfig) -> dict:
     return manifest
 
 
-def split_class_counts(dataset: CacheDataset) -> torch.Tensor:
-    """(17,) voxel counts per class over the dataset (from the cache's per-sample label_counts)."""
+def split_class_counts(dataset: CacheDataset, num_classes: int) -> torch.Tensor:
+    """(C,) voxel counts per class over the dataset (from the cache's per-sample label_counts)."""
     light = CacheDataset(dataset.cache_dir, split=None, columns=("sample_token", "label_counts"))
     wanted = set(dataset.tokens)
-    total = np.zeros(18, np.int64)
+    total = np.zeros(num_classes + 1, np.int64)
     for i, tok in enumerate(light.tokens):
         if tok in wanted:
-            total += light[i]["label_counts"]
-    return torch.from_numpy(total[:17])
+            counts = light[i]["label_counts"]
+            if len(counts) != num_classes + 1:
+                raise DataError(dataset.cache_dir, f"sample {tok}: {len(counts) - 1} label classes, the model has {num_classes}")
+            total += counts
+    return torch.from_numpy(total[:num_classes])
 
 
 def lr_lambda(cfg: TrainConfig):
@@ -154,7 +161,7 @@ def train(model_cfg: TACOccConfig, train_cfg: TrainConfig, cache_dir: Path, run_
         sched.load_state_dict(payload["scheduler"])
         class_weights = payload["class_weights"]
     else:
-        class_weights = class_weights_from_label_counts(split_class_counts(dataset)) if model_cfg.loss.class_weights else None
+        class_weights = class_weights_from_label_counts(split_class_counts(dataset, model_cfg.head.num_classes)) if model_cfg.loss.class_weights else None
         if dist.main:
             run_dir.mkdir(parents=True, exist_ok=True)
             write_text_atomic(run_dir / "config.json", json.dumps(

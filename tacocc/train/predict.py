@@ -38,7 +38,8 @@ def config_from_dict(d: dict) -> TACOccConfig:
 
     return TACOccConfig(d["name"], tup(d["pc_range"]), tup(d["label_voxel"]), make(ImageBranchConfig, d["image"]),
                         make(LidarBranchConfig, d["lidar"]), make(FuserConfig, d["fuser"]), make(HeadConfig, d["head"]),
-                        make(LossConfig, d["loss"]), None if d.get("rendering") is None else make(RenderingConfig, d["rendering"]))
+                        make(LossConfig, d["loss"]), None if d.get("rendering") is None else make(RenderingConfig, d["rendering"]),
+                        d.get("labelset", "nuscenes"))
 
 
 def _peak_rss_mb() -> float:
@@ -87,7 +88,8 @@ def predict(run_dir: Path, cache_dir: Path, out_dir: Path, split: str = "val", c
             if k is not None:
                 vals, counts = torch.unique(k, return_counts=True)
                 hist = {int(v): int(c) for v, c in zip(vals.tolist(), counts.tolist())}
-            write_prediction(out_dir, batch.tokens[0], out.predictions()[0].cpu().numpy(), hist, latency, mem)
+            write_prediction(out_dir, batch.tokens[0], out.predictions()[0].cpu().numpy(), hist, latency, mem,
+                             num_classes=cfg.head.num_classes)
             n += 1
     (out_dir / ".tacocc-predict.json").write_text(  # hidden: tacocc-eval reads only <token>.npz
         json.dumps({"run": str(run_dir), "checkpoint": str(ckpt_path), "split": split,

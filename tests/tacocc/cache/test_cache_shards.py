@@ -19,7 +19,7 @@ def _row(token: str, split: str = "train", n_points: int = 5):
     img = np.full((8, 16, 3), 100, np.uint8)
     labels = np.array([[1, 2, 3, 4], [0, 0, 0, 255]], np.uint16)
     return {
-        "sample_token": token, "scene_token": "s", "scene_name": "scene-0001", "split": split, "timestamp": 1,
+        "sample_token": token, "scene_token": "s", "scene_name": "scene-0001", "split": split, "labelset": "nuscenes", "timestamp": 1,
         "points": encode_array(pts, "<f4"), "num_points": n_points,
         "voxel_coords": encode_array(np.zeros((1, 3)), "<i4"), "voxel_counts": encode_array(np.ones(1), "<i4"),
         "voxel_features": encode_array(np.zeros((1, 5)), "<f4"), "num_voxels": 1,
@@ -27,7 +27,7 @@ def _row(token: str, split: str = "train", n_points: int = 5):
         "image_size": [8, 16], "intrinsics": encode_array(np.eye(3)[None], "<f4"),
         "lidar_to_camera": encode_array(np.eye(4)[None], "<f4"), "lidar_to_image": encode_array(np.eye(4)[None], "<f4"),
         "lidar_to_ego": encode_array(np.eye(4), "<f4"), "ego_to_global": encode_array(np.eye(4), "<f8"),
-        "labels": encode_array(labels, "<u2"), "num_labels": 2, "label_shape": [4, 4, 4],
+        "has_labels": True, "labels": encode_array(labels, "<u2"), "num_labels": 2, "label_shape": [4, 4, 4],
         "label_counts": [62, 0, 0, 0, 1] + [0] * 12 + [1], "small_target_objects": 0, "large_target_objects": 1,
         "target_scene": "large",
     }

@@ -23,3 +23,18 @@ def micro(mode: str = "dynamic") -> TACOccConfig:
 
 
 FAST = TrainConfig(steps=6, lr=3e-3, warmup_steps=1, checkpoint_every=3, log_every=1, seed=0)
+
+
+def micro_kitti() -> TACOccConfig:
+    """The kitti preset shrunk for tests: a 32 x 32 x 4 volume (1.6 m voxels), 16 channels, cascade 8."""
+    from tacocc.model.config import kitti
+
+    k = kitti()
+    c = 16
+    fuser = FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2))
+    return replace(
+        k, name="micro-kitti",
+        image=replace(k.image, voxel_size=(1.6, 1.6, 1.6), context_channels=c, neck_channels=32, depth_net_channels=32, depth_step=2.0),
+        lidar=replace(k.lidar, out_shape=(32, 32, 4), channels=(8, 16, 16), out_channels=c),
+        fuser=fuser, head=replace(k.head, in_channels=fuser.out_channels, channels=16, cascade_ratio=8),
+    )
