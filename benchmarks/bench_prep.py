@@ -5,8 +5,12 @@ Issue target: within 2x of the floor on 2 cores.
 The baseline rows run the same prep with ``LidarConfig.outlier_search="open3d"`` (the previous outlier
 search; the same decisions, so the same cache bytes, which is checked), interleaved with ours.
 
-    python benchmarks/bench_prep.py [--data DIR] [--workers 1 2] [--no-baseline]
-    # DIR: a `tacocc-prep synth` output; default: generate one
+    python benchmarks/bench_prep.py [--data DIR] [--image-size 1600x900] [--workers 1 2] [--no-baseline]
+    # DIR: a `tacocc-prep synth` output; default: generate one with nuScenes-sized cameras (1600x900:
+    # the floor then decodes what a real keyframe's floor decodes; at 400x225 it is 16x smaller)
+
+The floor is measured in one process and in two (the JPEGs and files split between them), so that the
+2-worker prep row has a 2-core floor to compare with.
 """
 
 from __future__ import annotations
@@ -36,6 +40,24 @@ def floor_pass(tasks) -> float:
         for c in t.cameras:
             cv2.imread(c.path, cv2.IMREAD_COLOR)
     return time.perf_counter() - t0
+
+
+def _floor_part(paths) -> None:
+    from pipelines.lidar import read_pcd_bin
+
+    for kind, path in paths:
+        read_pcd_bin(path) if kind == "lidar" else cv2.imread(path, cv2.IMREAD_COLOR)
+
+
+def floor_pass_2(tasks) -> float:
+    """The same reads and decodes split over two processes (started before the clock)."""
+    import multiprocessing as mp
+
+    paths = [("lidar", s.path) for t in tasks for s in t.sweeps] + [("jpeg", c.path) for t in tasks for c in t.cameras]
+    with mp.get_context("spawn").Pool(2, initializer=_floor_part, initargs=([],)) as pool:
+        t0 = time.perf_counter()
+        pool.map(_floor_part, [paths[0::2], paths[1::2]])
+        return time.perf_counter() - t0
 
 
 def stage_pass(tasks, cfg) -> dict:
@@ -80,6 +102,16 @@ def stage_pass(tasks, cfg) -> dict:
         labels = load_occupancy(t.label_path, grid)
         target_counts(labels)
         sec["labels + tags"] += time.perf_counter() - a
+    from pipelines.prep import process_sample
+    from tacocc.cache.shards import write_shard
+
+    rows = [process_sample(t, cfg) for t in tasks]
+    out = Path(tempfile.mkdtemp(prefix="bench_prep_write_"))
+    a = time.perf_counter()
+    for i in range(0, len(rows), cfg.samples_per_shard):
+        write_shard(out, i, rows[i: i + cfg.samples_per_shard], [], cfg.row_group_size)
+    sec["write shards (Arrow, zstd, sha256)"] += time.perf_counter() - a
+    shutil.rmtree(out, ignore_errors=True)
     return sec
 
 
@@ -91,6 +123,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=None)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--image-size", default="1600x900", help="camera size of the generated world (WxH)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the open3d-search rows")
     args = ap.parse_args()
     from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
@@ -104,7 +137,8 @@ def main() -> None:
         from pipelines.synth.generate import generate
 
         data = tmp / "synth"
-        generate(SynthConfig(scenes=2, frames=8, sweeps=9, workers=2), data, show_progress=False)
+        w, h = (int(v) for v in args.image_size.lower().split("x"))
+        generate(SynthConfig(scenes=2, frames=8, sweeps=9, workers=2, image_width=w, image_height=h), data, show_progress=False)
     cfg = tiny()
     base_cfg = replace(cfg, lidar=replace(cfg.lidar, outlier_search="open3d"))
     configs = [("", cfg)] + ([] if args.no_baseline else [(", baseline: open3d search", base_cfg)])
@@ -114,7 +148,8 @@ def main() -> None:
     n = len(tasks)
     floor_pass(tasks)  # warm the page cache so both passes read from memory
     floor = floor_pass(tasks)
-    rows = [("floor: read lidar files + decode JPEGs", floor)]
+    floor2 = floor_pass_2(tasks)
+    rows = [("floor: read lidar files + decode JPEGs", floor), ("floor, split over 2 processes", floor2)]
     for w in args.workers:
         shards = []
         for label, c in configs:  # ours, then the baseline, on the same warm machine
@@ -128,10 +163,11 @@ def main() -> None:
             raise SystemExit("the baseline wrote different shard bytes")
     stages = stage_pass(tasks, cfg)
     base_stages = {} if args.no_baseline else stage_pass(tasks, base_cfg)
-    print(f"\nprep on {n} synthetic keyframes (10 lidar files, 6 cameras at 400x225 each -> 256x144), {os.cpu_count()} cpus")
-    print(f"{'':<64}{'s':>8}{'keyframes/s':>14}{'x floor':>9}")
+    size = "x".join(str(v) for v in cv2.imread(tasks[0].cameras[0].path).shape[1::-1])
+    print(f"\nprep on {n} synthetic keyframes (10 lidar files, 6 cameras at {size} each -> 256x144), {os.cpu_count()} cpus")
+    print(f"{'':<64}{'s':>8}{'keyframes/s':>14}{'x floor':>9}{'x 2-process floor':>19}")
     for name, s in rows:
-        print(f"{name:<64}{s:>8.2f}{n / s:>14.2f}{s / floor:>9.1f}")
+        print(f"{name:<64}{s:>8.2f}{n / s:>14.2f}{s / floor:>9.1f}{s / floor2:>19.1f}")
     if not args.no_baseline:
         print("(the baseline's shards are byte-identical to ours)")
     total = sum(stages.values())

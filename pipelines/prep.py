@@ -11,11 +11,10 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import platform
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Iterator, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
@@ -114,12 +113,45 @@ def _load_labels(task: SampleTask, labelset: str, grid: GridSpec) -> Optional[np
         raise DataError(exc.path, exc.reason, task.token) from None
 
 
-def _safe_process(args: Tuple[SampleTask, PrepConfig]):
-    task, cfg = args
+def _safe_process(task: SampleTask, cfg: PrepConfig):
     try:
-        return task.token, process_sample(task, cfg), None
+        return process_sample(task, cfg), None
     except DataError as exc:
-        return task.token, None, (exc.path or "", str(exc))
+        return None, Skipped(task.token, exc.path or "", str(exc))
+
+
+@dataclass
+class ShardOutcome:
+    index: int
+    samples: int
+    skipped: List[Skipped]
+    failed: Optional[str] = None  # with --on-error stop: the first error; the shard was not written
+
+
+def build_shard(out: Path, index: int, tasks: Sequence[SampleTask], cfg: PrepConfig, on_error: str,
+                tick: Callable[[], None] = lambda: None) -> ShardOutcome:
+    """Process a shard's samples in order and write the shard (atomically, with its sidecar). With
+    ``on_error="stop"`` the first bad sample ends the shard unwritten; with ``"skip"`` it is recorded."""
+    rows, skipped = [], []
+    for task in tasks:
+        row, skip = _safe_process(task, cfg)
+        tick()
+        if skip is not None:
+            if on_error == "stop":
+                return ShardOutcome(index, 0, [], failed=skip.reason)
+            skipped.append(skip)
+        else:
+            rows.append(row)
+    if rows:
+        write_shard(out, index, rows, skipped, cfg.row_group_size)
+    else:
+        write_empty_shard(out, index, skipped)
+    return ShardOutcome(index, len(rows), skipped)
+
+
+def _shard_worker(args) -> ShardOutcome:
+    out, index, tasks, cfg, on_error, queue = args
+    return build_shard(Path(out), index, tasks, cfg, on_error, lambda: queue.put(1))
 
 
 def _init_worker() -> None:
@@ -166,6 +198,31 @@ class PrepFailed(Exception):
     """A sample failed with --on-error stop; finished shards are kept."""
 
 
+def _collect(pending, count: int, queue, bar) -> List[ShardOutcome]:
+    """Outcomes of the pool's shards in order, advancing ``bar`` per sample meanwhile; stops early at a
+    failed shard (under --on-error stop the pool is then torn down; finished shards stay finished)."""
+    import queue as queue_mod
+
+    outcomes: List[ShardOutcome] = []
+    it = iter(pending)
+    while len(outcomes) < count:
+        try:
+            outcome = it.next(timeout=0.2)
+        except mp.TimeoutError:
+            outcome = None
+        while True:
+            try:
+                queue.get_nowait()
+                bar.update(1)
+            except queue_mod.Empty:
+                break
+        if outcome is not None:
+            outcomes.append(outcome)
+            if outcome.failed:
+                break
+    return outcomes
+
+
 def run_prep(tasks: Sequence[SampleTask], cfg: PrepConfig, out: Path, source: dict, workers: int = 1, num_shards: int = 1,
              shard_index: int = 0, on_error: str = "stop", show_progress: bool = True) -> PrepResult:
     from tqdm import tqdm
@@ -189,41 +246,30 @@ def run_prep(tasks: Sequence[SampleTask], cfg: PrepConfig, out: Path, source: di
     total = sum(len(plan["shards"][i]) for i in todo)
     t0 = time.perf_counter()
     bar = tqdm(total=total, unit="sample", desc="prep", disable=not show_progress, dynamic_ncols=True)
-    skipped_all: List[Skipped] = []
-    written = samples = 0
-
-    def work() -> Iterator[Tuple[str, Optional[dict], Optional[Tuple[str, str]]]]:
-        items = [(by_token[tok], cfg) for i in todo for tok in plan["shards"][i]]
-        if workers <= 1:
-            for it in items:
-                yield _safe_process(it)
-        else:
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(workers, initializer=_init_worker) as pool:
-                yield from pool.imap(_safe_process, items, chunksize=1)
-
-    results = work()
+    jobs = [(i, [by_token[tok] for tok in plan["shards"][i]]) for i in todo]
+    outcomes: List[ShardOutcome] = []
     try:
-        for i in todo:
-            rows, skipped = [], []
-            for _ in plan["shards"][i]:
-                token, row, err = next(results)
-                bar.update(1)
-                if err is not None:
-                    if on_error == "stop":
-                        raise PrepFailed(err[1])
-                    skipped.append(Skipped(token, err[0], err[1]))
-                    continue
-                rows.append(row)
-            if rows:
-                write_shard(out, i, rows, skipped, cfg.row_group_size)
-            else:
-                write_empty_shard(out, i, skipped)
-            written += 1
-            samples += len(rows)
-            skipped_all += skipped
+        if workers <= 1:
+            for i, shard_tasks in jobs:
+                outcomes.append(build_shard(out, i, shard_tasks, cfg, on_error, lambda: bar.update(1)))
+                if outcomes[-1].failed:
+                    break
+        else:
+            # Each worker builds and writes whole shards: rows (megabytes of points each) never cross
+            # processes, and the main process only counts progress. Shard bytes do not depend on who wrote them.
+            ctx = mp.get_context("spawn")
+            with ctx.Manager() as manager:
+                queue = manager.Queue()
+                with ctx.Pool(workers, initializer=_init_worker) as pool:
+                    pending = pool.imap(_shard_worker, [(str(out), i, t, cfg, on_error, queue) for i, t in jobs])
+                    outcomes = _collect(pending, len(jobs), queue, bar)
     finally:
-        results.close()
         bar.close()
+    failed = next((o.failed for o in outcomes if o.failed), None)
+    if failed is not None:
+        raise PrepFailed(failed)
+    written = len(outcomes)
+    samples = sum(o.samples for o in outcomes)
+    skipped_all = [s for o in outcomes for s in o.skipped]
     manifest = merge_manifest(out)
     return PrepResult(written, reused, samples, skipped_all, manifest, time.perf_counter() - t0)

@@ -6,7 +6,7 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-from .argtypes import image_size
+from .argtypes import DefaultsHelpFormatter, image_size
 
 
 def add_parsers(sub) -> None:
@@ -17,7 +17,7 @@ def add_parsers(sub) -> None:
         "lidar frame, denoised and voxelized; the six images resized with their intrinsics, lidar-to-image matrices and "
         "unsupervised sky masks; the SurroundOcc labels (noise -> 255). Written as zstd Parquet shards with a manifest. "
         "Rerun the same command to resume: finished shards are verified and skipped.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
     p.add_argument("--dataroot", type=Path, required=True, help="the nuScenes dataroot (holds samples/, sweeps/, <version>/)")
     p.add_argument("--version", default="v1.0-trainval", help="table folder under the dataroot")
@@ -38,7 +38,7 @@ def add_parsers(sub) -> None:
         "lidar-to-image from calib.txt (P2, Tr) and an unsupervised sky mask; the SSC labels remapped to the 20 classes "
         "(unlabelled and invalid voxels -> 255). Frames without .label (the test set) are cached without labels. "
         "Same shards, manifest, resume and fault handling as `tacocc-prep nuscenes`.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
     k.add_argument("--root", type=Path, required=True, help="the SemanticKITTI root (holds sequences/)")
     k.add_argument("--out", type=Path, required=True, help="cache directory")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
-from ..argtypes import image_size
+from ..argtypes import DefaultsHelpFormatter, image_size
 from .config import FILL_MODES, LIGHTINGS, SynthConfig
 from .kitti_config import KittiSynthConfig
 
@@ -25,7 +25,7 @@ def add_parser(sub) -> None:
         "SurroundOcc-style occupancy labels, and hidden ground truth (per-pixel class and depth, lidar noise flags); "
         "or, with --layout semantickitti, the same kind of world as SemanticKITTI SSC sequences (velodyne/, image_2/, "
         "calib.txt, poses.txt, times.txt, voxels/) with hidden ground truth beside them.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
     p.add_argument("--out", type=Path, required=True,
                    help="output directory (nuscenes/, occupancy/, ground_truth/; or semantickitti/, semantickitti_truth/)")

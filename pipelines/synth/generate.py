@@ -23,7 +23,6 @@ the number of workers.
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import os
 import shutil
 import time
@@ -35,7 +34,7 @@ from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from tacocc.geometry import make_transform, matrix_to_quaternion, yaw_to_quaternion
+from tacocc.geometry import matrix_to_quaternion, yaw_to_quaternion
 from tacocc.grid import nuscenes_occ_grid
 from tacocc.io import atomic_path, write_bytes_atomic, write_text_atomic
 from tacocc.occupancy import save_occupancy
@@ -43,6 +42,7 @@ from tacocc.occupancy import save_occupancy
 from .config import SynthConfig
 from .meshes import merge
 from .records import BoxRecord, MapRecord, SampleDataRecord, SampleRecord, SceneRecord
+from .scene_pool import run_scenes
 from .rig import CAMERA_CHANNELS, LIDAR_CHANNEL, calibrations, lidar_ray_directions, lidar_to_ego, make_cameras
 from .world import KEYFRAME_INTERVAL, SWEEP_INTERVAL, World, build_world
 
@@ -71,7 +71,7 @@ def log_name(cfg: SynthConfig, i: int) -> str:
     return f"s{cfg.seed:03d}-2026-01-{(i % 28) + 1:02d}-10-00-00+0000"
 
 
-def _imwrite_atomic(path: Path, image: np.ndarray, params: Optional[list] = None) -> None:
+def imwrite_atomic(path: Path, image: np.ndarray, params: Optional[list] = None) -> None:
     import cv2
 
     ok, buf = cv2.imencode(path.suffix, image, params or [])
@@ -80,7 +80,7 @@ def _imwrite_atomic(path: Path, image: np.ndarray, params: Optional[list] = None
     write_bytes_atomic(path, buf.tobytes())
 
 
-def _npy_atomic(path: Path, arr: np.ndarray) -> None:
+def npy_atomic(path: Path, arr: np.ndarray) -> None:
     # .npy, not .npz: a zip member carries the time of writing, and the same seed must give the same bytes
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
@@ -112,7 +112,7 @@ def _map_mask(world: World, path: Path) -> None:
     road_rows = np.abs(y_global - off[1]) <= world.road_half
     road_cols = (x_global - off[0] >= x0) & (x_global - off[0] <= x1)
     img = (road_rows[:, None] & road_cols[None, :]).astype(np.uint8) * 255
-    _imwrite_atomic(path, img)
+    imwrite_atomic(path, img)
 
 
 def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, progress: Optional[Callable[[], None]] = None) -> Tuple[SceneRecord, dict, Dict[str, float]]:
@@ -163,7 +163,7 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
             sweep = cast_lidar(caster, lidar_to_global, dirs, ring, dynamic(t), world.noise_rate, cfg.ego_returns, rng)
         with stage("writing files"):
             write_bytes_atomic(paths.dataroot / rel, sweep.points.astype("<f4").tobytes())
-            _npy_atomic(paths.truth / "lidar" / f"{name}.npy", np.stack([sweep.flags, sweep.cls], axis=1))
+            npy_atomic(paths.truth / "lidar" / f"{name}.npy", np.stack([sweep.flags, sweep.cls], axis=1))
         et, er = ego_record(t)
         return SampleDataRecord(LIDAR_CHANNEL, ts(t), rel, key, et, er), sweep, lidar_to_global
 
@@ -185,10 +185,10 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
             stem = f"{log}__{cam.channel}__{ts(t_key)}"
             rel = f"samples/{cam.channel}/{stem}.jpg"
             with stage("writing files"):
-                _imwrite_atomic(paths.dataroot / rel, image.rgb[:, :, ::-1], [1, cfg.jpeg_quality])  # cv2.IMWRITE_JPEG_QUALITY
-                _imwrite_atomic(paths.truth / "cameras" / cam.channel / f"{stem}_class.png", image.cls)
+                imwrite_atomic(paths.dataroot / rel, image.rgb[:, :, ::-1], [1, cfg.jpeg_quality])  # cv2.IMWRITE_JPEG_QUALITY
+                imwrite_atomic(paths.truth / "cameras" / cam.channel / f"{stem}_class.png", image.cls)
                 depth_cm = np.clip(np.round(image.depth * 100.0), 0, 65535).astype(np.uint16)
-                _imwrite_atomic(paths.truth / "cameras" / cam.channel / f"{stem}_depth.png", depth_cm)
+                imwrite_atomic(paths.truth / "cameras" / cam.channel / f"{stem}_depth.png", depth_cm)
             et, er = ego_record(t_key)
             key_data[cam.channel] = SampleDataRecord(cam.channel, ts(t_key), rel, True, et, er, cam.width, cam.height)
         with stage("labels"):
@@ -222,16 +222,6 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
     return scene, truth, dict(seconds)
 
 
-def _worker(args):
-    cfg, index, out, threads, queue = args
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
-    def tick():
-        queue.put(1)
-
-    return generate_scene(cfg, index, Path(out), threads, tick)
-
-
 def prepare_output(out: Path, overwrite: bool) -> None:
     """Refuse to write into a directory that holds something else; clear our own earlier output (a
     SemanticKITTI-layout synth output in the same directory is kept, so both layouts sit side by side)."""
@@ -258,29 +248,9 @@ def generate(cfg: SynthConfig, out: Path, overwrite: bool = False, show_progress
     out = Path(out)
     prepare_output(out, overwrite)
     paths = paths_for(out)
-    results: Dict[int, Tuple[SceneRecord, dict, Dict[str, float]]] = {}
     bar = tqdm(total=cfg.scenes * cfg.frames, unit="frame", desc="synth", disable=not show_progress, dynamic_ncols=True)
-    workers = min(cfg.workers, cfg.scenes)
-    if workers <= 1:
-        for i in range(cfg.scenes):
-            results[i] = generate_scene(cfg, i, out, 0, lambda: bar.update(1))
-    else:
-        ctx = mp.get_context("spawn")
-        with ctx.Manager() as manager:
-            queue = manager.Queue()
-            with ctx.Pool(workers) as pool:
-                pending = pool.map_async(_worker, [(cfg, i, str(out), 1, queue) for i in range(cfg.scenes)])
-                done = 0
-                while done < cfg.scenes * cfg.frames:
-                    try:
-                        queue.get(timeout=1.0)
-                        done += 1
-                        bar.update(1)
-                    except Exception:
-                        if pending.ready():
-                            break
-                for i, r in enumerate(pending.get()):
-                    results[i] = r
+    results: List[Tuple[SceneRecord, dict, Dict[str, float]]] = run_scenes(
+        generate_scene, cfg, out, cfg.scenes, cfg.workers, bar, cfg.scenes * cfg.frames)
     bar.close()
     scenes = [results[i][0] for i in range(cfg.scenes)]
     truths = [results[i][1] for i in range(cfg.scenes)]

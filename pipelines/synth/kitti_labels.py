@@ -2,7 +2,7 @@
 
 As labels.py does for the nuScenes grid: surfaces are sampled densely, a voxel takes the raw id of the
 highest-priority sample in it (small things over large, things over stuff), and the solids that
-``fill`` selects are filled from analytic inside tests (labels.py's `_fill_solid`).
+``fill`` selects are filled from analytic inside tests (labels.py's `fill_solid`).
 
 The 0.2 m voxels need denser samples than nuScenes' 0.5 m ones (every 0.1 m here, half a voxel, so
 that no voxel a surface crosses goes without one). Sampling a whole street that densely would cost
@@ -20,7 +20,7 @@ from tacocc.geometry import invert_transform
 from tacocc.grid import GridSpec
 
 from .kitti_world import KittiWorld
-from .labels import _fill_solid
+from .labels import fill_solid
 from .meshes import Mesh, sample_surface
 from .world import Solid
 
@@ -119,7 +119,7 @@ class KittiLabeler:
         lin = [np.ravel_multi_index(idx[inside].T, self.grid.shape)]
         rank = [_RANK[K[inside]]]
         for s in self._solids_at(t):
-            li = _fill_solid(s, g2v, self.grid)
+            li = fill_solid(s, g2v, self.grid)
             if len(li):
                 lin.append(li)
                 rank.append(np.full(len(li), _RANK[s.cls]))

@@ -31,8 +31,6 @@ in kitti_world.py. Voxel semantics and the observation approximation: kitti_visi
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
-import os
 import shutil
 import time
 from collections import defaultdict
@@ -46,10 +44,11 @@ from tacocc.grid import semantickitti_grid
 from tacocc.io import write_bytes_atomic, write_text_atomic
 from tacocc.semantickitti import format_calib, write_packed, write_raw_label
 
-from .generate import _imwrite_atomic, _npy_atomic
+from .generate import imwrite_atomic, npy_atomic
 from .kitti_config import SCAN_INTERVAL, SCANS_PER_FRAME, KittiSynthConfig, scan_name, sequence_name
 from .kitti_rig import KittiPoses, calib_matrices, camera2, hdl64_ray_directions
 from .kitti_world import NUSCENES_TO_RAW, TRAFFIC_SIGN, TRUNK, POLE, kitti_world
+from .scene_pool import run_scenes
 from .world import build_world
 
 KITTI_DIR = "semantickitti"
@@ -109,12 +108,12 @@ def generate_sequence(cfg: KittiSynthConfig, index: int, out: Path, threads: int
                                   world.sun_direction, rng)
         with stage("writing files"):
             write_bytes_atomic(root / "velodyne" / f"{name}.bin", scan.points.astype("<f4").tobytes())
-            _npy_atomic(truth_root / "velodyne" / f"{name}.npy", np.stack([scan.flags, scan.raw], axis=1))
-            _imwrite_atomic(root / "image_2" / f"{name}.png", image.rgb[:, :, ::-1])
+            npy_atomic(truth_root / "velodyne" / f"{name}.npy", np.stack([scan.flags, scan.raw], axis=1))
+            imwrite_atomic(root / "image_2" / f"{name}.png", image.rgb[:, :, ::-1])
             cls = np.where(image.cls == 255, 0, image.cls).astype(np.uint8)  # raw 0 'unlabeled' for the sky
-            _imwrite_atomic(truth_root / "image_2" / f"{name}_class.png", cls)
+            imwrite_atomic(truth_root / "image_2" / f"{name}_class.png", cls)
             depth_cm = np.clip(np.round(image.depth * 100.0), 0, 65535).astype(np.uint16)
-            _imwrite_atomic(truth_root / "image_2" / f"{name}_depth.png", depth_cm)
+            imwrite_atomic(truth_root / "image_2" / f"{name}_depth.png", depth_cm)
         if s % SCANS_PER_FRAME == 0:
             labelled.append((s, t, V, scan.points[:, :3].astype(np.float64)))
         tick()
@@ -155,12 +154,6 @@ def generate_sequence(cfg: KittiSynthConfig, index: int, out: Path, threads: int
     return truth, dict(seconds)
 
 
-def _worker(args):
-    cfg, index, out, threads, queue = args
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    return generate_sequence(cfg, index, Path(out), threads, lambda: queue.put(1))
-
-
 def prepare_output(out: Path, overwrite: bool) -> None:
     """Refuse a directory that holds something else; clear this layout's earlier output only (a
     nuScenes-layout synth output in the same directory is kept, so both layouts can sit side by side)."""
@@ -192,28 +185,8 @@ def generate_semantickitti(cfg: KittiSynthConfig, out: Path, overwrite: bool = F
     prepare_output(out, overwrite)
     per_scene = cfg.scans + cfg.frames  # ticks: every scan rendered, every labelled frame voxelized
     bar = tqdm(total=cfg.scenes * per_scene, unit="step", desc="synth semantickitti", disable=not show_progress, dynamic_ncols=True)
-    results: Dict[int, Tuple[dict, Dict[str, float]]] = {}
-    workers = min(cfg.workers, cfg.scenes)
-    if workers <= 1:
-        for i in range(cfg.scenes):
-            results[i] = generate_sequence(cfg, i, out, 0, lambda: bar.update(1))
-    else:
-        ctx = mp.get_context("spawn")
-        with ctx.Manager() as manager:
-            queue = manager.Queue()
-            with ctx.Pool(workers) as pool:
-                pending = pool.map_async(_worker, [(cfg, i, str(out), 1, queue) for i in range(cfg.scenes)])
-                done = 0
-                while done < cfg.scenes * per_scene:
-                    try:
-                        queue.get(timeout=1.0)
-                        done += 1
-                        bar.update(1)
-                    except Exception:
-                        if pending.ready():
-                            break
-                for i, r in enumerate(pending.get()):
-                    results[i] = r
+    results: List[Tuple[dict, Dict[str, float]]] = run_scenes(
+        generate_sequence, cfg, out, cfg.scenes, cfg.workers, bar, cfg.scenes * per_scene)
     bar.close()
     seconds: Dict[str, float] = defaultdict(float)
     for i in range(cfg.scenes):

@@ -1,9 +1,8 @@
-"""`python -m pipelines.synth.kitti_summary DIR`: a short summary of a synthetic SemanticKITTI dataset."""
+"""A short summary of a synthetic SemanticKITTI dataset (`python -m pipelines.synth.summary DIR` prints it)."""
 
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -54,18 +53,3 @@ def format_kitti_summary(out: Path) -> str:
     lines.append(f"  {size / 1e6:.1f} MB on disk")
     return "\n".join(lines)
 
-
-def main() -> int:
-    if len(sys.argv) != 2:
-        print("usage: python -m pipelines.synth.kitti_summary DIR", file=sys.stderr)
-        return 2
-    try:
-        print(format_kitti_summary(Path(sys.argv[1])))
-    except FileNotFoundError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -69,7 +69,7 @@ class LabelVoxelizer:
         lin = [np.ravel_multi_index(idx[inside].T, self.grid.shape)]
         rank = [_PRIORITY[K[inside]]]
         for s in self._solids_at(t):
-            li = _fill_solid(s, g2l, self.grid)
+            li = fill_solid(s, g2l, self.grid)
             if len(li):
                 lin.append(li)
                 rank.append(np.full(len(li), _PRIORITY[s.cls]))
@@ -86,7 +86,7 @@ def _resolve(lin: np.ndarray, rank: np.ndarray, shape: Tuple[int, int, int]) -> 
     return dense.reshape(shape)
 
 
-def _fill_solid(s: Solid, g2l: np.ndarray, grid: GridSpec) -> np.ndarray:
+def fill_solid(s: Solid, g2l: np.ndarray, grid: GridSpec) -> np.ndarray:
     """Linear indices of the grid voxels whose centres lie inside the solid (world frame -> lidar frame)."""
     half = s.size / 2.0 if s.kind == "box" else s.size
     corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half

@@ -47,10 +47,16 @@ def format_summary(out: Path) -> str:
 
 def main() -> int:
     if len(sys.argv) != 2:
-        print("usage: python -m pipelines.synth.summary DIR", file=sys.stderr)
+        print("usage: python -m pipelines.synth.summary DIR   (either layout)", file=sys.stderr)
         return 2
     try:
-        print(format_summary(Path(sys.argv[1])))
+        out = Path(sys.argv[1])
+        if (out / "semantickitti_synth.json").is_file() and not (out / "synth_config.json").is_file():
+            from .kitti_summary import format_kitti_summary
+
+            print(format_kitti_summary(out))
+        else:
+            print(format_summary(out))
     except FileNotFoundError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -23,6 +23,9 @@ from ..io import atomic_path, write_text_atomic
 from .schema import CACHE_FORMAT_VERSION, SCHEMA
 
 COMPRESSION = "zstd"
+# Dictionary encoding pays only for short repeated strings; on the binary blobs (points, images) it only
+# hashes megabytes per row before falling back to plain encoding.
+DICTIONARY_COLUMNS = ("sample_token", "scene_token", "scene_name", "split", "labelset", "camera_names", "target_scene")
 
 
 def shard_name(index: int) -> str:
@@ -77,7 +80,8 @@ def write_shard(cache_dir: Path, index: int, rows: Sequence[Dict[str, object]], 
     table = pa.Table.from_pylist(list(rows), schema=SCHEMA)
     final = cache_dir / f"{name}.parquet"
     with atomic_path(final) as tmp:
-        pq.write_table(table, tmp, compression=COMPRESSION, row_group_size=max(1, row_group_size), write_statistics=False)
+        pq.write_table(table, tmp, compression=COMPRESSION, row_group_size=max(1, row_group_size), write_statistics=False,
+                       use_dictionary=list(DICTIONARY_COLUMNS))
     record = ShardRecord(index, final.name, len(rows), [str(r["sample_token"]) for r in rows], final.stat().st_size, file_sha256(final), list(skipped))
     write_text_atomic(cache_dir / f"{name}.json", record.to_json())
     return record

@@ -250,6 +250,26 @@ def test_bad_input_is_named_and_skippable(case, synth_dir, tmp_path, capsys):
     assert len(CacheDataset(tmp_path / "skip")) == 2
 
 
+def test_bad_input_with_two_workers(synth_dir, tmp_path, capsys):
+    """Workers build whole shards; a bad sample still stops the run (or is skipped) the same way."""
+    root = _broken_copy(synth_dir, tmp_path)
+    files = _val_files(root)
+    token = _keyframe(files, "LIDAR_TOP")["sample_token"]
+    CASES["truncated pcd"](root, files)
+    base = ["nuscenes", "--dataroot", str(root / "nuscenes"), "--occ-root", str(root / "occupancy"), "--splits", "val", "--quiet",
+            "--samples-per-shard", "1", "--workers", "2"]
+    assert run_cli([*base, "--out", str(tmp_path / "stop")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()[0]
+    assert "not a multiple of 20" in err and token in err
+    assert not (tmp_path / "stop" / "shard-00002.json").exists() and not (tmp_path / "stop" / "manifest.json").exists()
+    assert run_cli([*base, "--out", str(tmp_path / "skip"), "--on-error", "skip"]) == 0
+    m = json.loads((tmp_path / "skip" / "manifest.json").read_text())
+    assert m["counts"]["written"] == 2 and [s["token"] for s in m["skipped"]] == [token]
+    # the same bytes as one worker
+    assert run_cli([*base[:-2], "--out", str(tmp_path / "one"), "--on-error", "skip"]) == 0
+    assert digest(tmp_path / "skip") == digest(tmp_path / "one")
+
+
 def test_bad_arguments(synth_dir, tmp_path, capsys):
     with pytest.raises(SystemExit):
         run_cli(prep_args(synth_dir, tmp_path / "x", "--shard-index", "2", "--num-shards", "2"))

@@ -1,0 +1,45 @@
+"""Generating scenes one by one or in a process pool, with one progress bar fed by every worker.
+
+Both layouts (nuScenes, SemanticKITTI) use it: ``generate_one(cfg, index, out, threads, tick)`` writes
+scene ``index`` and calls ``tick()`` after each unit of work; results come back in scene order, so the
+output does not depend on the number of workers.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from pathlib import Path
+from typing import Any, Callable, List
+
+GenerateOne = Callable[[Any, int, Path, int, Callable[[], None]], Any]
+
+
+def _worker(args):
+    generate_one, cfg, index, out, threads, queue = args
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    return generate_one(cfg, index, Path(out), threads, lambda: queue.put(1))
+
+
+def run_scenes(generate_one: GenerateOne, cfg: Any, out: Path, scenes: int, workers: int, bar, ticks: int) -> List[Any]:
+    """``[generate_one(cfg, i, out, threads, tick) for i in range(scenes)]``, in ``workers`` spawned
+    processes (one thread each) when ``workers > 1``; ``bar`` (a tqdm) advances by ``ticks`` in all.
+    ``generate_one`` must be a module-level function (it is pickled by reference)."""
+    workers = min(workers, scenes)
+    if workers <= 1:
+        return [generate_one(cfg, i, Path(out), 0, lambda: bar.update(1)) for i in range(scenes)]
+    ctx = mp.get_context("spawn")
+    with ctx.Manager() as manager:
+        queue = manager.Queue()
+        with ctx.Pool(workers) as pool:
+            pending = pool.map_async(_worker, [(generate_one, cfg, i, str(out), 1, queue) for i in range(scenes)])
+            done = 0
+            while done < ticks:
+                try:
+                    queue.get(timeout=1.0)
+                    done += 1
+                    bar.update(1)
+                except Exception:  # queue.Empty, or the manager going away with a failed worker
+                    if pending.ready():
+                        break
+            return list(pending.get())
