@@ -62,7 +62,7 @@ def floor_pass_2(tasks) -> float:
 
 def stage_pass(tasks, cfg) -> dict:
     """Seconds per stage of `process_sample`, run stage by stage on one core."""
-    from pipelines.cameras import camera_matrices, read_image, resize_image
+    from pipelines.cameras import ImageGeometry, camera_matrices, decode_factor, read_image, resize_image
     from pipelines.lidar import aggregate_refs, denoise, voxelize
     from pipelines.sky import sky_mask
     from tacocc.cache.codec import encode_jpeg
@@ -85,16 +85,17 @@ def stage_pass(tasks, cfg) -> dict:
         sec["lidar: voxelize"] += t3 - t2
         for c in t.cameras:
             a = time.perf_counter()
-            rgb = read_image(c.path, t.token)
+            r = decode_factor(c.width, c.height, cfg.image_width, cfg.image_height)
+            rgb = read_image(c.path, t.token, r)  # as process_sample: at 1/r scale when that still covers the target
             b = time.perf_counter()
             small, geo = resize_image(rgb, (cfg.image_width, cfg.image_height), cfg.crop)
-            camera_matrices(c, t.keyframe, geo, (rgb.shape[1], rgb.shape[0]))
+            camera_matrices(c, t.keyframe, ImageGeometry(geo.scale / r, geo.crop_top), (rgb.shape[1] * r, rgb.shape[0] * r))
             cc = time.perf_counter()
             sky_mask(small, cfg.sky)
             d = time.perf_counter()
             encode_jpeg(small, cfg.jpeg_quality)
             e = time.perf_counter()
-            sec["cameras: decode"] += b - a
+            sec["cameras: decode (at 1/r scale)"] += b - a
             sec["cameras: resize"] += cc - b
             sec["cameras: sky mask"] += d - cc
             sec["cameras: encode"] += e - d
@@ -139,7 +140,7 @@ def main() -> None:
         data = tmp / "synth"
         w, h = (int(v) for v in args.image_size.lower().split("x"))
         generate(SynthConfig(scenes=2, frames=8, sweeps=9, workers=2, image_width=w, image_height=h), data, show_progress=False)
-    cfg = tiny()
+    cfg = replace(tiny(), samples_per_shard=4)  # 4 shards of 16 keyframes: work for 2 workers
     base_cfg = replace(cfg, lidar=replace(cfg.lidar, outlier_search="open3d"))
     configs = [("", cfg)] + ([] if args.no_baseline else [(", baseline: open3d search", base_cfg)])
     dataroot, occ = data / "nuscenes", data / "occupancy"

@@ -37,14 +37,28 @@ class ImageGeometry:
         return ImageGeometry(scale, top)
 
 
-def read_image(path: str, token: str) -> np.ndarray:
-    """(H, W, 3) uint8 RGB; a missing or corrupt JPEG is an error naming the file and sample."""
+_REDUCED_FLAGS = {1: "IMREAD_COLOR", 2: "IMREAD_REDUCED_COLOR_2", 4: "IMREAD_REDUCED_COLOR_4", 8: "IMREAD_REDUCED_COLOR_8"}
+
+
+def decode_factor(src_w: int, src_h: int, dst_w: int, dst_h: int) -> int:
+    """The largest r in 1, 2, 4, 8 that divides the file's size and still leaves at least the target's
+    width and height: the JPEG is then decoded at 1/r scale (libjpeg's scaled IDCT averages each r x r
+    block, which is what an area resize does), several times faster than a full decode and resize."""
+    for r in (8, 4, 2):
+        if src_w % r == 0 and src_h % r == 0 and src_w // r >= dst_w and src_h // r >= dst_h:
+            return r
+    return 1
+
+
+def read_image(path: str, token: str, reduce: int = 1) -> np.ndarray:
+    """(H, W, 3) uint8 RGB (``reduce`` = r: the image at 1/r of its size); a missing or corrupt image is
+    an error naming the file and sample."""
     import cv2
 
     p = Path(path)
     if not p.is_file():
         raise DataError(p, "image file not found", token)
-    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    img = cv2.imread(str(p), getattr(cv2, _REDUCED_FLAGS[reduce]))
     if img is None:
         raise DataError(p, "corrupt or unreadable image", token)
     return img[:, :, ::-1]

@@ -28,7 +28,7 @@ from tacocc.occupancy import load_occupancy
 from tacocc.semantickitti import load_ssc_labels
 from tacocc.targets import assign, target_counts
 
-from .cameras import camera_matrices, read_image, resize_image
+from .cameras import ImageGeometry, camera_matrices, decode_factor, read_image, resize_image
 from .lidar import aggregate_refs, denoise, voxelize
 from .nuscenes_reader import SampleTask
 from .prep_config import PrepConfig
@@ -46,9 +46,14 @@ def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
 
     images, masks, Ks, l2c, l2i = [], [], [], [], []
     for cam in task.cameras:
-        rgb = read_image(cam.path, task.token)
+        # a JPEG much larger than the target is decoded at 1/r scale when the tables give its size
+        r = decode_factor(cam.width, cam.height, cfg.image_width, cfg.image_height) if cam.width > 0 else 1
+        rgb = read_image(cam.path, task.token, r)
+        if r > 1 and rgb.shape[:2] != (cam.height // r, cam.width // r):  # the file is not the size the tables say
+            r, rgb = 1, read_image(cam.path, task.token)
         small, geo = resize_image(rgb, (cfg.image_width, cfg.image_height), cfg.crop)
-        K, lidar_to_cam, lidar_to_img = camera_matrices(cam, task.keyframe, geo, (rgb.shape[1], rgb.shape[0]))
+        geo = ImageGeometry(geo.scale / r, geo.crop_top)  # relative to the file's full size
+        K, lidar_to_cam, lidar_to_img = camera_matrices(cam, task.keyframe, geo, (rgb.shape[1] * r, rgb.shape[0] * r))
         images.append(encode_jpeg(small, cfg.jpeg_quality))
         masks.append(encode_mask(sky_mask(small, cfg.sky)))
         Ks.append(K)

@@ -33,6 +33,7 @@ class LossConfig:
     lovasz: bool = True
     scal: bool = False  # MonoScene's geo/sem scal terms
     coarse_weight: float = 0.5  # the head's coarse stage, supervised at its own resolution
+    coarse_labels: str = "nearest"  # how labels reach the coarse grid: "nearest" or "occupied" (head.downsample_labels)
     depth_weight: float = 0.0  # LSS depth supervised by the lidar (0: off)
     lambda_pc: float = 0.2  # the paper's total loss: (1 - lambda) L_occ + lambda L_pc
     class_weights: bool = True  # CE weights from the training split's label frequencies
@@ -115,7 +116,8 @@ def kitti() -> TACOccConfig:
         replace(tiny_lidar_branch(), pc_range=grid.pc_range, out_shape=(64, 64, 8), channels=(16, 32, 32), out_channels=c),
         FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4)),
         HeadConfig(channels=32, blocks=1, cascade_ratio=4, fine_hidden=64),
-        LossConfig(),
+        # nearest sampling of 4 x 4 x 4 blocks misses most of a 0.2 m thick road; keep every occupied block
+        LossConfig(coarse_labels="occupied"),
         labelset=SEMANTICKITTI,
     )
 
@@ -130,7 +132,7 @@ def kitti_paper() -> TACOccConfig:
         replace(paper_lidar_branch(), pc_range=grid.pc_range, out_channels=c),
         FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4), hidden=128),
         HeadConfig(channels=128, blocks=3, cascade_ratio=2, fine_hidden=128),
-        LossConfig(),
+        LossConfig(coarse_labels="occupied"),
         paper_rendering(),
         labelset=SEMANTICKITTI,
     )

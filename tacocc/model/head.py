@@ -53,9 +53,37 @@ class _ResBlock3d(nn.Module):
         return F.relu(x + self.norm2(self.conv2(y)), inplace=True)
 
 
-def downsample_labels(labels: Tensor, shape: Tuple[int, int, int]) -> Tensor:
-    """(B, X, Y, Z) labels -> (B, *shape) by nearest sampling (for supervising a coarser grid)."""
-    return F.interpolate(labels[:, None].float(), size=shape, mode="nearest")[:, 0].long()
+COARSE_LABEL_RULES = ("nearest", "occupied")
+
+
+def downsample_labels(labels: Tensor, shape: Tuple[int, int, int], rule: str = "nearest", num_classes: int = NUM_CLASSES) -> Tensor:
+    """(B, X, Y, Z) labels -> (B, *shape) for supervising a coarser grid.
+
+    ``nearest``: one voxel of each block (nearest sampling). ``occupied``: a block is occupied when any
+    of its voxels is (its label: the most frequent occupied class, the lowest on a tie), else 255 when all
+    its voxels are ignore, else empty (0); as in MonoScene's SSC downsampling, but keeping every occupied
+    block, so that surfaces one fine voxel thick (SemanticKITTI's 0.2 m road) survive a cascade of 4.
+    """
+    if rule == "nearest":
+        return F.interpolate(labels[:, None].float(), size=shape, mode="nearest")[:, 0].long()
+    if rule != "occupied":
+        raise ValueError(f"coarse label rule must be one of {COARSE_LABEL_RULES}, got {rule!r}")
+    B, X, Y, Z = labels.shape
+    x, y, z = shape
+    if X % x or Y % y or Z % z:
+        raise ValueError(f"labels {tuple(labels.shape[1:])} do not split into blocks of {shape}")
+    rx, ry, rz = X // x, Y // y, Z // z
+    blocks = labels.reshape(B, x, rx, y, ry, z, rz).permute(0, 1, 3, 5, 2, 4, 6).reshape(-1, rx * ry * rz)
+    occupied = (blocks != EMPTY) & (blocks != IGNORE)
+    out = torch.where((blocks == IGNORE).all(1), IGNORE, EMPTY).to(labels.dtype)
+    rows = occupied.any(1).nonzero()[:, 0]
+    if len(rows):
+        sub, occ = blocks[rows], occupied[rows]
+        counts = torch.zeros(len(rows), num_classes, dtype=torch.int32, device=labels.device)
+        counts.scatter_add_(1, torch.where(occ, sub, 0).clamp(max=num_classes - 1), occ.to(torch.int32))
+        counts[:, EMPTY] = -1
+        out[rows] = counts.argmax(1).to(labels.dtype)  # argmax returns the first maximum: the lowest class
+    return out.reshape(B, x, y, z)
 
 
 def sample_fine(volume: Tensor, batch: Tensor, fine_idx: Tensor, fine_shape: Tuple[int, int, int]) -> Tensor:

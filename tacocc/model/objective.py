@@ -30,7 +30,8 @@ def training_loss(out: TACOccOutput, batch: Batch, cfg: LossConfig, class_weight
     terms = occupancy_loss(out.logits, batch.labels, class_weights, lovasz=cfg.lovasz, scal=cfg.scal)
     l_occ = terms.pop("total")
     if cfg.coarse_weight > 0:
-        coarse_labels = downsample_labels(batch.labels, tuple(out.head.coarse_logits.shape[2:]))
+        coarse_labels = downsample_labels(batch.labels, tuple(out.head.coarse_logits.shape[2:]), cfg.coarse_labels,
+                                          out.head.coarse_logits.shape[1])
         coarse = occupancy_loss(out.head.coarse_logits, coarse_labels, class_weights, lovasz=False)
         terms["coarse_ce"] = coarse["ce"]
         l_occ = l_occ + cfg.coarse_weight * coarse["ce"]

@@ -279,3 +279,30 @@ def test_bad_arguments(synth_dir, tmp_path, capsys):
     assert "not a directory" in capsys.readouterr().err
     assert run_cli(prep_args(synth_dir, tmp_path / "x", "--splits", "test")) == 1
     assert "no split 'test'" in capsys.readouterr().err
+
+
+def test_reduced_jpeg_decoding_keeps_the_geometry(synth_dir, nusc, monkeypatch):
+    """A target at 1/4 of the file's size is decoded at 1/4 scale (libjpeg's scaled IDCT): the same
+    intrinsics and matrices as a full decode and area resize, and nearly the same pixels."""
+    from dataclasses import replace
+
+    import pipelines.prep as prep
+    from pipelines.cameras import decode_factor
+    from pipelines.nuscenes_reader import build_tasks, read_splits
+    from pipelines.prep_config import tiny
+
+    assert decode_factor(1600, 900, 256, 144) == 4 and decode_factor(1600, 900, 400, 225) == 4
+    assert decode_factor(1600, 900, 800, 450) == 2 and decode_factor(1241, 376, 384, 112) == 1
+    assert decode_factor(320, 180, 256, 144) == 1 and decode_factor(320, 180, 80, 44) == 4
+    dataroot = synth_dir / "nuscenes"
+    task = build_tasks(nusc, read_splits(dataroot, "v1.0-trainval"), ["val"], synth_dir / "occupancy", 1)[0]
+    cfg = replace(tiny(), image_width=80, image_height=44)
+    fast = prep.process_sample(task, cfg)
+    monkeypatch.setattr(prep, "decode_factor", lambda *a: 1)
+    full = prep.process_sample(task, cfg)
+    for key in ("intrinsics", "lidar_to_camera", "lidar_to_image"):
+        assert fast[key] == full[key], key
+    from tacocc.cache.codec import decode_jpeg
+
+    a, b = (np.stack([decode_jpeg(x) for x in r["images"]]).astype(float) for r in (fast, full))
+    assert a.shape == (6, 44, 80, 3) and np.abs(a - b).mean() < 4.0

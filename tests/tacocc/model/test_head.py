@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from tacocc.model.head import CascadedOccupancyHead, HeadConfig, downsample_labels
@@ -69,3 +70,20 @@ def test_sample_fine_equals_full_trilinear_upsampling():
     b = torch.randint(0, 2, (40,))
     got = sample_fine(vol, b, idx, fine)
     assert torch.allclose(got, full[b, :, idx[:, 0], idx[:, 1], idx[:, 2]], atol=1e-12)
+
+
+def test_downsample_labels_keeps_every_occupied_block():
+    # one (4, 2, 2) volume into (2, 1, 1) blocks of 2 x 2 x 2, counted by hand
+    labels = torch.zeros(1, 4, 2, 2, dtype=torch.long)
+    labels[0, 0, 0, 0] = 9  # block 0: one road voxel among seven empty ones -> road (nearest would say empty)
+    labels[0, 2:, :, :] = 255  # block 1: all ignore -> 255
+    out = downsample_labels(labels, (2, 1, 1), "occupied", num_classes=20)
+    assert out[0, :, 0, 0].tolist() == [9, 255]
+    assert downsample_labels(labels, (2, 1, 1))[0, 0, 0, 0].item() in (0, 9)
+    # majority among the occupied voxels, the lowest class on a tie; ignore and empty do not vote
+    labels = torch.tensor([[1, 1, 4, 4], [4, 255, 0, 0]]).reshape(1, 2, 2, 2)
+    assert downsample_labels(labels, (1, 1, 1), "occupied")[0, 0, 0, 0].item() == 4
+    labels = torch.tensor([[1, 1, 4, 4], [255, 255, 0, 0]]).reshape(1, 2, 2, 2)
+    assert downsample_labels(labels, (1, 1, 1), "occupied")[0, 0, 0, 0].item() == 1
+    with pytest.raises(ValueError, match="coarse label rule"):
+        downsample_labels(labels, (1, 1, 1), "mode")
