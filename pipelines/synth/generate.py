@@ -27,7 +27,6 @@ import os
 import shutil
 import time
 from collections import defaultdict
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Tuple
@@ -42,7 +41,7 @@ from tacocc.occupancy import save_occupancy
 from .config import SynthConfig
 from .meshes import merge
 from .records import BoxRecord, MapRecord, SampleDataRecord, SampleRecord, SceneRecord
-from .scene_pool import run_scenes
+from .scene_pool import StageTimer, run_scenes
 from .rig import CAMERA_CHANNELS, LIDAR_CHANNEL, calibrations, lidar_ray_directions, lidar_to_ego, make_cameras
 from .world import KEYFRAME_INTERVAL, SWEEP_INTERVAL, World, build_world
 
@@ -120,13 +119,8 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
     from .labels import LabelVoxelizer
     from .render import RayCaster, cast_lidar, pixel_rays, render_camera
 
-    seconds: Dict[str, float] = defaultdict(float)
-
-    @contextmanager
-    def stage(name: str):
-        t0 = time.perf_counter()
-        yield
-        seconds[name] += time.perf_counter() - t0
+    timer = StageTimer()
+    seconds, stage = timer.seconds, timer
 
     paths = paths_for(out)
     rng = np.random.default_rng([cfg.seed, index])

@@ -34,7 +34,6 @@ import json
 import shutil
 import time
 from collections import defaultdict
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Tuple
 
@@ -48,7 +47,7 @@ from .generate import imwrite_atomic, npy_atomic
 from .kitti_config import SCAN_INTERVAL, SCANS_PER_FRAME, KittiSynthConfig, scan_name, sequence_name
 from .kitti_rig import KittiPoses, calib_matrices, camera2, hdl64_ray_directions
 from .kitti_world import NUSCENES_TO_RAW, TRAFFIC_SIGN, TRUNK, POLE, kitti_world
-from .scene_pool import run_scenes
+from .scene_pool import StageTimer, run_scenes
 from .world import build_world
 
 KITTI_DIR = "semantickitti"
@@ -69,13 +68,8 @@ def generate_sequence(cfg: KittiSynthConfig, index: int, out: Path, threads: int
     from .kitti_visibility import ObservationGrid, observed_voxels, occupied_voxels
     from .render import RayCaster, pixel_rays, render_camera
 
-    seconds: Dict[str, float] = defaultdict(float)
-
-    @contextmanager
-    def stage(name: str):
-        t0 = time.perf_counter()
-        yield
-        seconds[name] += time.perf_counter() - t0
+    timer = StageTimer()
+    seconds, stage = timer.seconds, timer
 
     tick = progress or (lambda: None)
     seq = sequence_name(index)

@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import time
+from collections import defaultdict
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable, List
+from typing import Any, Callable, Dict, Iterator, List
 
 GenerateOne = Callable[[Any, int, Path, int, Callable[[], None]], Any]
 
@@ -43,3 +46,16 @@ def run_scenes(generate_one: GenerateOne, cfg: Any, out: Path, scenes: int, work
                     if pending.ready():
                         break
             return list(pending.get())
+
+
+class StageTimer:
+    """Seconds per named stage of one scene: ``with timer("lidar"): ...`` adds to ``timer.seconds["lidar"]``."""
+
+    def __init__(self) -> None:
+        self.seconds: Dict[str, float] = defaultdict(float)
+
+    @contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        yield
+        self.seconds[name] += time.perf_counter() - t0
