@@ -196,12 +196,7 @@ class SemanticKittiLabels:
         if sequences:
             chosen = list(sequences)
         else:
-            splits = dict(kitti.DEFAULT_SPLITS)
-            if split_file is not None:
-                try:
-                    splits = json.loads(Path(split_file).read_text(encoding="utf-8"))
-                except (OSError, ValueError) as exc:
-                    raise DataError(split_file, f"cannot read the split file ({type(exc).__name__}: {exc})") from None
+            splits = kitti.read_splits(split_file)
             if split not in splits:
                 raise DataError(split_file, f"no split {split!r} (has: {', '.join(splits)})")
             chosen = list(splits[split])

@@ -10,7 +10,6 @@ frame, newest first, compensated with those poses; timestamps come from ``times.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
@@ -27,19 +26,8 @@ SCAN_INTERVAL_US = 100_000  # the HDL-64E turns at 10 Hz
 
 
 def read_split_file(path: Optional[Path]) -> Dict[str, List[str]]:
-    """``{"train": ["00", ...], "val": [...], "test": [...]}`` from a JSON file, or the SSC benchmark's split."""
-    if path is None:
-        return {k: list(v) for k, v in kitti.DEFAULT_SPLITS.items()}
-    path = Path(path)
-    try:
-        splits = json.loads(path.read_text())
-    except OSError as exc:
-        raise DataError(path, f"cannot read the split file ({exc.strerror or exc})") from None
-    except json.JSONDecodeError as exc:
-        raise DataError(path, f"not valid JSON ({exc})") from None
-    if not isinstance(splits, dict) or not all(isinstance(v, list) and all(isinstance(s, str) for s in v) for v in splits.values()):
-        raise DataError(path, "must map split names to lists of sequence names, e.g. {\"val\": [\"08\"]}")
-    return splits
+    """The split file (or the SSC benchmark's split): `tacocc.semantickitti.read_splits`."""
+    return kitti.read_splits(path)
 
 
 def _frames(seq_dir: Path) -> List[int]:

@@ -237,6 +237,23 @@ def format_calib(P: Dict[str, np.ndarray], Tr: np.ndarray) -> str:
     return "\n".join(lines) + "\n"
 
 
+def read_splits(path: Optional[PathLike] = None) -> Dict[str, list]:
+    """``{"train": ["00", ...], "val": [...], "test": [...]}`` from a JSON file, or the SSC benchmark's
+    split (:data:`DEFAULT_SPLITS`) when ``path`` is None."""
+    if path is None:
+        return {k: list(v) for k, v in DEFAULT_SPLITS.items()}
+    path = Path(path)
+    try:
+        splits = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise DataError(path, f"cannot read the split file ({exc.strerror or exc})") from None
+    except json.JSONDecodeError as exc:
+        raise DataError(path, f"not valid JSON ({exc})") from None
+    if not isinstance(splits, dict) or not all(isinstance(v, list) and all(isinstance(s, str) for s in v) for v in splits.values()):
+        raise DataError(path, "must map split names to lists of sequence names, e.g. {\"val\": [\"08\"]}")
+    return splits
+
+
 def frame_token(sequence: str, frame: int) -> str:
     """The sample token of a scan: ``"08_000125"`` (sequence, scan id)."""
     return f"{sequence}_{frame:06d}"

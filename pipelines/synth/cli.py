@@ -81,15 +81,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         )
     except ValueError as exc:
         parser.error(str(exc))
-    t0 = time.perf_counter()
-    try:
-        generate(cfg, args.out, overwrite=args.overwrite, show_progress=not args.quiet)
-    except ValueError as exc:
-        parser.exit(2, f"tacocc-prep synth: error: {exc}\n")
-    print(f"wrote {args.out} in {time.perf_counter() - t0:.1f} s")
-    if not args.quiet:
-        print(format_summary(args.out))
-    return 0
+    return _generate_and_report(generate, format_summary, cfg, args, parser)
 
 
 def _run_semantickitti(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -110,12 +102,17 @@ def _run_semantickitti(args: argparse.Namespace, parser: argparse.ArgumentParser
         )
     except ValueError as exc:
         parser.error(str(exc))
+    return _generate_and_report(generate_semantickitti, format_kitti_summary, cfg, args, parser)
+
+
+def _generate_and_report(generate, summary, cfg, args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    """Run one layout's generator; a bad --out is an error line, the summary follows unless --quiet."""
     t0 = time.perf_counter()
     try:
-        generate_semantickitti(cfg, args.out, overwrite=args.overwrite, show_progress=not args.quiet)
+        generate(cfg, args.out, overwrite=args.overwrite, show_progress=not args.quiet)
     except ValueError as exc:
         parser.exit(2, f"tacocc-prep synth: error: {exc}\n")
     print(f"wrote {args.out} in {time.perf_counter() - t0:.1f} s")
     if not args.quiet:
-        print(format_kitti_summary(args.out))
+        print(summary(args.out))
     return 0

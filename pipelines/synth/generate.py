@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
 from collections import defaultdict
 from dataclasses import dataclass
@@ -41,14 +40,13 @@ from tacocc.occupancy import save_occupancy
 from .config import SynthConfig
 from .meshes import merge
 from .records import BoxRecord, MapRecord, SampleDataRecord, SampleRecord, SceneRecord
-from .scene_pool import StageTimer, run_scenes
+from .scene_pool import LAYOUT_OUTPUTS, StageTimer, prepare_output, run_scenes
 from .rig import CAMERA_CHANNELS, LIDAR_CHANNEL, calibrations, lidar_ray_directions, lidar_to_ego, make_cameras
 from .world import KEYFRAME_INTERVAL, SWEEP_INTERVAL, World, build_world
 
 BASE_TIMESTAMP = 1_600_000_000_000_000  # microseconds
 ANNOTATION_RANGE = 60.0  # boxes are annotated when within this BEV distance of the ego
-MANAGED_DIRS = ("nuscenes", "occupancy", "ground_truth")
-CONFIG_FILE = "synth_config.json"
+CONFIG_FILE = LAYOUT_OUTPUTS["nuscenes"][1]
 
 
 @dataclass
@@ -216,23 +214,6 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
     return scene, truth, dict(seconds)
 
 
-def prepare_output(out: Path, overwrite: bool) -> None:
-    """Refuse to write into a directory that holds something else; clear our own earlier output (a
-    SemanticKITTI-layout synth output in the same directory is kept, so both layouts sit side by side)."""
-    from .kitti_layout import CONFIG_FILE as KITTI_CONFIG, MANAGED as KITTI_DIRS
-
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out}: exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()):
-        ours = any((out / d).exists() for d in MANAGED_DIRS + tuple(KITTI_DIRS) + (CONFIG_FILE, KITTI_CONFIG))
-        if not ours and not overwrite:
-            raise ValueError(f"--out {out}: directory is not empty and holds no synthetic dataset; pass --overwrite to write into it")
-        for d in MANAGED_DIRS:
-            shutil.rmtree(out / d, ignore_errors=True)
-        (out / CONFIG_FILE).unlink(missing_ok=True)
-    out.mkdir(parents=True, exist_ok=True)
-
-
 def generate(cfg: SynthConfig, out: Path, overwrite: bool = False, show_progress: bool = True) -> dict:
     """Generate the whole dataset; returns a summary dict (also the content of ``synth_config.json``)."""
     from tqdm import tqdm
@@ -240,7 +221,7 @@ def generate(cfg: SynthConfig, out: Path, overwrite: bool = False, show_progress
     from .nuscenes_tables import write_tables
 
     out = Path(out)
-    prepare_output(out, overwrite)
+    prepare_output(out, overwrite, "nuscenes")
     paths = paths_for(out)
     bar = tqdm(total=cfg.scenes * cfg.frames, unit="frame", desc="synth", disable=not show_progress, dynamic_ncols=True)
     results: List[Tuple[SceneRecord, dict, Dict[str, float]]] = run_scenes(

@@ -31,7 +31,6 @@ in kitti_world.py. Voxel semantics and the observation approximation: kitti_visi
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -47,13 +46,10 @@ from .generate import imwrite_atomic, npy_atomic
 from .kitti_config import SCAN_INTERVAL, SCANS_PER_FRAME, KittiSynthConfig, scan_name, sequence_name
 from .kitti_rig import KittiPoses, calib_matrices, camera2, hdl64_ray_directions
 from .kitti_world import NUSCENES_TO_RAW, TRAFFIC_SIGN, TRUNK, POLE, kitti_world
-from .scene_pool import StageTimer, run_scenes
+from .scene_pool import LAYOUT_OUTPUTS, StageTimer, prepare_output, run_scenes
 from .world import build_world
 
-KITTI_DIR = "semantickitti"
-TRUTH_DIR = "semantickitti_truth"
-CONFIG_FILE = "semantickitti_synth.json"
-MANAGED = (KITTI_DIR, TRUTH_DIR)
+(KITTI_DIR, TRUTH_DIR), CONFIG_FILE = LAYOUT_OUTPUTS["semantickitti"]
 
 
 def _matrix_line(T: np.ndarray) -> str:
@@ -148,23 +144,6 @@ def generate_sequence(cfg: KittiSynthConfig, index: int, out: Path, threads: int
     return truth, dict(seconds)
 
 
-def prepare_output(out: Path, overwrite: bool) -> None:
-    """Refuse a directory that holds something else; clear this layout's earlier output only (a
-    nuScenes-layout synth output in the same directory is kept, so both layouts can sit side by side)."""
-    from .generate import CONFIG_FILE as NUSCENES_CONFIG, MANAGED_DIRS as NUSCENES_DIRS
-
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out}: exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()):
-        ours = any((out / d).exists() for d in MANAGED + NUSCENES_DIRS + (CONFIG_FILE, NUSCENES_CONFIG))
-        if not ours and not overwrite:
-            raise ValueError(f"--out {out}: directory is not empty and holds no synthetic dataset; pass --overwrite to write into it")
-        for d in MANAGED:
-            shutil.rmtree(out / d, ignore_errors=True)
-        (out / CONFIG_FILE).unlink(missing_ok=True)
-    out.mkdir(parents=True, exist_ok=True)
-
-
 def class_table() -> dict:
     """The nuScenes-Occupancy -> raw SemanticKITTI table this layout uses (written with the config)."""
     return {"nuscenes_to_raw": dict(NUSCENES_TO_RAW), "tree_trunk": TRUNK, "pole": POLE, "sign_panel": TRAFFIC_SIGN,
@@ -176,7 +155,7 @@ def generate_semantickitti(cfg: KittiSynthConfig, out: Path, overwrite: bool = F
     from tqdm import tqdm
 
     out = Path(out)
-    prepare_output(out, overwrite)
+    prepare_output(out, overwrite, "semantickitti")
     per_scene = cfg.scans + cfg.frames  # ticks: every scan rendered, every labelled frame voxelized
     bar = tqdm(total=cfg.scenes * per_scene, unit="step", desc="synth semantickitti", disable=not show_progress, dynamic_ncols=True)
     results: List[Tuple[dict, Dict[str, float]]] = run_scenes(

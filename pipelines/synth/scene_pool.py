@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import shutil
 import time
 from collections import defaultdict
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterator, List
+from typing import Any, Callable, Dict, Iterator, List, Tuple
 
 GenerateOne = Callable[[Any, int, Path, int, Callable[[], None]], Any]
 
@@ -59,3 +60,28 @@ class StageTimer:
         t0 = time.perf_counter()
         yield
         self.seconds[name] += time.perf_counter() - t0
+
+
+# What each layout writes at the top of --out: its folders and its config file (written last: it marks
+# a finished run). Both layouts may share one --out.
+LAYOUT_OUTPUTS: Dict[str, Tuple[Tuple[str, ...], str]] = {
+    "nuscenes": (("nuscenes", "occupancy", "ground_truth"), "synth_config.json"),
+    "semantickitti": (("semantickitti", "semantickitti_truth"), "semantickitti_synth.json"),
+}
+
+
+def prepare_output(out: Path, overwrite: bool, layout: str) -> None:
+    """Refuse a directory that holds something other than synthetic datasets (unless ``overwrite``);
+    clear ``layout``'s earlier output only, keeping the other layout's."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        ours = any((out / name).exists() for dirs, config in LAYOUT_OUTPUTS.values() for name in dirs + (config,))
+        if not ours and not overwrite:
+            raise ValueError(f"--out {out}: directory is not empty and holds no synthetic dataset; pass --overwrite to write into it")
+        dirs, config = LAYOUT_OUTPUTS[layout]
+        for d in dirs:
+            shutil.rmtree(out / d, ignore_errors=True)
+        (out / config).unlink(missing_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
