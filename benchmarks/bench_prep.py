@@ -5,12 +5,15 @@ Issue target: within 2x of the floor on 2 cores.
 The baseline rows run the same prep with ``LidarConfig.outlier_search="open3d"`` (the previous outlier
 search; the same decisions, so the same cache bytes, which is checked), interleaved with ours.
 
-    python benchmarks/bench_prep.py [--data DIR] [--image-size 1600x900] [--workers 1 2] [--no-baseline]
+    python benchmarks/bench_prep.py [--data DIR] [--image-size 1600x900] [--workers 1 2] [--no-baseline] [--repeat 3]
     # DIR: a `tacocc-prep synth` output; default: generate one with nuScenes-sized cameras (1600x900:
     # the floor then decodes what a real keyframe's floor decodes; at 400x225 it is 16x smaller)
 
 The floor is measured in one process and in two (the JPEGs and files split between them), so that the
-2-worker prep row has a 2-core floor to compare with.
+2-worker prep row has a 2-core floor to compare with. Every process here keeps freed memory for reuse
+(``pipelines/malloc.py``), as prep's workers do; one more row runs 2 workers with glibc's default
+settings, to show what that saves. Each row runs ``--repeat`` times, interleaved, and its fastest run
+counts.
 """
 
 from __future__ import annotations
@@ -49,14 +52,27 @@ def _floor_part(paths) -> None:
         read_pcd_bin(path) if kind == "lidar" else cv2.imread(path, cv2.IMREAD_COLOR)
 
 
+def _floor_ready(barrier) -> None:
+    from pipelines.malloc import reuse_freed_memory
+
+    reuse_freed_memory()  # as prep's workers
+    _floor_part([])  # imports done
+    barrier.wait()
+
+
 def floor_pass_2(tasks) -> float:
-    """The same reads and decodes split over two processes (started before the clock)."""
+    """The same reads and decodes split over two processes. The clock starts once both workers have
+    started and imported what they use (``Pool()`` returns before that: timing from there would count
+    their start-up as reading)."""
     import multiprocessing as mp
 
     paths = [("lidar", s.path) for t in tasks for s in t.sweeps] + [("jpeg", c.path) for t in tasks for c in t.cameras]
-    with mp.get_context("spawn").Pool(2, initializer=_floor_part, initargs=([],)) as pool:
+    ctx = mp.get_context("spawn")
+    barrier = ctx.Barrier(3)
+    with ctx.Pool(2, initializer=_floor_ready, initargs=(barrier,)) as pool:
+        barrier.wait()
         t0 = time.perf_counter()
-        pool.map(_floor_part, [paths[0::2], paths[1::2]])
+        pool.map(_floor_part, [paths[0::2], paths[1::2]], chunksize=1)
         return time.perf_counter() - t0
 
 
@@ -126,6 +142,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--image-size", default="1600x900", help="camera size of the generated world (WxH)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the open3d-search rows")
+    ap.add_argument("--repeat", type=int, default=3, help="runs of every row, interleaved; the fastest counts")
     args = ap.parse_args()
     from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
     from pipelines.prep import run_prep
@@ -142,33 +159,67 @@ def main() -> None:
         generate(SynthConfig(scenes=2, frames=8, sweeps=9, workers=2, image_width=w, image_height=h), data, show_progress=False)
     cfg = replace(tiny(), samples_per_shard=4)  # 4 shards of 16 keyframes: work for 2 workers
     base_cfg = replace(cfg, lidar=replace(cfg.lidar, outlier_search="open3d"))
-    configs = [("", cfg)] + ([] if args.no_baseline else [(", baseline: open3d search", base_cfg)])
     dataroot, occ = data / "nuscenes", data / "occupancy"
     nusc = open_nuscenes(dataroot, "v1.0-trainval")
     tasks = build_tasks(nusc, read_splits(dataroot, "v1.0-trainval"), None, occ, cfg.lidar.nsweeps)
     n = len(tasks)
+    from pipelines.malloc import reuse_freed_memory
+
+    reuse_freed_memory()  # this process runs the floor and the 1-worker prep: both as prep's workers
     floor_pass(tasks)  # warm the page cache so both passes read from memory
-    floor = floor_pass(tasks)
-    floor2 = floor_pass_2(tasks)
-    rows = [("floor: read lidar files + decode JPEGs", floor), ("floor, split over 2 processes", floor2)]
-    for w in args.workers:
-        shards = []
-        for label, c in configs:  # ours, then the baseline, on the same warm machine
-            out = tmp / f"cache_{w}"
-            t0 = time.perf_counter()
-            run_prep(tasks, c, out, {"bench": True}, workers=w, show_progress=False)
-            rows.append((f"tacocc-prep nuscenes, {w} worker(s){label}", time.perf_counter() - t0))
-            shards.append(_shard_bytes(out))
-            shutil.rmtree(out)
-        if len(shards) == 2 and shards[0] != shards[1]:
-            raise SystemExit("the baseline wrote different shard bytes")
-    stages = stage_pass(tasks, cfg)
-    base_stages = {} if args.no_baseline else stage_pass(tasks, base_cfg)
+    # Every row runs --repeat times, the rows interleaved, and keeps its fastest run: the machines here
+    # are shared, and a neighbour's burst slows one run, never speeds one up.
+    best: dict = {}
+
+    def keep_best(name: str, seconds: float) -> None:
+        best[name] = min(best.get(name, float("inf")), seconds)
+
+    def time_prep(subset, c, w: int, reuse_memory: bool = True):
+        out = tmp / f"cache_{w}"
+        t0 = time.perf_counter()
+        run_prep(subset, c, out, {"bench": True}, workers=w, show_progress=False, reuse_memory=reuse_memory)
+        seconds = time.perf_counter() - t0
+        written = _shard_bytes(out)
+        shutil.rmtree(out)
+        return seconds, written
+
+    half = tasks[: n // 2]  # whole shards (samples_per_shard divides n / 2)
+    for _ in range(args.repeat):
+        keep_best("floor: read lidar files + decode JPEGs", floor_pass(tasks))
+        keep_best("floor, split over 2 processes", floor_pass_2(tasks))
+        for w in args.workers:
+            seconds, ours = time_prep(tasks, cfg, w)
+            keep_best(f"tacocc-prep nuscenes, {w} worker(s)", seconds)
+            keep_best(f"half: {w}", time_prep(half, cfg, w)[0])
+            if not args.no_baseline:  # the baseline, on the same warm machine
+                seconds, theirs = time_prep(tasks, base_cfg, w)
+                keep_best(f"tacocc-prep nuscenes, {w} worker(s), baseline: open3d search", seconds)
+                if theirs != ours:
+                    raise SystemExit("the baseline wrote different shard bytes")
+            if w > 1:  # fresh workers, so glibc's own settings can be had: what pipelines/malloc.py saves
+                seconds, theirs = time_prep(tasks, cfg, w, reuse_memory=False)
+                keep_best(f"tacocc-prep nuscenes, {w} worker(s), glibc's default malloc settings", seconds)
+                if theirs != ours:
+                    raise SystemExit("the malloc settings changed the shard bytes")
+    floor, floor2 = best["floor: read lidar files + decode JPEGs"], best["floor, split over 2 processes"]
+    rows = [(k, n / v) for k, v in best.items() if not k.startswith("half")]
+    # At scale the pool's start-up (spawning, imports, OpenCV's tables) is spread over hours: the
+    # keyframes the full run adds over the half run, divided by the time it adds.
+    rows += [(f"tacocc-prep nuscenes, {w} worker(s), at scale (start-up excluded)",
+              (n - len(half)) / max(best[f"tacocc-prep nuscenes, {w} worker(s)"] - best[f"half: {w}"], 1e-9))
+             for w in args.workers]
+    def fastest_stages(c) -> dict:
+        runs = [stage_pass(tasks, c) for _ in range(args.repeat)]
+        return {k: min(r[k] for r in runs) for k in runs[0]}
+
+    stages = fastest_stages(cfg)
+    base_stages = {} if args.no_baseline else fastest_stages(base_cfg)
     size = "x".join(str(v) for v in cv2.imread(tasks[0].cameras[0].path).shape[1::-1])
-    print(f"\nprep on {n} synthetic keyframes (10 lidar files, 6 cameras at {size} each -> 256x144), {os.cpu_count()} cpus")
-    print(f"{'':<64}{'s':>8}{'keyframes/s':>14}{'x floor':>9}{'x 2-process floor':>19}")
-    for name, s in rows:
-        print(f"{name:<64}{s:>8.2f}{n / s:>14.2f}{s / floor:>9.1f}{s / floor2:>19.1f}")
+    print(f"\nprep on {n} synthetic keyframes (10 lidar files, 6 cameras at {size} each -> 256x144), {os.cpu_count()} cpus, "
+          f"fastest of {args.repeat} runs")
+    print(f"{'':<76}{'keyframes/s':>14}{'x floor':>9}{'x 2-process floor':>19}")
+    for name, rate in rows:
+        print(f"{name:<76}{rate:>14.2f}{n / floor / rate:>9.1f}{n / floor2 / rate:>19.1f}")
     if not args.no_baseline:
         print("(the baseline's shards are byte-identical to ours)")
     total = sum(stages.values())

@@ -317,10 +317,11 @@ def voxelize(points: np.ndarray, cfg: LidarConfig = LidarConfig()) -> LidarVoxel
         used = np.ones(len(rows), bool)
         used[first_extra + np.arange(len(first_extra))] = False
         rows = rows[used]
-    chosen = np.take(pts, rows, axis=0)  # np.take: a few times faster than pts[rows] on rows of 5 floats
     features = np.empty((len(starts), C), dtype=np.float32)
     for c in range(C):  # bincount sums in float64, in input order, several times faster than np.add.at
-        features[:, c] = np.bincount(voxel_of, weights=chosen[:, c], minlength=len(starts)) / counts
+        # gathered column by column from contiguous float64 columns: no (N, C) row gather, no strided copy
+        column = cols[c] if c < 3 else pts[:, c].astype(np.float64)
+        features[:, c] = np.bincount(voxel_of, weights=np.take(column, rows), minlength=len(starts)) / counts
     _, Y, Z = shape
     uk = keys[starts]
     coords = np.stack([uk // (Y * Z), (uk // Z) % Y, uk % Z], axis=1).astype(np.int32)

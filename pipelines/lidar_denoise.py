@@ -182,14 +182,12 @@ def denoise_points(points: np.ndarray, cfg: LidarConfig, *, lidar_to_ego: np.nda
     # distance to the sweep's sensor is the distance to its origin in the keyframe frame, and a point in
     # the ego box is no farther from that sensor than the box's farthest corner.
     origin = to_key[:, :3, 3]
-    own2 = (x - np.take(origin[:, 0], files)) ** 2
-    own2 += (y - np.take(origin[:, 1], files)) ** 2
-    own2 += (z - np.take(origin[:, 2], files)) ** 2
-    drop(own2 < cfg.min_range ** 2, "too_close")
     lo, hi = ego_box(cfg)
     corners = np.stack(np.meshgrid(*zip(lo, hi), indexing="ij"), axis=-1).reshape(-1, 3)
     reach2 = (((corners[None] - calib[:, None, :3, 3]) ** 2).sum(axis=-1).max(axis=1)) * (1 + 1e-9) + 1e-9
-    near = np.flatnonzero((own2 <= np.take(reach2, files)) & (reason == KEPT))
+    own2, reach = _per_point_origin_tests(x, y, z, files, origin, reach2)
+    drop(own2 < cfg.min_range ** 2, "too_close")
+    near = np.flatnonzero(reach & (reason == KEPT))
     for f in np.unique(files[near]):
         rows = near[files[near] == f]
         ego = apply_transform(calib[f] @ invert_transform(to_key[f]), np.stack([x[rows], y[rows], z[rows]], axis=1))
@@ -219,6 +217,35 @@ def denoise_points(points: np.ndarray, cfg: LidarConfig, *, lidar_to_ego: np.nda
             iso = isolated_spherical(cx, cy, cz, dist, decide, cfg)
         reason[candidates[iso]] = 1 + REASONS.index("outlier")  # only points to decide can be isolated
     return DenoiseResult(reason == KEPT, reason)
+
+
+def _per_point_origin_tests(x: np.ndarray, y: np.ndarray, z: np.ndarray, files: np.ndarray, origin: np.ndarray,
+                            reach2: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """(N,) squared distance of each point to its sweep's sensor (``origin[files]``, (F, 3)) and whether it
+    is within ``reach2[files]`` of it. Aggregated sweeps come file by file, so the usual case works on
+    one slice per file with scalar origins; any other order gathers the origins per point (the same
+    float64 arithmetic, so the same values)."""
+    n = len(files)
+    if n and np.all(files[1:] >= files[:-1]):
+        bounds = np.searchsorted(files, np.arange(int(files[-1]) + 2))
+        own2, reach = np.empty(n), np.empty(n, bool)
+        for f in range(int(files[-1]) + 1):
+            s, e = bounds[f], bounds[f + 1]
+            if s == e:
+                continue
+            d = own2[s:e]
+            np.subtract(x[s:e], origin[f, 0], out=d)
+            d *= d
+            for c, o in ((y, origin[f, 1]), (z, origin[f, 2])):
+                t = c[s:e] - o
+                t *= t
+                d += t
+            np.less_equal(d, reach2[f], out=reach[s:e])
+        return own2, reach
+    own2 = (x - np.take(origin[:, 0], files)) ** 2
+    own2 += (y - np.take(origin[:, 1], files)) ** 2
+    own2 += (z - np.take(origin[:, 2], files)) ** 2
+    return own2, own2 <= np.take(reach2, files)
 
 
 def _in_box(x: np.ndarray, y: np.ndarray, z: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from tacocc.cache.codec import encode_array, encode_jpeg, encode_mask
+from tacocc.cache.codec import encode_array, encode_columns, encode_jpeg, encode_mask
 from tacocc.cache.manifest import merge_manifest, write_plan
 from tacocc.cache.shards import Skipped, finished_shard, write_empty_shard, write_shard
 from tacocc.errors import DataError
@@ -30,6 +30,7 @@ from tacocc.targets import assign, target_counts
 
 from .cameras import ImageGeometry, camera_matrices, decode_factor, read_image, resize_image
 from .lidar import aggregate_refs, denoise, voxelize
+from .malloc import reuse_freed_memory
 from .nuscenes_reader import SampleTask
 from .prep_config import PrepConfig
 from .sky import sky_mask
@@ -78,11 +79,11 @@ def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
         "split": task.split,
         "labelset": labelset.name,
         "timestamp": task.timestamp,
-        "points": encode_array(points, "<f4"),
+        "points": encode_columns(points, "<f4"),
         "num_points": len(points),
-        "voxel_coords": encode_array(vox.coords, "<i4"),
+        "voxel_coords": encode_columns(vox.coords, "<i4"),
         "voxel_counts": encode_array(vox.counts, "<i4"),
-        "voxel_features": encode_array(vox.features, "<f4"),
+        "voxel_features": encode_columns(vox.features, "<f4"),
         "num_voxels": len(vox.coords),
         "camera_names": [c.channel for c in task.cameras],
         "images": images,
@@ -159,9 +160,16 @@ def _shard_worker(args) -> ShardOutcome:
     return build_shard(Path(out), index, tasks, cfg, on_error, lambda: queue.put(1))
 
 
-def _init_worker() -> None:
-    # numpy's BLAS pool and open3d's fight on small machines (DESIGN.md)
+def _init_worker(reuse_memory: bool = True) -> None:
+    # numpy's BLAS pool and open3d's fight on small machines (DESIGN.md); the workers already use the
+    # cores, and OpenCV's own pool on 256-pixel images only adds hand-offs (resize and sky masks ran
+    # about 20% faster with one OpenCV thread per worker, measured on 2 cores)
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    import cv2
+
+    cv2.setNumThreads(1)
+    if reuse_memory:
+        reuse_freed_memory()
 
 
 # --- planning --------------------------------------------------------------------------------------
@@ -229,7 +237,14 @@ def _collect(pending, count: int, queue, bar) -> List[ShardOutcome]:
 
 
 def run_prep(tasks: Sequence[SampleTask], cfg: PrepConfig, out: Path, source: dict, workers: int = 1, num_shards: int = 1,
-             shard_index: int = 0, on_error: str = "stop", show_progress: bool = True) -> PrepResult:
+             shard_index: int = 0, on_error: str = "stop", show_progress: bool = True,
+             reuse_memory: bool = True) -> PrepResult:
+    """Build (or finish) the cache at ``out`` from ``tasks``; see the module docstring.
+
+    ``reuse_memory``: set the allocator of the processes that build shards (this one with
+    ``workers <= 1``) to keep freed memory for reuse (``pipelines/malloc.py``); the bytes written do
+    not depend on it.
+    """
     from tqdm import tqdm
 
     if not 0 <= shard_index < num_shards:
@@ -255,6 +270,8 @@ def run_prep(tasks: Sequence[SampleTask], cfg: PrepConfig, out: Path, source: di
     outcomes: List[ShardOutcome] = []
     try:
         if workers <= 1:
+            if reuse_memory:
+                reuse_freed_memory()  # process-wide, as in the pool's workers (pipelines/malloc.py)
             for i, shard_tasks in jobs:
                 outcomes.append(build_shard(out, i, shard_tasks, cfg, on_error, lambda: bar.update(1)))
                 if outcomes[-1].failed:
@@ -265,7 +282,7 @@ def run_prep(tasks: Sequence[SampleTask], cfg: PrepConfig, out: Path, source: di
             ctx = mp.get_context("spawn")
             with ctx.Manager() as manager:
                 queue = manager.Queue()
-                with ctx.Pool(workers, initializer=_init_worker) as pool:
+                with ctx.Pool(workers, initializer=_init_worker, initargs=(reuse_memory,)) as pool:
                     pending = pool.imap(_shard_worker, [(str(out), i, t, cfg, on_error, queue) for i, t in jobs])
                     outcomes = _collect(pending, len(jobs), queue, bar)
     finally:
@@ -276,5 +293,5 @@ def run_prep(tasks: Sequence[SampleTask], cfg: PrepConfig, out: Path, source: di
     written = len(outcomes)
     samples = sum(o.samples for o in outcomes)
     skipped_all = [s for o in outcomes for s in o.skipped]
-    manifest = merge_manifest(out)
+    manifest = merge_manifest(out, written={o.index for o in outcomes})
     return PrepResult(written, reused, samples, skipped_all, manifest, time.perf_counter() - t0)

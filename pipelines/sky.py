@@ -30,6 +30,7 @@ with no qualifying region gets an all-False mask. Measured on the synthetic worl
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Optional
 
@@ -123,6 +124,16 @@ def _design(h: int, w: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], -1)
 
 
+@functools.lru_cache(maxsize=8)
+def _grid_design(h: int, w: int) -> np.ndarray:
+    """(h * w, 6) float32 ``_design`` of every working pixel, row-major; read-only, shared by the fits and
+    residuals of every image of this working size (a keyframe's six cameras share one)."""
+    rows, cols = np.mgrid[0:h, 0:w].astype(np.float32)
+    design = _design(h, w, rows.ravel(), cols.ravel())
+    design.flags.writeable = False
+    return design
+
+
 def _least_squares(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     # normal equations: 6 unknowns, a few thousand rows; a tiny ridge keeps a one-row seed solvable
     AtA = A.T @ A
@@ -133,11 +144,10 @@ def _least_squares(A: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _fit_model(lab: np.ndarray, region: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
     """(6, 3) polynomial coefficients fitted to ``lab`` over ``region``, refitted on its inliers."""
     h, w = region.shape
-    rows, cols = np.nonzero(region)
-    stride = max(1, rows.size // cfg.max_fit_pixels)
-    rows, cols = rows[::stride], cols[::stride]
-    A = _design(h, w, rows.astype(np.float32), cols.astype(np.float32)).astype(np.float64)
-    b = lab[rows, cols].astype(np.float64)
+    pixels = np.flatnonzero(region)  # row-major, as np.nonzero
+    pixels = pixels[:: max(1, pixels.size // cfg.max_fit_pixels)]
+    A = _grid_design(h, w)[pixels].astype(np.float64)
+    b = lab.reshape(h * w, -1)[pixels].astype(np.float64)
     coef = _least_squares(A, b)
     for _ in range(cfg.robust_iterations):
         keep = np.linalg.norm(A @ coef - b, axis=1) < cfg.model_tolerance
@@ -150,9 +160,9 @@ def _fit_model(lab: np.ndarray, region: np.ndarray, cfg: SkyMaskConfig) -> np.nd
 def _residual(lab: np.ndarray, coef: np.ndarray) -> np.ndarray:
     """(h, w) Lab distance of every pixel to the model."""
     h, w = lab.shape[:2]
-    rows, cols = np.mgrid[0:h, 0:w].astype(np.float32)
-    pred = (_design(h, w, rows.ravel(), cols.ravel()) @ coef).reshape(h, w, 3)
-    return np.sqrt(((lab - pred) ** 2).sum(-1))
+    diff = lab.reshape(h * w, 3) - _grid_design(h, w) @ coef
+    diff *= diff
+    return np.sqrt(diff.sum(-1)).reshape(h, w)
 
 
 def _seeds(lab: np.ndarray, smooth: np.ndarray, night: bool, cfg: SkyMaskConfig) -> np.ndarray:

@@ -25,6 +25,25 @@ def decode_array(buf: bytes, dtype: str, shape: Sequence[int]) -> np.ndarray:
     return np.frombuffer(buf, dtype=dt).reshape(tuple(shape))
 
 
+def encode_columns(arr: np.ndarray, dtype: str) -> bytes:
+    """(N, C) ``arr`` stored column by column: the bytes of the (C, N) transpose.
+
+    Points and voxel features are rows of unlike quantities (coordinates, an intensity of a few hundred
+    values, a time lag of ten); laid out column by column, each run of bytes is alike, and zstd packs
+    them about 10% tighter and twice as fast as row by row (measured: ``benchmarks/bench_prep.py``).
+    """
+    a = np.asarray(arr)
+    if a.ndim != 2:
+        raise ValueError(f"encode_columns: expected an (N, C) array, got shape {a.shape}")
+    return encode_array(a.T, dtype)
+
+
+def decode_columns(buf: bytes, dtype: str, shape: Sequence[int]) -> np.ndarray:
+    """The inverse of `encode_columns`: a C-contiguous (N, C) array of ``shape`` = (N, C)."""
+    n, c = (int(v) for v in shape)
+    return np.ascontiguousarray(decode_array(buf, dtype, (c, n)).T)
+
+
 def encode_jpeg(rgb: np.ndarray, quality: int = 95) -> bytes:
     """(H, W, 3) uint8 RGB -> JPEG bytes."""
     import cv2

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from ..errors import DataError
-from .codec import decode_array, decode_jpeg, decode_mask
+from .codec import decode_array, decode_columns, decode_jpeg, decode_mask
 from .manifest import read_manifest
 from .shards import open_shard
 
@@ -42,12 +42,12 @@ def decode_row(row: Dict[str, object], path: Optional[Path] = None) -> Dict[str,
         out: Dict[str, object] = {k: row[k] for k in ("sample_token", "scene_name", "split", "labelset", "timestamp", "target_scene")
                                    if k in row}
         if "points" in row:
-            out["points"] = decode_array(row["points"], "<f4", (row["num_points"], 5))
+            out["points"] = decode_columns(row["points"], "<f4", (row["num_points"], 5))
         if "voxel_coords" in row:
             v = row["num_voxels"]
-            out["voxel_coords"] = decode_array(row["voxel_coords"], "<i4", (v, 3))
+            out["voxel_coords"] = decode_columns(row["voxel_coords"], "<i4", (v, 3))
             out["voxel_counts"] = decode_array(row["voxel_counts"], "<i4", (v,))
-            out["voxel_features"] = decode_array(row["voxel_features"], "<f4", (v, 5))
+            out["voxel_features"] = decode_columns(row["voxel_features"], "<f4", (v, 5))
         if "images" in row:
             out["images"] = np.stack([decode_jpeg(b) for b in row["images"]])
             out["camera_names"] = list(row["camera_names"])

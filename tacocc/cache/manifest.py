@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Collection, Dict, List, Optional
 
 from ..errors import DataError
 from ..io import write_text_atomic
@@ -43,13 +43,15 @@ def read_plan(cache_dir: Path) -> dict:
     return json.loads(path.read_text())
 
 
-def merge_manifest(cache_dir: Path, verify: bool = True) -> Optional[dict]:
-    """Write ``manifest.json`` when every planned shard is finished; returns it, or None if some are not."""
+def merge_manifest(cache_dir: Path, verify: bool = True, written: Collection[int] = ()) -> Optional[dict]:
+    """Write ``manifest.json`` when every planned shard is finished; returns it, or None if some are not.
+    ``verify`` re-hashes each shard, except the ``written`` ones: this process has just written and
+    hashed those (their sidecar and size are still checked)."""
     cache_dir = Path(cache_dir)
     plan = read_plan(cache_dir)
     records: List[ShardRecord] = []
     for index in range(len(plan["shards"])):
-        rec = finished_shard(cache_dir, index, verify=verify)
+        rec = finished_shard(cache_dir, index, verify=verify and index not in written)
         if rec is None:
             return None
         records.append(rec)

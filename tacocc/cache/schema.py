@@ -1,7 +1,9 @@
 """The cache row: one keyframe per row, as a pyarrow schema with the meaning of every column.
 
 Frames: points, voxels, labels and the camera matrices are all in the keyframe's lidar frame, the frame
-of its labels (nuScenes: LIDAR_TOP, SurroundOcc labels; SemanticKITTI: the velodyne, the SSC voxels). Raw arrays are little-endian bytes with their shape in a sibling column.
+of its labels (nuScenes: LIDAR_TOP, SurroundOcc labels; SemanticKITTI: the velodyne, the SSC voxels). Raw arrays are little-endian bytes with their shape in a sibling column. The
+(N, C) point and voxel arrays are stored column by column (the bytes of their (C, N) transpose:
+``tacocc.cache.codec.encode_columns``); the others row by row.
 """
 
 from __future__ import annotations
@@ -9,7 +11,7 @@ from __future__ import annotations
 import pyarrow as pa
 
 # Bumped whenever a column changes meaning; readers refuse other versions.
-CACHE_FORMAT_VERSION = 2  # 2: label sets (nuScenes, SemanticKITTI), unlabelled rows
+CACHE_FORMAT_VERSION = 3  # 2: label sets (nuScenes, SemanticKITTI), unlabelled rows; 3: point and voxel arrays column by column
 
 POINT_COLUMNS = ("x", "y", "z", "intensity", "time_lag")  # lidar point features, float32
 
@@ -21,11 +23,11 @@ SCHEMA = pa.schema(
         pa.field("split", pa.string(), nullable=False),
         pa.field("labelset", pa.string(), nullable=False),  # "nuscenes" or "semantickitti" (tacocc/labelsets.py)
         pa.field("timestamp", pa.int64(), nullable=False),  # microseconds (LIDAR_TOP keyframe)
-        # lidar: denoised multi-sweep points (N, 5) float32 x y z intensity time_lag[s]
+        # lidar: denoised multi-sweep points (N, 5) float32 x y z intensity time_lag[s], column by column
         pa.field("points", pa.binary(), nullable=False),
         pa.field("num_points", pa.int32(), nullable=False),
         # lidar voxels on the lidar grid: (V, 3) int32 x y z indices, (V,) int32 point counts,
-        # (V, 5) float32 mean of at most max_points_per_voxel points
+        # (V, 5) float32 mean of at most max_points_per_voxel points; coords and features column by column
         pa.field("voxel_coords", pa.binary(), nullable=False),
         pa.field("voxel_counts", pa.binary(), nullable=False),
         pa.field("voxel_features", pa.binary(), nullable=False),

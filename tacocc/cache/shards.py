@@ -19,7 +19,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..errors import DataError
-from ..io import atomic_path, write_text_atomic
+from ..io import write_bytes_atomic, write_text_atomic
 from .schema import CACHE_FORMAT_VERSION, SCHEMA
 
 COMPRESSION = "zstd"
@@ -79,10 +79,14 @@ def write_shard(cache_dir: Path, index: int, rows: Sequence[Dict[str, object]], 
     name = shard_name(index)
     table = pa.Table.from_pylist(list(rows), schema=SCHEMA)
     final = cache_dir / f"{name}.parquet"
-    with atomic_path(final) as tmp:
-        pq.write_table(table, tmp, compression=COMPRESSION, row_group_size=max(1, row_group_size), write_statistics=False,
-                       use_dictionary=list(DICTIONARY_COLUMNS))
-    record = ShardRecord(index, final.name, len(rows), [str(r["sample_token"]) for r in rows], final.stat().st_size, file_sha256(final), list(skipped))
+    # Encoded in memory and hashed there (the rows are in memory already): one pass to disk, no read-back.
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, compression=COMPRESSION, row_group_size=max(1, row_group_size), write_statistics=False,
+                   use_dictionary=list(DICTIONARY_COLUMNS))
+    data = sink.getvalue()
+    write_bytes_atomic(final, data)
+    record = ShardRecord(index, final.name, len(rows), [str(r["sample_token"]) for r in rows], data.size,
+                         hashlib.sha256(data).hexdigest(), list(skipped))
     write_text_atomic(cache_dir / f"{name}.json", record.to_json())
     return record
 

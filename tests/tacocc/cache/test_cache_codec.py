@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tacocc.cache.codec import decode_array, decode_jpeg, decode_mask, encode_array, encode_jpeg, encode_mask
+from tacocc.cache.codec import (decode_array, decode_columns, decode_jpeg, decode_mask, encode_array, encode_columns,
+                                encode_jpeg, encode_mask)
 
 
 def test_array_round_trip_and_wrong_length():
@@ -15,6 +16,18 @@ def test_array_round_trip_and_wrong_length():
     assert np.array_equal(decode_array(b, "<f4", (3, 4)), a.astype(np.float32))
     with pytest.raises(ValueError, match="48 bytes, expected 40"):
         decode_array(b, "<f4", (2, 5))
+
+
+def test_columns_are_stored_column_by_column():
+    a = np.array([[1, 2, 3], [4, 5, 6]], np.int32)  # two rows of three columns
+    b = encode_columns(a, "<i4")
+    assert b == np.array([1, 4, 2, 5, 3, 6], "<i4").tobytes()  # x of every row, then y, then z
+    back = decode_columns(b, "<i4", (2, 3))
+    assert np.array_equal(back, a) and back.flags.c_contiguous
+    with pytest.raises(ValueError, match="24 bytes, expected 32"):
+        decode_columns(b, "<i4", (2, 4))
+    with pytest.raises(ValueError, match=r"\(N, C\)"):
+        encode_columns(np.zeros(3), "<f4")
 
 
 def test_mask_round_trip_is_exact():

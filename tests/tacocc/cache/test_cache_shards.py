@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from tacocc.cache.codec import encode_array, encode_jpeg, encode_mask
+from tacocc.cache.codec import encode_array, encode_columns, encode_jpeg, encode_mask
 from tacocc.cache.dataset import CacheDataset
 from tacocc.cache.manifest import merge_manifest, read_manifest, write_plan
-from tacocc.cache.shards import Skipped, finished_shard, open_shard, write_shard
+from tacocc.cache.shards import Skipped, file_sha256, finished_shard, open_shard, write_shard
 from tacocc.errors import DataError
 
 
@@ -20,9 +20,9 @@ def _row(token: str, split: str = "train", n_points: int = 5):
     labels = np.array([[1, 2, 3, 4], [0, 0, 0, 255]], np.uint16)
     return {
         "sample_token": token, "scene_token": "s", "scene_name": "scene-0001", "split": split, "labelset": "nuscenes", "timestamp": 1,
-        "points": encode_array(pts, "<f4"), "num_points": n_points,
-        "voxel_coords": encode_array(np.zeros((1, 3)), "<i4"), "voxel_counts": encode_array(np.ones(1), "<i4"),
-        "voxel_features": encode_array(np.zeros((1, 5)), "<f4"), "num_voxels": 1,
+        "points": encode_columns(pts, "<f4"), "num_points": n_points,
+        "voxel_coords": encode_columns(np.zeros((1, 3)), "<i4"), "voxel_counts": encode_array(np.ones(1), "<i4"),
+        "voxel_features": encode_columns(np.zeros((1, 5)), "<f4"), "num_voxels": 1,
         "camera_names": ["CAM_FRONT"], "images": [encode_jpeg(img)], "sky_masks": [encode_mask(np.zeros((8, 16), bool))],
         "image_size": [8, 16], "intrinsics": encode_array(np.eye(3)[None], "<f4"),
         "lidar_to_camera": encode_array(np.eye(4)[None], "<f4"), "lidar_to_image": encode_array(np.eye(4)[None], "<f4"),
@@ -51,6 +51,7 @@ def test_write_verify_and_read_back(tmp_path):
     assert ds.tokens == ["a", "b", "c", "d"]
     s = ds[1]
     assert s["points"].shape == (5, 5) and s["labels"].shape == (4, 4, 4)
+    assert np.array_equal(s["points"], np.arange(25, dtype=np.float32).reshape(5, 5)) and s["points"].flags.c_contiguous
     assert s["labels"][1, 2, 3] == 4 and s["labels"][0, 0, 0] == 255 and s["labels"].sum() == 259
 
 
@@ -97,3 +98,16 @@ def test_split_filter(tmp_path):
     assert CacheDataset(tmp_path, split="val").tokens == ["b"]
     with pytest.raises(DataError, match="no samples of split 'test'"):
         CacheDataset(tmp_path, split="test")
+
+
+def test_the_manifest_rehashes_every_shard_but_the_ones_just_written(tmp_path):
+    _plan(tmp_path, [["a"]])
+    rec = write_shard(tmp_path, 0, [_row("a")], [], 1)
+    assert rec.sha256 == file_sha256(tmp_path / rec.file) and rec.bytes == (tmp_path / rec.file).stat().st_size
+    data = bytearray((tmp_path / rec.file).read_bytes())
+    data[len(data) // 2] ^= 0xFF  # same size, other bytes
+    (tmp_path / rec.file).write_bytes(bytes(data))
+    assert merge_manifest(tmp_path) is None  # re-hashed: refused
+    assert merge_manifest(tmp_path, written={0})["counts"]["written"] == 1  # this process wrote it: size checked only
+    (tmp_path / rec.file).write_bytes(bytes(data[:-1]))
+    assert merge_manifest(tmp_path, written={0}) is None
