@@ -11,9 +11,10 @@ search; the same decisions, so the same cache bytes, which is checked), interlea
 
 The floor is measured in one process and in two (the JPEGs and files split between them), so that the
 2-worker prep row has a 2-core floor to compare with. Every process here keeps freed memory for reuse
-(``pipelines/malloc.py``), as prep's workers do; one more row runs 2 workers with glibc's default
-settings, to show what that saves. Each row runs ``--repeat`` times, interleaved, and its fastest run
-counts.
+(``pipelines/malloc.py``), as prep's workers do (``benchmarks/bench_malloc.py`` measures what that
+saves). Each row runs ``--repeat`` times, interleaved, and its fastest run counts. The "at scale" rows
+leave the pool's start-up out (about a second: spawning, imports, OpenCV's colour tables), which a real
+dataset spreads over hours: the keyframes a full run adds over a run on half of them, per second added.
 """
 
 from __future__ import annotations
@@ -174,10 +175,10 @@ def main() -> None:
     def keep_best(name: str, seconds: float) -> None:
         best[name] = min(best.get(name, float("inf")), seconds)
 
-    def time_prep(subset, c, w: int, reuse_memory: bool = True):
+    def time_prep(subset, c, w: int):
         out = tmp / f"cache_{w}"
         t0 = time.perf_counter()
-        run_prep(subset, c, out, {"bench": True}, workers=w, show_progress=False, reuse_memory=reuse_memory)
+        run_prep(subset, c, out, {"bench": True}, workers=w, show_progress=False)
         seconds = time.perf_counter() - t0
         written = _shard_bytes(out)
         shutil.rmtree(out)
@@ -196,11 +197,6 @@ def main() -> None:
                 keep_best(f"tacocc-prep nuscenes, {w} worker(s), baseline: open3d search", seconds)
                 if theirs != ours:
                     raise SystemExit("the baseline wrote different shard bytes")
-            if w > 1:  # fresh workers, so glibc's own settings can be had: what pipelines/malloc.py saves
-                seconds, theirs = time_prep(tasks, cfg, w, reuse_memory=False)
-                keep_best(f"tacocc-prep nuscenes, {w} worker(s), glibc's default malloc settings", seconds)
-                if theirs != ours:
-                    raise SystemExit("the malloc settings changed the shard bytes")
     floor, floor2 = best["floor: read lidar files + decode JPEGs"], best["floor, split over 2 processes"]
     rows = [(k, n / v) for k, v in best.items() if not k.startswith("half")]
     # At scale the pool's start-up (spawning, imports, OpenCV's tables) is spread over hours: the

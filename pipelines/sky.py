@@ -92,11 +92,22 @@ def _lab(rgb_u8: np.ndarray, sigma: float) -> np.ndarray:
     return cv2.GaussianBlur(lab, (0, 0), sigma) if sigma > 0 else lab
 
 
+def _sum3(x: np.ndarray) -> np.ndarray:
+    """``x.sum(-1)`` of an (..., 3) array, summed in the order numpy's reduction takes, so bit for bit
+    the same (tested), without the reduction's per-pixel overhead: about 6x faster on an image."""
+    return x[..., 0] + x[..., 1] + x[..., 2]
+
+
+def _norm3(x: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(x, axis=-1)`` of an (..., 3) array, bit for bit (tested)."""
+    return np.sqrt(_sum3(x * x))
+
+
 def _gradient(lab: np.ndarray) -> np.ndarray:
     """(h, w) colour gradient magnitude, Lab units per pixel."""
     gx = cv2.Sobel(lab, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(lab, cv2.CV_32F, 0, 1, ksize=3)
-    return np.sqrt((gx * gx + gy * gy).sum(-1)) * np.float32(0.125)  # a 3x3 Sobel weighs 8 differences
+    return np.sqrt(_sum3(gx * gx + gy * gy)) * np.float32(0.125)  # a 3x3 Sobel weighs 8 differences
 
 
 def _texture(L: np.ndarray, window: int) -> np.ndarray:
@@ -150,7 +161,7 @@ def _fit_model(lab: np.ndarray, region: np.ndarray, cfg: SkyMaskConfig) -> np.nd
     b = lab.reshape(h * w, -1)[pixels].astype(np.float64)
     coef = _least_squares(A, b)
     for _ in range(cfg.robust_iterations):
-        keep = np.linalg.norm(A @ coef - b, axis=1) < cfg.model_tolerance
+        keep = _norm3(A @ coef - b) < cfg.model_tolerance
         if keep.sum() < 4 * A.shape[1]:
             break
         coef = _least_squares(A[keep], b[keep])
@@ -162,7 +173,7 @@ def _residual(lab: np.ndarray, coef: np.ndarray) -> np.ndarray:
     h, w = lab.shape[:2]
     diff = lab.reshape(h * w, 3) - _grid_design(h, w) @ coef
     diff *= diff
-    return np.sqrt(diff.sum(-1)).reshape(h, w)
+    return np.sqrt(_sum3(diff)).reshape(h, w)
 
 
 def _seeds(lab: np.ndarray, smooth: np.ndarray, night: bool, cfg: SkyMaskConfig) -> np.ndarray:
@@ -290,7 +301,7 @@ def _upsample(sky: np.ndarray, image_rgb: np.ndarray, coef: np.ndarray, night: b
     c = ((cols + 0.5) * (w / W) - 0.5).astype(np.float32)
     bottom = rows >= int(round(H * (1.0 - cfg.bottom_frac)))
     tol = np.where(bottom, cfg.model_tolerance * cfg.bottom_tolerance_scale, cfg.model_tolerance)
-    up[rows, cols] = np.linalg.norm(lab - _design(h, w, r, c) @ coef, axis=1) < tol
+    up[rows, cols] = _norm3(lab - _design(h, w, r, c) @ coef) < tol
     return up
 
 
