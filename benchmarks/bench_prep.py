@@ -191,7 +191,8 @@ def main() -> None:
         for w in args.workers:
             seconds, ours = time_prep(tasks, cfg, w)
             keep_best(f"tacocc-prep nuscenes, {w} worker(s)", seconds)
-            keep_best(f"half: {w}", time_prep(half, cfg, w)[0])
+            if w > 1:
+                keep_best(f"half: {w}", time_prep(half, cfg, w)[0])
             if not args.no_baseline:  # the baseline, on the same warm machine
                 seconds, theirs = time_prep(tasks, base_cfg, w)
                 keep_best(f"tacocc-prep nuscenes, {w} worker(s), baseline: open3d search", seconds)
@@ -200,10 +201,11 @@ def main() -> None:
     floor, floor2 = best["floor: read lidar files + decode JPEGs"], best["floor, split over 2 processes"]
     rows = [(k, n / v) for k, v in best.items() if not k.startswith("half")]
     # At scale the pool's start-up (spawning, imports, OpenCV's tables) is spread over hours: the
-    # keyframes the full run adds over the half run, divided by the time it adds.
-    rows += [(f"tacocc-prep nuscenes, {w} worker(s), at scale (start-up excluded)",
+    # keyframes the full run adds over the half run, divided by the time it adds. One worker runs in
+    # this process and has no start-up to leave out.
+    rows += [(f"tacocc-prep nuscenes, {w} workers, at scale (start-up left out; an estimate)",
               (n - len(half)) / max(best[f"tacocc-prep nuscenes, {w} worker(s)"] - best[f"half: {w}"], 1e-9))
-             for w in args.workers]
+             for w in args.workers if w > 1]
     def fastest_stages(c) -> dict:
         runs = [stage_pass(tasks, c) for _ in range(args.repeat)]
         return {k: min(r[k] for r in runs) for k in runs[0]}

@@ -155,15 +155,20 @@ def build_shard(out: Path, index: int, tasks: Sequence[SampleTask], cfg: PrepCon
     return ShardOutcome(index, len(rows), skipped)
 
 
+_progress = None  # in a pool worker: the queue its finished samples are counted on (set by _init_worker)
+
+
 def _shard_worker(args) -> ShardOutcome:
-    out, index, tasks, cfg, on_error, queue = args
-    return build_shard(Path(out), index, tasks, cfg, on_error, lambda: queue.put(1))
+    out, index, tasks, cfg, on_error = args
+    return build_shard(Path(out), index, tasks, cfg, on_error, lambda: _progress.put(1))
 
 
-def _init_worker() -> None:
+def _init_worker(progress) -> None:
+    global _progress
+    _progress = progress
     # numpy's BLAS pool and open3d's fight on small machines (DESIGN.md); the workers already use the
-    # cores, and OpenCV's own pool on 256-pixel images only adds hand-offs (resize and sky masks ran
-    # about 20% faster with one OpenCV thread per worker, measured on 2 cores)
+    # cores, and OpenCV's own pool on 256-pixel images only adds hand-offs (the resize ran about 20%
+    # faster with one OpenCV thread, measured in one process on 2 cores)
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
     import cv2
 
@@ -232,6 +237,9 @@ def _collect(pending, count: int, queue, bar) -> List[ShardOutcome]:
             outcomes.append(outcome)
             if outcome.failed:
                 break
+    if not any(o.failed for o in outcomes):  # the last counts may still be on their way
+        done = sum(o.samples + len(o.skipped) for o in outcomes)
+        bar.update(max(0, done - bar.n))
     return outcomes
 
 
@@ -273,12 +281,13 @@ def run_prep(tasks: Sequence[SampleTask], cfg: PrepConfig, out: Path, source: di
         else:
             # Each worker builds and writes whole shards: rows (megabytes of points each) never cross
             # processes, and the main process only counts progress. Shard bytes do not depend on who wrote them.
+            # The progress queue reaches the workers when they start (a Manager's proxy could travel with
+            # each task instead, but starting the Manager's process cost half a second per run).
             ctx = mp.get_context("spawn")
-            with ctx.Manager() as manager:
-                queue = manager.Queue()
-                with ctx.Pool(workers, initializer=_init_worker) as pool:
-                    pending = pool.imap(_shard_worker, [(str(out), i, t, cfg, on_error, queue) for i, t in jobs])
-                    outcomes = _collect(pending, len(jobs), queue, bar)
+            queue = ctx.Queue()
+            with ctx.Pool(workers, initializer=_init_worker, initargs=(queue,)) as pool:
+                pending = pool.imap(_shard_worker, [(str(out), i, t, cfg, on_error) for i, t in jobs])
+                outcomes = _collect(pending, len(jobs), queue, bar)
     finally:
         bar.close()
     failed = next((o.failed for o in outcomes if o.failed), None)

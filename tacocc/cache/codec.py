@@ -30,7 +30,8 @@ def encode_columns(arr: np.ndarray, dtype: str) -> bytes:
 
     Points and voxel features are rows of unlike quantities (coordinates, an intensity of a few hundred
     values, a time lag of ten); laid out column by column, each run of bytes is alike, and zstd packs
-    them about 10% tighter and twice as fast as row by row (measured: ``benchmarks/bench_prep.py``).
+    them tighter and faster than row by row (measured on 8 synthetic keyframes' points: 3.16 instead of
+    3.45 MB per keyframe, 18 instead of 26-40 ms).
     """
     a = np.asarray(arr)
     if a.ndim != 2:
