@@ -3,10 +3,9 @@ thousands of times per keyframe.
 
 glibc serves an allocation above its mmap threshold (128 KiB at first, growing with what was freed)
 with a fresh ``mmap`` and returns it to the system on ``free``; every page of the next temporary then
-faults in again and is zeroed by the kernel. On our 2-core machines that was about 10,000 page faults
-and a fifth of the run in the kernel per keyframe of denoising and voxelizing, and two workers faulting
-side by side slowed each other down (``benchmarks/bench_prep.py`` shows the effect, measured with and
-without). Raising the mmap and trim thresholds keeps freed blocks in the heap, where the next
+faults in again and is zeroed by the kernel. On our 2-core machines denoising and voxelizing one
+keyframe took 7,000 to 18,000 page faults and spent 15-30% of its time in the kernel, and two workers
+faulting side by side slowed each other down (``benchmarks/bench_malloc.py`` measures it). Raising the mmap and trim thresholds keeps freed blocks in the heap, where the next
 temporary of the same size reuses them: the resident size stays at the run's peak instead of dropping
 between keyframes, which is what a worker needs next anyway.
 

@@ -387,6 +387,11 @@ def test_too_close_is_measured_from_each_sweeps_own_moved_and_turned_sensor():
     res = denoise_points(points, NO_OUTLIERS, lidar_to_ego=FAR_EGO,
                          sweep_to_keyframe=np.stack([np.eye(4), sweep_to_key]), source_file=np.array([1, 0, 1, 0]))
     np.testing.assert_array_equal(res.reason, [CODE["too_close"], 0, 0, CODE["too_close"]])
+    # the same points file by file (the slice-per-file path), with a file between that holds no point
+    by_file = denoise_points(points[[1, 3, 0, 2]], NO_OUTLIERS, lidar_to_ego=FAR_EGO,
+                             sweep_to_keyframe=np.stack([np.eye(4), np.eye(4), sweep_to_key]),
+                             source_file=np.array([0, 0, 2, 2]))
+    np.testing.assert_array_equal(by_file.reason, [0, CODE["too_close"], CODE["too_close"], 0])
 
 
 def test_sorted_order_is_a_stable_argsort():
