@@ -5,7 +5,7 @@ Issue target: within 2x of the floor on 2 cores.
 The baseline rows run the same prep with ``LidarConfig.outlier_search="open3d"`` (the previous outlier
 search; the same decisions, so the same cache bytes, which is checked), interleaved with ours.
 
-    python benchmarks/bench_prep.py [--data DIR] [--image-size 1600x900] [--workers 1 2] [--no-baseline] [--repeat 3]
+    python benchmarks/bench_prep.py [--data DIR] [--image-size 1600x900] [--workers 1 2] [--no-baseline] [--repeat 3] [--preset tiny]
     # DIR: a `tacocc-prep synth` output; default: generate one with nuScenes-sized cameras (1600x900:
     # the floor then decodes what a real keyframe's floor decodes; at 400x225 it is 16x smaller)
 
@@ -144,10 +144,11 @@ def main() -> None:
     ap.add_argument("--image-size", default="1600x900", help="camera size of the generated world (WxH)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the open3d-search rows")
     ap.add_argument("--repeat", type=int, default=3, help="runs of every row, interleaved; the fastest counts")
+    ap.add_argument("--preset", choices=["tiny", "paper"], default="tiny", help="prep preset (paper: 1600x896 images)")
     args = ap.parse_args()
     from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
     from pipelines.prep import run_prep
-    from pipelines.prep_config import tiny
+    from pipelines.prep_config import PRESETS
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_prep_"))
     data = args.data
@@ -158,7 +159,7 @@ def main() -> None:
         data = tmp / "synth"
         w, h = (int(v) for v in args.image_size.lower().split("x"))
         generate(SynthConfig(scenes=2, frames=8, sweeps=9, workers=2, image_width=w, image_height=h), data, show_progress=False)
-    cfg = replace(tiny(), samples_per_shard=4)  # 4 shards of 16 keyframes: work for 2 workers
+    cfg = replace(PRESETS[args.preset](), samples_per_shard=4)  # 4 shards of 16 keyframes: work for 2 workers
     base_cfg = replace(cfg, lidar=replace(cfg.lidar, outlier_search="open3d"))
     dataroot, occ = data / "nuscenes", data / "occupancy"
     nusc = open_nuscenes(dataroot, "v1.0-trainval")
@@ -213,7 +214,8 @@ def main() -> None:
     stages = fastest_stages(cfg)
     base_stages = {} if args.no_baseline else fastest_stages(base_cfg)
     size = "x".join(str(v) for v in cv2.imread(tasks[0].cameras[0].path).shape[1::-1])
-    print(f"\nprep on {n} synthetic keyframes (10 lidar files, 6 cameras at {size} each -> 256x144), {os.cpu_count()} cpus, "
+    print(f"\nprep on {n} synthetic keyframes (10 lidar files, 6 cameras at {size} each -> {cfg.image_width}x{cfg.image_height}, preset {args.preset}), "
+          f"{os.cpu_count()} cpus, "
           f"fastest of {args.repeat} runs")
     print(f"{'':<76}{'keyframes/s':>14}{'x floor':>9}{'x 2-process floor':>19}")
     for name, rate in rows:

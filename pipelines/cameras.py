@@ -65,14 +65,27 @@ def read_image(path: str, token: str, reduce: int = 1) -> np.ndarray:
 
 
 def resize_image(rgb: np.ndarray, size: Tuple[int, int], crop: str) -> Tuple[np.ndarray, ImageGeometry]:
-    """Resize (area filter) to ``size`` = (width, height) with the crop policy; returns the geometry used."""
+    """Resize (area filter) to ``size`` = (width, height) with the crop policy; returns the image (a view,
+    possibly not contiguous) and the geometry used.
+
+    ``read_image`` gives a channel-reversed view of OpenCV's BGR buffer; resizing that buffer and
+    reversing the result is the same per-channel arithmetic without copying the full-size image, and at
+    scale 1 (the paper preset's 1600-wide input) the crop is only a view."""
     import cv2
 
     h, w = rgb.shape[:2]
     dst_w, dst_h = size
     geo = ImageGeometry.fit(w, h, dst_w, dst_h, crop)
     scaled_h = int(round(h * geo.scale))
-    resized = cv2.resize(np.ascontiguousarray(rgb), (dst_w, scaled_h), interpolation=cv2.INTER_AREA if geo.scale < 1 else cv2.INTER_LINEAR)
+    flipped = rgb[:, :, ::-1]
+    reverse = flipped.flags.c_contiguous  # a view of a BGR buffer: work on the buffer
+    source = flipped if reverse else np.ascontiguousarray(rgb)
+    if (dst_w, scaled_h) == (w, h):
+        resized = source
+    else:
+        resized = cv2.resize(source, (dst_w, scaled_h), interpolation=cv2.INTER_AREA if geo.scale < 1 else cv2.INTER_LINEAR)
+    if reverse:
+        resized = resized[:, :, ::-1]
     return resized[geo.crop_top: geo.crop_top + dst_h], geo
 
 

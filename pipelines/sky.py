@@ -319,7 +319,12 @@ def sky_mask(image_rgb: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig(), *,
         DataError: on an input that is not an (H, W, 3) uint8 array.
     """
     _check_image(image_rgb, source)
-    image_rgb = np.ascontiguousarray(image_rgb)  # a channel-reversed BGR view is welcome
+    bgr = image_rgb[:, :, ::-1]
+    if not image_rgb.flags.c_contiguous and bgr.flags.c_contiguous:
+        # a channel-reversed view of a BGR buffer (what pipelines.cameras hands on) is welcome: OpenCV
+        # swaps the channels several times faster than numpy copies the strided view
+        image_rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    image_rgb = np.ascontiguousarray(image_rgb)
     stages = _working_mask(image_rgb, cfg)
     if stages["coef"] is None:
         return np.zeros(image_rgb.shape[:2], bool)

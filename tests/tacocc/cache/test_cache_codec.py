@@ -33,7 +33,10 @@ def test_columns_are_stored_column_by_column():
 def test_mask_round_trip_is_exact():
     rng = np.random.default_rng(0)
     m = rng.random((37, 53)) < 0.3
-    assert np.array_equal(decode_mask(encode_mask(m)), m)
+    png = encode_mask(m)
+    assert np.array_equal(decode_mask(png), m)
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and png[12:16] == b"IHDR" and png[24] == 1  # bit depth 1
+    assert np.array_equal(decode_mask(encode_mask(m[::2, ::-1])), m[::2, ::-1])  # a strided view too
 
 
 def test_jpeg_round_trip_is_close_and_corrupt_bytes_fail():
