@@ -5,9 +5,9 @@ real points (both counted inside the grid's range). Prints, per weather (``groun
 gives each scene's), noise recall and real kept for our range-adaptive filter and for open3d's
 one-radius and statistical filters on the same points; then ms per keyframe for reading the files (the
 floor), aggregation (which reads them), denoising and voxelization. The baselines run on the same
-keyframes in the same pass: denoising with ``outlier_search="open3d"`` (the previous search: open3d's
-kNN; it must give the same decisions, which is checked) and ``voxelize`` as it was before (a stable
-argsort; the same output, checked).
+keyframes in the same pass, and must give the same output (checked): the numpy twins of the numba loops
+(``compiled=False``, the previous implementation), denoising with ``outlier_search="open3d"`` (the search
+before that: open3d's kNN) and ``voxelize`` with a stable argsort (before that).
 
     python benchmarks/bench_lidar.py [--data DIR | --scenes 4 --frames 4 --sweeps 9 --seed 2] [--no-compare]
 """
@@ -121,10 +121,12 @@ def main() -> None:
             others = {}
         method_names = [f"ours: r = max({cfg.outlier_radius:g}, {cfg.outlier_radius_per_m:g} d), "
                         f"{cfg.outlier_min_neighbors} nb"] + list(others)
-        DENOISE = f"denoise ({cfg.outlier_search} search)"
-        BASE_DENOISE = "  baseline: denoise, open3d search (previous)"
-        VOXELIZE = "voxelize (0.1 m, 10 pts)"
-        BASE_VOXELIZE = "  baseline: voxelize, previous (stable argsort)"
+        DENOISE = f"denoise ({cfg.outlier_search} search, numba loops)"
+        NUMPY_DENOISE = "  baseline: denoise, the same in numpy (previous)"
+        BASE_DENOISE = "  baseline: denoise, open3d search (before that)"
+        VOXELIZE = "voxelize (0.1 m, 10 pts, numba loops)"
+        NUMPY_VOXELIZE = "  baseline: voxelize in numpy (previous)"
+        BASE_VOXELIZE = "  baseline: voxelize, stable argsort (before that)"
         # per (method, weather): removed noise, noise, kept real, real (inside the range)
         tally: Dict[tuple, np.ndarray] = defaultdict(lambda: np.zeros(4))
         times: Dict[str, List[float]] = defaultdict(list)
@@ -140,31 +142,33 @@ def main() -> None:
             for name in agg.files:
                 np.fromfile(os.path.join(nusc.dataroot, name), dtype="<f4")
             times["floor: np.fromfile of the same files"].append(time.perf_counter() - t0)
-            # Each step and its baseline back to back, alternating which runs first (the machine is noisy).
-            first = keyframes % 2 == 0
-            for run in ((False, True) if first else (True, False)):
+            # Each step and its baselines back to back, rotating which runs first (the machine is noisy).
+            out = {}
+            denoisers = [(DENOISE, lambda: denoise(agg, cfg)),
+                         (NUMPY_DENOISE, lambda: denoise(agg, cfg, compiled=False)),
+                         (BASE_DENOISE, lambda: denoise(agg, base_cfg))]
+            for name, fn in denoisers[keyframes % 3:] + denoisers[: keyframes % 3]:
                 t0 = time.perf_counter()
-                if run:
-                    base = denoise(agg, base_cfg)
-                    times[BASE_DENOISE].append(time.perf_counter() - t0)
-                else:
-                    res = denoise(agg, cfg)
-                    times[DENOISE].append(time.perf_counter() - t0)
-            if not np.array_equal(base.reason, res.reason):
-                raise SystemExit(f"{sample['token']}: the open3d search decided "
-                                 f"{int((base.reason != res.reason).sum())} points differently")
+                out[name] = fn()
+                times[name].append(time.perf_counter() - t0)
+            res = out[DENOISE]
+            for name in (NUMPY_DENOISE, BASE_DENOISE):
+                if not np.array_equal(out[name].reason, res.reason):
+                    raise SystemExit(f"{sample['token']}: {name.strip()} decided "
+                                     f"{int((out[name].reason != res.reason).sum())} points differently")
             kept_points = agg.points[res.keep]
-            for run in ((False, True) if first else (True, False)):
+            voxelizers = [(VOXELIZE, lambda: voxelize(kept_points, cfg)),
+                          (NUMPY_VOXELIZE, lambda: voxelize(kept_points, cfg, compiled=False)),
+                          (BASE_VOXELIZE, lambda: _voxelize_before(kept_points, cfg))]
+            for name, fn in voxelizers[keyframes % 3:] + voxelizers[: keyframes % 3]:
                 t0 = time.perf_counter()
-                if run:
-                    vox_before = _voxelize_before(kept_points, cfg)
-                    times[BASE_VOXELIZE].append(time.perf_counter() - t0)
-                else:
-                    vox = voxelize(kept_points, cfg)
-                    times[VOXELIZE].append(time.perf_counter() - t0)
-            if any(getattr(vox, f).tobytes() != getattr(vox_before, f).tobytes()
-                   for f in ("coords", "counts", "num_points", "features")):
-                raise SystemExit(f"{sample['token']}: voxelize differs from before")
+                out[name] = fn()
+                times[name].append(time.perf_counter() - t0)
+            vox = out[VOXELIZE]
+            for name in (NUMPY_VOXELIZE, BASE_VOXELIZE):
+                if any(getattr(vox, f).tobytes() != getattr(out[name], f).tobytes()
+                       for f in ("coords", "counts", "num_points", "features")):
+                    raise SystemExit(f"{sample['token']}: {name.strip()} differs")
             keyframes += 1
             points_per_kf.append(len(agg.points))
             voxels_per_kf.append(len(vox.coords))
@@ -202,18 +206,22 @@ def main() -> None:
         print("\npoints dropped per keyframe by reason (ours): "
               + ", ".join(f"{r} {reasons[i + 1] / keyframes:.0f}" for i, r in enumerate(REASONS))
               + f", kept {reasons[0] / keyframes:.0f}")
-        print("(the open3d search decided every point the same; voxelize matched its previous output byte for byte)")
+        print("(the numpy loops and the open3d search decided every point the same; both previous voxelizers matched "
+              "byte for byte)")
         print(f"\n{'step':<46} {'ms/keyframe (median)':>20}")
-        order = ["floor: np.fromfile of the same files", "aggregate (reads + transforms)", DENOISE, BASE_DENOISE,
-                 VOXELIZE, BASE_VOXELIZE] + [f"  ({n})" for n in others]
+        order = ["floor: np.fromfile of the same files", "aggregate (reads + transforms)", DENOISE, NUMPY_DENOISE,
+                 BASE_DENOISE, VOXELIZE, NUMPY_VOXELIZE, BASE_VOXELIZE] + [f"  ({n})" for n in others]
         for step in order:
             print(f"{step:<46} {_median_ms(times[step]):>20}")
         lidar_now = sum(np.median(times[k]) for k in ("aggregate (reads + transforms)", DENOISE, VOXELIZE))
+        lidar_numpy = sum(np.median(times[k])
+                          for k in ("aggregate (reads + transforms)", NUMPY_DENOISE, NUMPY_VOXELIZE))
         lidar_before = sum(np.median(times[k]) for k in ("aggregate (reads + transforms)", BASE_DENOISE, BASE_VOXELIZE))
         floor = np.median(times["floor: np.fromfile of the same files"])
         print(f"{'lidar total (aggregate + denoise + voxelize)':<46} {1e3 * lidar_now:>20.1f}"
-              f"   (baselines: {1e3 * lidar_before:.1f}, {lidar_before / lidar_now:.1f}x slower; "
-              f"{lidar_now / floor:.0f}x the floor)")
+              f"   ({lidar_now / floor:.0f}x the floor; numpy loops {1e3 * lidar_numpy:.1f}, "
+              f"{lidar_numpy / lidar_now:.1f}x slower; the baselines before {1e3 * lidar_before:.1f}, "
+              f"{lidar_before / lidar_now:.1f}x)")
     finally:
         if tmp is not None:
             shutil.rmtree(tmp)

@@ -2,10 +2,11 @@
 (the keyframe's and its sweeps' .pcd.bin files, and decoding its six JPEGs), in the same run.
 Issue target: within 2x of the floor on 2 cores.
 
-The baseline rows run the same prep with ``LidarConfig.outlier_search="open3d"`` (the previous outlier
-search; the same decisions, so the same cache bytes, which is checked), interleaved with ours.
+The baseline rows run the same prep with the lidar loops in numpy (``TACOCC_NUMBA=0``: the previous
+implementation; the same decisions, so the same cache bytes, which is checked), interleaved with ours.
 
-    python benchmarks/bench_prep.py [--data DIR] [--image-size 1600x900] [--workers 1 2] [--no-baseline] [--repeat 3] [--preset tiny]
+    python benchmarks/bench_prep.py [--data DIR] [--image-size 1600x900] [--workers 1 2] [--no-baseline]
+                                    [--repeat 3] [--preset tiny] [--long-copies 4]
     # DIR: a `tacocc-prep synth` output; default: generate one with nuScenes-sized cameras (1600x900:
     # the floor then decodes what a real keyframe's floor decodes; at 400x225 it is 16x smaller)
 
@@ -13,13 +14,15 @@ The floor is measured in one process and in two (the JPEGs and files split betwe
 2-worker prep row has a 2-core floor to compare with. Every process here keeps freed memory for reuse
 (``pipelines/malloc.py``), as prep's workers do (``benchmarks/bench_malloc.py`` measures what that
 saves). Each row runs ``--repeat`` times, interleaved, and its fastest run counts. The "at scale" rows
-leave the pool's start-up out (about a second: spawning, imports, OpenCV's colour tables), which a real
-dataset spreads over hours: the keyframes a full run adds over a run on half of them, per second added.
+leave the pool's start-up out (2-3 s: spawning, imports, numba's cache, OpenCV's colour tables), which a
+real dataset spreads over hours: the keyframes a run over ``--long-copies`` copies of them adds over the
+plain run, per second added.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shutil
 import tempfile
@@ -32,6 +35,25 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+
+
+@contextlib.contextmanager
+def numpy_loops(on: bool):
+    """The lidar stages' numpy twins instead of the numba loops, here and in spawned workers."""
+    from pipelines import lidar_kernels
+
+    before, env = lidar_kernels.AVAILABLE, os.environ.get("TACOCC_NUMBA")
+    if on:
+        lidar_kernels.AVAILABLE = False
+        os.environ["TACOCC_NUMBA"] = "0"
+    try:
+        yield
+    finally:
+        lidar_kernels.AVAILABLE = before
+        if env is None:
+            os.environ.pop("TACOCC_NUMBA", None)
+        else:
+            os.environ["TACOCC_NUMBA"] = env
 
 
 def floor_pass(tasks) -> float:
@@ -142,9 +164,11 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=None)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--image-size", default="1600x900", help="camera size of the generated world (WxH)")
-    ap.add_argument("--no-baseline", action="store_true", help="skip the open3d-search rows")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the rows with the lidar loops in numpy")
     ap.add_argument("--repeat", type=int, default=3, help="runs of every row, interleaved; the fastest counts")
     ap.add_argument("--preset", choices=["tiny", "paper"], default="tiny", help="prep preset (paper: 1600x896 images)")
+    ap.add_argument("--long-copies", type=int, default=4,
+                    help="the at-scale rows' long run: the keyframes this many times over (default 4)")
     args = ap.parse_args()
     from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
     from pipelines.prep import run_prep
@@ -160,7 +184,6 @@ def main() -> None:
         w, h = (int(v) for v in args.image_size.lower().split("x"))
         generate(SynthConfig(scenes=2, frames=8, sweeps=9, workers=2, image_width=w, image_height=h), data, show_progress=False)
     cfg = replace(PRESETS[args.preset](), samples_per_shard=4)  # 4 shards of 16 keyframes: work for 2 workers
-    base_cfg = replace(cfg, lidar=replace(cfg.lidar, outlier_search="open3d"))
     dataroot, occ = data / "nuscenes", data / "occupancy"
     nusc = open_nuscenes(dataroot, "v1.0-trainval")
     tasks = build_tasks(nusc, read_splits(dataroot, "v1.0-trainval"), None, occ, cfg.lidar.nsweeps)
@@ -169,6 +192,9 @@ def main() -> None:
 
     reuse_freed_memory()  # this process runs the floor and the 1-worker prep: both as prep's workers
     floor_pass(tasks)  # warm the page cache so both passes read from memory
+    from pipelines.prep import process_sample
+
+    process_sample(tasks[0], cfg)  # numba's compiled loops loaded (or compiled, on a first run) before any clock
     # Every row runs --repeat times, the rows interleaved, and keeps its fastest run: the machines here
     # are shared, and a neighbour's burst slows one run, never speeds one up.
     best: dict = {}
@@ -176,16 +202,20 @@ def main() -> None:
     def keep_best(name: str, seconds: float) -> None:
         best[name] = min(best.get(name, float("inf")), seconds)
 
-    def time_prep(subset, c, w: int):
+    def time_prep(subset, c, w: int, numba: bool = True):
         out = tmp / f"cache_{w}"
-        t0 = time.perf_counter()
-        run_prep(subset, c, out, {"bench": True}, workers=w, show_progress=False)
-        seconds = time.perf_counter() - t0
+        with numpy_loops(not numba):
+            t0 = time.perf_counter()
+            run_prep(subset, c, out, {"bench": True}, workers=w, show_progress=False)
+            seconds = time.perf_counter() - t0
         written = _shard_bytes(out)
         shutil.rmtree(out)
         return seconds, written
 
-    half = tasks[: n // 2]  # whole shards (samples_per_shard divides n / 2)
+    # A longer run for the at-scale rows: the same keyframes again under other tokens (the files are
+    # read again, from the page cache like the floor's). The keyframes it adds over the short run, per
+    # second added, leave the pool's start-up out.
+    long_tasks = tasks + [replace(t, token=f"{t.token}-copy{i}") for i in range(1, args.long_copies) for t in tasks]
     for _ in range(args.repeat):
         keep_best("floor: read lidar files + decode JPEGs", floor_pass(tasks))
         keep_best("floor, split over 2 processes", floor_pass_2(tasks))
@@ -193,33 +223,42 @@ def main() -> None:
             seconds, ours = time_prep(tasks, cfg, w)
             keep_best(f"tacocc-prep nuscenes, {w} worker(s)", seconds)
             if w > 1:
-                keep_best(f"half: {w}", time_prep(half, cfg, w)[0])
+                keep_best(f"long: {w}", time_prep(long_tasks, cfg, w)[0])
             if not args.no_baseline:  # the baseline, on the same warm machine
-                seconds, theirs = time_prep(tasks, base_cfg, w)
-                keep_best(f"tacocc-prep nuscenes, {w} worker(s), baseline: open3d search", seconds)
+                seconds, theirs = time_prep(tasks, cfg, w, numba=False)
+                keep_best(f"tacocc-prep nuscenes, {w} worker(s), baseline: lidar loops in numpy", seconds)
+                if w > 1:
+                    keep_best(f"long: {w} numpy", time_prep(long_tasks, cfg, w, numba=False)[0])
                 if theirs != ours:
                     raise SystemExit("the baseline wrote different shard bytes")
     floor, floor2 = best["floor: read lidar files + decode JPEGs"], best["floor, split over 2 processes"]
-    rows = [(k, n / v) for k, v in best.items() if not k.startswith("half")]
-    # At scale the pool's start-up (spawning, imports, OpenCV's tables) is spread over hours: the
-    # keyframes the full run adds over the half run, divided by the time it adds. One worker runs in
-    # this process and has no start-up to leave out.
-    rows += [(f"tacocc-prep nuscenes, {w} workers, at scale (start-up left out; an estimate)",
-              (n - len(half)) / max(best[f"tacocc-prep nuscenes, {w} worker(s)"] - best[f"half: {w}"], 1e-9))
+    rows = [(k, n / v) for k, v in best.items() if not k.startswith("long")]
+    # At scale the pool's start-up (spawning, imports, numba's cache, OpenCV's tables) is spread over
+    # hours: the keyframes the long run adds over the short one, divided by the time it adds. One worker
+    # runs in this process and has no start-up to leave out.
+    added = len(long_tasks) - n
+    rows += [(f"tacocc-prep nuscenes, {w} workers, at scale (start-up left out)",
+              added / max(best[f"long: {w}"] - best[f"tacocc-prep nuscenes, {w} worker(s)"], 1e-9))
              for w in args.workers if w > 1]
+    if not args.no_baseline:
+        rows += [(f"tacocc-prep nuscenes, {w} workers, at scale, baseline: lidar loops in numpy",
+                  added / max(best[f"long: {w} numpy"]
+                              - best[f"tacocc-prep nuscenes, {w} worker(s), baseline: lidar loops in numpy"], 1e-9))
+                 for w in args.workers if w > 1]
     def fastest_stages(c) -> dict:
         runs = [stage_pass(tasks, c) for _ in range(args.repeat)]
         return {k: min(r[k] for r in runs) for k in runs[0]}
 
     stages = fastest_stages(cfg)
-    base_stages = {} if args.no_baseline else fastest_stages(base_cfg)
+    with numpy_loops(True):
+        base_stages = {} if args.no_baseline else fastest_stages(cfg)
     size = "x".join(str(v) for v in cv2.imread(tasks[0].cameras[0].path).shape[1::-1])
     print(f"\nprep on {n} synthetic keyframes (10 lidar files, 6 cameras at {size} each -> {cfg.image_width}x{cfg.image_height}, preset {args.preset}), "
           f"{os.cpu_count()} cpus, "
           f"fastest of {args.repeat} runs")
-    print(f"{'':<76}{'keyframes/s':>14}{'x floor':>9}{'x 2-process floor':>19}")
+    print(f"{'':<86}{'keyframes/s':>14}{'x floor':>9}{'x 2-process floor':>19}")
     for name, rate in rows:
-        print(f"{name:<76}{rate:>14.2f}{n / floor / rate:>9.1f}{n / floor2 / rate:>19.1f}")
+        print(f"{name:<86}{rate:>14.2f}{n / floor / rate:>9.1f}{n / floor2 / rate:>19.1f}")
     if not args.no_baseline:
         print("(the baseline's shards are byte-identical to ours)")
     total = sum(stages.values())
@@ -227,8 +266,8 @@ def main() -> None:
     for k, v in sorted(stages.items(), key=lambda kv: -kv[1]):
         print(f"  {k:<34}{1000 * v / n:>8.1f} ms/keyframe  {100 * v / total:>4.0f}%")
     for k, v in base_stages.items():
-        if k.startswith("lidar: denoise"):
-            print(f"  {'baseline: ' + k:<34}{1000 * v / n:>8.1f} ms/keyframe  (same pass with the open3d search)")
+        if k.startswith("lidar: denoise") or k.startswith("lidar: voxelize"):
+            print(f"  {'baseline: ' + k:<34}{1000 * v / n:>8.1f} ms/keyframe  (the same pass, lidar loops in numpy)")
     shutil.rmtree(tmp, ignore_errors=True)
 
 

@@ -25,6 +25,7 @@ from typing import Any, Optional, Protocol, Sequence, Tuple
 
 import numpy as np
 
+from pipelines import lidar_kernels
 from pipelines.lidar_denoise import OUTLIER_SEARCHES, REASONS, DenoiseResult, denoise_points, sorted_order
 from tacocc.errors import DataError, PathLike
 from tacocc.geometry import invert_transform, pose_matrix
@@ -199,9 +200,12 @@ def aggregate_refs(refs: Sequence[_FileRefLike], sample_token: str, cfg: LidarCo
         key_from_sweep = key_from_global @ np.asarray(ref.ego_to_global) @ np.asarray(ref.sensor_to_ego)
         lag = (int(key.timestamp) - int(ref.timestamp)) * 1e-6
         block = points[starts[f]: starts[f + 1]]
-        _transform_into(key_from_sweep, raw, block)
-        block[:, 3] = raw[:, 3] if cfg.intensity_scale == 1.0 else raw[:, 3] * np.float32(cfg.intensity_scale)
-        block[:, 4] = lag
+        if lidar_kernels.AVAILABLE:
+            lidar_kernels.sweep_into(key_from_sweep, raw, block, cfg.intensity_scale, lag)
+        else:
+            _transform_into(key_from_sweep, raw, block)
+            block[:, 3] = raw[:, 3] if cfg.intensity_scale == 1.0 else raw[:, 3] * np.float32(cfg.intensity_scale)
+            block[:, 4] = lag
         lags.append(lag)
         to_key.append(key_from_sweep)
     return AggregatedSweeps(
@@ -246,12 +250,14 @@ def aggregate_sweeps(nusc: Any, sample_token: str, cfg: LidarConfig = LidarConfi
     return replace(aggregate_refs(refs, sample_token, cfg), files=tuple(r["filename"] for r in records))
 
 
-def denoise(sweeps: AggregatedSweeps, cfg: LidarConfig = LidarConfig()) -> DenoiseResult:
+def denoise(sweeps: AggregatedSweeps, cfg: LidarConfig = LidarConfig(),
+            compiled: Optional[bool] = None) -> DenoiseResult:
     """Which aggregated points to keep, and why the others go (``pipelines.lidar_denoise``): not finite,
     too close to their sweep's sensor, on the vehicle (in their own sweep's ego frame), outside the grid's
-    range, or isolated."""
+    range, or isolated. ``compiled``: numba loops or numpy (default: numba when it imports); the same result."""
     return denoise_points(sweeps.points, cfg, lidar_to_ego=sweeps.lidar_to_ego,
-                          sweep_to_keyframe=sweeps.sweep_to_keyframe, source_file=sweeps.source_file)
+                          sweep_to_keyframe=sweeps.sweep_to_keyframe, source_file=sweeps.source_file,
+                          compiled=compiled)
 
 
 # --- voxelization -----------------------------------------------------------------------------------
@@ -271,7 +277,7 @@ class LidarVoxels:
     grid: GridSpec
 
 
-def voxelize(points: np.ndarray, cfg: LidarConfig = LidarConfig()) -> LidarVoxels:
+def voxelize(points: np.ndarray, cfg: LidarConfig = LidarConfig(), compiled: Optional[bool] = None) -> LidarVoxels:
     """(N, C >= 3) points in the keyframe lidar frame -> ``LidarVoxels`` on ``cfg.lidar_grid``.
 
     Points outside the grid (or not finite) are ignored. A voxel averages its first
@@ -287,6 +293,14 @@ def voxelize(points: np.ndarray, cfg: LidarConfig = LidarConfig()) -> LidarVoxel
     grid = cfg.lidar_grid
     lower, upper, size, shape = grid.lower, grid.upper, grid.size, grid.shape
     C = pts.shape[1]
+    if lidar_kernels.AVAILABLE if compiled is None else compiled:
+        keys, rows = lidar_kernels.voxel_keys(pts, lower, upper, size, shape)
+        if len(keys) == 0:
+            empty = np.zeros(0, np.int32)
+            return LidarVoxels(np.zeros((0, 3), np.int32), empty, empty.copy(), np.zeros((0, C), np.float32), grid)
+        order, keys = sorted_order(keys, True)
+        uk, counts, num_points, features = lidar_kernels.voxel_means(keys, rows[order], pts, cfg.max_points_per_voxel)
+        return _voxels(uk, counts, num_points, features, grid)
     cols = [pts[:, a].astype(np.float64) for a in range(3)]
     # GridSpec.contains_points' half-open test; NaN compares False, so non-finite points drop out too.
     inside = (cols[0] >= lower[0]) & (cols[0] < upper[0])
@@ -304,16 +318,30 @@ def voxelize(points: np.ndarray, cfg: LidarConfig = LidarConfig()) -> LidarVoxel
         index = ((cols[a] if every else cols[a][rows_in]) - lower[a]) / size[a]
         keys *= shape[a]
         keys += np.minimum(index.astype(np.int64), shape[a] - 1)
-    order, keys = sorted_order(keys)  # stable: within a voxel, input order is kept
-    rows = rows_in[order]
+    order, keys = sorted_order(keys, False)  # stable: within a voxel, input order is kept
+    uk, counts, num_points, features = _voxel_means(keys, rows_in[order], cols, pts, cfg.max_points_per_voxel)
+    return _voxels(uk, counts, num_points, features, grid)
+
+
+def _voxels(keys: np.ndarray, counts: np.ndarray, num_points: np.ndarray, features: np.ndarray,
+            grid: GridSpec) -> LidarVoxels:
+    _, Y, Z = grid.shape
+    coords = np.stack([keys // (Y * Z), (keys // Z) % Y, keys % Z], axis=1).astype(np.int32)
+    return LidarVoxels(coords, counts.astype(np.int32), num_points.astype(np.int32), features, grid)
+
+
+def _voxel_means(keys: np.ndarray, rows: np.ndarray, cols: list, pts: np.ndarray, max_points: int):
+    """numpy twin of ``lidar_kernels.voxel_means``: sorted keys (N,), their input rows (N,), the float64
+    x, y, z columns and the points -> (unique keys, counts, num_points, features)."""
+    C = pts.shape[1]
     starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
     num_points = np.diff(np.r_[starts, len(keys)])
-    counts = np.minimum(num_points, cfg.max_points_per_voxel)
+    counts = np.minimum(num_points, max_points)
     voxel_of = np.repeat(np.arange(len(starts)), counts)
     if len(voxel_of) < len(rows):  # drop the points beyond each full voxel's first max_points_per_voxel
-        full = np.flatnonzero(num_points > cfg.max_points_per_voxel)
-        extra = num_points[full] - cfg.max_points_per_voxel
-        first_extra = np.repeat(starts[full] + cfg.max_points_per_voxel - np.cumsum(extra) + extra, extra)
+        full = np.flatnonzero(num_points > max_points)
+        extra = num_points[full] - max_points
+        first_extra = np.repeat(starts[full] + max_points - np.cumsum(extra) + extra, extra)
         used = np.ones(len(rows), bool)
         used[first_extra + np.arange(len(first_extra))] = False
         rows = rows[used]
@@ -322,7 +350,4 @@ def voxelize(points: np.ndarray, cfg: LidarConfig = LidarConfig()) -> LidarVoxel
         # gathered column by column from contiguous float64 columns: no (N, C) row gather, no strided copy
         column = cols[c] if c < 3 else pts[:, c].astype(np.float64)
         features[:, c] = np.bincount(voxel_of, weights=np.take(column, rows), minlength=len(starts)) / counts
-    _, Y, Z = shape
-    uk = keys[starts]
-    coords = np.stack([uk // (Y * Z), (uk // Z) % Y, uk % Z], axis=1).astype(np.int32)
-    return LidarVoxels(coords, counts.astype(np.int32), num_points.astype(np.int32), features, grid)
+    return keys[starts], counts, num_points, features

@@ -181,7 +181,7 @@ def library_versions() -> Dict[str, str]:
     import importlib.metadata as md
 
     out = {"python": platform.python_version()}
-    for dist in ("tacocc", "numpy", "pyarrow", "nuscenes-devkit", "opencv-python-headless", "open3d-cpu", "open3d", "scipy"):
+    for dist in ("tacocc", "numpy", "pyarrow", "nuscenes-devkit", "opencv-python-headless", "open3d-cpu", "open3d", "scipy", "numba"):
         try:
             out[dist] = md.version(dist)
         except md.PackageNotFoundError:

@@ -288,20 +288,22 @@ def _upsample(sky: np.ndarray, image_rgb: np.ndarray, coef: np.ndarray, night: b
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.refine_band + 1,) * 2)
     s8 = sky.astype(np.uint8)
     band = cv2.resize(cv2.dilate(s8, k) - cv2.erode(s8, k), (W, H), interpolation=cv2.INTER_NEAREST)
-    rows, cols = np.nonzero(band)
-    if rows.size == 0:
+    # flat indices, then rows and columns: np.nonzero's order at a fraction of its cost on a full image
+    flat = np.flatnonzero(band)
+    if flat.size == 0:
         return up
+    rows, cols = np.divmod(flat, W)
     source = image_rgb
     if night:
         size = 2 * int(round(cfg.blur_sigma * cfg.night_blur_scale * W / w)) + 1
         source = cv2.blur(image_rgb, (size, size))
-    lab = _lab(source[rows, cols][:, None, :], 0.0)[:, 0, :]
+    lab = _lab(np.take(source.reshape(H * W, 3), flat, axis=0)[:, None, :], 0.0)[:, 0, :]
     # full-resolution pixel centres in working-pixel coordinates, where the model lives
     r = ((rows + 0.5) * (h / H) - 0.5).astype(np.float32)
     c = ((cols + 0.5) * (w / W) - 0.5).astype(np.float32)
     bottom = rows >= int(round(H * (1.0 - cfg.bottom_frac)))
     tol = np.where(bottom, cfg.model_tolerance * cfg.bottom_tolerance_scale, cfg.model_tolerance)
-    up[rows, cols] = _norm3(lab - _design(h, w, r, c) @ coef) < tol
+    up.reshape(H * W)[flat] = _norm3(lab - _design(h, w, r, c) @ coef) < tol
     return up
 
 

@@ -31,6 +31,18 @@ def nusc(synth_dir):
 
 
 @pytest.fixture(scope="session")
+def keyframe_tokens(nusc) -> list:
+    """The synthetic world's keyframe tokens, scene by scene in time order."""
+    out = []
+    for scene in nusc.scene:
+        token = scene["first_sample_token"]
+        while token:
+            out.append(token)
+            token = nusc.get("sample", token)["next"]
+    return out
+
+
+@pytest.fixture(scope="session")
 def synth_cache(synth_dir, tmp_path_factory) -> Path:
     """`tacocc-prep nuscenes` over `synth_dir` (tiny preset, 4 samples per shard): 6 samples, 2 shards."""
     from pipelines.cli import main

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipelines import lidar_kernels
 from pipelines.lidar import (NUSCENES_EGO_BOX_MAX, NUSCENES_EGO_BOX_MIN, LidarConfig, LidarFileRef, aggregate_refs,
                              aggregate_sweeps, denoise, read_pcd_bin, voxelize)
 from pipelines.lidar_denoise import OUTLIER_SEARCHES, REASONS, denoise_points, isolated_spherical, sorted_order
@@ -23,6 +24,16 @@ NO_OUTLIERS = LidarConfig(outlier_min_neighbors=0)
 CODE = {name: i + 1 for i, name in enumerate(REASONS)}
 
 
+@pytest.fixture(params=[False, True], ids=["numpy", "numba"])
+def kernels(request, monkeypatch):
+    """Runs a test on both implementations of the lidar loops: numpy and ``pipelines.lidar_kernels``
+    (numba, a dependency of the prep extra: its absence fails the numba run, it does not skip it)."""
+    if request.param:
+        assert lidar_kernels.AVAILABLE, "numba does not import"
+    monkeypatch.setattr(lidar_kernels, "AVAILABLE", request.param)
+    return request.param
+
+
 def _ego_to_lidar(p_ego) -> np.ndarray:
     p = np.asarray(p_ego, dtype=np.float64).reshape(-1, 3)
     inv = np.linalg.inv(LIDAR_TO_EGO)
@@ -32,16 +43,6 @@ def _ego_to_lidar(p_ego) -> np.ndarray:
 def _cloud(xyz) -> np.ndarray:
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     return np.concatenate([xyz, np.zeros((len(xyz), 2))], axis=1).astype(np.float32)
-
-
-def _scene_keyframes(nusc):
-    out = []
-    for scene in nusc.scene:
-        token = scene["first_sample_token"]
-        while token:
-            out.append(token)
-            token = nusc.get("sample", token)["next"]
-    return out
 
 
 def _truth_flags(synth_dir: Path, sweeps) -> np.ndarray:
@@ -90,8 +91,8 @@ class _Relocated:
         return self._nusc.get(table, token)
 
 
-def test_aggregate_names_the_damaged_sweep_and_the_sample(nusc, tmp_path):
-    token = _scene_keyframes(nusc)[1]
+def test_aggregate_names_the_damaged_sweep_and_the_sample(nusc, tmp_path, keyframe_tokens):
+    token = keyframe_tokens[1]
     files = aggregate_sweeps(nusc, token).files
     for name in files:
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
@@ -105,10 +106,11 @@ def test_aggregate_names_the_damaged_sweep_and_the_sample(nusc, tmp_path):
 
 
 # --- aggregation ----------------------------------------------------------------------------------
-def test_aggregation_equals_the_devkit_multisweep(nusc):
+@pytest.mark.usefixtures("kernels")
+def test_aggregation_equals_the_devkit_multisweep(nusc, keyframe_tokens):
     from nuscenes.utils.data_classes import LidarPointCloud
 
-    for token in _scene_keyframes(nusc):
+    for token in keyframe_tokens:
         ours = aggregate_sweeps(nusc, token, LidarConfig(nsweeps=10))
         ref, times = LidarPointCloud.from_file_multisweep(nusc, nusc.get("sample", token), "LIDAR_TOP", "LIDAR_TOP",
                                                           nsweeps=10)
@@ -126,11 +128,12 @@ def test_aggregation_equals_the_devkit_multisweep(nusc):
         np.testing.assert_allclose(kept[:, 4], times[0], atol=1e-6)
 
 
-def test_aggregation_provenance_and_time_lags_by_hand(nusc, synth_dir):
+@pytest.mark.usefixtures("kernels")
+def test_aggregation_provenance_and_time_lags_by_hand(nusc, synth_dir, keyframe_tokens):
     # The session world: 3 sweeps 0.05 s apart before each keyframe, keyframes 0.5 s apart. Going back
     # from a scene's third keyframe: itself, its 3 sweeps, the second keyframe and its 3 sweeps, the
     # first keyframe and one of its sweeps make the 10.
-    first, _, third = _scene_keyframes(nusc)[:3]
+    first, _, third = keyframe_tokens[:3]
     agg = aggregate_sweeps(nusc, third)
     np.testing.assert_allclose(agg.time_lags, [0, 0.05, 0.10, 0.15, 0.5, 0.55, 0.60, 0.65, 1.0, 1.05], atol=1e-9)
     assert agg.files[0].startswith("samples/LIDAR_TOP/") and agg.files[4].startswith("samples/LIDAR_TOP/")
@@ -150,6 +153,7 @@ def test_aggregation_provenance_and_time_lags_by_hand(nusc, synth_dir):
     np.testing.assert_allclose(agg.lidar_to_ego[0], LIDAR_TO_EGO, atol=1e-6)
 
 
+@pytest.mark.usefixtures("kernels")
 def test_aggregate_refs_worked_by_hand(tmp_path):
     # Keyframe: ego at (10, 0, 0), no rotation. Sweep 50 ms earlier: ego at (8, 0, 0) turned 90 degrees
     # left. Sensors sit 1 m above the ego origin. The sweep's point (1, 0, 0) in its sensor frame is
@@ -173,6 +177,7 @@ def _transform(T, xyz):
 
 
 # --- filtering ------------------------------------------------------------------------------------
+@pytest.mark.usefixtures("kernels")
 def test_ego_box_in_each_sweeps_own_ego_frame():
     z_roof = NUSCENES_EGO_BOX_MAX[2] - 0.05
     p_ego = [
@@ -198,6 +203,7 @@ def test_ego_box_in_each_sweeps_own_ego_frame():
     np.testing.assert_array_equal(res.reason, [CODE["ego"], 0])
 
 
+@pytest.mark.usefixtures("kernels")
 def test_non_finite_too_close_and_out_of_range_at_the_exact_boundary():
     below_50 = float(np.nextafter(np.float32(50.0), np.float32(0.0)))
     xyz = [
@@ -219,6 +225,7 @@ def test_non_finite_too_close_and_out_of_range_at_the_exact_boundary():
                                              (600, 600, 79)}
 
 
+@pytest.mark.usefixtures("kernels")
 @pytest.mark.parametrize("search", OUTLIER_SEARCHES)
 def test_outlier_radius_grows_with_range_and_counts_other_points(search):
     cfg = LidarConfig(outlier_min_neighbors=1, outlier_radius=0.03, outlier_radius_per_m=0.02, outlier_search=search)
@@ -235,6 +242,7 @@ def test_outlier_radius_grows_with_range_and_counts_other_points(search):
     assert denoise_points(np.zeros((0, 5), np.float32), cfg, lidar_to_ego=FAR_EGO).keep.shape == (0,)
 
 
+@pytest.mark.usefixtures("kernels")
 @pytest.mark.parametrize("search", OUTLIER_SEARCHES)
 def test_outliers_count_neighbours_just_outside_the_grid(search):
     # r(14.1 m) = 0.25 m. Inside the top of the range (z < 3 m), a point whose two neighbours lie just above
@@ -248,6 +256,7 @@ def test_outliers_count_neighbours_just_outside_the_grid(search):
     np.testing.assert_array_equal(res.reason, [0, oor, oor, CODE["outlier"], oor, oor])
 
 
+@pytest.mark.usefixtures("kernels")
 @pytest.mark.parametrize("search", OUTLIER_SEARCHES)
 def test_outlier_decisions_match_a_brute_force_count(search):
     rng = np.random.default_rng(3)
@@ -291,6 +300,7 @@ def _hard_geometry(rng) -> np.ndarray:
     ])
 
 
+@pytest.mark.usefixtures("kernels")
 @pytest.mark.parametrize("k", [1, 2, 4])
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 @pytest.mark.parametrize("row_step, window", [(0.02, 3), (0.005, 8), (0.3, 1), (0.02, 0)])
@@ -309,6 +319,7 @@ def test_spherical_search_equals_a_brute_force_count_where_the_geometry_is_hard(
     np.testing.assert_array_equal(got, expected)
 
 
+@pytest.mark.usefixtures("kernels")
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 @pytest.mark.parametrize("window", [0, 3])
 def test_spherical_search_at_a_radius_exactly_met_and_just_missed(dtype, window):
@@ -322,6 +333,7 @@ def test_spherical_search_at_a_radius_exactly_met_and_just_missed(dtype, window)
         np.testing.assert_array_equal(got, expected)
 
 
+@pytest.mark.usefixtures("kernels")
 @pytest.mark.parametrize("window", [0, 3])
 def test_spherical_search_counts_each_point_with_its_own_radius(window):
     # r(d) = 0.5 d: 0.6 m apart, the point at 1.6 m (r 0.8 m) has the one at 1 m (r 0.5 m); not the reverse.
@@ -332,6 +344,7 @@ def test_spherical_search_counts_each_point_with_its_own_radius(window):
     np.testing.assert_array_equal(got, [True, False])
 
 
+@pytest.mark.usefixtures("kernels")
 @pytest.mark.parametrize("flip", [False, True])
 def test_window_pass_counts_each_point_of_a_pair_with_its_own_radius(flip):
     # Two points in the same range row (ln d within one 0.02 step), one lower so it sorts first. With
@@ -350,6 +363,7 @@ def test_window_pass_counts_each_point_of_a_pair_with_its_own_radius(flip):
     np.testing.assert_array_equal(got, [True, False, True])
 
 
+@pytest.mark.usefixtures("kernels")
 def test_spherical_search_counts_a_neighbour_once_around_a_pole():
     # Straight above the sensor the neighbourhood holds the pole: the whole azimuth circle is searched,
     # whose ends meet opposite the query; a neighbour there must still count once (k = 2: one is too few).
@@ -362,9 +376,9 @@ def test_spherical_search_counts_a_neighbour_once_around_a_pole():
         np.testing.assert_array_equal(got, [True, True, True])
 
 
-def test_searches_agree_and_ignore_point_order_on_the_synthetic_world(nusc):
+def test_searches_agree_and_ignore_point_order_on_the_synthetic_world(nusc, keyframe_tokens):
     rng = np.random.default_rng(0)
-    for token in _scene_keyframes(nusc)[::2]:
+    for token in keyframe_tokens[::2]:
         agg = aggregate_sweeps(nusc, token)
         res = denoise(agg)
         ref = denoise(agg, LidarConfig(outlier_search="open3d"))
@@ -376,6 +390,7 @@ def test_searches_agree_and_ignore_point_order_on_the_synthetic_world(nusc):
         np.testing.assert_array_equal(shuffled.reason, res.reason[perm])
 
 
+@pytest.mark.usefixtures("kernels")
 def test_too_close_is_measured_from_each_sweeps_own_moved_and_turned_sensor():
     # The sweep's sensor sat 6 m ahead of the keyframe's, turned 90 degrees: a point 0.5 m beside it is
     # too close for that sweep and fine for the keyframe; the same point from the keyframe is 6 m away.
@@ -394,6 +409,7 @@ def test_too_close_is_measured_from_each_sweeps_own_moved_and_turned_sensor():
     np.testing.assert_array_equal(by_file.reason, [0, CODE["too_close"], CODE["too_close"], 0])
 
 
+@pytest.mark.usefixtures("kernels")
 def test_sorted_order_is_a_stable_argsort():
     rng = np.random.default_rng(1)
     for keys in (rng.integers(0, 50, 1000), rng.integers(0, 2**40, 1000), rng.integers(0, 2**62, 1000),
@@ -403,9 +419,9 @@ def test_sorted_order_is_a_stable_argsort():
         np.testing.assert_array_equal(sorted_keys, np.sort(keys))
 
 
-def test_denoiser_on_the_synthetic_world(nusc, synth_dir):
+def test_denoiser_on_the_synthetic_world(nusc, synth_dir, keyframe_tokens):
     noise = removed_noise = real = kept_real = ego = kept_ego = 0
-    for token in _scene_keyframes(nusc):
+    for token in keyframe_tokens:
         agg = aggregate_sweeps(nusc, token)
         flags = _truth_flags(synth_dir, agg)
         res = denoise(agg)
@@ -425,6 +441,7 @@ def test_denoiser_on_the_synthetic_world(nusc, synth_dir):
 
 
 # --- voxelization ---------------------------------------------------------------------------------
+@pytest.mark.usefixtures("kernels")
 def test_voxelize_hand_counted_with_the_cap():
     cfg = LidarConfig(pc_range=(0.0, 0.0, 0.0, 4.0, 4.0, 2.0), voxel_size=(1.0, 1.0, 1.0), max_points_per_voxel=3)
     pts = np.array([
@@ -460,8 +477,9 @@ def test_voxelize_hand_counted_with_the_cap():
     assert empty.coords.shape == (0, 3) and empty.features.shape == (0, 5)
 
 
-def test_voxelize_matches_a_loop_on_the_synthetic_world(nusc):
-    agg = aggregate_sweeps(nusc, _scene_keyframes(nusc)[1])
+@pytest.mark.usefixtures("kernels")
+def test_voxelize_matches_a_loop_on_the_synthetic_world(nusc, keyframe_tokens):
+    agg = aggregate_sweeps(nusc, keyframe_tokens[1])
     pts = agg.points[::7]
     cfg = LidarConfig(voxel_size=(0.5, 0.5, 0.5), max_points_per_voxel=4)
     vox = voxelize(pts, cfg)
