@@ -42,15 +42,16 @@ How step 5 counts (``cfg.outlier_search``; the same criterion, found at differen
   (the whole circle when the neighbourhood holds a pole), the rows and azimuth intervals that can hold a
   point within ``r(d)`` are found by binary search in the sorted keys, and every point there is tested
   by its float64 distance. The decisions equal a brute-force count (tests check it, at the poles, around
-  the sensor and across the azimuth seam).
+  the sensor and across the azimuth seam). With numba (``compiled``, the default where it imports) the
+  same search runs as the loops of ``pipelines.lidar_kernels``, as do steps 1-4: the same decisions.
 - ``"open3d"``: the previous implementation, kept as an independent reference and as the benchmarks'
   baseline: points that share a small cell (side ``r / sqrt(3)`` in range bands) with ``k`` others are
   kept, every other point asks open3d's exact kNN (``open3d.core.nns``, float32 distances) for its k-th
   nearest other point. It decides like the brute-force count but for float32 rounding at a tie.
 
-Threads: the ``"spherical"`` search, the transforms (see ``apply_transform``) and the range tests make no
-BLAS call and start no thread pool, so their results cannot depend on thread counts. Only the
-``"open3d"`` search runs in parallel (keep ``OPENBLAS_NUM_THREADS=1`` in workers, DESIGN.md).
+Threads: the ``"spherical"`` search (numpy or numba), the transforms (see ``apply_transform``) and the
+range tests make no BLAS call and start no thread pool, so their results cannot depend on thread counts.
+Only the ``"open3d"`` search runs in parallel (keep ``OPENBLAS_NUM_THREADS=1`` in workers, DESIGN.md).
 """
 
 from __future__ import annotations
