@@ -46,7 +46,12 @@ _MAX_DIGIT_BITS = 12  # radix digits of at most 4096 buckets: their counts fit i
 
 
 def _jit(fn):
-    return numba.njit(cache=True, nogil=True)(fn) if numba is not None else fn
+    if numba is None:
+        return fn
+    try:
+        return numba.njit(cache=True, nogil=True)(fn)
+    except RuntimeError:  # "no locator available": neither this folder nor a user cache is writable
+        return numba.njit(cache=False, nogil=True)(fn)  # compiled in every process instead
 
 
 @_jit

@@ -18,6 +18,26 @@ def test_numba_imports():
     assert lidar_kernels.AVAILABLE  # a dependency of the prep extra: without it these tests fail, not skip
 
 
+def test_kernels_compile_without_a_writable_cache(monkeypatch):
+    # numba raises at decoration when no cache folder is writable (a read-only install, no home): the
+    # kernels then compile without caching instead of breaking the import
+    import numba
+
+    real = numba.njit
+
+    def njit(*args, **kwargs):
+        if kwargs.get("cache"):
+            raise RuntimeError("cannot cache function 'f': no locator available for file 'x.py'")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(numba, "njit", njit)
+
+    def double(a):
+        return a * 2
+
+    assert lidar_kernels._jit(double)(21) == 42
+
+
 @pytest.mark.parametrize("n, top", [(1000, 50), (1000, 2 ** 36), (300_000, 2 ** 36), (1000, 2 ** 53), (1000, 2 ** 62),
                                     (2, 1), (1, 7), (0, 1)])
 def test_radix_sort_is_the_stable_argsort(n, top):
