@@ -296,8 +296,7 @@ def voxelize(points: np.ndarray, cfg: LidarConfig = LidarConfig(), compiled: Opt
     if lidar_kernels.AVAILABLE if compiled is None else compiled:
         keys, rows = lidar_kernels.voxel_keys(pts, lower, upper, size, shape)
         if len(keys) == 0:
-            empty = np.zeros(0, np.int32)
-            return LidarVoxels(np.zeros((0, 3), np.int32), empty, empty.copy(), np.zeros((0, C), np.float32), grid)
+            return _no_voxels(C, grid)
         order, keys = sorted_order(keys, True)
         uk, counts, num_points, features = lidar_kernels.voxel_means(keys, rows[order], pts, cfg.max_points_per_voxel)
         return _voxels(uk, counts, num_points, features, grid)
@@ -308,8 +307,7 @@ def voxelize(points: np.ndarray, cfg: LidarConfig = LidarConfig(), compiled: Opt
         inside &= (cols[a] >= lower[a]) & (cols[a] < upper[a])
     rows_in = np.flatnonzero(inside)
     if len(rows_in) == 0:
-        empty = np.zeros(0, np.int32)
-        return LidarVoxels(np.zeros((0, 3), np.int32), empty, empty.copy(), np.zeros((0, C), np.float32), grid)
+        return _no_voxels(C, grid)
     every = len(rows_in) == len(pts)  # the usual case after denoise: no gather needed
     keys = np.zeros(len(rows_in), np.int64)
     for a in range(3):
@@ -321,6 +319,11 @@ def voxelize(points: np.ndarray, cfg: LidarConfig = LidarConfig(), compiled: Opt
     order, keys = sorted_order(keys, False)  # stable: within a voxel, input order is kept
     uk, counts, num_points, features = _voxel_means(keys, rows_in[order], cols, pts, cfg.max_points_per_voxel)
     return _voxels(uk, counts, num_points, features, grid)
+
+
+def _no_voxels(num_columns: int, grid: GridSpec) -> LidarVoxels:
+    empty = np.zeros(0, np.int32)
+    return LidarVoxels(np.zeros((0, 3), np.int32), empty, empty.copy(), np.zeros((0, num_columns), np.float32), grid)
 
 
 def _voxels(keys: np.ndarray, counts: np.ndarray, num_points: np.ndarray, features: np.ndarray,
