@@ -32,8 +32,8 @@ from .rendering import RenderingConfig, paper_rendering, tiny_rendering
 class LossConfig:
     lovasz: bool = True
     scal: bool = False  # MonoScene's geo/sem scal terms
-    coarse_weight: float = 0.5  # the head's coarse stage, supervised at its own resolution
-    coarse_labels: str = "nearest"  # how labels reach the coarse grid: "nearest" or "occupied" (head.downsample_labels)
+    coarse_weight: float = 1.0  # the head's coarse stage, supervised on its whole grid (OpenOccupancy: 1)
+    coarse_labels: str = "occupied"  # how labels reach the coarse grid: "nearest" or "occupied" (head.downsample_labels)
     depth_weight: float = 0.0  # LSS depth supervised by the lidar (0: off)
     lambda_pc: float = 0.2  # the paper's total loss: (1 - lambda) L_occ + lambda L_pc
     class_weights: bool = True  # CE weights from the training split's label frequencies

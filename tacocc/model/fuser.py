@@ -53,6 +53,15 @@ class FusedVolume:
     image_queries: Tensor  # (N_I, 4) b, x, y, z
     lidar_queries: Tensor  # (N_L, 4)
 
+    def active(self) -> Tensor:
+        """(B, X, Y, Z) bool: the voxels where ``features`` depend on the network (a query of either
+        modality); everywhere else they are constant zeros."""
+        f = self.features
+        mask = torch.zeros((f.shape[0], *f.shape[2:]), dtype=torch.bool, device=f.device)
+        for q in (self.image_queries, self.lidar_queries):
+            mask[q[:, 0], q[:, 1], q[:, 2], q[:, 3]] = True
+        return mask
+
 
 def gather_neighbours(features: Tensor, idx: Tensor) -> Tensor:
     """(M, C) key features and (N, K) rows (-1 = none) -> (N, K, C), zeros where -1."""

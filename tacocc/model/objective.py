@@ -1,10 +1,12 @@
 """The training objective: the paper's total loss, assembled from the terms the model produced.
 
-``L_occ = CE + Lovasz`` (+ geo/sem scal as an option) on the label grid, plus the coarse stage at its
-own resolution and optional LSS depth supervision; with the rendering module,
-``L_total = (1 - lambda) L_occ + lambda L_pc`` (the paper's formula after the inner iterations; L_rgb
-only moves the Gaussians inside the module and is reported, not back-propagated; in the "L_rgb only"
-ablation row the initial Gaussians' L_rgb takes L_pc's place).
+``L_occ`` is the cascaded head's loss as OpenOccupancy trains it (the head the paper uses): ``CE +
+Lovasz`` (+ geo/sem scal as an option) on the fine logits at the refined voxels, against the labels
+there (``loss_point``), plus ``coarse_weight`` times the same terms on the whole coarse grid against the
+labels downsampled to it (``loss_voxel``), and optional LSS depth supervision. With the rendering
+module, ``L_total = (1 - lambda) L_occ + lambda L_pc`` (the paper's formula after the inner iterations;
+L_rgb only moves the Gaussians inside the module and is reported, not back-propagated; in the "L_rgb
+only" ablation row the initial Gaussians' L_rgb takes L_pc's place).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from torch import Tensor
 from ..ops.lss import depth_loss, lidar_depth_targets
 from .batch import Batch
 from .config import LossConfig
-from .head import downsample_labels
+from .head import coarse_targets, labels_at
 from .losses.occupancy import occupancy_loss
 from .tacocc import TACOccOutput
 
@@ -27,14 +29,21 @@ def training_loss(out: TACOccOutput, batch: Batch, cfg: LossConfig, class_weight
     """Named terms and ``total`` (the one to back-propagate)."""
     if batch.labels is None:
         raise ValueError("training_loss needs a batch with labels")
-    terms = occupancy_loss(out.logits, batch.labels, class_weights, lovasz=cfg.lovasz, scal=cfg.scal)
+    head = out.head
+    fine_labels = labels_at(batch.labels, head.fine_index, head.fine_shape)
+    # The losses in float32 whatever autocast made the logits: Lovasz's cumulative sums count voxels,
+    # which bf16 (8 bits of mantissa) cannot past 256. The refined voxels go in as one (1, K, P) "volume".
+    terms = occupancy_loss(head.fine_logits.float().T[None], fine_labels[None], class_weights, lovasz=cfg.lovasz,
+                           scal=cfg.scal)
     l_occ = terms.pop("total")
     if cfg.coarse_weight > 0:
-        coarse_labels = downsample_labels(batch.labels, tuple(out.head.coarse_logits.shape[2:]), cfg.coarse_labels,
-                                          out.head.coarse_logits.shape[1])
-        coarse = occupancy_loss(out.head.coarse_logits, coarse_labels, class_weights, lovasz=False)
-        terms["coarse_ce"] = coarse["ce"]
-        l_occ = l_occ + cfg.coarse_weight * coarse["ce"]
+        coarse_logits = head.coarse_logits.float()
+        ratio = head.fine_shape[0] // coarse_logits.shape[2]
+        coarse_labels = coarse_targets(batch.labels, tuple(coarse_logits.shape[2:]), ratio, cfg.coarse_labels,
+                                       coarse_logits.shape[1])
+        coarse = occupancy_loss(coarse_logits, coarse_labels, class_weights, lovasz=cfg.lovasz, scal=cfg.scal)
+        terms.update({f"coarse_{k}": v for k, v in coarse.items() if k != "total"})
+        l_occ = l_occ + cfg.coarse_weight * coarse["total"]
     if cfg.depth_weight > 0 and depth_bins is not None:
         logits = out.image.depth_logits
         targets = lidar_depth_targets(batch.points, batch.lidar_to_image, tuple(logits.shape[-2:]), image_hw, depth_bins)

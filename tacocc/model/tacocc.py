@@ -23,7 +23,7 @@ from .lidar_branch import LidarBranch, LidarVolume
 
 @dataclass
 class TACOccOutput:
-    logits: Tensor  # (B, 17, X, Y, Z) on the label grid
+    logits: Optional[Tensor]  # (B, 17, X, Y, Z) on the label grid; in training only when the head is asked for it
     head: HeadOutput
     fused: FusedVolume
     image: ImageVolume
@@ -32,6 +32,8 @@ class TACOccOutput:
 
     def predictions(self) -> Tensor:
         """(B, X, Y, Z) uint8 class per voxel."""
+        if self.logits is None:
+            raise ValueError("no dense logits: the model ran in training mode (call model.eval() to predict)")
         return self.logits.argmax(1).to(torch.uint8)
 
     def chosen_k(self, sample: int) -> Optional[Tensor]:
@@ -73,7 +75,7 @@ class TACOcc(nn.Module):
         extra: Dict[str, Tensor] = {}
         if self.training and self.rendering is not None:
             extra = self.rendering(fused, batch, lidar)
-        head = self.head(fused.features, batch.labels if self.training else None)
+        head = self.head(fused.features, batch.labels if self.training else None, active=fused.active())
         return TACOccOutput(head.logits, head, fused, image, lidar, extra)
 
 

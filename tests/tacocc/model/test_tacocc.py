@@ -18,12 +18,14 @@ def test_tiny_forward_backward_on_a_synthetic_cache_batch(synth_cache):
     model = TACOcc(cfg).train()
     batch = collate([CacheDataset(synth_cache, split="train")[0]])
     out = model(batch)
-    assert out.logits.shape == (1, 17, 200, 200, 16)
+    # training: coarse logits on the volume, fine logits at the (bounded) refined voxels, no dense grid
+    assert out.logits is None and out.head.coarse_logits.shape == (1, 17, 100, 100, 8)
+    assert 0 < out.head.fine_index.shape[0] <= cfg.head.max_refine * 8 and out.head.fine_logits.shape[1] == 17
     ks = out.chosen_k(0)
     assert ks.numel() == out.fused.image_queries.shape[0] + out.fused.lidar_queries.shape[0] > 1000
     assert set(ks.unique().tolist()) <= {1, 2, 3, 4}
     terms = training_loss(out, batch, cfg.loss)
-    assert torch.isfinite(terms["total"]) and set(terms) >= {"ce", "lovasz", "coarse_ce", "occ", "total"}
+    assert torch.isfinite(terms["total"]) and set(terms) >= {"ce", "lovasz", "coarse_ce", "coarse_lovasz", "occ", "total"}
     terms["total"].backward()
     for name in ("image.backbone.conv1.weight", "lidar.input_block.0.conv1.weight", "fuser.k_image.mlp.0.weight", "head.fine.0.weight"):
         param = dict(model.named_parameters()).get(name)
@@ -38,7 +40,7 @@ def test_eval_predictions_are_deterministic(synth_cache):
     batch = collate([CacheDataset(synth_cache, split="val")[0]])
     with torch.no_grad():
         a, b = model(batch).predictions(), model(batch).predictions()
-    assert a.dtype == torch.uint8 and torch.equal(a, b)
+    assert a.dtype == torch.uint8 and a.shape == (1, 200, 200, 16) and torch.equal(a, b)
 
 
 def test_paper_preset_builds_with_the_published_shapes():
