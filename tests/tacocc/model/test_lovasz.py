@@ -98,3 +98,17 @@ def test_gradients_flow_and_decrease_the_loss():
 def test_shape_mismatch_is_rejected():
     with pytest.raises(ValueError, match="disagree"):
         lovasz_softmax_loss(torch.zeros(1, 3, 4, 4), torch.zeros(1, 4, 5, dtype=torch.long))
+
+
+def test_the_integer_sort_of_errors_is_the_stable_float_sort():
+    from tacocc.model.losses.lovasz import sort_errors_descending
+
+    gen = torch.Generator().manual_seed(0)
+    ties = (torch.rand(3000, generator=gen) * 4).round() / 4  # many equal values
+    errors = torch.cat([ties, torch.rand(2000, generator=gen), torch.zeros(7), torch.ones(3)])
+    for dtype in (torch.float32, torch.float64, torch.bfloat16):
+        e = errors.to(dtype)
+        got, perm = sort_errors_descending(e)
+        ref = torch.sort(e.double(), descending=True, stable=True)
+        assert torch.equal(perm, ref.indices), dtype
+        assert torch.equal(got, e[ref.indices])
