@@ -37,6 +37,7 @@ _SENTINEL = torch.iinfo(torch.int64).max
 _CHUNK_ELEMENTS = 1 << 20  # candidates (queries x offsets, or queries x targets) held at once
 _HALO = 16  # dense tables: shells up to this radius are looked up without bounds checks
 _SORTED_LOOKUP_COST = 8  # a binary-search probe costs about as much as scanning this many targets
+_SCAN_COST = 0.5  # scanning one target costs about this many dense-table probes (measured, 1 thread)
 _EDT_AFTER_ROUND = 3  # queries still open at this round get a distance-bound start radius
 _EDT_PAYOFF = 8  # compute the bound when open queries x ball size x this exceeds its cost
 _EDT_CELL = 4  # the bound is a distance transform on cells of this many voxels a side
@@ -107,17 +108,26 @@ def _ceil_sqrt(v: Tensor) -> Tensor:
 
 def _scan(query: Tensor, target: Tensor, rows: Tensor, q_sel: Tensor, k: int, scale: int,
           best: Tensor) -> None:
-    """Direct scan: writes into ``best[q_sel]`` the ``k`` smallest keys over ``target[rows]``."""
+    """Direct scan: writes into ``best[q_sel]`` the ``k`` smallest keys over ``target[rows]``.
+
+    The squared distances come from one matrix product, ``|q|^2 + |t|^2 - 2 q.t``, in float64, and the
+    keys ``d2 * scale + row`` stay in float64 too: every value is an integer below 2^53 (checked by the
+    caller), so both are exact, and a (queries, targets) block takes four passes instead of the dozen an
+    int64 difference-and-sum needs."""
     kk = min(k, int(rows.numel()))
     if kk == 0 or q_sel.numel() == 0:
         return
-    t = target[rows, 1:].long()
+    t = target[rows, 1:].double()
+    t_sq = (t * t).sum(1)
+    row_f = rows.double()
+    t_T = t.T.contiguous()
     step = max(1, _CHUNK_ELEMENTS // max(1, int(rows.numel())))
     for s in range(0, int(q_sel.numel()), step):
         qs = q_sel[s:s + step]
-        diff = query[qs, None, 1:].long() - t[None]
-        keys = (diff * diff).sum(dim=-1) * scale + rows[None]
-        best[qs, :kk] = torch.topk(keys, kk, dim=1, largest=False, sorted=True).values
+        q = query[qs, 1:].double()
+        keys = torch.mm(q, t_T).mul_(-2.0).add_(t_sq).add_((q * q).sum(1, keepdim=True))
+        keys.mul_(float(scale)).add_(row_f)
+        best[qs, :kk] = torch.topk(keys, kk, dim=1, largest=False, sorted=True).values.long()
 
 
 def _append_hits(rows: Tensor, d2: Tensor, qa: Tensor, k: int, scale: int, best: Tensor,
@@ -175,8 +185,8 @@ def knn_voxels(query: Tensor, target: Tensor, k: int, grid_shape: Sequence[int],
     b = batch_size if batch_size is not None else int(max(query[:, 0].max(), target[:, 0].max())) + 1
     max_d2 = sum((s - 1) ** 2 for s in shape)
     scale = m  # key = d2 * M + row, row < M
-    if (max_d2 + 1) * scale >= _SENTINEL:
-        raise ValueError(f"grid {shape} with {m} targets overflows the int64 (d2, row) key")
+    if (max_d2 + 1) * scale >= 2 ** 53:  # the direct scan forms the keys in float64
+        raise ValueError(f"grid {shape} with {m} targets overflows the exact (d2, row) key (2^53)")
     query = query.long()
     table = build_voxel_table(target, shape, b, method, halo=_HALO)
     tb = target[:, 0].long()
@@ -204,7 +214,7 @@ def knn_voxels(query: Tensor, target: Tensor, k: int, grid_shape: Sequence[int],
         # Probing further costs more than reading the whole sample: scan it directly instead.
         ball_t = torch.tensor(ball, device=device)
         probed = ball_t[-1] - ball_t[torch.clamp(start[active] - 1, max=radius)]
-        costly = q_count[active] < probed * lookup_cost
+        costly = q_count[active] * _SCAN_COST < probed * lookup_cost
         if bool(costly.any()):
             scan.append(active[costly])
             active = active[~costly]

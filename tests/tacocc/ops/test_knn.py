@@ -174,3 +174,24 @@ def test_distance_transforms_and_ceil_sqrt():
     assert bound.float().mean() > 0.3 * exact.float().mean()  # a bound worth having, not just zeros
     v = torch.arange(0, 2000)
     assert torch.equal(_ceil_sqrt(v), torch.tensor([math.isqrt(x - 1) + 1 if x else 0 for x in v.tolist()]))
+
+
+@pytest.mark.parametrize("scan_cost", [0.0, 1e9])
+def test_direct_scan_and_shell_search_each_exact_on_the_fuser_s_case(monkeypatch, scan_cost):
+    """Queries spread over a 100 x 100 x 8 volume, targets on a few surfaces (the fuser's image -> lidar
+    case), with ties everywhere: answered by shells only (scan cost 1e9) or by the direct scan as soon as
+    it pays (0), both equal the brute force, tie order included."""
+    import tacocc.ops.knn as knn
+
+    monkeypatch.setattr(knn, "_SCAN_COST", scan_cost)
+    gen = torch.Generator().manual_seed(3)
+    shape = (100, 100, 8)
+    query = random_voxels(gen, 1500, 2, shape)
+    ground = torch.stack(torch.meshgrid(torch.arange(0, 100, 7), torch.arange(0, 100, 5), indexing="ij"), -1).reshape(-1, 2)
+    target = torch.cat([torch.cat([torch.full((len(ground), 1), b), ground, torch.full((len(ground), 1), 1)], 1)
+                        for b in (0, 1)])
+    target = torch.cat([target, random_voxels(gen, 40, 2, shape)]).unique(dim=0)
+    target = target[torch.randperm(len(target), generator=gen)]  # rows not in key order
+    idx, d2 = knn_voxels(query, target, 4, shape, batch_size=2)
+    ref_idx, ref_d2 = reference_knn(query, target, 4)
+    assert torch.equal(idx, ref_idx) and torch.equal(d2, ref_d2)
