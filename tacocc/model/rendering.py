@@ -37,6 +37,7 @@ from torch import Tensor, nn
 from tacocc.grid import GridSpec
 from tacocc.io import PathLike, atomic_path
 from tacocc.ops.gaussians import covariance_3d, project_gaussians
+from tacocc.ops.precision import autocast_off
 from tacocc.ops.rasterize import rasterize
 from tacocc.ops.ssim import photometric_loss
 
@@ -310,9 +311,15 @@ class RenderingModule(nn.Module):
         self.cfg = config
         self.net = GaussianParamNet(in_channels, config.hidden)
         self.register_buffer("lr", config.learning_rates(), persistent=False)
+        # set by a caller that wants the next forward's images (the training loop's TensorBoard pictures)
+        self.keep_next_images = False
+        self.last_result: Optional[RenderResult] = None
 
     def forward(self, fused, batch, lidar) -> Dict[str, Tensor]:
-        return self.run(fused, batch, lidar).losses
+        keep, self.keep_next_images = self.keep_next_images, False
+        result = self.run(fused, batch, lidar, keep_images=keep)
+        self.last_result = result if keep else None
+        return result.losses
 
     def run(self, fused, batch, lidar, keep_images: bool = False, generator: Optional[torch.Generator] = None
             ) -> RenderResult:
@@ -324,10 +331,19 @@ class RenderingModule(nn.Module):
             raise ValueError(f"fused features {tuple(features.shape)} do not match the fusion grid {grid.shape}")
         occupied = features.detach().abs().amax(1) > 0
         anchors = select_anchors(batch.points, occupied, grid, cfg.point_filter, cfg.max_anchors, generator)
-        voxel = torch.tensor(grid.size, dtype=features.dtype, device=features.device)
-        theta0 = initial_parameters(self.net(features, anchors.voxels), anchors, voxel, cfg)
-        target, valid, cams, hw = prepare_targets(batch.images.to(features.device), batch.lidar_to_image.to(features.device),
-                                                  None if batch.sky_masks is None else batch.sky_masks.to(features.device),
+        raw = self.net(features, anchors.voxels)
+        # The Gaussians, their rendering and the inner loop in float32 (at least), with autocast off: a
+        # transmittance product and an Adam loop in bf16 lose the image (NaN losses under CPU bf16).
+        with autocast_off(features.device):
+            return self._render(raw.to(torch.promote_types(raw.dtype, torch.float32)), anchors, batch, grid, keep_images)
+
+    def _render(self, raw: Tensor, anchors: Anchors, batch, grid: GridSpec, keep_images: bool) -> RenderResult:
+        cfg = self.cfg
+        device = raw.device
+        voxel = torch.tensor(grid.size, dtype=raw.dtype, device=device)
+        theta0 = initial_parameters(raw, anchors, voxel, cfg)
+        target, valid, cams, hw = prepare_targets(batch.images.to(device), batch.lidar_to_image.to(device),
+                                                  None if batch.sky_masks is None else batch.sky_masks.to(device),
                                                   cfg.downscale)
         rows = [anchors.of_sample(b) for b in range(target.shape[0])]
 
@@ -359,12 +375,10 @@ class RenderingModule(nn.Module):
         return RenderResult(losses, anchors, rgb_initial, float(rgb_final), inner, *kept)
 
 
-def save_render_grid(path: PathLike, rendered: Tensor, real: Tensor, valid: Optional[Tensor] = None, gap: int = 2) -> None:
-    """Write a PNG: the real views on top, the rendered ones below (the paper's Fig. layout).
-    rendered, real: (N, 3, H, W) in [0, 1]; valid (N, H, W) bool greys out masked (sky) pixels of the real
-    row when given. Atomic."""
-    from PIL import Image
-
+def render_grid(rendered: Tensor, real: Tensor, valid: Optional[Tensor] = None, gap: int = 2) -> np.ndarray:
+    """(2 H + gap, N W + (N - 1) gap, 3) uint8: the real views on top, the rendered ones below (the paper's
+    Fig. layout). rendered, real: (N, 3, H, W) in [0, 1]; valid (N, H, W) bool greys out masked (sky)
+    pixels of the real row when given."""
     if rendered.shape != real.shape or rendered.dim() != 4 or rendered.shape[1] != 3:
         raise ValueError(f"rendered and real must be (N, 3, H, W) of one shape, got {tuple(rendered.shape)}, "
                          f"{tuple(real.shape)}")
@@ -377,5 +391,13 @@ def save_render_grid(path: PathLike, rendered: Tensor, real: Tensor, valid: Opti
         for n in range(N):
             y, x = row * (H + gap), n * (W + gap)
             canvas[y:y + H, x:x + W] = (views[n].permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+    return canvas
+
+
+def save_render_grid(path: PathLike, rendered: Tensor, real: Tensor, valid: Optional[Tensor] = None, gap: int = 2) -> None:
+    """Write :func:`render_grid` as a PNG, atomically."""
+    from PIL import Image
+
+    canvas = render_grid(rendered, real, valid, gap)
     with atomic_path(path) as tmp:
         Image.fromarray(canvas).save(tmp, format="PNG")

@@ -37,6 +37,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from tacocc.grid import GridSpec
+from tacocc.ops.precision import without_autocast
 
 DEFAULT_MAX_VALUES = 1 << 24  # (points x channels) products formed at once: 64 MiB in float32
 
@@ -122,6 +123,7 @@ class _SplatFn(torch.autograd.Function):
     """
 
     @staticmethod
+    @without_autocast
     def forward(ctx, probs: Tensor, context: Tensor, kept: Tensor, pixel: Tensor, row: Tensor,
                 rows_out: int, chunk: int) -> Tensor:
         acc = torch.promote_types(torch.promote_types(probs.dtype, context.dtype), torch.float32)
@@ -137,6 +139,7 @@ class _SplatFn(torch.autograd.Function):
 
     @staticmethod
     @torch.autograd.function.once_differentiable
+    @without_autocast
     def backward(ctx, grad_out: Tensor):
         probs, context, kept, pixel, row = ctx.saved_tensors
         grad_probs = torch.zeros_like(probs) if ctx.needs_input_grad[0] else None

@@ -31,6 +31,7 @@ import torch
 from torch import Tensor
 
 from .gaussians import ALPHA_MIN
+from .precision import common_dtype, without_autocast
 
 ALPHA_MAX = 0.999  # gsplat's cap (3DGS's reference code uses 0.99)
 T_MIN = 1e-4  # transmittance cut-off
@@ -87,7 +88,11 @@ class _Composite(torch.autograd.Function):
     with ``recompute``, none (they are rebuilt from psi and the colours)."""
 
     @staticmethod
+    @without_autocast
     def forward(ctx, phi, psi, colors, alpha_max, alpha_min, t_min, recompute):
+        dtype = common_dtype(phi, psi, colors)
+        ctx.input_dtypes = (psi.dtype, colors.dtype)
+        phi, psi, colors = phi.to(dtype), psi.to(dtype), colors.to(dtype)
         rgb, acc, weights, t_excl, alpha_grad = _composite_forward(phi, psi, colors, alpha_max, alpha_min, t_min)
         ctx.constants = (alpha_max, alpha_min, t_min, recompute)
         if recompute:
@@ -97,6 +102,7 @@ class _Composite(torch.autograd.Function):
         return rgb, acc
 
     @staticmethod
+    @without_autocast
     def backward(ctx, d_rgb, d_acc):
         alpha_max, alpha_min, t_min, recompute = ctx.constants
         if recompute:
@@ -112,7 +118,9 @@ class _Composite(torch.autograd.Function):
         d_alpha = (t_excl * d_w).sub_(behind.div_(1.0 - alpha_grad))
         d_exponent = d_alpha.mul_(alpha_grad).neg_()
         d_psi = torch.matmul(phi.transpose(0, 1), d_exponent)  # (G, 6, K)
-        return None, d_psi, d_colors, None, None, None, None
+        psi_dtype, colors_dtype = ctx.input_dtypes
+        d_colors = None if d_colors is None else d_colors.to(colors_dtype)
+        return None, d_psi.to(psi_dtype), d_colors, None, None, None, None
 
 
 def _quadratic_coefficients(means: Tensor, conics: Tensor, opacities: Tensor, valid: Tensor) -> Tensor:

@@ -35,6 +35,7 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from tacocc.ops.precision import common_dtype, without_autocast
 from tacocc.ops.voxel_hash import build_voxel_table, check_coords, linear_keys, lookup_neighbours
 
 Int3 = Tuple[int, int, int]
@@ -230,8 +231,12 @@ def _add_rows(out: Tensor, idx: Tensor, values: Tensor) -> None:
 
 class _RulebookConv(torch.autograd.Function):
     @staticmethod
+    @without_autocast
     def forward(ctx, features: Tensor, weight: Tensor, in_idx: Tensor, out_idx: Tensor,
                 ptr: Tuple[int, ...], num_out: int) -> Tensor:
+        dtype = common_dtype(features, weight)
+        ctx.input_dtypes = (features.dtype, weight.dtype)
+        features, weight = features.to(dtype), weight.to(dtype)
         out = features.new_zeros(num_out, weight.shape[2])
         for j in range(weight.shape[0]):
             lo, hi = ptr[j], ptr[j + 1]
@@ -243,12 +248,13 @@ class _RulebookConv(torch.autograd.Function):
 
     @staticmethod
     @once_differentiable
+    @without_autocast
     def backward(ctx, grad_out: Tensor):
         features, weight, in_idx, out_idx = ctx.saved_tensors
         need_f, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         grad_f = torch.zeros_like(features) if need_f else None
         grad_w = torch.zeros_like(weight) if need_w else None
-        grad_out = grad_out.contiguous()
+        grad_out = grad_out.to(features.dtype).contiguous()
         for j in range(weight.shape[0]):
             lo, hi = ctx.ptr[j], ctx.ptr[j + 1]
             if hi == lo:
@@ -258,6 +264,9 @@ class _RulebookConv(torch.autograd.Function):
                 _add_rows(grad_f, in_idx[lo:hi], _mm(g, weight[j].T))
             if grad_w is not None:
                 grad_w[j] = _atb(features.index_select(0, in_idx[lo:hi]), g)
+        f_dtype, w_dtype = ctx.input_dtypes
+        grad_f = None if grad_f is None else grad_f.to(f_dtype)
+        grad_w = None if grad_w is None else grad_w.to(w_dtype)
         return grad_f, grad_w, None, None, None, None
 
 
