@@ -1,28 +1,45 @@
-"""Benchmark: the `tiny` model on CPU: inference latency (eval, no grad) and one training step
-(forward + backward + AdamW), per stage, with 1 and 2 torch threads, on a real cache batch when given
-(`--cache`), else on a synthetic batch of the same shapes.
+"""Benchmark: one training step of a preset on CPU (or CUDA), per module, forward and backward, beside a
+baseline checkout of the library measured in the same run.
 
-    python benchmarks/bench_model.py [--cache CACHE] [--repeats 3]
+    python benchmarks/bench_model.py --cache CACHE [--config tiny] [--baseline main] [--threads 1 2]
+                                     [--repeats 3] [--sample 0]
+
+Each (checkout, thread count) runs in a fresh process on the same cache sample: the model is built from
+seed 0, two warm-up steps, then ``--repeats`` staged steps (`step_profile.staged_step`: the graph cut at
+every module, each module's forward and backward timed on its own) and ``--repeats`` ordinary steps
+(forward, loss, backward, AdamW, timed whole). Figures are medians. ``--baseline REF`` checks the git ref
+out into a temporary worktree (removed afterwards) and runs the same measuring code against it
+(``PYTHONPATH``), so "before" and "after" share the machine, the load and the sample; ``--baseline-dir``
+takes an existing checkout instead. Without ``--cache`` a synthetic batch of the same shapes is used
+(random labels: every voxel occupied, the worst case for the head).
+
+The untrained model is the expensive case for a cascade head that refines wherever it predicts
+"occupied"; ``--checkpoint`` measures the same step from a trained run's weights instead.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
-import time
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import torch  # noqa: E402
-
-from tacocc.model.batch import Batch, collate  # noqa: E402
-from tacocc.model.config import tiny  # noqa: E402
-from tacocc.model.objective import training_loss  # noqa: E402
-from tacocc.model.tacocc import TACOcc, count_parameters, lidar_occupancy  # noqa: E402
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+COLUMNS = ("image", "lidar", "fuser", "rendering", "head", "loss", "optimizer")
 
 
-def synthetic_batch(cfg) -> Batch:
+def synthetic_batch(cfg):
+    import torch
+
+    from tacocc.model.batch import Batch
+
     g = torch.Generator().manual_seed(0)
     H, W = cfg.image.image_size
     K = torch.tensor([[W / 2, 0, W / 2, 0], [0, W / 2, H / 2, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
@@ -35,65 +52,135 @@ def synthetic_batch(cfg) -> Batch:
         T[:3, :3] = R
         mats.append(K @ T)
     pts = torch.rand(150_000, 5, generator=g) * torch.tensor([100, 100, 6, 255, 0.5]) - torch.tensor([50, 50, 4, 0, 0])
-    labels = torch.randint(0, 17, (1, 200, 200, 16), generator=g)
+    labels = torch.randint(0, 17, (1, *cfg.head.label_shape), generator=g)
     return Batch(torch.rand(1, 6, 3, H, W, generator=g), torch.stack(mats)[None], [pts], labels)
 
 
-def timed(fn, repeats):
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+def worker(args) -> dict:
+    """Runs in the measured checkout's process: prints one JSON line of medians."""
+    import torch
+
+    import tacocc
+    from tacocc.model.batch import collate
+    from tacocc.model.config import config_by_name
+    from tacocc.model.objective import training_loss
+    from tacocc.model.tacocc import TACOcc, count_parameters
+    from step_profile import staged_step, whole_step
+
+    torch.set_num_threads(args.threads)
+    cfg = config_by_name(args.config)
+    torch.manual_seed(0)
+    model = TACOcc(cfg)
+    if args.checkpoint:
+        model.load_state_dict(torch.load(args.checkpoint, map_location="cpu", weights_only=False)["model"])
+    device = torch.device(args.device)
+    model.to(device).train()
+    if args.cache:
+        from tacocc.cache.dataset import CacheDataset
+
+        batch = collate([CacheDataset(args.cache, split="train")[args.sample]])
+    else:
+        batch = synthetic_batch(cfg)
+    batch = batch.to(device)
+    from tacocc.train.config import TrainConfig
+    from tacocc.train.loop import build_optimizer
+
+    opt, _ = build_optimizer(model, TrainConfig())  # what tacocc-train builds
+
+    def loss_fn(out):
+        return training_loss(out, batch, cfg.loss)["total"]
+
+    for _ in range(2):
+        whole_step(model, batch, loss_fn, opt)
+    staged = [staged_step(model, batch, loss_fn, opt) for _ in range(args.repeats)]
+    whole = [whole_step(model, batch, loss_fn, opt) for _ in range(args.repeats)]
+    med = {k: [statistics.median(s[k][i] for s in staged) for i in (0, 1)] for k in staged[0]}
+    return {"module_file": tacocc.__file__, "params": count_parameters(model), "staged": med,
+            "staged_total": statistics.median(sum(f + b for f, b in s.values()) for s in staged),
+            "step": statistics.median(whole)}
+
+
+def run_checkout(src: Path, args, threads: int) -> dict:
+    cmd = [sys.executable, str(HERE / "bench_model.py"), "--worker", "--threads", str(threads), "--config", args.config,
+           "--repeats", str(args.repeats), "--sample", str(args.sample), "--device", args.device]
+    if args.cache:
+        cmd += ["--cache", str(args.cache)]
+    if args.checkpoint:
+        cmd += ["--checkpoint", str(args.checkpoint)]
+    env = dict(os.environ, PYTHONPATH=str(src) + os.pathsep + str(HERE))
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise SystemExit(f"bench_model: the run against {src} failed:\n{res.stderr[-3000:]}")
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    if not Path(out["module_file"]).resolve().is_relative_to(Path(src).resolve()):
+        raise SystemExit(f"bench_model: {src} was asked for but {out['module_file']} was imported")
+    return out
+
+
+def _row(name: str, threads: int, r: dict) -> str:
+    cells = []
+    for c in COLUMNS:
+        f, b = r["staged"].get(c, (0.0, 0.0))
+        cells.append(f"{f:5.2f} / {b:5.2f}" if c != "optimizer" else f"{f:5.2f}")
+    return f"| {name} | {threads} | " + " | ".join(cells) + f" | {r['staged_total']:.2f} | **{r['step']:.2f}** |"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cache", default=None)
+    ap.add_argument("--cache", default=None, help="a tacocc cache; its first training sample (or --sample) is the batch")
+    ap.add_argument("--sample", type=int, default=0, help="row of the cache's training split")
+    ap.add_argument("--config", default="tiny", help="model preset (tiny, tiny/l_pc, ...)")
+    ap.add_argument("--baseline", default=None, metavar="REF", help="a git ref to measure beside this checkout (e.g. main)")
+    ap.add_argument("--baseline-dir", type=Path, default=None, help="an existing checkout to measure beside this one")
+    ap.add_argument("--checkpoint", default=None, help="start from a trained run's checkpoint instead of seed 0")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    cfg = tiny()
-    torch.manual_seed(0)
-    model = TACOcc(cfg)
-    if args.cache:
-        from tacocc.cache.dataset import CacheDataset
+    if args.worker:
+        args.threads = args.threads[0]
+        print(json.dumps(worker(args)))
+        return
 
-        batch = collate([CacheDataset(args.cache, split="train")[0]])
-        source = f"cache {args.cache}"
-    else:
-        batch = synthetic_batch(cfg)
-        source = "synthetic batch"
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    print(f"\ntiny preset, {count_parameters(model):,} parameters, {source}, batch 1, {os.cpu_count()} cpus")
-    print(f"{'threads':>8} {'image':>8} {'lidar':>8} {'fuser':>8} {'head':>8} {'infer s':>8} {'train step s':>13}")
+    checkouts = []
+    tmp = None
+    if args.baseline_dir is not None:
+        checkouts.append((f"baseline ({args.baseline_dir})", args.baseline_dir))
+    elif args.baseline is not None:
+        tmp = Path(tempfile.mkdtemp(prefix="tacocc-baseline-")) / "tree"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "--quiet", str(tmp), args.baseline], check=True)
+        rev = subprocess.run(["git", "-C", str(tmp), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+        checkouts.append((f"{args.baseline} ({rev})", tmp))
+    rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                           text=True).stdout.strip()
+    checkouts.append((f"this checkout ({rev}{'+changes' if dirty else ''})", ROOT))
+    try:
+        results = {}
+        for threads in args.threads:
+            for name, src in checkouts:
+                results[(name, threads)] = run_checkout(src, args, threads)
+                print(f"measured {name}, {threads} thread(s): step {results[(name, threads)]['step']:.2f} s", flush=True)
+    finally:
+        if tmp is not None:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tmp)], check=False)
+    source = f"cache {args.cache}, sample {args.sample}" if args.cache else "synthetic batch"
+    weights = f"weights of {args.checkpoint}" if args.checkpoint else "untrained (seed 0)"
+    print(f"\n{args.config}, {source}, batch 1, {weights}, {args.device}, {os.cpu_count()} cpus; "
+          f"seconds per stage, forward / backward, median of {args.repeats}")
+    print("| checkout | threads | " + " | ".join(COLUMNS) + " | staged sum | training step |")
+    print("|---" * (len(COLUMNS) + 4) + "|")
     for threads in args.threads:
-        torch.set_num_threads(threads)
-        model.eval()
-        with torch.no_grad():
-            model(batch)  # warm-up
-            t_img = timed(lambda: model.image(batch.images, batch.lidar_to_image), args.repeats)
-            img = model.image(batch.images, batch.lidar_to_image)
-            t_lid = timed(lambda: model.lidar(batch.points), args.repeats)
-            lid = model.lidar(batch.points)
-            dense, occ = lid.to_dense(), lidar_occupancy(lid)
-            t_fus = timed(lambda: model.fuser(img.features, img.occupied, dense, occ), args.repeats)
-            fused = model.fuser(img.features, img.occupied, dense, occ)
-            t_head = timed(lambda: model.head(fused.features), args.repeats)
-            t_inf = timed(lambda: model(batch), args.repeats)
-        model.train()
-
-        def step():
-            out = model(batch)
-            loss = training_loss(out, batch, cfg.loss)["total"]
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-
-        step()
-        t_train = timed(step, args.repeats)
-        print(f"{threads:>8} {t_img:>8.2f} {t_lid:>8.2f} {t_fus:>8.2f} {t_head:>8.2f} {t_inf:>8.2f} {t_train:>13.2f}")
+        for name, _ in checkouts:
+            print(_row(name, threads, results[(name, threads)]))
+    if len(checkouts) == 2:
+        for threads in args.threads:
+            base, new = (results[(name, threads)] for name, _ in checkouts)
+            per = ", ".join(f"{c} {sum(base['staged'][c]) / max(sum(new['staged'][c]), 1e-9):.1f}x" for c in COLUMNS
+                            if sum(base["staged"].get(c, (0, 0))) > 0.005)
+            print(f"\n{threads} thread(s): training step {base['step']:.2f} s -> {new['step']:.2f} s, "
+                  f"{base['step'] / new['step']:.1f}x faster ({per})")
 
 
 if __name__ == "__main__":

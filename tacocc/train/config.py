@@ -22,13 +22,17 @@ class TrainConfig:
     workers: int = 0  # DataLoader worker processes
     threads: int = 0  # torch CPU threads (0: torch's default); 1 is far faster on a machine shared with other jobs
     split: str = "train"
+    tensorboard: str = "auto"  # event files in <run>/tensorboard: "auto" (when tensorboard imports), "on", "off"
+    image_every: int = 100  # steps between the TensorBoard pictures
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "checkpoint_every", "log_every"):
+        for name in ("steps", "batch_size", "checkpoint_every", "log_every", "image_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.lr <= 0 or self.warmup_steps < 0 or not 0 <= self.min_lr_ratio <= 1:
             raise ValueError("lr must be > 0, warmup_steps >= 0 and min_lr_ratio in [0, 1]")
+        if self.tensorboard not in ("auto", "on", "off"):
+            raise ValueError(f"--tensorboard must be auto, on or off, got {self.tensorboard!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -15,7 +15,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Set
 
 import numpy as np
 import torch
@@ -31,8 +31,10 @@ from ..model.tacocc import TACOcc
 from .checkpoint import latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from .config import TrainConfig
 from .data import StepBatchSampler
+from .tensorboard import open_tensorboard
+from .timing import StepTimer
 
-LOG_FIELDS = ("step", "loss", "occ", "ce", "lovasz", "coarse_ce", "pc", "rgb", "lr", "samples_per_s")
+LOG_FIELDS = ("step", "loss", "occ", "ce", "lovasz", "coarse_ce", "coarse_lovasz", "pc", "rgb", "lr", "samples_per_s")
 
 
 class TrainingDiverged(RuntimeError):
@@ -111,7 +113,11 @@ def build_optimizer(model: torch.nn.Module, cfg: TrainConfig):
         if not p.requires_grad:
             continue
         (no_decay if p.ndim <= 1 else decay).append(p)  # no weight decay on biases and norms
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    try:  # one fused kernel over all parameters (torch >= 2.4 on CPU and CUDA): 8x faster than the loop on a CPU
+        opt = torch.optim.AdamW(groups, lr=cfg.lr, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        opt = torch.optim.AdamW(groups, lr=cfg.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
     return opt, sched
 
@@ -120,6 +126,44 @@ def _autocast(device: torch.device, enabled: bool):
     if device.type == "cuda" and enabled:
         return torch.autocast("cuda", dtype=torch.bfloat16)
     return torch.autocast("cpu", enabled=False)
+
+
+def reached_parameters(model: torch.nn.Module, batch, loss_fn) -> Set[int]:
+    """ids of the parameters the autograd graph of ``loss_fn(model(batch))`` reaches, found by walking the
+    graph (no backward pass). The model's buffers (batch-norm statistics) and the torch random state are
+    put back afterwards, so a run that probes is the run that does not."""
+    buffers = {name: b.detach().clone() for name, b in model.named_buffers()}
+    cpu_rng = torch.get_rng_state()
+    cuda_rng = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
+    try:
+        loss = loss_fn(model(batch))
+        reached: Set[int] = set()
+        seen, stack = set(), [loss.grad_fn]
+        while stack:
+            fn = stack.pop()
+            if fn is None or fn in seen:
+                continue
+            seen.add(fn)
+            variable = getattr(fn, "variable", None)  # an AccumulateGrad node: a leaf
+            if variable is not None:
+                reached.add(id(variable))
+            stack.extend(f for f, _ in fn.next_functions)
+        del loss
+    finally:
+        with torch.no_grad():
+            for name, b in model.named_buffers():
+                b.copy_(buffers[name])
+        torch.set_rng_state(cpu_rng)
+        if cuda_rng is not None:
+            torch.cuda.set_rng_state_all(cuda_rng)
+    return reached
+
+
+def unused_parameters(model: torch.nn.Module, batch, loss_fn) -> List[str]:
+    """Names of the trainable parameters a training step leaves without a gradient (e.g. ResNet stages
+    above the last level the image branch reads)."""
+    reached = reached_parameters(model, batch, loss_fn)
+    return [n for n, p in model.named_parameters() if p.requires_grad and id(p) not in reached]
 
 
 def train(model_cfg: TACOccConfig, train_cfg: TrainConfig, cache_dir: Path, run_dir: Path, resume: bool = False,
@@ -168,20 +212,35 @@ def train(model_cfg: TACOccConfig, train_cfg: TrainConfig, cache_dir: Path, run_
                 {"model": model_cfg.to_dict(), "train": train_cfg.to_dict(), "cache": str(Path(cache_dir).resolve()),
                  "cache_counts": manifest["counts"]}, indent=1, sort_keys=True))
     cw = None if class_weights is None else class_weights.to(device)
+    depth_bins = model_cfg.image.depth_bins().to(device)
+
+    def loss_terms(out, batch):
+        return training_loss(out, batch, model_cfg.loss, cw, depth_bins, tuple(model_cfg.image.image_size))
+
     net = model
     if dist.world_size > 1:
+        # DDP's search for unused parameters walks the graph every step; pay for it only when a step
+        # really leaves parameters out (every rank probes the same sample, so all agree)
+        model.train()
+        probe = collate([dataset[0]]).to(device)
+        with _autocast(device, train_cfg.amp):
+            unused = unused_parameters(model, probe, lambda out: loss_terms(out, probe)["total"])
+        if unused and dist.main:
+            print(f"tacocc-train: {len(unused)} parameters get no gradient (e.g. {unused[0]}): "
+                  "DistributedDataParallel searches for unused parameters every step")
         ids = [device.index] if device.type == "cuda" else None
-        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids, find_unused_parameters=True)
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids, find_unused_parameters=bool(unused))
 
     stop = train_cfg.steps if stop_after is None else min(train_cfg.steps, stop_after)
     sampler = StepBatchSampler(len(dataset), train_cfg.seed, start_step, stop, train_cfg.batch_size, dist.rank, dist.world_size)
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate, num_workers=train_cfg.workers,
                                          persistent_workers=False)
-    depth_bins = model_cfg.image.depth_bins().to(device)
     log_path = run_dir / "log.csv"
+    board = open_tensorboard(train_cfg.tensorboard, run_dir, model_cfg.labelset, purge_step=start_step + 1) if dist.main else None
     rows: List[Dict[str, float]] = []
     bar = tqdm(total=stop - start_step, initial=0, desc="train", unit="step", disable=not (show_progress and dist.main), dynamic_ncols=True)
     model.train()
+    timer = StepTimer(model, device)
     t_last, n_last = time.perf_counter(), 0
 
     def checkpoint(step: int) -> None:
@@ -194,36 +253,61 @@ def train(model_cfg: TACOccConfig, train_cfg: TrainConfig, cache_dir: Path, run_
     if payload is not None:
         set_rng_state(payload["rng"])
     step = start_step
-    for batch in batches:
-        batch = batch.to(device)
+    while step < stop:
+        with timer.phase("data"):
+            batch = next(batches).to(device)
+        picture = board is not None and (step + 1) % train_cfg.image_every == 0
+        if picture and model.rendering is not None:
+            model.rendering.keep_next_images = True
         with _autocast(device, train_cfg.amp):
-            out = net(batch)
-            terms = training_loss(out, batch, model_cfg.loss, cw, depth_bins, tuple(model_cfg.image.image_size))
+            with timer.phase("forward"):
+                out = net(batch)
+            with timer.phase("loss"):
+                terms = loss_terms(out, batch)
         loss = terms["total"]
         if not torch.isfinite(loss):
             bar.close()
+            timer.remove()
             raise TrainingDiverged(f"loss is {loss.item()} at step {step}; the last good checkpoint is kept "
                                    f"({latest_checkpoint(run_dir) or 'none written yet'})")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
-        opt.step()
-        sched.step()
+        with timer.phase("backward"):
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+        with timer.phase("optimizer"):
+            torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
+            opt.step()
+            sched.step()
         step += 1
+        timer.steps += 1
         n_last += batch.size * dist.world_size
         bar.update(1)
-        if step % train_cfg.log_every == 0 or step == stop:
-            now = time.perf_counter()
-            row = {"step": step, "loss": float(loss.detach()), "lr": sched.get_last_lr()[0], "samples_per_s": n_last / max(now - t_last, 1e-9)}
-            row.update({k: float(v.detach()) for k, v in terms.items() if k in LOG_FIELDS and k != "total"})
-            t_last, n_last = now, 0
-            rows.append(row)
-            bar.set_postfix(loss=f"{row['loss']:.3f}", sps=f"{row['samples_per_s']:.2f}")
-            if dist.main:
-                _append_csv(log_path, row)
-        if step % train_cfg.checkpoint_every == 0 or step == stop:
-            checkpoint(step)
+        with timer.phase("logging"):
+            if step % train_cfg.log_every == 0 or step == stop:
+                now = time.perf_counter()
+                row = {"step": step, "loss": float(loss.detach()), "lr": sched.get_last_lr()[0], "samples_per_s": n_last / max(now - t_last, 1e-9)}
+                row.update({k: float(v.detach()) for k, v in terms.items() if k in LOG_FIELDS and k != "total"})
+                t_last, n_last = now, 0
+                rows.append(row)
+                bar.set_postfix(loss=f"{row['loss']:.3f}", sps=f"{row['samples_per_s']:.2f}")
+                if dist.main:
+                    _append_csv(log_path, row)
+                if board is not None:
+                    board.scalars(step, {"total" if k == "loss" else k: v for k, v in row.items()})
+                    board.chosen_k(step, out.chosen_k(0))
+            if picture:
+                board.prediction(step, batch.labels, out.head.coarse_logits)
+                if model.rendering is not None:
+                    board.rendering(step, model.rendering.last_result)
+            if step % train_cfg.checkpoint_every == 0 or step == stop:
+                checkpoint(step)
     bar.close()
+    timer.remove()
+    if board is not None:
+        board.close()
+    if dist.main and timer.steps:
+        write_text_atomic(run_dir / "timing.json", json.dumps(timer.as_dict(), indent=1))
+        if show_progress:
+            print(f"tacocc-train: where the time went: {timer.report()}")
     if dist.main and step == train_cfg.steps:
         try:
             from .curves import save_training_curve

@@ -139,9 +139,11 @@ def test_two_process_ddp_matches_the_mean_of_single_process_gradients(synth_cach
     torch.manual_seed(0)
     cfg = micro(mode="fixed")
     model = TACOcc(cfg)
+    after_init = torch.get_rng_state()  # each DDP rank draws from here (the head's bounded refinement)
     ds = CacheDataset(synth_cache, split="val")
     grads = {}
     for i in range(2):
+        torch.set_rng_state(after_init)
         model.zero_grad()
         batch = collate([ds[i]])
         training_loss(model(batch), batch, cfg.loss)["total"].backward()
