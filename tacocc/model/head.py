@@ -149,23 +149,29 @@ def occupied_parents(labels: Tensor, coarse_shape: Shape3, ratio: int) -> Tensor
 
 
 def refine_parents(candidates: Tensor, max_per_sample: int = 0, generator: Optional[torch.Generator] = None) -> Tensor:
-    """(B, X, Y, Z) bool candidate coarse voxels -> (Q, 4) int64 (batch, x, y, z) to refine: all of them,
-    or, with ``max_per_sample > 0``, at most that many per sample drawn uniformly without replacement
-    (sorted again, so the rows keep the (batch, x, y, z) order)."""
-    parents = torch.nonzero(candidates)
-    if max_per_sample <= 0 or parents.shape[0] <= max_per_sample:
-        return parents
-    keep = []
-    counts = torch.bincount(parents[:, 0], minlength=candidates.shape[0]).tolist()
-    start = 0
-    for n in counts:
-        if n > max_per_sample:
-            pick = torch.randperm(n, generator=generator, device="cpu")[:max_per_sample].sort().values
-            keep.append(start + pick.to(parents.device))
-        else:
-            keep.append(torch.arange(start, start + n, device=parents.device))
-        start += n
-    return parents[torch.cat(keep)]
+    """(B, X, Y, Z) bool candidate coarse voxels -> (Q, 4) int64 (batch, x, y, z) to refine, in that order:
+    all of them, or, with ``max_per_sample > 0``, at most that many per sample, drawn uniformly without
+    replacement.
+
+    The draw gives every voxel of the grid a random priority and keeps the candidates with the smallest:
+    one draw of fixed size whatever the candidates, so a candidate set that changes by one voxel (a
+    probability rounding across the threshold on another thread count) changes the kept set by at most
+    one voxel, and the random stream advances the same every step."""
+    if max_per_sample <= 0:
+        return torch.nonzero(candidates)
+    B = candidates.shape[0]
+    where = generator.device if generator is not None else candidates.device
+    priority = torch.rand(candidates.shape, generator=generator, device=where).to(candidates.device)
+    priority = torch.where(candidates, priority, torch.full_like(priority, 2.0)).reshape(B, -1)
+    k = min(max_per_sample, priority.shape[1])
+    keep = torch.topk(priority, k, dim=1, largest=False, sorted=False).indices  # (B, k) flat voxel indices
+    keep = keep.sort(dim=1).values
+    batch = torch.arange(B, device=candidates.device)[:, None].expand_as(keep)
+    flat = candidates.reshape(B, -1)
+    chosen = flat[batch, keep]  # fewer candidates than k: the rest of the k are non-candidates
+    X, Y, Z = candidates.shape[1:]
+    v = keep[chosen]
+    return torch.stack([batch[chosen], v // (Y * Z), (v // Z) % Y, v % Z], 1)
 
 
 def fine_children(parents: Tensor, ratio: int) -> Tensor:

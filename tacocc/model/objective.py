@@ -33,11 +33,11 @@ def training_loss(out: TACOccOutput, batch: Batch, cfg: LossConfig, class_weight
     fine_labels = labels_at(batch.labels, head.fine_index, head.fine_shape)
     # The losses in float32 whatever autocast made the logits: Lovasz's cumulative sums count voxels,
     # which bf16 (8 bits of mantissa) cannot past 256. The refined voxels go in as one (1, K, P) "volume".
-    terms = occupancy_loss(head.fine_logits.float().T[None], fine_labels[None], class_weights, lovasz=cfg.lovasz,
-                           scal=cfg.scal)
+    terms = occupancy_loss(_at_least_float32(head.fine_logits).T[None], fine_labels[None], class_weights,
+                           lovasz=cfg.lovasz, scal=cfg.scal)
     l_occ = terms.pop("total")
     if cfg.coarse_weight > 0:
-        coarse_logits = head.coarse_logits.float()
+        coarse_logits = _at_least_float32(head.coarse_logits)
         ratio = head.fine_shape[0] // coarse_logits.shape[2]
         coarse_labels = coarse_targets(batch.labels, tuple(coarse_logits.shape[2:]), ratio, cfg.coarse_labels,
                                        coarse_logits.shape[1])
@@ -60,6 +60,10 @@ def training_loss(out: TACOccOutput, batch: Batch, cfg: LossConfig, class_weight
         total = l_occ
     terms["total"] = total
     return terms
+
+
+def _at_least_float32(t: Tensor) -> Tensor:
+    return t.to(torch.promote_types(t.dtype, torch.float32))
 
 
 def class_weights_from_label_counts(counts: Tensor) -> Tensor:

@@ -345,6 +345,7 @@ class RenderingModule(nn.Module):
         target, valid, cams, hw = prepare_targets(batch.images.to(device), batch.lidar_to_image.to(device),
                                                   None if batch.sky_masks is None else batch.sky_masks.to(device),
                                                   cfg.downscale)
+        target = target.to(raw.dtype)
         rows = [anchors.of_sample(b) for b in range(target.shape[0])]
 
         def render(theta: Tensor, checkpoint: bool) -> Tensor:

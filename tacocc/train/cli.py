@@ -20,12 +20,17 @@ def _train_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default="tiny", help="model preset, optionally with an ablation: tiny, paper, kitti, kitti-paper, tiny/fix_k, ...")
     p.add_argument("--train-preset", choices=("tiny", "paper", "kitti", "kitti-paper"), default=None, help="optimiser preset (default: the model preset's)")
     p.add_argument("--cache", type=Path, required=True, help="the cache directory")
-    p.add_argument("--out", type=Path, required=True, help="run directory (config.json, checkpoints/, log.csv, training_curve.png)")
+    p.add_argument("--out", type=Path, required=True, help="run directory (config.json, checkpoints/, log.csv, training_curve.png, "
+                   "timing.json, tensorboard/)")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     p.add_argument("--steps", type=int, default=None, help="override the number of steps")
     p.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="KEY=VALUE", help="override TrainConfig fields, e.g. lr=1e-3")
     p.add_argument("--backbone-weights", type=Path, default=None, help="a local torchvision ImageNet ResNet .pth (never downloaded)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--tensorboard", choices=("auto", "on", "off"), default=argparse.SUPPRESS,
+                   help="TensorBoard event files in OUT/tensorboard beside log.csv (loss terms, learning rate, samples/s, "
+                   "the chosen-k histogram, pictures every image_every steps); auto, the default: when tensorboard "
+                   "is installed")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no timing summary")
     return p
 
 
@@ -35,6 +40,7 @@ def train_main(argv: Optional[List[str]] = None) -> int:
     from ..model.config import config_by_name
     from .config import TRAIN_PRESETS, apply_overrides
     from .loop import TrainingDiverged, train
+    from .tensorboard import TensorBoardUnavailable
 
     parser = _train_parser()
     args = parser.parse_args(argv)
@@ -43,6 +49,7 @@ def train_main(argv: Optional[List[str]] = None) -> int:
         preset = args.train_preset or args.config.partition("/")[0]
         train_cfg = TRAIN_PRESETS[preset if preset in TRAIN_PRESETS else "tiny"]()
         overrides = list(args.overrides) + ([f"steps={args.steps}"] if args.steps else [])
+        overrides += [f"tensorboard={args.tensorboard}"] if hasattr(args, "tensorboard") else []
         train_cfg = apply_overrides(train_cfg, overrides)
         if args.backbone_weights:
             model_cfg = replace(model_cfg, image=replace(model_cfg.image, backbone_weights=str(args.backbone_weights)))
@@ -50,7 +57,7 @@ def train_main(argv: Optional[List[str]] = None) -> int:
         parser.error(str(exc))
     try:
         rows = train(model_cfg, train_cfg, args.cache, args.out, resume=args.resume, show_progress=not args.quiet)
-    except (DataError, TrainingDiverged) as exc:
+    except (DataError, TrainingDiverged, TensorBoardUnavailable) as exc:
         print(f"tacocc-train: error: {exc}", file=sys.stderr)
         return 1
     if rows:

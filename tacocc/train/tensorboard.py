@@ -24,6 +24,10 @@ from ..labelsets import labelset_by_name
 TENSORBOARD_MODES = ("auto", "on", "off")
 
 
+class TensorBoardUnavailable(RuntimeError):
+    """``--tensorboard on`` without an importable tensorboard."""
+
+
 def tensorboard_unavailable_reason() -> Optional[str]:
     """``None`` when ``torch.utils.tensorboard`` can write event files, else why not."""
     try:
@@ -107,10 +111,10 @@ def open_tensorboard(mode: str, run_dir: Path, labelset: str, purge_step: Option
     reason = tensorboard_unavailable_reason()
     if reason is not None:
         if mode == "on":
-            raise RuntimeError(f"--tensorboard on: tensorboard does not import ({reason}); pip install tensorboard")
+            raise TensorBoardUnavailable(f"--tensorboard on: tensorboard does not import ({reason}); pip install tensorboard")
         say("tacocc-train: tensorboard is not installed, writing log.csv only (pip install tensorboard for event files)")
         return None
     return TensorBoardLog(Path(run_dir) / "tensorboard", labelset, purge_step)
 
 
-__all__ = ["TensorBoardLog", "open_tensorboard", "tensorboard_unavailable_reason", "top_down", "TENSORBOARD_MODES"]
+__all__ = ["TensorBoardLog", "TensorBoardUnavailable", "open_tensorboard", "tensorboard_unavailable_reason", "top_down", "TENSORBOARD_MODES"]

@@ -13,7 +13,7 @@ from tacocc.errors import DataError
 from tacocc.train.checkpoint import latest_checkpoint, load_checkpoint
 from tacocc.train.config import apply_overrides
 from tacocc.train.data import batch_indices
-from tacocc.train.loop import TrainingDiverged, train
+from tacocc.train.loop import TrainingDiverged, train, unused_parameters
 
 
 def test_data_order_is_a_function_of_seed_and_step():
@@ -109,8 +109,10 @@ def _ddp_worker(rank: int, world: int, cache: str, port: int, out: str) -> None:
     torch.manual_seed(0)
     cfg = micro(mode="fixed")
     model = TACOcc(cfg)
-    ddp = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
     batch = collate([CacheDataset(cache, split="val")[rank]])
+    # as tacocc-train does: every parameter gets a gradient, so DDP need not search for unused ones
+    assert unused_parameters(model, batch, lambda out: training_loss(out, batch, cfg.loss)["total"]) == []
+    ddp = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=False)
     training_loss(ddp(batch), batch, cfg.loss)["total"].backward()
     if rank == 0:
         torch.save({n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}, out)
@@ -136,6 +138,8 @@ def test_two_process_ddp_matches_the_mean_of_single_process_gradients(synth_cach
     mp.spawn(_ddp_worker, args=(2, str(synth_cache), port, str(out)), nprocs=2, join=True)
     ddp_grads = torch.load(out)
 
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the workers: the same rounding, so the same voxels pass the refinement threshold
     torch.manual_seed(0)
     cfg = micro(mode="fixed")
     model = TACOcc(cfg)
@@ -150,6 +154,32 @@ def test_two_process_ddp_matches_the_mean_of_single_process_gradients(synth_cach
         for n, p in model.named_parameters():
             if p.grad is not None:
                 grads[n] = grads.get(n, 0) + p.grad / 2
+    torch.set_num_threads(threads)
     assert set(ddp_grads) <= set(grads) and len(ddp_grads) > 20
     for n, g in ddp_grads.items():
         assert torch.allclose(g, grads[n], rtol=1e-4, atol=1e-6), n
+
+
+def test_the_unused_parameter_probe_finds_them_and_changes_nothing(synth_cache):
+    from tacocc.cache.dataset import CacheDataset
+    from tacocc.model.batch import collate
+    from tacocc.model.objective import training_loss
+    from tacocc.model.tacocc import TACOcc
+
+    batch = collate([CacheDataset(synth_cache, split="val")[0]])
+    torch.manual_seed(0)
+    cfg = micro()
+    model = TACOcc(cfg).train()
+    loss = lambda out: training_loss(out, batch, cfg.loss)["total"]  # noqa: E731
+    buffers = {n: b.clone() for n, b in model.named_buffers()}
+    rng = torch.get_rng_state()
+    assert unused_parameters(model, batch, loss) == []
+    assert torch.equal(torch.get_rng_state(), rng)  # the probe drew Gumbel noise and refinement samples: put back
+    assert all(torch.equal(b, buffers[n]) for n, b in model.named_buffers())  # batch-norm statistics too
+    # an image branch that reads only C2 and C3 leaves layer3 and layer4 of the ResNet without gradients
+    short = replace(cfg, image=replace(cfg.image, backbone_levels=(2, 3)))
+    model = TACOcc(short).train()
+    unused = unused_parameters(model, batch, lambda out: training_loss(out, batch, short.loss)["total"])
+    assert unused and all(n.startswith(("image.backbone.layer3.", "image.backbone.layer4.")) for n in unused)
+    assert len(unused) == sum(1 for n, _ in model.named_parameters() if n.startswith(("image.backbone.layer3.",
+                                                                                       "image.backbone.layer4.")))
