@@ -74,6 +74,11 @@ class TACOccConfig:
         return asdict(self)
 
 
+# Coarse voxels refined per sample in training at the paper's size: 262k fine voxels of the 2.1M fine
+# grid (OpenOccupancy samples 15k-30k coarse voxels of ratio 4, 1-2M fine voxels, on its larger grid).
+PAPER_MAX_REFINE = 32768
+
+
 def _assemble(name: str, image: ImageBranchConfig, lidar: LidarBranchConfig, fuser: FuserConfig, head: HeadConfig, loss: LossConfig,
               rendering: Optional[RenderingConfig] = None, labelset: LabelSet = NUSCENES) -> TACOccConfig:
     grid = labelset.grid
@@ -100,7 +105,7 @@ def paper() -> TACOccConfig:
         paper_image_branch(context_channels=c),
         replace(paper_lidar_branch(), out_channels=c),
         FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4), hidden=128),
-        HeadConfig(channels=128, blocks=3, cascade_ratio=2, fine_hidden=128),
+        HeadConfig(channels=128, blocks=3, cascade_ratio=2, fine_hidden=128, max_refine=PAPER_MAX_REFINE),
         LossConfig(),
         paper_rendering(),
     )
@@ -131,7 +136,7 @@ def kitti_paper() -> TACOccConfig:
         paper_image_branch(context_channels=c, image_size=(352, 1216), pc_range=grid.pc_range, voxel_size=(0.4, 0.4, 0.4)),
         replace(paper_lidar_branch(), pc_range=grid.pc_range, out_channels=c),
         FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4), hidden=128),
-        HeadConfig(channels=128, blocks=3, cascade_ratio=2, fine_hidden=128),
+        HeadConfig(channels=128, blocks=3, cascade_ratio=2, fine_hidden=128, max_refine=PAPER_MAX_REFINE),
         LossConfig(coarse_labels="occupied"),
         paper_rendering(),
         labelset=SEMANTICKITTI,

@@ -266,7 +266,7 @@ class CascadedOccupancyHead(nn.Module):
         up_at_children = sampled[:, x.shape[1]:]
         fine_logits = up_at_children + self.fine(sampled)
         logits = None
-        if dense if dense is not None else not self.training:
+        if (not self.training) if dense is None else dense:
             logits = F.interpolate(coarse, size=fine_shape, mode="trilinear", align_corners=False)
             logits = _write_children(logits, fine_index, fine_logits)
             if fine_shape != tuple(cfg.label_shape):
@@ -278,5 +278,5 @@ def _write_children(dense: Tensor, fine_index: Tensor, fine_logits: Tensor) -> T
     """(B, K, *fine_shape) with (P, K) written at (P, 4) voxels; differentiable in both."""
     out = dense.permute(0, 2, 3, 4, 1)  # a view: (B, X, Y, Z, K)
     f = fine_index
-    out = out.index_put((f[:, 0], f[:, 1], f[:, 2], f[:, 3]), fine_logits)
+    out = out.index_put((f[:, 0], f[:, 1], f[:, 2], f[:, 3]), fine_logits.to(out.dtype))  # autocast may differ
     return out.permute(0, 4, 1, 2, 3)

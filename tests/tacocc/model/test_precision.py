@@ -73,6 +73,9 @@ def test_a_training_step_under_cpu_bf16_autocast(synth_cache):
         assert p.grad is not None and p.grad.dtype == p.dtype and bool(torch.isfinite(p.grad).all()), name
     torch.optim.AdamW(model.parameters(), lr=1e-3).step()
     assert all(bool(torch.isfinite(p).all()) for p in model.parameters())
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):  # inference in bf16 too
+        pred = model.eval()(batch).predictions()
+    assert pred.shape == (1, 200, 200, 16) and pred.dtype == torch.uint8
 
 
 def test_float64_in_float64_out(synth_cache):
