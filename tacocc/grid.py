@@ -119,6 +119,12 @@ def nuscenes_occ_grid() -> GridSpec:
     return GridSpec((-50.0, -50.0, -5.0, 50.0, 50.0, 3.0), (0.5, 0.5, 0.5))
 
 
+def occ3d_grid() -> GridSpec:
+    """Occ3D-nuScenes' grid, in the ego frame (x forward, y left, z up from the ground the ego pose sits on):
+    [-40, -40, -1, 40, 40, 5.4] m at 0.4 m -> 200 x 200 x 16."""
+    return GridSpec((-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), (0.4, 0.4, 0.4))
+
+
 def semantickitti_grid() -> GridSpec:
     """SemanticKITTI SSC grid: [0, -25.6, -2, 51.2, 25.6, 4.4] m at 0.2 m -> 256 x 256 x 32."""
     return GridSpec((0.0, -25.6, -2.0, 51.2, 25.6, 4.4), (0.2, 0.2, 0.2))
