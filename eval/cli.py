@@ -1,9 +1,11 @@
 """tacocc-eval: score prediction folders against occupancy labels and print the paper's tables.
 
-nuScenes (SurroundOcc labels) and SemanticKITTI (SSC voxels) share the semantics: ground truth 255 (and
-KITTI's invalid voxels) is left out, counts are summed over the whole split, geometry (completion) IoU is
-occupied vs free, mIoU is the mean IoU of the semantic classes: 1..16 for nuScenes, 1..19 for
-SemanticKITTI (docs/evaluation.md).
+Each benchmark is scored as its official evaluator scores it (docs/evaluation.md): nuScenes with
+SurroundOcc labels, SemanticKITTI as semantic-kitti-api's evaluate_completion.py, Occ3D-nuScenes as the
+challenge's Metric_mIoU. All sum their counts over the whole split and leave ignored voxels out (255;
+KITTI's invalid voxels; Occ3D's voxels outside --mask); geometry (completion) IoU is occupied vs free;
+mIoU is the mean IoU of the semantic classes: 1..16 for nuScenes, 1..19 for SemanticKITTI (an absent
+class counts 0), others and the 16 classes for Occ3D.
 """
 
 from __future__ import annotations
@@ -15,10 +17,12 @@ from typing import List, Optional
 
 from tacocc.errors import DataError
 from tacocc.labelsets import LABELSETS, labelset_by_name
+from tacocc.occ3d import MASKS
 
 from .evaluate import EvalConfig, evaluate
 from .kfreq import KFREQ_GROUPINGS, KFREQ_RULES
 from .labels import CacheLabels, NuScenesOccLabels, SemanticKittiLabels
+from .metrics import ABSENT_CLASSES
 from .published import paper_method, published_tables
 from .ranges import RANGE_MODES, check_ranges
 from .render import FORMATS, render_terminal, results_document, write_outputs
@@ -46,9 +50,19 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--split-file", type=Path, help="with --kitti-root: JSON {split: [sequences]} (default: the SSC "
                                                      "benchmark's, val = 08)")
     src.add_argument("--sequences", nargs="+", metavar="XX", help="with --kitti-root: these sequences instead of --split")
+    src.add_argument("--occ3d-root", type=Path, metavar="DIR",
+                     help="Occ3D-nuScenes labels: DIR holds gts/<scene>/<token>/labels.npz and annotations.json (its "
+                          "<split>_split lists give --split; or add --dataroot and --version for splits.json)")
+    p.add_argument("--mask", choices=MASKS, default="camera",
+                   help="Occ3D labels: score the voxels the cameras observe (camera, the challenge's), the accumulated "
+                        "lidar observes (lidar), or every voxel (none)")
     p.add_argument("--grid", choices=GRIDS, default=None,
-                   help="label set and grid: nuscenes (200x200x16, 17 classes) or semantickitti (256x256x32, 20 "
-                        "classes); default: the cache's, semantickitti with --kitti-root, else nuscenes")
+                   help="label set and grid: nuscenes (200x200x16, 17 classes), occ3d (200x200x16 in the ego frame, 18 "
+                        "classes) or semantickitti (256x256x32, 20 classes); default: the cache's, occ3d with "
+                        "--occ3d-root, semantickitti with --kitti-root, else nuscenes")
+    p.add_argument("--absent-classes", choices=ABSENT_CLASSES, default=None,
+                   help="a class in neither labels nor predictions: zero counts it as IoU 0 in the mean (default for "
+                        "semantickitti, as the SSC benchmark), skip leaves it out (default for nuscenes and occ3d)")
     p.add_argument("--ranges", type=float, nargs="*", default=None, metavar="M",
                    help="BEV windows in metres for the per-range table (default: 25 50 100 for nuScenes, none for "
                         "SemanticKITTI; give none to drop the table)")
@@ -74,12 +88,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _check_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     nuscenes = [args.occ_root, args.dataroot, args.version]
+    occ3d = args.occ3d_root is not None
     given = [name for name, on in (("--cache", args.cache is not None), ("--kitti-root", args.kitti_root is not None),
-                                   ("--occ-root/--dataroot/--version", any(v is not None for v in nuscenes))) if on]
+                                   ("--occ3d-root", occ3d),
+                                   ("--occ-root/--dataroot/--version", not occ3d and any(v is not None for v in nuscenes)))
+             if on]
     if len(given) > 1:
         parser.error(f"give one label source, not {' and '.join(given)}")
     if not given or (given == ["--occ-root/--dataroot/--version"] and not all(v is not None for v in nuscenes)):
-        parser.error("the labels need --cache, --kitti-root, or all of --occ-root, --dataroot and --version")
+        parser.error("the labels need --cache, --kitti-root, --occ3d-root, or all of --occ-root, --dataroot and --version")
+    if occ3d and (args.occ_root is not None or (args.dataroot is None) != (args.version is None)):
+        parser.error("--occ3d-root goes with neither --occ-root nor only one of --dataroot and --version")
+    if occ3d and args.grid not in (None, "occ3d"):
+        parser.error("--occ3d-root holds Occ3D-nuScenes labels: --grid occ3d")
     if (args.split_file or args.sequences) and args.kitti_root is None:
         parser.error("--split-file and --sequences go with --kitti-root")
     if args.kitti_root is not None and args.grid not in (None, "semantickitti"):
@@ -104,7 +125,11 @@ def _open_source(args: argparse.Namespace):
         if args.grid is not None and args.grid != name:
             raise DataError(args.cache, f"the cache holds {name} labels, not --grid {args.grid}")
         labelset = labelset_by_name(name)
-        return CacheLabels(args.cache, args.split, labelset.grid), labelset
+        return CacheLabels(args.cache, args.split, labelset.grid, args.mask if name == "occ3d" else "none"), labelset
+    if args.occ3d_root is not None:
+        from .occ3d import Occ3DLabels
+
+        return Occ3DLabels(args.occ3d_root, args.split, args.mask, args.dataroot, args.version), labelset_by_name("occ3d")
     if args.kitti_root is not None:
         return SemanticKittiLabels(args.kitti_root, args.split, args.split_file, args.sequences), labelset_by_name("semantickitti")
     labelset = labelset_by_name("nuscenes")
@@ -121,19 +146,31 @@ def run(args: argparse.Namespace) -> int:
     unknown = sorted(set(args.bev) - set(source.tokens()))
     if unknown:
         raise DataError(None, f"--bev: {len(unknown)} tokens are not in the split, e.g. {unknown[:3]}")
+    absent = args.absent_classes or ("zero" if labelset.name == "semantickitti" else "skip")
+    reader = {}
+    if labelset.name == "occ3d":
+        from tacocc.occ3d import read_occ3d_prediction
+
+        reader = {"read_prediction": read_occ3d_prediction}  # the challenge's format and tacocc's
     config = EvalConfig(grid=grid, ranges=tuple(args.ranges), range_mode=args.range_mode, missing=args.missing,
-                        kfreq_rule=args.kfreq_rule, kfreq_by=args.kfreq_by, labelset=labelset)
+                        kfreq_rule=args.kfreq_rule, kfreq_by=args.kfreq_by, labelset=labelset, absent_classes=absent,
+                        **reader)
 
     figure_dir = None if args.out is None else Path(args.out) / "figures"
     observer = None
     if args.bev:
-        from .figures import save_bev
+        from .figures import save_bev, save_masked_bev
 
         wanted = set(args.bev)
         extent = (grid.pc_range[0], grid.pc_range[3], grid.pc_range[1], grid.pc_range[4])
 
         def observer(token, gt, preds):
-            if token in wanted:
+            if token not in wanted:
+                return
+            if labelset.name == "occ3d":  # labels and predictions in full, the voxels outside the mask shaded
+                labels, mask = source.unmasked(token)
+                save_masked_bev(figure_dir / f"bev_{token}.png", token, labels, mask, preds, extent, labelset, args.mask)
+            else:
                 save_bev(figure_dir / f"bev_{token}.png", token, gt, preds, extent, labelset)
 
     results = evaluate(source, runs, config, observer=observer, progress=args.progress)
@@ -152,12 +189,13 @@ def run(args: argparse.Namespace) -> int:
         if args.figures:
             from .figures import save_class_iou_bars
 
-            paper = None
-            if args.compare_published:
-                method = paper_method(labelset.published_key)
-                paper = next(r["per_class"] for r in published_tables()[labelset.published_key]["rows"] if r["method"] == method)
-            bars = save_class_iou_bars(figure_dir / "per_class_iou.png", results, paper,
-                                       f"{paper_method(labelset.published_key)} (paper)", labelset)
+            paper, paper_name = None, "paper"
+            rows = published_tables()[labelset.published_key]["rows"]
+            if args.compare_published and any(r["method"].startswith("TACOcc") for r in rows):
+                paper_name = paper_method(labelset.published_key)
+                paper = next(r["per_class"] for r in rows if r["method"] == paper_name)
+                paper_name += " (paper)"
+            bars = save_class_iou_bars(figure_dir / "per_class_iou.png", results, paper, paper_name, labelset)
             written.append(bars)
         if not args.quiet:
             print(f"\nwrote {len(written)} files under {args.out}")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -26,12 +27,14 @@ from tacocc.predictions import Prediction, prediction_path, read_prediction
 from .efficiency import Efficiency, EfficiencySummary
 from .kfreq import KFREQ_RULES, KFrequency, KHist, target_counts
 from .labels import LabelSource
-from .metrics import ConfusionAccumulator, ConfusionCoder, Scores, scores
+from .metrics import ABSENT_CLASSES, ConfusionAccumulator, ConfusionCoder, Scores, scores
 from .ranges import cumulative, range_rings
 from .runs import MISSING_POLICIES, Inventory, PredictionRun, check_names, inventory
 
 # (token, ground truth, {run name: predicted labels, or None when it has none}) for each sample.
 SampleObserver = Callable[[str, np.ndarray, Dict[str, Optional[np.ndarray]]], None]
+# (prediction file, label grid, number of classes) -> the validated prediction
+PredictionReader = Callable[[Path, GridSpec, int], Prediction]
 
 
 @dataclass(frozen=True)
@@ -43,6 +46,8 @@ class EvalConfig:
     kfreq_rule: str = "objects"
     kfreq_by: str = "sample"
     labelset: LabelSet = NUSCENES
+    absent_classes: str = "skip"  # what the mean does with a class in neither labels nor predictions (metrics.py)
+    read_prediction: PredictionReader = read_prediction  # Occ3D: also the challenge's own file format
 
     @property
     def num_classes(self) -> int:
@@ -62,13 +67,14 @@ class RunResult:
     kfreq: Dict[str, KHist] = field(default_factory=dict)
     samples_with_k: int = 0
     efficiency: Optional[EfficiencySummary] = None
+    absent_classes: str = "skip"
 
     @property
     def name(self) -> str:
         return self.run.name
 
     def scores(self, range_name: str = "all") -> Scores:
-        return scores(self.confusion[self.range_names.index(range_name)])
+        return scores(self.confusion[self.range_names.index(range_name)], self.absent_classes)
 
 
 def evaluate(
@@ -83,6 +89,8 @@ def evaluate(
         raise ValueError("evaluate needs at least one run")
     if config.missing not in MISSING_POLICIES:
         raise ValueError(f"missing must be one of {MISSING_POLICIES}, got {config.missing!r}")
+    if config.absent_classes not in ABSENT_CLASSES:
+        raise ValueError(f"absent_classes must be one of {ABSENT_CLASSES}, got {config.absent_classes!r}")
     if config.kfreq_rule not in KFREQ_RULES:
         raise ValueError(f"kfreq_rule must be one of {KFREQ_RULES}, got {config.kfreq_rule!r}")
     check_names(runs)
@@ -106,7 +114,7 @@ def evaluate(
         gt = source.labels(token)
         if gt.shape != tuple(config.grid.shape) or gt.dtype != np.uint8:
             raise DataError(None, f"labels are {gt.dtype} {gt.shape}, expected uint8 {tuple(config.grid.shape)}", token)
-        preds = [read_prediction(prediction_path(run.directory, token), config.grid, config.num_classes)
+        preds = [config.read_prediction(prediction_path(run.directory, token), config.grid, config.num_classes)
                  if token in inv.present else None for run, inv in zip(runs, inventories)]
         return gt, preds
 
@@ -152,5 +160,6 @@ def evaluate(
             kfreq=kfreq[i].finish(),
             samples_with_k=kfreq[i].samples_with_k,
             efficiency=eff[i].summary(),
+            absent_classes=config.absent_classes,
         ))
     return results

@@ -87,6 +87,59 @@ def save_bev(path: Path, token: str, gt: np.ndarray, predictions: Dict[str, Opti
     return _save(fig, path)
 
 
+def masked_bev_image(labels: np.ndarray, mask: Optional[np.ndarray], labelset: LabelSet, shade: float = 0.6) -> np.ndarray:
+    """(X, Y, Z) labels -> (Y, X, 3) uint8 RGB seen from above (as `bev_image`), darkened by ``shade`` where
+    the evaluation does not look: the voxel drawn (the highest occupied one) lies outside ``mask`` (X, Y, Z)
+    bool, or, for a free column, none of the column is inside it."""
+    rgb = bev_image(labels, labelset).astype(np.float64)
+    if mask is not None:
+        labels = np.asarray(labels)
+        occupied = labels != EMPTY
+        top = labels.shape[2] - 1 - np.argmax(occupied[:, :, ::-1], axis=2)
+        top_seen = np.take_along_axis(mask, top[:, :, None], axis=2)[:, :, 0]
+        seen = np.where(occupied.any(axis=2), top_seen, mask.any(axis=2))
+        rgb[~seen.T[::-1]] *= 1.0 - shade
+    return rgb.round().astype(np.uint8)
+
+
+def save_masked_bev(path: Path, token: str, labels: np.ndarray, mask: Optional[np.ndarray],
+                    predictions: Dict[str, Optional[np.ndarray]], extent: Optional[Sequence[float]] = None,
+                    labelset: LabelSet = NUSCENES, mask_name: str = "camera") -> Path:
+    """Labels and each run's prediction from above over every voxel, darkened where the evaluation's
+    ``mask`` (X, Y, Z) bool leaves them out, then the share of each column's voxels inside the mask."""
+    panels = [("labels", labels)] + list(predictions.items())
+    n = len(panels) + (mask is not None)
+    fig = _figure(3.4 * n + 0.6, 3.8)
+    for i, (name, vol) in enumerate(panels):
+        ax = fig.add_subplot(1, n, i + 1)
+        if vol is None:
+            ax.text(0.5, 0.5, "no prediction", ha="center", va="center", transform=ax.transAxes)
+            ax.set_xticks([])
+            ax.set_yticks([])
+        else:
+            ax.imshow(masked_bev_image(vol, mask, labelset), extent=extent, interpolation="nearest")
+            if extent is not None:
+                ax.set_xlabel("x (m)")
+                if i == 0:
+                    ax.set_ylabel("y (m)")
+        ax.set_title(name, fontsize=9)
+    if mask is not None:
+        ax = fig.add_subplot(1, n, n)
+        im = ax.imshow(mask.mean(axis=2).T[::-1], extent=extent, cmap="gray", vmin=0.0, vmax=1.0, interpolation="nearest")
+        ax.set_title(f"{mask_name} mask: share of each column", fontsize=9)
+        if extent is not None:
+            ax.set_xlabel("x (m)")
+        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    from matplotlib.patches import Patch
+
+    handles = [Patch(facecolor=np.asarray(labelset.palette[i + 1]) / 255.0, edgecolor="0.5", label=name)
+               for i, name in enumerate(labelset.semantic_classes)]
+    fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.02), ncol=9, fontsize=6, frameon=False)
+    where = f"darkened: outside the {mask_name} mask, not scored" if mask is not None else "every voxel scored"
+    fig.suptitle(f"sample {token} (bird's-eye view, highest occupied voxel; {where})", fontsize=9)
+    return _save(fig, path)
+
+
 def save_class_iou_bars(path: Path, results: Sequence[RunResult], paper_row: Optional[Dict[str, float]] = None,
                         paper_name: str = "paper", labelset: LabelSet = NUSCENES) -> Path:
     """Grouped bars of IoU (%) per class in the paper's column order, one bar per run (and the paper's

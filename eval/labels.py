@@ -154,28 +154,46 @@ class CacheLabels:
 
     COLUMNS = ("sample_token", "scene_name", "has_labels", "labels", "num_labels", "label_shape")
 
-    def __init__(self, cache: PathLike, split: str, grid: GridSpec):
+    def __init__(self, cache: PathLike, split: str, grid: GridSpec, mask: str = "none"):
+        """``mask``: with Occ3D labels, score only the voxels the cached ``camera`` or ``lidar`` mask
+        marks (the others become 255), or every voxel (``none``)."""
         from tacocc.cache.dataset import CacheDataset
 
-        self.dataset = CacheDataset(Path(cache), split=None if split == ALL_SCENES else split, columns=self.COLUMNS)
+        if mask not in ("camera", "lidar", "none"):
+            raise ValueError(f"mask must be camera, lidar or none, got {mask!r}")
+        self.mask_column = None if mask == "none" else f"mask_{mask}"
+        columns = self.COLUMNS + ((self.mask_column,) if self.mask_column else ())
+        self.dataset = CacheDataset(Path(cache), split=None if split == ALL_SCENES else split, columns=columns)
         self.labelset = self.dataset.manifest.get("labelset", "nuscenes")
         self.grid = grid
         self._row = {t: i for i, t in enumerate(self.dataset.tokens)}
         self._scene: Dict[str, str] = {}
-        self.description = f"Parquet cache {cache} (split {split}, {len(self._row)} samples)"
+        self.description = f"Parquet cache {cache} (split {split}, {len(self._row)} samples" + (
+            f", mask {mask})" if self.mask_column else ")")
 
     def tokens(self) -> Sequence[str]:
         return list(self.dataset.tokens)
 
-    def labels(self, token: str) -> np.ndarray:
+    def unmasked(self, token: str) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+        """The cached labels and the visibility mask the evaluation applies (None: every voxel)."""
         sample = self.dataset[self._row[token]]
         if "labels" not in sample:
             raise DataError(self.dataset.cache_dir, "this sample has no labels (a test split): nothing to score", token)
         labels = sample["labels"]
         if labels.shape != self.grid.shape:
             raise DataError(self.dataset.cache_dir, f"cached labels have shape {labels.shape}, the grid is {self.grid.shape}", token)
+        mask = None
+        if self.mask_column:
+            if self.mask_column not in sample:
+                raise DataError(self.dataset.cache_dir, f"this sample has no {self.mask_column} (only Occ3D labels carry "
+                                                        "visibility masks): use --mask none", token)
+            mask = sample[self.mask_column]
         self._scene[token] = str(sample["scene_name"])
-        return labels
+        return labels, mask
+
+    def labels(self, token: str) -> np.ndarray:
+        labels, mask = self.unmasked(token)
+        return labels if mask is None else np.where(mask, labels, np.uint8(255))
 
     def scene(self, token: str) -> str:
         if token not in self._scene:

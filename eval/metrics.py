@@ -4,9 +4,13 @@
 - Everything is summed over the split first and divided once at the end (not a mean of per-sample IoUs).
 - Geometry IoU: occupied (1..C-1) vs free (0). Per-class IoU for 1..C-1 from the C x C confusion
   matrix ``cm[gt, pred]``: ``TP / (TP + FP + FN)``. mIoU is the mean over classes 1..C-1.
-- A class with no voxel in the labels and none in the predictions has no IoU (NaN); mIoU is then the mean
-  over the classes that have one, and ``Scores.num_defined`` says how many that was. On a real split every
-  class is present, so this matches SurroundOcc exactly; on a tiny test set it avoids a silent 0 or NaN.
+- A class with no voxel in the labels and none in the predictions (an *absent* class) has no IoU. What
+  the mean does with it is each benchmark's convention (``ABSENT_CLASSES``): ``skip`` (nuScenes,
+  Occ3D) leaves it out and ``Scores.num_defined`` says how many classes the mean covers: the Occ3D
+  challenge's ``Metric_mIoU`` does the same (``np.nanmean``), and SurroundOcc's script would print NaN,
+  which on a real split never happens since every class is present; ``zero`` (SemanticKITTI) counts
+  it as IoU 0 in a mean over every class, as semantic-kitti-api's ``evaluate_completion.py`` does
+  (its union carries a 1e-15 that turns 0 / 0 into 0).
 
 The confusion is one ``np.bincount`` over ``(gt * R + region) * C + pred`` (no per-class loops, no
 boolean mask); the region index lets one pass fill the matrices of several nested BEV ranges
@@ -22,15 +26,17 @@ import numpy as np
 
 from tacocc.classes import IGNORE, NUM_CLASSES
 
+ABSENT_CLASSES = ("skip", "zero")
+
 
 @dataclass(frozen=True)
 class Scores:
     """IoUs from one confusion matrix, as fractions (0..1); NaN where undefined."""
 
     geometry_iou: float
-    class_iou: np.ndarray  # (C-1,) IoU of classes 1..C-1
+    class_iou: np.ndarray  # (C-1,) IoU of classes 1..C-1 (absent classes: NaN, or 0 under ``absent="zero"``)
     miou: float
-    num_defined: int  # classes 1..C-1 with a defined IoU (mIoU is their mean)
+    num_defined: int  # classes 1..C-1 that occur in the labels or the predictions
 
 
 class ConfusionCoder:
@@ -138,8 +144,11 @@ def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
     return out
 
 
-def scores(cm: np.ndarray) -> Scores:
-    """IoUs of one (C, C) confusion matrix ``cm[gt, pred]`` (ignored voxels already left out)."""
+def scores(cm: np.ndarray, absent: str = "skip") -> Scores:
+    """IoUs of one (C, C) confusion matrix ``cm[gt, pred]`` (ignored voxels already left out).
+    ``absent``: ``skip`` leaves absent classes out of the mean, ``zero`` counts them as 0 (module doc)."""
+    if absent not in ABSENT_CLASSES:
+        raise ValueError(f"absent must be one of {ABSENT_CLASSES}, got {absent!r}")
     cm = np.asarray(cm, dtype=np.int64)
     if cm.ndim != 2 or cm.shape[0] != cm.shape[1]:
         raise ValueError(f"confusion matrix must be square, got shape {cm.shape}")
@@ -149,6 +158,9 @@ def scores(cm: np.ndarray) -> Scores:
     occ_tp = cm[1:, 1:].sum()
     geometry = float(_ratio(occ_tp, gt_count[1:].sum() + pred_count[1:].sum() - occ_tp))
     defined = ~np.isnan(class_iou)
+    if absent == "zero":
+        class_iou = np.where(defined, class_iou, 0.0)
+        return Scores(geometry, class_iou, float(class_iou.mean()), int(defined.sum()))
     miou = float(class_iou[defined].mean()) if defined.any() else float("nan")
     return Scores(geometry, class_iou, miou, int(defined.sum()))
 

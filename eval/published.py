@@ -1,5 +1,6 @@
-"""The paper's published numbers (a copy of ``paper/published_tables.json`` shipped with the package),
-for ``--compare-published``. Values are percentages (IoU), seconds and GB as printed in the paper."""
+"""Published numbers for ``--compare-published``: the paper's tables (``published_tables.json``, a copy of
+the paper's) and, for benchmarks the paper does not report, rows from other papers with their sources
+(``published_occ3d.json``: Occ3D-nuScenes). Values are percentages (IoU), seconds and GB as printed."""
 
 from __future__ import annotations
 
@@ -9,13 +10,17 @@ from importlib import resources
 from typing import Any, Dict
 
 PUBLISHED_FILE = "published_tables.json"
+OTHER_FILES = ("published_occ3d.json",)
 
 
 @lru_cache(maxsize=1)
 def published_tables() -> Dict[str, Any]:
-    """The whole published-tables document (read once)."""
-    text = resources.files(__package__).joinpath(PUBLISHED_FILE).read_text(encoding="utf-8")
-    return json.loads(text)
+    """The paper's published-tables document with the other benchmarks' tables added (read once)."""
+    files = resources.files(__package__)
+    doc = json.loads(files.joinpath(PUBLISHED_FILE).read_text(encoding="utf-8"))
+    for name in OTHER_FILES:
+        doc.update(json.loads(files.joinpath(name).read_text(encoding="utf-8")))
+    return doc
 
 
 def paper_method(table: str = "nuscenes_val") -> str:

@@ -68,25 +68,52 @@ def summary_table(results: Sequence[RunResult]) -> Table:
     return t
 
 
+# How each benchmark's official evaluator averages, said under every per-class table.
+MIOU_CONVENTIONS = {
+    "nuscenes": "mIoU: mean over classes 1..16, as SurroundOcc's evaluation; a class in neither labels nor "
+                "predictions has no IoU and is left out of the mean (SurroundOcc's script would print NaN; on the "
+                "real val split every class is present)",
+    "occ3d": "mIoU: mean over the challenge's classes 0..16 (others and the 16 nuScenes classes; free is 17 and "
+             "only enters the IoU) on the masked voxels, one confusion matrix over the split, classes with no IoU "
+             "skipped, as the Occ3D challenge's Metric_mIoU (np.nanmean)",
+    "semantickitti": "mIoU: mean over classes 1..19 with a class in neither labels nor predictions counted as 0, as "
+                     "semantic-kitti-api's evaluate_completion.py (the SSC benchmark's score)",
+}
+
+
 def per_class_table(results: Sequence[RunResult], compare_published: bool = False, labelset: LabelSet = NUSCENES) -> Table:
-    """IoU, mIoU and every semantic class in the paper's column order (Tab. 1 nuScenes, Tab. 2 KITTI)."""
+    """IoU, mIoU and every semantic class in the paper's column order (Tab. 1 nuScenes, Tab. 2 KITTI;
+    Occ3D: the challenge's order, others first)."""
     names, order = labelset.table_order, [i - 1 for i in labelset.table_indices]  # class_iou starts at class 1
-    iou = "IoU" if labelset.name == "nuscenes" else "IoU (completion)"
+    iou = "IoU (completion)" if labelset.name == "semantickitti" else "IoU"
     t = Table("per_class", f"Semantic occupancy on the {labelset.name} label grid (IoU per class, %)",
               ["method", "source", iou, "mIoU", *names], transpose_in_terminal=True)
     for r in results:
         s = r.scores()
         t.rows.append([r.name, OURS, _pct(s.geometry_iou), _pct(s.miou), *[_pct(s.class_iou[i]) for i in order]])
         if s.num_defined < len(names):
-            t.notes.append(f"{r.name}: {len(names) - s.num_defined} classes appear in neither labels nor "
-                           f"predictions (no IoU); its mIoU is the mean over the other {s.num_defined}")
+            cm = r.confusion[r.range_names.index("all")]
+            absent = [labelset.class_names[i] for i in labelset.table_indices if cm[i].sum() + cm[:, i].sum() == 0]
+            shown = ", ".join(absent[:6]) + (", ..." if len(absent) > 6 else "")
+            if r.absent_classes == "zero":
+                t.notes.append(f"{r.name}: {len(absent)} classes appear in neither labels nor predictions ({shown}); "
+                               f"they count as IoU 0 in its mean over all {len(names)} (--absent-classes skip leaves them out)")
+            else:
+                t.notes.append(f"{r.name}: {len(absent)} classes appear in neither labels nor predictions ({shown}); "
+                               f"no IoU, so its mIoU is the mean over the other {s.num_defined}")
+    if labelset.name in MIOU_CONVENTIONS:
+        convention = MIOU_CONVENTIONS[labelset.name]
+        if results and results[0].absent_classes == "skip" and labelset.name == "semantickitti":
+            convention = "mIoU: mean over the classes 1..19 that occur in the labels or the predictions (--absent-classes " \
+                         "skip; the SSC benchmark counts an absent class as 0)"
+        t.notes.append(convention)
     if compare_published:
         pub = published_tables()[labelset.published_key]
         for row in pub["rows"]:
-            t.rows.append([row["method"], PAPER, row.get("IoU", float("nan")), row["mIoU"],
-                           *[row["per_class"].get(c, float("nan")) for c in names]])
-        t.notes.append("paper rows: nuScenes val with SurroundOcc labels, as published" if labelset.name == "nuscenes"
-                       else "paper rows: SemanticKITTI test set (Tab. 2), as published")
+            t.rows.append([row["method"], pub.get("source_label", PAPER), row.get("IoU", float("nan")), row["mIoU"],
+                           *[row.get("per_class", {}).get(c, float("nan")) for c in names]])
+        t.notes.append(pub.get("note") or ("paper rows: nuScenes val with SurroundOcc labels, as published"
+                                           if labelset.name == "nuscenes" else "paper rows: SemanticKITTI test set (Tab. 2), as published"))
     return t
 
 

@@ -34,6 +34,17 @@ def test_hand_counted_case():
     assert s.num_defined == 2 and s.miou == pytest.approx((1 / 3 + 1 / 2) / 2)
 
 
+def test_absent_classes_count_zero_under_the_kitti_convention():
+    gt = np.array([0, 0, 1, 1, 2, 255], dtype=np.uint8)
+    pred = np.array([0, 1, 1, 2, 2, 3], dtype=np.uint8)
+    s = scores(confusion_matrix(gt, pred), absent="zero")
+    # the same two IoUs (1/3, 1/2); the 14 absent classes 3..16 count 0 in the mean over all 16
+    assert s.class_iou[0] == pytest.approx(1 / 3) and (s.class_iou[2:] == 0).all()
+    assert s.num_defined == 2 and s.miou == pytest.approx((1 / 3 + 1 / 2) / 16)
+    with pytest.raises(ValueError, match="absent must be one of"):
+        scores(confusion_matrix(gt, pred), absent="nan")
+
+
 def test_class_predicted_but_never_labelled_has_iou_zero():
     s = scores(confusion_matrix(np.array([0, 1], np.uint8), np.array([5, 1], np.uint8)))
     assert s.class_iou[4] == 0.0 and s.class_iou[0] == 1.0 and s.num_defined == 2 and s.miou == 0.5

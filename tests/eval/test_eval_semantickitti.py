@@ -58,11 +58,68 @@ def test_metric_by_hand(tmp_path, capsys):
     assert s["per_class"]["car"] == pytest.approx(100 / 3)
     assert s["per_class"]["road"] == pytest.approx(50.0)
     assert s["classes_with_iou"] == 2
-    assert s["mIoU"] == pytest.approx((100 / 3 + 50.0) / 2)
+    # the SSC benchmark's convention (the default): the 17 absent classes count 0 in a mean over all 19
+    assert s["per_class"]["truck"] == 0.0
+    assert s["mIoU"] == pytest.approx((100 / 3 + 50.0) / 19)
+    notes = " ".join(doc["tables"]["per_class"]["notes"])
+    assert "17 classes appear in neither labels nor predictions" in notes and "evaluate_completion.py" in notes
+    # --absent-classes skip: the mean over the two classes that occur
+    out2 = tmp_path / "eval_skip"
+    assert eval_main(["--pred", f"ours={tmp_path / 'pred'}", "--kitti-root", str(root), "--sequences", "08",
+                      "--absent-classes", "skip", "--out", str(out2), "--quiet"]) == 0
+    skip = json.loads((out2 / "results.json").read_text())["runs"][0]["ranges"]["all"]
+    assert skip["mIoU"] == pytest.approx((100 / 3 + 50.0) / 2) and skip["per_class"]["truck"] is None
     # the per-class table follows Tab. 2's column order
     cols = doc["tables"]["per_class"]["columns"]
     assert cols[:6] == ["method", "source", "IoU (completion)", "mIoU", "road", "sidewalk"]
     assert cols[-1] == "traffic-sign" and len(cols) == 4 + 19
+
+
+def official_completion_scores(pairs):
+    """A literal transcription of semantic-kitti-api's evaluate_completion.py with auxiliary/np_ioueval.py:
+    remapped labels and predictions, the eval mask (label 255 and .invalid out), np.add.at into
+    conf[pred, gt], IoU = tp / (tp + fp + fn + 1e-15), mIoU = mean of classes 1..19, completion IoU
+    = sum(conf[1:, 1:]) / (sum(conf) - conf[0, 0])."""
+    conf = np.zeros((20, 20), np.int64)
+    for pred, target, invalid in pairs:
+        masks = np.ones_like(target, dtype=bool)
+        masks[target == 255] = False
+        masks[invalid == 1] = False
+        x, y = pred[masks].reshape(-1), target[masks].reshape(-1)
+        np.add.at(conf, tuple(np.stack((x, y), axis=0)), 1)
+    tp = np.diag(conf)
+    fp, fn = conf.sum(axis=1) - tp, conf.sum(axis=0) - tp
+    iou = tp / (tp + fp + fn + 1e-15)
+    return iou, iou[1:].mean(), np.sum(conf[1:, 1:]) / (np.sum(conf) - conf[0, 0])
+
+
+def test_agrees_with_the_official_script_when_classes_are_absent(tmp_path):
+    """Random frames in which 6 classes never occur: per class, mIoU and completion IoU as the official
+    arithmetic gives them (absent classes 0 in the mean over 19)."""
+    rng = np.random.default_rng(1)
+    root, pred_dir, pairs = tmp_path / "kitti", tmp_path / "pred", []
+    inv = kitti.inverse_lut()
+    used = np.array([0, 1, 2, 3, 9, 10, 11, 13, 15, 16, 17, 18, 19, 255])  # no 4..8 (truck..motorcyclist), no 12, 14
+    for frame in (0, 5):
+        target = rng.choice(used, kitti.GRID_SHAPE).astype(np.uint8)
+        pred = np.where(rng.random(kitti.GRID_SHAPE) < 0.6, np.where(target == 255, 0, target),
+                        rng.choice(used[:-1], kitti.GRID_SHAPE)).astype(np.uint8)
+        invalid = rng.random(kitti.GRID_SHAPE) < 0.1
+        raw = np.where(target == 255, 1, inv[np.minimum(target, 19)]).astype(np.uint16)  # raw 1 (outlier) -> 255
+        vox = root / "sequences" / "08" / "voxels"
+        vox.mkdir(parents=True, exist_ok=True)
+        kitti.write_raw_label(vox / f"{frame:06d}.label", raw)
+        kitti.write_packed(vox / f"{frame:06d}.invalid", invalid)
+        write_prediction(pred_dir, f"08_{frame:06d}", pred, num_classes=20)
+        pairs.append((pred, target, invalid))
+    iou, miou, completion = official_completion_scores(pairs)
+    assert (iou[[4, 5, 6, 7, 8, 12, 14]] == 0).all()
+    out = tmp_path / "e"
+    assert eval_main(["--pred", str(pred_dir), "--kitti-root", str(root), "--sequences", "08", "--out", str(out), "--quiet"]) == 0
+    s = json.loads((out / "results.json").read_text())["runs"][0]["ranges"]["all"]
+    assert s["mIoU"] == pytest.approx(100 * miou, abs=1e-9) and s["IoU"] == pytest.approx(100 * completion, abs=1e-9)
+    for c, name in enumerate(kitti.class_names()[1:], 1):
+        assert s["per_class"][name] == pytest.approx(100 * iou[c], abs=1e-9), name
 
 
 def test_compare_published_kitti(tmp_path, capsys):
