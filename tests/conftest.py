@@ -10,12 +10,13 @@ from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
 
-SYNTH_ARGS = ["--scenes", "2", "--frames", "3", "--sweeps", "3", "--image-size", "320x180", "--seed", "7", "--quiet"]
+SYNTH_ARGS = ["--scenes", "2", "--frames", "3", "--sweeps", "3", "--image-size", "320x180", "--seed", "7", "--occ3d", "--quiet"]
 
 
 @pytest.fixture(scope="session")
 def synth_dir(tmp_path_factory) -> Path:
-    """A finished `tacocc-prep synth` output: 2 scenes (large- and small-target) x 3 keyframes."""
+    """A finished `tacocc-prep synth` output: 2 scenes (large- and small-target) x 3 keyframes, with
+    Occ3D-nuScenes labels under occ3d/."""
     from pipelines.cli import main
 
     out = tmp_path_factory.mktemp("synth") / "data"
@@ -49,6 +50,18 @@ def synth_cache(synth_dir, tmp_path_factory) -> Path:
 
     out = tmp_path_factory.mktemp("cache") / "c"
     args = ["nuscenes", "--dataroot", str(synth_dir / "nuscenes"), "--occ-root", str(synth_dir / "occupancy"),
+            "--out", str(out), "--quiet", "--samples-per-shard", "4"]
+    assert main(args) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def occ3d_cache(synth_dir, tmp_path_factory) -> Path:
+    """`tacocc-prep nuscenes --occ3d-root` over `synth_dir` (tiny preset, 4 samples per shard): 6 samples."""
+    from pipelines.cli import main
+
+    out = tmp_path_factory.mktemp("occ3d_cache") / "c"
+    args = ["nuscenes", "--dataroot", str(synth_dir / "nuscenes"), "--occ3d-root", str(synth_dir / "occ3d"),
             "--out", str(out), "--quiet", "--samples-per-shard", "4"]
     assert main(args) == 0
     return out

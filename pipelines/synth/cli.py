@@ -11,7 +11,7 @@ from .kitti_config import KittiSynthConfig
 
 LAYOUTS = ("nuscenes", "semantickitti")
 # Options of one layout only; their defaults are SUPPRESSed so that giving one to the other layout is an error.
-_NUSCENES_ONLY = ("sweeps", "version")
+_NUSCENES_ONLY = ("sweeps", "version", "occ3d")
 _KITTI_ONLY = ("azimuth_step",)
 
 
@@ -49,6 +49,9 @@ def add_parser(sub) -> None:
     p.add_argument("--lighting", choices=("cycle",) + LIGHTINGS, default=d.lighting, help="lighting of every scene (cycle: day, dusk, day, night)")
     p.add_argument("--noise-rate", type=float, default=d.noise_rate, help="fraction of lidar rays turned into spurious returns (<0: by weather)")
     p.add_argument("--no-ego-returns", action="store_true", help="no lidar returns from the ego's own body")
+    p.add_argument("--occ3d", action="store_true", default=argparse.SUPPRESS,
+                   help="nuscenes only: also write Occ3D-nuScenes labels (occ3d/gts/<scene>/<token>/labels.npz with "
+                        "lidar and camera visibility masks by ray casting, and occ3d/annotations.json)")
     p.add_argument("--workers", type=int, default=d.workers, help="processes (scenes run in parallel)")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty directory that holds something else")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -77,7 +80,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             scenes=args.scenes, frames=args.frames, seed=args.seed, image_width=w, image_height=h,
             sweeps=getattr(args, "sweeps", d.sweeps), version=getattr(args, "version", d.version), val_scenes=args.val_scenes,
             fill=args.fill, lighting=args.lighting, noise_rate=args.noise_rate, ego_returns=not args.no_ego_returns,
-            workers=args.workers,
+            workers=args.workers, occ3d=getattr(args, "occ3d", False),
         )
     except ValueError as exc:
         parser.error(str(exc))

@@ -25,6 +25,7 @@ class SynthConfig:
     ego_returns: bool = True  # a few lidar returns from the ego's own body, as real sweeps have
     workers: int = 1
     jpeg_quality: int = 92
+    occ3d: bool = False  # also write Occ3D-nuScenes labels (occ3d/gts/..., annotations.json)
 
     def __post_init__(self) -> None:
         checks = [

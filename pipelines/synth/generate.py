@@ -8,6 +8,8 @@ Output, under ``out``:
       sweeps/LIDAR_TOP/...     the lidar sweeps between keyframes (20 Hz)
       maps/<location>.png      a semantic prior mask per map location
     occupancy/samples/<lidar file name>.npy   labels: (N, 4) uint8 rows x, y, z, class (lidar frame)
+    occ3d/                     with --occ3d: Occ3D-nuScenes labels (gts/<scene>/<token>/labels.npz, annotations.json;
+                               pipelines/synth/occ3d_labels.py)
     ground_truth/              what no real dataset has, for checking prep:
       cameras/<CHANNEL>/<image stem>_class.png  per-pixel class (255 = sky)
       cameras/<CHANNEL>/<image stem>_depth.png  uint16 z-depth in centimetres (0 = sky)
@@ -115,6 +117,7 @@ def _map_mask(world: World, path: Path) -> None:
 def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, progress: Optional[Callable[[], None]] = None) -> Tuple[SceneRecord, dict, Dict[str, float]]:
     """Generate one scene's files; returns its records, its hidden-truth summary and seconds per stage."""
     from .labels import LabelVoxelizer
+    from .occ3d_labels import Occ3DLabeller, sample_token
     from .render import RayCaster, cast_lidar, pixel_rays, render_camera
 
     timer = StageTimer()
@@ -127,6 +130,7 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
         grid = nuscenes_occ_grid()
         caster = RayCaster(world.static_mesh, threads=threads)
         voxelizer = LabelVoxelizer(world, grid, cfg.fill)
+        occ3d = Occ3DLabeller(world, cfg.fill) if cfg.occ3d else None
     dirs, ring = lidar_ray_directions()
     cams = make_cameras(cfg.image_width, cfg.image_height)
     rays = {c.channel: pixel_rays(c) for c in cams}
@@ -164,16 +168,24 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
     truth_frames = []
     for k in range(cfg.frames):
         t_key = cfg.sweeps * SWEEP_INTERVAL + k * KEYFRAME_INTERVAL
+        seen_by_lidar = []  # (lidar -> global, real returns) of the keyframe and its sweeps, for Occ3D's mask
         for j in range(cfg.sweeps, 0, -1):
-            rec, _, _ = lidar_file(t_key - j * SWEEP_INTERVAL, key=False)
+            rec, swept, to_global = lidar_file(t_key - j * SWEEP_INTERVAL, key=False)
             sweeps[LIDAR_CHANNEL].append(rec)
+            if occ3d is not None:
+                seen_by_lidar.append((to_global, swept.points[swept.flags == 0, :3]))
         lidar_rec, sweep, lidar_to_global = lidar_file(t_key, key=True)
+        if occ3d is not None:
+            seen_by_lidar.append((lidar_to_global, sweep.points[sweep.flags == 0, :3]))
+        seen_by_cameras = []
         key_data = {LIDAR_CHANNEL: lidar_rec}
         dyn = dynamic(t_key)
         E = world.ego.pose(t_key)
         for cam in cams:
             with stage("camera rendering"):
                 image = render_camera(caster, cam, E @ cam.sensor_to_ego, rays[cam.channel], dyn, world.lighting, world.sun_direction, rng)
+            if occ3d is not None:
+                seen_by_cameras.append((E @ cam.sensor_to_ego, cam.intrinsic, image.depth))
             stem = f"{log}__{cam.channel}__{ts(t_key)}"
             rel = f"samples/{cam.channel}/{stem}.jpg"
             with stage("writing files"):
@@ -186,6 +198,10 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
         with stage("labels"):
             labels = voxelizer.labels(t_key, lidar_to_global)
             save_occupancy(paths.occ_root / "samples" / (os.path.basename(lidar_rec.filename) + ".npy"), labels)
+        if occ3d is not None:
+            with stage("occ3d labels"):
+                occ3d.write(out, scene_name(index), sample_token(cfg.seed, scene_name(index), ts(t_key)),
+                            occ3d.semantics(t_key, E), occ3d.lidar_mask(E, seen_by_lidar), occ3d.camera_mask(E, seen_by_cameras))
         boxes = []
         ego_xy = E[:2, 3]
         for a in world.agents:
@@ -241,9 +257,15 @@ def generate(cfg: SynthConfig, out: Path, overwrite: bool = False, show_progress
     t0 = time.perf_counter()
     counts = write_tables(paths.dataroot, cfg.version, scenes, calibrations(cams), maps, splits, seed=cfg.seed)
     write_text_atomic(paths.truth / "scenes.json", json.dumps(truths, indent=1, sort_keys=True))
+    if cfg.occ3d:
+        from .occ3d_labels import OCC3D_DIR, write_annotations
+
+        write_annotations(out, scenes, calibrations(cams), splits, cfg.seed)
     seconds["tables"] += time.perf_counter() - t0
     summary = {"config": cfg.to_dict(), "tables": counts, "splits": splits, "dataroot": "nuscenes", "occ_root": "occupancy",
                "ground_truth": "ground_truth", "camera_channels": list(CAMERA_CHANNELS)}
+    if cfg.occ3d:
+        summary["occ3d_root"] = OCC3D_DIR
     write_text_atomic(out / CONFIG_FILE, json.dumps(summary, indent=1, sort_keys=True))
     summary["seconds_by_stage"] = dict(seconds)  # cpu-seconds summed over workers; not written (not deterministic)
     return summary

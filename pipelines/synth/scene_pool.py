@@ -65,7 +65,7 @@ class StageTimer:
 # What each layout writes at the top of --out: its folders and its config file (written last: it marks
 # a finished run). Both layouts may share one --out.
 LAYOUT_OUTPUTS: Dict[str, Tuple[Tuple[str, ...], str]] = {
-    "nuscenes": (("nuscenes", "occupancy", "ground_truth"), "synth_config.json"),
+    "nuscenes": (("nuscenes", "occupancy", "ground_truth", "occ3d"), "synth_config.json"),
     "semantickitti": (("semantickitti", "semantickitti_truth"), "semantickitti_synth.json"),
 }
 

@@ -189,11 +189,12 @@ def _digest(root: Path) -> dict:
 def test_same_seed_same_bytes_whatever_the_workers(tmp_path):
     from pipelines.cli import main
 
-    args = ["--scenes", "2", "--frames", "1", "--sweeps", "1", "--image-size", "64x36", "--seed", "3", "--quiet"]
+    args = ["--occ3d", "--scenes", "2", "--frames", "1", "--sweeps", "1", "--image-size", "64x36", "--seed", "3", "--quiet"]
     assert main(["synth", "--out", str(tmp_path / "a"), *args]) == 0
     assert main(["synth", "--out", str(tmp_path / "b"), *args, "--workers", "2"]) == 0
     a, b = _digest(tmp_path / "a"), _digest(tmp_path / "b")
     assert len(a) > 20 and a == b
+    assert sum(k.startswith("occ3d/gts/") for k in a) == 2 and "occ3d/annotations.json" in a
     assert main(["synth", "--out", str(tmp_path / "c"), *args[:-2], "4", "--quiet"]) == 0
     assert _digest(tmp_path / "c") != a
 
