@@ -16,6 +16,7 @@ import numpy as np
 
 from tacocc.errors import DataError
 from tacocc.geometry import pose_matrix
+from tacocc.occ3d import labels_path as occ3d_labels_path
 from tacocc.occupancy import label_path
 
 LIDAR = "LIDAR_TOP"
@@ -96,9 +97,11 @@ def _sweep_ref(nusc, sd: dict) -> SweepRef:
     return SweepRef(str(Path(nusc.dataroot) / sd["filename"]), int(sd["timestamp"]), pose_matrix(cs), pose_matrix(ep))
 
 
-def build_tasks(nusc, splits: Dict[str, List[str]], wanted: Optional[Sequence[str]], occ_root: Path, nsweeps: int) -> List[SampleTask]:
+def build_tasks(nusc, splits: Dict[str, List[str]], wanted: Optional[Sequence[str]], occ_root: Optional[Path], nsweeps: int,
+                occ3d_root: Optional[Path] = None) -> List[SampleTask]:
     """Work items for every keyframe of the wanted splits, in a fixed order: split as listed, scene as
-    listed in the split, keyframes in time order. Unknown split or scene names are errors."""
+    listed in the split, keyframes in time order. Unknown split or scene names are errors. The labels are
+    SurroundOcc's under ``occ_root``, or Occ3D's ``gts/<scene>/<token>/labels.npz`` under ``occ3d_root``."""
     names = list(wanted) if wanted else list(splits)
     by_name = {s["name"]: s for s in nusc.scene}
     tasks: List[SampleTask] = []
@@ -116,12 +119,13 @@ def build_tasks(nusc, splits: Dict[str, List[str]], wanted: Optional[Sequence[st
             token = scene["first_sample_token"]
             while token:
                 sample = nusc.get("sample", token)
-                tasks.append(_task(nusc, sample, scene, split, occ_root, nsweeps))
+                tasks.append(_task(nusc, sample, scene, split, occ_root, nsweeps, occ3d_root))
                 token = sample["next"]
     return tasks
 
 
-def _task(nusc, sample: dict, scene: dict, split: str, occ_root: Path, nsweeps: int) -> SampleTask:
+def _task(nusc, sample: dict, scene: dict, split: str, occ_root: Optional[Path], nsweeps: int,
+          occ3d_root: Optional[Path] = None) -> SampleTask:
     sd = nusc.get("sample_data", sample["data"][LIDAR])
     sweeps = [_sweep_ref(nusc, sd)]
     prev = sd["prev"]
@@ -138,5 +142,7 @@ def _task(nusc, sample: dict, scene: dict, split: str, occ_root: Path, nsweeps: 
         ep = nusc.get("ego_pose", csd["ego_pose_token"])
         cams.append(CameraRef(ch, str(Path(nusc.dataroot) / csd["filename"]), int(csd["timestamp"]), np.asarray(cs["camera_intrinsic"], float),
                               int(csd["width"]), int(csd["height"]), pose_matrix(cs), pose_matrix(ep)))
+    labels = (occ3d_labels_path(occ3d_root, scene["name"], sample["token"]) if occ3d_root is not None
+              else label_path(occ_root, sd["filename"]))
     return SampleTask(sample["token"], scene["token"], scene["name"], split, int(sample["timestamp"]), sweeps, cams,
-                      str(label_path(occ_root, sd["filename"])))
+                      str(labels))

@@ -12,18 +12,20 @@ import multiprocessing as mp
 import os
 import platform
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from tacocc.cache.codec import encode_array, encode_columns, encode_jpeg, encode_mask
+from tacocc.cache.codec import encode_array, encode_columns, encode_jpeg, encode_mask, encode_voxel_mask
 from tacocc.cache.manifest import merge_manifest, write_plan
 from tacocc.cache.shards import Skipped, finished_shard, write_empty_shard, write_shard
 from tacocc.errors import DataError
+from tacocc.geometry import invert_transform
 from tacocc.grid import GridSpec
 from tacocc.labelsets import IGNORE, labelset_by_name
+from tacocc.occ3d import from_challenge, read_labels as read_occ3d_labels
 from tacocc.occupancy import load_occupancy
 from tacocc.semantickitti import load_ssc_labels
 from tacocc.targets import assign, target_counts
@@ -40,10 +42,18 @@ from .sky import sky_mask
 def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
     """One keyframe -> one cache row (a dict keyed by the schema's columns). Raises DataError."""
     grid = GridSpec(tuple(cfg.label_range), tuple(cfg.label_voxel))
+    labelset = labelset_by_name(cfg.labelset)
     agg = aggregate_refs(task.sweeps, task.token, cfg.lidar)
     kept = denoise(agg, cfg.lidar)
     points = np.take(agg.points, np.flatnonzero(kept.keep), axis=0)  # as points[keep], 4x faster on (N, 5) rows
-    vox = voxelize(points, cfg.lidar)
+    # Labels in the ego frame (Occ3D): denoising needs the sensor at the origin, so points move afterwards,
+    # and the row's matrices start from the ego frame (keyframe lidar -> ego is the calibration)
+    to_label = task.keyframe.sensor_to_ego if labelset.frame == "ego" else None
+    lidar_cfg = cfg.lidar
+    if to_label is not None:
+        points = points_in_frame(points, to_label, grid)
+        lidar_cfg = replace(cfg.lidar, pc_range=grid.pc_range)
+    vox = voxelize(points, lidar_cfg)
 
     images, masks, Ks, l2c, l2i = [], [], [], [], []
     for cam in task.cameras:
@@ -55,14 +65,15 @@ def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
         small, geo = resize_image(rgb, (cfg.image_width, cfg.image_height), cfg.crop)
         geo = ImageGeometry(geo.scale / r, geo.crop_top)  # relative to the file's full size
         K, lidar_to_cam, lidar_to_img = camera_matrices(cam, task.keyframe, geo, (rgb.shape[1] * r, rgb.shape[0] * r))
+        if to_label is not None:
+            lidar_to_cam, lidar_to_img = lidar_to_cam @ invert_transform(to_label), lidar_to_img @ invert_transform(to_label)
         images.append(encode_jpeg(small, cfg.jpeg_quality))
         masks.append(encode_mask(sky_mask(small, cfg.sky)))
         Ks.append(K)
         l2c.append(lidar_to_cam)
         l2i.append(lidar_to_img)
 
-    labelset = labelset_by_name(cfg.labelset)
-    labels = _load_labels(task, cfg.labelset, grid)
+    labels, visibility = _load_labels(task, cfg.labelset, grid)
     if labels is None:  # a test frame: no labels, no tags
         rows, counts, small, large, scene_tag = np.zeros((0, 4), np.int64), np.zeros(256, np.int64), 0, 0, ""
     else:
@@ -92,31 +103,45 @@ def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
         "intrinsics": encode_array(np.stack(Ks) if n_cam else np.zeros((0, 3, 3)), "<f4"),
         "lidar_to_camera": encode_array(np.stack(l2c) if n_cam else np.zeros((0, 4, 4)), "<f4"),
         "lidar_to_image": encode_array(np.stack(l2i) if n_cam else np.zeros((0, 4, 4)), "<f4"),
-        "lidar_to_ego": encode_array(task.keyframe.sensor_to_ego, "<f4"),
+        "lidar_to_ego": encode_array(task.keyframe.sensor_to_ego if to_label is None else np.eye(4), "<f4"),
         "ego_to_global": encode_array(task.keyframe.ego_to_global, "<f8"),
         "has_labels": labels is not None,
         "labels": encode_array(rows, "<u2"),
         "num_labels": len(rows),
         "label_shape": list(grid.shape),
         "label_counts": [int(c) for c in counts[: labelset.num_classes]] + [int(counts[IGNORE])],
+        "mask_lidar": encode_voxel_mask(visibility["mask_lidar"]) if visibility else b"",
+        "mask_camera": encode_voxel_mask(visibility["mask_camera"]) if visibility else b"",
         "small_target_objects": small,
         "large_target_objects": large,
         "target_scene": scene_tag,
     }
 
 
-def _load_labels(task: SampleTask, labelset: str, grid: GridSpec) -> Optional[np.ndarray]:
-    """The keyframe's (X, Y, Z) uint8 labels (255 ignore), or None for an unlabelled frame."""
+def _load_labels(task: SampleTask, labelset: str, grid: GridSpec) -> Tuple[Optional[np.ndarray], Dict[str, np.ndarray]]:
+    """The keyframe's (X, Y, Z) uint8 labels (255 ignore), or None for an unlabelled frame, and its
+    visibility masks ({} unless the labels are Occ3D's)."""
     if not task.label_path:
-        if labelset == "nuscenes":
+        if labelset != "semantickitti":
             raise DataError(None, "no label file for this keyframe", task.token)
-        return None
+        return None, {}
     try:
         if labelset == "semantickitti":
-            return load_ssc_labels(task.label_path, task.invalid_path or None, grid.shape)
-        return load_occupancy(task.label_path, grid)
+            return load_ssc_labels(task.label_path, task.invalid_path or None, grid.shape), {}
+        if labelset == "occ3d":
+            frame = read_occ3d_labels(task.label_path, task.token)
+            return from_challenge(frame.semantics), {"mask_lidar": frame.mask_lidar, "mask_camera": frame.mask_camera}
+        return load_occupancy(task.label_path, grid), {}
     except DataError as exc:
         raise DataError(exc.path, exc.reason, task.token) from None
+
+
+def points_in_frame(points: np.ndarray, transform: np.ndarray, grid: GridSpec) -> np.ndarray:
+    """(N, C) points (x, y, z first) moved by the (4, 4) ``transform``, keeping those inside ``grid``'s range;
+    the other columns ride along."""
+    out = np.array(points, dtype=np.float32, copy=True)
+    out[:, :3] = points[:, :3].astype(np.float64) @ transform[:3, :3].T + transform[:3, 3]
+    return out[grid.contains_points(out)]  # judged as stored: float32 may round 39.99999 up to 40
 
 
 def _safe_process(task: SampleTask, cfg: PrepConfig):

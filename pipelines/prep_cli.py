@@ -12,16 +12,21 @@ from .argtypes import DefaultsHelpFormatter, image_size
 def add_parsers(sub) -> None:
     p = sub.add_parser(
         "nuscenes",
-        help="build the Parquet cache from a nuScenes dataroot and SurroundOcc labels",
+        help="build the Parquet cache from a nuScenes dataroot and SurroundOcc (or Occ3D-nuScenes) labels",
         description="For every keyframe of the chosen splits: the keyframe and 9 previous lidar sweeps in the keyframe's "
         "lidar frame, denoised and voxelized; the six images resized with their intrinsics, lidar-to-image matrices and "
-        "unsupervised sky masks; the SurroundOcc labels (noise -> 255). Written as zstd Parquet shards with a manifest. "
-        "Rerun the same command to resume: finished shards are verified and skipped.",
+        "unsupervised sky masks; the SurroundOcc labels (noise -> 255). With --occ3d-root instead: Occ3D-nuScenes labels "
+        "and their lidar and camera visibility masks, and points, voxels and matrices in the ego frame of Occ3D's grid. "
+        "Written as zstd Parquet shards with a manifest. Rerun the same command to resume: finished shards are verified "
+        "and skipped.",
         formatter_class=DefaultsHelpFormatter,
     )
     p.add_argument("--dataroot", type=Path, required=True, help="the nuScenes dataroot (holds samples/, sweeps/, <version>/)")
     p.add_argument("--version", default="v1.0-trainval", help="table folder under the dataroot")
-    p.add_argument("--occ-root", type=Path, required=True, help="SurroundOcc labels: <occ-root>/samples/<lidar file>.npy")
+    labels = p.add_mutually_exclusive_group(required=True)
+    labels.add_argument("--occ-root", type=Path, help="SurroundOcc labels: <occ-root>/samples/<lidar file>.npy")
+    labels.add_argument("--occ3d-root", type=Path, help="Occ3D-nuScenes labels: <occ3d-root>/gts/<scene>/<token>/labels.npz "
+                                                       "(its annotations.json gives the splits when splits.json is absent)")
     p.add_argument("--out", type=Path, required=True, help="cache directory")
     p.add_argument("--splits", nargs="+", default=None, help="split names from <dataroot>/<version>/splits.json (default: all)")
     p.add_argument("--preset", choices=("tiny", "paper"), default="tiny", help="image size and shard sizes")
@@ -142,15 +147,32 @@ def run_nuscenes(args: argparse.Namespace, parser: argparse.ArgumentParser) -> i
     cfg = _config(args, parser, PRESETS)
     if not args.dataroot.is_dir():
         parser.error(f"--dataroot {args.dataroot}: not a directory")
-    if not args.occ_root.is_dir():
-        parser.error(f"--occ-root {args.occ_root}: not a directory")
+    labels_root = args.occ3d_root if args.occ3d_root is not None else args.occ_root
+    if not labels_root.is_dir():
+        parser.error(f"--{'occ3d' if args.occ3d_root is not None else 'occ'}-root {labels_root}: not a directory")
+    if args.occ3d_root is not None:
+        from .prep_config import occ3d
+
+        cfg = occ3d(cfg)
 
     def run():
-        splits = read_splits(args.dataroot, args.version)
+        occ3d_root = None
+        if args.occ3d_root is not None:
+            from tacocc.occ3d import read_annotations, resolve_root
+
+            occ3d_root = resolve_root(args.occ3d_root)
+        ann = read_annotations(occ3d_root) if occ3d_root is not None else None
+        if ann and ann["splits"] and not (args.dataroot / args.version / "splits.json").is_file():
+            splits = ann["splits"]  # an Occ3D release's annotations.json, when the dataroot has no splits.json
+        else:
+            splits = read_splits(args.dataroot, args.version)
         nusc = open_nuscenes(args.dataroot, args.version)
-        tasks = build_tasks(nusc, splits, args.splits, args.occ_root, cfg.lidar.nsweeps)
-        source = {"dataroot": str(args.dataroot.resolve()), "version": args.version, "occ_root": str(args.occ_root.resolve()),
-                  "splits": args.splits or sorted(splits)}
+        tasks = build_tasks(nusc, splits, args.splits, args.occ_root, cfg.lidar.nsweeps, occ3d_root)
+        source = {"dataroot": str(args.dataroot.resolve()), "version": args.version, "splits": args.splits or sorted(splits)}
+        if occ3d_root is not None:
+            source["occ3d_root"] = str(occ3d_root.resolve())
+        else:
+            source["occ_root"] = str(args.occ_root.resolve())
         return run_prep(tasks, cfg, args.out, source, workers=args.workers, num_shards=args.num_shards,
                         shard_index=args.shard_index, on_error=args.on_error, show_progress=not args.quiet)
 

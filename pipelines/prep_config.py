@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from typing import Tuple
 
-from tacocc.grid import nuscenes_occ_grid, semantickitti_grid
+from tacocc.grid import nuscenes_occ_grid, occ3d_grid, semantickitti_grid
 from tacocc.labelsets import LABELSETS
 
 from .cameras import CROP_MODES
@@ -15,7 +15,7 @@ from .sky import SkyMaskConfig
 
 @dataclass(frozen=True)
 class PrepConfig:
-    labelset: str = "nuscenes"  # what the labels mean (tacocc/labelsets.py): nuscenes or semantickitti
+    labelset: str = "nuscenes"  # what the labels mean (tacocc/labelsets.py): nuscenes, occ3d or semantickitti
     image_width: int = 256
     image_height: int = 144
     crop: str = "top"
@@ -67,6 +67,21 @@ def kitti() -> PrepConfig:
 def kitti_paper() -> PrepConfig:
     """SemanticKITTI at full resolution: 1216 x 352 (every KITTI image size scales to at least 367 rows)."""
     return replace(kitti(), image_width=1216, image_height=352, samples_per_shard=64)
+
+
+# Where prep keeps points, in the keyframe's lidar frame, before moving them to the ego frame of Occ3D's
+# grid ([-40, 40] x [-40, 40] x [-1, 5.4] m): the grid seen from a roof lidar about 1 m ahead of the ego
+# origin and 1.8 m up (nuScenes: (0.94, 0, 1.84) m), with room for other mountings. The exact crop is
+# the grid's, in the ego frame, after the move.
+OCC3D_LIDAR_RANGE = (-42.0, -42.0, -3.5, 42.0, 42.0, 4.5)
+
+
+def occ3d(base: PrepConfig) -> PrepConfig:
+    """``base`` (image size, shards) with Occ3D-nuScenes labels: the 200 x 200 x 16 grid at 0.4 m in the ego
+    frame; points, voxels and camera matrices in that frame too."""
+    grid = occ3d_grid()
+    return replace(base, labelset="occ3d", label_range=grid.pc_range, label_voxel=grid.voxel_size,
+                   lidar=replace(base.lidar, pc_range=OCC3D_LIDAR_RANGE))
 
 
 PRESETS = {"tiny": tiny, "paper": paper}

@@ -85,3 +85,16 @@ def decode_mask(buf: bytes) -> np.ndarray:
     if img is None:
         raise ValueError("corrupt mask PNG")
     return img > 127
+
+
+def encode_voxel_mask(mask: np.ndarray) -> bytes:
+    """(X, Y, Z) bool voxels -> bytes, 8 voxels per byte in C order, the first in the top bit."""
+    return np.packbits(np.ascontiguousarray(mask, dtype=bool).reshape(-1), bitorder="big").tobytes()
+
+
+def decode_voxel_mask(buf: bytes, shape: Sequence[int]) -> np.ndarray:
+    """The inverse of `encode_voxel_mask`; raises ValueError when the byte count does not fit the shape."""
+    n = int(np.prod(shape))
+    if len(buf) != (n + 7) // 8:
+        raise ValueError(f"cache cell holds {len(buf)} bytes, expected {(n + 7) // 8} for a {tuple(shape)} voxel mask")
+    return np.unpackbits(np.frombuffer(buf, np.uint8), count=n, bitorder="big").astype(bool).reshape(tuple(shape))

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from ..errors import DataError
-from .codec import decode_array, decode_columns, decode_jpeg, decode_mask
+from .codec import decode_array, decode_columns, decode_jpeg, decode_mask, decode_voxel_mask
 from .manifest import read_manifest
 from .shards import open_shard
 
@@ -24,8 +24,9 @@ DEFAULT_COLUMNS: Tuple[str, ...] = (
     "sample_token", "scene_name", "split", "labelset", "timestamp", "points", "num_points", "voxel_coords", "voxel_counts",
     "voxel_features", "num_voxels", "camera_names", "images", "sky_masks", "image_size", "intrinsics",
     "lidar_to_camera", "lidar_to_image", "lidar_to_ego", "ego_to_global", "has_labels", "labels", "num_labels", "label_shape",
-    "label_counts", "target_scene", "small_target_objects", "large_target_objects",
+    "label_counts", "target_scene", "small_target_objects", "large_target_objects", "mask_lidar", "mask_camera",
 )
+VISIBILITY_MASKS = ("mask_lidar", "mask_camera")  # Occ3D's, when the cache holds them
 
 
 @dataclass(frozen=True)
@@ -70,6 +71,9 @@ def decode_row(row: Dict[str, object], path: Optional[Path] = None) -> Dict[str,
             dense = np.zeros(shape, np.uint8)
             dense[rows[:, 0], rows[:, 1], rows[:, 2]] = rows[:, 3]
             out["labels"] = dense
+        for key in VISIBILITY_MASKS:
+            if row.get(key):
+                out[key] = decode_voxel_mask(row[key], tuple(row["label_shape"]))
         if "label_counts" in row:
             out["label_counts"] = np.asarray(row["label_counts"], np.int64)
         for key in ("image_size", "small_target_objects", "large_target_objects"):
@@ -145,7 +149,7 @@ class CacheDataset(torch.utils.data.Dataset):
 
 
 def to_tensors(sample: Dict[str, object]) -> Dict[str, object]:
-    """Numpy arrays -> torch tensors: images become (6, 3, H, W) float in [0, 1]; labels int64."""
+    """Numpy arrays -> torch tensors: images become (6, 3, H, W) float in [0, 1]; labels int64; masks bool."""
     out: Dict[str, object] = {}
     for k, v in sample.items():
         if isinstance(v, np.ndarray):

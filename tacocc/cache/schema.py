@@ -1,7 +1,9 @@
 """The cache row: one keyframe per row, as a pyarrow schema with the meaning of every column.
 
-Frames: points, voxels, labels and the camera matrices are all in the keyframe's lidar frame, the frame
-of its labels (nuScenes: LIDAR_TOP, SurroundOcc labels; SemanticKITTI: the velodyne, the SSC voxels). Raw arrays are little-endian bytes with their shape in a sibling column. The
+Frames: points, voxels, labels and the camera matrices are all in the frame of the keyframe's labels
+(nuScenes: LIDAR_TOP, SurroundOcc labels; SemanticKITTI: the velodyne, the SSC voxels; Occ3D: the ego
+frame at the keyframe, so ``lidar_to_ego`` is the identity and the ``lidar_*`` matrices start from the
+ego frame). Raw arrays are little-endian bytes with their shape in a sibling column. The
 (N, C) point and voxel arrays are stored column by column (the bytes of their (C, N) transpose:
 ``tacocc.cache.codec.encode_columns``); the others row by row.
 """
@@ -11,7 +13,9 @@ from __future__ import annotations
 import pyarrow as pa
 
 # Bumped whenever a column changes meaning; readers refuse other versions.
-CACHE_FORMAT_VERSION = 3  # 2: label sets (nuScenes, SemanticKITTI), unlabelled rows; 3: point and voxel arrays column by column
+# 2: label sets (nuScenes, SemanticKITTI), unlabelled rows; 3: point and voxel arrays column by column;
+# 4: Occ3D visibility masks
+CACHE_FORMAT_VERSION = 4
 
 POINT_COLUMNS = ("x", "y", "z", "intensity", "time_lag")  # lidar point features, float32
 
@@ -21,7 +25,7 @@ SCHEMA = pa.schema(
         pa.field("scene_token", pa.string(), nullable=False),
         pa.field("scene_name", pa.string(), nullable=False),
         pa.field("split", pa.string(), nullable=False),
-        pa.field("labelset", pa.string(), nullable=False),  # "nuscenes" or "semantickitti" (tacocc/labelsets.py)
+        pa.field("labelset", pa.string(), nullable=False),  # "nuscenes", "occ3d" or "semantickitti" (tacocc/labelsets.py)
         pa.field("timestamp", pa.int64(), nullable=False),  # microseconds (LIDAR_TOP keyframe)
         # lidar: denoised multi-sweep points (N, 5) float32 x y z intensity time_lag[s], column by column
         pa.field("points", pa.binary(), nullable=False),
@@ -49,6 +53,10 @@ SCHEMA = pa.schema(
         pa.field("num_labels", pa.int32(), nullable=False),
         pa.field("label_shape", pa.list_(pa.int32(), 3), nullable=False),
         pa.field("label_counts", pa.list_(pa.int64()), nullable=False),  # voxels of class 0..C-1, then ignore
+        # Occ3D visibility masks on the label grid, bit-packed (tacocc.cache.codec.encode_voxel_mask); empty
+        # bytes for label sets without them
+        pa.field("mask_lidar", pa.binary(), nullable=False),
+        pa.field("mask_camera", pa.binary(), nullable=False),
         # tags for the evaluation's k-frequency split (paper Tab. 5-6)
         pa.field("small_target_objects", pa.int32(), nullable=False),
         pa.field("large_target_objects", pa.int32(), nullable=False),

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tacocc.cache.codec import (decode_array, decode_columns, decode_jpeg, decode_mask, encode_array, encode_columns,
-                                encode_jpeg, encode_mask)
+from tacocc.cache.codec import (decode_array, decode_columns, decode_jpeg, decode_mask, decode_voxel_mask, encode_array,
+                                encode_columns, encode_jpeg, encode_mask, encode_voxel_mask)
 
 
 def test_array_round_trip_and_wrong_length():
@@ -47,3 +47,13 @@ def test_jpeg_round_trip_is_close_and_corrupt_bytes_fail():
     assert back[16, 5, 0] > 150 and back[16, 5, 2] < 80
     with pytest.raises(ValueError, match="corrupt JPEG"):
         decode_jpeg(b"\xff\xd8 nope")
+
+
+def test_voxel_mask_round_trip_and_bit_order():
+    mask = np.zeros((2, 3, 4), bool)
+    mask[0, 0, 0] = mask[1, 2, 3] = True
+    buf = encode_voxel_mask(mask)
+    assert len(buf) == 3 and buf[0] == 0b1000_0000 and buf[-1] == 0b0000_0001  # C order, first voxel in the top bit
+    assert np.array_equal(decode_voxel_mask(buf, (2, 3, 4)), mask)
+    with pytest.raises(ValueError, match="expected 3 for a"):
+        decode_voxel_mask(buf[:2], (2, 3, 4))

@@ -29,7 +29,7 @@ def _row(token: str, split: str = "train", n_points: int = 5):
         "lidar_to_ego": encode_array(np.eye(4), "<f4"), "ego_to_global": encode_array(np.eye(4), "<f8"),
         "has_labels": True, "labels": encode_array(labels, "<u2"), "num_labels": 2, "label_shape": [4, 4, 4],
         "label_counts": [62, 0, 0, 0, 1] + [0] * 12 + [1], "small_target_objects": 0, "large_target_objects": 1,
-        "target_scene": "large",
+        "target_scene": "large", "mask_lidar": b"", "mask_camera": b"",
     }
 
 
