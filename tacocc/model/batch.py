@@ -19,12 +19,13 @@ class Batch:
     sky_masks: Optional[Tensor] = None  # (B, N, H, W) bool
     tokens: List[str] = field(default_factory=list)
     target_scene: List[str] = field(default_factory=list)
+    visibility: Dict[str, Tensor] = field(default_factory=dict)  # Occ3D: "camera" / "lidar" -> (B, X, Y, Z) bool
 
     def to(self, device: torch.device) -> "Batch":
         return Batch(
             self.images.to(device, non_blocking=True), self.lidar_to_image.to(device), [p.to(device) for p in self.points],
             None if self.labels is None else self.labels.to(device), None if self.sky_masks is None else self.sky_masks.to(device),
-            list(self.tokens), list(self.target_scene),
+            list(self.tokens), list(self.target_scene), {k: v.to(device) for k, v in self.visibility.items()},
         )
 
     @property
@@ -41,5 +42,7 @@ def collate(samples: Sequence[Dict[str, object]]) -> Batch:
     points = [torch.from_numpy(np.array(s["points"], dtype=np.float32)) for s in samples]  # copy: cache buffers are read-only
     labels = torch.from_numpy(np.stack([s["labels"] for s in samples]).astype(np.int64)) if "labels" in samples[0] else None
     sky = torch.from_numpy(np.stack([s["sky_masks"] for s in samples])) if "sky_masks" in samples[0] else None
+    visibility = {name: torch.from_numpy(np.stack([s[f"mask_{name}"] for s in samples]))
+                  for name in ("camera", "lidar") if all(f"mask_{name}" in s for s in samples)}
     return Batch(images, l2i, points, labels, sky, [str(s["sample_token"]) for s in samples],
-                 [str(s.get("target_scene", "")) for s in samples])
+                 [str(s.get("target_scene", "")) for s in samples], visibility)

@@ -7,6 +7,9 @@ from a config to a config. Names map to those functions in two plain dicts, noth
   cascade ratio 2 (256 x 256 x 32, resampled to 200 x 200 x 16).
 - ``kitti`` / ``kitti-paper``: SemanticKITTI (one camera, the 256 x 256 x 32 SSC grid, 20 classes) at the
   CPU and the published size.
+- ``occ3d``: Occ3D-nuScenes (18 classes on its 200 x 200 x 16 grid at 0.4 m in the ego frame) at the tiny
+  size; ``LossConfig.visibility_mask = "camera"`` (``tacocc-train --loss-mask camera``) supervises the
+  camera-visible voxels only, as the Occ3D baselines train.
 
 Ablations (paper Tab. 3 and 4): ``base`` (no fusion: Concat(F_I, F_L)), ``fix_k`` (k = 4 for every query;
 Co-Occ's fixed neighbourhood), ``dynamic_k`` (the full fuser), ``k1`` ``k2`` ``k3`` (fixed k), ``k1-2``
@@ -20,12 +23,15 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from typing import Callable, Dict, Optional, Tuple
 
-from ..labelsets import NUSCENES, SEMANTICKITTI, LabelSet, labelset_by_name
+from ..labelsets import NUSCENES, OCC3D, SEMANTICKITTI, LabelSet, labelset_by_name
 from .fuser import FuserConfig
 from .head import HeadConfig
 from .image_branch import ImageBranchConfig, paper_image_branch, tiny_image_branch
 from .lidar_branch import LidarBranchConfig, paper_lidar_branch, tiny_lidar_branch
 from .rendering import RenderingConfig, paper_rendering, tiny_rendering
+
+
+VISIBILITY_MASKS = ("none", "camera", "lidar")
 
 
 @dataclass(frozen=True)
@@ -37,6 +43,13 @@ class LossConfig:
     depth_weight: float = 0.0  # LSS depth supervised by the lidar (0: off)
     lambda_pc: float = 0.2  # the paper's total loss: (1 - lambda) L_occ + lambda L_pc
     class_weights: bool = True  # CE weights from the training split's label frequencies
+    # Occ3D: which voxels supervise the occupancy terms: "none" (all), or only those the cached "camera"
+    # (or "lidar") visibility mask marks, the others ignored, as the Occ3D baselines' use_mask
+    visibility_mask: str = "none"
+
+    def __post_init__(self) -> None:
+        if self.visibility_mask not in VISIBILITY_MASKS:
+            raise ValueError(f"visibility_mask must be one of {', '.join(VISIBILITY_MASKS)}, got {self.visibility_mask!r}")
 
 
 @dataclass(frozen=True)
@@ -138,6 +151,21 @@ def kitti_paper() -> TACOccConfig:
     )
 
 
+def occ3d() -> TACOccConfig:
+    """Occ3D-nuScenes on a CPU: the tiny model over Occ3D's 80 x 80 x 6.4 m grid in the ego frame: a
+    100 x 100 x 8 volume (0.8 m voxels), cascade 2 to the 200 x 200 x 16 labels, 18 classes."""
+    c, grid = 32, OCC3D.grid
+    return _assemble(
+        "occ3d",
+        tiny_image_branch(context_channels=c, pc_range=grid.pc_range, voxel_size=(0.8, 0.8, 0.8)),
+        replace(tiny_lidar_branch(), pc_range=grid.pc_range, out_shape=(100, 100, 8), channels=(16, 32, 32), out_channels=c),
+        FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4)),
+        HeadConfig(channels=32, blocks=1, cascade_ratio=2, fine_hidden=64),
+        LossConfig(),
+        labelset=OCC3D,
+    )
+
+
 def _fusion(cfg: TACOccConfig, suffix: str, **fuser) -> TACOccConfig:
     """A fusion row of Tab. 3 / 4: the fuser changed, no rendering module."""
     f = replace(cfg.fuser, **fuser)
@@ -164,7 +192,8 @@ ABLATIONS: Dict[str, Callable[[TACOccConfig], TACOccConfig]] = {
     "l_rgb": lambda c: _rendering(c, "l_rgb", rgb=True, pc=False),
     "l_pc": lambda c: _rendering(c, "l_pc", rgb=True, pc=True),
 }
-PRESETS: Dict[str, Callable[[], TACOccConfig]] = {"tiny": tiny, "paper": paper, "kitti": kitti, "kitti-paper": kitti_paper}
+PRESETS: Dict[str, Callable[[], TACOccConfig]] = {"tiny": tiny, "paper": paper, "kitti": kitti, "kitti-paper": kitti_paper,
+                                                  "occ3d": occ3d}
 
 
 def config_by_name(name: str) -> TACOccConfig:

@@ -27,10 +27,11 @@ def training_loss(out: TACOccOutput, batch: Batch, cfg: LossConfig, class_weight
     """Named terms and ``total`` (the one to back-propagate)."""
     if batch.labels is None:
         raise ValueError("training_loss needs a batch with labels")
-    terms = occupancy_loss(out.logits, batch.labels, class_weights, lovasz=cfg.lovasz, scal=cfg.scal)
+    labels = visible_labels(batch, cfg.visibility_mask)
+    terms = occupancy_loss(out.logits, labels, class_weights, lovasz=cfg.lovasz, scal=cfg.scal)
     l_occ = terms.pop("total")
     if cfg.coarse_weight > 0:
-        coarse_labels = downsample_labels(batch.labels, tuple(out.head.coarse_logits.shape[2:]), cfg.coarse_labels,
+        coarse_labels = downsample_labels(labels, tuple(out.head.coarse_logits.shape[2:]), cfg.coarse_labels,
                                           out.head.coarse_logits.shape[1])
         coarse = occupancy_loss(out.head.coarse_logits, coarse_labels, class_weights, lovasz=False)
         terms["coarse_ce"] = coarse["ce"]
@@ -51,6 +52,17 @@ def training_loss(out: TACOccOutput, batch: Batch, cfg: LossConfig, class_weight
         total = l_occ
     terms["total"] = total
     return terms
+
+
+def visible_labels(batch: Batch, mask: str, ignore_index: int = 255) -> Tensor:
+    """(B, X, Y, Z) labels with the voxels outside the batch's ``mask`` visibility (``camera`` or
+    ``lidar``) set to ``ignore_index``; ``none`` returns the labels unchanged."""
+    if mask == "none":
+        return batch.labels
+    if mask not in batch.visibility:
+        raise ValueError(f"the loss is restricted to {mask}-visible voxels, but the batch has no {mask} mask "
+                         "(only caches built with Occ3D labels carry them)")
+    return torch.where(batch.visibility[mask], batch.labels, torch.full_like(batch.labels, ignore_index))
 
 
 def class_weights_from_label_counts(counts: Tensor) -> Tensor:

@@ -17,8 +17,13 @@ def _train_parser() -> argparse.ArgumentParser:
         "torchrun --nproc-per-node N $(which tacocc-train) ... (DistributedDataParallel).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--config", default="tiny", help="model preset, optionally with an ablation: tiny, paper, kitti, kitti-paper, tiny/fix_k, ...")
-    p.add_argument("--train-preset", choices=("tiny", "paper", "kitti", "kitti-paper"), default=None, help="optimiser preset (default: the model preset's)")
+    p.add_argument("--config", default="tiny", help="model preset, optionally with an ablation: tiny, paper, kitti, kitti-paper, "
+                                                    "occ3d, tiny/fix_k, ...")
+    p.add_argument("--train-preset", choices=("tiny", "paper", "kitti", "kitti-paper", "occ3d"), default=None,
+                   help="optimiser preset (default: the model preset's)")
+    p.add_argument("--loss-mask", choices=("none", "camera", "lidar"), default=None,
+                   help="Occ3D caches: supervise only the voxels the camera (or lidar) visibility mask marks, as the Occ3D "
+                        "baselines train (default: the preset's, none: every voxel)")
     p.add_argument("--cache", type=Path, required=True, help="the cache directory")
     p.add_argument("--out", type=Path, required=True, help="run directory (config.json, checkpoints/, log.csv, training_curve.png)")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
@@ -44,6 +49,8 @@ def train_main(argv: Optional[List[str]] = None) -> int:
         train_cfg = TRAIN_PRESETS[preset if preset in TRAIN_PRESETS else "tiny"]()
         overrides = list(args.overrides) + ([f"steps={args.steps}"] if args.steps else [])
         train_cfg = apply_overrides(train_cfg, overrides)
+        if args.loss_mask is not None:
+            model_cfg = replace(model_cfg, loss=replace(model_cfg.loss, visibility_mask=args.loss_mask))
         if args.backbone_weights:
             model_cfg = replace(model_cfg, image=replace(model_cfg.image, backbone_weights=str(args.backbone_weights)))
     except ValueError as exc:

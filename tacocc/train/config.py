@@ -44,8 +44,8 @@ def paper_train() -> TrainConfig:
     return TrainConfig(steps=24 * 3517, batch_size=1, lr=1e-4, weight_decay=0.01, warmup_steps=500, checkpoint_every=2000, log_every=50)
 
 
-# the kitti presets train like their nuScenes counterparts of the same size
-TRAIN_PRESETS = {"tiny": tiny_train, "paper": paper_train, "kitti": tiny_train, "kitti-paper": paper_train}
+# the kitti and occ3d presets train like their nuScenes counterparts of the same size
+TRAIN_PRESETS = {"tiny": tiny_train, "paper": paper_train, "kitti": tiny_train, "kitti-paper": paper_train, "occ3d": tiny_train}
 
 
 def apply_overrides(cfg: TrainConfig, overrides: List[str]) -> TrainConfig:

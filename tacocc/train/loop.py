@@ -32,6 +32,7 @@ from .checkpoint import latest_checkpoint, load_checkpoint, rng_state, save_chec
 from .config import TrainConfig
 from .data import StepBatchSampler
 
+PRESET_FOR_LABELSET = {"nuscenes": "tiny", "semantickitti": "kitti", "occ3d": "occ3d"}
 LOG_FIELDS = ("step", "loss", "occ", "ce", "lovasz", "coarse_ce", "pc", "rgb", "lr", "samples_per_s")
 
 
@@ -71,7 +72,10 @@ def check_cache(cache_dir: Path, cfg: TACOccConfig) -> dict:
     have_set = manifest.get("labelset", "nuscenes")
     if have_set != cfg.labelset:
         problems.append(f"its labels are {have_set}, the {cfg.name} model predicts {cfg.labelset} classes "
-                        f"(use a {have_set} preset, e.g. --config {'kitti' if have_set == 'semantickitti' else 'tiny'})")
+                        f"(use a {have_set} preset, e.g. --config {PRESET_FOR_LABELSET.get(have_set, 'tiny')})")
+    if cfg.loss.visibility_mask != "none" and have_set != "occ3d":
+        problems.append(f"the loss is restricted to {cfg.loss.visibility_mask}-visible voxels, but {have_set} labels carry "
+                        "no visibility masks (build the cache with tacocc-prep nuscenes --occ3d-root, or --loss-mask none)")
     if have_hw != want_hw:
         problems.append(f"images are {have_hw[1]}x{have_hw[0]}, the {cfg.name} model takes {want_hw[1]}x{want_hw[0]} "
                         f"(rebuild with tacocc-prep nuscenes --image-size {want_hw[1]}x{want_hw[0]})")

@@ -38,3 +38,18 @@ def micro_kitti() -> TACOccConfig:
         lidar=replace(k.lidar, out_shape=(32, 32, 4), channels=(8, 16, 16), out_channels=c),
         fuser=fuser, head=replace(k.head, in_channels=fuser.out_channels, channels=16, cascade_ratio=8),
     )
+
+
+def micro_occ3d() -> TACOccConfig:
+    """The occ3d preset shrunk for tests: a 50 x 50 x 4 volume (1.6 m voxels), 16 channels, cascade 4."""
+    from tacocc.model.config import occ3d
+
+    o = occ3d()
+    c = 16
+    fuser = FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2))
+    return replace(
+        o, name="micro-occ3d",
+        image=replace(o.image, voxel_size=(1.6, 1.6, 1.6), context_channels=c, neck_channels=32, depth_net_channels=32, depth_step=2.0),
+        lidar=replace(o.lidar, out_shape=(50, 50, 4), channels=(8, 16, 16), out_channels=c),
+        fuser=fuser, head=replace(o.head, in_channels=fuser.out_channels, channels=16, cascade_ratio=4),
+    )
