@@ -53,9 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--occ3d-root", type=Path, metavar="DIR",
                      help="Occ3D-nuScenes labels: DIR holds gts/<scene>/<token>/labels.npz and annotations.json (its "
                           "<split>_split lists give --split; or add --dataroot and --version for splits.json)")
-    p.add_argument("--mask", choices=MASKS, default="camera",
-                   help="Occ3D labels: score the voxels the cameras observe (camera, the challenge's), the accumulated "
-                        "lidar observes (lidar), or every voxel (none)")
+    p.add_argument("--mask", choices=MASKS, default=None,
+                   help="Occ3D labels: score the voxels the cameras observe (camera, the challenge's and the default), the "
+                        "accumulated lidar observes (lidar), or every voxel (none)")
     p.add_argument("--grid", choices=GRIDS, default=None,
                    help="label set and grid: nuscenes (200x200x16, 17 classes), occ3d (200x200x16 in the ego frame, 18 "
                         "classes) or semantickitti (256x256x32, 20 classes); default: the cache's, occ3d with "
@@ -101,6 +101,8 @@ def _check_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> No
         parser.error("--occ3d-root goes with neither --occ-root nor only one of --dataroot and --version")
     if occ3d and args.grid not in (None, "occ3d"):
         parser.error("--occ3d-root holds Occ3D-nuScenes labels: --grid occ3d")
+    if args.mask is not None and (args.kitti_root is not None or args.occ_root is not None):
+        parser.error("--mask applies to Occ3D labels (--occ3d-root, or a cache built from them)")
     if (args.split_file or args.sequences) and args.kitti_root is None:
         parser.error("--split-file and --sequences go with --kitti-root")
     if args.kitti_root is not None and args.grid not in (None, "semantickitti"):
@@ -125,11 +127,14 @@ def _open_source(args: argparse.Namespace):
         if args.grid is not None and args.grid != name:
             raise DataError(args.cache, f"the cache holds {name} labels, not --grid {args.grid}")
         labelset = labelset_by_name(name)
-        return CacheLabels(args.cache, args.split, labelset.grid, args.mask if name == "occ3d" else "none"), labelset
+        if args.mask is not None and name != "occ3d":
+            raise DataError(args.cache, f"--mask: the cache holds {name} labels, which carry no visibility masks")
+        return CacheLabels(args.cache, args.split, labelset.grid, (args.mask or "camera") if name == "occ3d" else "none"), labelset
     if args.occ3d_root is not None:
         from .occ3d import Occ3DLabels
 
-        return Occ3DLabels(args.occ3d_root, args.split, args.mask, args.dataroot, args.version), labelset_by_name("occ3d")
+        return (Occ3DLabels(args.occ3d_root, args.split, args.mask or "camera", args.dataroot, args.version),
+                labelset_by_name("occ3d"))
     if args.kitti_root is not None:
         return SemanticKittiLabels(args.kitti_root, args.split, args.split_file, args.sequences), labelset_by_name("semantickitti")
     labelset = labelset_by_name("nuscenes")
@@ -169,7 +174,8 @@ def run(args: argparse.Namespace) -> int:
                 return
             if labelset.name == "occ3d":  # labels and predictions in full, the voxels outside the mask shaded
                 labels, mask = source.unmasked(token)
-                save_masked_bev(figure_dir / f"bev_{token}.png", token, labels, mask, preds, extent, labelset, args.mask)
+                save_masked_bev(figure_dir / f"bev_{token}.png", token, labels, mask, preds, extent, labelset,
+                                args.mask or "camera")
             else:
                 save_bev(figure_dir / f"bev_{token}.png", token, gt, preds, extent, labelset)
 

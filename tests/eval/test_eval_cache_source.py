@@ -39,3 +39,9 @@ def test_cli_gives_the_same_numbers_from_the_cache(synth_cache, synth_dir, tmp_p
     ra = json.loads((tmp_path / "a" / "results.json").read_text())
     rb = json.loads((tmp_path / "b" / "results.json").read_text())
     assert ra["runs"] == rb["runs"]
+
+
+def test_a_mask_needs_occ3d_labels(synth_cache, tmp_path, capsys):
+    (tmp_path / "p").mkdir()
+    assert main(["--pred", str(tmp_path / "p"), "--cache", str(synth_cache), "--mask", "camera", "--quiet"]) == 1
+    assert "the cache holds nuscenes labels, which carry no visibility masks" in capsys.readouterr().err

@@ -141,6 +141,9 @@ def test_wrong_grid_or_shape(tmp_path, capsys):
     _kitti_frame(root)
     with pytest.raises(SystemExit):
         eval_main(["--pred", str(tmp_path / "p"), "--kitti-root", str(root), "--grid", "nuscenes"])
+    with pytest.raises(SystemExit):
+        eval_main(["--pred", str(tmp_path / "p"), "--kitti-root", str(root), "--mask", "camera"])
+    assert "--mask applies to Occ3D labels" in capsys.readouterr().err
     write_prediction(tmp_path / "small", "08_000000", np.zeros((200, 200, 16), np.uint8))
     assert eval_main(["--pred", str(tmp_path / "small"), "--kitti-root", str(root), "--sequences", "08", "--quiet"]) == 1
     assert "the grid is (256, 256, 32)" in capsys.readouterr().err
