@@ -87,26 +87,30 @@ def save_bev(path: Path, token: str, gt: np.ndarray, predictions: Dict[str, Opti
     return _save(fig, path)
 
 
-def masked_bev_image(labels: np.ndarray, mask: Optional[np.ndarray], labelset: LabelSet, shade: float = 0.6) -> np.ndarray:
-    """(X, Y, Z) labels -> (Y, X, 3) uint8 RGB seen from above (as `bev_image`), darkened by ``shade`` where
-    the evaluation does not look: the voxel drawn (the highest occupied one) lies outside ``mask`` (X, Y, Z)
-    bool, or, for a free column, none of the column is inside it."""
+def unscored_columns(labels: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(X, Y) bool: the columns where what a bird's-eye view shows is outside ``mask`` (X, Y, Z): the
+    highest occupied voxel, or, for a free column, every voxel of it."""
+    labels = np.asarray(labels)
+    occupied = labels != EMPTY
+    top = labels.shape[2] - 1 - np.argmax(occupied[:, :, ::-1], axis=2)
+    top_seen = np.take_along_axis(mask, top[:, :, None], axis=2)[:, :, 0]
+    return ~np.where(occupied.any(axis=2), top_seen, mask.any(axis=2))
+
+
+def masked_bev_image(labels: np.ndarray, mask: Optional[np.ndarray], labelset: LabelSet, shade: float = 0.45) -> np.ndarray:
+    """(X, Y, Z) labels -> (Y, X, 3) uint8 RGB seen from above (as `bev_image`), darkened by ``shade`` in
+    the columns the evaluation does not score (`unscored_columns`)."""
     rgb = bev_image(labels, labelset).astype(np.float64)
     if mask is not None:
-        labels = np.asarray(labels)
-        occupied = labels != EMPTY
-        top = labels.shape[2] - 1 - np.argmax(occupied[:, :, ::-1], axis=2)
-        top_seen = np.take_along_axis(mask, top[:, :, None], axis=2)[:, :, 0]
-        seen = np.where(occupied.any(axis=2), top_seen, mask.any(axis=2))
-        rgb[~seen.T[::-1]] *= 1.0 - shade
+        rgb[unscored_columns(labels, mask).T[::-1]] *= 1.0 - shade
     return rgb.round().astype(np.uint8)
 
 
 def save_masked_bev(path: Path, token: str, labels: np.ndarray, mask: Optional[np.ndarray],
                     predictions: Dict[str, Optional[np.ndarray]], extent: Optional[Sequence[float]] = None,
                     labelset: LabelSet = NUSCENES, mask_name: str = "camera") -> Path:
-    """Labels and each run's prediction from above over every voxel, darkened where the evaluation's
-    ``mask`` (X, Y, Z) bool leaves them out, then the share of each column's voxels inside the mask."""
+    """Labels and each run's prediction from above over every voxel, darkened and hatched where the
+    evaluation's ``mask`` (X, Y, Z) bool leaves them out, then the share of each column inside the mask."""
     panels = [("labels", labels)] + list(predictions.items())
     n = len(panels) + (mask is not None)
     fig = _figure(3.4 * n + 0.6, 3.8)
@@ -118,6 +122,13 @@ def save_masked_bev(path: Path, token: str, labels: np.ndarray, mask: Optional[n
             ax.set_yticks([])
         else:
             ax.imshow(masked_bev_image(vol, mask, labelset), extent=extent, interpolation="nearest")
+            if mask is not None:
+                hidden = unscored_columns(vol, mask).T.astype(np.float64)  # (Y, X), y ascending
+                lo = extent or (0, hidden.shape[1], 0, hidden.shape[0])
+                xs = np.linspace(lo[0], lo[1], hidden.shape[1] + 1)
+                ys = np.linspace(lo[2], lo[3], hidden.shape[0] + 1)
+                ax.contourf(0.5 * (xs[1:] + xs[:-1]), 0.5 * (ys[1:] + ys[:-1]), hidden, levels=[0.5, 1.5],
+                            colors="none", hatches=["////"])
             if extent is not None:
                 ax.set_xlabel("x (m)")
                 if i == 0:
@@ -134,8 +145,10 @@ def save_masked_bev(path: Path, token: str, labels: np.ndarray, mask: Optional[n
 
     handles = [Patch(facecolor=np.asarray(labelset.palette[i + 1]) / 255.0, edgecolor="0.5", label=name)
                for i, name in enumerate(labelset.semantic_classes)]
-    fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.02), ncol=9, fontsize=6, frameon=False)
-    where = f"darkened: outside the {mask_name} mask, not scored" if mask is not None else "every voxel scored"
+    if mask is not None:
+        handles.append(Patch(facecolor="white", edgecolor="0.3", hatch="////", label="not scored"))
+    fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.02), ncol=10, fontsize=6, frameon=False)
+    where = f"darkened and hatched: outside the {mask_name} mask" if mask is not None else "every voxel scored"
     fig.suptitle(f"sample {token} (bird's-eye view, highest occupied voxel; {where})", fontsize=9)
     return _save(fig, path)
 
