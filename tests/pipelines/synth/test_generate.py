@@ -207,6 +207,7 @@ def test_same_seed_same_bytes_whatever_the_workers(tmp_path):
         (["--image-size", "8x8"], "--image-size must be between"),
         (["--image-size", "big"], "expected WIDTHxHEIGHT"),
         (["--fill", "some"], "invalid choice"),
+        (["--layout", "semantickitti", "--occ3d"], "--occ3d applies to --layout nuscenes only"),
     ],
 )
 def test_bad_arguments_give_a_clear_error(tmp_path, capsys, args, message):
