@@ -120,7 +120,7 @@ def nuscenes_occ_grid() -> GridSpec:
 
 
 def occ3d_grid() -> GridSpec:
-    """Occ3D-nuScenes' grid, in the ego frame (x forward, y left, z up from the ground the ego pose sits on):
+    """Occ3D-nuScenes' grid, in the keyframe's ego frame (x forward, y left, z up):
     [-40, -40, -1, 40, 40, 5.4] m at 0.4 m -> 200 x 200 x 16."""
     return GridSpec((-40.0, -40.0, -1.0, 40.0, 40.0, 5.4), (0.4, 0.4, 0.4))
 
