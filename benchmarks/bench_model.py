@@ -7,7 +7,8 @@ baseline checkout of the library measured in the same run.
 Each (checkout, thread count) runs in a fresh process on the same cache sample: the model is built from
 seed 0, two warm-up steps, then ``--repeats`` staged steps (`step_profile.staged_step`: the graph cut at
 every module, each module's forward and backward timed on its own) and ``--repeats`` ordinary steps
-(forward, loss, backward, AdamW, timed whole). Figures are medians. ``--baseline REF`` checks the git ref
+(forward, loss, backward, AdamW, timed whole). Figures are the best of the repeats (other jobs on a shared
+machine only ever add to a run), each stage's on its own. ``--baseline REF`` checks the git ref
 out into a temporary worktree (removed afterwards) and runs the same measuring code against it
 (``PYTHONPATH``), so "before" and "after" share the machine, the load and the sample; ``--baseline-dir``
 takes an existing checkout instead. Without ``--cache`` a synthetic batch of the same shapes is used
@@ -94,10 +95,10 @@ def worker(args) -> dict:
         whole_step(model, batch, loss_fn, opt)
     staged = [staged_step(model, batch, loss_fn, opt) for _ in range(args.repeats)]
     whole = [whole_step(model, batch, loss_fn, opt) for _ in range(args.repeats)]
-    med = {k: [statistics.median(s[k][i] for s in staged) for i in (0, 1)] for k in staged[0]}
-    return {"module_file": tacocc.__file__, "params": count_parameters(model), "staged": med,
-            "staged_total": statistics.median(sum(f + b for f, b in s.values()) for s in staged),
-            "step": statistics.median(whole)}
+    best = {k: [min(s[k][i] for s in staged) for i in (0, 1)] for k in staged[0]}
+    return {"module_file": tacocc.__file__, "params": count_parameters(model), "staged": best,
+            "staged_total": min(sum(f + b for f, b in s.values()) for s in staged), "step": min(whole),
+            "step_median": statistics.median(whole)}
 
 
 def run_checkout(src: Path, args, threads: int) -> dict:
@@ -122,7 +123,8 @@ def _row(name: str, threads: int, r: dict) -> str:
     for c in COLUMNS:
         f, b = r["staged"].get(c, (0.0, 0.0))
         cells.append(f"{f:5.2f} / {b:5.2f}" if c != "optimizer" else f"{f:5.2f}")
-    return f"| {name} | {threads} | " + " | ".join(cells) + f" | {r['staged_total']:.2f} | **{r['step']:.2f}** |"
+    return (f"| {name} | {threads} | " + " | ".join(cells) + f" | {r['staged_total']:.2f} | **{r['step']:.2f}** "
+            f"({r.get('step_median', r['step']):.2f}) |")
 
 
 def main() -> None:
@@ -133,7 +135,7 @@ def main() -> None:
     ap.add_argument("--baseline", default=None, metavar="REF", help="a git ref to measure beside this checkout (e.g. main)")
     ap.add_argument("--baseline-dir", type=Path, default=None, help="an existing checkout to measure beside this one")
     ap.add_argument("--checkpoint", default=None, help="start from a trained run's checkpoint instead of seed 0")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
@@ -168,8 +170,8 @@ def main() -> None:
     source = f"cache {args.cache}, sample {args.sample}" if args.cache else "synthetic batch"
     weights = f"weights of {args.checkpoint}" if args.checkpoint else "untrained (seed 0)"
     print(f"\n{args.config}, {source}, batch 1, {weights}, {args.device}, {os.cpu_count()} cpus; "
-          f"seconds per stage, forward / backward, median of {args.repeats}")
-    print("| checkout | threads | " + " | ".join(COLUMNS) + " | staged sum | training step |")
+          f"seconds per stage, forward / backward, best of {args.repeats}")
+    print("| checkout | threads | " + " | ".join(COLUMNS) + " | staged sum | training step (median) |")
     print("|---" * (len(COLUMNS) + 4) + "|")
     for threads in args.threads:
         for name, _ in checkouts:

@@ -29,8 +29,9 @@ def training_loss(out: TACOccOutput, batch: Batch, cfg: LossConfig, class_weight
     """Named terms and ``total`` (the one to back-propagate)."""
     if batch.labels is None:
         raise ValueError("training_loss needs a batch with labels")
+    labels = visible_labels(batch, cfg.visibility_mask)
     head = out.head
-    fine_labels = labels_at(batch.labels, head.fine_index, head.fine_shape)
+    fine_labels = labels_at(labels, head.fine_index, head.fine_shape)
     # The losses in float32 whatever autocast made the logits: Lovasz's cumulative sums count voxels,
     # which bf16 (8 bits of mantissa) cannot past 256. The refined voxels go in as one (1, K, P) "volume".
     terms = occupancy_loss(_at_least_float32(head.fine_logits).T[None], fine_labels[None], class_weights,
@@ -39,7 +40,7 @@ def training_loss(out: TACOccOutput, batch: Batch, cfg: LossConfig, class_weight
     if cfg.coarse_weight > 0:
         coarse_logits = _at_least_float32(head.coarse_logits)
         ratio = head.fine_shape[0] // coarse_logits.shape[2]
-        coarse_labels = coarse_targets(batch.labels, tuple(coarse_logits.shape[2:]), ratio, cfg.coarse_labels,
+        coarse_labels = coarse_targets(labels, tuple(coarse_logits.shape[2:]), ratio, cfg.coarse_labels,
                                        coarse_logits.shape[1])
         coarse = occupancy_loss(coarse_logits, coarse_labels, class_weights, lovasz=cfg.lovasz, scal=cfg.scal)
         terms.update({f"coarse_{k}": v for k, v in coarse.items() if k != "total"})
@@ -64,6 +65,17 @@ def training_loss(out: TACOccOutput, batch: Batch, cfg: LossConfig, class_weight
 
 def _at_least_float32(t: Tensor) -> Tensor:
     return t.to(torch.promote_types(t.dtype, torch.float32))
+
+
+def visible_labels(batch: Batch, mask: str, ignore_index: int = 255) -> Tensor:
+    """(B, X, Y, Z) labels with the voxels outside the batch's ``mask`` visibility (``camera`` or
+    ``lidar``) set to ``ignore_index``; ``none`` returns the labels unchanged."""
+    if mask == "none":
+        return batch.labels
+    if mask not in batch.visibility:
+        raise ValueError(f"the loss is restricted to {mask}-visible voxels, but the batch has no {mask} mask "
+                         "(only caches built with Occ3D labels carry them)")
+    return torch.where(batch.visibility[mask], batch.labels, torch.full_like(batch.labels, ignore_index))
 
 
 def class_weights_from_label_counts(counts: Tensor) -> Tensor:
