@@ -87,7 +87,8 @@ def staged_step(model, batch, loss_fn: Callable, optimizer) -> Dict[str, Tuple[f
         render_pairs = [(extra[k], leaves[k]) for k in extra if extra[k].requires_grad]
         extra = leaves
     t = clock()
-    head = model.head(fused_in.features, batch.labels)
+    # a head that reads the fused volume from its parts gets them, an older one the dense volume
+    head = model.head(fused_in if hasattr(fused_in, "pointwise") else fused_in.features, batch.labels)
     times["head"][0] = clock() - t
     head_in, head_pairs = _leafify(head)
     out = TACOccOutput(head_in.logits, head_in, fused_in, image_in, lidar_in, extra)

@@ -12,6 +12,7 @@ Modes (the paper's ablations): ``none`` (``Concat(F_I, F_L)``), ``fixed`` (every
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Optional, Tuple
 
@@ -47,16 +48,63 @@ class FuserConfig:
 
 @dataclass
 class FusedVolume:
-    features: Tensor  # (B, C_out, X, Y, Z)
-    k_image: Optional[Tensor]  # (N_I,) k chosen per image query (float, integer-valued), None for 'none'
+    """The fuser's output, kept as its parts: the two dense volumes and the weighted query rows.
+
+    ``features`` is the dense ``Concat(F_I, F_L, F_I * omega_I, F_L * omega_L)`` (B, 4C, X, Y, Z) (``none``
+    mode: ``Concat(F_I, F_L)``), built on first use; :meth:`pointwise` applies a 1x1x1 convolution to it
+    from the parts, without building it (the head's first layer: 4C channels at every voxel, of which
+    only the queries' are non-zero)."""
+
+    image: Tensor  # (B, C, X, Y, Z) F_I, zero outside image_queries
+    lidar: Tensor  # (B, C, X, Y, Z) F_L, zero outside lidar_queries
+    image_rows: Tensor  # (N_I, C) F_I at image_queries
+    lidar_rows: Tensor  # (N_L, C) F_L at lidar_queries
+    weighted_image: Optional[Tensor]  # (N_I, C) F_I * omega_I; None for 'none'
+    weighted_lidar: Optional[Tensor]  # (N_L, C) F_L * omega_L
+    k_image: Optional[Tensor]  # (N_I,) k per image query (float, integer-valued; fixed_k in 'fixed'), None for 'none'
     k_lidar: Optional[Tensor]  # (N_L,)
     image_queries: Tensor  # (N_I, 4) b, x, y, z
     lidar_queries: Tensor  # (N_L, 4)
 
+    @functools.cached_property
+    def features(self) -> Tensor:
+        """(B, C_out, X, Y, Z) dense."""
+        parts = [self.image, self.lidar]
+        if self.weighted_image is not None:
+            parts += [_scatter(self.image_queries, self.weighted_image, self.image.shape),
+                      _scatter(self.lidar_queries, self.weighted_lidar, self.lidar.shape)]
+        return torch.cat(parts, 1)
+
+    @property
+    def out_channels(self) -> int:
+        return self.image.shape[1] * (2 if self.weighted_image is None else 4)
+
+    def pointwise(self, weight: Tensor) -> Tensor:
+        """``F.conv3d(features, weight)`` for a bias-free (O, C_out, 1, 1, 1) weight -> (B, O, X, Y, Z), from
+        the parts: per image query ``W_I F_I + W_wI (F_I omega_I)``, per lidar query ``W_L F_L + W_wL
+        (F_L omega_L)``, summed where a voxel is both, zero elsewhere (as the convolution of the zeros there)."""
+        O = weight.shape[0]
+        C = self.image.shape[1]
+        w = weight.reshape(O, -1)
+        if w.shape[1] != self.out_channels:
+            raise ValueError(f"weight takes {w.shape[1]} channels, the fused volume has {self.out_channels}")
+        rows_i = self.image_rows @ w[:, :C].T
+        rows_l = self.lidar_rows @ w[:, C:2 * C].T
+        if self.weighted_image is not None:
+            rows_i = rows_i + self.weighted_image @ w[:, 2 * C:3 * C].T
+            rows_l = rows_l + self.weighted_lidar @ w[:, 3 * C:].T
+        B, _, X, Y, Z = self.image.shape
+        qi, ql = self.image_queries, self.lidar_queries
+        out = rows_i.new_zeros(B, X, Y, Z, O)
+        out = out.index_put((qi[:, 0], qi[:, 1], qi[:, 2], qi[:, 3]), rows_i)
+        # a voxel holds at most one lidar row: one addition each, the same in any order
+        out = out.index_put((ql[:, 0], ql[:, 1], ql[:, 2], ql[:, 3]), rows_l.to(out.dtype), accumulate=True)
+        return out.permute(0, 4, 1, 2, 3)
+
     def active(self) -> Tensor:
         """(B, X, Y, Z) bool: the voxels where ``features`` depend on the network (a query of either
         modality); everywhere else they are constant zeros."""
-        f = self.features
+        f = self.image
         mask = torch.zeros((f.shape[0], *f.shape[2:]), dtype=torch.bool, device=f.device)
         for q in (self.image_queries, self.lidar_queries):
             mask[q[:, 0], q[:, 1], q[:, 2], q[:, 3]] = True
@@ -116,7 +164,7 @@ class AdaptiveFuser(nn.Module):
         ci, fi = _active(image, image_occupied)
         cl, fl = _active(lidar, lidar_occupied)
         if self.cfg.mode == "none":
-            return FusedVolume(torch.cat([image, lidar], 1), None, None, ci, cl)
+            return FusedVolume(image, lidar, fi, fl, None, None, None, None, ci, cl)
         grid = tuple(image.shape[2:])
         B = image.shape[0]
         # neighbour search is integer work: no gradient, and the same for both passes of a query
@@ -130,6 +178,4 @@ class AdaptiveFuser(nn.Module):
             k_l = fl.new_full((fl.shape[0],), float(self.cfg.fixed_k))
         w_i = directional_weights(fi, fl, nn_i, k_i, self.weight_image)
         w_l = directional_weights(fl, fi, nn_l, k_l, self.weight_lidar)
-        weighted_i = _scatter(ci, fi * w_i, image.shape)
-        weighted_l = _scatter(cl, fl * w_l, lidar.shape)
-        return FusedVolume(torch.cat([image, lidar, weighted_i, weighted_l], 1), k_i, k_l, ci, cl)
+        return FusedVolume(image, lidar, fi, fl, fi * w_i, fl * w_l, k_i, k_l, ci, cl)

@@ -240,16 +240,22 @@ class CascadedOccupancyHead(nn.Module):
             nn.Linear(cfg.fine_hidden, cfg.num_classes),
         )
 
-    def forward(self, fused: Tensor, labels: Optional[Tensor] = None, dense: Optional[bool] = None,
+    def forward(self, fused, labels: Optional[Tensor] = None, dense: Optional[bool] = None,
                 active: Optional[Tensor] = None) -> HeadOutput:
-        """(B, C_in, X, Y, Z) fused volume (and, in training, (B, *label_shape) labels) -> `HeadOutput`.
+        """The fused volume, (B, C_in, X, Y, Z) or a `tacocc.model.fuser.FusedVolume`, (and, in training,
+        (B, *label_shape) labels) -> `HeadOutput`.
 
-        ``dense``: build the dense label-grid logits (default: at inference only). ``active``: (B, X, Y, Z)
-        bool, the voxels where the fused volume depends on the network (see :func:`pointwise_at_active`;
-        default: where it is non-zero)."""
+        ``dense``: build the dense label-grid logits (default: at inference only). ``active``: for a dense
+        volume, (B, X, Y, Z) bool, the voxels where it depends on the network (see
+        :func:`pointwise_at_active`; default: where it is non-zero). A `FusedVolume` applies the first,
+        pointwise, layer from its parts and never builds the dense volume."""
         cfg = self.cfg
         stem_conv, stem_norm, stem_relu = self.stem
-        x = self.blocks(stem_relu(stem_norm(pointwise_at_active(fused, stem_conv.weight, active))))
+        if isinstance(fused, Tensor):
+            pre = pointwise_at_active(fused, stem_conv.weight, active)
+        else:
+            pre = fused.pointwise(stem_conv.weight)
+        x = self.blocks(stem_relu(stem_norm(pre)))
         coarse = self.coarse(x)
         r = cfg.cascade_ratio
         coarse_shape: Shape3 = tuple(coarse.shape[2:])  # type: ignore[assignment]

@@ -75,7 +75,7 @@ class TACOcc(nn.Module):
         extra: Dict[str, Tensor] = {}
         if self.training and self.rendering is not None:
             extra = self.rendering(fused, batch, lidar)
-        head = self.head(fused.features, batch.labels if self.training else None, active=fused.active())
+        head = self.head(fused, batch.labels if self.training else None)
         return TACOccOutput(head.logits, head, fused, image, lidar, extra)
 
 

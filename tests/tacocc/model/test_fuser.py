@@ -84,3 +84,29 @@ def test_shape_mismatch_is_an_error():
     img, oi, lid, ol = _volumes()
     with pytest.raises(ValueError, match="one shape"):
         AdaptiveFuser(FuserConfig(channels=4))(img, oi, lid[:, :, :-1], ol[:, :-1])
+
+
+@pytest.mark.parametrize("mode", ["none", "fixed", "dynamic"])
+def test_pointwise_from_the_parts_equals_the_convolution_of_the_dense_volume(mode):
+    """The head's first layer reads the fused volume from its parts: the same values, and the same gradients
+    for the volumes upstream and for the fuser's parameters, as a 1x1x1 convolution of the dense concat."""
+    torch.manual_seed(0)
+    img, oi, lid, ol = _volumes(C=4)
+    # the volumes depend on something upstream at their non-empty voxels only, as the branches' outputs do
+    up_img, up_lid = img.double().requires_grad_(True), lid.double().requires_grad_(True)
+    img, lid = up_img * oi[:, None], up_lid * ol[:, None]
+    fuser = AdaptiveFuser(FuserConfig(channels=4, mode=mode, fixed_k=2)).double()
+    w = torch.randn(5, fuser.cfg.out_channels, 1, 1, 1, dtype=torch.float64, requires_grad=True)
+    g = torch.randn(2, 5, 6, 5, 3, dtype=torch.float64)
+    params = [up_img, up_lid, w] + list(fuser.parameters())
+    torch.manual_seed(1)  # the same Gumbel noise in both passes
+    got = fuser(img, oi, lid, ol).pointwise(w)
+    grads = torch.autograd.grad((got * g).sum(), params, allow_unused=True, retain_graph=True)
+    torch.manual_seed(1)
+    ref = torch.nn.functional.conv3d(fuser(img, oi, lid, ol).features, w)
+    ref_grads = torch.autograd.grad((ref * g).sum(), params, allow_unused=True)
+    # voxels where both modalities are (both rows land on one voxel), and where neither is
+    assert bool((oi & ol).any()) and bool((~oi & ~ol).any())
+    assert torch.allclose(got, ref, atol=1e-12)
+    for a, b in zip(grads, ref_grads):
+        assert (a is None and b is None) or torch.allclose(a, b, atol=1e-12)
