@@ -502,7 +502,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     if not args.dry_run and not torch.cuda.is_available():
         print("bench_gpu: no CUDA device here; --dry-run runs the same stages on the CPU", file=sys.stderr)
         return 2
-    device = torch.device("cpu") if args.dry_run else torch.device("cuda")
+    device = torch.device("cpu") if args.dry_run else torch.device("cuda", torch.cuda.current_device())
     name = args.config or ("tiny" if args.dry_run else "paper")
     from tacocc.model.config import config_by_name
 

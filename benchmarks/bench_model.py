@@ -2,7 +2,7 @@
 baseline checkout of the library measured in the same run.
 
     python benchmarks/bench_model.py --cache CACHE [--config tiny] [--baseline main] [--threads 1 2]
-                                     [--repeats 3] [--sample 0]
+                                     [--repeats 5] [--rounds 1] [--sample 0] [--checkpoint CKPT]
 
 Each (checkout, thread count) runs in a fresh process on the same cache sample: the model is built from
 seed 0, two warm-up steps, then ``--repeats`` staged steps (`step_profile.staged_step`: the graph cut at
@@ -118,6 +118,15 @@ def run_checkout(src: Path, args, threads: int) -> dict:
     return out
 
 
+def _best(a: dict, b: dict) -> dict:
+    """The per-stage and per-step minimum of two measurements of one checkout."""
+    if a is None:
+        return b
+    staged = {k: [min(a["staged"][k][i], b["staged"][k][i]) for i in (0, 1)] for k in a["staged"]}
+    return dict(a, staged=staged, staged_total=min(a["staged_total"], b["staged_total"]), step=min(a["step"], b["step"]),
+                step_median=min(a["step_median"], b["step_median"]))
+
+
 def _row(name: str, threads: int, r: dict) -> str:
     cells = []
     for c in COLUMNS:
@@ -135,7 +144,8 @@ def main() -> None:
     ap.add_argument("--baseline", default=None, metavar="REF", help="a git ref to measure beside this checkout (e.g. main)")
     ap.add_argument("--baseline-dir", type=Path, default=None, help="an existing checkout to measure beside this one")
     ap.add_argument("--checkpoint", default=None, help="start from a trained run's checkpoint instead of seed 0")
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=5, help="steps timed per process")
+    ap.add_argument("--rounds", type=int, default=1, help="processes per checkout and thread count, alternating")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
@@ -161,16 +171,20 @@ def main() -> None:
     try:
         results = {}
         for threads in args.threads:
-            for name, src in checkouts:
-                results[(name, threads)] = run_checkout(src, args, threads)
-                print(f"measured {name}, {threads} thread(s): step {results[(name, threads)]['step']:.2f} s", flush=True)
+            # rounds alternate the checkouts, and each figure is its best over the rounds: a burst of
+            # other jobs on a shared machine then spoils a round of one checkout, not the comparison
+            for round_ in range(args.rounds):
+                for name, src in checkouts:
+                    r = run_checkout(src, args, threads)
+                    print(f"measured {name}, {threads} thread(s), round {round_ + 1}: step {r['step']:.2f} s", flush=True)
+                    results[(name, threads)] = _best(results.get((name, threads)), r)
     finally:
         if tmp is not None:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tmp)], check=False)
     source = f"cache {args.cache}, sample {args.sample}" if args.cache else "synthetic batch"
     weights = f"weights of {args.checkpoint}" if args.checkpoint else "untrained (seed 0)"
     print(f"\n{args.config}, {source}, batch 1, {weights}, {args.device}, {os.cpu_count()} cpus; "
-          f"seconds per stage, forward / backward, best of {args.repeats}")
+          f"seconds per stage, forward / backward, best of {args.repeats} steps x {args.rounds} round(s)")
     print("| checkout | threads | " + " | ".join(COLUMNS) + " | staged sum | training step (median) |")
     print("|---" * (len(COLUMNS) + 4) + "|")
     for threads in args.threads:
