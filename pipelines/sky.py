@@ -1,38 +1,51 @@
-"""Sky masks from one image, unsupervised: no labels, no learned weights.
+"""Sky masks from one image, unsupervised (no labels, no learned weights), with what prep knows besides.
 
-The photometric rendering loss ignores sky pixels (nothing there for a Gaussian to explain); the masks
-are computed offline from the images alone. The method, at a reduced working resolution:
+A sky pixel is one whose ray leaves the scene: blue sky, clouds, white or grey overcast, haze, an
+overexposed sky. The photometric rendering loss ignores those pixels (nothing there for a Gaussian to
+explain). The mask is computed offline; prep adds two pieces of geometry when it has them
+(``pipelines/sky_evidence.py`` computes both):
 
-1. Lab colour; the colour gradient of a lightly blurred copy marks edges, and the median fine-scale
-   detail ``|L - blur(L)|`` marks texture (walls, foliage, gravel have it; a sky has only noise). The
-   texture threshold rises with the image's noise (Immerkaer's estimate), up to a cap.
-2. Seeds: 4-connected regions of edge-free, untextured pixels that touch the top border, cover a small
-   share of the image at least, stop above the bottom third, are not cracked (a wall's texture splits
-   it into flat cells with thin seams between them; a sky has few, wide edges), are not a saturated
-   colour and are brighter than the rest of the image. A second pass looks for a night sky the same
-   way but dark, darker than the rest and noisy (a stronger blur, texture not asked about); where both
-   passes find one, the larger seed wins.
-3. A sky colour model: per Lab channel a quadratic polynomial in the pixel position, fitted to the seeds
-   with inlier refits. A sky changes slowly across the frame (horizon to zenith), so a low-order field
-   fits it while walls, trees and poles do not lie on it. Fit, grow, refit: the mask becomes the
-   untextured, model-coloured pixels connected to the seeds; a few steps of growth on colour alone win
-   back the band that the texture window eats along edges; specks are opened away and small enclosed
-   holes closed. In the bottom third a pixel must match the model twice as closely.
-4. Upsampling: the mask is resized to full resolution and, in a band a few working pixels wide around
-   its boundary, re-decided pixel by pixel by the same model, so edges land on the pixel.
+- the **horizon** from the camera's calibration: on a road nothing below the horizon is sky (a margin
+  of a few degrees allows for pitch and slopes);
+- the **lidar returns** projected into the image (any of the aggregated sweeps): a pixel a return hits
+  is a surface, and so is a smooth region that is densely hit where the lidar sees it (a white wall in
+  the sun looks like an overexposed sky; its lower part carries lidar returns, the sky never does).
 
-The mask serves to exclude sky from a loss, so a missed sky pixel costs little and a wall pixel called
-sky costs supervision: the thresholds err towards "not sky" (clouds brighter than the model, slits of
-sky narrower than about three working pixels and sky enclosed by objects are left out), and an image
-with no qualifying region gets an all-False mask. Measured on the synthetic world:
-``benchmarks/bench_sky.py``.
+Without them (a single photo), the mask comes from the image alone. The method, at a reduced working
+resolution:
+
+1. **Day or night** is a property of the whole image: its median and bright-end luminance (global
+   exposure statistics), never the darkness of one region. By day the sky is among the bright parts of
+   the image, so a dark canopy or a forested hill reaching the top of the frame is not a candidate
+   however smooth it is; by night it is among the dark parts.
+2. **Candidates**: pixels above the horizon, not hit by the lidar, smooth (the fine-scale detail
+   ``|L - blur(L)|`` below a threshold that rises with the image's noise), on the sky's side of the
+   image's brightness split (Otsu on the luminance above the horizon, with an absolute floor), and not
+   foliage-coloured. Clouds, haze and overcast pass: none of the tests asks for blue.
+3. **Seeds**: connected regions of candidates that touch the top border, cover a small share of the
+   image at least, end above the bottom band, are not cracked into cells (a facade's texture is), are
+   not densely hit by the lidar, and are brighter (by night: darker) than the rest of the image.
+4. **Growth**: every pixel gets two reference colours, the local sky colour (a normalised Gaussian
+   average of the current sky pixels' Lab colours) and the local colour of what is surely not sky
+   (textured, below the horizon, hit, or on the far side of the brightness split). A smooth pixel that
+   lies within ``sky_tolerance`` of its sky reference, nearer to it than to the other, and connected to
+   the seeds joins the sky; twice. Local references follow a sky across clouds, haze and the gradient
+   from horizon to zenith, where one global colour model does not. Small enclosed holes that are not
+   textured (a cloud's core, the sun's glare) become sky.
+5. **Full resolution**: the mask is resized and, in a band a few working pixels wide around its
+   boundary, re-decided pixel by pixel by the same two references, so a canopy's edge lands on the
+   pixel; lidar hits and the horizon are applied at full resolution too.
+
+The mask excludes sky from a loss, so a wall called sky costs supervision while a missed sky pixel
+costs little: the thresholds err towards "not sky", and an image with no qualifying region gets an
+all-False mask. ``benchmarks/bench_sky.py`` measures it on the synthetic world and on hand-labelled
+real frames.
 """
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Tuple
 
 import cv2
 import numpy as np
@@ -43,37 +56,43 @@ from tacocc.errors import DataError
 @dataclass(frozen=True)
 class SkyMaskConfig:
     """Thresholds of :func:`sky_mask`. Colour distances are CIE Lab units (L in 0..100); lengths are
-    working pixels unless a name says otherwise. Set on the synthetic world (six generated datasets,
-    320 to 1600 pixels wide, day, dusk and night) and on hand-made photo-like images; a camera with
-    other noise or other skies may want texture_threshold and model_tolerance looked at."""
+    working pixels unless a name says otherwise."""
 
     work_width: int = 160  # working resolution across (height keeps the aspect ratio); never upscales
     blur_sigma: float = 1.0  # Gaussian denoising before the edge test
-    edge_threshold: float = 2.0  # colour gradient (Lab units per pixel) at and above which a pixel is an edge
-    texture_window: int = 3  # median window (3 or 5; other sizes: a mean) of the fine-scale detail
-    texture_threshold: float = 0.28  # median |L - blur(L)| at and above which a seed pixel is textured ...
+    edge_threshold: float = 4.5  # colour gradient (Lab units per working pixel) at and above which a pixel is an edge
+    texture_threshold: float = 1.4  # median |L - blur(L)| at and above which a pixel is textured ...
     texture_noise_gain: float = 0.5  # ... plus this times the image's noise at the working resolution ...
-    texture_noise_cap: float = 0.4  # ... taken at most this large (a night image is noise, not sky)
-    candidate_texture_scale: float = 1.5  # texture threshold of the grown mask, relative to the seeds'
-    min_seed_frac: float = 0.005  # a seed region covers at least this share of the image
-    max_crack_frac: float = 0.14  # a seed region's share of one-pixel cracks (see _seeds) is at most this
+    texture_noise_cap: float = 1.0  # ... taken at most this large
+    seed_texture: float = 0.3  # a day seed region's median detail is below this plus the same noise term
+    night_median_l: float = 45.0  # an image whose median L is below this ...
+    night_bright_l: float = 60.0  # ... and whose 95th percentile L is below this is a night image
+    day_min_l: float = 35.0  # by day a sky pixel is at least this bright ...
+    day_split_scale: float = 0.9  # ... and at least this share of the image's brightness split (Otsu)
+    night_max_l: float = 30.0  # by night a sky pixel is at most this bright
+    foliage_chroma: float = 12.0  # a pixel whose hue is green (a* < 0 < b*) with this chroma is foliage
+    min_seed_frac: float = 0.004  # the main seed region covers at least this share of the image ...
+    min_part_frac: float = 0.1  # ... and another that joins it at least this share of that
+    max_crack_frac: float = 0.2  # a day seed region's share of one-pixel cracks is at most this
     max_sky_frac: float = 0.85  # a region covering more than this is a wall in front of the camera
-    brightness_margin: float = 3.0  # seed mean L minus the median L of the rest of the image, at least
-    max_seed_chroma: float = 55.0  # a day seed's mean chroma is below this: no sky is a saturated paint
-    night_max_l: float = 22.0  # a night-sky seed has a mean L below this ...
-    night_margin: float = 8.0  # ... and is darker than the median of the rest by at least this
-    night_blur_scale: float = 1.5  # blur sigma multiplier of the night pass ...
-    night_edge_scale: float = 0.75  # ... and its edge threshold multiplier
-    model_tolerance: float = 7.0  # Lab distance to the sky model below which a pixel is sky-coloured
-    grow_rounds: int = 2  # rounds of fitting the model and growing the mask with it
-    robust_iterations: int = 2  # inlier refits within one model fit
-    max_fit_pixels: int = 3000  # pixels a fit uses at most (a fixed-stride subsample)
-    edge_grow_px: int = 6  # steps of growth into sky-coloured neighbours, texture and edges not asked about
-    bottom_frac: float = 1.0 / 3.0  # the bottom band: no seed reaches into it, and sky there must match ...
-    bottom_tolerance_scale: float = 0.5  # ... the model within this share of model_tolerance
+    brightness_margin: float = 3.0  # day seed mean L minus the median L of the rest, at least
+    night_margin: float = 6.0  # night seed: darker than the median of the rest by at least this
+    lidar_hit_density: float = 0.15  # a region whose lidar-covered part is hit this densely is a surface
+    lidar_dilate_px: int = 1  # hits are grown by this many working pixels before the density test
+    reference_sigma: float = 6.0  # Gaussian sigma of the local reference colours
+    reference_fade: float = 0.05  # the sky's local departures from its field fade where its weight is below this
+    max_fit_pixels: int = 3000  # pixels a field fit uses at most (a fixed-stride subsample)
+    blue_b: float = -8.0  # a seed whose mean b* is below this is blue
+    seed_consistency: float = 14.0  # a seed region apart from the main one must lie this close to its field
+    sky_tolerance: float = 9.0  # Lab distance to the local sky colour below which a pixel may be sky ...
+    reference_ratio: float = 1.0  # ... and at most this times its distance to the not-sky colour
+    grow_rounds: int = 2  # rounds of recomputing the references and growing the mask
+    bottom_frac: float = 0.25  # no seed reaches into the bottom band of the image
+    low_frac: float = 1.0 / 3.0  # without a horizon, sky in the bottom third must match its reference ...
+    low_tolerance_scale: float = 0.5  # ... within this share of sky_tolerance
     open_px: int = 1  # radius of the morphological opening that removes specks
-    hole_area_frac: float = 0.002  # enclosed non-sky holes smaller than this share of the image become sky
-    refine_band: int = 4  # half-width of the boundary band re-decided at full resolution
+    hole_area_frac: float = 0.02  # enclosed untextured holes smaller than this share of the image become sky
+    refine_band: int = 3  # half-width of the boundary band re-decided at full resolution
 
 
 def _check_image(image_rgb: np.ndarray, source: Optional[str]) -> None:
@@ -87,14 +106,22 @@ def _check_image(image_rgb: np.ndarray, source: Optional[str]) -> None:
         raise DataError(source, f"image_rgb: {image_rgb.shape[1]}x{image_rgb.shape[0]} is too small (8x8 at least)")
 
 
-def _lab(rgb_u8: np.ndarray, sigma: float) -> np.ndarray:
-    lab = cv2.cvtColor(rgb_u8.astype(np.float32) * np.float32(1.0 / 255.0), cv2.COLOR_RGB2Lab)
-    return cv2.GaussianBlur(lab, (0, 0), sigma) if sigma > 0 else lab
+def _check_evidence(horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray], width: int,
+                    source: Optional[str]) -> None:
+    if horizon_rows is not None:
+        h = np.asarray(horizon_rows)
+        if h.shape != (width,) or not np.issubdtype(h.dtype, np.number):
+            raise DataError(source, f"horizon_rows: expected ({width},) numbers (one row per image column), got "
+                                    f"shape {h.shape}")
+    if lidar_pixels is not None:
+        p = np.asarray(lidar_pixels)
+        if p.ndim != 2 or p.shape[1] != 2 or not np.issubdtype(p.dtype, np.number):
+            raise DataError(source, f"lidar_pixels: expected (N, 2) pixel coordinates (u, v), got shape {p.shape}")
 
 
 def _sum3(x: np.ndarray) -> np.ndarray:
     """``x.sum(-1)`` of an (..., 3) array, summed in the order numpy's reduction takes, so bit for bit
-    the same (tested), without the reduction's per-pixel overhead: about 6x faster on an image."""
+    the same (tested), without the reduction's per-pixel overhead."""
     return x[..., 0] + x[..., 1] + x[..., 2]
 
 
@@ -103,28 +130,70 @@ def _norm3(x: np.ndarray) -> np.ndarray:
     return np.sqrt(_sum3(x * x))
 
 
-def _gradient(lab: np.ndarray) -> np.ndarray:
-    """(h, w) colour gradient magnitude, Lab units per pixel."""
-    gx = cv2.Sobel(lab, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(lab, cv2.CV_32F, 0, 1, ksize=3)
-    return np.sqrt(_sum3(gx * gx + gy * gy)) * np.float32(0.125)  # a 3x3 Sobel weighs 8 differences
-
-
-def _texture(L: np.ndarray, window: int) -> np.ndarray:
-    detail = np.abs(L - cv2.GaussianBlur(L, (0, 0), 1.0))
-    # a median, not a mean: one edge line (a pole, a roof line) is no texture, a pattern is
-    return cv2.medianBlur(detail, window) if window in (3, 5) else cv2.blur(detail, (window, window))
+def _lab(rgb_u8: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(rgb_u8.astype(np.float32) * np.float32(1.0 / 255.0), cv2.COLOR_RGB2Lab)
 
 
 _LAPLACE = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
 
 
-def _noise_sigma(image_rgb: np.ndarray) -> float:
-    """Per-pixel noise of the full-resolution image, in L units: the median absolute response of
-    Immerkaer's noise-estimation mask (robust to texture and edges while they cover under half)."""
-    gray = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(100.0 / 255.0)
-    response = np.abs(cv2.filter2D(gray, -1, _LAPLACE)[1:-1:2, 1:-1:2])
+def _noise_sigma(L: np.ndarray) -> float:
+    """Per-pixel noise of an L image (Immerkaer's mask, median absolute response: robust to texture
+    and edges while they cover under half the image)."""
+    response = np.abs(cv2.filter2D(L, -1, _LAPLACE)[1:-1:2, 1:-1:2])
     return float(np.median(response)) / (6.0 * 0.6745)
+
+
+def _gradient(lab: np.ndarray) -> np.ndarray:
+    """(h, w) colour gradient magnitude, Lab units per pixel."""
+    gx = cv2.Sobel(lab, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(lab, cv2.CV_32F, 0, 1, ksize=3)
+    return np.sqrt(_sum3(gx * gx + gy * gy)) * np.float32(0.125)
+
+
+def _texture(L: np.ndarray) -> np.ndarray:
+    """(h, w) fine-scale detail |L - blur(L)|, median-filtered: one edge line (a pole, a roof) is no
+    texture, a pattern is. The border is padded by point reflection (2 L0 - L1, ...), which continues
+    a ramp: a mirror would fold the sky's gradient from horizon to zenith into detail along the top."""
+    p = 3
+    pad = cv2.copyMakeBorder(L, p, p, p, p, cv2.BORDER_REFLECT_101)
+    pad[:p] = 2 * pad[p] - pad[:p]
+    pad[-p:] = 2 * pad[-p - 1] - pad[-p:]
+    pad[:, :p] = 2 * pad[:, p:p + 1] - pad[:, :p]
+    pad[:, -p:] = 2 * pad[:, -p - 1:-p] - pad[:, -p:]
+    detail = np.abs(L - cv2.GaussianBlur(pad, (0, 0), 1.0)[p:-p, p:-p])
+    return cv2.medianBlur(detail, 3)
+
+
+def is_night(L: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig()) -> bool:
+    """Whether an image is a night image, from its L channel (any size): a property of the whole image
+    (its median and its bright end), not of one dark region such as a canopy."""
+    median, bright = np.percentile(L, [50.0, 95.0])
+    return bool(median < cfg.night_median_l and bright < cfg.night_bright_l)
+
+
+def _otsu(values: np.ndarray) -> float:
+    """Otsu's threshold of values in 0..100 (256 bins)."""
+    if values.size == 0:
+        return 50.0
+    hist = np.bincount(np.clip((values * 2.55).astype(np.int64), 0, 255), minlength=256).astype(np.float64)
+    centres = (np.arange(256) + 0.5) / 2.55
+    w0 = np.cumsum(hist)
+    m0 = np.cumsum(hist * centres)
+    total, mean = w0[-1], m0[-1]
+    w1 = total - w0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        between = (mean * w0 - total * m0) ** 2 / (w0 * w1)
+    between[~np.isfinite(between)] = -1
+    return float(centres[int(np.argmax(between))])
+
+
+def _normalised_blur(lab: np.ndarray, weight: np.ndarray, sigma: float) -> Tuple[np.ndarray, np.ndarray]:
+    """Gaussian-weighted mean colour of the pixels in ``weight`` around every pixel, and the weight
+    there (0 where no such pixel is near)."""
+    w = cv2.GaussianBlur(weight.astype(np.float32), (0, 0), sigma)
+    s = cv2.GaussianBlur(lab * weight[..., None].astype(np.float32), (0, 0), sigma)
+    return s / np.maximum(w, 1e-6)[..., None], w
 
 
 def _design(h: int, w: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -135,199 +204,333 @@ def _design(h: int, w: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], -1)
 
 
-@functools.lru_cache(maxsize=8)
-def _grid_design(h: int, w: int) -> np.ndarray:
-    """(h * w, 6) float32 ``_design`` of every working pixel, row-major; read-only, shared by the fits and
-    residuals of every image of this working size (a keyframe's six cameras share one)."""
-    rows, cols = np.mgrid[0:h, 0:w].astype(np.float32)
-    design = _design(h, w, rows.ravel(), cols.ravel())
-    design.flags.writeable = False
-    return design
-
-
-def _least_squares(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    # normal equations: 6 unknowns, a few thousand rows; a tiny ridge keeps a one-row seed solvable
-    AtA = A.T @ A
-    AtA[np.diag_indices_from(AtA)] += 1e-6 * A.shape[0]
-    return np.linalg.solve(AtA, A.T @ b)
-
-
-def _fit_model(lab: np.ndarray, region: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
-    """(6, 3) polynomial coefficients fitted to ``lab`` over ``region``, refitted on its inliers."""
+def _sky_field(lab: np.ndarray, region: np.ndarray, cfg: "SkyMaskConfig") -> np.ndarray:
+    """(h, w, 3) a quadratic colour field per Lab channel fitted to ``region`` (robust: refitted on its
+    inliers), evaluated everywhere: the sky's slow change from horizon to zenith."""
     h, w = region.shape
-    pixels = np.flatnonzero(region)  # row-major, as np.nonzero
+    pixels = np.flatnonzero(region)
     pixels = pixels[:: max(1, pixels.size // cfg.max_fit_pixels)]
-    A = _grid_design(h, w)[pixels].astype(np.float64)
-    b = lab.reshape(h * w, -1)[pixels].astype(np.float64)
-    coef = _least_squares(A, b)
-    for _ in range(cfg.robust_iterations):
-        keep = _norm3(A @ coef - b) < cfg.model_tolerance
+    rows, cols = np.divmod(pixels, w)
+    A = _design(h, w, rows.astype(np.float32), cols.astype(np.float32)).astype(np.float64)
+    b = lab.reshape(h * w, 3)[pixels].astype(np.float64)
+
+    def solve(A_, b_):  # normal equations with a tiny ridge: a one-row region stays solvable
+        AtA = A_.T @ A_
+        AtA[np.diag_indices_from(AtA)] += 1e-6 * max(len(A_), 1)
+        return np.linalg.solve(AtA, A_.T @ b_)
+
+    coef = solve(A, b)
+    for _ in range(2):
+        keep = _norm3(A @ coef - b) < cfg.sky_tolerance
         if keep.sum() < 4 * A.shape[1]:
             break
-        coef = _least_squares(A[keep], b[keep])
-    return coef.astype(np.float32)
+        coef = solve(A[keep], b[keep])
+    grid_r, grid_c = np.mgrid[0:h, 0:w].astype(np.float32)
+    return (_design(h, w, grid_r.ravel(), grid_c.ravel()) @ coef.astype(np.float32)).reshape(h, w, 3)
 
 
-def _residual(lab: np.ndarray, coef: np.ndarray) -> np.ndarray:
-    """(h, w) Lab distance of every pixel to the model."""
-    h, w = lab.shape[:2]
-    diff = lab.reshape(h * w, 3) - _grid_design(h, w) @ coef
-    diff *= diff
-    return np.sqrt(_sum3(diff)).reshape(h, w)
+def _references(lab: np.ndarray, sky: np.ndarray, other: np.ndarray, cfg: SkyMaskConfig):
+    """(h, w, 3) local sky and not-sky reference colours. The sky's is its quadratic field plus the
+    local mean of the sky pixels' departures from it (clouds, haze), fading away from them; the other
+    is the local mean colour of the not-sky pixels, their global mean where none is near."""
+    field = _sky_field(lab, sky, cfg)
+    weight = sky.astype(np.float32)
+    w = cv2.GaussianBlur(weight, (0, 0), cfg.reference_sigma)
+    s = cv2.GaussianBlur((lab - field) * weight[..., None], (0, 0), cfg.reference_sigma)
+    sky_ref = field + s / (w + np.float32(cfg.reference_fade))[..., None]
+    other_ref, w = _normalised_blur(lab, other, cfg.reference_sigma)
+    far = w < 1e-3
+    if far.any():
+        other_ref[far] = lab[other].mean(axis=0) if other.any() else np.float32(1e6)
+    return sky_ref, other_ref
 
 
-def _seeds(lab: np.ndarray, smooth: np.ndarray, night: bool, cfg: SkyMaskConfig) -> np.ndarray:
-    """Union of the smooth pixels of the top-touching regions that pass the size, crack, brightness and
-    colour tests. A region is a component of ``smooth`` with its one-pixel cracks closed: a textured
-    wall breaks into flat cells split by faint seams, which closing joins back into one cracked region,
-    while a sky's edges are few and wide (objects in front of it)."""
-    h, w = smooth.shape
-    L = lab[..., 0]
-    s8 = smooth.astype(np.uint8)
-    joined = cv2.morphologyEx(s8, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) | s8
+def _hit_grid(lidar_pixels: Optional[np.ndarray], H: int, W: int, h: int, w: int) -> Optional[np.ndarray]:
+    """(h, w) int32 count of lidar hits per working pixel, or None."""
+    if lidar_pixels is None:
+        return None
+    p = np.asarray(lidar_pixels, dtype=np.float64)
+    u, v = p[:, 0], p[:, 1]
+    ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    cu = np.minimum((u[ok] * (w / W)).astype(np.int64), w - 1)
+    cv = np.minimum((v[ok] * (h / H)).astype(np.int64), h - 1)
+    return np.bincount(cv * w + cu, minlength=h * w).reshape(h, w).astype(np.int32)
+
+
+def _covered(hits: np.ndarray) -> np.ndarray:
+    """(h, w) bool: the part of each column the lidar sees, from its top-most hit down (where a surface
+    there would be hit); a column without hits has none."""
+    any_hit = hits > 0
+    top = np.where(any_hit.any(axis=0), any_hit.argmax(axis=0), hits.shape[0])
+    return np.arange(hits.shape[0])[:, None] >= top[None, :]
+
+
+def _components(mask: np.ndarray, edge: np.ndarray):
+    """Components of ``mask`` with its one-pixel cracks closed, but never across an edge."""
+    s8 = mask.astype(np.uint8)
+    joined = (cv2.morphologyEx(s8, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) & ~edge) | s8
     n, lbl, stats, _ = cv2.connectedComponentsWithStats(joined, connectivity=4)
+    return joined, n, lbl, stats
+
+
+def _seeds(lab: np.ndarray, candidate: np.ndarray, edge: np.ndarray, texture: np.ndarray, noise: float, night: bool,
+           hits: Optional[np.ndarray], covered: Optional[np.ndarray], cfg: SkyMaskConfig) -> np.ndarray:
+    """Union of the candidate pixels of the top-touching regions that pass the size, crack, lidar and
+    brightness tests. A region is a component of the candidates with one-pixel cracks closed: a
+    textured wall breaks into flat cells with faint seams, which closing joins into one cracked region."""
+    h, w = candidate.shape
+    L = lab[..., 0]
+    joined, n, lbl, stats = _components(candidate, edge.astype(np.uint8))
     seed = np.zeros((h, w), bool)
+    passed = []
+    grown_hits = None
+    if hits is not None:
+        k = 2 * cfg.lidar_dilate_px + 1
+        grown_hits = cv2.dilate((hits > 0).astype(np.uint8), np.ones((k, k), np.uint8)) > 0
     for t in np.unique(lbl[0][joined[0] > 0]):
         area = stats[t, cv2.CC_STAT_AREA]
-        if t == 0 or area < cfg.min_seed_frac * h * w or area > cfg.max_sky_frac * h * w:
+        # small regions may join a main seed (a sky split by poles and branches), never be one
+        if t == 0 or area < cfg.min_part_frac * cfg.min_seed_frac * h * w or area > cfg.max_sky_frac * h * w:
             continue
         if stats[t, cv2.CC_STAT_TOP] + stats[t, cv2.CC_STAT_HEIGHT] > h * (1.0 - cfg.bottom_frac):
             continue  # smooth from the top border into the bottom band: a wall in front of the camera
         region = lbl == t
-        flat = region & smooth
+        flat = region & candidate
         if not night and 1.0 - flat.sum() / area > cfg.max_crack_frac:  # night noise cracks anything
             continue
+        if not night and np.median(texture[flat]) >= cfg.seed_texture + cfg.texture_noise_gain * noise:
+            continue  # a surface's texture, faint at the working resolution, is still more than a sky's
+        if grown_hits is not None:
+            seen = region & covered
+            if seen.sum() >= 4 and (seen & grown_hits).sum() >= cfg.lidar_hit_density * seen.sum():
+                continue  # the lidar sees a surface there
         mean_l = float(L[flat].mean())
         gap = mean_l - float(np.median(L[~region]))
-        if night:
-            ok = mean_l < cfg.night_max_l and gap <= -cfg.night_margin
-        else:
-            chroma = float(np.sqrt((lab[flat][:, 1:] ** 2).sum(-1)).mean())
-            ok = gap >= cfg.brightness_margin and chroma < cfg.max_seed_chroma
-        if ok:
-            seed |= flat
+        if (gap <= -cfg.night_margin) if night else (gap >= cfg.brightness_margin):
+            passed.append(flat)
+    if not passed:
+        return seed
+    # One sky: the main seed is the largest and smoothest (a blue one counts double: no other large smooth
+    # region of a street scene is blue), and another seed joins it only if its colour lies on the main
+    # one's field or among its colours.
+    # A sunlit white wall beside a blue sky is a region of its own, far off that field; the parts of a
+    # sky split by a tree lie on it.
+    score = [f.sum() * (2.0 if lab[f][:, 2].mean() < cfg.blue_b else 1.0)
+             / (float(np.median(texture[f])) + cfg.texture_noise_gain * noise + 0.05) for f in passed]
+    main = passed[int(np.argmax(score))]
+    if main.sum() < cfg.min_seed_frac * h * w:
+        return seed
+    seed |= main
+    if len(passed) > 1:
+        field = _sky_field(lab, main, cfg)
+        palette = lab[main][:: max(1, int(main.sum()) // 256)]  # the main seed's colours
+        for f in passed:
+            if f is main:
+                continue
+            on_field = np.median(_norm3(lab[f] - field[f])) < cfg.seed_consistency
+            colour = np.median(lab[f], axis=0)
+            in_palette = _norm3(palette - colour).min() < cfg.seed_consistency
+            if on_field or in_palette:
+                seed |= f
     return seed
 
 
-def _clean(sky: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
+def _fill_holes(sky: np.ndarray, textured: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
+    """Enclosed non-sky holes that are small and mostly untextured (a cloud's core, glare) become sky;
+    holes touching the border stay."""
     h, w = sky.shape
     m = sky.astype(np.uint8)
     if cfg.open_px > 0:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.open_px + 1,) * 2)
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
-    # small enclosed holes (noise, a faint cloud edge) become sky; holes touching the border stay
     n, lbl, stats, _ = cv2.connectedComponentsWithStats(1 - m, connectivity=4)
     x, y, bw, bh, area = (stats[:, i] for i in range(5))
     inner = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h) & (area < cfg.hole_area_frac * h * w)
     inner[0] = False
+    if inner.any():
+        tex = np.bincount(lbl.ravel(), weights=textured.ravel(), minlength=n) / np.maximum(area, 1)
+        inner &= tex < 0.5
     return m.astype(bool) | inner[lbl]
 
 
-def _working_mask(image_rgb: np.ndarray, cfg: SkyMaskConfig) -> dict:
-    """Every stage at the working resolution, by name; ``coef`` is None and ``sky`` all False when no
-    region qualifies."""
+def _tolerance(h: int, w: int, has_horizon: bool, cfg: SkyMaskConfig) -> np.ndarray:
+    """(h, 1) the sky tolerance per row: tighter in the bottom third when no horizon says where the
+    ground begins (a distant road at night, a pale wall at dusk come close to the sky's colour)."""
+    tol = np.full((h, 1), cfg.sky_tolerance, np.float32)
+    if not has_horizon:
+        tol[int(round(h * (1.0 - cfg.low_frac))):] *= cfg.low_tolerance_scale
+    return tol
+
+
+def _working_mask(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray],
+                  cfg: SkyMaskConfig) -> dict:
+    """Every stage at the working resolution, by name; ``sky`` is all False when no region qualifies."""
     H, W = image_rgb.shape[:2]
     w = min(cfg.work_width, W)
     h = max(8, int(round(H * w / W)))
     small = cv2.resize(image_rgb, (w, h), interpolation=cv2.INTER_AREA) if (w, h) != (W, H) else image_rgb
-    raw = _lab(small, 0.0)
-    # noise left after area averaging by W / w: the texture threshold sits above what noise alone gives
-    noise = _noise_sigma(image_rgb) * (w / W)
-    texture_threshold = cfg.texture_threshold + cfg.texture_noise_gain * min(noise, cfg.texture_noise_cap)
-    out = dict(coef=None, sky=np.zeros((h, w), bool), night=False, noise=noise)
-    passes = []
-    for night in (False, True):
-        lab = cv2.GaussianBlur(raw, (0, 0), cfg.blur_sigma * (cfg.night_blur_scale if night else 1.0))
-        edge_free = _gradient(lab) < cfg.edge_threshold * (cfg.night_edge_scale if night else 1.0)
-        if night:  # a night sky is as noisy as the sensor gets: its noise is no texture
-            smooth = candidate = edge_free
-        else:
-            texture = _texture(raw[..., 0], cfg.texture_window)
-            smooth = edge_free & (texture < texture_threshold)
-            candidate = texture < texture_threshold * cfg.candidate_texture_scale
-        passes.append((_seeds(lab, smooth, night, cfg), night, lab, candidate))
-    # a bright sky by day, a dark one by night: where both passes find one (a lit wall at night, a dark
-    # truck by day), the larger seed wins, the day pass on a tie
-    seed, night, lab, candidate = max(passes, key=lambda p: (int(p[0].sum()), not p[1]))
-    out.update(seed=seed, night=night)
+    raw = _lab(small)
+    L = raw[..., 0]
+    night = is_night(L, cfg)
+    # the sensor's noise, measured at full resolution (at the working one texture swamps it), as it is
+    # left after area averaging by W / w
+    gray = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(100.0 / 255.0)
+    noise = min(_noise_sigma(gray) * (w / W), cfg.texture_noise_cap)
+    texture_threshold = cfg.texture_threshold + cfg.texture_noise_gain * noise
+    lab = cv2.GaussianBlur(raw, (0, 0), cfg.blur_sigma * (1.5 if night else 1.0))
+    texture = _texture(L)
+    textured = texture >= texture_threshold
+    rows = np.arange(h, dtype=np.float64)[:, None]
+    if horizon_rows is not None:  # the horizon at each working column, in working rows
+        cols = np.minimum(((np.arange(w) + 0.5) * (W / w)).astype(np.int64), W - 1)
+        below = rows > (np.asarray(horizon_rows, np.float64)[cols][None, :] + 0.5) * (h / H) - 0.5
+    else:
+        below = np.zeros((h, w), bool)
+    hits = _hit_grid(lidar_pixels, H, W, h, w)
+    hit = hits > 0 if hits is not None else np.zeros((h, w), bool)
+    covered = _covered(hits) if hits is not None else None
+    above = ~below
+    if night:
+        split = _otsu(L[above]) if above.any() else cfg.night_max_l
+        tone = L <= min(cfg.night_max_l, split)
+        edge = _gradient(lab) >= cfg.edge_threshold * 0.75  # night noise is no texture: ask the blurred edges
+        smooth = ~edge
+    else:
+        split = _otsu(L[above]) if above.any() else 50.0
+        tone = L >= max(cfg.day_min_l, cfg.day_split_scale * split)
+        a, b = raw[..., 1], raw[..., 2]
+        foliage = (a < 0) & (b > 0) & (np.hypot(a, b) >= cfg.foliage_chroma)
+        tone &= ~foliage
+        # the gradient of the unblurred image: a blur spreads a wall's edge against the sky into a ramp
+        # as gentle as the sky's own change from horizon to zenith
+        edge = _gradient(raw) >= cfg.edge_threshold
+        smooth = ~textured & ~edge
+    candidate = tone & smooth & above & ~hit
+    if not night:  # seeds are smoother still: a surface's texture, faint at this resolution, shows in a window
+        seed_threshold = cfg.seed_texture + cfg.texture_noise_gain * noise
+        candidate &= cv2.medianBlur(texture, 5) < seed_threshold
+    out = dict(sky=np.zeros((h, w), bool), night=night, noise=noise, split=split, below=below, hit=hit,
+               candidate=candidate, sky_ref=None, other_ref=None, size=(w, h))
+    seed = _seeds(lab, candidate, edge, texture, noise, night, hits, covered, cfg)
+    if night and seed.any():
+        # a dark wall in the dark merges with the sky where no edge parts them; its colour does not
+        # lie on the sky's field (fitted robustly, so on the sky, the larger part)
+        pure = (_norm3(lab - _sky_field(lab, seed, cfg)) < cfg.sky_tolerance) & seed
+        n, lbl = cv2.connectedComponents(pure.astype(np.uint8), connectivity=4)
+        top = np.unique(lbl[0][pure[0]])
+        seed = np.isin(lbl, top[top > 0])
+    out["seed"] = seed
     if not seed.any():
         return out
-    bottom = np.arange(h)[:, None] >= int(round(h * (1.0 - cfg.bottom_frac)))
-    tol = np.where(bottom, cfg.model_tolerance * cfg.bottom_tolerance_scale, cfg.model_tolerance)
+    # surely not sky: textured (by day), below the horizon, hit, or well on the far side of the split
+    if night:
+        far_side = L > max(cfg.night_max_l, split) * 1.5
+    else:
+        far_side = L < 0.7 * max(cfg.day_min_l, cfg.day_split_scale * split)
+        far_side |= textured | foliage
+    other = below | hit | far_side
     sky = seed
-    for _ in range(cfg.grow_rounds):  # fit, grow, refit on the grown region: the fit reaches further
-        coef = _fit_model(lab, sky, cfg)
-        resid = _residual(lab, coef)
-        inside = (candidate & (resid < tol)).astype(np.uint8)
+    loose = ~textured if not night else np.ones((h, w), bool)
+    tolerance = _tolerance(h, w, horizon_rows is not None, cfg)
+    for _ in range(cfg.grow_rounds):
+        sky_ref, other_ref = _references(lab, sky, other & ~sky, cfg)
+        d_sky = _norm3(lab - sky_ref)
+        d_other = _norm3(lab - other_ref)
+        inside = (loose & ~edge & above & ~hit & (d_sky < tolerance)
+                  & (d_sky <= cfg.reference_ratio * d_other))
+        inside = inside.astype(np.uint8)
         _, lbl = cv2.connectedComponents(inside, connectivity=4)
         keep = np.unique(lbl[seed & (inside > 0)])
         sky = np.isin(lbl, keep[keep > 0]) | seed
-    # the texture window eats into the sky along its edges: win those pixels back on colour alone,
-    # judged unblurred (blur carries a wall's colour into the sky beside it), at night blurred (noise)
-    close = (_residual(lab if night else raw, coef) < tol).astype(np.uint8)
-    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
-    grown = sky.astype(np.uint8)
-    for _ in range(cfg.edge_grow_px):
-        grown = cv2.dilate(grown, cross) & close
-    sky = _clean(sky | grown.astype(bool), cfg)
+    sky = _fill_holes(sky, textured, cfg) & above & ~hit
     if sky.any() and sky.sum() <= cfg.max_sky_frac * h * w:
-        out.update(sky=sky, coef=coef)
+        sky_ref, other_ref = _references(lab, sky, other & ~sky, cfg)
+        out.update(sky=sky, sky_ref=sky_ref, other_ref=other_ref)
     return out
 
 
-def _upsample(sky: np.ndarray, image_rgb: np.ndarray, coef: np.ndarray, night: bool,
-              cfg: SkyMaskConfig) -> np.ndarray:
-    """The working mask at full resolution, its boundary band re-decided pixel by pixel by the model
-    (at night on a box-filtered copy: one noisy pixel says little). Only the band's pixels are
-    converted to Lab, so the cost grows with the length of the boundary, not with the image."""
+def _bilinear(image: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(h, w, C) image sampled at (N,) fractional rows and columns (edges replicated) -> (N, C)."""
+    h, w = image.shape[:2]
+    r = np.clip(r, 0, h - 1)
+    c = np.clip(c, 0, w - 1)
+    r0 = np.minimum(r.astype(np.int64), h - 2) if h > 1 else np.zeros(len(r), np.int64)
+    c0 = np.minimum(c.astype(np.int64), w - 2) if w > 1 else np.zeros(len(c), np.int64)
+    fr, fc = (r - r0)[:, None], (c - c0)[:, None]
+    flat = image.reshape(h * w, -1)
+    i = r0 * w + c0
+    dr, dc = (w if h > 1 else 0), (1 if w > 1 else 0)
+    top = flat[i] * (1 - fc) + flat[i + dc] * fc
+    bottom = flat[i + dr] * (1 - fc) + flat[i + dr + dc] * fc
+    return top * (1 - fr) + bottom * fr
+
+
+def _upsample(stages: dict, image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray],
+              lidar_pixels: Optional[np.ndarray], cfg: SkyMaskConfig) -> np.ndarray:
+    """The working mask at full resolution, its boundary band re-decided pixel by pixel by the local
+    references (at night on a box-filtered copy: one noisy pixel says little). Only the band's pixels
+    are converted to Lab, so the cost grows with the length of the boundary, not with the image."""
     H, W = image_rgb.shape[:2]
-    h, w = sky.shape
+    sky = stages["sky"]
+    w, h = stages["size"]
     up = cv2.resize(sky.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR) >= 0.5
-    if cfg.refine_band <= 0:
-        return up
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.refine_band + 1,) * 2)
-    s8 = sky.astype(np.uint8)
-    band = cv2.resize(cv2.dilate(s8, k) - cv2.erode(s8, k), (W, H), interpolation=cv2.INTER_NEAREST)
-    # flat indices, then rows and columns: np.nonzero's order at a fraction of its cost on a full image
-    flat = np.flatnonzero(band)
-    if flat.size == 0:
-        return up
-    rows, cols = np.divmod(flat, W)
-    source = image_rgb
-    if night:
-        size = 2 * int(round(cfg.blur_sigma * cfg.night_blur_scale * W / w)) + 1
-        source = cv2.blur(image_rgb, (size, size))
-    lab = _lab(np.take(source.reshape(H * W, 3), flat, axis=0)[:, None, :], 0.0)[:, 0, :]
-    # full-resolution pixel centres in working-pixel coordinates, where the model lives
-    r = ((rows + 0.5) * (h / H) - 0.5).astype(np.float32)
-    c = ((cols + 0.5) * (w / W) - 0.5).astype(np.float32)
-    bottom = rows >= int(round(H * (1.0 - cfg.bottom_frac)))
-    tol = np.where(bottom, cfg.model_tolerance * cfg.bottom_tolerance_scale, cfg.model_tolerance)
-    up.reshape(H * W)[flat] = _norm3(lab - _design(h, w, r, c) @ coef) < tol
+    if cfg.refine_band > 0 and (w, h) != (W, H):
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.refine_band + 1,) * 2)
+        s8 = sky.astype(np.uint8)
+        band = cv2.resize(cv2.dilate(s8, k) - cv2.erode(s8, k), (W, H), interpolation=cv2.INTER_NEAREST)
+        flat = np.flatnonzero(band)
+        if flat.size:
+            rows, cols = np.divmod(flat, W)
+            source = image_rgb
+            if stages["night"]:
+                size = 2 * int(round(1.5 * cfg.blur_sigma * W / w)) + 1
+                source = cv2.blur(image_rgb, (size, size))
+            lab = _lab(np.take(source.reshape(H * W, 3), flat, axis=0)[:, None, :])[:, 0, :]
+            # full-resolution pixel centres in working-pixel coordinates, where the references live
+            r = ((rows + 0.5) * (h / H) - 0.5).astype(np.float32)
+            c = ((cols + 0.5) * (w / W) - 0.5).astype(np.float32)
+            refs = [_bilinear(ref, r, c) for ref in (stages["sky_ref"], stages["other_ref"])]
+            d_sky, d_other = _norm3(lab - refs[0]), _norm3(lab - refs[1])
+            tolerance = _tolerance(H, W, horizon_rows is not None, cfg)[rows, 0]
+            up.reshape(H * W)[flat] = (d_sky < tolerance) & (d_sky <= cfg.reference_ratio * d_other)
+    if horizon_rows is not None:
+        up &= np.arange(H)[:, None] <= np.asarray(horizon_rows, np.float64)[None, :]
+    if lidar_pixels is not None:
+        p = np.asarray(lidar_pixels, dtype=np.float64)
+        u, v = np.floor(p[:, 0]).astype(np.int64), np.floor(p[:, 1]).astype(np.int64)
+        ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        up[v[ok], u[ok]] = False
     return up
 
 
 def sky_mask(image_rgb: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig(), *,
+             horizon_rows: Optional[np.ndarray] = None, lidar_pixels: Optional[np.ndarray] = None,
              source: Optional[str] = None) -> np.ndarray:
     """Sky pixels of one image.
 
     Args:
         image_rgb: (H, W, 3) uint8, RGB channel order, at least 8 x 8.
         cfg: thresholds and the working resolution.
+        horizon_rows: optional (W,) float, per image column the row below which nothing is sky (the
+            horizon with a margin; ``pipelines.sky_evidence.horizon_rows`` computes it from the
+            calibration). Rows may lie outside the image.
+        lidar_pixels: optional (N, 2) float pixel coordinates (u, v) of lidar returns projected into
+            this image (``pipelines.sky_evidence.lidar_pixels``); those outside the image are ignored.
         source: the image's file name, for error messages only.
     Returns:
         (H, W) bool, True where the pixel is sky; all False when no region qualifies.
     Raises:
-        DataError: on an input that is not an (H, W, 3) uint8 array.
+        DataError: on an input that is not an (H, W, 3) uint8 array, or evidence of the wrong shape.
     """
     _check_image(image_rgb, source)
+    _check_evidence(horizon_rows, lidar_pixels, image_rgb.shape[1], source)
     bgr = image_rgb[:, :, ::-1]
     if not image_rgb.flags.c_contiguous and bgr.flags.c_contiguous:
         # a channel-reversed view of a BGR buffer (what pipelines.cameras hands on) is welcome: OpenCV
         # swaps the channels several times faster than numpy copies the strided view
         image_rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     image_rgb = np.ascontiguousarray(image_rgb)
-    stages = _working_mask(image_rgb, cfg)
-    if stages["coef"] is None:
+    stages = _working_mask(image_rgb, horizon_rows, lidar_pixels, cfg)
+    if not stages["sky"].any():
         return np.zeros(image_rgb.shape[:2], bool)
-    return _upsample(stages["sky"], image_rgb, stages["coef"], stages["night"], cfg)
+    return _upsample(stages, image_rgb, horizon_rows, lidar_pixels, cfg)

@@ -1,0 +1,96 @@
+"""What prep knows about a camera image besides its colours, in the form `pipelines.sky.sky_mask` takes.
+
+- ``horizon_rows``: per image column, the row below which every ray points more than ``margin_deg``
+  below the horizontal plane of the vehicle. On a road nothing down there is sky; the margin leaves
+  room for the vehicle's pitch, a crest ahead and calibration error.
+- ``lidar_pixels``: the lidar returns that land in the image, as pixel coordinates. Every pixel a
+  return hits is a surface, whichever of the aggregated sweeps it came from.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tacocc.errors import DataError
+from tacocc.geometry import invert_transform
+
+HORIZON_MARGIN_DEG = 3.0  # rays at most this far below the vehicle's horizontal plane may still be sky
+MIN_DEPTH = 0.5  # metres in front of the camera: nearer returns say nothing about the sky
+
+
+def horizon_rows(K: np.ndarray, camera_to_ego: np.ndarray, width: int, height: int,
+                 margin_deg: float = HORIZON_MARGIN_DEG) -> np.ndarray:
+    """(width,) float64: for each pixel column u, the largest row v (pixel centres at v + 0.5) whose
+    ray still points at most ``margin_deg`` below the horizontal plane of the ego frame (z up); rows
+    below it point lower. ``K`` (3, 3) belongs to the image of ``width`` x ``height``;
+    ``camera_to_ego`` (4, 4) or (3, 3): camera (x right, y down, z forward) -> ego. A column whose rays
+    all point lower gets -1, one whose rays never do gets ``height``.
+
+    Solved per column in closed form: the ray d = (p, q, 1) with p = (u - cx) / fx and q = (v - cy) / fy
+    has elevation asin(r3 . d / |d|), r3 the ego z row of the rotation; elevation = -margin is a
+    quadratic in q.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    R = np.asarray(camera_to_ego, dtype=np.float64)[:3, :3]
+    if K.shape != (3, 3) or abs(K[0, 1]) > 1e-9 * abs(K[0, 0]) or K[2, 2] != 1:
+        raise DataError(None, f"horizon_rows: K must be a (3, 3) pinhole matrix without skew, got {K.tolist()}")
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    p = (np.arange(width) + 0.5 - cx) / fx
+    A = R[2, 0] * p + R[2, 2]  # ego z of the ray at q = 0 ...
+    B = R[2, 1]  # ... and its change with q
+    s = np.sin(np.deg2rad(-margin_deg))
+    qa = B * B - s * s
+    qb = 2 * A * B
+    qc = A * A - s * s * (p * p + 1)
+    rows = np.full(width, np.nan)
+    disc = qb * qb - 4 * qa * qc
+    ok = disc >= 0
+    if abs(qa) > 1e-12:
+        for sign in (-1.0, 1.0):
+            q = (-qb + sign * np.sqrt(np.where(ok, disc, 0.0))) / (2 * qa)
+            root = ok & (np.sign(A + B * q) == np.sign(s)) & np.isnan(rows)
+            rows[root] = (q * fy + cy - 0.5)[root]
+    # the elevation of a column's rays falls with v when B < 0 (a camera the right way up)
+    top = _elevation(R, p, (0.5 - cy) / fy)
+    bottom = _elevation(R, p, (height - 0.5 - cy) / fy)
+    limit = -np.deg2rad(margin_deg)
+    all_low, none_low = np.maximum(top, bottom) < limit, np.minimum(top, bottom) >= limit
+    rows[none_low] = height
+    rows[all_low] = -1.0
+    rows[np.isnan(rows)] = height  # a camera on its side: no constraint rather than a wrong one
+    return np.clip(np.floor(rows), -1.0, float(height))
+
+
+def _elevation(R: np.ndarray, p: np.ndarray, q: float) -> np.ndarray:
+    d = np.stack([p, np.full_like(p, q), np.ones_like(p)], axis=1) @ R.T
+    return np.arcsin(np.clip(d[:, 2] / np.linalg.norm(d, axis=1), -1.0, 1.0))
+
+
+def lidar_pixels(points: np.ndarray, lidar_to_image: np.ndarray, width: int, height: int,
+                 min_depth: float = MIN_DEPTH) -> np.ndarray:
+    """(N, >=3) points in the lidar frame and the (4, 4) lidar -> image matrix (pixel u, v times depth,
+    then depth) -> (M, 2) float32 pixel coordinates of the points at least ``min_depth`` in front of the
+    camera that land inside the ``width`` x ``height`` image."""
+    M = np.asarray(lidar_to_image, dtype=np.float64)
+    pts = np.asarray(points)
+    x, y, z = (pts[:, a].astype(np.float64) for a in range(3))
+    depth = M[2, 0] * x + M[2, 1] * y + M[2, 2] * z + M[2, 3]
+    front = depth >= min_depth
+    x, y, z, depth = x[front], y[front], z[front], depth[front]
+    u = (M[0, 0] * x + M[0, 1] * y + M[0, 2] * z + M[0, 3]) / depth
+    v = (M[1, 0] * x + M[1, 1] * y + M[1, 2] * z + M[1, 3]) / depth
+    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    return np.stack([u[inside], v[inside]], axis=1).astype(np.float32)
+
+
+def camera_evidence(points: np.ndarray, K: np.ndarray, lidar_to_camera: np.ndarray, lidar_to_ego: np.ndarray,
+                    width: int, height: int, margin_deg: float = HORIZON_MARGIN_DEG):
+    """(horizon_rows (width,), lidar_pixels (M, 2)) for one camera image of ``width`` x ``height``: ``K``
+    (3, 3) its intrinsics, ``lidar_to_camera`` (4, 4), ``lidar_to_ego`` (4, 4) the keyframe lidar's
+    calibration (the ego frame is level: z up) and ``points`` (N, >=3) in the keyframe lidar frame."""
+    K = np.asarray(K, dtype=np.float64)
+    l2c = np.asarray(lidar_to_camera, dtype=np.float64)
+    camera_to_ego = np.asarray(lidar_to_ego, dtype=np.float64) @ invert_transform(l2c)
+    l2i = np.eye(4)
+    l2i[:3, :4] = K @ l2c[:3, :4]
+    return horizon_rows(K, camera_to_ego, width, height, margin_deg), lidar_pixels(points, l2i, width, height)
