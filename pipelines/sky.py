@@ -64,21 +64,22 @@ class SkyMaskConfig:
     texture_threshold: float = 1.4  # median |L - blur(L)| at and above which a pixel is textured ...
     texture_noise_gain: float = 0.5  # ... plus this times the image's noise at the working resolution ...
     texture_noise_cap: float = 1.0  # ... taken at most this large
-    seed_texture: float = 0.3  # a day seed region's median detail is below this plus the same noise term
-    night_median_l: float = 45.0  # an image whose median L is below this ...
-    night_bright_l: float = 60.0  # ... and whose 95th percentile L is below this is a night image
+    seed_texture: float = 0.22  # a seed region's median detail is below this plus the same noise term
+    night_median_l: float = 45.0  # an image whose median L reaches this ...
+    night_bright_l: float = 60.0  # ... or whose 95th percentile L does is a day image;
+    dark_median_l: float = 30.0  # one whose median L is below this ...
+    dark_bright_l: float = 48.0  # ... and whose 95th percentile L is below this a night image; others are dim
     day_min_l: float = 35.0  # by day a sky pixel is at least this bright ...
     day_split_scale: float = 0.9  # ... and at least this share of the image's brightness split (Otsu)
     night_max_l: float = 30.0  # by night a sky pixel is at most this bright
     foliage_chroma: float = 12.0  # a pixel whose hue is green (a* < 0 < b*) with this chroma is foliage
     min_seed_frac: float = 0.004  # the main seed region covers at least this share of the image ...
     min_part_frac: float = 0.1  # ... and another that joins it at least this share of that
-    max_crack_frac: float = 0.2  # a day seed region's share of one-pixel cracks is at most this
+    max_crack_frac: float = 0.02  # a day seed region's share of one-pixel cracks is at most this
     max_sky_frac: float = 0.85  # a region covering more than this is a wall in front of the camera
     brightness_margin: float = 3.0  # day seed mean L minus the median L of the rest, at least
-    night_margin: float = 6.0  # night seed: darker than the median of the rest by at least this
-    lidar_hit_density: float = 0.15  # a region whose lidar-covered part is hit this densely is a surface
-    lidar_dilate_px: int = 1  # hits are grown by this many working pixels before the density test
+    lidar_gap_px: int = 5  # gaps between lidar hits up to this many working rows (3 columns) are surface too
+    lidar_region_frac: float = 0.2  # a smooth region this much of which the lidar shows to be a surface is one
     reference_sigma: float = 6.0  # Gaussian sigma of the local reference colours
     reference_fade: float = 0.05  # the sky's local departures from its field fade where its weight is below this
     max_fit_pixels: int = 3000  # pixels a field fit uses at most (a fixed-stride subsample)
@@ -91,7 +92,8 @@ class SkyMaskConfig:
     low_frac: float = 1.0 / 3.0  # without a horizon, sky in the bottom third must match its reference ...
     low_tolerance_scale: float = 0.5  # ... within this share of sky_tolerance
     open_px: int = 1  # radius of the morphological opening that removes specks
-    hole_area_frac: float = 0.02  # enclosed untextured holes smaller than this share of the image become sky
+    hole_area_frac: float = 0.1  # a region the sky surrounds (a cloud) covers at most this share of the image ...
+    surround_frac: float = 0.6  # ... and the sky at least this share of its boundary
     refine_band: int = 3  # half-width of the boundary band re-decided at full resolution
 
 
@@ -165,11 +167,16 @@ def _texture(L: np.ndarray) -> np.ndarray:
     return cv2.medianBlur(detail, 3)
 
 
-def is_night(L: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig()) -> bool:
-    """Whether an image is a night image, from its L channel (any size): a property of the whole image
-    (its median and its bright end), not of one dark region such as a canopy."""
+def exposure(L: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig()) -> str:
+    """"day", "night" or "dim", from an image's L channel (any size): a property of the whole image
+    (its median and its bright end), never of one dark region such as a canopy. A dim image (dusk,
+    overcast, an unlit side street) is looked at by day first."""
     median, bright = np.percentile(L, [50.0, 95.0])
-    return bool(median < cfg.night_median_l and bright < cfg.night_bright_l)
+    if median >= cfg.night_median_l or bright >= cfg.night_bright_l:
+        return "day"
+    if median < cfg.dark_median_l and bright < cfg.dark_bright_l:
+        return "night"
+    return "dim"
 
 
 def _otsu(values: np.ndarray) -> float:
@@ -257,12 +264,14 @@ def _hit_grid(lidar_pixels: Optional[np.ndarray], H: int, W: int, h: int, w: int
     return np.bincount(cv * w + cu, minlength=h * w).reshape(h, w).astype(np.int32)
 
 
-def _covered(hits: np.ndarray) -> np.ndarray:
-    """(h, w) bool: the part of each column the lidar sees, from its top-most hit down (where a surface
-    there would be hit); a column without hits has none."""
-    any_hit = hits > 0
-    top = np.where(any_hit.any(axis=0), any_hit.argmax(axis=0), hits.shape[0])
-    return np.arange(hits.shape[0])[:, None] >= top[None, :]
+def _lidar_surface(hits: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
+    """(h, w) bool: the pixels the lidar shows to be a surface. A return hits a pixel; the rings of a
+    spinning lidar cross a surface in lines a few rows apart, and the rows between two hit lines are
+    the same surface, so gaps up to ``lidar_gap_px`` rows (and a column) are closed. Above the top-most
+    hit nothing is closed: a sky above a wall stays a candidate, while the wall between its rings does not."""
+    k = cv2.getStructuringElement(cv2.MORPH_RECT, (3, cfg.lidar_gap_px))
+    hit = (hits > 0).astype(np.uint8)
+    return (cv2.morphologyEx(hit, cv2.MORPH_CLOSE, k, borderType=cv2.BORDER_CONSTANT, borderValue=0) | hit) > 0
 
 
 def _components(mask: np.ndarray, edge: np.ndarray):
@@ -274,20 +283,18 @@ def _components(mask: np.ndarray, edge: np.ndarray):
 
 
 def _seeds(lab: np.ndarray, candidate: np.ndarray, edge: np.ndarray, texture: np.ndarray, noise: float, night: bool,
-           hits: Optional[np.ndarray], covered: Optional[np.ndarray], cfg: SkyMaskConfig) -> np.ndarray:
-    """Union of the candidate pixels of the top-touching regions that pass the size, crack, lidar and
-    brightness tests. A region is a component of the candidates with one-pixel cracks closed: a
-    textured wall breaks into flat cells with faint seams, which closing joins into one cracked region."""
+           cfg: SkyMaskConfig) -> np.ndarray:
+    """The candidate pixels of the regions that pass the size, crack, texture and brightness tests and
+    belong to one sky (below). A region is a component of the candidates with one-pixel cracks closed
+    (never across an edge): a textured wall breaks into flat cells with faint seams, which closing
+    joins into one cracked region."""
     h, w = candidate.shape
     L = lab[..., 0]
     joined, n, lbl, stats = _components(candidate, edge.astype(np.uint8))
+    top = set(np.unique(lbl[0][joined[0] > 0]).tolist())
     seed = np.zeros((h, w), bool)
-    passed = []
-    grown_hits = None
-    if hits is not None:
-        k = 2 * cfg.lidar_dilate_px + 1
-        grown_hits = cv2.dilate((hits > 0).astype(np.uint8), np.ones((k, k), np.uint8)) > 0
-    for t in np.unique(lbl[0][joined[0] > 0]):
+    passed, at_top = [], []
+    for t in range(1, n):
         area = stats[t, cv2.CC_STAT_AREA]
         # small regions may join a main seed (a sky split by poles and branches), never be one
         if t == 0 or area < cfg.min_part_frac * cfg.min_seed_frac * h * w or area > cfg.max_sky_frac * h * w:
@@ -296,27 +303,25 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, edge: np.ndarray, texture: np
             continue  # smooth from the top border into the bottom band: a wall in front of the camera
         region = lbl == t
         flat = region & candidate
-        if not night and 1.0 - flat.sum() / area > cfg.max_crack_frac:  # night noise cracks anything
+        if 1.0 - flat.sum() / area > cfg.max_crack_frac:
             continue
-        if not night and np.median(texture[flat]) >= cfg.seed_texture + cfg.texture_noise_gain * noise:
+        if np.median(texture[flat]) >= cfg.seed_texture + cfg.texture_noise_gain * noise:
             continue  # a surface's texture, faint at the working resolution, is still more than a sky's
-        if grown_hits is not None:
-            seen = region & covered
-            if seen.sum() >= 4 and (seen & grown_hits).sum() >= cfg.lidar_hit_density * seen.sum():
-                continue  # the lidar sees a surface there
         mean_l = float(L[flat].mean())
         gap = mean_l - float(np.median(L[~region]))
-        if (gap <= -cfg.night_margin) if night else (gap >= cfg.brightness_margin):
+        if night or gap >= cfg.brightness_margin:  # by day the sky is brighter than the rest
             passed.append(flat)
-    if not passed:
+            at_top.append(t in top)
+    if not any(at_top):
         return seed
-    # One sky: the main seed is the largest and smoothest (a blue one counts double: no other large smooth
-    # region of a street scene is blue), and another seed joins it only if its colour lies on the main
-    # one's field or among its colours.
-    # A sunlit white wall beside a blue sky is a region of its own, far off that field; the parts of a
-    # sky split by a tree lie on it.
+    # One sky: the main seed touches the top border and is the largest and smoothest such region (a blue
+    # one counts double: no other large smooth region of a street scene is blue); another region, at the
+    # top or below it (the sky between clouds, or split by a tree or a pole), joins only if its colour
+    # lies on the main one's field or among its colours. A sunlit white wall beside a blue sky is a
+    # region of its own, far off that field; the parts of a sky split by a tree lie on it.
     score = [f.sum() * (2.0 if lab[f][:, 2].mean() < cfg.blue_b else 1.0)
-             / (float(np.median(texture[f])) + cfg.texture_noise_gain * noise + 0.05) for f in passed]
+             / (float(np.median(texture[f])) + cfg.texture_noise_gain * noise + 0.05) * (1.0 if up else 0.0)
+             for f, up in zip(passed, at_top)]
     main = passed[int(np.argmax(score))]
     if main.sum() < cfg.min_seed_frac * h * w:
         return seed
@@ -335,22 +340,33 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, edge: np.ndarray, texture: np
     return seed
 
 
-def _fill_holes(sky: np.ndarray, textured: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
-    """Enclosed non-sky holes that are small and mostly untextured (a cloud's core, glare) become sky;
-    holes touching the border stay."""
+def _fill_holes(sky: np.ndarray, fillable: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
+    """The mask, opened (specks go), with the regions of ``fillable`` pixels (untextured, above the
+    horizon, not hit; by day as bright as the sky's darker part) that the sky surrounds: a region
+    joins when at least ``surround_frac`` of its boundary inside the image is sky and it covers under
+    ``hole_area_frac`` of the image. Clouds, the sun's glare and haze patches are such regions; a wall
+    below the sky is not (its boundary runs along the ground and its neighbours)."""
     h, w = sky.shape
     m = sky.astype(np.uint8)
     if cfg.open_px > 0:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.open_px + 1,) * 2)
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
-    n, lbl, stats, _ = cv2.connectedComponentsWithStats(1 - m, connectivity=4)
-    x, y, bw, bh, area = (stats[:, i] for i in range(5))
-    inner = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h) & (area < cfg.hole_area_frac * h * w)
-    inner[0] = False
-    if inner.any():
-        tex = np.bincount(lbl.ravel(), weights=textured.ravel(), minlength=n) / np.maximum(area, 1)
-        inner &= tex < 0.5
-    return m.astype(bool) | inner[lbl]
+    sky = m.astype(bool)
+    n, lbl, stats, _ = cv2.connectedComponentsWithStats((fillable & ~sky).astype(np.uint8), connectivity=4)
+    if n <= 1:
+        return sky
+    touching, total = np.zeros(n), np.zeros(n)
+    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):  # 4-neighbours across the region's boundary
+        a = lbl[max(0, -dy): h - max(0, dy), max(0, -dx): w - max(0, dx)]
+        b = lbl[max(0, dy): h - max(0, -dy), max(0, dx): w - max(0, -dx)]
+        nb_sky = sky[max(0, dy): h - max(0, -dy), max(0, dx): w - max(0, -dx)]
+        edge = (a > 0) & (b != a)
+        total += np.bincount(a[edge], minlength=n)
+        touching += np.bincount(a[edge], weights=nb_sky[edge], minlength=n)
+    ok = (touching >= cfg.surround_frac * np.maximum(total, 1)) & (total > 0)
+    ok &= stats[:, cv2.CC_STAT_AREA] < cfg.hole_area_frac * h * w
+    ok[0] = False
+    return sky | ok[lbl]
 
 
 def _tolerance(h: int, w: int, has_horizon: bool, cfg: SkyMaskConfig) -> np.ndarray:
@@ -362,39 +378,63 @@ def _tolerance(h: int, w: int, has_horizon: bool, cfg: SkyMaskConfig) -> np.ndar
     return tol
 
 
-def _working_mask(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray],
-                  cfg: SkyMaskConfig) -> dict:
-    """Every stage at the working resolution, by name; ``sky`` is all False when no region qualifies."""
+@dataclass
+class _Frame:
+    """What both passes share: the working image and its measurements."""
+
+    raw: np.ndarray  # (h, w, 3) Lab
+    noise: float  # the sensor's noise at the working resolution, L units
+    texture: np.ndarray  # (h, w) fine-scale detail
+    textured: np.ndarray  # (h, w) bool
+    below: np.ndarray  # (h, w) bool: below the horizon
+    hit: np.ndarray  # (h, w) bool: a surface by the lidar
+    has_horizon: bool
+
+
+def _frame(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray],
+           cfg: SkyMaskConfig) -> _Frame:
     H, W = image_rgb.shape[:2]
     w = min(cfg.work_width, W)
     h = max(8, int(round(H * w / W)))
     small = cv2.resize(image_rgb, (w, h), interpolation=cv2.INTER_AREA) if (w, h) != (W, H) else image_rgb
     raw = _lab(small)
-    L = raw[..., 0]
-    night = is_night(L, cfg)
     # the sensor's noise, measured at full resolution (at the working one texture swamps it), as it is
     # left after area averaging by W / w
     gray = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(100.0 / 255.0)
     noise = min(_noise_sigma(gray) * (w / W), cfg.texture_noise_cap)
-    texture_threshold = cfg.texture_threshold + cfg.texture_noise_gain * noise
-    lab = cv2.GaussianBlur(raw, (0, 0), cfg.blur_sigma * (1.5 if night else 1.0))
-    texture = _texture(L)
-    textured = texture >= texture_threshold
-    rows = np.arange(h, dtype=np.float64)[:, None]
+    texture = _texture(raw[..., 0])
+    textured = texture >= cfg.texture_threshold + cfg.texture_noise_gain * noise
     if horizon_rows is not None:  # the horizon at each working column, in working rows
         cols = np.minimum(((np.arange(w) + 0.5) * (W / w)).astype(np.int64), W - 1)
+        rows = np.arange(h, dtype=np.float64)[:, None]
         below = rows > (np.asarray(horizon_rows, np.float64)[cols][None, :] + 0.5) * (h / H) - 0.5
     else:
         below = np.zeros((h, w), bool)
     hits = _hit_grid(lidar_pixels, H, W, h, w)
-    hit = hits > 0 if hits is not None else np.zeros((h, w), bool)
-    covered = _covered(hits) if hits is not None else None
+    hit = _lidar_surface(hits, cfg) if hits is not None else np.zeros((h, w), bool)
+    return _Frame(raw, noise, texture, textured, below, hit, horizon_rows is not None)
+
+
+def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
+    """One pass at the working resolution, for a bright sky by day or a dark one by night: the stages
+    by name; ``sky`` is all False when no region qualifies."""
+    raw, texture, textured, below, hit, noise = f.raw, f.texture, f.textured, f.below, f.hit, f.noise
+    h, w = raw.shape[:2]
+    L = raw[..., 0]
+    lab = cv2.GaussianBlur(raw, (0, 0), cfg.blur_sigma * (1.5 if night else 1.0))
     above = ~below
     if night:
+        # a night image is noise at the pixel level: texture, edges and the noise itself are measured on
+        # the denoised copy. The sky is not the darkest thing at night (clouds glow with the city's
+        # light, unlit trees and walls are darker): it is on the unlit side of the split.
+        texture = _texture(lab[..., 0])
+        noise = _noise_sigma(lab[..., 0])
+        textured = texture >= cfg.texture_threshold + cfg.texture_noise_gain * noise
         split = _otsu(L[above]) if above.any() else cfg.night_max_l
-        tone = L <= min(cfg.night_max_l, split)
-        edge = _gradient(lab) >= cfg.edge_threshold * 0.75  # night noise is no texture: ask the blurred edges
-        smooth = ~edge
+        tone = L <= max(cfg.night_max_l, split)
+        edge = _gradient(lab) >= cfg.edge_threshold * 0.75
+        smooth = ~textured & ~edge
+        foliage = np.zeros((h, w), bool)
     else:
         split = _otsu(L[above]) if above.any() else 50.0
         tone = L >= max(cfg.day_min_l, cfg.day_split_scale * split)
@@ -405,13 +445,22 @@ def _working_mask(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lid
         # as gentle as the sky's own change from horizon to zenith
         edge = _gradient(raw) >= cfg.edge_threshold
         smooth = ~textured & ~edge
-    candidate = tone & smooth & above & ~hit
-    if not night:  # seeds are smoother still: a surface's texture, faint at this resolution, shows in a window
-        seed_threshold = cfg.seed_texture + cfg.texture_noise_gain * noise
-        candidate &= cv2.medianBlur(texture, 5) < seed_threshold
+    candidate = tone & smooth & above
+    if hit.any():
+        # a smooth region that runs into the lidar's surface without an edge is that surface, also
+        # above the lidar's top ring (a wall seen higher than the lidar reaches)
+        _, n, lbl, _ = _components(candidate, edge.astype(np.uint8))
+        area = np.bincount(lbl.ravel(), minlength=n)
+        seen = np.bincount(lbl[hit], minlength=n)
+        surface = seen >= cfg.lidar_region_frac * np.maximum(area, 1)
+        surface[0] = False
+        hit = hit | (surface[lbl] & candidate)
+    candidate &= ~hit
+    # seeds are smoother still: a surface's texture, faint at this resolution, shows in a window
+    candidate &= cv2.medianBlur(texture, 5) < cfg.seed_texture + cfg.texture_noise_gain * noise
     out = dict(sky=np.zeros((h, w), bool), night=night, noise=noise, split=split, below=below, hit=hit,
                candidate=candidate, sky_ref=None, other_ref=None, size=(w, h))
-    seed = _seeds(lab, candidate, edge, texture, noise, night, hits, covered, cfg)
+    seed = _seeds(lab, candidate, edge, texture, noise, night, cfg)
     if night and seed.any():
         # a dark wall in the dark merges with the sky where no edge parts them; its colour does not
         # lie on the sky's field (fitted robustly, so on the sky, the larger part)
@@ -426,12 +475,11 @@ def _working_mask(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lid
     if night:
         far_side = L > max(cfg.night_max_l, split) * 1.5
     else:
-        far_side = L < 0.7 * max(cfg.day_min_l, cfg.day_split_scale * split)
-        far_side |= textured | foliage
+        far_side = (L < 0.7 * max(cfg.day_min_l, cfg.day_split_scale * split)) | textured | foliage
     other = below | hit | far_side
     sky = seed
-    loose = ~textured if not night else np.ones((h, w), bool)
-    tolerance = _tolerance(h, w, horizon_rows is not None, cfg)
+    loose = ~textured
+    tolerance = _tolerance(h, w, f.has_horizon, cfg)
     for _ in range(cfg.grow_rounds):
         sky_ref, other_ref = _references(lab, sky, other & ~sky, cfg)
         d_sky = _norm3(lab - sky_ref)
@@ -442,11 +490,25 @@ def _working_mask(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lid
         _, lbl = cv2.connectedComponents(inside, connectivity=4)
         keep = np.unique(lbl[seed & (inside > 0)])
         sky = np.isin(lbl, keep[keep > 0]) | seed
-    sky = _fill_holes(sky, textured, cfg) & above & ~hit
+    fillable = above & ~hit & ~textured
+    if not night:
+        fillable &= L >= np.percentile(L[sky], 10)
+    sky = _fill_holes(sky, fillable, cfg)
     if sky.any() and sky.sum() <= cfg.max_sky_frac * h * w:
         sky_ref, other_ref = _references(lab, sky, other & ~sky, cfg)
         out.update(sky=sky, sky_ref=sky_ref, other_ref=other_ref)
     return out
+
+
+def _working_mask(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray],
+                  cfg: SkyMaskConfig) -> dict:
+    """The stages of the pass the image's exposure calls for (a dim image: by day if that finds a sky)."""
+    f = _frame(image_rgb, horizon_rows, lidar_pixels, cfg)
+    kind = exposure(f.raw[..., 0], cfg)
+    if kind != "dim":
+        return _pass(f, kind == "night", cfg)
+    out = _pass(f, False, cfg)
+    return out if out["sky"].any() else _pass(f, True, cfg)
 
 
 def _bilinear(image: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:

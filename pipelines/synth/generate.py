@@ -125,7 +125,7 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
     with stage("world"):
         world = build_world(cfg, index, rng)
         grid = nuscenes_occ_grid()
-        caster = RayCaster(world.static_mesh, threads=threads)
+        caster = RayCaster(merge([world.static_mesh, world.backdrop]), threads=threads)
         voxelizer = LabelVoxelizer(world, grid, cfg.fill)
     dirs, ring = lidar_ray_directions()
     cams = make_cameras(cfg.image_width, cfg.image_height)
@@ -173,7 +173,8 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
         E = world.ego.pose(t_key)
         for cam in cams:
             with stage("camera rendering"):
-                image = render_camera(caster, cam, E @ cam.sensor_to_ego, rays[cam.channel], dyn, world.lighting, world.sun_direction, rng)
+                image = render_camera(caster, cam, E @ cam.sensor_to_ego, rays[cam.channel], dyn, world.lighting, world.sun_direction, rng,
+                                      world.sky)
             stem = f"{log}__{cam.channel}__{ts(t_key)}"
             rel = f"samples/{cam.channel}/{stem}.jpg"
             with stage("writing files"):
@@ -207,7 +208,7 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
     scene = SceneRecord(scene_name(index), f"synthetic {world.flavour}-target street, {world.lighting}, {world.weather}",
                         location, log.split("-", 1)[1][:10], f"synth-{cfg.seed:03d}", samples, sweeps)
     truth = {
-        "name": scene.name, "lighting": world.lighting, "weather": world.weather, "flavour": world.flavour,
+        "name": scene.name, "lighting": world.lighting, "sky": world.sky.to_dict(), "weather": world.weather, "flavour": world.flavour,
         "noise_rate": world.noise_rate, "agents": len(world.agents), "static_triangles": world.static_mesh.num_triangles,
         "notes": world.notes, "frames": truth_frames,
     }

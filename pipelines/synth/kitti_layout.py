@@ -45,6 +45,7 @@ from tacocc.semantickitti import format_calib, write_packed, write_raw_label
 from .generate import imwrite_atomic, npy_atomic
 from .kitti_config import SCAN_INTERVAL, SCANS_PER_FRAME, KittiSynthConfig, scan_name, sequence_name
 from .kitti_rig import KittiPoses, calib_matrices, camera2, hdl64_ray_directions
+from . import meshes as M
 from .kitti_world import NUSCENES_TO_RAW, TRAFFIC_SIGN, TRUNK, POLE, kitti_world
 from .scene_pool import LAYOUT_OUTPUTS, StageTimer, prepare_output, run_scenes
 from .world import build_world
@@ -76,7 +77,7 @@ def generate_sequence(cfg: KittiSynthConfig, index: int, out: Path, threads: int
     with stage("world"):
         world = build_world(cfg.world_config(), index, rng)
         kw = kitti_world(world)
-        caster = RayCaster(kw.static_mesh, threads=threads)
+        caster = RayCaster(M.merge([kw.static_mesh, kw.backdrop]), threads=threads)
     grid = semantickitti_grid()
     poses = KittiPoses(world.ego.pose)
     cam = camera2(cfg.image_width, cfg.image_height)
@@ -95,7 +96,7 @@ def generate_sequence(cfg: KittiSynthConfig, index: int, out: Path, threads: int
             scan = cast_hdl64(caster, V, dirs, ring, dyn, world.noise_rate, cfg.ego_returns, rng)
         with stage("camera rendering"):
             image = render_camera(caster, cam, world.ego.pose(t) @ cam.sensor_to_ego, rays, dyn, world.lighting,
-                                  world.sun_direction, rng)
+                                  world.sun_direction, rng, world.sky)
         with stage("writing files"):
             write_bytes_atomic(root / "velodyne" / f"{name}.bin", scan.points.astype("<f4").tobytes())
             npy_atomic(truth_root / "velodyne" / f"{name}.npy", np.stack([scan.flags, scan.raw], axis=1))
@@ -136,7 +137,8 @@ def generate_sequence(cfg: KittiSynthConfig, index: int, out: Path, threads: int
                        "invalid": int(invalid.sum()), "occluded": int((~current).sum())})
         tick()
     truth = {
-        "sequence": seq, "split": cfg.split_of(index), "lighting": world.lighting, "weather": world.weather,
+        "sequence": seq, "split": cfg.split_of(index), "lighting": world.lighting, "sky": world.sky.to_dict(),
+        "weather": world.weather,
         "flavour": world.flavour, "noise_rate": world.noise_rate, "ego_speed": world.ego.speed,
         "agents": len(world.agents), "scans": cfg.scans, "notes": world.notes, "frames": frames,
     }

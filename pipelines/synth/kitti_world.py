@@ -63,6 +63,7 @@ class KittiWorld:
     solids: List[Solid]  # static solids (+ sign panels), cls = raw id
     agent_meshes: List[Mesh]  # per agent, in its box frame, tri_class = raw id
     agent_raw: List[int]
+    backdrop: Mesh  # the world's hills, tri_class = raw id (seen by the sensors, never labelled)
 
     def dynamic(self, t: float) -> Mesh:
         """All agents posed at time t, as one mesh (raw ids)."""
@@ -139,4 +140,5 @@ def kitti_world(world: World) -> KittiWorld:
         code = agent_raw_id(a)
         agent_meshes.append(_recoded(a.mesh, np.full(a.mesh.num_triangles, code)))
         agent_raw.append(code)
-    return KittiWorld(world, static_mesh, solids + signs, agent_meshes, agent_raw)
+    backdrop = _recoded(world.backdrop, _RAW_OF_CLASS[world.backdrop.tri_class])
+    return KittiWorld(world, static_mesh, solids + signs, agent_meshes, agent_raw, backdrop)

@@ -98,6 +98,17 @@ def rect_xy(x0: float, x1: float, y0: float, y1: float, z: float, cls: int, albe
     return quad(np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]]), cls, albedo)
 
 
+def heightfield(xs: np.ndarray, ys: np.ndarray, zs: np.ndarray, cls: int, albedo: Sequence[float]) -> Mesh:
+    """A terrain surface over the grid ``xs`` (nx,) x ``ys`` (ny,) with heights ``zs`` (ny, nx)."""
+    X, Y = np.meshgrid(np.asarray(xs, float), np.asarray(ys, float))
+    v = np.stack([X.ravel(), Y.ravel(), np.asarray(zs, float).ravel()], axis=1)
+    nx = len(xs)
+    i, j = np.meshgrid(np.arange(len(ys) - 1), np.arange(nx - 1), indexing="ij")
+    a = (i * nx + j).ravel()
+    tris = np.concatenate([np.stack([a, a + 1, a + nx + 1], 1), np.stack([a, a + nx + 1, a + nx], 1)])
+    return _finish(v, tris, cls, albedo, -1)
+
+
 def cone(center_base: Sequence[float], radius: float, height: float, cls: int, albedo: Sequence[float], instance: int = -1, sides: int = 8) -> Mesh:
     """A cone (pyramid with ``sides`` faces) standing on its base."""
     a = np.linspace(0, 2 * np.pi, sides, endpoint=False)

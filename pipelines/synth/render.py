@@ -8,7 +8,7 @@ scene per sweep would cost more than casting it).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -16,6 +16,7 @@ from pipelines.open3d_import import import_open3d
 
 from .meshes import Mesh
 from .rig import EGO_BOX_MAX, EGO_BOX_MIN, LIDAR_MAX_RANGE, Camera
+from .sky import SkyStyle, atmosphere, camera_response, sky_radiance
 
 MISS = 4294967295  # open3d's primitive id for no hit
 
@@ -144,15 +145,10 @@ def _ego_body_points(lidar_to_global: np.ndarray, rng: np.random.Generator, coun
 
 
 # --- cameras -------------------------------------------------------------------------------------
-_SKY = {  # (horizon, zenith) linear RGB
-    "day": ((0.75, 0.83, 0.95), (0.25, 0.45, 0.85)),
-    "dusk": ((0.95, 0.55, 0.3), (0.2, 0.18, 0.4)),
-    "night": ((0.03, 0.035, 0.06), (0.005, 0.007, 0.02)),
-}
 _LIGHT = {  # ambient, sun, tint
     "day": (0.45, 0.75, (1.0, 1.0, 0.97)),
     "dusk": (0.25, 0.6, (1.0, 0.72, 0.5)),
-    "night": (0.03, 0.0, (1.0, 0.9, 0.75)),
+    "night": (0.02, 0.0, (1.0, 0.9, 0.75)),
 }
 
 
@@ -161,6 +157,11 @@ def _hash_noise(p: np.ndarray, scale: float) -> np.ndarray:
     cell = np.floor(p * scale)
     h = np.sin(cell @ np.array([12.9898, 78.233, 37.719])) * 43758.5453
     return h - np.floor(h)
+
+
+def _is_foliage(albedo: np.ndarray) -> np.ndarray:
+    """(N, 3) albedos -> (N,) bool: green-dominated surfaces (canopies, bushes, grass, wooded hills)."""
+    return (albedo[:, 1] > 1.3 * albedo[:, 0]) & (albedo[:, 1] > 1.3 * albedo[:, 2])
 
 
 @dataclass
@@ -179,26 +180,29 @@ def pixel_rays(cam: Camera) -> np.ndarray:
 
 
 def render_camera(caster: RayCaster, cam: Camera, cam_to_global: np.ndarray, rays_cam: np.ndarray, dynamic: Mesh,
-                  lighting: str, sun: np.ndarray, rng: np.random.Generator) -> CameraImage:
+                  lighting: str, sun: np.ndarray, rng: np.random.Generator, sky: Optional[SkyStyle] = None) -> CameraImage:
+    """One camera image: shaded surfaces (leaves with a coarse and a fine texture, everything else with
+    a faint one), the scene's sky (`pipelines.synth.sky`), haze with distance, the sun's glare, the
+    exposure, sensor noise and the sensor's clipping."""
+    sky = sky or SkyStyle("clear", 0.0, 1.0, 3000.0, 0.0, (0.0, 0.0, 0.0))
     R, o = cam_to_global[:3, :3], cam_to_global[:3, 3]
     dirs = rays_cam @ R.T
     hits = caster.cast(o[None, :], dirs, dynamic)
     hit = hits.hit
     pts = o + dirs * np.where(hit, hits.t, 0.0)[:, None]
     ambient, sun_k, tint = _LIGHT[lighting]
-    tex = 0.82 + 0.22 * _hash_noise(pts, 2.0) + 0.08 * _hash_noise(pts, 9.0)
+    leaves = _is_foliage(hits.albedo)
+    # leaves: clumps of light and shade at two scales (a canopy's texture survives downsampling)
+    tex = np.where(leaves, 0.45 + 0.7 * _hash_noise(pts, 3.0) + 0.45 * _hash_noise(pts, 11.0),
+                   0.82 + 0.22 * _hash_noise(pts, 2.0) + 0.08 * _hash_noise(pts, 9.0))
     diffuse = np.clip(hits.normal @ sun, 0.0, 1.0)
     light = ambient + sun_k * diffuse
     if lighting == "night":  # headlights and street light falling off with distance
-        light = light + 1.1 / (1.0 + (np.where(hit, hits.t, 1e3) / 9.0) ** 2)
+        light = light + 0.9 / (1.0 + (np.where(hit, hits.t, 1e3) / 7.0) ** 2)
     colour = hits.albedo * tex[:, None] * light[:, None] * np.asarray(tint)
-    horizon, zenith = (np.asarray(c) for c in _SKY[lighting])
-    elev = np.clip(dirs[:, 2] * 2.5, 0.0, 1.0)[:, None]
-    sky = horizon * (1 - elev) + zenith * elev
-    if lighting == "day":  # soft clouds
-        cloud = _hash_noise(dirs * np.array([1.0, 1.0, 3.0]), 3.0)
-        sky = sky + 0.18 * np.clip(cloud - 0.55, 0, 1)[:, None] * (elev > 0.05)
-    colour = np.where(hit[:, None], colour, sky)
+    colour[hit] = atmosphere(colour[hit], hits.t[hit], lighting, sky)
+    colour[~hit] = sky_radiance(dirs[~hit], lighting, sky)
+    colour = camera_response(colour, dirs, hit, sun, sky)
     sigma = 0.012 if lighting != "night" else 0.02
     colour = colour + rng.normal(0.0, sigma, colour.shape)
     srgb = np.clip(colour, 0.0, 1.0) ** (1 / 2.2)

@@ -20,6 +20,7 @@ from tacocc.classes import CLASS_INDEX as C
 from . import meshes as M
 from .config import SynthConfig
 from .meshes import Mesh
+from .sky import SkyStyle, draw_sky_style
 
 LANE_WIDTH = 3.5
 SIDEWALK_HEIGHT = 0.15
@@ -107,6 +108,8 @@ class World:
     x_range: Tuple[float, float]
     road_half: float = 0.0
     notes: dict = field(default_factory=dict)
+    sky: SkyStyle = field(default_factory=lambda: SkyStyle("clear", 0.0, 1.0, 3000.0, 0.0, (0.0, 0.0, 0.0)))
+    backdrop: Mesh = field(default_factory=M.empty_mesh)  # hills beyond the street: seen, never labelled
 
 
 # --- agents -------------------------------------------------------------------------------------
@@ -224,6 +227,9 @@ class _Placer:
 def build_world(cfg: SynthConfig, scene_index: int, rng: np.random.Generator) -> World:
     flavour = cfg.scene_flavour(scene_index)
     lighting = cfg.scene_lighting(scene_index)
+    # details the street's layout does not depend on (tall and lumpy crowns, hills) come from their own
+    # stream, so the layout and its agents stay what the same seed always gave
+    detail = np.random.default_rng([cfg.seed, scene_index, 1])
     weather = str(rng.choice(list(NOISE_BY_WEATHER)))
     noise_rate = cfg.noise_rate if cfg.noise_rate >= 0 else NOISE_BY_WEATHER[weather]
     duration = (cfg.frames - 1) * KEYFRAME_INTERVAL + cfg.sweeps * SWEEP_INTERVAL
@@ -306,12 +312,17 @@ def build_world(cfg: SynthConfig, scene_index: int, rng: np.random.Generator) ->
                 continue
             placer.add(x, y, r)
             trunk_h = float(rng.uniform(2.0, 3.2))
+            tall = detail.random() < 0.5  # half the trees are tall: near the road they reach the top of the frame
+            if tall:
+                trunk_h *= float(detail.uniform(1.3, 1.8))
             stat.append(M.box((x, y, trunk_h / 2), (0.35, 0.35, trunk_h), 0.0, C["vegetation"], (0.3, 0.2, 0.1)))
             solids.append(Solid("box", np.array([x, y, trunk_h / 2]), np.array([0.35, 0.35, trunk_h]), 0.0, C["vegetation"], "object"))
             radii = np.array([r, r, r * rng.uniform(0.8, 1.1)])
+            if tall:
+                radii[2] *= float(detail.uniform(1.4, 2.0))
             centre = np.array([x, y, trunk_h + radii[2] * 0.8])
-            stat.append(M.ellipsoid(centre, radii, C["vegetation"], np.array([0.1, 0.35, 0.08]) * rng.uniform(0.7, 1.3)))
-            solids.append(Solid("ellipsoid", centre, radii * 0.95, 0.0, C["vegetation"], "object"))
+            albedo = np.array([0.1, 0.35, 0.08]) * rng.uniform(0.7, 1.3) * float(detail.uniform(0.3, 0.75))  # canopies are dark
+            _canopy(stat, solids, centre, radii, albedo, detail)
         for _ in range(int((x1 - x0) / rng.uniform(10, 20))):
             x = float(rng.uniform(x0, x1))
             y = side * float(rng.uniform(road_half + sw + 0.8, zone - 0.8))
@@ -325,8 +336,73 @@ def build_world(cfg: SynthConfig, scene_index: int, rng: np.random.Generator) ->
 
     agents = _place_agents(cfg, rng, flavour, placer, ego, lanes, lane_half, road_half, sw, zone, parking_lane, (x0, x1), duration)
     sun = _sun_direction(lighting, rng)
+    _street_trees(stat, solids, placer, road_half + sw, (x0, x1), detail)
+    hills = _hills(x0, x1, detail)
+    sky = draw_sky_style(lighting, np.random.default_rng([cfg.seed, scene_index, 2]))
     return World(M.merge(stat), solids, agents, ego, lighting, weather, noise_rate, flavour, sun, (x0, x1), road_half,
-                 notes={"lanes_per_direction": lanes, "parking_lane": parking_lane})
+                 notes={"lanes_per_direction": lanes, "parking_lane": parking_lane, "hills": len(hills)},
+                 sky=sky, backdrop=M.merge(hills))
+
+
+def _canopy(stat: List[Mesh], solids: List[Solid], centre: np.ndarray, radii: np.ndarray, albedo: np.ndarray,
+            rng: np.random.Generator) -> None:
+    """A tree crown as a core and 4 clumps bulging out of it (a lumpy silhouette, not one smooth
+    blob), each a mesh and a solid; the clumps stay inside the crown's footprint."""
+    core = radii * 0.8
+    stat.append(M.ellipsoid(centre, core, C["vegetation"], albedo))
+    solids.append(Solid("ellipsoid", centre, core * 0.95, 0.0, C["vegetation"], "object"))
+    for _ in range(4):
+        size = radii * rng.uniform(0.45, 0.6, 3)
+        room = radii - size
+        offset = rng.uniform(-1.0, 1.0, 3) * room * np.array([0.9, 0.9, 0.7])
+        c = centre + offset
+        stat.append(M.ellipsoid(c, size, C["vegetation"], albedo * float(rng.uniform(0.8, 1.25))))
+        solids.append(Solid("ellipsoid", c, size * 0.95, 0.0, C["vegetation"], "object"))
+
+
+def _street_trees(stat: List[Mesh], solids: List[Solid], placer: "_Placer", edge: float, xr: Tuple[float, float],
+                  rng: np.random.Generator) -> None:
+    """A row of tall, dark street trees just beyond each sidewalk, every 8 to 16 m where there is room
+    (placed after the agents, so they take no agent's place): from the street their crowns fill the
+    top of the side cameras' frames, as real tree-lined streets do."""
+    x0, x1 = xr
+    for side in (-1, 1):
+        x = x0 + float(rng.uniform(0, 8))
+        while x < x1:
+            r = float(rng.uniform(1.8, 3.0))
+            y = side * (edge + 1.2)
+            if placer.free(x, y, 0.5):
+                placer.add(x, y, 0.5)  # the trunk's footprint: the crown overhangs the sidewalk
+                trunk_h = float(rng.uniform(3.0, 4.0))
+                stat.append(M.box((x, y, trunk_h / 2), (0.4, 0.4, trunk_h), 0.0, C["vegetation"], (0.25, 0.18, 0.1)))
+                solids.append(Solid("box", np.array([x, y, trunk_h / 2]), np.array([0.4, 0.4, trunk_h]), 0.0,
+                                    C["vegetation"], "object"))
+                radii = np.array([r, r, r * float(rng.uniform(1.3, 1.8))])
+                centre = np.array([x, y, trunk_h + radii[2] * 0.75])
+                albedo = np.array([0.04, 0.14, 0.035]) * float(rng.uniform(0.5, 1.1))
+                _canopy(stat, solids, centre, radii, albedo, rng)
+            x += float(rng.uniform(8.0, 16.0))
+
+
+def _hills(x0: float, x1: float, rng: np.random.Generator) -> List[Mesh]:
+    """Wooded hills beyond the street on either side (each with probability 0.6): 25 to 60 m high
+    within 40 to 90 m of the world's edge, so that from the street they reach the top of the frame.
+    Outside every label grid; dark, leaf-textured (the renderer textures green surfaces)."""
+    out = []
+    for side in (-1, 1):
+        if rng.random() >= 0.6:
+            continue
+        height = float(rng.uniform(25.0, 60.0))
+        reach = float(rng.uniform(40.0, 90.0))
+        xs = np.linspace(x0 - 60.0, x1 + 60.0, 28)
+        u = np.linspace(0.0, 1.0, 9)
+        ys = side * (WORLD_HALF_WIDTH + 4.0 + reach * u)
+        phase = rng.uniform(0, 2 * np.pi, 2)
+        along = 1.0 + 0.25 * np.sin(xs / 37.0 + phase[0]) + 0.15 * np.sin(xs / 13.0 + phase[1])
+        zs = height * np.sin(0.5 * np.pi * np.minimum(u * 1.4, 1.0))[:, None] * along[None, :]
+        albedo = np.array([0.03, 0.08, 0.025]) * float(rng.uniform(0.7, 1.3))
+        out.append(M.heightfield(xs, ys, zs, C["vegetation"], albedo))
+    return out
 
 
 def _sun_direction(lighting: str, rng: np.random.Generator) -> np.ndarray:
