@@ -69,6 +69,7 @@ def synthetic_items(root: Path) -> List[Item]:
     from pipelines.lidar import aggregate_refs, denoise
     from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
     from pipelines.prep_config import tiny
+    from pipelines.sky import keyframe_exposure
     from pipelines.sky_evidence import camera_evidence
 
     dataroot = root / "nuscenes"
@@ -81,16 +82,18 @@ def synthetic_items(root: Path) -> List[Item]:
         agg = aggregate_refs(task.sweeps, task.token, lidar)
         points = agg.points[denoise(agg, lidar).keep]
         scene = scenes[task.scene_name]
-        for cam in task.cameras:
-            rgb = np.ascontiguousarray(read_image(cam.path, task.token))
+        images = [np.ascontiguousarray(read_image(cam.path, task.token)) for cam in task.cameras]
+        kind = keyframe_exposure(images)
+        for cam, rgb in zip(task.cameras, images):
             H, W = rgb.shape[:2]
             K, l2c, _ = camera_matrices(cam, task.keyframe, ImageGeometry(1.0, 0), (W, H))
             horizon, pixels = camera_evidence(points, K, l2c, task.keyframe.sensor_to_ego, W, H)
             stem = Path(cam.path).stem
             cls = cv2.imread(str(root / "ground_truth" / "cameras" / cam.channel / f"{stem}_class.png"),
                              cv2.IMREAD_UNCHANGED)
-            items.append(Item(scene["lighting"], f"{scene.get('sky', '')}", rgb, cls == 255, np.zeros((H, W), bool),
-                              {"horizon_rows": horizon, "lidar_pixels": pixels}))
+            items.append(Item(scene["lighting"], str(scene.get("sky", {}).get("kind", "")), rgb, cls == 255,
+                              np.zeros((H, W), bool),
+                              {"horizon_rows": horizon, "lidar_pixels": pixels, "exposure_class": kind}))
     return items
 
 

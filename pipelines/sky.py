@@ -65,13 +65,14 @@ class SkyMaskConfig:
     texture_noise_gain: float = 0.5  # ... plus this times the image's noise at the working resolution ...
     texture_noise_cap: float = 1.0  # ... taken at most this large
     seed_texture: float = 0.22  # a seed region's median detail is below this plus the same noise term
-    night_median_l: float = 45.0  # an image whose median L reaches this ...
-    night_bright_l: float = 60.0  # ... or whose 95th percentile L does is a day image;
+    night_median_l: float = 45.0  # an image whose median L reaches this is a day image, ...
+    night_bright_l: float = 60.0  # ... as is one whose 95th percentile reaches this with a median of dark_median_l;
+    day_bright_l: float = 70.0  # ... and any whose 95th percentile reaches this;
     dark_median_l: float = 30.0  # one whose median L is below this ...
     dark_bright_l: float = 48.0  # ... and whose 95th percentile L is below this a night image; others are dim
-    day_min_l: float = 35.0  # by day a sky pixel is at least this bright ...
+    day_min_l: float = 25.0  # by day a sky pixel is at least this bright ...
     day_split_scale: float = 0.9  # ... and at least this share of the image's brightness split (Otsu)
-    night_max_l: float = 30.0  # by night a sky pixel is at most this bright
+    night_max_l: float = 40.0  # by night a sky pixel is at most this bright
     foliage_chroma: float = 12.0  # a pixel whose hue is green (a* < 0 < b*) with this chroma is foliage
     min_seed_frac: float = 0.004  # the main seed region covers at least this share of the image ...
     min_part_frac: float = 0.1  # ... and another that joins it at least this share of that
@@ -79,7 +80,8 @@ class SkyMaskConfig:
     max_sky_frac: float = 0.85  # a region covering more than this is a wall in front of the camera
     brightness_margin: float = 3.0  # day seed mean L minus the median L of the rest, at least
     lidar_gap_px: int = 5  # gaps between lidar hits up to this many working rows (3 columns) are surface too
-    lidar_region_frac: float = 0.2  # a smooth region this much of which the lidar shows to be a surface is one
+    lidar_region_frac: float = 0.5  # a smooth region this much of which the lidar shows to be a surface is one
+    surface_tolerance: float = 5.0  # a lidar surface continues upwards through pixels this close to its colour
     reference_sigma: float = 6.0  # Gaussian sigma of the local reference colours
     reference_fade: float = 0.05  # the sky's local departures from its field fade where its weight is below this
     max_fit_pixels: int = 3000  # pixels a field fit uses at most (a fixed-stride subsample)
@@ -167,12 +169,28 @@ def _texture(L: np.ndarray) -> np.ndarray:
     return cv2.medianBlur(detail, 3)
 
 
+def working_luminance(image_rgb: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig()) -> np.ndarray:
+    """(h, w) float32 L of the image at the working resolution (what ``exposure`` looks at)."""
+    H, W = image_rgb.shape[:2]
+    w = min(cfg.work_width, W)
+    h = max(8, int(round(H * w / W)))
+    small = cv2.resize(np.ascontiguousarray(image_rgb), (w, h), interpolation=cv2.INTER_AREA) if (w, h) != (W, H) else image_rgb
+    return _lab(small)[..., 0]
+
+
+def keyframe_exposure(images_rgb, cfg: SkyMaskConfig = SkyMaskConfig()) -> str:
+    """``exposure`` of the cameras of one moment taken together: day or night holds for all six, and a
+    wall lit by the headlights in one of them does not make the night a day."""
+    return exposure(np.concatenate([working_luminance(im, cfg).ravel() for im in images_rgb]), cfg)
+
+
 def exposure(L: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig()) -> str:
     """"day", "night" or "dim", from an image's L channel (any size): a property of the whole image
     (its median and its bright end), never of one dark region such as a canopy. A dim image (dusk,
     overcast, an unlit side street) is looked at by day first."""
     median, bright = np.percentile(L, [50.0, 95.0])
-    if median >= cfg.night_median_l or bright >= cfg.night_bright_l:
+    if (median >= cfg.night_median_l or (median >= cfg.dark_median_l and bright >= cfg.night_bright_l)
+            or bright >= cfg.day_bright_l):
         return "day"
     if median < cfg.dark_median_l and bright < cfg.dark_bright_l:
         return "night"
@@ -272,6 +290,23 @@ def _lidar_surface(hits: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
     k = cv2.getStructuringElement(cv2.MORPH_RECT, (3, cfg.lidar_gap_px))
     hit = (hits > 0).astype(np.uint8)
     return (cv2.morphologyEx(hit, cv2.MORPH_CLOSE, k, borderType=cv2.BORDER_CONSTANT, borderValue=0) | hit) > 0
+
+
+def _surface_above(lab: np.ndarray, surface: np.ndarray, edge: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
+    """(h, w) bool: the pixels above the lidar's top-most surface pixel of each column that continue
+    that surface: an unbroken run upwards with no edge and a colour within ``surface_tolerance`` of
+    the surface's top (a wall rises above the lidar's top ring; its roofline or a change of colour
+    ends it)."""
+    h, w = surface.shape
+    has = surface.any(axis=0)
+    top = np.where(has, surface.argmax(axis=0), h)
+    cols = np.arange(w)
+    ref = lab[np.minimum(top, h - 1), cols]
+    rows = np.arange(h)[:, None]
+    above = (rows < top[None, :]) & has[None, :]
+    same = ~edge & (_norm3(lab - ref[None, :, :]) < cfg.surface_tolerance)
+    run = np.cumprod((same | ~above)[::-1], axis=0)[::-1].astype(bool)
+    return run & above
 
 
 def _components(mask: np.ndarray, edge: np.ndarray):
@@ -447,6 +482,7 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         smooth = ~textured & ~edge
     candidate = tone & smooth & above
     if hit.any():
+        hit = hit | _surface_above(lab, hit, edge, cfg)
         # a smooth region that runs into the lidar's surface without an edge is that surface, also
         # above the lidar's top ring (a wall seen higher than the lidar reaches)
         _, n, lbl, _ = _components(candidate, edge.astype(np.uint8))
@@ -501,10 +537,10 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
 
 
 def _working_mask(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray],
-                  cfg: SkyMaskConfig) -> dict:
-    """The stages of the pass the image's exposure calls for (a dim image: by day if that finds a sky)."""
+                  cfg: SkyMaskConfig, kind: Optional[str] = None) -> dict:
+    """The stages of the pass the exposure calls for (a dim image: by day if that finds a sky)."""
     f = _frame(image_rgb, horizon_rows, lidar_pixels, cfg)
-    kind = exposure(f.raw[..., 0], cfg)
+    kind = kind or exposure(f.raw[..., 0], cfg)
     if kind != "dim":
         return _pass(f, kind == "night", cfg)
     out = _pass(f, False, cfg)
@@ -567,7 +603,7 @@ def _upsample(stages: dict, image_rgb: np.ndarray, horizon_rows: Optional[np.nda
 
 def sky_mask(image_rgb: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig(), *,
              horizon_rows: Optional[np.ndarray] = None, lidar_pixels: Optional[np.ndarray] = None,
-             source: Optional[str] = None) -> np.ndarray:
+             exposure_class: Optional[str] = None, source: Optional[str] = None) -> np.ndarray:
     """Sky pixels of one image.
 
     Args:
@@ -578,6 +614,8 @@ def sky_mask(image_rgb: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig(), *,
             calibration). Rows may lie outside the image.
         lidar_pixels: optional (N, 2) float pixel coordinates (u, v) of lidar returns projected into
             this image (``pipelines.sky_evidence.lidar_pixels``); those outside the image are ignored.
+        exposure_class: optional "day", "night" or "dim" (``keyframe_exposure`` of all the cameras of
+            the moment); by default this image's own ``exposure``.
         source: the image's file name, for error messages only.
     Returns:
         (H, W) bool, True where the pixel is sky; all False when no region qualifies.
@@ -592,7 +630,9 @@ def sky_mask(image_rgb: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig(), *,
         # swaps the channels several times faster than numpy copies the strided view
         image_rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     image_rgb = np.ascontiguousarray(image_rgb)
-    stages = _working_mask(image_rgb, horizon_rows, lidar_pixels, cfg)
+    if exposure_class not in (None, "day", "night", "dim"):
+        raise DataError(source, f"exposure_class: expected day, night or dim, got {exposure_class!r}")
+    stages = _working_mask(image_rgb, horizon_rows, lidar_pixels, cfg, exposure_class)
     if not stages["sky"].any():
         return np.zeros(image_rgb.shape[:2], bool)
     return _upsample(stages, image_rgb, horizon_rows, lidar_pixels, cfg)

@@ -148,7 +148,7 @@ def _ego_body_points(lidar_to_global: np.ndarray, rng: np.random.Generator, coun
 _LIGHT = {  # ambient, sun, tint
     "day": (0.45, 0.75, (1.0, 1.0, 0.97)),
     "dusk": (0.25, 0.6, (1.0, 0.72, 0.5)),
-    "night": (0.02, 0.0, (1.0, 0.9, 0.75)),
+    "night": (0.04, 0.0, (1.0, 0.9, 0.75)),  # the ambient of street lights
 }
 
 
@@ -197,8 +197,10 @@ def render_camera(caster: RayCaster, cam: Camera, cam_to_global: np.ndarray, ray
                    0.82 + 0.22 * _hash_noise(pts, 2.0) + 0.08 * _hash_noise(pts, 9.0))
     diffuse = np.clip(hits.normal @ sun, 0.0, 1.0)
     light = ambient + sun_k * diffuse
-    if lighting == "night":  # headlights and street light falling off with distance
-        light = light + 0.9 / (1.0 + (np.where(hit, hits.t, 1e3) / 7.0) ** 2)
+    if lighting == "night":  # the ego's headlights: ahead of it, falling off with distance
+        forward = (cam_to_global @ np.linalg.inv(cam.sensor_to_ego))[:3, 0]
+        ahead = np.clip(dirs @ forward, 0.0, 1.0) ** 2
+        light = light + 0.8 * ahead / (1.0 + (np.where(hit, hits.t, 1e3) / 8.0) ** 2)
     colour = hits.albedo * tex[:, None] * light[:, None] * np.asarray(tint)
     colour[hit] = atmosphere(colour[hit], hits.t[hit], lighting, sky)
     colour[~hit] = sky_radiance(dirs[~hit], lighting, sky)
