@@ -19,7 +19,7 @@ into the keyframe's LIDAR_TOP frame with ego-motion compensation and a time-lag 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Optional, Protocol, Sequence, Tuple
 
@@ -27,12 +27,13 @@ import numpy as np
 
 from pipelines import lidar_kernels
 from pipelines.lidar_denoise import OUTLIER_SEARCHES, REASONS, DenoiseResult, denoise_points, sorted_order
+from pipelines.lidar_sensor import LidarSensor, check_columns, hdl32e
 from tacocc.errors import DataError, PathLike
 from tacocc.geometry import invert_transform, pose_matrix
 from tacocc.grid import GridSpec, Range6, Vec3, nuscenes_occ_grid
 
 __all__ = [
-    "LidarConfig", "read_pcd_bin", "LidarFileRef", "AggregatedSweeps", "aggregate_refs", "aggregate_sweeps",
+    "LidarConfig", "LidarSensor", "read_pcd_bin", "LidarFileRef", "AggregatedSweeps", "aggregate_refs", "aggregate_sweeps",
     "denoise", "DenoiseResult", "REASONS", "LidarVoxels", "voxelize", "NUSCENES_EGO_BOX_MIN", "NUSCENES_EGO_BOX_MAX",
 ]
 
@@ -56,27 +57,42 @@ KITTI_EGO_BOX_MAX: Vec3 = (1.9, 0.95, -0.15)
 class LidarConfig:
     """How sweeps are aggregated, cleaned and voxelized. All lengths in metres.
 
-    Outlier removal drops a point when fewer than ``outlier_min_neighbors`` other points lie within
-    ``r(d) = max(outlier_radius, outlier_radius_per_m * d)`` of it, ``d`` its distance from the keyframe
-    sensor: real returns thin out with range (the beams diverge), spurious ones are isolated at any
-    range (pipelines/lidar_denoise.py says how; benchmarks/bench_lidar.py measures it). The count is
-    exact; ``outlier_search`` only picks how it is found: ``"spherical"`` (numpy: a sort by spherical
-    rows, a pass over sort-order neighbours, and a bounded exact search for the few points that pass
-    leaves open) or ``"open3d"`` (the previous, slower implementation: open3d's kNN; kept as a reference
-    and as the benchmarks' baseline). Both give the same points.
+    Outlier removal drops a point when fewer than ``outlier_neighbors`` other points lie within
+    ``r(d) = max(outlier_radius, outlier_slope * d)`` of it, ``d`` its distance from the keyframe
+    sensor. Real returns thin out with range (the beams diverge), spurious ones are isolated at any
+    range. The slope comes from the sensor (``outlier_slope``): neighbouring returns on a surface lie
+    one azimuth step or one beam apart, farther where the beam grazes rough ground or meets scattered
+    leaves; ``outlier_radius_per_m`` overrides it. The count comes from the sweeps aggregated
+    (``outlier_neighbors``); ``outlier_min_neighbors`` overrides it. The count is exact; ``outlier_search`` only picks how
+    it is found: ``"spherical"`` (a sort by spherical rows, a pass over sort-order neighbours and a
+    bounded exact search, numba loops or numpy) or ``"open3d"`` (open3d's kNN: the reference and the
+    benchmarks' baseline). Both give the same points (pipelines/lidar_denoise.py says how;
+    benchmarks/bench_lidar.py measures it).
+
+    Mirror ghosts (a return reflected off wet asphalt or glass, placed along the original ray beyond
+    the reflector: below the road) go as ``below_ground``: a point lower than ``ground_z`` in its own
+    sweep's ego frame by more than ``ghost_margin + ghost_slope * rho`` (``rho`` its horizontal distance
+    there), which leaves room for the road falling away and for ditches.
     """
 
     nsweeps: int = 10  # the keyframe and the 9 sweeps before it
+    sensor: LidarSensor = field(default_factory=hdl32e)  # what the files come from (pipelines/lidar_sensor.py)
     point_columns: int = 5  # float32 per point in the files: nuScenes 5 (x y z intensity ring), KITTI 4
+    check_files: bool = True  # refuse a file whose columns are not the sensor's (ring, intensity range)
     intensity_scale: float = 1.0  # to the cache's 0..255 intensity (KITTI's remission is 0..1: 255)
     pc_range: Range6 = nuscenes_occ_grid().pc_range  # keyframe lidar frame; points outside are dropped
     ego_box_min: Vec3 = NUSCENES_EGO_BOX_MIN  # ego frame of the sweep the point came from
     ego_box_max: Vec3 = NUSCENES_EGO_BOX_MAX
     ego_box_margin: float = 0.1  # grows the box, but raises its bottom (see lidar_denoise.ego_box)
+    ground_z: float = 0.0  # the road's height in the ego frame (nuScenes: 0; KITTI's velodyne frame: -1.73)
+    ghost_margin: float = 1.0  # a point this far below the road (and ghost_slope * rho more) is a mirror ghost
+    ghost_slope: float = 0.1
     min_range: float = 1.0  # from the sensor of the point's own sweep (the devkit's remove_close is 1 m)
-    outlier_min_neighbors: int = 2
-    outlier_radius: float = 0.03
-    outlier_radius_per_m: float = 0.018
+    outlier_min_neighbors: Optional[int] = None  # None: ``outlier_neighbors``, from the sweeps aggregated
+    outlier_radius: float = 0.05
+    outlier_radius_per_m: Optional[float] = None  # None: the sensor's ``outlier_slope``
+    outlier_beam_factor: float = 1.5  # the slope in beam steps (see outlier_slope)
+    outlier_spread: float = 0.035  # the slope's floor: range spread of returns from rough ground and leaves
     outlier_search: str = "spherical"  # or "open3d"; the same decisions, found faster or slower
     voxel_size: Vec3 = (0.1, 0.1, 0.1)  # the lidar grid (OpenOccupancy / Co-Occ use 0.1 m, 10 points)
     max_points_per_voxel: int = 10
@@ -85,14 +101,21 @@ class LidarConfig:
         checks = [
             (self.nsweeps >= 1, f"nsweeps must be >= 1, got {self.nsweeps}"),
             (self.point_columns >= 4, f"point_columns must be >= 4 (x, y, z, intensity), got {self.point_columns}"),
+            (not self.check_files or self.point_columns == self.sensor.columns,
+             f"point_columns {self.point_columns} is not the {self.sensor.name}'s {self.sensor.columns}"),
             (all(lo < hi for lo, hi in zip(self.ego_box_min, self.ego_box_max)),
              f"ego_box_min {self.ego_box_min} must be below ego_box_max {self.ego_box_max}"),
             (0 <= 2 * self.ego_box_margin < self.ego_box_max[2] - self.ego_box_min[2],
              f"ego_box_margin must be >= 0 and below half the box height, got {self.ego_box_margin}"),
+            (self.ghost_margin >= 0 and self.ghost_slope >= 0, "ghost_margin and ghost_slope must be >= 0"),
             (self.min_range >= 0, f"min_range must be >= 0, got {self.min_range}"),
-            (self.outlier_min_neighbors >= 0, f"outlier_min_neighbors must be >= 0, got {self.outlier_min_neighbors}"),
+            (self.outlier_min_neighbors is None or self.outlier_min_neighbors >= 0,
+             f"outlier_min_neighbors must be >= 0, got {self.outlier_min_neighbors}"),
             (self.outlier_radius > 0, f"outlier_radius must be > 0, got {self.outlier_radius}"),
-            (self.outlier_radius_per_m >= 0, f"outlier_radius_per_m must be >= 0, got {self.outlier_radius_per_m}"),
+            (self.outlier_radius_per_m is None or self.outlier_radius_per_m >= 0,
+             f"outlier_radius_per_m must be >= 0, got {self.outlier_radius_per_m}"),
+            (self.outlier_beam_factor >= 0 and self.outlier_spread >= 0,
+             "outlier_beam_factor and outlier_spread must be >= 0"),
             (self.outlier_search in OUTLIER_SEARCHES,
              f"outlier_search must be one of {', '.join(OUTLIER_SEARCHES)}, got {self.outlier_search!r}"),
             (self.max_points_per_voxel >= 1, f"max_points_per_voxel must be >= 1, got {self.max_points_per_voxel}"),
@@ -103,19 +126,47 @@ class LidarConfig:
         self.lidar_grid  # raises when the range is not a whole number of voxels
 
     @property
+    def outlier_neighbors(self) -> int:
+        """How many other points a real return has within r(d): ``outlier_min_neighbors`` when set, else
+        1 for a single sweep, one more for every 3 sweeps added (10 sweeps: 4). One sweep gives a sparse
+        return one neighbour at least (the next firing of its beam, or the next beam); every sweep added
+        sees the surface again, while clutter from rain and dust stays where it was drawn, except near
+        the sensor, where 10 sweeps' clutter crowds: a count that grows with the sweeps keeps that out
+        (measured by benchmarks/bench_lidar.py on the synthetic world's realistic noise)."""
+        if self.outlier_min_neighbors is not None:
+            return int(self.outlier_min_neighbors)
+        return 1 + (self.nsweeps - 1) // 3
+
+    @property
+    def outlier_slope(self) -> float:
+        """r(d) / d: ``outlier_radius_per_m`` when set, else the larger of ``outlier_beam_factor`` beam
+        steps (a return whose ring neighbours are missing, a sparse upper beam on a facade, keeps the
+        next beam's returns: 1.5 x 1.33 degrees on the HDL-32E, 0.035 d) and ``outlier_spread`` (the
+        range spread of returns from grazed rough ground and leaves: measured on SemanticKITTI's
+        labelled scans, 99.5% of the real returns beyond 30 m have another within 0.03 d).
+        Aggregating sweeps only adds neighbours (a sweep's returns fill the gaps of another's), so the
+        single sweep's slope serves every sweep count."""
+        if self.outlier_radius_per_m is not None:
+            return float(self.outlier_radius_per_m)
+        return max(self.outlier_beam_factor * self.sensor.beam_step_rad, self.outlier_spread)
+
+    @property
     def lidar_grid(self) -> GridSpec:
         """The voxel grid ``voxelize`` writes into (1000 x 1000 x 80 by default)."""
         return GridSpec(self.pc_range, self.voxel_size)
 
 
 # --- reading ----------------------------------------------------------------------------------------
-def read_pcd_bin(path: PathLike, token: Optional[str] = None, columns: int = PCD_COLUMNS) -> np.ndarray:
+def read_pcd_bin(path: PathLike, token: Optional[str] = None, columns: int = PCD_COLUMNS,
+                 sensor: Optional[LidarSensor] = None) -> np.ndarray:
     """A nuScenes ``.pcd.bin`` -> (N, 5) float32 x, y, z, intensity, ring (``columns=4``: a KITTI
     velodyne ``.bin``, x, y, z, remission).
 
     Raises ``DataError(path, ..., token)`` when the file is missing, empty, or its size is not a multiple
     of ``columns`` float32 (20 bytes for nuScenes): a truncated file or one with another column count,
-    which the devkit's ``reshape((-1, 5))`` would misread without a word.
+    which the devkit's ``reshape((-1, 5))`` would misread without a word. With ``sensor``, also when the
+    columns are not that sensor's (``pipelines.lidar_sensor.check_columns``): a 4-column file of a size
+    that divides by 20 bytes reads as shifted columns, whose "ring" is no beam index.
     """
     p = Path(path)
     try:
@@ -138,7 +189,10 @@ def read_pcd_bin(path: PathLike, token: Optional[str] = None, columns: int = PCD
         raise DataError(p, f"cannot read lidar file ({exc.strerror})", token) from None
     if data.size * 4 != size:  # the file was cut or rewritten while we read it
         raise DataError(p, f"lidar file changed while being read ({data.size * 4} bytes, then {size})", token)
-    return data.reshape(-1, columns).astype(np.float32, copy=False)
+    points = data.reshape(-1, columns).astype(np.float32, copy=False)
+    if sensor is not None:
+        check_columns(points, sensor, p, token)
+    return points
 
 
 # --- aggregation ------------------------------------------------------------------------------------
@@ -191,7 +245,8 @@ def aggregate_refs(refs: Sequence[_FileRefLike], sample_token: str, cfg: LidarCo
         raise DataError(None, "no lidar file to aggregate", sample_token)
     key = refs[0]
     key_from_global = invert_transform(np.asarray(key.ego_to_global) @ np.asarray(key.sensor_to_ego))
-    raws = [read_pcd_bin(ref.path, sample_token, cfg.point_columns) for ref in refs]
+    sensor = cfg.sensor if cfg.check_files else None
+    raws = [read_pcd_bin(ref.path, sample_token, cfg.point_columns, sensor) for ref in refs]
     sizes = np.array([len(raw) for raw in raws], dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(sizes)])
     points = np.empty((int(starts[-1]), 5), dtype=np.float32)  # filled in place: no per-file blocks to join

@@ -7,22 +7,28 @@ A point is dropped for the first of these reasons that holds (``REASONS``, in or
 3. ``ego``: inside the vehicle's body box (``ego_box``) in the ego frame *of its own sweep*. With
    ego-motion compensation a sweep's returns from the vehicle's roof are carried to where the vehicle
    was then, behind the keyframe's box, so testing the keyframe's box would miss them.
-4. ``out_of_range``: outside the grid's half-open range ``[lower, upper)`` in the keyframe lidar frame
+4. ``below_ground``: a mirror ghost, lower than the road (``cfg.ground_z``) in its own sweep's ego frame by
+   more than ``ghost_margin + ghost_slope * rho`` (``rho`` its horizontal distance there). A beam that
+   bounces off wet asphalt or a window returns from whatever the reflection meets, and the sensor puts
+   that point along the original beam, beyond the reflector: below the road, in a coherent mirror
+   image that no isolation test can see (what SemanticKITTI labels ``outlier``).
+5. ``out_of_range``: outside the grid's half-open range ``[lower, upper)`` in the keyframe lidar frame
    (the same test as ``GridSpec.contains_points`` and ``voxelize``).
-5. ``outlier``: an isolated return (rain, dust, a multipath echo): fewer than
-   ``cfg.outlier_min_neighbors`` other points within ``r(d) = max(outlier_radius, outlier_radius_per_m * d)``,
+6. ``outlier``: an isolated return (rain, dust, a multipath echo): fewer than
+   ``cfg.outlier_neighbors`` other points within ``r(d) = max(outlier_radius, outlier_slope * d)``,
    ``d`` the distance from the keyframe sensor.
 
 Why a radius that grows with range: the beams diverge, so real returns on a surface are spaced
-proportionally to their range (about 0.006 d between azimuth steps and 0.023 d between rings on a
-32-beam sensor) while spurious returns are isolated at every range. A fixed radius either keeps the
-near-range noise or drops the sparse far surfaces; open3d's ``remove_statistical_outlier`` compares each
-point's mean neighbour distance with the whole cloud's mean and std, the same problem, and its
-``remove_radius_outlier`` takes one radius and collects every neighbour (dozens per point in the dense
-near field, where 10 sweeps overlap).
+proportionally to their range (one azimuth step, 0.0058 d on the HDL-32E, along a ring; one beam step,
+0.023 d, across rings) and spread in range where a beam grazes rough ground or meets leaves, while
+spurious returns are isolated at every range. ``LidarConfig.outlier_slope`` derives the slope from the
+sensor. A fixed radius either keeps the near-range noise or drops the sparse far surfaces; open3d's
+``remove_statistical_outlier`` compares each point's mean neighbour distance with the whole cloud's
+mean and std, the same problem, and its ``remove_radius_outlier`` takes one radius and collects every
+neighbour (dozens per point in the dense near field, where 10 sweeps overlap).
 
-Steps 1-4 are cheap and come first; step 5 judges only their survivors, and its neighbours are the
-survivors of steps 1-3 inside the range grown by the largest radius (so points at the grid's border keep
+Steps 1-5 are cheap and come first; step 6 judges only their survivors, and its neighbours are the
+survivors of steps 1-4 inside the range grown by the largest radius (so points at the grid's border keep
 their outside neighbours). Steps 2-3 use that the transforms are rigid: the distance to a sweep's sensor
 is the distance to its origin in the keyframe frame, and only points within reach of the ego box (the
 farthest box corner from that sensor) are carried into the sweep's ego frame.
@@ -68,7 +74,7 @@ from tacocc.geometry import invert_transform
 if TYPE_CHECKING:  # pipelines.lidar imports this module (its denoise wraps denoise_points)
     from pipelines.lidar import LidarConfig
 
-REASONS = ("non_finite", "too_close", "ego", "out_of_range", "outlier")
+REASONS = ("non_finite", "too_close", "ego", "below_ground", "out_of_range", "outlier")
 KEPT = 0  # reason code of a kept point; reason i + 1 is REASONS[i]
 OUTLIER_SEARCHES = ("spherical", "open3d")
 
@@ -184,11 +190,11 @@ def denoise_points(points: np.ndarray, cfg: LidarConfig, *, lidar_to_ego: np.nda
     compiled = lidar_kernels.AVAILABLE if compiled is None else compiled
     if compiled and cfg.outlier_search == "spherical":
         to_ego = np.stack([(calib[f] @ invert_transform(to_key[f]))[:3] for f in range(num_files)])
-        codes = tuple(1 + REASONS.index(why) for why in ("non_finite", "too_close", "ego", "out_of_range"))
+        codes = tuple(1 + REASONS.index(why) for why in ("non_finite", "too_close", "ego", "below_ground", "out_of_range"))
         reason, is_candidate = lidar_kernels.screen_points(
             pts, files, to_key[:, :3, 3], reach2, to_ego, lo, hi, cfg.min_range, lower, upper, lower - r_max,
-            upper + r_max, codes)
-        if cfg.outlier_min_neighbors > 0:
+            upper + r_max, codes, (cfg.ground_z, cfg.ghost_margin, cfg.ghost_slope))
+        if cfg.outlier_neighbors > 0:
             candidates = np.flatnonzero(is_candidate)
             decide = reason[candidates] == KEPT
             cx, cy, cz, dist = lidar_kernels.gather_candidates(pts, candidates)
@@ -220,9 +226,20 @@ def denoise_points(points: np.ndarray, cfg: LidarConfig, *, lidar_to_ego: np.nda
         ego = apply_transform(calib[f] @ invert_transform(to_key[f]), np.stack([x[rows], y[rows], z[rows]], axis=1))
         reason[rows[np.all((ego >= lo) & (ego <= hi), axis=1)]] = 1 + REASONS.index("ego")
 
+    # Mirror ghosts: below the road in the point's own sweep's ego frame (the same float64 arithmetic as
+    # the numba kernel, row by row of that frame)
+    left = np.flatnonzero(reason == KEPT)
+    for f in np.unique(files[left]):
+        rows = left[files[left] == f]
+        T = (calib[f] @ invert_transform(to_key[f]))[:3]
+        e = [T[r, 0] * x[rows] + T[r, 1] * y[rows] + T[r, 2] * z[rows] + T[r, 3] for r in range(3)]
+        rho = np.sqrt(e[0] * e[0] + e[1] * e[1])
+        low = e[2] < cfg.ground_z - (cfg.ghost_margin + cfg.ghost_slope * rho)
+        reason[rows[low]] = 1 + REASONS.index("below_ground")
+
     drop(~_in_box(x, y, z, lower, upper), "out_of_range")
 
-    if cfg.outlier_min_neighbors > 0:
+    if cfg.outlier_neighbors > 0:
         # Neighbour candidates: survivors of steps 1-3 inside the range grown by the largest radius.
         decide_all = reason == KEPT
         beyond = np.flatnonzero(reason == 1 + REASONS.index("out_of_range"))
@@ -281,8 +298,8 @@ def _in_box(x: np.ndarray, y: np.ndarray, z: np.ndarray, lower: np.ndarray, uppe
 
 
 def _radius(cfg: LidarConfig, d: np.ndarray) -> np.ndarray:
-    """The neighbour radius at range ``d``: ``max(outlier_radius, outlier_radius_per_m * d)``."""
-    return np.maximum(cfg.outlier_radius, cfg.outlier_radius_per_m * np.asarray(d, dtype=np.float64))
+    """The neighbour radius at range ``d``: ``max(outlier_radius, outlier_slope * d)``."""
+    return np.maximum(cfg.outlier_radius, cfg.outlier_slope * np.asarray(d, dtype=np.float64))
 
 
 # --- the "spherical" search -------------------------------------------------------------------------
@@ -290,13 +307,13 @@ def isolated_spherical(x: np.ndarray, y: np.ndarray, z: np.ndarray, dist: np.nda
                        cfg: LidarConfig, *, row_step: float = _ROW_STEP, window: int = _WINDOW,
                        compiled: Optional[bool] = None) -> np.ndarray:
     """(M,) coordinates of the candidates (float32 or float64 arrays), their ranges ``dist`` (M,) and which
-    of them to decide for (M,) bool -> (M,) bool: isolated, i.e. fewer than ``cfg.outlier_min_neighbors``
+    of them to decide for (M,) bool -> (M,) bool: isolated, i.e. fewer than ``cfg.outlier_neighbors``
     other candidates within ``r(d)``, distances taken in float64.
 
     Exact for any ``row_step`` > 0 and ``window`` >= 0 (speed knobs). Float32 coordinates are exact
     float32 values, so the window pass runs in float32 (with a margin that keeps it conservative).
     """
-    k = cfg.outlier_min_neighbors
+    k = cfg.outlier_neighbors
     m = len(x)
     out = np.zeros(m, bool)
     if not decide.any():
@@ -431,7 +448,7 @@ def _crowded(xyz: np.ndarray, dist: np.ndarray, k: int, cfg: LidarConfig) -> np.
     point's range band (edges grow by ``_BAND_RATIO``): two points in one cell are then within
     r(e) <= r(d) of each other.
     """
-    d0 = cfg.outlier_radius / cfg.outlier_radius_per_m if cfg.outlier_radius_per_m > 0 else np.inf
+    d0 = cfg.outlier_radius / cfg.outlier_slope if cfg.outlier_slope > 0 else np.inf
     band = np.floor(np.log(np.maximum(dist, d0) / d0) / np.log(_BAND_RATIO)) if np.isfinite(d0) else np.zeros(len(dist))
     side = 0.999 * _radius(cfg, d0 * _BAND_RATIO ** band) / np.sqrt(3.0)
     cells = np.concatenate([band[:, None], np.floor(xyz / side[:, None])], axis=1).astype(np.int64)
@@ -447,7 +464,7 @@ def _isolated_open3d(xyz: np.ndarray, dist: np.ndarray, decide: np.ndarray, cfg:
     """As ``isolated_spherical`` from (M, 3) candidates: the k-th nearest other candidate (open3d's exact
     kNN, float32, with the query itself among the k + 1 found) is farther than r(d) exactly when fewer
     than k others lie within r(d). Only points not already ``_crowded`` are queried."""
-    k = cfg.outlier_min_neighbors
+    k = cfg.outlier_neighbors
     out = np.zeros(len(xyz), bool)
     query = np.flatnonzero(decide)
     if len(query) == 0:

@@ -332,11 +332,11 @@ def sweep_into(T: np.ndarray, raw: np.ndarray, out: np.ndarray, intensity_scale:
 # --- denoise: the cheap tests (steps 1-4 of lidar_denoise) in one pass ---------------------------------
 @_jit
 def _screen(points, files, origin, reach2, to_ego, box_lo, box_hi, min_range2, lower, upper, grown_lower,
-            grown_upper, codes):
+            grown_upper, codes, ground_z, ghost_margin, ghost_slope):
     n = points.shape[0]
     reason = np.zeros(n, np.uint8)
     candidate = np.zeros(n, np.bool_)
-    non_finite, too_close, ego, out_of_range = codes[0], codes[1], codes[2], codes[3]
+    non_finite, too_close, ego, below_ground, out_of_range = codes[0], codes[1], codes[2], codes[3], codes[4]
     for i in range(n):
         x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
         if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
@@ -363,6 +363,13 @@ def _screen(points, files, origin, reach2, to_ego, box_lo, box_hi, min_range2, l
             if inside:
                 reason[i] = ego
                 continue
+        T = to_ego[f]
+        e0 = T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3]
+        e1 = T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3]
+        e2 = T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3]
+        if e2 < ground_z - (ghost_margin + ghost_slope * math.sqrt(e0 * e0 + e1 * e1)):
+            reason[i] = below_ground
+            continue
         if (x >= lower[0] and x < upper[0] and y >= lower[1] and y < upper[1] and z >= lower[2] and z < upper[2]):
             candidate[i] = True
             continue
@@ -375,20 +382,21 @@ def _screen(points, files, origin, reach2, to_ego, box_lo, box_hi, min_range2, l
 def screen_points(points: np.ndarray, files: np.ndarray, origin: np.ndarray, reach2: np.ndarray,
                   to_ego: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, min_range: float, lower: np.ndarray,
                   upper: np.ndarray, grown_lower: np.ndarray, grown_upper: np.ndarray,
-                  codes: Tuple[int, int, int, int]) -> Tuple[np.ndarray, np.ndarray]:
-    """Steps 1-4 of ``lidar_denoise.denoise_points`` in one pass over (N, >=3) ``points``: (N,) uint8
-    reasons (``codes``: non_finite, too_close, ego, out_of_range; 0 kept) and (N,) bool outlier-search
-    candidates (kept, or out of range but inside the grown box ``[grown_lower, grown_upper)``).
+                  codes: Tuple[int, int, int, int, int], ghost: Tuple[float, float, float]) -> Tuple[np.ndarray, np.ndarray]:
+    """Steps 1-5 of ``lidar_denoise.denoise_points`` in one pass over (N, >=3) ``points``: (N,) uint8
+    reasons (``codes``: non_finite, too_close, ego, below_ground, out_of_range; 0 kept) and (N,) bool
+    outlier-search candidates (kept, or out of range but inside the grown box ``[grown_lower, grown_upper)``).
 
     Per sweep f = ``files[i]``: ``origin[f]`` (3,) its sensor in the keyframe frame, ``reach2[f]`` the
-    squared reach of the ego box from it, ``to_ego[f]`` (3, 4) keyframe frame -> its ego frame; the same
-    float64 arithmetic as the numpy steps, in the same order.
+    squared reach of the ego box from it, ``to_ego[f]`` (3, 4) keyframe frame -> its ego frame;
+    ``ghost`` = (ground_z, ghost_margin, ghost_slope). The same float64 arithmetic as the numpy steps,
+    in the same order.
     """
     return _screen(points, np.ascontiguousarray(files, dtype=np.int64), np.ascontiguousarray(origin, dtype=np.float64),
                    np.ascontiguousarray(reach2, dtype=np.float64), np.ascontiguousarray(to_ego, dtype=np.float64),
                    *(np.ascontiguousarray(v, dtype=np.float64) for v in (box_lo, box_hi)), float(min_range) ** 2,
                    *(np.ascontiguousarray(v, dtype=np.float64) for v in (lower, upper, grown_lower, grown_upper)),
-                   np.asarray(codes, dtype=np.uint8))
+                   np.asarray(codes, dtype=np.uint8), *(float(v) for v in ghost))
 
 
 @_jit

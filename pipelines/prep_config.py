@@ -10,6 +10,7 @@ from tacocc.labelsets import LABELSETS
 
 from .cameras import CROP_MODES
 from .lidar import KITTI_EGO_BOX_MAX, KITTI_EGO_BOX_MIN, LidarConfig
+from .lidar_sensor import hdl64e
 from .sky import SkyMaskConfig
 
 
@@ -58,8 +59,8 @@ def kitti() -> PrepConfig:
     384 x 116 and cropped to 384 x 112 from the top; one velodyne scan (the SSC benchmark's input); the
     256 x 256 x 32 label grid."""
     grid = semantickitti_grid()
-    lidar = LidarConfig(nsweeps=1, point_columns=4, intensity_scale=255.0, pc_range=grid.pc_range,
-                        ego_box_min=KITTI_EGO_BOX_MIN, ego_box_max=KITTI_EGO_BOX_MAX)
+    lidar = LidarConfig(nsweeps=1, sensor=hdl64e(), point_columns=4, intensity_scale=255.0, pc_range=grid.pc_range,
+                        ego_box_min=KITTI_EGO_BOX_MIN, ego_box_max=KITTI_EGO_BOX_MAX, ground_z=KITTI_EGO_BOX_MIN[2])
     return PrepConfig(labelset="semantickitti", image_width=384, image_height=112, label_range=grid.pc_range,
                       label_voxel=grid.voxel_size, lidar=lidar)
 

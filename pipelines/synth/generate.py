@@ -11,8 +11,10 @@ Output, under ``out``:
     ground_truth/              what no real dataset has, for checking prep:
       cameras/<CHANNEL>/<image stem>_class.png  per-pixel class (255 = sky)
       cameras/<CHANNEL>/<image stem>_depth.png  uint16 z-depth in centimetres (0 = sky)
-      lidar/<pcd file name>.npy                 (N, 2) uint8 per point: flag (0 real, 1 injected noise,
-                                                2 ego body) and the class of the surface hit (255: none)
+      lidar/<pcd file name>.npy                 (N, 3) uint8 per point: flag (0 real, 1 injected noise,
+                                                2 ego body), the class of the surface hit (255: none) and
+                                                the effect that injected it (1 clutter, 2 mirror ghost;
+                                                pipelines/synth/lidar_effects.py)
       scenes.json                               per scene: lighting, weather, flavour, noise rate, ...
     synth_config.json          the config; written last, so its presence means the run finished
 
@@ -42,6 +44,7 @@ from .meshes import merge
 from .records import BoxRecord, MapRecord, SampleDataRecord, SampleRecord, SceneRecord
 from .scene_pool import LAYOUT_OUTPUTS, StageTimer, prepare_output, run_scenes
 from .rig import CAMERA_CHANNELS, LIDAR_CHANNEL, calibrations, lidar_ray_directions, lidar_to_ego, make_cameras
+from .lidar_effects import GHOST_RATE
 from .world import KEYFRAME_INTERVAL, SWEEP_INTERVAL, World, build_world
 
 BASE_TIMESTAMP = 1_600_000_000_000_000  # microseconds
@@ -152,10 +155,11 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
         rel = f"{folder}/{LIDAR_CHANNEL}/{name}"
         lidar_to_global = world.ego.pose(t) @ l2e
         with stage("lidar ray casting"):
-            sweep = cast_lidar(caster, lidar_to_global, dirs, ring, dynamic(t), world.noise_rate, cfg.ego_returns, rng)
+            sweep = cast_lidar(caster, lidar_to_global, dirs, ring, dynamic(t), world.noise_rate, cfg.ego_returns, rng,
+                               GHOST_RATE[world.weather])
         with stage("writing files"):
             write_bytes_atomic(paths.dataroot / rel, sweep.points.astype("<f4").tobytes())
-            npy_atomic(paths.truth / "lidar" / f"{name}.npy", np.stack([sweep.flags, sweep.cls], axis=1))
+            npy_atomic(paths.truth / "lidar" / f"{name}.npy", np.stack([sweep.flags, sweep.cls, sweep.effect], axis=1))
         et, er = ego_record(t)
         return SampleDataRecord(LIDAR_CHANNEL, ts(t), rel, key, et, er), sweep, lidar_to_global
 

@@ -16,8 +16,9 @@ Output, under ``out``:
     semantickitti_truth/sequences/XX/   what no real dataset has:
       image_2/NNNNNN_class.png          uint8 raw id per pixel (0 = sky: nothing hit)
       image_2/NNNNNN_depth.png          uint16 z-depth in centimetres (0 = sky)
-      velodyne/NNNNNN.npy               (N, 2) uint8 per point: flag (0 real, 1 injected spurious
-                                        return, 2 ego body) and the raw id of the surface hit (0: none)
+      velodyne/NNNNNN.npy               (N, 3) uint8 per point: flag (0 real, 1 injected spurious
+                                        return, 2 ego body), the raw id of the surface hit (0: none) and
+                                        the effect that injected it (1 clutter, 2 mirror ghost)
       voxels/NNNNNN.{label,invalid,occluded}   test sequences only: the labels the benchmark withholds
       truth.json                        flavour, lighting, weather, noise rate, ego speed, per labelled
                                         frame the count of voxels per raw id
@@ -46,6 +47,7 @@ from .generate import imwrite_atomic, npy_atomic
 from .kitti_config import SCAN_INTERVAL, SCANS_PER_FRAME, KittiSynthConfig, scan_name, sequence_name
 from .kitti_rig import KittiPoses, calib_matrices, camera2, hdl64_ray_directions
 from . import meshes as M
+from .lidar_effects import GHOST_RATE
 from .kitti_world import NUSCENES_TO_RAW, TRAFFIC_SIGN, TRUNK, POLE, kitti_world
 from .scene_pool import LAYOUT_OUTPUTS, StageTimer, prepare_output, run_scenes
 from .world import build_world
@@ -93,13 +95,13 @@ def generate_sequence(cfg: KittiSynthConfig, index: int, out: Path, threads: int
         V = poses.velodyne_to_world(t)
         dyn = kw.dynamic(t)
         with stage("lidar ray casting"):
-            scan = cast_hdl64(caster, V, dirs, ring, dyn, world.noise_rate, cfg.ego_returns, rng)
+            scan = cast_hdl64(caster, V, dirs, ring, dyn, world.noise_rate, cfg.ego_returns, rng, GHOST_RATE[world.weather])
         with stage("camera rendering"):
             image = render_camera(caster, cam, world.ego.pose(t) @ cam.sensor_to_ego, rays, dyn, world.lighting,
                                   world.sun_direction, rng, world.sky)
         with stage("writing files"):
             write_bytes_atomic(root / "velodyne" / f"{name}.bin", scan.points.astype("<f4").tobytes())
-            npy_atomic(truth_root / "velodyne" / f"{name}.npy", np.stack([scan.flags, scan.raw], axis=1))
+            npy_atomic(truth_root / "velodyne" / f"{name}.npy", np.stack([scan.flags, scan.raw, scan.effect], axis=1))
             imwrite_atomic(root / "image_2" / f"{name}.png", image.rgb[:, :, ::-1])
             cls = np.where(image.cls == 255, 0, image.cls).astype(np.uint8)  # raw 0 'unlabeled' for the sky
             imwrite_atomic(truth_root / "image_2" / f"{name}_class.png", cls)

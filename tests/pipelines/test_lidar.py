@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -191,7 +192,8 @@ def test_ego_box_in_each_sweeps_own_ego_frame():
     ]
     res = denoise_points(_cloud(_ego_to_lidar(p_ego)), NO_OUTLIERS, lidar_to_ego=LIDAR_TO_EGO)
     np.testing.assert_array_equal(res.reason, [CODE["ego"], CODE["ego"], 0, 0, 0, CODE["ego"], 0])
-    assert res.counts == {"non_finite": 0, "too_close": 0, "ego": 3, "out_of_range": 0, "outlier": 0, "kept": 4}
+    assert res.counts == {"non_finite": 0, "too_close": 0, "ego": 3, "below_ground": 0, "out_of_range": 0, "outlier": 0,
+                          "kept": 4}
 
     # A roof return of a sweep taken 5 m earlier lies 5 m behind the keyframe's car (lidar y is forward):
     # it is the ego's when it comes from that sweep, and a real point when it comes from the keyframe.
@@ -214,7 +216,9 @@ def test_non_finite_too_close_and_out_of_range_at_the_exact_boundary():
         (10.05, 10.05, float(np.nextafter(np.float32(3.0), np.float32(0.0)))), (10.05, 10.05, 3.0),
         (10.05, 10.05, -5.01),
     ]
-    res = denoise_points(_cloud(xyz), NO_OUTLIERS, lidar_to_ego=LIDAR_TO_EGO)
+    # the last point, 3.2 m below the road at 14 m, is also a mirror ghost: the range's bounds are what is
+    # tested here, so the ghost rule is set aside
+    res = denoise_points(_cloud(xyz), replace(NO_OUTLIERS, ghost_margin=100.0), lidar_to_ego=LIDAR_TO_EGO)
     nf, tc, oor = CODE["non_finite"], CODE["too_close"], CODE["out_of_range"]
     np.testing.assert_array_equal(res.reason, [nf, nf, tc, 0, 0, oor, 0, 0, oor, 0, oor, oor])
     np.testing.assert_array_equal(res.keep, res.reason == 0)
@@ -248,7 +252,7 @@ def test_outliers_count_neighbours_just_outside_the_grid(search):
     # r(14.1 m) = 0.25 m. Inside the top of the range (z < 3 m), a point whose two neighbours lie just above
     # it is kept; the same trio with the neighbours 2 m above the range leaves it isolated. The outside
     # points themselves are out_of_range, never outliers.
-    cfg = LidarConfig(outlier_search=search)
+    cfg = LidarConfig(outlier_search=search, outlier_min_neighbors=2, outlier_radius=0.03, outlier_radius_per_m=0.018)
     trio = [(10.0, 10.0, 2.95), (10.0, 10.05, 3.05), (10.05, 10.0, 3.1)]
     lifted = [(-10.0, 10.0, 2.95), (-10.0, 10.05, 5.05), (-10.05, 10.0, 5.1)]
     res = denoise_points(_cloud(trio + lifted), cfg, lidar_to_ego=FAR_EGO)
