@@ -86,8 +86,28 @@ def open_nuscenes(dataroot: Path, version: str):
         raise DataError(table_root, "no such nuScenes version folder (check --dataroot and --version)")
     try:
         return NuScenes(version=version, dataroot=str(dataroot), verbose=False)
-    except (AssertionError, FileNotFoundError, KeyError, json.JSONDecodeError) as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        # the devkit's message has the position but not the file: find the table that does not parse
+        bad = _unparsable_table(table_root)
+        if bad is not None:
+            raise DataError(bad[0], f"not valid JSON: {bad[1]} (a truncated or damaged table file)") from None
         raise DataError(table_root, f"nuscenes-devkit could not load the tables ({type(exc).__name__}: {exc})") from None
+    except (AssertionError, FileNotFoundError, KeyError) as exc:
+        raise DataError(table_root, f"nuscenes-devkit could not load the tables ({type(exc).__name__}: {exc})") from None
+
+
+def _unparsable_table(table_root: Path):
+    """(path, reason) of the first ``*.json`` table under ``table_root`` that does not parse, or None.
+    Only called after a failure, so the tables are parsed a second time only then."""
+    for path in sorted(Path(table_root).glob("*.json")):
+        try:
+            with open(path, "rb") as f:
+                json.load(f)
+        except json.JSONDecodeError as exc:
+            return path, f"{exc.msg} at line {exc.lineno}, column {exc.colno}"
+        except UnicodeDecodeError as exc:
+            return path, f"not UTF-8 text ({exc.reason} at byte {exc.start})"
+    return None
 
 
 def _sweep_ref(nusc, sd: dict) -> SweepRef:

@@ -206,6 +206,9 @@ CASES = {
     "truncated pcd": lambda root, f: _replace(root / "nuscenes" / _keyframe(f, "LIDAR_TOP")["filename"],
                                               (root / "nuscenes" / _keyframe(f, "LIDAR_TOP")["filename"]).read_bytes()[:-7]),
     "four-column pcd": lambda root, f: _replace(root / "nuscenes" / _keyframe(f, "LIDAR_TOP")["filename"], np.zeros((33, 4), "<f4").tobytes()),
+    # the trap the devkit falls into: the real points with 4 columns, as many that the size divides by 20
+    "four-column aligned pcd": lambda root, f: _replace(root / "nuscenes" / _keyframe(f, "LIDAR_TOP")["filename"],
+                                                        _four_columns(root / "nuscenes" / _keyframe(f, "LIDAR_TOP")["filename"])),
     "corrupt jpeg": lambda root, f: _replace(root / "nuscenes" / _keyframe(f, "CAM_BACK")["filename"], b"\xff\xd8 not really a jpeg"),
     "missing jpeg": lambda root, f: (root / "nuscenes" / _keyframe(f, "CAM_FRONT_LEFT")["filename"]).unlink(),
     "missing label": lambda root, f: label_path(root / "occupancy", _keyframe(f, "LIDAR_TOP")["filename"]).unlink(),
@@ -215,9 +218,31 @@ CASES = {
 }
 EXPECTED = {
     "missing pcd": "lidar file is missing", "truncated pcd": "not a multiple of 20", "four-column pcd": "not a multiple of 20",
+    "four-column aligned pcd": "or not 5 columns",
     "corrupt jpeg": "corrupt or unreadable image", "missing jpeg": "image file not found", "missing label": "label file not found",
     "malformed label": "cannot read label file", "label outside grid": "outside the grid",
 }
+
+
+def _four_columns(path: Path) -> bytes:
+    points = np.fromfile(path, dtype="<f4").reshape(-1, 5)[:, :4]
+    points = points[: len(points) // 5 * 5]  # 16 bytes a point, 5 points a multiple of 20 bytes
+    assert points.nbytes % 20 == 0 and len(points) > 1000
+    return points.astype("<f4").tobytes()
+
+
+def test_truncated_table_is_named(synth_dir, tmp_path, capsys):
+    """A table the devkit cannot parse stops the run with one line naming the file (the devkit's own
+    error names only a position)."""
+    root = _broken_copy(synth_dir, tmp_path)
+    table = root / "nuscenes" / "v1.0-trainval" / "sample_data.json"
+    _replace(table, table.read_bytes()[: table.stat().st_size // 2])
+    args = ["nuscenes", "--dataroot", str(root / "nuscenes"), "--occ-root", str(root / "occupancy"), "--quiet",
+            "--out", str(tmp_path / "out")]
+    assert run_cli(args) == 1
+    err = capsys.readouterr().err.strip().splitlines()[0]
+    assert err.startswith(f"tacocc-prep nuscenes: error: {table}: not valid JSON"), err
+    assert "truncated or damaged" in err
 
 
 def _replace_label(path: Path, rows: np.ndarray) -> None:
