@@ -1,114 +1,60 @@
-"""Benchmark: `tacocc-prep nuscenes` keyframes/s against the floor of only reading the same inputs
-(the keyframe's and its sweeps' .pcd.bin files, and decoding its six JPEGs), in the same run.
-Issue target: within 2x of the floor on 2 cores.
+"""Benchmark: `tacocc-prep nuscenes` per keyframe, stage by stage, and keyframes/s per worker, for the
+code of a git ref ("before", default ``main``) and the working tree ("after"), in the same run, at the
+``tiny`` and ``paper`` presets.
 
-The baseline rows run the same prep with the lidar loops in numpy (``TACOCC_NUMBA=0``: the previous
-implementation; the same decisions, so the same cache bytes, which is checked), interleaved with ours.
+    python benchmarks/bench_prep.py [--data DIR] [--image-size 1600x900] [--presets tiny paper]
+                                    [--before main] [--repeat 3]
+    # DIR: a `tacocc-prep synth` output; default: generate one with nuScenes-sized cameras (1600x900),
+    # 2 scenes x 8 keyframes, 9 sweeps each
 
-    python benchmarks/bench_prep.py [--data DIR] [--image-size 1600x900] [--workers 1 2] [--no-baseline]
-                                    [--repeat 3] [--preset tiny] [--long-copies 4]
-    # DIR: a `tacocc-prep synth` output; default: generate one with nuScenes-sized cameras (1600x900:
-    # the floor then decodes what a real keyframe's floor decodes; at 400x225 it is 16x smaller)
+Each measurement runs in a fresh process (one worker: one core, OpenCV and BLAS single-threaded, freed
+memory kept for reuse as prep's workers do): the before-ref's code is exported with ``git archive``
+into a temporary folder and put first on that process's path, the same stage code times both. Both
+read the same keyframes (the files in the page cache, warmed first); every measurement runs
+``--repeat`` times with before and after alternating, and the fastest run counts (the machines here
+are shared: a neighbour's burst slows a run, never speeds one up).
 
-The floor is measured in one process and in two (the JPEGs and files split between them), so that the
-2-worker prep row has a 2-core floor to compare with. Every process here keeps freed memory for reuse
-(``pipelines/malloc.py``), as prep's workers do (``benchmarks/bench_malloc.py`` measures what that
-saves). Each row runs ``--repeat`` times, interleaved, and its fastest run counts. The "at scale" rows
-leave the pool's start-up out (2-3 s: spawning, imports, numba's cache, OpenCV's colour tables), which a
-real dataset spreads over hours: the keyframes a run over ``--long-copies`` copies of them adds over the
-plain run, per second added.
+Stages (ms per keyframe): reading and aggregating the 10 lidar files, denoising, voxelizing, decoding
+the six JPEGs, resizing, the sky masks (with their evidence, where the code has it: the horizon, the
+lidar returns projected, the exposure of the six cameras), the JPEG encodes, the labels. "prep, one
+worker" is the whole `run_prep` of all keyframes in one process, shard writing included, as keyframes/s.
+Prep is compute-bound: it is judged per stage, not against a read-and-decode floor.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
+import json
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from collections import defaultdict
-from dataclasses import replace
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 
-@contextlib.contextmanager
-def numpy_loops(on: bool):
-    """The lidar stages' numpy twins instead of the numba loops, here and in spawned workers."""
-    from pipelines import lidar_kernels
+# --- the measurement, run in a child process against whichever `pipelines` is first on the path ----
+def _stage_pass(tasks, cfg) -> dict:
+    """Seconds per stage over ``tasks``, stage by stage on one core."""
+    import numpy as np
 
-    before, env = lidar_kernels.AVAILABLE, os.environ.get("TACOCC_NUMBA")
-    if on:
-        lidar_kernels.AVAILABLE = False
-        os.environ["TACOCC_NUMBA"] = "0"
-    try:
-        yield
-    finally:
-        lidar_kernels.AVAILABLE = before
-        if env is None:
-            os.environ.pop("TACOCC_NUMBA", None)
-        else:
-            os.environ["TACOCC_NUMBA"] = env
-
-
-def floor_pass(tasks) -> float:
-    from pipelines.lidar import read_pcd_bin
-
-    t0 = time.perf_counter()
-    for t in tasks:
-        for s in t.sweeps:
-            read_pcd_bin(s.path)
-        for c in t.cameras:
-            cv2.imread(c.path, cv2.IMREAD_COLOR)
-    return time.perf_counter() - t0
-
-
-def _floor_part(paths) -> None:
-    from pipelines.lidar import read_pcd_bin
-
-    for kind, path in paths:
-        read_pcd_bin(path) if kind == "lidar" else cv2.imread(path, cv2.IMREAD_COLOR)
-
-
-def _floor_ready(barrier) -> None:
-    from pipelines.malloc import reuse_freed_memory
-
-    reuse_freed_memory()  # as prep's workers
-    _floor_part([])  # imports done
-    barrier.wait()
-
-
-def floor_pass_2(tasks) -> float:
-    """The same reads and decodes split over two processes. The clock starts once both workers have
-    started and imported what they use (``Pool()`` returns before that: timing from there would count
-    their start-up as reading)."""
-    import multiprocessing as mp
-
-    paths = [("lidar", s.path) for t in tasks for s in t.sweeps] + [("jpeg", c.path) for t in tasks for c in t.cameras]
-    ctx = mp.get_context("spawn")
-    barrier = ctx.Barrier(3)
-    with ctx.Pool(2, initializer=_floor_ready, initargs=(barrier,)) as pool:
-        barrier.wait()
-        t0 = time.perf_counter()
-        pool.map(_floor_part, [paths[0::2], paths[1::2]], chunksize=1)
-        return time.perf_counter() - t0
-
-
-def stage_pass(tasks, cfg) -> dict:
-    """Seconds per stage of `process_sample`, run stage by stage on one core."""
     from pipelines.cameras import ImageGeometry, camera_matrices, decode_factor, read_image, resize_image
     from pipelines.lidar import aggregate_refs, denoise, voxelize
     from pipelines.sky import sky_mask
-    from tacocc.cache.codec import encode_jpeg
+    from tacocc.cache.codec import encode_jpeg, encode_mask
     from tacocc.grid import GridSpec
     from tacocc.occupancy import load_occupancy
     from tacocc.targets import target_counts
 
+    try:  # the evidence the sky mask takes, where this code has it
+        from pipelines.sky import sky_masks
+        from pipelines.sky_evidence import prep_evidence
+    except ImportError:
+        sky_masks = None
     sec = defaultdict(float)
     grid = GridSpec(tuple(cfg.label_range), tuple(cfg.label_voxel))
     for t in tasks:
@@ -117,158 +63,157 @@ def stage_pass(tasks, cfg) -> dict:
         t1 = time.perf_counter()
         keep = denoise(agg, cfg.lidar).keep
         t2 = time.perf_counter()
-        voxelize(agg.points[keep], cfg.lidar)
+        points = np.take(agg.points, np.flatnonzero(keep), axis=0)
+        voxelize(points, cfg.lidar)
         t3 = time.perf_counter()
         sec["lidar: read + aggregate"] += t1 - t0
-        sec[f"lidar: denoise ({cfg.lidar.outlier_search})"] += t2 - t1
+        sec["lidar: denoise"] += t2 - t1
         sec["lidar: voxelize"] += t3 - t2
+        smalls, mats = [], []
         for c in t.cameras:
             a = time.perf_counter()
             r = decode_factor(c.width, c.height, cfg.image_width, cfg.image_height)
-            rgb = read_image(c.path, t.token, r)  # as process_sample: at 1/r scale when that still covers the target
+            rgb = read_image(c.path, t.token, r)
             b = time.perf_counter()
             small, geo = resize_image(rgb, (cfg.image_width, cfg.image_height), cfg.crop)
-            camera_matrices(c, t.keyframe, ImageGeometry(geo.scale / r, geo.crop_top), (rgb.shape[1] * r, rgb.shape[0] * r))
-            cc = time.perf_counter()
-            sky_mask(small, cfg.sky)
+            mats.append(camera_matrices(c, t.keyframe, ImageGeometry(geo.scale / r, geo.crop_top),
+                                        (rgb.shape[1] * r, rgb.shape[0] * r)))
+            smalls.append(small)
             d = time.perf_counter()
-            encode_jpeg(small, cfg.jpeg_quality)
-            e = time.perf_counter()
-            sec["cameras: decode (at 1/r scale)"] += b - a
-            sec["cameras: resize"] += cc - b
-            sec["cameras: sky mask"] += d - cc
-            sec["cameras: encode"] += e - d
+            sec["cameras: decode"] += b - a
+            sec["cameras: resize + matrices"] += d - b
         a = time.perf_counter()
-        labels = load_occupancy(t.label_path, grid)
-        target_counts(labels)
+        if sky_masks is not None:  # as process_sample calls it
+            ev = prep_evidence(points, [m[0] for m in mats], [m[1] for m in mats], t.keyframe.sensor_to_ego,
+                               cfg.lidar.ground_z, cfg.image_width, cfg.image_height)
+            for m in sky_masks(smalls, cfg.sky, horizon_rows=[e[0] for e in ev], lidar_pixels=[e[1] for e in ev]):
+                encode_mask(m)
+        else:
+            for small in smalls:
+                encode_mask(sky_mask(small, cfg.sky))
+        b = time.perf_counter()
+        for small in smalls:
+            encode_jpeg(small, cfg.jpeg_quality)
+        c = time.perf_counter()
+        sec["cameras: sky masks (+ evidence)"] += b - a
+        sec["cameras: encode"] += c - b
+        a = time.perf_counter()
+        target_counts(load_occupancy(t.label_path, grid))
         sec["labels + tags"] += time.perf_counter() - a
-    from pipelines.prep import process_sample
-    from tacocc.cache.shards import write_shard
-
-    rows = [process_sample(t, cfg) for t in tasks]
-    out = Path(tempfile.mkdtemp(prefix="bench_prep_write_"))
-    a = time.perf_counter()
-    for i in range(0, len(rows), cfg.samples_per_shard):
-        write_shard(out, i, rows[i: i + cfg.samples_per_shard], [], cfg.row_group_size)
-    sec["write shards (Arrow, zstd, sha256)"] += time.perf_counter() - a
-    shutil.rmtree(out, ignore_errors=True)
     return sec
 
 
-def _shard_bytes(out: Path) -> dict:
-    return {p.name: p.read_bytes() for p in sorted(out.rglob("*.parquet"))}
+def child(args) -> None:
+    """Measure once and print a JSON line: {"stages": {name: ms per keyframe}, "prep": keyframes/s}."""
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    import cv2
+
+    cv2.setNumThreads(1)
+    from dataclasses import replace
+
+    from pipelines.malloc import reuse_freed_memory
+    from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
+    from pipelines.prep import process_sample, run_prep
+    from pipelines.prep_config import PRESETS
+
+    reuse_freed_memory()
+    cfg = replace(PRESETS[args.preset](), samples_per_shard=4)
+    dataroot = args.data / "nuscenes"
+    nusc = open_nuscenes(dataroot, "v1.0-trainval")
+    tasks = build_tasks(nusc, read_splits(dataroot, "v1.0-trainval"), None, args.data / "occupancy", cfg.lidar.nsweeps)
+    process_sample(tasks[0], cfg)  # numba's loops loaded (compiled on a first run) before any clock
+    _stage_pass(tasks[:1], cfg)
+    sec = _stage_pass(tasks, cfg)
+    out = Path(tempfile.mkdtemp(prefix="bench_prep_"))
+    t0 = time.perf_counter()
+    run_prep(tasks, cfg, out / "cache", {"bench": True}, workers=1, show_progress=False)
+    seconds = time.perf_counter() - t0
+    shutil.rmtree(out, ignore_errors=True)
+    n = len(tasks)
+    print(json.dumps({"stages": {k: 1e3 * v / n for k, v in sec.items()}, "prep": n / seconds, "keyframes": n}))
+
+
+# --- the driver ------------------------------------------------------------------------------------
+def _export(ref: str, into: Path) -> Path:
+    """The ref's ``tacocc`` and ``pipelines`` packages, exported into ``into``."""
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", ref, "tacocc", "pipelines"], check=True,
+                             capture_output=True).stdout
+    into.mkdir(parents=True)
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+    return into
+
+
+def _measure(path_first: Path, data: Path, preset: str) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(path_first), OPENBLAS_NUM_THREADS="1")
+    res = subprocess.run([sys.executable, __file__, "--child", "--data", str(data), "--presets", preset],
+                         env=env, capture_output=True, text=True, cwd=str(path_first))
+    if res.returncode != 0:
+        raise SystemExit(f"measurement in {path_first} failed:\n{res.stderr[-3000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=None)
-    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog=__doc__.split("\n\n", 1)[1])
+    ap.add_argument("--data", type=Path, default=None, help="a tacocc-prep synth output (default: generate one)")
     ap.add_argument("--image-size", default="1600x900", help="camera size of the generated world (WxH)")
-    ap.add_argument("--no-baseline", action="store_true", help="skip the rows with the lidar loops in numpy")
-    ap.add_argument("--repeat", type=int, default=3, help="runs of every row, interleaved; the fastest counts")
-    ap.add_argument("--preset", choices=["tiny", "paper"], default="tiny", help="prep preset (paper: 1600x896 images)")
-    ap.add_argument("--long-copies", type=int, default=4,
-                    help="the at-scale rows' long run: the keyframes this many times over (default 4)")
+    ap.add_argument("--presets", nargs="+", choices=["tiny", "paper"], default=["tiny", "paper"])
+    ap.add_argument("--before", default="main", help="git ref of the code to compare with")
+    ap.add_argument("--repeat", type=int, default=3, help="runs of each measurement; the fastest counts")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
-    from pipelines.prep import run_prep
-    from pipelines.prep_config import PRESETS
+    if args.child:
+        args.preset = args.presets[0]
+        return child(args)
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_prep_"))
-    data = args.data
-    if data is None:
-        from pipelines.synth.config import SynthConfig
-        from pipelines.synth.generate import generate
+    try:
+        data = args.data
+        if data is None:
+            sys.path.insert(0, str(REPO))
+            from pipelines.synth.config import SynthConfig
+            from pipelines.synth.generate import generate
 
-        data = tmp / "synth"
-        w, h = (int(v) for v in args.image_size.lower().split("x"))
-        generate(SynthConfig(scenes=2, frames=8, sweeps=9, workers=2, image_width=w, image_height=h), data, show_progress=False)
-    cfg = replace(PRESETS[args.preset](), samples_per_shard=4)  # 4 shards of 16 keyframes: work for 2 workers
-    dataroot, occ = data / "nuscenes", data / "occupancy"
-    nusc = open_nuscenes(dataroot, "v1.0-trainval")
-    tasks = build_tasks(nusc, read_splits(dataroot, "v1.0-trainval"), None, occ, cfg.lidar.nsweeps)
-    n = len(tasks)
-    from pipelines.malloc import reuse_freed_memory
-
-    reuse_freed_memory()  # this process runs the floor and the 1-worker prep: both as prep's workers
-    floor_pass(tasks)  # warm the page cache so both passes read from memory
-    from pipelines.prep import process_sample
-
-    process_sample(tasks[0], cfg)  # numba's compiled loops loaded (or compiled, on a first run) before any clock
-    # Every row runs --repeat times, the rows interleaved, and keeps its fastest run: the machines here
-    # are shared, and a neighbour's burst slows one run, never speeds one up.
-    best: dict = {}
-
-    def keep_best(name: str, seconds: float) -> None:
-        best[name] = min(best.get(name, float("inf")), seconds)
-
-    def time_prep(subset, c, w: int, numba: bool = True):
-        out = tmp / f"cache_{w}"
-        with numpy_loops(not numba):
-            t0 = time.perf_counter()
-            run_prep(subset, c, out, {"bench": True}, workers=w, show_progress=False)
-            seconds = time.perf_counter() - t0
-        written = _shard_bytes(out)
-        shutil.rmtree(out)
-        return seconds, written
-
-    # A longer run for the at-scale rows: the same keyframes again under other tokens (the files are
-    # read again, from the page cache like the floor's). The keyframes it adds over the short run, per
-    # second added, leave the pool's start-up out.
-    long_tasks = tasks + [replace(t, token=f"{t.token}-copy{i}") for i in range(1, args.long_copies) for t in tasks]
-    for _ in range(args.repeat):
-        keep_best("floor: read lidar files + decode JPEGs", floor_pass(tasks))
-        keep_best("floor, split over 2 processes", floor_pass_2(tasks))
-        for w in args.workers:
-            seconds, ours = time_prep(tasks, cfg, w)
-            keep_best(f"tacocc-prep nuscenes, {w} worker(s)", seconds)
-            if w > 1:
-                keep_best(f"long: {w}", time_prep(long_tasks, cfg, w)[0])
-            if not args.no_baseline:  # the baseline, on the same warm machine
-                seconds, theirs = time_prep(tasks, cfg, w, numba=False)
-                keep_best(f"tacocc-prep nuscenes, {w} worker(s), baseline: lidar loops in numpy", seconds)
-                if w > 1:
-                    keep_best(f"long: {w} numpy", time_prep(long_tasks, cfg, w, numba=False)[0])
-                if theirs != ours:
-                    raise SystemExit("the baseline wrote different shard bytes")
-    floor, floor2 = best["floor: read lidar files + decode JPEGs"], best["floor, split over 2 processes"]
-    rows = [(k, n / v) for k, v in best.items() if not k.startswith("long")]
-    # At scale the pool's start-up (spawning, imports, numba's cache, OpenCV's tables) is spread over
-    # hours: the keyframes the long run adds over the short one, divided by the time it adds. One worker
-    # runs in this process and has no start-up to leave out.
-    added = len(long_tasks) - n
-    rows += [(f"tacocc-prep nuscenes, {w} workers, at scale (start-up left out)",
-              added / max(best[f"long: {w}"] - best[f"tacocc-prep nuscenes, {w} worker(s)"], 1e-9))
-             for w in args.workers if w > 1]
-    if not args.no_baseline:
-        rows += [(f"tacocc-prep nuscenes, {w} workers, at scale, baseline: lidar loops in numpy",
-                  added / max(best[f"long: {w} numpy"]
-                              - best[f"tacocc-prep nuscenes, {w} worker(s), baseline: lidar loops in numpy"], 1e-9))
-                 for w in args.workers if w > 1]
-    def fastest_stages(c) -> dict:
-        runs = [stage_pass(tasks, c) for _ in range(args.repeat)]
-        return {k: min(r[k] for r in runs) for k in runs[0]}
-
-    stages = fastest_stages(cfg)
-    with numpy_loops(True):
-        base_stages = {} if args.no_baseline else fastest_stages(cfg)
-    size = "x".join(str(v) for v in cv2.imread(tasks[0].cameras[0].path).shape[1::-1])
-    print(f"\nprep on {n} synthetic keyframes (10 lidar files, 6 cameras at {size} each -> {cfg.image_width}x{cfg.image_height}, preset {args.preset}), "
-          f"{os.cpu_count()} cpus, "
-          f"fastest of {args.repeat} runs")
-    print(f"{'':<86}{'keyframes/s':>14}{'x floor':>9}{'x 2-process floor':>19}")
-    for name, rate in rows:
-        print(f"{name:<86}{rate:>14.2f}{n / floor / rate:>9.1f}{n / floor2 / rate:>19.1f}")
-    if not args.no_baseline:
-        print("(the baseline's shards are byte-identical to ours)")
-    total = sum(stages.values())
-    print("\nwhere one worker's time goes:")
-    for k, v in sorted(stages.items(), key=lambda kv: -kv[1]):
-        print(f"  {k:<34}{1000 * v / n:>8.1f} ms/keyframe  {100 * v / total:>4.0f}%")
-    for k, v in base_stages.items():
-        if k.startswith("lidar: denoise") or k.startswith("lidar: voxelize"):
-            print(f"  {'baseline: ' + k:<34}{1000 * v / n:>8.1f} ms/keyframe  (the same pass, lidar loops in numpy)")
-    shutil.rmtree(tmp, ignore_errors=True)
+            data = tmp / "synth"
+            w, h = (int(v) for v in args.image_size.lower().split("x"))
+            generate(SynthConfig(scenes=2, frames=8, sweeps=9, workers=2, image_width=w, image_height=h), data,
+                     show_progress=False)
+        before = _export(args.before, tmp / "before")
+        sides = [(f"before ({args.before})", before), ("after (this tree)", REPO)]
+        for f in data.rglob("*"):  # the page cache warm for both
+            if f.is_file():
+                f.read_bytes()
+        best = {}
+        for _ in range(args.repeat):
+            for preset in args.presets:
+                for name, root in sides:
+                    m = _measure(root, data, preset)
+                    key = (preset, name)
+                    if key not in best:
+                        best[key] = m
+                    else:  # the fastest of each number
+                        old = best[key]
+                        old["prep"] = max(old["prep"], m["prep"])
+                        old["stages"] = {k: min(v, m["stages"].get(k, v)) for k, v in old["stages"].items()}
+        cams = next(iter(best.values()))["keyframes"]
+        print(f"\nprep per keyframe on {cams} synthetic keyframes (10 lidar files, 6 cameras at {args.image_size}), "
+              f"one worker, {os.cpu_count()} cpus (shared machine), fastest of {args.repeat}")
+        for preset in args.presets:
+            b, a = best[(preset, sides[0][0])], best[(preset, sides[1][0])]
+            print(f"\npreset {preset}:\n")
+            print(f"| ms per keyframe | {sides[0][0]} | {sides[1][0]} | after / before |")
+            print("|---|---|---|---|")
+            total_b = total_a = 0.0
+            for k in a["stages"]:
+                vb, va = b["stages"].get(k, float("nan")), a["stages"][k]
+                total_b += vb
+                total_a += va
+                print(f"| {k} | {vb:.1f} | {va:.1f} | {va / vb:.2f} |")
+            print(f"| sum of the stages | {total_b:.1f} | {total_a:.1f} | {total_a / total_b:.2f} |")
+            print(f"| **prep, one worker (keyframes/s, shards written)** | {b['prep']:.2f} | {a['prep']:.2f} | "
+                  f"{a['prep'] / b['prep']:.2f} |")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":

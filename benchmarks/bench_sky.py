@@ -70,7 +70,7 @@ def synthetic_items(root: Path) -> List[Item]:
     from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
     from pipelines.prep_config import tiny
     from pipelines.sky import keyframe_exposure
-    from pipelines.sky_evidence import camera_evidence
+    from pipelines.sky_evidence import prep_evidence
 
     dataroot = root / "nuscenes"
     nusc = open_nuscenes(dataroot, "v1.0-trainval")
@@ -84,10 +84,11 @@ def synthetic_items(root: Path) -> List[Item]:
         scene = scenes[task.scene_name]
         images = [np.ascontiguousarray(read_image(cam.path, task.token)) for cam in task.cameras]
         kind = keyframe_exposure(images)
-        for cam, rgb in zip(task.cameras, images):
-            H, W = rgb.shape[:2]
-            K, l2c, _ = camera_matrices(cam, task.keyframe, ImageGeometry(1.0, 0), (W, H))
-            horizon, pixels = camera_evidence(points, K, l2c, task.keyframe.sensor_to_ego, W, H)
+        H, W = images[0].shape[:2]
+        mats = [camera_matrices(cam, task.keyframe, ImageGeometry(1.0, 0), (W, H)) for cam in task.cameras]
+        evidence = prep_evidence(points, [m[0] for m in mats], [m[1] for m in mats], task.keyframe.sensor_to_ego,
+                                 lidar.ground_z, W, H)
+        for cam, rgb, (horizon, pixels) in zip(task.cameras, images, evidence):
             stem = Path(cam.path).stem
             cls = cv2.imread(str(root / "ground_truth" / "cameras" / cam.channel / f"{stem}_class.png"),
                              cv2.IMREAD_UNCHANGED)
@@ -128,9 +129,10 @@ def kitti_rings(points: np.ndarray) -> np.ndarray:
 
 
 def real_items(real: Path) -> List[Item]:
-    from pipelines.sky_evidence import camera_evidence, lidar_pixels
+    from pipelines.prep_config import kitti as kitti_preset
+    from pipelines.sky_evidence import prep_evidence
     from tacocc import semantickitti as kitti
-    from tacocc.geometry import invert_transform, lidar_to_image_matrix
+    from tacocc.geometry import invert_transform
 
     labels = json.loads(LABELS.read_text())
     items = []
@@ -157,10 +159,10 @@ def real_items(real: Path) -> List[Item]:
                 T = invert_transform(velo[frame]) @ velo[0]
                 xyz = xyz @ T[:3, :3].T + T[:3, 3]
             H, W = rgb.shape[:2]
-            horizon, pixels = camera_evidence(xyz, K, l2c, np.eye(4), W, H)  # the velodyne frame is level
+            ground = kitti_preset().lidar.ground_z  # the points prep passes to the sky mask
+            horizon, pixels = prep_evidence(xyz, [K], [l2c], np.eye(4), ground, W, H)[0]
             rings = kitti_rings(scan)
-            l2i = lidar_to_image_matrix(K, l2c)
-            halves = [lidar_pixels(xyz[rings % 2 == r], l2i, W, H) for r in (0, 1)]
+            halves = [prep_evidence(xyz[rings % 2 == r], [K], [l2c], np.eye(4), ground, W, H)[0][1] for r in (0, 1)]
             item = Item("KITTI", rel, rgb, truth, ignore, {"horizon_rows": horizon, "lidar_pixels": pixels},
                         [(halves[1], halves[0]), (halves[0], halves[1])])
         items.append(item)

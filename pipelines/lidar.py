@@ -246,7 +246,9 @@ def aggregate_refs(refs: Sequence[_FileRefLike], sample_token: str, cfg: LidarCo
     key = refs[0]
     key_from_global = invert_transform(np.asarray(key.ego_to_global) @ np.asarray(key.sensor_to_ego))
     sensor = cfg.sensor if cfg.check_files else None
-    raws = [read_pcd_bin(ref.path, sample_token, cfg.point_columns, sensor) for ref in refs]
+    # the compiled loop checks the columns in the pass that moves them; numpy checks on reading
+    raws = [read_pcd_bin(ref.path, sample_token, cfg.point_columns, None if lidar_kernels.AVAILABLE else sensor)
+            for ref in refs]
     sizes = np.array([len(raw) for raw in raws], dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(sizes)])
     points = np.empty((int(starts[-1]), 5), dtype=np.float32)  # filled in place: no per-file blocks to join
@@ -256,7 +258,9 @@ def aggregate_refs(refs: Sequence[_FileRefLike], sample_token: str, cfg: LidarCo
         lag = (int(key.timestamp) - int(ref.timestamp)) * 1e-6
         block = points[starts[f]: starts[f + 1]]
         if lidar_kernels.AVAILABLE:
-            lidar_kernels.sweep_into(key_from_sweep, raw, block, cfg.intensity_scale, lag)
+            bad = lidar_kernels.sweep_into(key_from_sweep, raw, block, cfg.intensity_scale, lag, sensor)
+            if bad >= 0:  # the same message as the numpy check's, from the offending row
+                check_columns(raw[bad: bad + 1], sensor, Path(ref.path), sample_token, first=bad)
         else:
             _transform_into(key_from_sweep, raw, block)
             block[:, 3] = raw[:, 3] if cfg.intensity_scale == 1.0 else raw[:, 3] * np.float32(cfg.intensity_scale)

@@ -312,21 +312,38 @@ def voxel_means(keys: np.ndarray, rows: np.ndarray, points: np.ndarray, max_poin
 
 # --- aggregation -------------------------------------------------------------------------------------
 @_jit
-def _sweep_into(T, raw, out, scale, scaled, lag):
+def _sweep_into(T, raw, out, scale, scaled, lag, check, intensity_max, beams):
+    bad = -1
+    ring_col = raw.shape[1] > 4
     for i in range(raw.shape[0]):
         x, y, z = np.float64(raw[i, 0]), np.float64(raw[i, 1]), np.float64(raw[i, 2])
         for r in range(3):
             out[i, r] = T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3]
         out[i, 3] = raw[i, 3] * scale if scaled else raw[i, 3]
         out[i, 4] = lag
+        if check and bad < 0:
+            v = raw[i, 3]
+            if not (v >= 0 and v <= intensity_max):
+                bad = i
+            elif ring_col:
+                g = raw[i, 4]
+                if not (g >= 0 and g < beams and g == math.floor(g)):
+                    bad = i
+    return bad
 
 
-def sweep_into(T: np.ndarray, raw: np.ndarray, out: np.ndarray, intensity_scale: float, lag: float) -> None:
+def sweep_into(T: np.ndarray, raw: np.ndarray, out: np.ndarray, intensity_scale: float, lag: float,
+               sensor=None) -> int:
     """One sweep's rows of ``lidar.aggregate_refs``: ``out`` (N, 5) float32 gets x, y, z moved by the
     (4, 4) ``T`` (float64 arithmetic, as ``lidar._transform_into``), the intensity ``raw[:, 3]`` (times
-    ``intensity_scale`` in float32 unless it is 1) and the time lag."""
-    _sweep_into(np.ascontiguousarray(T, dtype=np.float64), raw, out, np.float32(intensity_scale),
-                intensity_scale != 1.0, float(lag))
+    ``intensity_scale`` in float32 unless it is 1) and the time lag. With a ``sensor``
+    (``pipelines.lidar_sensor.LidarSensor``), the same pass looks for the first row whose columns are not
+    that sensor's (``lidar_sensor.check_columns``' test) and returns it, -1 when there is none."""
+    check = sensor is not None
+    return int(_sweep_into(np.ascontiguousarray(T, dtype=np.float64), raw, out, np.float32(intensity_scale),
+                           intensity_scale != 1.0, float(lag), check,
+                           np.float32(sensor.intensity_max if check else 0.0),
+                           np.float32(sensor.beams if check and sensor.ring_column else 0)))
 
 
 # --- denoise: the cheap tests (steps 1-4 of lidar_denoise) in one pass ---------------------------------

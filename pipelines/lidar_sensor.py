@@ -62,7 +62,8 @@ def hdl64e() -> LidarSensor:
     return LidarSensor("HDL-64E", 64, 2.0, -24.8, 0.17, 1.0, False)
 
 
-def check_columns(data: np.ndarray, sensor: LidarSensor, path: Path, token: Optional[str] = None) -> None:
+def check_columns(data: np.ndarray, sensor: LidarSensor, path: Path, token: Optional[str] = None,
+                  first: int = 0) -> None:
     """Raise ``DataError(path, ..., token)`` unless the (N, columns) float32 ``data`` looks like the
     sensor's: the intensity (column 4, in the file's units) within [0, intensity_max] and, where the
     sensor writes one, the ring (column 5) an integer in [0, beams). A file of another column count
@@ -73,7 +74,7 @@ def check_columns(data: np.ndarray, sensor: LidarSensor, path: Path, token: Opti
     bad = ~((intensity >= 0) & (intensity <= sensor.intensity_max))
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise DataError(path, f"column 4 (intensity) holds {float(intensity[i]):.6g} at point {i}, outside "
+        raise DataError(path, f"column 4 (intensity) holds {float(intensity[i]):.6g} at point {first + i}, outside "
                               f"{sensor.name}'s 0..{sensor.intensity_max:g}: not this sensor's file, or not "
                               f"{sensor.columns} columns", token)
     if sensor.ring_column:
@@ -81,7 +82,7 @@ def check_columns(data: np.ndarray, sensor: LidarSensor, path: Path, token: Opti
         bad = ~((ring >= 0) & (ring < sensor.beams) & (ring == np.floor(ring)))
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            raise DataError(path, f"column 5 (ring) holds {float(ring[i]):.6g} at point {i}, not a beam index "
+            raise DataError(path, f"column 5 (ring) holds {float(ring[i]):.6g} at point {first + i}, not a beam index "
                                   f"0..{sensor.beams - 1} of the {sensor.name}: not this sensor's file, or not "
                                   f"{sensor.columns} columns (a 4-column file of a size that divides by 20 bytes "
                                   f"reads like this)", token)

@@ -33,7 +33,8 @@ from .lidar import aggregate_refs, denoise, voxelize
 from .malloc import reuse_freed_memory
 from .nuscenes_reader import SampleTask
 from .prep_config import PrepConfig
-from .sky import sky_mask
+from .sky import sky_masks
+from .sky_evidence import prep_evidence
 
 
 # --- one sample ------------------------------------------------------------------------------------
@@ -45,7 +46,7 @@ def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
     points = np.take(agg.points, np.flatnonzero(kept.keep), axis=0)  # as points[keep], 4x faster on (N, 5) rows
     vox = voxelize(points, cfg.lidar)
 
-    images, masks, Ks, l2c, l2i = [], [], [], [], []
+    smalls, Ks, l2c, l2i = [], [], [], []
     for cam in task.cameras:
         # a JPEG much larger than the target is decoded at 1/r scale when the tables give its size
         r = decode_factor(cam.width, cam.height, cfg.image_width, cfg.image_height) if cam.width > 0 else 1
@@ -55,11 +56,18 @@ def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
         small, geo = resize_image(rgb, (cfg.image_width, cfg.image_height), cfg.crop)
         geo = ImageGeometry(geo.scale / r, geo.crop_top)  # relative to the file's full size
         K, lidar_to_cam, lidar_to_img = camera_matrices(cam, task.keyframe, geo, (rgb.shape[1] * r, rgb.shape[0] * r))
-        images.append(encode_jpeg(small, cfg.jpeg_quality))
-        masks.append(encode_mask(sky_mask(small, cfg.sky)))
+        smalls.append(small)
         Ks.append(K)
         l2c.append(lidar_to_cam)
         l2i.append(lidar_to_img)
+    # Sky masks with what prep knows: the horizon from each camera's calibration, every kept return of
+    # the aggregated sweeps, and day or night from all the cameras of the moment together
+    evidence = prep_evidence(points, Ks, l2c, task.keyframe.sensor_to_ego, cfg.lidar.ground_z, cfg.image_width,
+                             cfg.image_height)
+    skies = sky_masks(smalls, cfg.sky, horizon_rows=[e[0] for e in evidence], lidar_pixels=[e[1] for e in evidence],
+                      sources=[c.path for c in task.cameras])
+    images = [encode_jpeg(small, cfg.jpeg_quality) for small in smalls]
+    masks = [encode_mask(m) for m in skies]
 
     labelset = labelset_by_name(cfg.labelset)
     labels = _load_labels(task, cfg.labelset, grid)

@@ -44,8 +44,9 @@ real frames.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
-from typing import Optional, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -89,7 +90,7 @@ class SkyMaskConfig:
     seed_consistency: float = 14.0  # a seed region apart from the main one must lie this close to its field
     sky_tolerance: float = 9.0  # Lab distance to the local sky colour below which a pixel may be sky ...
     reference_ratio: float = 1.0  # ... and at most this times its distance to the not-sky colour
-    grow_rounds: int = 2  # rounds of recomputing the references and growing the mask
+    grow_rounds: int = 1  # rounds of recomputing the references and growing the mask
     bottom_frac: float = 0.25  # no seed reaches into the bottom band of the image
     low_frac: float = 1.0 / 3.0  # without a horizon, sky in the bottom third must match its reference ...
     low_tolerance_scale: float = 0.5  # ... within this share of sky_tolerance
@@ -138,14 +139,21 @@ def _lab(rgb_u8: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(rgb_u8.astype(np.float32) * np.float32(1.0 / 255.0), cv2.COLOR_RGB2Lab)
 
 
-_LAPLACE = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
-
-
-def _noise_sigma(L: np.ndarray) -> float:
+def _noise_sigma(L: np.ndarray, step: int = 2) -> float:
     """Per-pixel noise of an L image (Immerkaer's mask, median absolute response: robust to texture
-    and edges while they cover under half the image)."""
-    response = np.abs(cv2.filter2D(L, -1, _LAPLACE)[1:-1:2, 1:-1:2])
-    return float(np.median(response)) / (6.0 * 0.6745)
+    and edges while they cover under half the image), the mask evaluated at every ``step``-th pixel of
+    every ``step``-th row (a median of many thousand responses needs no more)."""
+    h, w = L.shape
+    if h < 3 or w < 3:
+        return 0.0
+    c = L[1:h - 1:step, 1:w - 1:step]
+    n, m = c.shape
+
+    def at(dy, dx):
+        return L[1 + dy: 1 + dy + step * (n - 1) + 1: step, 1 + dx: 1 + dx + step * (m - 1) + 1: step]
+
+    response = 4 * c - 2 * (at(-1, 0) + at(1, 0) + at(0, -1) + at(0, 1)) + (at(-1, -1) + at(-1, 1) + at(1, -1) + at(1, 1))
+    return float(np.median(np.abs(response))) / (6.0 * 0.6745)
 
 
 def _gradient(lab: np.ndarray) -> np.ndarray:
@@ -213,12 +221,23 @@ def _otsu(values: np.ndarray) -> float:
     return float(centres[int(np.argmax(between))])
 
 
+def _smooth(x: np.ndarray, sigma: float) -> np.ndarray:
+    """A Gaussian blur of ``sigma`` (>= 2) working pixels, taken at half the resolution and resized
+    back: the references it feeds vary on the scale of sigma, and this costs an eighth."""
+    h, w = x.shape[:2]
+    if min(h, w) < 8:
+        return cv2.GaussianBlur(x, (0, 0), sigma)
+    half = cv2.resize(x, ((w + 1) // 2, (h + 1) // 2), interpolation=cv2.INTER_AREA)
+    return cv2.resize(cv2.GaussianBlur(half, (0, 0), sigma / 2), (w, h), interpolation=cv2.INTER_LINEAR)
+
+
 def _normalised_blur(lab: np.ndarray, weight: np.ndarray, sigma: float) -> Tuple[np.ndarray, np.ndarray]:
     """Gaussian-weighted mean colour of the pixels in ``weight`` around every pixel, and the weight
     there (0 where no such pixel is near)."""
-    w = cv2.GaussianBlur(weight.astype(np.float32), (0, 0), sigma)
-    s = cv2.GaussianBlur(lab * weight[..., None].astype(np.float32), (0, 0), sigma)
-    return s / np.maximum(w, 1e-6)[..., None], w
+    wf = weight.astype(np.float32)
+    both = _smooth(np.concatenate([lab * wf[..., None], wf[..., None]], axis=2), sigma)
+    w = both[..., 3]
+    return both[..., :3] / np.maximum(w, 1e-6)[..., None], w
 
 
 def _design(h: int, w: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -250,8 +269,17 @@ def _sky_field(lab: np.ndarray, region: np.ndarray, cfg: "SkyMaskConfig") -> np.
         if keep.sum() < 4 * A.shape[1]:
             break
         coef = solve(A[keep], b[keep])
-    grid_r, grid_c = np.mgrid[0:h, 0:w].astype(np.float32)
-    return (_design(h, w, grid_r.ravel(), grid_c.ravel()) @ coef.astype(np.float32)).reshape(h, w, 3)
+    return (_grid_design(h, w) @ coef.astype(np.float32)).reshape(h, w, 3)
+
+
+@functools.lru_cache(maxsize=8)
+def _grid_design(h: int, w: int) -> np.ndarray:
+    """(h * w, 6) float32 ``_design`` of every working pixel, row-major; read-only, shared by every
+    image of this working size (a keyframe's six cameras share one)."""
+    rows, cols = np.mgrid[0:h, 0:w].astype(np.float32)
+    design = _design(h, w, rows.ravel(), cols.ravel())
+    design.flags.writeable = False
+    return design
 
 
 def _references(lab: np.ndarray, sky: np.ndarray, other: np.ndarray, cfg: SkyMaskConfig):
@@ -260,9 +288,8 @@ def _references(lab: np.ndarray, sky: np.ndarray, other: np.ndarray, cfg: SkyMas
     is the local mean colour of the not-sky pixels, their global mean where none is near."""
     field = _sky_field(lab, sky, cfg)
     weight = sky.astype(np.float32)
-    w = cv2.GaussianBlur(weight, (0, 0), cfg.reference_sigma)
-    s = cv2.GaussianBlur((lab - field) * weight[..., None], (0, 0), cfg.reference_sigma)
-    sky_ref = field + s / (w + np.float32(cfg.reference_fade))[..., None]
+    both = _smooth(np.concatenate([(lab - field) * weight[..., None], weight[..., None]], axis=2), cfg.reference_sigma)
+    sky_ref = field + both[..., :3] / (both[..., 3] + np.float32(cfg.reference_fade))[..., None]
     other_ref, w = _normalised_blur(lab, other, cfg.reference_sigma)
     far = w < 1e-3
     if far.any():
@@ -436,7 +463,8 @@ def _frame(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lidar_pixe
     # the sensor's noise, measured at full resolution (at the working one texture swamps it), as it is
     # left after area averaging by W / w
     gray = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(100.0 / 255.0)
-    noise = min(_noise_sigma(gray) * (w / W), cfg.texture_noise_cap)
+    step = max(2, int(np.sqrt(H * W / 40000.0)))  # about 10,000 responses whatever the size
+    noise = min(_noise_sigma(gray, step) * (w / W), cfg.texture_noise_cap)
     texture = _texture(raw[..., 0])
     textured = texture >= cfg.texture_threshold + cfg.texture_noise_gain * noise
     if horizon_rows is not None:  # the horizon at each working column, in working rows
@@ -537,9 +565,9 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
 
 
 def _working_mask(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray],
-                  cfg: SkyMaskConfig, kind: Optional[str] = None) -> dict:
+                  cfg: SkyMaskConfig, kind: Optional[str] = None, f: Optional[_Frame] = None) -> dict:
     """The stages of the pass the exposure calls for (a dim image: by day if that finds a sky)."""
-    f = _frame(image_rgb, horizon_rows, lidar_pixels, cfg)
+    f = f or _frame(image_rgb, horizon_rows, lidar_pixels, cfg)
     kind = kind or exposure(f.raw[..., 0], cfg)
     if kind != "dim":
         return _pass(f, kind == "night", cfg)
@@ -548,19 +576,17 @@ def _working_mask(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lid
 
 
 def _bilinear(image: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """(h, w, C) image sampled at (N,) fractional rows and columns (edges replicated) -> (N, C)."""
-    h, w = image.shape[:2]
-    r = np.clip(r, 0, h - 1)
-    c = np.clip(c, 0, w - 1)
-    r0 = np.minimum(r.astype(np.int64), h - 2) if h > 1 else np.zeros(len(r), np.int64)
-    c0 = np.minimum(c.astype(np.int64), w - 2) if w > 1 else np.zeros(len(c), np.int64)
-    fr, fc = (r - r0)[:, None], (c - c0)[:, None]
-    flat = image.reshape(h * w, -1)
-    i = r0 * w + c0
-    dr, dc = (w if h > 1 else 0), (1 if w > 1 else 0)
-    top = flat[i] * (1 - fc) + flat[i + dc] * fc
-    bottom = flat[i + dr] * (1 - fc) + flat[i + dr + dc] * fc
-    return top * (1 - fr) + bottom * fr
+    """(h, w, 3) float32 image sampled at (N,) fractional rows and columns (edges replicated) -> (N, 3):
+    OpenCV's remap, with the N samples laid out as rows of 1024 (remap's maps are at most 32767 long)."""
+    n = len(r)
+    cols = 1024
+    rows = max(1, -(-n // cols))
+    map_x = np.zeros(rows * cols, np.float32)
+    map_y = np.zeros(rows * cols, np.float32)
+    map_x[:n], map_y[:n] = c, r
+    out = cv2.remap(image, map_x.reshape(rows, cols), map_y.reshape(rows, cols), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(rows * cols, -1)[:n]
 
 
 def _upsample(stages: dict, image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray],
@@ -571,7 +597,7 @@ def _upsample(stages: dict, image_rgb: np.ndarray, horizon_rows: Optional[np.nda
     H, W = image_rgb.shape[:2]
     sky = stages["sky"]
     w, h = stages["size"]
-    up = cv2.resize(sky.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR) >= 0.5
+    up = cv2.resize(sky.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0  # the band re-decides edges
     if cfg.refine_band > 0 and (w, h) != (W, H):
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.refine_band + 1,) * 2)
         s8 = sky.astype(np.uint8)
@@ -622,6 +648,16 @@ def sky_mask(image_rgb: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig(), *,
     Raises:
         DataError: on an input that is not an (H, W, 3) uint8 array, or evidence of the wrong shape.
     """
+    image_rgb = _checked(image_rgb, horizon_rows, lidar_pixels, source)
+    if exposure_class not in (None, "day", "night", "dim"):
+        raise DataError(source, f"exposure_class: expected day, night or dim, got {exposure_class!r}")
+    stages = _working_mask(image_rgb, horizon_rows, lidar_pixels, cfg, exposure_class)
+    if not stages["sky"].any():
+        return np.zeros(image_rgb.shape[:2], bool)
+    return _upsample(stages, image_rgb, horizon_rows, lidar_pixels, cfg)
+
+
+def _checked(image_rgb, horizon_rows, lidar_pixels, source) -> np.ndarray:
     _check_image(image_rgb, source)
     _check_evidence(horizon_rows, lidar_pixels, image_rgb.shape[1], source)
     bgr = image_rgb[:, :, ::-1]
@@ -629,10 +665,30 @@ def sky_mask(image_rgb: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig(), *,
         # a channel-reversed view of a BGR buffer (what pipelines.cameras hands on) is welcome: OpenCV
         # swaps the channels several times faster than numpy copies the strided view
         image_rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    image_rgb = np.ascontiguousarray(image_rgb)
-    if exposure_class not in (None, "day", "night", "dim"):
-        raise DataError(source, f"exposure_class: expected day, night or dim, got {exposure_class!r}")
-    stages = _working_mask(image_rgb, horizon_rows, lidar_pixels, cfg, exposure_class)
-    if not stages["sky"].any():
-        return np.zeros(image_rgb.shape[:2], bool)
-    return _upsample(stages, image_rgb, horizon_rows, lidar_pixels, cfg)
+    return np.ascontiguousarray(image_rgb)
+
+
+def sky_masks(images_rgb: Sequence[np.ndarray], cfg: SkyMaskConfig = SkyMaskConfig(), *,
+              horizon_rows: Optional[Sequence[Optional[np.ndarray]]] = None,
+              lidar_pixels: Optional[Sequence[Optional[np.ndarray]]] = None,
+              sources: Optional[Sequence[Optional[str]]] = None) -> List[np.ndarray]:
+    """``sky_mask`` of the cameras of one moment (a keyframe's six), with the exposure class taken
+    from all of them together (``keyframe_exposure``) and each image's working copy made once.
+    ``horizon_rows``, ``lidar_pixels`` and ``sources``: per image, as ``sky_mask`` takes them."""
+    n = len(images_rgb)
+    horizon_rows = list(horizon_rows) if horizon_rows is not None else [None] * n
+    lidar_pixels = list(lidar_pixels) if lidar_pixels is not None else [None] * n
+    sources = list(sources) if sources is not None else [None] * n
+    if not (len(horizon_rows) == len(lidar_pixels) == len(sources) == n):
+        raise DataError(None, f"sky_masks: {n} images but {len(horizon_rows)} horizons, {len(lidar_pixels)} "
+                              f"lidar pixel sets and {len(sources)} sources")
+    images = [_checked(im, hr, lp, src) for im, hr, lp, src in zip(images_rgb, horizon_rows, lidar_pixels, sources)]
+    frames = [_frame(im, hr, lp, cfg) for im, hr, lp in zip(images, horizon_rows, lidar_pixels)]
+    if not frames:
+        return []
+    kind = exposure(np.concatenate([f.raw[..., 0].ravel() for f in frames]), cfg)
+    out = []
+    for im, hr, lp, f in zip(images, horizon_rows, lidar_pixels, frames):
+        stages = _working_mask(im, hr, lp, cfg, kind, f)
+        out.append(_upsample(stages, im, hr, lp, cfg) if stages["sky"].any() else np.zeros(im.shape[:2], bool))
+    return out

@@ -70,17 +70,20 @@ def lidar_pixels(points: np.ndarray, lidar_to_image: np.ndarray, width: int, hei
                  min_depth: float = MIN_DEPTH) -> np.ndarray:
     """(N, >=3) points in the lidar frame and the (4, 4) lidar -> image matrix (pixel u, v times depth,
     then depth) -> (M, 2) float32 pixel coordinates of the points at least ``min_depth`` in front of the
-    camera that land inside the ``width`` x ``height`` image."""
-    M = np.asarray(lidar_to_image, dtype=np.float64)
-    pts = np.asarray(points)
-    x, y, z = (pts[:, a].astype(np.float64) for a in range(3))
-    depth = M[2, 0] * x + M[2, 1] * y + M[2, 2] * z + M[2, 3]
-    front = depth >= min_depth
-    x, y, z, depth = x[front], y[front], z[front], depth[front]
-    u = (M[0, 0] * x + M[0, 1] * y + M[0, 2] * z + M[0, 3]) / depth
-    v = (M[1, 0] * x + M[1, 1] * y + M[1, 2] * z + M[1, 3]) / depth
+    camera that land inside the ``width`` x ``height`` image (float32 arithmetic: a pixel's worth of
+    precision is all a mask needs)."""
+    M = np.asarray(lidar_to_image, dtype=np.float32)
+    pts = np.asarray(points)[:, :3]
+    if pts.dtype != np.float32 or not pts.flags.c_contiguous:
+        pts = np.ascontiguousarray(pts, dtype=np.float32)
+    uvw = pts @ M[:3, :3].T
+    uvw += M[:3, 3]
+    front = uvw[:, 2] >= min_depth
+    uvw = uvw[front]
+    u = uvw[:, 0] / uvw[:, 2]
+    v = uvw[:, 1] / uvw[:, 2]
     inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
-    return np.stack([u[inside], v[inside]], axis=1).astype(np.float32)
+    return np.stack([u[inside], v[inside]], axis=1)
 
 
 def camera_evidence(points: np.ndarray, K: np.ndarray, lidar_to_camera: np.ndarray, lidar_to_ego: np.ndarray,
@@ -88,9 +91,69 @@ def camera_evidence(points: np.ndarray, K: np.ndarray, lidar_to_camera: np.ndarr
     """(horizon_rows (width,), lidar_pixels (M, 2)) for one camera image of ``width`` x ``height``: ``K``
     (3, 3) its intrinsics, ``lidar_to_camera`` (4, 4), ``lidar_to_ego`` (4, 4) the keyframe lidar's
     calibration (the ego frame is level: z up) and ``points`` (N, >=3) in the keyframe lidar frame."""
-    K = np.asarray(K, dtype=np.float64)
-    l2c = np.asarray(lidar_to_camera, dtype=np.float64)
-    camera_to_ego = np.asarray(lidar_to_ego, dtype=np.float64) @ invert_transform(l2c)
-    l2i = np.eye(4)
-    l2i[:3, :4] = K @ l2c[:3, :4]
-    return horizon_rows(K, camera_to_ego, width, height, margin_deg), lidar_pixels(points, l2i, width, height)
+    return keyframe_evidence(points, [K], [lidar_to_camera], lidar_to_ego, width, height, margin_deg)[0]
+
+
+def keyframe_evidence(points: np.ndarray, Ks, lidars_to_camera, lidar_to_ego: np.ndarray, width: int, height: int,
+                      margin_deg: float = HORIZON_MARGIN_DEG):
+    """``camera_evidence`` of several cameras of one moment: [(horizon_rows, lidar_pixels)] per camera,
+    the points taken to all the cameras in one matrix product."""
+    T = np.asarray(lidar_to_ego, dtype=np.float64)
+    mats = []
+    out = []
+    for K, l2c in zip(Ks, lidars_to_camera):
+        K = np.asarray(K, dtype=np.float64)
+        l2c = np.asarray(l2c, dtype=np.float64)
+        out.append(horizon_rows(K, T @ invert_transform(l2c), width, height, margin_deg))
+        mats.append(K @ l2c[:3, :4])  # (3, 4): lidar -> pixel u, v times depth, depth
+    pts = np.asarray(points)[:, :3]
+    if pts.dtype != np.float32 or not pts.flags.c_contiguous:
+        pts = np.ascontiguousarray(pts, dtype=np.float32)
+    M = np.concatenate(mats).astype(np.float32)  # (3 C, 4)
+    uvw = pts @ M[:, :3].T
+    uvw += M[:, 3]
+    pixels = []
+    for c in range(len(mats)):
+        depth = uvw[:, 3 * c + 2]
+        front = np.flatnonzero(depth >= MIN_DEPTH)
+        d = depth[front]
+        u = uvw[front, 3 * c] / d
+        v = uvw[front, 3 * c + 1] / d
+        inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        pixels.append(np.stack([u[inside], v[inside]], axis=1))
+    return [(hr, px) for hr, px in zip(out, pixels)]
+
+
+def sky_relevant_points(points: np.ndarray, lidar_to_ego: np.ndarray, ground_z: float = 0.0,
+                        camera_height: float = 1.5, margin_deg: float = HORIZON_MARGIN_DEG) -> np.ndarray:
+    """The (M, 3) float32 x, y, z of the (N, >=3) lidar-frame points a sky mask can use: those that a
+    camera ``camera_height`` above the road (``ground_z`` in the ego frame) sees above its horizon
+    ``margin_deg`` (plus a degree and 0.3 m of slack for pitch and the cameras' spread). The others
+    project where nothing is sky anyway, and they are most of the returns (the road around the vehicle)."""
+    T = np.asarray(lidar_to_ego, dtype=np.float32)
+    pts = np.asarray(points)[:, :3]
+    if pts.dtype != np.float32:
+        pts = pts.astype(np.float32)
+    e = pts @ T[:3, :3].T
+    e += T[:3, 3]
+    rho = np.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1])
+    slope = np.float32(np.tan(np.deg2rad(margin_deg + 1.0)))
+    keep = e[:, 2] - np.float32(ground_z) >= np.float32(camera_height - 0.3) - slope * rho
+    return np.ascontiguousarray(pts[keep])
+
+
+def camera_height(lidar_to_ego: np.ndarray, lidars_to_camera, ground_z: float = 0.0) -> float:
+    """The lowest camera's height above the road (``ground_z`` in the ego frame), from the keyframe
+    lidar's calibration and each camera's lidar -> camera transform; 1.5 m without cameras."""
+    T = np.asarray(lidar_to_ego, dtype=np.float64)
+    heights = [(T @ invert_transform(np.asarray(c, dtype=np.float64)))[2, 3] - ground_z for c in lidars_to_camera]
+    return float(min(heights)) if heights else 1.5
+
+
+def prep_evidence(points: np.ndarray, Ks, lidars_to_camera, lidar_to_ego: np.ndarray, ground_z: float,
+                  width: int, height: int):
+    """What prep passes to ``pipelines.sky.sky_masks`` for the cameras of one keyframe (each ``width`` x
+    ``height``): [(horizon_rows, lidar_pixels)], from the kept aggregated ``points`` (keyframe lidar
+    frame) that can fall above the lowest camera's horizon."""
+    relevant = sky_relevant_points(points, lidar_to_ego, ground_z, camera_height(lidar_to_ego, lidars_to_camera, ground_z))
+    return keyframe_evidence(relevant, Ks, lidars_to_camera, lidar_to_ego, width, height)

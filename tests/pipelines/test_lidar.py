@@ -208,6 +208,24 @@ def test_aggregate_refs_worked_by_hand(tmp_path):
     assert len(aggregate_refs(refs, "tok", LidarConfig(nsweeps=1)).points) == 1
 
 
+@pytest.mark.usefixtures("kernels")
+def test_aggregation_refuses_another_sensors_sweep_naming_it(tmp_path):
+    """The compiled loop checks the columns in the pass that moves them, numpy on reading: the same
+    refusal, naming the file, the sample and the first bad point, on both paths."""
+    up = make_transform(np.eye(3), (0.0, 0.0, 1.0))
+    good = np.array([[0.5, 0.0, 0.0, 7, 3], [1.0, 2.0, 0.0, 9, 30]], "<f4")
+    (tmp_path / "key.pcd.bin").write_bytes(good.tobytes())
+    bad = good.copy()
+    bad[1, 4] = 40.0  # ring 40 on a 32-beam sensor
+    (tmp_path / "sweep.pcd.bin").write_bytes(bad.tobytes())
+    refs = [LidarFileRef(str(tmp_path / "key.pcd.bin"), 1_000_000, up, np.eye(4)),
+            LidarFileRef(str(tmp_path / "sweep.pcd.bin"), 950_000, up, np.eye(4))]
+    with pytest.raises(DataError) as err:
+        aggregate_refs(refs, "tok7", LidarConfig(nsweeps=10))
+    assert str(err.value).startswith(f"{tmp_path / 'sweep.pcd.bin'} (sample tok7): column 5 (ring) holds 40 at point 1")
+    assert len(aggregate_refs(refs, "tok7", LidarConfig(nsweeps=10, check_files=False)).points) == 4
+
+
 def _transform(T, xyz):
     return xyz @ T[:3, :3].T + T[:3, 3]
 
