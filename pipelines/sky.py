@@ -345,12 +345,14 @@ def _components(mask: np.ndarray, edge: np.ndarray):
 
 
 def _seeds(lab: np.ndarray, candidate: np.ndarray, edge: np.ndarray, texture: np.ndarray, noise: float, night: bool,
-           cfg: SkyMaskConfig) -> np.ndarray:
+           cfg: SkyMaskConfig, luminance: np.ndarray) -> np.ndarray:
     """The candidate pixels of the regions that pass the size, crack, texture and brightness tests and
     belong to one sky (below). A region is a component of the candidates with one-pixel cracks closed
     (never across an edge): a textured wall breaks into flat cells with faint seams, which closing
     joins into one cracked region."""
     h, w = candidate.shape
+    full_h = luminance.shape[0]  # the whole working image, of which these rows may be the top part
+    area_all = full_h * w
     L = lab[..., 0]
     joined, n, lbl, stats = _components(candidate, edge.astype(np.uint8))
     top = set(np.unique(lbl[0][joined[0] > 0]).tolist())
@@ -359,9 +361,9 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, edge: np.ndarray, texture: np
     for t in range(1, n):
         area = stats[t, cv2.CC_STAT_AREA]
         # small regions may join a main seed (a sky split by poles and branches), never be one
-        if t == 0 or area < cfg.min_part_frac * cfg.min_seed_frac * h * w or area > cfg.max_sky_frac * h * w:
+        if t == 0 or area < cfg.min_part_frac * cfg.min_seed_frac * area_all or area > cfg.max_sky_frac * area_all:
             continue
-        if stats[t, cv2.CC_STAT_TOP] + stats[t, cv2.CC_STAT_HEIGHT] > h * (1.0 - cfg.bottom_frac):
+        if stats[t, cv2.CC_STAT_TOP] + stats[t, cv2.CC_STAT_HEIGHT] > full_h * (1.0 - cfg.bottom_frac):
             continue  # smooth from the top border into the bottom band: a wall in front of the camera
         region = lbl == t
         flat = region & candidate
@@ -370,7 +372,9 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, edge: np.ndarray, texture: np
         if np.median(texture[flat]) >= cfg.seed_texture + cfg.texture_noise_gain * noise:
             continue  # a surface's texture, faint at the working resolution, is still more than a sky's
         mean_l = float(L[flat].mean())
-        gap = mean_l - float(np.median(L[~region]))
+        rest = np.ones(luminance.shape, bool)
+        rest[:h] = ~region
+        gap = mean_l - float(np.median(luminance[rest]))  # the rest of the whole image
         if night or gap >= cfg.brightness_margin:  # by day the sky is brighter than the rest
             passed.append(flat)
             at_top.append(t in top)
@@ -385,7 +389,7 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, edge: np.ndarray, texture: np
              / (float(np.median(texture[f])) + cfg.texture_noise_gain * noise + 0.05) * (1.0 if up else 0.0)
              for f, up in zip(passed, at_top)]
     main = passed[int(np.argmax(score))]
-    if main.sum() < cfg.min_seed_frac * h * w:
+    if main.sum() < cfg.min_seed_frac * area_all:
         return seed
     seed |= main
     if len(passed) > 1:
@@ -402,7 +406,7 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, edge: np.ndarray, texture: np
     return seed
 
 
-def _fill_holes(sky: np.ndarray, fillable: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
+def _fill_holes(sky: np.ndarray, fillable: np.ndarray, cfg: SkyMaskConfig, area_all: int) -> np.ndarray:
     """The mask, opened (specks go), with the regions of ``fillable`` pixels (untextured, above the
     horizon, not hit; by day as bright as the sky's darker part) that the sky surrounds: a region
     joins when at least ``surround_frac`` of its boundary inside the image is sky and it covers under
@@ -426,7 +430,7 @@ def _fill_holes(sky: np.ndarray, fillable: np.ndarray, cfg: SkyMaskConfig) -> np
         total += np.bincount(a[edge], minlength=n)
         touching += np.bincount(a[edge], weights=nb_sky[edge], minlength=n)
     ok = (touching >= cfg.surround_frac * np.maximum(total, 1)) & (total > 0)
-    ok &= stats[:, cv2.CC_STAT_AREA] < cfg.hole_area_frac * h * w
+    ok &= stats[:, cv2.CC_STAT_AREA] < cfg.hole_area_frac * area_all
     ok[0] = False
     return sky | ok[lbl]
 
@@ -451,6 +455,8 @@ class _Frame:
     below: np.ndarray  # (h, w) bool: below the horizon
     hit: np.ndarray  # (h, w) bool: a surface by the lidar
     has_horizon: bool
+    full_h: int  # the working image's rows; h is fewer where the horizon crops the rows below it off
+    luminance: np.ndarray  # (full_h, w) L of the whole working image (for the exposure)
 
 
 def _frame(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray],
@@ -475,7 +481,14 @@ def _frame(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lidar_pixe
         below = np.zeros((h, w), bool)
     hits = _hit_grid(lidar_pixels, H, W, h, w)
     hit = _lidar_surface(hits, cfg) if hits is not None else np.zeros((h, w), bool)
-    return _Frame(raw, noise, texture, textured, below, hit, horizon_rows is not None)
+    luminance = raw[..., 0]
+    # below the horizon nothing is sky: the passes look at the rows above it only (a few more, in steps
+    # of 4 rows, so that the images of a rig share few working sizes)
+    open_rows = np.flatnonzero(~below.all(axis=1))
+    keep = min(h, max(8, -(-(int(open_rows[-1]) + 4 if len(open_rows) else 0) // 4) * 4))
+    if keep < h:
+        raw, texture, textured, below, hit = (a[:keep] for a in (raw, texture, textured, below, hit))
+    return _Frame(raw, noise, texture, textured, below, hit, horizon_rows is not None, h, luminance)
 
 
 def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
@@ -483,6 +496,7 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
     by name; ``sky`` is all False when no region qualifies."""
     raw, texture, textured, below, hit, noise = f.raw, f.texture, f.textured, f.below, f.hit, f.noise
     h, w = raw.shape[:2]
+    image_area = f.full_h * w  # shares of the image are of the whole working image
     L = raw[..., 0]
     lab = cv2.GaussianBlur(raw, (0, 0), cfg.blur_sigma * (1.5 if night else 1.0))
     above = ~below
@@ -523,8 +537,8 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
     # seeds are smoother still: a surface's texture, faint at this resolution, shows in a window
     candidate &= cv2.medianBlur(texture, 5) < cfg.seed_texture + cfg.texture_noise_gain * noise
     out = dict(sky=np.zeros((h, w), bool), night=night, noise=noise, split=split, below=below, hit=hit,
-               candidate=candidate, sky_ref=None, other_ref=None, size=(w, h))
-    seed = _seeds(lab, candidate, edge, texture, noise, night, cfg)
+               candidate=candidate, sky_ref=None, other_ref=None, size=(w, f.full_h))
+    seed = _seeds(lab, candidate, edge, texture, noise, night, cfg, f.luminance)
     if night and seed.any():
         # a dark wall in the dark merges with the sky where no edge parts them; its colour does not
         # lie on the sky's field (fitted robustly, so on the sky, the larger part)
@@ -557,9 +571,13 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
     fillable = above & ~hit & ~textured
     if not night:
         fillable &= L >= np.percentile(L[sky], 10)
-    sky = _fill_holes(sky, fillable, cfg)
-    if sky.any() and sky.sum() <= cfg.max_sky_frac * h * w:
+    sky = _fill_holes(sky, fillable, cfg, image_area)
+    if sky.any() and sky.sum() <= cfg.max_sky_frac * image_area:
         sky_ref, other_ref = _references(lab, sky, other & ~sky, cfg)
+        if h < f.full_h:  # back to the whole working image: nothing below the rows looked at is sky
+            rest = f.full_h - h
+            sky = np.pad(sky, ((0, rest), (0, 0)))
+            sky_ref, other_ref = (np.pad(r, ((0, rest), (0, 0), (0, 0)), mode="edge") for r in (sky_ref, other_ref))
         out.update(sky=sky, sky_ref=sky_ref, other_ref=other_ref)
     return out
 
@@ -568,7 +586,7 @@ def _working_mask(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lid
                   cfg: SkyMaskConfig, kind: Optional[str] = None, f: Optional[_Frame] = None) -> dict:
     """The stages of the pass the exposure calls for (a dim image: by day if that finds a sky)."""
     f = f or _frame(image_rgb, horizon_rows, lidar_pixels, cfg)
-    kind = kind or exposure(f.raw[..., 0], cfg)
+    kind = kind or exposure(f.luminance, cfg)
     if kind != "dim":
         return _pass(f, kind == "night", cfg)
     out = _pass(f, False, cfg)
@@ -686,7 +704,7 @@ def sky_masks(images_rgb: Sequence[np.ndarray], cfg: SkyMaskConfig = SkyMaskConf
     frames = [_frame(im, hr, lp, cfg) for im, hr, lp in zip(images, horizon_rows, lidar_pixels)]
     if not frames:
         return []
-    kind = exposure(np.concatenate([f.raw[..., 0].ravel() for f in frames]), cfg)
+    kind = exposure(np.concatenate([f.luminance.ravel() for f in frames]), cfg)
     out = []
     for im, hr, lp, f in zip(images, horizon_rows, lidar_pixels, frames):
         stages = _working_mask(im, hr, lp, cfg, kind, f)
