@@ -526,3 +526,44 @@ def voxel_keys(points: np.ndarray, lower: np.ndarray, upper: np.ndarray, size: n
     indices (x major) and (M,) their rows, by the same float64 arithmetic."""
     f64 = lambda v: np.ascontiguousarray(v, dtype=np.float64)  # noqa: E731
     return _voxel_keys(points, f64(lower), f64(upper), f64(size), np.asarray(shape, dtype=np.int64))
+
+
+# --- the sky mask's evidence: the returns a camera sees above its horizon, in pixels ------------------
+@_jit
+def _sky_pixels(points, to_ego, ground, clear, slope, mats, min_depth, width, height):
+    n = points.shape[0]
+    C = mats.shape[0]
+    us = np.empty((C, n), np.float32)
+    vs = np.empty((C, n), np.float32)
+    counts = np.zeros(C, np.int64)
+    for i in range(n):
+        x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
+        e0 = to_ego[0, 0] * x + to_ego[0, 1] * y + to_ego[0, 2] * z + to_ego[0, 3]
+        e1 = to_ego[1, 0] * x + to_ego[1, 1] * y + to_ego[1, 2] * z + to_ego[1, 3]
+        e2 = to_ego[2, 0] * x + to_ego[2, 1] * y + to_ego[2, 2] * z + to_ego[2, 3]
+        if not (e2 - ground >= clear - slope * math.sqrt(e0 * e0 + e1 * e1)):
+            continue
+        for c in range(C):
+            d = mats[c, 2, 0] * x + mats[c, 2, 1] * y + mats[c, 2, 2] * z + mats[c, 2, 3]
+            if not (d >= min_depth):
+                continue
+            u = (mats[c, 0, 0] * x + mats[c, 0, 1] * y + mats[c, 0, 2] * z + mats[c, 0, 3]) / d
+            v = (mats[c, 1, 0] * x + mats[c, 1, 1] * y + mats[c, 1, 2] * z + mats[c, 1, 3]) / d
+            if u >= 0 and u < width and v >= 0 and v < height:
+                k = counts[c]
+                us[c, k] = u
+                vs[c, k] = v
+                counts[c] = k + 1
+    return us, vs, counts
+
+
+def sky_pixels(points: np.ndarray, to_ego: np.ndarray, ground: float, clear: float, slope: float, mats: np.ndarray,
+               min_depth: float, width: int, height: int):
+    """``sky_evidence.sky_pixels_numpy`` as one loop: [(M_c, 2) float32 pixel (u, v)] per camera of the
+    (N, >=3) points above the horizon line (``ego z - ground >= clear - slope * rho``, ``to_ego`` (3, 4)),
+    projected by ``mats`` (C, 3, 4) (pixel u, v times depth; depth) when at least ``min_depth`` in front
+    and inside ``width`` x ``height``; float64 arithmetic in the twin's order, so the same values."""
+    us, vs, counts = _sky_pixels(points, np.ascontiguousarray(to_ego, dtype=np.float64), float(ground), float(clear),
+                                 float(slope), np.ascontiguousarray(mats, dtype=np.float64), float(min_depth),
+                                 float(width), float(height))
+    return [np.stack([us[c, :k], vs[c, :k]], axis=1) for c, k in enumerate(counts)]

@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+from typing import Optional
+
 import numpy as np
 
 from tacocc.errors import DataError
@@ -151,9 +153,46 @@ def camera_height(lidar_to_ego: np.ndarray, lidars_to_camera, ground_z: float = 
 
 
 def prep_evidence(points: np.ndarray, Ks, lidars_to_camera, lidar_to_ego: np.ndarray, ground_z: float,
-                  width: int, height: int):
+                  width: int, height: int, margin_deg: float = HORIZON_MARGIN_DEG, compiled: Optional[bool] = None):
     """What prep passes to ``pipelines.sky.sky_masks`` for the cameras of one keyframe (each ``width`` x
     ``height``): [(horizon_rows, lidar_pixels)], from the kept aggregated ``points`` (keyframe lidar
-    frame) that can fall above the lowest camera's horizon."""
-    relevant = sky_relevant_points(points, lidar_to_ego, ground_z, camera_height(lidar_to_ego, lidars_to_camera, ground_z))
-    return keyframe_evidence(relevant, Ks, lidars_to_camera, lidar_to_ego, width, height)
+    frame) that the lowest camera can see above its horizon (``sky_relevant_points``' test) projected
+    into every camera. ``compiled``: one numba loop (``pipelines.lidar_kernels.sky_pixels``; default
+    where numba imports) or its numpy twin ``sky_pixels_numpy``; the same pixels."""
+    from pipelines import lidar_kernels
+
+    T = np.asarray(lidar_to_ego, dtype=np.float64)
+    horizons, mats = [], []
+    for K, l2c in zip(Ks, lidars_to_camera):
+        K = np.asarray(K, dtype=np.float64)
+        l2c = np.asarray(l2c, dtype=np.float64)
+        horizons.append(horizon_rows(K, T @ invert_transform(l2c), width, height, margin_deg))
+        mats.append(K @ l2c[:3, :4])
+    if not mats:
+        return []
+    clear = camera_height(T, lidars_to_camera, ground_z) - 0.3
+    slope = float(np.tan(np.deg2rad(margin_deg + 1.0)))
+    compiled = lidar_kernels.AVAILABLE if compiled is None else compiled
+    run = lidar_kernels.sky_pixels if compiled else sky_pixels_numpy
+    pixels = run(np.asarray(points), T[:3], ground_z, clear, slope, np.stack(mats), MIN_DEPTH, width, height)
+    return list(zip(horizons, pixels))
+
+
+def sky_pixels_numpy(points: np.ndarray, to_ego: np.ndarray, ground: float, clear: float, slope: float,
+                     mats: np.ndarray, min_depth: float, width: int, height: int):
+    """The numpy twin of ``lidar_kernels.sky_pixels`` (float64 arithmetic in the same order)."""
+    T = np.asarray(to_ego, dtype=np.float64)
+    x, y, z = (np.asarray(points[:, a], dtype=np.float64) for a in range(3))
+    e = [T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3] for r in range(3)]
+    keep = e[2] - ground >= clear - slope * np.sqrt(e[0] * e[0] + e[1] * e[1])
+    x, y, z = x[keep], y[keep], z[keep]
+    out = []
+    for M in np.asarray(mats, dtype=np.float64):
+        d = M[2, 0] * x + M[2, 1] * y + M[2, 2] * z + M[2, 3]
+        front = d >= min_depth
+        xf, yf, zf, df = x[front], y[front], z[front], d[front]
+        u = (M[0, 0] * xf + M[0, 1] * yf + M[0, 2] * zf + M[0, 3]) / df
+        v = (M[1, 0] * xf + M[1, 1] * yf + M[1, 2] * zf + M[1, 3]) / df
+        inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        out.append(np.stack([u[inside], v[inside]], axis=1).astype(np.float32))
+    return out
