@@ -85,7 +85,7 @@ class SkyMaskConfig:
     surface_tolerance: float = 5.0  # a lidar surface continues upwards through pixels this close to its colour
     reference_sigma: float = 6.0  # Gaussian sigma of the local reference colours
     reference_fade: float = 0.05  # the sky's local departures from its field fade where its weight is below this
-    max_fit_pixels: int = 3000  # pixels a field fit uses at most (a fixed-stride subsample)
+    max_fit_pixels: int = 1500  # pixels a field fit uses at most (a fixed-stride subsample)
     blue_b: float = -8.0  # a seed whose mean b* is below this is blue
     seed_consistency: float = 14.0  # a seed region apart from the main one must lie this close to its field
     sky_tolerance: float = 9.0  # Lab distance to the local sky colour below which a pixel may be sky ...
@@ -282,14 +282,19 @@ def _grid_design(h: int, w: int) -> np.ndarray:
     return design
 
 
-def _references(lab: np.ndarray, sky: np.ndarray, other: np.ndarray, cfg: SkyMaskConfig):
-    """(h, w, 3) local sky and not-sky reference colours. The sky's is its quadratic field plus the
-    local mean of the sky pixels' departures from it (clouds, haze), fading away from them; the other
-    is the local mean colour of the not-sky pixels, their global mean where none is near."""
+def _sky_reference(lab: np.ndarray, sky: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
+    """(h, w, 3) the local sky colour: the sky's quadratic field plus the local mean of the sky pixels'
+    departures from it (clouds, haze), fading away from them."""
     field = _sky_field(lab, sky, cfg)
     weight = sky.astype(np.float32)
     both = _smooth(np.concatenate([(lab - field) * weight[..., None], weight[..., None]], axis=2), cfg.reference_sigma)
-    sky_ref = field + both[..., :3] / (both[..., 3] + np.float32(cfg.reference_fade))[..., None]
+    return field + both[..., :3] / (both[..., 3] + np.float32(cfg.reference_fade))[..., None]
+
+
+def _references(lab: np.ndarray, sky: np.ndarray, other: np.ndarray, cfg: SkyMaskConfig):
+    """(h, w, 3) local sky and not-sky reference colours (``_sky_reference``; the local mean colour of
+    the not-sky pixels, their global mean where none is near)."""
+    sky_ref = _sky_reference(lab, sky, cfg)
     other_ref, w = _normalised_blur(lab, other, cfg.reference_sigma)
     far = w < 1e-3
     if far.any():
@@ -356,6 +361,7 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, edge: np.ndarray, texture: np
     L = lab[..., 0]
     joined, n, lbl, stats = _components(candidate, edge.astype(np.uint8))
     top = set(np.unique(lbl[0][joined[0] > 0]).tolist())
+    hist = _histogram(luminance)
     seed = np.zeros((h, w), bool)
     passed, at_top = [], []
     for t in range(1, n):
@@ -372,9 +378,7 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, edge: np.ndarray, texture: np
         if np.median(texture[flat]) >= cfg.seed_texture + cfg.texture_noise_gain * noise:
             continue  # a surface's texture, faint at the working resolution, is still more than a sky's
         mean_l = float(L[flat].mean())
-        rest = np.ones(luminance.shape, bool)
-        rest[:h] = ~region
-        gap = mean_l - float(np.median(luminance[rest]))  # the rest of the whole image
+        gap = mean_l - _median_without(hist, L[region])  # against the rest of the whole image
         if night or gap >= cfg.brightness_margin:  # by day the sky is brighter than the rest
             passed.append(flat)
             at_top.append(t in top)
@@ -404,6 +408,20 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, edge: np.ndarray, texture: np
             if on_field or in_palette:
                 seed |= f
     return seed
+
+
+def _histogram(L: np.ndarray) -> np.ndarray:
+    """(512,) counts of L in bins of 100 / 512."""
+    return np.bincount(np.clip((L.ravel() * 5.12).astype(np.int64), 0, 511), minlength=512)
+
+
+def _median_without(hist: np.ndarray, values: np.ndarray) -> float:
+    """The median (to a bin of 0.2) of the values ``hist`` counts, less ``values`` (a part of them)."""
+    rest = hist - _histogram(values)
+    cum = np.cumsum(rest)
+    if cum[-1] <= 0:
+        return 0.0
+    return (int(np.searchsorted(cum, (cum[-1] + 1) / 2.0)) + 0.5) / 5.12
 
 
 def _fill_holes(sky: np.ndarray, fillable: np.ndarray, cfg: SkyMaskConfig, area_all: int) -> np.ndarray:
@@ -573,7 +591,8 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         fillable &= L >= np.percentile(L[sky], 10)
     sky = _fill_holes(sky, fillable, cfg, image_area)
     if sky.any() and sky.sum() <= cfg.max_sky_frac * image_area:
-        sky_ref, other_ref = _references(lab, sky, other & ~sky, cfg)
+        # the grown sky's own colours for the band at full resolution; the other side has hardly changed
+        sky_ref = _sky_reference(lab, sky, cfg)
         if h < f.full_h:  # back to the whole working image: nothing below the rows looked at is sky
             rest = f.full_h - h
             sky = np.pad(sky, ((0, rest), (0, 0)))
