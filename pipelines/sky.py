@@ -77,7 +77,9 @@ class SkyMaskConfig:
     foliage_chroma: float = 12.0  # a pixel whose hue is green (a* < 0 < b*) with this chroma is foliage
     min_seed_frac: float = 0.004  # the main seed region covers at least this share of the image ...
     min_part_frac: float = 0.1  # ... and another that joins it at least this share of that
-    max_crack_frac: float = 0.02  # a day seed region's share of one-pixel cracks is at most this
+    max_crack_frac: float = 0.02  # a main seed region's share of one-pixel cracks is at most this ...
+    max_part_crack_frac: float = 0.15  # ... a region that joins it this ...
+    part_texture_scale: float = 1.5  # ... and its median detail at most this times the main seed's limit
     max_sky_frac: float = 0.85  # a region covering more than this is a wall in front of the camera
     brightness_margin: float = 3.0  # day seed mean L minus the median L of the rest, at least
     lidar_gap_px: int = 5  # gaps between lidar hits up to this many working rows (3 columns) are surface too
@@ -349,8 +351,8 @@ def _components(mask: np.ndarray, edge: np.ndarray):
     return joined, n, lbl, stats
 
 
-def _seeds(lab: np.ndarray, candidate: np.ndarray, edge: np.ndarray, texture: np.ndarray, noise: float, night: bool,
-           cfg: SkyMaskConfig, luminance: np.ndarray) -> np.ndarray:
+def _seeds(lab: np.ndarray, candidate: np.ndarray, strict: np.ndarray, edge: np.ndarray, texture: np.ndarray,
+           noise: float, night: bool, cfg: SkyMaskConfig, luminance: np.ndarray) -> np.ndarray:
     """The candidate pixels of the regions that pass the size, crack, texture and brightness tests and
     belong to one sky (below). A region is a component of the candidates with one-pixel cracks closed
     (never across an edge): a textured wall breaks into flat cells with faint seams, which closing
@@ -373,15 +375,19 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, edge: np.ndarray, texture: np
             continue  # smooth from the top border into the bottom band: a wall in front of the camera
         region = lbl == t
         flat = region & candidate
-        if 1.0 - flat.sum() / area > cfg.max_crack_frac:
+        crack = 1.0 - flat.sum() / area
+        detail = float(np.median(texture[flat]))
+        limit = cfg.seed_texture + cfg.texture_noise_gain * noise
+        # a main seed must be smooth throughout; a part that joins it (a pocket of sky between trees,
+        # crossed by twigs) may be less so, for it must also have the main one's colour
+        main_ok = t in top and crack <= cfg.max_crack_frac and detail < limit
+        if not main_ok and (crack > cfg.max_part_crack_frac or detail >= cfg.part_texture_scale * limit):
             continue
-        if np.median(texture[flat]) >= cfg.seed_texture + cfg.texture_noise_gain * noise:
-            continue  # a surface's texture, faint at the working resolution, is still more than a sky's
         mean_l = float(L[flat].mean())
         gap = mean_l - _median_without(hist, L[region])  # against the rest of the whole image
         if night or gap >= cfg.brightness_margin:  # by day the sky is brighter than the rest
-            passed.append(flat)
-            at_top.append(t in top)
+            passed.append(region & strict if main_ok and (region & strict).any() else flat)
+            at_top.append(main_ok)
     if not any(at_top):
         return seed
     # One sky: the main seed touches the top border and is the largest and smoothest such region (a blue
@@ -405,7 +411,8 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, edge: np.ndarray, texture: np
             on_field = np.median(_norm3(lab[f] - field[f])) < cfg.seed_consistency
             colour = np.median(lab[f], axis=0)
             in_palette = _norm3(palette - colour).min() < cfg.seed_consistency
-            if on_field or in_palette:
+            blue = not night and colour[2] < cfg.blue_b  # blue between white clouds: sky all the same
+            if on_field or in_palette or blue:
                 seed |= f
     return seed
 
@@ -552,11 +559,11 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         surface[0] = False
         hit = hit | (surface[lbl] & candidate)
     candidate &= ~hit
-    # seeds are smoother still: a surface's texture, faint at this resolution, shows in a window
-    candidate &= cv2.medianBlur(texture, 5) < cfg.seed_texture + cfg.texture_noise_gain * noise
+    # the main seed is smoother still: a surface's texture, faint at this resolution, shows in a window
+    strict = candidate & (cv2.medianBlur(texture, 5) < cfg.seed_texture + cfg.texture_noise_gain * noise)
     out = dict(sky=np.zeros((h, w), bool), night=night, noise=noise, split=split, below=below, hit=hit,
                candidate=candidate, sky_ref=None, other_ref=None, size=(w, f.full_h))
-    seed = _seeds(lab, candidate, edge, texture, noise, night, cfg, f.luminance)
+    seed = _seeds(lab, candidate, strict, edge, texture, noise, night, cfg, f.luminance)
     if night and seed.any():
         # a dark wall in the dark merges with the sky where no edge parts them; its colour does not
         # lie on the sky's field (fitted robustly, so on the sky, the larger part)
@@ -582,13 +589,15 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         d_other = _norm3(lab - other_ref)
         inside = (loose & ~edge & above & ~hit & (d_sky < tolerance)
                   & (d_sky <= cfg.reference_ratio * d_other))
+        if not night:  # smooth blue on the sky's side of the split is sky too, however white the sky grown so far
+            inside |= tone & smooth & above & ~hit & (lab[..., 2] < cfg.blue_b)
         inside = inside.astype(np.uint8)
         _, lbl = cv2.connectedComponents(inside, connectivity=4)
         keep = np.unique(lbl[seed & (inside > 0)])
         sky = np.isin(lbl, keep[keep > 0]) | seed
     fillable = above & ~hit & ~textured
-    if not night:
-        fillable &= L >= np.percentile(L[sky], 10)
+    if not night:  # by day a hole must be on the sky's side of the brightness split (blue between clouds is)
+        fillable &= L >= min(float(np.percentile(L[sky], 10)), max(cfg.day_min_l, cfg.day_split_scale * split))
     sky = _fill_holes(sky, fillable, cfg, image_area)
     if sky.any() and sky.sum() <= cfg.max_sky_frac * image_area:
         # the grown sky's own colours for the band at full resolution; the other side has hardly changed
