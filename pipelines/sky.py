@@ -90,7 +90,7 @@ class SkyMaskConfig:
     max_fit_pixels: int = 1500  # pixels a field fit uses at most (a fixed-stride subsample)
     blue_b: float = -8.0  # a seed whose mean b* is below this is blue
     seed_consistency: float = 14.0  # a seed region apart from the main one must lie this close to its field
-    sky_tolerance: float = 9.0  # Lab distance to the local sky colour below which a pixel may be sky ...
+    sky_tolerance: float = 15  # Lab distance to the local sky colour below which a pixel may be sky ...
     reference_ratio: float = 1.0  # ... and at most this times its distance to the not-sky colour
     grow_rounds: int = 1  # rounds of recomputing the references and growing the mask
     bottom_frac: float = 0.25  # no seed reaches into the bottom band of the image
