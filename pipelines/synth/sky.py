@@ -40,7 +40,7 @@ _OVERCAST = {"overcast_white": (0.82, 0.84, 0.87), "overcast_grey": (0.42, 0.44,
 class SkyStyle:
     kind: str
     cover: float  # cloud cover, 0..1 (clouds)
-    exposure: float  # gain before the sensor clips (overexposed: 1.8..2.6)
+    exposure: float  # gain before the sensor clips (overexposed: 1.3..1.8: the sky clips, most walls do not)
     visibility: float  # metres: the aerial perspective's e-folding distance
     glare: float  # strength of the sun's halo
     offset: Tuple[float, float, float]  # where the cloud noise is sampled
@@ -53,7 +53,7 @@ class SkyStyle:
 def draw_sky_style(lighting: str, rng: np.random.Generator) -> SkyStyle:
     kind = str(rng.choice(SKY_KINDS[lighting]))
     cover = float(rng.uniform(0.35, 0.65))
-    exposure = float(rng.uniform(1.8, 2.6)) if kind == "overexposed" else 1.0
+    exposure = float(rng.uniform(1.3, 1.8)) if kind == "overexposed" else 1.0
     visibility = float(rng.uniform(250.0, 450.0)) if kind == "haze" else float(rng.uniform(2000.0, 4000.0))
     glare = float(rng.uniform(0.3, 0.8)) if lighting != "night" else 0.0
     offset = tuple(float(v) for v in rng.uniform(0, 100, 3))
