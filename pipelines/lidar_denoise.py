@@ -96,6 +96,12 @@ class DenoiseResult:
     reason: np.ndarray
 
     @property
+    def surface_returns(self) -> np.ndarray:
+        """(N,) bool: the points kept and those dropped only for lying outside the grid, which are real
+        returns all the same (what the sky masks take as evidence of a surface)."""
+        return (self.reason == KEPT) | (self.reason == 1 + REASONS.index("out_of_range"))
+
+    @property
     def counts(self) -> Dict[str, int]:
         """Points dropped per reason, and ``kept``."""
         hist = np.bincount(self.reason, minlength=len(REASONS) + 1)

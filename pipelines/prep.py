@@ -62,8 +62,10 @@ def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
         l2i.append(lidar_to_img)
     # Sky masks with what prep knows: the horizon from each camera's calibration, every kept return of
     # the aggregated sweeps, and day or night from all the cameras of the moment together
-    evidence = prep_evidence(points, Ks, l2c, task.keyframe.sensor_to_ego, cfg.lidar.ground_z, cfg.image_width,
-                             cfg.image_height)
+    seen = kept.surface_returns  # returns outside the grid are surfaces too
+    evidence = prep_evidence(agg.points[seen], Ks, l2c, task.keyframe.sensor_to_ego, cfg.lidar.ground_z,
+                             cfg.image_width, cfg.image_height, from_keyframe=agg.source_file[seen] == 0,
+                             sensor=cfg.lidar.sensor)
     skies = sky_masks(smalls, cfg.sky, horizon_rows=[e[0] for e in evidence], lidar_pixels=[e[1] for e in evidence],
                       sources=[c.path for c in task.cameras])
     images = [encode_jpeg(small, cfg.jpeg_quality) for small in smalls]

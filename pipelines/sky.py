@@ -83,12 +83,14 @@ class SkyMaskConfig:
     max_sky_frac: float = 0.85  # a region covering more than this is a wall in front of the camera
     brightness_margin: float = 3.0  # day seed mean L minus the median L of the rest, at least
     lidar_gap_px: int = 5  # gaps between lidar hits up to this many working rows (3 columns) are surface too
+    min_surface_px: int = 3  # hits (gaps closed) covering fewer pixels than this are no surface to continue
     lidar_region_frac: float = 0.5  # a smooth region this much of which the lidar shows to be a surface is one
     surface_tolerance: float = 5.0  # a lidar surface continues upwards through pixels this close to its colour
     reference_sigma: float = 6.0  # Gaussian sigma of the local reference colours
     reference_fade: float = 0.05  # the sky's local departures from its field fade where its weight is below this
     max_fit_pixels: int = 1500  # pixels a field fit uses at most (a fixed-stride subsample)
     blue_b: float = -8.0  # a seed whose mean b* is below this is blue
+    cloud_chroma: float = 8.0  # a region beside a blue main seed, brighter and of lower chroma than this, is a cloud
     seed_consistency: float = 14.0  # a seed region apart from the main one must lie this close to its field
     sky_tolerance: float = 15  # Lab distance to the local sky colour below which a pixel may be sky ...
     reference_ratio: float = 1.0  # ... and at most this times its distance to the not-sky colour
@@ -99,7 +101,7 @@ class SkyMaskConfig:
     open_px: int = 1  # radius of the morphological opening that removes specks
     hole_area_frac: float = 0.1  # a region the sky surrounds (a cloud) covers at most this share of the image ...
     surround_frac: float = 0.6  # ... and the sky at least this share of its boundary
-    refine_band: int = 3  # half-width of the boundary band re-decided at full resolution
+    refine_band: int = 6  # half-width of the boundary band re-decided at full resolution
 
 
 def _check_image(image_rgb: np.ndarray, source: Optional[str]) -> None:
@@ -352,7 +354,7 @@ def _components(mask: np.ndarray, edge: np.ndarray):
 
 
 def _seeds(lab: np.ndarray, candidate: np.ndarray, strict: np.ndarray, edge: np.ndarray, texture: np.ndarray,
-           noise: float, night: bool, cfg: SkyMaskConfig, luminance: np.ndarray) -> np.ndarray:
+           noise: float, night: bool, cfg: SkyMaskConfig, luminance: np.ndarray, hit: np.ndarray) -> np.ndarray:
     """The candidate pixels of the regions that pass the size, crack, texture and brightness tests and
     belong to one sky (below). A region is a component of the candidates with one-pixel cracks closed
     (never across an edge): a textured wall breaks into flat cells with faint seams, which closing
@@ -375,7 +377,7 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, strict: np.ndarray, edge: np.
             continue  # smooth from the top border into the bottom band: a wall in front of the camera
         region = lbl == t
         flat = region & candidate
-        crack = 1.0 - flat.sum() / area
+        crack = 1.0 - (flat.sum() + (region & hit).sum()) / area  # a lidar hit is no crack of a texture
         detail = float(np.median(texture[flat]))
         limit = cfg.seed_texture + cfg.texture_noise_gain * noise
         # a main seed must be smooth throughout; a part that joins it (a pocket of sky between trees,
@@ -405,6 +407,9 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, strict: np.ndarray, edge: np.
     if len(passed) > 1:
         field = _sky_field(lab, main, cfg)
         palette = lab[main][:: max(1, int(main.sum()) // 256)]  # the main seed's colours
+        main_l = float(np.median(lab[main][:, 0]))
+        main_blue = float(np.median(lab[main][:, 2])) < cfg.blue_b
+        near_main = cv2.dilate(main.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
         for f in passed:
             if f is main:
                 continue
@@ -412,7 +417,10 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, strict: np.ndarray, edge: np.
             colour = np.median(lab[f], axis=0)
             in_palette = _norm3(palette - colour).min() < cfg.seed_consistency
             blue = not night and colour[2] < cfg.blue_b  # blue between white clouds: sky all the same
-            if on_field or in_palette or blue:
+            # a white or grey cloud beside a blue sky, brighter than it
+            cloud = (not night and main_blue and np.hypot(colour[1], colour[2]) < cfg.cloud_chroma
+                     and colour[0] >= main_l and (f & near_main).any())
+            if on_field or in_palette or blue or cloud:
                 seed |= f
     return seed
 
@@ -549,12 +557,16 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         smooth = ~textured & ~edge
     candidate = tone & smooth & above
     if hit.any():
-        hit = hit | _surface_above(lab, hit, edge, cfg)
+        # a surface continues upwards and through its smooth region from hits of a few pixels at least:
+        # a lone return (a speck of dust, a stray far echo) hides its own pixel only
+        n, lbl, stats, _ = cv2.connectedComponentsWithStats(hit.astype(np.uint8), connectivity=8)
+        solid = (stats[:, cv2.CC_STAT_AREA] >= cfg.min_surface_px)[lbl] & hit
+        hit = hit | _surface_above(lab, solid, edge, cfg)
         # a smooth region that runs into the lidar's surface without an edge is that surface, also
         # above the lidar's top ring (a wall seen higher than the lidar reaches)
         _, n, lbl, _ = _components(candidate, edge.astype(np.uint8))
         area = np.bincount(lbl.ravel(), minlength=n)
-        seen = np.bincount(lbl[hit], minlength=n)
+        seen = np.bincount(lbl[hit & (solid | ~candidate)], minlength=n)
         surface = seen >= cfg.lidar_region_frac * np.maximum(area, 1)
         surface[0] = False
         hit = hit | (surface[lbl] & candidate)
@@ -563,7 +575,7 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
     strict = candidate & (cv2.medianBlur(texture, 5) < cfg.seed_texture + cfg.texture_noise_gain * noise)
     out = dict(sky=np.zeros((h, w), bool), night=night, noise=noise, split=split, below=below, hit=hit,
                candidate=candidate, sky_ref=None, other_ref=None, size=(w, f.full_h))
-    seed = _seeds(lab, candidate, strict, edge, texture, noise, night, cfg, f.luminance)
+    seed = _seeds(lab, candidate, strict, edge, texture, noise, night, cfg, f.luminance, hit)
     if night and seed.any():
         # a dark wall in the dark merges with the sky where no edge parts them; its colour does not
         # lie on the sky's field (fitted robustly, so on the sky, the larger part)
@@ -662,7 +674,13 @@ def _upsample(stages: dict, image_rgb: np.ndarray, horizon_rows: Optional[np.nda
             refs = [_bilinear(ref, r, c) for ref in (stages["sky_ref"], stages["other_ref"])]
             d_sky, d_other = _norm3(lab - refs[0]), _norm3(lab - refs[1])
             tolerance = _tolerance(H, W, horizon_rows is not None, cfg)[rows, 0]
-            up.reshape(H * W)[flat] = (d_sky < tolerance) & (d_sky <= cfg.reference_ratio * d_other)
+            test = (d_sky < tolerance) & (d_sky <= cfg.reference_ratio * d_other)
+            core = up.copy()  # the working mask where the band's test agrees: what a band pixel must reach
+            core.reshape(H * W)[flat] &= test
+            up.reshape(H * W)[flat] = test
+            _, lbl = cv2.connectedComponents(up.astype(np.uint8), connectivity=8)
+            keep = np.unique(lbl[core])
+            up = np.isin(lbl, keep[keep > 0])
     if horizon_rows is not None:
         up &= np.arange(H)[:, None] <= np.asarray(horizon_rows, np.float64)[None, :]
     if lidar_pixels is not None:

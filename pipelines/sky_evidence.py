@@ -4,12 +4,16 @@
   below the horizontal plane of the vehicle. On a road nothing down there is sky; the margin leaves
   room for the vehicle's pitch, a crest ahead and calibration error.
 - ``lidar_pixels``: the lidar returns that land in the image, as pixel coordinates. Every pixel a
-  return hits is a surface, whichever of the aggregated sweeps it came from.
+  return hits is a surface, whichever of the aggregated sweeps it came from, except a return of an
+  earlier sweep where the keyframe's own sweep sees through (``seen_through``): a vehicle that has
+  moved on since, whose old returns would otherwise fall on the sky behind where it was.
 """
 
 from __future__ import annotations
 
 from typing import Optional
+
+from pipelines.lidar_sensor import LidarSensor
 
 import numpy as np
 
@@ -126,6 +130,45 @@ def keyframe_evidence(points: np.ndarray, Ks, lidars_to_camera, lidar_to_ego: np
     return [(hr, px) for hr, px in zip(out, pixels)]
 
 
+SEEN_THROUGH_MARGIN_M = 1.0  # the keyframe's return lies this much farther (plus 5% of the range) ...
+SEEN_THROUGH_MARGIN_FRAC = 0.05
+
+
+def seen_through(points: np.ndarray, from_keyframe: np.ndarray, sensor: LidarSensor) -> np.ndarray:
+    """(N,) bool: the returns of earlier sweeps that the keyframe's own sweep sees through.
+
+    ``points`` (N, >=3) aggregated in the keyframe lidar frame; ``from_keyframe`` (N,) bool marks the
+    keyframe sweep's own. The keyframe's returns are binned by direction (the sensor's beam step in
+    elevation, twice its azimuth step around); an earlier return inside the sensor's vertical field of
+    view is seen through when, in its bin and the two beside it, the keyframe has no return nearer than
+    its range plus 1 m and 5%: the keyframe's beams pass where it was (a vehicle that moved, or a surface
+    the keyframe's beams missed, which the sky mask can spare). Elsewhere (above the top beam, below the
+    bottom one) nothing is known and the return is kept."""
+    pts = np.asarray(points)[:, :3].astype(np.float64)
+    kf = np.asarray(from_keyframe, bool)
+    out = np.zeros(len(pts), bool)
+    if kf.all() or not kf.any():
+        return out
+    rng = np.sqrt((pts * pts).sum(axis=1))
+    az = np.arctan2(pts[:, 1], pts[:, 0])
+    el = np.arcsin(np.clip(pts[:, 2] / np.maximum(rng, 1e-9), -1.0, 1.0))
+    step_el = sensor.beam_step_rad
+    lo = np.deg2rad(sensor.elevation_min_deg)
+    n_el = sensor.beams
+    n_az = max(8, int(round(2 * np.pi / (2 * sensor.azimuth_step_rad))))
+    e_bin = np.floor((el - lo) / step_el + 0.5).astype(np.int64)
+    a_bin = np.floor((az + np.pi) * (n_az / (2 * np.pi))).astype(np.int64) % n_az
+    inside = (e_bin >= 0) & (e_bin < n_el)
+    nearest = np.full(n_el * n_az, np.inf)
+    k = kf & inside
+    np.minimum.at(nearest, e_bin[k] * n_az + a_bin[k], rng[k])
+    nearest = nearest.reshape(n_el, n_az)
+    near3 = np.minimum(np.minimum(nearest, np.roll(nearest, 1, axis=1)), np.roll(nearest, -1, axis=1))
+    q = np.flatnonzero(~kf & inside)
+    out[q] = near3[e_bin[q], a_bin[q]] > rng[q] * (1.0 + SEEN_THROUGH_MARGIN_FRAC) + SEEN_THROUGH_MARGIN_M
+    return out
+
+
 def sky_relevant_points(points: np.ndarray, lidar_to_ego: np.ndarray, ground_z: float = 0.0,
                         camera_height: float = 1.5, margin_deg: float = HORIZON_MARGIN_DEG) -> np.ndarray:
     """The (M, 3) float32 x, y, z of the (N, >=3) lidar-frame points a sky mask can use: those that a
@@ -153,15 +196,22 @@ def camera_height(lidar_to_ego: np.ndarray, lidars_to_camera, ground_z: float = 
 
 
 def prep_evidence(points: np.ndarray, Ks, lidars_to_camera, lidar_to_ego: np.ndarray, ground_z: float,
-                  width: int, height: int, margin_deg: float = HORIZON_MARGIN_DEG, compiled: Optional[bool] = None):
+                  width: int, height: int, margin_deg: float = HORIZON_MARGIN_DEG, compiled: Optional[bool] = None,
+                  from_keyframe: Optional[np.ndarray] = None, sensor: Optional[LidarSensor] = None):
     """What prep passes to ``pipelines.sky.sky_masks`` for the cameras of one keyframe (each ``width`` x
-    ``height``): [(horizon_rows, lidar_pixels)], from the kept aggregated ``points`` (keyframe lidar
-    frame) that the lowest camera can see above its horizon (``sky_relevant_points``' test) projected
-    into every camera. ``compiled``: one numba loop (``pipelines.lidar_kernels.sky_pixels``; default
-    where numba imports) or its numpy twin ``sky_pixels_numpy``; the same pixels."""
+    ``height``): [(horizon_rows, lidar_pixels)], from the aggregated returns ``points`` (keyframe lidar
+    frame; ``DenoiseResult.surface_returns``) that the lowest camera can see above its horizon
+    (``sky_relevant_points``' test) projected into every camera. With ``from_keyframe`` ((N,) bool, the
+    keyframe sweep's own returns) and the ``sensor``, the earlier sweeps' returns the keyframe sees
+    through (``seen_through``) are left out. ``compiled``: one numba loop
+    (``pipelines.lidar_kernels.sky_pixels``; default where numba imports) or its numpy twin
+    ``sky_pixels_numpy``; the same pixels."""
     from pipelines import lidar_kernels
 
     T = np.asarray(lidar_to_ego, dtype=np.float64)
+    if from_keyframe is not None and sensor is not None:
+        points = points[~_moved(points, np.asarray(from_keyframe, bool), T, ground_z,
+                                camera_height(T, lidars_to_camera, ground_z), margin_deg, sensor)]
     horizons, mats = [], []
     for K, l2c in zip(Ks, lidars_to_camera):
         K = np.asarray(K, dtype=np.float64)
@@ -176,6 +226,27 @@ def prep_evidence(points: np.ndarray, Ks, lidars_to_camera, lidar_to_ego: np.nda
     run = lidar_kernels.sky_pixels if compiled else sky_pixels_numpy
     pixels = run(np.asarray(points), T[:3], ground_z, clear, slope, np.stack(mats), MIN_DEPTH, width, height)
     return list(zip(horizons, pixels))
+
+
+def _moved(points: np.ndarray, from_keyframe: np.ndarray, T: np.ndarray, ground_z: float, height: float,
+           margin_deg: float, sensor: LidarSensor) -> np.ndarray:
+    """(N,) bool ``seen_through``, looked up for the earlier returns the sky mask can use only
+    (``sky_relevant_points``' test; most returns are the road around the vehicle)."""
+    out = np.zeros(len(points), bool)
+    if from_keyframe.all() or not from_keyframe.any():
+        return out
+    Tf = T.astype(np.float32)
+    pts = np.asarray(points)[:, :3]
+    if pts.dtype != np.float32:
+        pts = pts.astype(np.float32)
+    ex = pts @ Tf[:3, :3].T
+    ex += Tf[:3, 3]
+    rho = np.sqrt(ex[:, 0] * ex[:, 0] + ex[:, 1] * ex[:, 1])
+    slope = np.float32(np.tan(np.deg2rad(margin_deg + 1.0)))
+    relevant = ex[:, 2] - np.float32(ground_z) >= np.float32(height - 0.3) - slope * rho
+    look = np.flatnonzero(from_keyframe | relevant)
+    out[look] = seen_through(pts[look], from_keyframe[look], sensor)
+    return out
 
 
 def sky_pixels_numpy(points: np.ndarray, to_ego: np.ndarray, ground: float, clear: float, slope: float,
