@@ -90,7 +90,8 @@ class SkyMaskConfig:
     reference_fade: float = 0.05  # the sky's local departures from its field fade where its weight is below this
     max_fit_pixels: int = 1500  # pixels a field fit uses at most (a fixed-stride subsample)
     blue_b: float = -8.0  # a seed whose mean b* is below this is blue
-    cloud_chroma: float = 8.0  # a region beside a blue main seed, brighter and of lower chroma than this, is a cloud
+    cloud_chroma: float = 8.0  # a region beside a blue main seed, brighter and of lower chroma than this, ...
+    cloud_reach: int = 4  # ... within this many pixels of the seed, is a cloud
     seed_consistency: float = 14.0  # a seed region apart from the main one must lie this close to its field
     sky_tolerance: float = 15  # Lab distance to the local sky colour below which a pixel may be sky ...
     reference_ratio: float = 1.0  # ... and at most this times its distance to the not-sky colour
@@ -367,7 +368,7 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, strict: np.ndarray, edge: np.
     top = set(np.unique(lbl[0][joined[0] > 0]).tolist())
     hist = _histogram(luminance)
     seed = np.zeros((h, w), bool)
-    passed, at_top = [], []
+    passed, at_top, sizes = [], [], []
     for t in range(1, n):
         area = stats[t, cv2.CC_STAT_AREA]
         # small regions may join a main seed (a sky split by poles and branches), never be one
@@ -382,7 +383,10 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, strict: np.ndarray, edge: np.
         limit = cfg.seed_texture + cfg.texture_noise_gain * noise
         # a main seed must be smooth throughout; a part that joins it (a pocket of sky between trees,
         # crossed by twigs) may be less so, for it must also have the main one's colour
-        main_ok = t in top and crack <= cfg.max_crack_frac and detail < limit
+        # it touches the top border, or, where the lidar says what is a surface, it is blue (the sky
+        # seen below a canopy that fills the top of the frame)
+        high = t in top or (hit.any() and not night and float(np.median(lab[..., 2][flat])) < cfg.blue_b)
+        main_ok = high and crack <= cfg.max_crack_frac and detail < limit
         if not main_ok and (crack > cfg.max_part_crack_frac or detail >= cfg.part_texture_scale * limit):
             continue
         mean_l = float(L[flat].mean())
@@ -390,6 +394,7 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, strict: np.ndarray, edge: np.
         if night or gap >= cfg.brightness_margin:  # by day the sky is brighter than the rest
             passed.append(region & strict if main_ok and (region & strict).any() else flat)
             at_top.append(main_ok)
+            sizes.append(int(flat.sum()))
     if not any(at_top):
         return seed
     # One sky: the main seed touches the top border and is the largest and smoothest such region (a blue
@@ -400,8 +405,9 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, strict: np.ndarray, edge: np.
     score = [f.sum() * (2.0 if lab[f][:, 2].mean() < cfg.blue_b else 1.0)
              / (float(np.median(texture[f])) + cfg.texture_noise_gain * noise + 0.05) * (1.0 if up else 0.0)
              for f, up in zip(passed, at_top)]
-    main = passed[int(np.argmax(score))]
-    if main.sum() < cfg.min_seed_frac * area_all:
+    best = int(np.argmax(score))
+    main = passed[best]
+    if sizes[best] < cfg.min_seed_frac * area_all:
         return seed
     seed |= main
     if len(passed) > 1:
@@ -409,19 +415,26 @@ def _seeds(lab: np.ndarray, candidate: np.ndarray, strict: np.ndarray, edge: np.
         palette = lab[main][:: max(1, int(main.sum()) // 256)]  # the main seed's colours
         main_l = float(np.median(lab[main][:, 0]))
         main_blue = float(np.median(lab[main][:, 2])) < cfg.blue_b
-        near_main = cv2.dilate(main.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
-        for f in passed:
-            if f is main:
-                continue
-            on_field = np.median(_norm3(lab[f] - field[f])) < cfg.seed_consistency
-            colour = np.median(lab[f], axis=0)
-            in_palette = _norm3(palette - colour).min() < cfg.seed_consistency
-            blue = not night and colour[2] < cfg.blue_b  # blue between white clouds: sky all the same
-            # a white or grey cloud beside a blue sky, brighter than it
-            cloud = (not night and main_blue and np.hypot(colour[1], colour[2]) < cfg.cloud_chroma
-                     and colour[0] >= main_l and (f & near_main).any())
-            if on_field or in_palette or blue or cloud:
-                seed |= f
+        reach = np.ones((2 * cfg.cloud_reach + 1,) * 2, np.uint8)
+        left = [f for f in passed if f is not main]
+        for _ in range(3):  # a cloud may touch a part that joined before it
+            near = cv2.dilate(seed.astype(np.uint8), reach) > 0
+            rest = []
+            for f in left:
+                on_field = np.median(_norm3(lab[f] - field[f])) < cfg.seed_consistency
+                colour = np.median(lab[f], axis=0)
+                in_palette = _norm3(palette - colour).min() < cfg.seed_consistency
+                blue = not night and colour[2] < cfg.blue_b  # blue between white clouds: sky all the same
+                # a white or grey cloud beside a blue sky (across the edge between them), brighter than it
+                cloud = (not night and main_blue and np.hypot(colour[1], colour[2]) < cfg.cloud_chroma
+                         and colour[0] >= main_l and (f & near).any())
+                if on_field or in_palette or blue or cloud:
+                    seed |= f
+                else:
+                    rest.append(f)
+            if len(rest) == len(left):
+                break
+            left = rest
     return seed
 
 
