@@ -579,7 +579,7 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         # above the lidar's top ring (a wall seen higher than the lidar reaches)
         _, n, lbl, _ = _components(candidate, edge.astype(np.uint8))
         area = np.bincount(lbl.ravel(), minlength=n)
-        seen = np.bincount(lbl[hit & (solid | ~candidate)], minlength=n)
+        seen = np.bincount(lbl[solid], minlength=n)
         surface = seen >= cfg.lidar_region_frac * np.maximum(area, 1)
         surface[0] = False
         hit = hit | (surface[lbl] & candidate)
