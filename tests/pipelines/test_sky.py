@@ -197,7 +197,7 @@ def test_synthetic_world_day_and_dusk_iou(synth_dir):
 @pytest.mark.parametrize("shape", [(90, 160, 3), (3000, 3), (7, 3)])
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_three_channel_sums_are_numpys_reductions_bit_for_bit(shape, dtype):
-    from pipelines.sky import _norm3, _sum3
+    from pipelines.sky_measures import norm3 as _norm3, sum3 as _sum3
 
     x = (np.random.default_rng(3).standard_normal(shape) * 37).astype(dtype)
     assert np.array_equal(_sum3(x), x.sum(-1))

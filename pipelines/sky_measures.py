@@ -1,0 +1,193 @@
+"""Measurements of an image at the sky mask's working resolution (``pipelines.sky``): Lab colour, the
+sensor's noise, colour gradients, fine-scale texture, Otsu's brightness split, luminance histograms, and
+the smooth colour fields and local reference colours the mask grows by. Plain functions on arrays;
+shapes are (h, w) working pixels unless a docstring says otherwise."""
+
+from __future__ import annotations
+
+import functools
+from typing import TYPE_CHECKING, Tuple
+
+import cv2
+import numpy as np
+
+if TYPE_CHECKING:
+    from pipelines.sky import SkyMaskConfig
+
+
+def sum3(x: np.ndarray) -> np.ndarray:
+    """``x.sum(-1)`` of an (..., 3) array, summed in the order numpy's reduction takes, so bit for bit
+    the same (tested), without the reduction's per-pixel overhead."""
+    return x[..., 0] + x[..., 1] + x[..., 2]
+
+
+def norm3(x: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(x, axis=-1)`` of an (..., 3) array, bit for bit (tested)."""
+    return np.sqrt(sum3(x * x))
+
+
+def to_lab(rgb_u8: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(rgb_u8.astype(np.float32) * np.float32(1.0 / 255.0), cv2.COLOR_RGB2Lab)
+
+
+def noise_sigma(L: np.ndarray, step: int = 2) -> float:
+    """Per-pixel noise of an L image (Immerkaer's mask, median absolute response: robust to texture
+    and edges while they cover under half the image), the mask evaluated at every ``step``-th pixel of
+    every ``step``-th row (a median of many thousand responses needs no more)."""
+    h, w = L.shape
+    if h < 3 or w < 3:
+        return 0.0
+    c = L[1:h - 1:step, 1:w - 1:step]
+    n, m = c.shape
+
+    def at(dy, dx):
+        return L[1 + dy: 1 + dy + step * (n - 1) + 1: step, 1 + dx: 1 + dx + step * (m - 1) + 1: step]
+
+    response = 4 * c - 2 * (at(-1, 0) + at(1, 0) + at(0, -1) + at(0, 1)) + (at(-1, -1) + at(-1, 1) + at(1, -1) + at(1, 1))
+    return float(np.median(np.abs(response))) / (6.0 * 0.6745)
+
+
+def gradient(lab: np.ndarray) -> np.ndarray:
+    """(h, w) colour gradient magnitude, Lab units per pixel."""
+    gx = cv2.Sobel(lab, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(lab, cv2.CV_32F, 0, 1, ksize=3)
+    return np.sqrt(sum3(gx * gx + gy * gy)) * np.float32(0.125)
+
+
+def texture(L: np.ndarray) -> np.ndarray:
+    """(h, w) fine-scale detail |L - blur(L)|, median-filtered: one edge line (a pole, a roof) is no
+    texture, a pattern is. The border is padded by point reflection (2 L0 - L1, ...), which continues
+    a ramp: a mirror would fold the sky's gradient from horizon to zenith into detail along the top."""
+    p = 3
+    pad = cv2.copyMakeBorder(L, p, p, p, p, cv2.BORDER_REFLECT_101)
+    pad[:p] = 2 * pad[p] - pad[:p]
+    pad[-p:] = 2 * pad[-p - 1] - pad[-p:]
+    pad[:, :p] = 2 * pad[:, p:p + 1] - pad[:, :p]
+    pad[:, -p:] = 2 * pad[:, -p - 1:-p] - pad[:, -p:]
+    detail = np.abs(L - cv2.GaussianBlur(pad, (0, 0), 1.0)[p:-p, p:-p])
+    return cv2.medianBlur(detail, 3)
+
+
+def otsu(values: np.ndarray) -> float:
+    """Otsu's threshold of values in 0..100 (256 bins)."""
+    if values.size == 0:
+        return 50.0
+    hist = np.bincount(np.clip((values * 2.55).astype(np.int64), 0, 255), minlength=256).astype(np.float64)
+    centres = (np.arange(256) + 0.5) / 2.55
+    w0 = np.cumsum(hist)
+    m0 = np.cumsum(hist * centres)
+    total, mean = w0[-1], m0[-1]
+    w1 = total - w0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        between = (mean * w0 - total * m0) ** 2 / (w0 * w1)
+    between[~np.isfinite(between)] = -1
+    return float(centres[int(np.argmax(between))])
+
+
+def smooth(x: np.ndarray, sigma: float) -> np.ndarray:
+    """A Gaussian blur of ``sigma`` (>= 2) working pixels, taken at half the resolution and resized
+    back: the references it feeds vary on the scale of sigma, and this costs an eighth."""
+    h, w = x.shape[:2]
+    if min(h, w) < 8:
+        return cv2.GaussianBlur(x, (0, 0), sigma)
+    half = cv2.resize(x, ((w + 1) // 2, (h + 1) // 2), interpolation=cv2.INTER_AREA)
+    return cv2.resize(cv2.GaussianBlur(half, (0, 0), sigma / 2), (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def normalised_blur(lab: np.ndarray, weight: np.ndarray, sigma: float) -> Tuple[np.ndarray, np.ndarray]:
+    """Gaussian-weighted mean colour of the pixels in ``weight`` around every pixel, and the weight
+    there (0 where no such pixel is near)."""
+    wf = weight.astype(np.float32)
+    both = smooth(np.concatenate([lab * wf[..., None], wf[..., None]], axis=2), sigma)
+    w = both[..., 3]
+    return both[..., :3] / np.maximum(w, 1e-6)[..., None], w
+
+
+def quadratic_design(h: int, w: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """(N, 6) quadratic monomials of normalised coordinates (x, y in [-1, 1] across the working image).
+    A sky changes with elevation, whose lines of equal value bend in a pinhole image (hence x^2, xy)."""
+    x = cols * np.float32(2.0 / max(w - 1, 1)) - 1.0
+    y = rows * np.float32(2.0 / max(h - 1, 1)) - 1.0
+    return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], -1)
+
+
+def sky_field(lab: np.ndarray, region: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
+    """(h, w, 3) a quadratic colour field per Lab channel fitted to ``region`` (robust: refitted on its
+    inliers), evaluated everywhere: the sky's slow change from horizon to zenith."""
+    h, w = region.shape
+    pixels = np.flatnonzero(region)
+    pixels = pixels[:: max(1, pixels.size // cfg.max_fit_pixels)]
+    rows, cols = np.divmod(pixels, w)
+    A = quadratic_design(h, w, rows.astype(np.float32), cols.astype(np.float32)).astype(np.float64)
+    b = lab.reshape(h * w, 3)[pixels].astype(np.float64)
+
+    def solve(A_, b_):  # normal equations with a tiny ridge: a one-row region stays solvable
+        AtA = A_.T @ A_
+        AtA[np.diag_indices_from(AtA)] += 1e-6 * max(len(A_), 1)
+        return np.linalg.solve(AtA, A_.T @ b_)
+
+    coef = solve(A, b)
+    for _ in range(2):
+        keep = norm3(A @ coef - b) < cfg.sky_tolerance
+        if keep.sum() < 4 * A.shape[1]:
+            break
+        coef = solve(A[keep], b[keep])
+    return (grid_design(h, w) @ coef.astype(np.float32)).reshape(h, w, 3)
+
+
+@functools.lru_cache(maxsize=8)
+def grid_design(h: int, w: int) -> np.ndarray:
+    """(h * w, 6) float32 ``quadratic_design`` of every working pixel, row-major; read-only, shared by every
+    image of this working size (a keyframe's six cameras share one)."""
+    rows, cols = np.mgrid[0:h, 0:w].astype(np.float32)
+    design = quadratic_design(h, w, rows.ravel(), cols.ravel())
+    design.flags.writeable = False
+    return design
+
+
+def sky_reference(lab: np.ndarray, sky: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
+    """(h, w, 3) the local sky colour: the sky's quadratic field plus the local mean of the sky pixels'
+    departures from it (clouds, haze), fading away from them."""
+    field = sky_field(lab, sky, cfg)
+    weight = sky.astype(np.float32)
+    both = smooth(np.concatenate([(lab - field) * weight[..., None], weight[..., None]], axis=2), cfg.reference_sigma)
+    return field + both[..., :3] / (both[..., 3] + np.float32(cfg.reference_fade))[..., None]
+
+
+def references(lab: np.ndarray, sky: np.ndarray, other: np.ndarray, cfg: SkyMaskConfig):
+    """(h, w, 3) local sky and not-sky reference colours (``sky_reference``; the local mean colour of
+    the not-sky pixels, their global mean where none is near)."""
+    sky_ref = sky_reference(lab, sky, cfg)
+    other_ref, w = normalised_blur(lab, other, cfg.reference_sigma)
+    far = w < 1e-3
+    if far.any():
+        other_ref[far] = lab[other].mean(axis=0) if other.any() else np.float32(1e6)
+    return sky_ref, other_ref
+
+
+def histogram(L: np.ndarray) -> np.ndarray:
+    """(512,) counts of L in bins of 100 / 512."""
+    return np.bincount(np.clip((L.ravel() * 5.12).astype(np.int64), 0, 511), minlength=512)
+
+
+def median_without(hist: np.ndarray, values: np.ndarray) -> float:
+    """The median (to a bin of 0.2) of the values ``hist`` counts, less ``values`` (a part of them)."""
+    rest = hist - histogram(values)
+    cum = np.cumsum(rest)
+    if cum[-1] <= 0:
+        return 0.0
+    return (int(np.searchsorted(cum, (cum[-1] + 1) / 2.0)) + 0.5) / 5.12
+
+
+def bilinear(image: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(h, w, 3) float32 image sampled at (N,) fractional rows and columns (edges replicated) -> (N, 3):
+    OpenCV's remap, with the N samples laid out as rows of 1024 (remap's maps are at most 32767 long)."""
+    n = len(r)
+    cols = 1024
+    rows = max(1, -(-n // cols))
+    map_x = np.zeros(rows * cols, np.float32)
+    map_y = np.zeros(rows * cols, np.float32)
+    map_x[:n], map_y[:n] = c, r
+    out = cv2.remap(image, map_x.reshape(rows, cols), map_y.reshape(rows, cols), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(rows * cols, -1)[:n]

@@ -1,0 +1,175 @@
+"""The regions of a sky mask (``pipelines.sky``): where the lidar shows a surface, the seed regions that
+must be one smooth sky, and the holes the sky surrounds. Plain functions on (h, w) working-resolution
+arrays; the thresholds come from ``pipelines.sky.SkyMaskConfig``."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Optional
+
+import cv2
+import numpy as np
+
+from pipelines import sky_measures as measure
+
+if TYPE_CHECKING:
+    from pipelines.sky import SkyMaskConfig
+
+
+def hit_grid(lidar_pixels: Optional[np.ndarray], H: int, W: int, h: int, w: int) -> Optional[np.ndarray]:
+    """(h, w) int32 count of lidar hits per working pixel, or None."""
+    if lidar_pixels is None:
+        return None
+    p = np.asarray(lidar_pixels, dtype=np.float64)
+    u, v = p[:, 0], p[:, 1]
+    ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    cu = np.minimum((u[ok] * (w / W)).astype(np.int64), w - 1)
+    cv = np.minimum((v[ok] * (h / H)).astype(np.int64), h - 1)
+    return np.bincount(cv * w + cu, minlength=h * w).reshape(h, w).astype(np.int32)
+
+
+def lidar_surface(hits: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
+    """(h, w) bool: the pixels the lidar shows to be a surface. A return hits a pixel; the rings of a
+    spinning lidar cross a surface in lines a few rows apart, and the rows between two hit lines are
+    the same surface, so gaps up to ``lidar_gap_px`` rows (and a column) are closed. Above the top-most
+    hit nothing is closed: a sky above a wall stays a candidate, while the wall between its rings does not."""
+    k = cv2.getStructuringElement(cv2.MORPH_RECT, (3, cfg.lidar_gap_px))
+    hit = (hits > 0).astype(np.uint8)
+    return (cv2.morphologyEx(hit, cv2.MORPH_CLOSE, k, borderType=cv2.BORDER_CONSTANT, borderValue=0) | hit) > 0
+
+
+def surface_above(lab: np.ndarray, surface: np.ndarray, edge: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
+    """(h, w) bool: the pixels above the lidar's top-most surface pixel of each column that continue
+    that surface: an unbroken run upwards with no edge and a colour within ``surface_tolerance`` of
+    the surface's top (a wall rises above the lidar's top ring; its roofline or a change of colour
+    ends it)."""
+    h, w = surface.shape
+    has = surface.any(axis=0)
+    top = np.where(has, surface.argmax(axis=0), h)
+    cols = np.arange(w)
+    ref = lab[np.minimum(top, h - 1), cols]
+    rows = np.arange(h)[:, None]
+    above = (rows < top[None, :]) & has[None, :]
+    same = ~edge & (measure.norm3(lab - ref[None, :, :]) < cfg.surface_tolerance)
+    run = np.cumprod((same | ~above)[::-1], axis=0)[::-1].astype(bool)
+    return run & above
+
+
+def components(mask: np.ndarray, edge: np.ndarray):
+    """Components of ``mask`` with its one-pixel cracks closed, but never across an edge."""
+    s8 = mask.astype(np.uint8)
+    joined = (cv2.morphologyEx(s8, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) & ~edge) | s8
+    n, lbl, stats, _ = cv2.connectedComponentsWithStats(joined, connectivity=4)
+    return joined, n, lbl, stats
+
+
+def seeds(lab: np.ndarray, candidate: np.ndarray, strict: np.ndarray, edge: np.ndarray, texture: np.ndarray,
+           noise: float, night: bool, cfg: SkyMaskConfig, luminance: np.ndarray, hit: np.ndarray) -> np.ndarray:
+    """The candidate pixels of the regions that pass the size, crack, texture and brightness tests and
+    belong to one sky (below). A region is a component of the candidates with one-pixel cracks closed
+    (never across an edge): a textured wall breaks into flat cells with faint seams, which closing
+    joins into one cracked region."""
+    h, w = candidate.shape
+    full_h = luminance.shape[0]  # the whole working image, of which these rows may be the top part
+    area_all = full_h * w
+    L = lab[..., 0]
+    joined, n, lbl, stats = components(candidate, edge.astype(np.uint8))
+    top = set(np.unique(lbl[0][joined[0] > 0]).tolist())
+    hist = measure.histogram(luminance)
+    seed = np.zeros((h, w), bool)
+    passed, at_top, sizes = [], [], []
+    for t in range(1, n):
+        area = stats[t, cv2.CC_STAT_AREA]
+        # small regions may join a main seed (a sky split by poles and branches), never be one
+        if t == 0 or area < cfg.min_part_frac * cfg.min_seed_frac * area_all or area > cfg.max_sky_frac * area_all:
+            continue
+        if stats[t, cv2.CC_STAT_TOP] + stats[t, cv2.CC_STAT_HEIGHT] > full_h * (1.0 - cfg.bottom_frac):
+            continue  # smooth from the top border into the bottom band: a wall in front of the camera
+        region = lbl == t
+        flat = region & candidate
+        crack = 1.0 - (flat.sum() + (region & hit).sum()) / area  # a lidar hit is no crack of a texture
+        detail = float(np.median(texture[flat]))
+        limit = cfg.seed_texture + cfg.texture_noise_gain * noise
+        # a main seed must be smooth throughout; a part that joins it (a pocket of sky between trees,
+        # crossed by twigs) may be less so, for it must also have the main one's colour
+        # it touches the top border, or, where the lidar says what is a surface, it is blue (the sky
+        # seen below a canopy that fills the top of the frame)
+        high = t in top or (hit.any() and not night and float(np.median(lab[..., 2][flat])) < cfg.blue_b)
+        main_ok = high and crack <= cfg.max_crack_frac and detail < limit
+        if not main_ok and (crack > cfg.max_part_crack_frac or detail >= cfg.part_texture_scale * limit):
+            continue
+        mean_l = float(L[flat].mean())
+        gap = mean_l - measure.median_without(hist, L[region])  # against the rest of the whole image
+        if night or gap >= cfg.brightness_margin:  # by day the sky is brighter than the rest
+            passed.append(region & strict if main_ok and (region & strict).any() else flat)
+            at_top.append(main_ok)
+            sizes.append(int(flat.sum()))
+    if not any(at_top):
+        return seed
+    # One sky: the main seed touches the top border and is the largest and smoothest such region (a blue
+    # one counts double: no other large smooth region of a street scene is blue); another region, at the
+    # top or below it (the sky between clouds, or split by a tree or a pole), joins only if its colour
+    # lies on the main one's field or among its colours. A sunlit white wall beside a blue sky is a
+    # region of its own, far off that field; the parts of a sky split by a tree lie on it.
+    score = [f.sum() * (2.0 if lab[f][:, 2].mean() < cfg.blue_b else 1.0)
+             / (float(np.median(texture[f])) + cfg.texture_noise_gain * noise + 0.05) * (1.0 if up else 0.0)
+             for f, up in zip(passed, at_top)]
+    best = int(np.argmax(score))
+    main = passed[best]
+    if sizes[best] < cfg.min_seed_frac * area_all:
+        return seed
+    seed |= main
+    if len(passed) > 1:
+        field = measure.sky_field(lab, main, cfg)
+        palette = lab[main][:: max(1, int(main.sum()) // 256)]  # the main seed's colours
+        main_l = float(np.median(lab[main][:, 0]))
+        main_blue = float(np.median(lab[main][:, 2])) < cfg.blue_b
+        reach = np.ones((2 * cfg.cloud_reach + 1,) * 2, np.uint8)
+        left = [f for f in passed if f is not main]
+        for _ in range(3):  # a cloud may touch a part that joined before it
+            near = cv2.dilate(seed.astype(np.uint8), reach) > 0
+            rest = []
+            for f in left:
+                on_field = np.median(measure.norm3(lab[f] - field[f])) < cfg.seed_consistency
+                colour = np.median(lab[f], axis=0)
+                in_palette = measure.norm3(palette - colour).min() < cfg.seed_consistency
+                blue = not night and colour[2] < cfg.blue_b  # blue between white clouds: sky all the same
+                # a white or grey cloud beside a blue sky (across the edge between them), brighter than it
+                cloud = (not night and main_blue and np.hypot(colour[1], colour[2]) < cfg.cloud_chroma
+                         and colour[0] >= main_l and (f & near).any())
+                if on_field or in_palette or blue or cloud:
+                    seed |= f
+                else:
+                    rest.append(f)
+            if len(rest) == len(left):
+                break
+            left = rest
+    return seed
+
+
+def fill_holes(sky: np.ndarray, fillable: np.ndarray, cfg: SkyMaskConfig, area_all: int) -> np.ndarray:
+    """The mask, opened (specks go), with the regions of ``fillable`` pixels (untextured, above the
+    horizon, not hit; by day as bright as the sky's darker part) that the sky surrounds: a region
+    joins when at least ``surround_frac`` of its boundary inside the image is sky and it covers under
+    ``hole_area_frac`` of the image. Clouds, the sun's glare and haze patches are such regions; a wall
+    below the sky is not (its boundary runs along the ground and its neighbours)."""
+    h, w = sky.shape
+    m = sky.astype(np.uint8)
+    if cfg.open_px > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.open_px + 1,) * 2)
+        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
+    sky = m.astype(bool)
+    n, lbl, stats, _ = cv2.connectedComponentsWithStats((fillable & ~sky).astype(np.uint8), connectivity=4)
+    if n <= 1:
+        return sky
+    touching, total = np.zeros(n), np.zeros(n)
+    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):  # 4-neighbours across the region's boundary
+        a = lbl[max(0, -dy): h - max(0, dy), max(0, -dx): w - max(0, dx)]
+        b = lbl[max(0, dy): h - max(0, -dy), max(0, dx): w - max(0, -dx)]
+        nb_sky = sky[max(0, dy): h - max(0, -dy), max(0, dx): w - max(0, -dx)]
+        edge = (a > 0) & (b != a)
+        total += np.bincount(a[edge], minlength=n)
+        touching += np.bincount(a[edge], weights=nb_sky[edge], minlength=n)
+    ok = (touching >= cfg.surround_frac * np.maximum(total, 1)) & (total > 0)
+    ok &= stats[:, cv2.CC_STAT_AREA] < cfg.hole_area_frac * area_all
+    ok[0] = False
+    return sky | ok[lbl]
