@@ -1,7 +1,7 @@
 """Sky masks against the synthetic world's hidden truth and hand-labelled real frames, the previous
 method beside the new one in the same run.
 
-    python benchmarks/bench_sky.py [--data DIR | --scenes 4 --frames 4 --image-size 400x225 --seed 0]
+    python benchmarks/bench_sky.py [--data DIR | --scenes 8 --frames 2 --image-size 400x225 --seed 0]
                                    [--real DIR] [--pictures DIR] [--skip-synthetic]
 
 Synthetic: DATASET is a `tacocc-prep synth` output (default: one is generated into a temporary
@@ -200,7 +200,8 @@ class Tally:
 
 def evaluate(method: Callable, items: List[Item], evidence: bool, pictures: Optional[Path] = None,
              tag: str = "") -> Dict[str, Tally]:
-    """{group: Tally}; the first call is a warm-up, not timed."""
+    """{group: Tally}, also {"group / name": Tally} (a synthetic image's name is its sky's kind); the
+    first call is a warm-up, not timed."""
     method(items[0].image, **(items[0].evidence if evidence else {}))
     out: Dict[str, Tally] = defaultdict(Tally)
     for it in items:
@@ -209,7 +210,7 @@ def evaluate(method: Callable, items: List[Item], evidence: bool, pictures: Opti
         mask = method(it.image, **kw)
         dt = time.process_time() - t0
         valid = ~it.ignore
-        for t in (out[it.group], out["all"]):
+        for t in (out[it.group], out["all"], out[f"{it.group} / {it.name}"]):
             t.n += 1
             t.inter += int((mask & it.truth & valid).sum())
             t.union += int(((mask | it.truth) & valid).sum())
@@ -226,7 +227,7 @@ def evaluate(method: Callable, items: List[Item], evidence: bool, pictures: Opti
             for given, scored in pairs:
                 m = mask if given is None else method(it.image, **{**kw, "lidar_pixels": given})
                 hit = _hit_mask(scored, mask.shape)
-                for t in (out[it.group], out["all"]):
+                for t in (out[it.group], out["all"], out[f"{it.group} / {it.name}"]):
                     t.hits += int(hit.sum())
                     t.hits_sky += int((m & hit).sum())
         if pictures is not None:
@@ -267,8 +268,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 2)[2])
     p.add_argument("--data", type=Path, help="a tacocc-prep synth output (default: generate one)")
-    p.add_argument("--scenes", type=int, default=4)
-    p.add_argument("--frames", type=int, default=4)
+    p.add_argument("--scenes", type=int, default=8, help="scenes to generate (lighting cycles day, dusk, day, night)")
+    p.add_argument("--frames", type=int, default=2, help="keyframes per generated scene")
     p.add_argument("--image-size", default="400x225")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--real", type=Path, help="the real-data folder (holds semantickitti/ and images/)")
@@ -298,11 +299,13 @@ def main() -> None:
                       "--sweeps", "9", "--image-size", args.image_size, "--seed", str(args.seed), "--quiet"])
             items = synthetic_items(root)
         h, w = items[0].image.shape[:2]
-        rows = []
+        rows, kinds = [], []
         for name, fn, ev in methods:
             res = evaluate(fn, items, ev)
             rows += [res[g].row(name, g) for g in LIGHTINGS if g in res]
+            kinds += [res[g].row(name, g) for g in sorted(res) if " / " in g] if fn is not top_fraction else []
         print_table(f"synthetic world: {len(items)} images of {w}x{h} from {args.data or 'a generated dataset'}", rows)
+        print_table("synthetic world by lighting and sky", kinds)
 
     if args.real is not None:
         items = real_items(args.real)
