@@ -21,7 +21,8 @@ resolution (``sky_measures`` measures, ``sky_regions`` decides the regions):
    however smooth it is; by night it is on the unlit side. A dim image is tried by day first.
 2. **Candidates**: pixels above the horizon, not a lidar surface, smooth (the fine-scale detail below a
    threshold that rises with the image's noise, no colour edge), on the sky's side of the brightness
-   split (Otsu above the horizon, with an absolute floor) and, by day, not foliage-coloured. Clouds,
+   split (Otsu on the whole image by day, above the horizon by night, with an absolute floor) and, by
+   day, not foliage-coloured. Clouds,
    haze and overcast pass: none of the tests asks for blue.
 3. **Seeds**: connected regions of candidates that cover a small share of the image at least, end
    above the bottom band, are not cracked into cells (a facade's texture is; a lidar hit is no crack)
@@ -240,7 +241,7 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         smooth = ~textured & ~edge
         foliage = np.zeros((h, w), bool)
     else:
-        split = measure.otsu(L[above]) if above.any() else 50.0
+        split = measure.otsu(f.luminance.ravel())
         tone = L >= max(cfg.day_min_l, cfg.day_split_scale * split)
         a, b = raw[..., 1], raw[..., 2]
         foliage = (a < 0) & (b > 0) & (np.hypot(a, b) >= cfg.foliage_chroma)
@@ -250,11 +251,13 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         edge = measure.gradient(raw) >= cfg.edge_threshold
         smooth = ~textured & ~edge
     candidate = tone & smooth & above
+    lone = np.zeros((h, w), bool)
     if hit.any():
         # a surface continues upwards and through its smooth region from hits of a few pixels at least:
         # a lone return (a speck of dust, a stray far echo) hides its own pixel only
         n, lbl, stats, _ = cv2.connectedComponentsWithStats(hit.astype(np.uint8), connectivity=8)
         solid = (stats[:, cv2.CC_STAT_AREA] >= cfg.min_surface_px)[lbl] & hit
+        lone = hit & ~solid
         hit = hit | region.surface_above(lab, solid, edge, cfg)
         # a smooth region that runs into the lidar's surface without an edge is that surface, also
         # above the lidar's top ring (a wall seen higher than the lidar reaches)
@@ -267,8 +270,9 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
     candidate &= ~hit
     # the main seed is smoother still: a surface's texture, faint at this resolution, shows in a window
     strict = candidate & (cv2.medianBlur(texture, 5) < cfg.seed_texture + cfg.texture_noise_gain * noise)
+    surface = hit & ~lone  # what the lidar shows to be a surface, beyond the pixels it hits
     out = dict(sky=np.zeros((h, w), bool), night=night, noise=noise, split=split, below=below, hit=hit,
-               candidate=candidate, sky_ref=None, other_ref=None, size=(w, f.full_h))
+               surface=surface, candidate=candidate, sky_ref=None, other_ref=None, size=(w, f.full_h))
     seed = region.seeds(lab, candidate, strict, edge, texture, noise, night, cfg, f.luminance, hit)
     if night and seed.any():
         # a dark wall in the dark merges with the sky where no edge parts them; its colour does not
@@ -280,12 +284,13 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
     out["seed"] = seed
     if not seed.any():
         return out
-    # surely not sky: textured (by day), below the horizon, hit, or well on the far side of the split
+    # surely not sky: textured (by day), below the horizon, a lidar surface (a lone hit's colour says
+    # nothing: it may be the sky's), or well on the far side of the split
     if night:
         far_side = L > max(cfg.night_max_l, split) * 1.5
     else:
         far_side = (L < 0.7 * max(cfg.day_min_l, cfg.day_split_scale * split)) | textured | foliage
-    other = below | hit | far_side
+    other = below | surface | far_side
     sky = seed
     loose = ~textured
     tolerance = _tolerance(h, w, f.has_horizon, cfg)
@@ -311,6 +316,7 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         if h < f.full_h:  # back to the whole working image: nothing below the rows looked at is sky
             rest = f.full_h - h
             sky = np.pad(sky, ((0, rest), (0, 0)))
+            out["surface"] = np.pad(surface, ((0, rest), (0, 0)))
             sky_ref, other_ref = (np.pad(r, ((0, rest), (0, 0), (0, 0)), mode="edge") for r in (sky_ref, other_ref))
         out.update(sky=sky, sky_ref=sky_ref, other_ref=other_ref)
     return out
@@ -339,7 +345,8 @@ def _upsample(stages: dict, image_rgb: np.ndarray, horizon_rows: Optional[np.nda
     if cfg.refine_band > 0 and (w, h) != (W, H):
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.refine_band + 1,) * 2)
         s8 = sky.astype(np.uint8)
-        band = cv2.resize(cv2.dilate(s8, k) - cv2.erode(s8, k), (W, H), interpolation=cv2.INTER_NEAREST)
+        band = cv2.dilate(s8, k) - cv2.erode(s8, k)
+        band = cv2.resize(band, (W, H), interpolation=cv2.INTER_NEAREST)
         flat = np.flatnonzero(band)
         if flat.size:
             rows, cols = np.divmod(flat, W)

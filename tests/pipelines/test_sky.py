@@ -164,34 +164,58 @@ def test_bad_input_is_a_one_line_error_naming_the_argument(bad, what):
 
 # --- the synthetic world's ground truth ------------------------------------------------------------
 
-def _synth_images(root: Path):
-    """(lighting, image RGB, true sky mask) for every keyframe camera image of a `tacocc-prep synth` run."""
-    tables = root / "nuscenes" / "v1.0-trainval"
-    logfile = {r["token"]: r["logfile"] for r in json.loads((tables / "log.json").read_text())}
+def _synth_keyframes(root: Path):
+    """Per keyframe of a `tacocc-prep synth` run: its scene's lighting, its camera images (RGB), their true
+    sky masks and what prep passes to ``sky_masks`` (the horizon, the returns of its sweeps as prep
+    keeps them), computed by prep's own functions."""
+    from pipelines.cameras import ImageGeometry, camera_matrices, read_image
+    from pipelines.lidar import aggregate_refs, denoise
+    from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
+    from pipelines.prep_config import tiny
+    from pipelines.sky_evidence import prep_evidence
+
+    dataroot = root / "nuscenes"
+    nusc = open_nuscenes(dataroot, "v1.0-trainval")
+    lidar = tiny().lidar
     lighting = {s["name"]: s["lighting"] for s in json.loads((root / "ground_truth" / "scenes.json").read_text())}
-    scenes = json.loads((tables / "scene.json").read_text())
-    log_lighting = {logfile[s["log_token"]]: lighting[s["name"]] for s in scenes}
-    for jpg in sorted((root / "nuscenes" / "samples").glob("CAM_*/*.jpg")):
-        truth = cv2.imread(str(root / "ground_truth" / "cameras" / jpg.parent.name / f"{jpg.stem}_class.png"),
-                           cv2.IMREAD_UNCHANGED)
-        image = cv2.cvtColor(cv2.imread(str(jpg)), cv2.COLOR_BGR2RGB)
-        yield log_lighting[jpg.name.split("__")[0]], image, truth == 255
+    for task in build_tasks(nusc, read_splits(dataroot, "v1.0-trainval"), None, root / "occupancy", lidar.nsweeps):
+        agg = aggregate_refs(task.sweeps, task.token, lidar)
+        seen = denoise(agg, lidar).surface_returns
+        images = [np.ascontiguousarray(read_image(cam.path, task.token)) for cam in task.cameras]
+        H, W = images[0].shape[:2]
+        mats = [camera_matrices(cam, task.keyframe, ImageGeometry(1.0, 0), (W, H)) for cam in task.cameras]
+        evidence = prep_evidence(agg.points[seen], [m[0] for m in mats], [m[1] for m in mats],
+                                 task.keyframe.sensor_to_ego, lidar.ground_z, W, H,
+                                 from_keyframe=agg.source_file[seen] == 0, sensor=lidar.sensor)
+        truths = [cv2.imread(str(root / "ground_truth" / "cameras" / cam.channel / f"{Path(cam.path).stem}_class.png"),
+                             cv2.IMREAD_UNCHANGED) == 255 for cam in task.cameras]
+        yield lighting[task.scene_name], images, truths, evidence
 
 
 def test_synthetic_world_day_and_dusk_iou(synth_dir):
-    """Measured on this fixture (320x180, seed 7): pooled IoU 0.955 day, 0.955 dusk, precision >= 0.995;
-    the bounds leave room for renderer changes, not for a method that stops working."""
+    """This fixture (320x180, seed 7) has an overexposed day sky beside white walls and a grey overcast
+    dusk. Measured with prep's evidence: pooled IoU 0.81 day (precision 0.92: the sunlit walls behind
+    trees that the lidar does not reach look like the sky), 0.95 dusk (precision 0.997); from the image
+    alone 0.64 and 0.79, so the evidence is what holds the day. The bounds leave room for renderer
+    changes, not for a method that stops working."""
+    from pipelines.sky import sky_masks
+
     counts = {}
-    for lighting, image, truth in _synth_images(synth_dir):
-        mask = sky_mask(image)
-        c = counts.setdefault(lighting, np.zeros(5))
-        c += [(mask & truth).sum(), (mask | truth).sum(), mask.sum(), truth.sum(), truth.size]
+    for lighting, images, truths, evidence in _synth_keyframes(synth_dir):
+        masks = sky_masks(images, horizon_rows=[e[0] for e in evidence], lidar_pixels=[e[1] for e in evidence])
+        alone = sky_masks(images)
+        c = counts.setdefault(lighting, np.zeros(7))
+        for mask, image_only, truth in zip(masks, alone, truths):
+            c += [(mask & truth).sum(), (mask | truth).sum(), mask.sum(), truth.sum(), truth.size,
+                  (image_only & truth).sum(), (image_only | truth).sum()]
     assert set(counts) == {"day", "dusk"}
-    for lighting, bound in [("day", 0.90), ("dusk", 0.85)]:
-        inter, union, predicted, actual, pixels = counts[lighting]
+    for lighting, bound, precision in [("day", 0.75, 0.88), ("dusk", 0.90, 0.98)]:
+        inter, union, predicted, actual, pixels, _, _ = counts[lighting]
         assert actual >= 0.05 * pixels  # the fixture shows enough sky for the bound to mean something
         assert inter / union >= bound, lighting
-        assert inter / predicted >= 0.97, lighting  # precision: sky never spills onto the street
+        assert inter / predicted >= precision, lighting  # sky hardly spills onto walls, never the street
+    inter, union, _, _, _, inter_alone, union_alone = counts["day"]
+    assert inter / union >= inter_alone / union_alone + 0.1  # the horizon and the lidar matter
 
 
 @pytest.mark.parametrize("shape", [(90, 160, 3), (3000, 3), (7, 3)])
@@ -202,3 +226,98 @@ def test_three_channel_sums_are_numpys_reductions_bit_for_bit(shape, dtype):
     x = (np.random.default_rng(3).standard_normal(shape) * 37).astype(dtype)
     assert np.array_equal(_sum3(x), x.sum(-1))
     assert np.array_equal(_norm3(x), np.linalg.norm(x, axis=-1))
+
+
+# --- what prep knows besides the image: the horizon and the lidar -----------------------------------
+
+def _level_camera(h: int, w: int, f: float, cy: float):
+    """K and camera -> ego of a level forward camera (x right, y down, z forward -> x forward, y left, z up)."""
+    K = np.array([[f, 0, w / 2], [0, f, cy], [0, 0, 1.0]])
+    cam_to_ego = np.eye(4)
+    cam_to_ego[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]
+    return K, cam_to_ego
+
+
+def test_nothing_below_the_horizon_is_sky():
+    """A sky whose colour runs on without an edge into a pale haze bank down to row 120: from the image
+    alone the haze is sky; the horizon of a level camera (rays 3 degrees below the horizontal: row
+    floor(60 + 200 tan 3 deg - 0.5) = 69 in the middle column) cuts the mask there."""
+    from pipelines.sky_evidence import horizon_rows
+
+    rng = np.random.default_rng(11)
+    h, w = 180, 320
+    img = _texture(rng, h, w, base=95, amplitude=40, block=2)
+    img[:50] = _sky_gradient(50, w, (110, 155, 235), (175, 195, 235))
+    img[50:120] = (175, 195, 235)  # the sky's lowest colour, on and on
+    img = _u8(img, rng, 1.0)
+    K, cam_to_ego = _level_camera(h, w, 200.0, 60.0)
+    rows = horizon_rows(K, cam_to_ego, w, h)
+    assert rows[w // 2] == np.floor(60 + 200 * np.tan(np.deg2rad(3.0)) - 0.5)  # 69 in the middle, lower aside
+    alone = sky_mask(img)
+    assert alone[80:120].mean() > 0.5  # without the horizon the haze is taken for sky ...
+    mask = sky_mask(img, horizon_rows=rows)
+    below = np.arange(h)[:, None] > rows[None, :]
+    assert not mask[below].any()  # ... with it, nothing below the horizon row of its column
+    assert mask[:48].mean() > 0.98  # and the sky above it is all there
+
+
+def _white_wall_scene(rng: np.random.Generator):
+    """An overcast white sky (rows 0..60) and, in columns 200..320 from row 20 down to 130, a sunlit white
+    wall of the same colour, with no edge between them; a textured street below and to the left."""
+    h, w = 180, 320
+    img = _texture(rng, h, w, base=90, amplitude=40, block=2)
+    img[:60] = (226, 229, 233)
+    img[20:130, 200:] = (226, 229, 233)
+    return _u8(img, rng, 1.0)
+
+
+def _rings(cols: range, rows: range) -> np.ndarray:
+    """(N, 2) pixel coordinates (u, v) of lidar returns along rows of a spinning lidar's rings."""
+    u, v = np.meshgrid(np.arange(cols.start, cols.stop, 1.5), np.asarray(rows, float))
+    return np.stack([u.ravel() + 0.25, v.ravel() + 0.5], axis=1)
+
+
+def test_a_wall_the_lidar_hits_is_not_sky_though_it_looks_like_it():
+    """The lidar's rings cross the wall's lower part only (rows 90..126, 6 rows apart: the gaps between
+    rings are the same surface); the wall rises above its top ring in the same colour, so it is a
+    surface up to the top border, and the sky beside it is still found."""
+    img = _white_wall_scene(np.random.default_rng(12))
+    wall = (slice(20, 130), slice(200, 320))
+    assert sky_mask(img)[wall].mean() > 0.5  # from the image alone the wall is sky
+    hits = _rings(range(200, 320), range(90, 127, 6))
+    mask = sky_mask(img, lidar_pixels=hits)
+    # where no edge parts them, the full-resolution band (6 working pixels, 12 here) decides by colour
+    # alone: at most a speckle in the first 7 working columns of the wall (14 here), nothing beyond
+    assert mask[wall].mean() < 0.05
+    assert not mask[20:130, 214:].any()
+    assert mask[:56, :196].mean() > 0.98
+
+
+def test_every_pixel_a_return_hits_is_not_sky_and_a_lone_hit_hides_its_pixel_only():
+    """Returns scattered over the open sky, 20 px apart (dust, a stray echo, each alone: two within a
+    ring's gap of each other would be a surface): their own pixels are not sky, every other pixel of
+    the sky still is."""
+    img = _white_wall_scene(np.random.default_rng(13))
+    u, v = (a.ravel() + 0.5 for a in np.meshgrid(np.arange(10, 190, 20), np.arange(8, 50, 14)))
+    mask = sky_mask(img, lidar_pixels=np.stack([u, v], axis=1))
+    hit = np.zeros(mask.shape, bool)
+    hit[v.astype(int), u.astype(int)] = True
+    assert not mask[hit].any()
+    rest = np.zeros(mask.shape, bool)
+    rest[:56, :196] = True
+    assert mask[rest & ~hit].mean() > 0.98
+
+
+@pytest.mark.parametrize("kw, what", [
+    ({"horizon_rows": np.zeros(100)}, "horizon_rows"),
+    ({"horizon_rows": np.zeros((320, 1))}, "horizon_rows"),
+    ({"lidar_pixels": np.zeros((5, 3))}, "lidar_pixels"),
+    ({"lidar_pixels": np.zeros(10)}, "lidar_pixels"),
+    ({"exposure_class": "noon"}, "exposure_class"),
+])
+def test_evidence_of_the_wrong_shape_is_a_one_line_error_naming_it(kw, what):
+    img = _white_wall_scene(np.random.default_rng(14))
+    with pytest.raises(DataError) as err:
+        sky_mask(img, source="cam/y.jpg", **kw)
+    msg = str(err.value)
+    assert "\n" not in msg and msg.startswith(f"cam/y.jpg: {what}")
