@@ -1,0 +1,199 @@
+"""What prep passes to the sky mask besides the image: the horizon from the calibration, the lidar returns
+projected into the cameras (numba and numpy alike), the earlier sweeps' returns the keyframe sees through,
+and day or night from a keyframe's cameras together."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipelines import lidar_kernels
+from pipelines.lidar_sensor import hdl32e
+from pipelines.sky import exposure, keyframe_exposure, sky_mask, sky_masks
+from pipelines.sky_evidence import (HORIZON_MARGIN_DEG, horizon_rows, prep_evidence, seen_through,
+                                    sky_pixels_numpy)
+from tacocc.errors import DataError
+from tacocc.geometry import invert_transform
+
+CAM_AXES = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)  # camera (x right, y down, z fwd) -> ego
+
+
+def _rot(axis: str, deg: float) -> np.ndarray:
+    c, s = np.cos(np.deg2rad(deg)), np.sin(np.deg2rad(deg))
+    return {"x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]), "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
+            "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis]
+
+
+def _camera_to_ego(yaw=0.0, pitch=0.0, roll=0.0, height=1.5) -> np.ndarray:
+    """A camera turned by yaw about the ego z axis, pitched down by ``pitch`` and rolled by ``roll``."""
+    T = np.eye(4)
+    T[:3, :3] = _rot("z", yaw) @ _rot("y", pitch) @ _rot("x", roll) @ CAM_AXES
+    T[:3, 3] = (1.0, 0.0, height)
+    return T
+
+
+def _brute_horizon(K, cam_to_ego, w, h, margin):
+    """Per column, the last row whose pixel-centre ray points at most ``margin`` below the horizontal,
+    found by walking every row (the elevation of a column's rays falls monotonically down the image
+    for these cameras); -1 when no row does, h when all do."""
+    R = cam_to_ego[:3, :3]
+    out = np.empty(w)
+    for u in range(w):
+        d = np.stack([np.full(h, (u + 0.5 - K[0, 2]) / K[0, 0]), (np.arange(h) + 0.5 - K[1, 2]) / K[1, 1],
+                      np.ones(h)], 1) @ R.T
+        ok = np.degrees(np.arcsin(d[:, 2] / np.linalg.norm(d, axis=1))) >= -margin
+        out[u] = h if ok.all() else (np.flatnonzero(ok).max() if ok.any() else -1)
+    return out
+
+
+@pytest.mark.parametrize("pose", [dict(), dict(pitch=4.0), dict(pitch=-6.0), dict(roll=8.0), dict(yaw=90.0, pitch=2.0),
+                                  dict(pitch=40.0), dict(pitch=-60.0)])
+def test_horizon_rows_equal_a_walk_down_every_column(pose):
+    w, h = 160, 90
+    K = np.array([[120.0, 0, 81.3], [0, 120.0, 44.7], [0, 0, 1]])
+    T = _camera_to_ego(**pose)
+    rows = horizon_rows(K, T, w, h)
+    np.testing.assert_array_equal(rows, _brute_horizon(K, T, w, h, HORIZON_MARGIN_DEG))
+
+
+def test_horizon_rows_refuse_a_skewed_matrix():
+    with pytest.raises(DataError, match="pinhole"):
+        horizon_rows(np.array([[100.0, 3.0, 50], [0, 100, 40], [0, 0, 1]]), np.eye(4), 100, 80)
+
+
+def _rig(n=3, w=200, h=120):
+    """n cameras around a lidar 1.8 m above the road (ego z = 0 on the road)."""
+    lidar_to_ego = np.eye(4)
+    lidar_to_ego[:3, 3] = (0.9, 0.0, 1.8)
+    Ks, l2c = [], []
+    for c in range(n):
+        K = np.array([[150.0, 0, w / 2], [0, 150.0, h / 2], [0, 0, 1]])
+        cam_to_ego = _camera_to_ego(yaw=120.0 * c, pitch=1.0, height=1.5)
+        Ks.append(K)
+        l2c.append(invert_transform(cam_to_ego) @ lidar_to_ego)
+    return Ks, l2c, lidar_to_ego
+
+
+def _cloud(rng, n=20000):
+    pts = rng.uniform(-40, 40, (n, 3))
+    pts[:, 2] = rng.uniform(-3, 12, n)
+    return pts.astype(np.float32)
+
+
+def test_lidar_pixels_numba_and_numpy_alike_and_equal_to_projecting_each_point():
+    """Both paths give the same pixels; and they are every point the lowest camera may see above its
+    horizon (the relevance test, worked here in float64 on its own) projected with K [R|t] and kept
+    inside the image and 0.5 m in front of the camera."""
+    rng = np.random.default_rng(0)
+    pts = _cloud(rng)
+    Ks, l2c, l2e = _rig()
+    w, h = 200, 120
+    ev_np = prep_evidence(pts, Ks, l2c, l2e, 0.0, w, h, compiled=False)
+    if lidar_kernels.AVAILABLE:
+        ev_nb = prep_evidence(pts, Ks, l2c, l2e, 0.0, w, h, compiled=True)
+        for (h1, p1), (h2, p2) in zip(ev_np, ev_nb):
+            np.testing.assert_array_equal(h1, h2)
+            np.testing.assert_array_equal(p1, p2)
+    e = pts.astype(np.float64) @ l2e[:3, :3].T + l2e[:3, 3]
+    slope = np.tan(np.deg2rad(HORIZON_MARGIN_DEG + 1.0))
+    relevant = e[:, 2] >= (1.5 - 0.3) - slope * np.hypot(e[:, 0], e[:, 1])
+    for (_, pixels), K, T in zip(ev_np, Ks, l2c):
+        cam = pts[relevant].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        uvw = cam @ K.T
+        u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+        ok = (cam[:, 2] >= 0.5) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        assert len(pixels) == ok.sum() > 100
+        np.testing.assert_allclose(pixels, np.stack([u[ok], v[ok]], 1), atol=1e-3)
+
+
+def test_sky_pixels_twin_on_float64_points_and_no_camera():
+    rng = np.random.default_rng(1)
+    pts = _cloud(rng, 3000).astype(np.float64)
+    Ks, l2c, l2e = _rig(2)
+    mats = np.stack([K @ T[:3, :4] for K, T in zip(Ks, l2c)])
+    out_np = sky_pixels_numpy(pts, l2e[:3], 0.0, 1.2, 0.07, mats, 0.5, 200, 120)
+    if lidar_kernels.AVAILABLE:
+        out_nb = lidar_kernels.sky_pixels(pts, l2e[:3], 0.0, 1.2, 0.07, mats, 0.5, 200, 120)
+        for a, b in zip(out_np, out_nb):
+            np.testing.assert_array_equal(a, b)
+    assert prep_evidence(pts, [], [], l2e, 0.0, 200, 120) == []
+
+
+def _spherical(r, az_deg, el_deg):
+    r, az, el = np.broadcast_arrays(np.float64(r), np.deg2rad(az_deg), np.deg2rad(el_deg))
+    return np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], -1)
+
+
+def test_seen_through_by_hand():
+    """The keyframe sweep sees a wall 20 m away all around on the beam at 0 degrees (and nothing on the
+    beam at +5.3: the open sky). Earlier returns: a vehicle 6 m away that has moved on (seen through);
+    the same wall at 20.5 m (within 1 m + 5%: kept); a return on the empty beam (seen through: the
+    keyframe's beam passed there); one above the top beam and one below the bottom one (nothing known:
+    kept); and the keyframe's own returns are never seen through."""
+    sensor = hdl32e()
+    az = np.arange(0, 360, 0.2)
+    wall = _spherical(20.0, az, 0.0)
+    earlier = np.stack([_spherical(6.0, 30.0, 0.0), _spherical(20.5, 30.0, 0.0), _spherical(15.0, 60.0, 5.3),
+                        _spherical(10.0, 90.0, 14.0), _spherical(10.0, 90.0, -35.0)])
+    pts = np.concatenate([wall, earlier])
+    from_keyframe = np.r_[np.ones(len(wall), bool), np.zeros(len(earlier), bool)]
+    out = seen_through(pts, from_keyframe, sensor)
+    assert not out[: len(wall)].any()
+    assert out[len(wall):].tolist() == [True, False, True, False, False]
+    assert not seen_through(pts, np.ones(len(pts), bool), sensor).any()  # one sweep: nothing to check
+
+
+def test_prep_evidence_leaves_out_what_the_keyframe_sees_through():
+    """A vehicle's returns from an earlier sweep, 4 m ahead and 2.5 m up, project into the front camera;
+    the keyframe sweep sees a wall 30 m away through them: with ``from_keyframe`` they are left out."""
+    sensor = hdl32e()
+    Ks, l2c, l2e = _rig(1)
+    az = np.arange(-60, 60, 0.25)
+    wall = np.concatenate([_spherical(30.0, az, el) for el in (2.0, 4.67, 7.33)])
+    ghost = _spherical(4.0, np.arange(-10, 10, 0.5), 9.0)
+    pts = np.concatenate([wall, ghost]).astype(np.float32)
+    kf = np.r_[np.ones(len(wall), bool), np.zeros(len(ghost), bool)]
+    all_px = prep_evidence(pts, Ks, l2c, l2e, 0.0, 200, 120)[0][1]
+    kept_px = prep_evidence(pts, Ks, l2c, l2e, 0.0, 200, 120, from_keyframe=kf, sensor=sensor)[0][1]
+    wall_px = prep_evidence(pts[kf], Ks, l2c, l2e, 0.0, 200, 120)[0][1]
+    assert len(all_px) > len(wall_px) > 0
+    np.testing.assert_array_equal(kept_px, wall_px)
+
+
+def test_exposure_classes_of_the_whole_image():
+    day = np.full((10, 10), 60.0)
+    night = np.full((10, 10), 12.0)
+    night[:1] = 45.0  # a few lit windows: the bright end stays below 48
+    dim = np.full((10, 10), 35.0)
+    dim[:2] = 55.0  # overcast dusk: median 35, bright end 55
+    canopy_day = np.full((10, 10), 20.0)
+    canopy_day[:3] = 90.0  # a dark canopy filling most of a sunny frame: the bright end says day
+    assert [exposure(x) for x in (day, night, dim, canopy_day)] == ["day", "night", "dim", "day"]
+
+
+def _scene(l_sky: float, l_ground: float, h=90, w=160, lit=None):
+    img = np.zeros((h, w, 3), np.uint8)
+    img[: h // 3] = l_sky
+    rng = np.random.default_rng(int(l_sky))
+    img[h // 3:] = np.clip(l_ground + rng.normal(0, 25, (h - h // 3, w, 1)), 0, 255)
+    if lit is not None:
+        img[lit] = 235  # a wall in the headlights
+    return img
+
+
+def test_keyframe_exposure_takes_the_cameras_together():
+    """One camera of a night keyframe sees a wall in the headlights: alone it reads as day; with the
+    other five, the keyframe is night, and ``sky_masks`` masks every camera as ``sky_mask`` does with
+    that class."""
+    night = [_scene(18, 25) for _ in range(5)]
+    lit = _scene(18, 25, lit=(slice(40, 70), slice(0, 30)))  # 6% of its image, 1% of the keyframe
+    assert exposure(np.asarray(lit, np.float32).mean(-1) * (100 / 255)) == "day"
+    images = night + [lit]
+    kind = keyframe_exposure(images)
+    assert kind == "night"
+    masks = sky_masks(images)
+    for im, m in zip(images, masks):
+        np.testing.assert_array_equal(m, sky_mask(im, exposure_class=kind))
+    assert sky_masks([]) == []
+    with pytest.raises(DataError, match="2 images but 1 horizons"):
+        sky_masks(images[:2], horizon_rows=[None])
