@@ -564,3 +564,58 @@ def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="ego_box_min"):
         LidarConfig(ego_box_min=NUSCENES_EGO_BOX_MAX, ego_box_max=NUSCENES_EGO_BOX_MIN)
     assert LidarConfig().lidar_grid.shape == (1000, 1000, 80)
+
+
+# --- the sensor's neighbourhood and mirror ghosts ----------------------------------------------------
+def test_neighbourhood_from_the_sensor_and_the_sweeps():
+    """r(d) / d is 1.5 beam steps or 0.035, the larger: the HDL-32E's 41.34 / 31 = 1.334 degrees give
+    1.5 x 0.02328 = 0.0349, so 0.035; the HDL-64E's 26.8 / 63 = 0.425 degrees give 0.0111, so 0.035
+    too (rough ground and leaves spread returns more than its beams are apart); a coarser 16-beam sensor
+    (2 degrees apart) gives 0.0524. The neighbour count: 1 for one sweep, one more per 3 sweeps added."""
+    from pipelines.lidar_sensor import LidarSensor, hdl32e, hdl64e
+
+    assert abs(hdl32e().beam_step_rad - np.deg2rad(41.34 / 31)) < 1e-12
+    assert LidarConfig(sensor=hdl32e()).outlier_slope == 0.035
+    assert LidarConfig(sensor=hdl64e(), point_columns=4).outlier_slope == 0.035
+    vlp16 = LidarSensor("VLP-16", 16, 15.0, -15.0, 0.2, 255.0, True)
+    assert abs(LidarConfig(sensor=vlp16).outlier_slope - 1.5 * np.deg2rad(2.0)) < 1e-12
+    assert LidarConfig(outlier_radius_per_m=0.018).outlier_slope == 0.018
+    assert [LidarConfig(nsweeps=n).outlier_neighbors for n in (1, 2, 3, 4, 7, 10)] == [1, 1, 1, 2, 3, 4]
+    assert LidarConfig(nsweeps=10, outlier_min_neighbors=0).outlier_neighbors == 0
+
+
+@pytest.mark.usefixtures("kernels")
+def test_a_sparse_real_return_at_40_m_survives_a_single_sweep():
+    """One HDL-32E sweep (1 neighbour within 0.035 d): two returns of one ring 0.33 degrees apart at 40 m
+    (0.23 m), and a return whose only neighbour is the next beam's, 1.33 degrees (0.93 m) up, stay
+    (r(40 m) = 1.4 m); a lone speck of rain 3 m away goes (r = 0.105 m, nothing within)."""
+    cfg = LidarConfig(nsweeps=1)
+    az = np.deg2rad([20.0, 20.33])
+    ring = [(40 * np.cos(a), 40 * np.sin(a), 0.0) for a in az]
+    up = np.deg2rad(1.33)
+    beams = [(-40.0, 5.0, 0.0), (-40.0 * np.cos(up), 5.0, 40.0 * np.sin(up))]
+    xyz = np.array(ring + beams + [(2.0, 2.2, 0.4)])
+    res = denoise_points(_cloud(xyz), cfg, lidar_to_ego=FAR_EGO)
+    np.testing.assert_array_equal(res.reason, [0, 0, 0, 0, CODE["outlier"]])
+
+
+@pytest.mark.usefixtures("kernels")
+def test_mirror_ghosts_below_the_road_by_hand():
+    """Below ``ground_z`` (0: the nuScenes ego frame's road) by more than 1 m + 0.1 rho: at rho = 10 m a
+    point 1.9 m down is a ditch or a falling road (kept), 2.1 m down a ghost; at rho = 20 m, 2.9 m down
+    is kept and 3.1 m down is not. KITTI's velodyne frame is its ego frame, its road at z = -1.73."""
+    p_ego = [(10.0, 0.0, -1.9), (10.0, 0.0, -2.1), (20.0, 0.0, -2.9), (20.0, 0.0, -3.1), (10.0, 3.0, 0.2)]
+    res = denoise_points(_cloud(_ego_to_lidar(p_ego)), NO_OUTLIERS, lidar_to_ego=LIDAR_TO_EGO)
+    bg = CODE["below_ground"]
+    np.testing.assert_array_equal(res.reason, [0, bg, 0, bg, 0])
+    kitti = replace(NO_OUTLIERS, ground_z=-1.73)
+    res = denoise_points(_cloud([(20.0, 0.0, -1.73 - 2.9), (20.0, 0.0, -1.73 - 3.1)]), kitti, lidar_to_ego=np.eye(4))
+    np.testing.assert_array_equal(res.reason, [0, bg])
+
+
+def test_surface_returns_are_the_kept_and_those_only_outside_the_grid():
+    xyz = [(10.05, 10.05, 0.05), (10.05, 60.0, 0.05), (10.05, 10.05, -5.01), (0.0, 0.6, 0.0), (np.nan, 1.0, 1.0)]
+    res = denoise_points(_cloud(xyz), replace(NO_OUTLIERS, ghost_margin=100.0), lidar_to_ego=LIDAR_TO_EGO)
+    np.testing.assert_array_equal(res.surface_returns, [True, True, True, False, False])
+    res = denoise_points(_cloud(xyz), NO_OUTLIERS, lidar_to_ego=LIDAR_TO_EGO)  # -5 m at rho 15: a ghost
+    np.testing.assert_array_equal(res.surface_returns, [True, True, False, False, False])
