@@ -85,10 +85,9 @@ def _stage_pass(tasks, cfg) -> dict:
             sec["cameras: resize + matrices"] += d - b
         a = time.perf_counter()
         if sky_masks is not None and hasattr(kept, "surface_returns"):  # as process_sample calls it
-            seen = kept.surface_returns
-            ev = prep_evidence(agg.points[seen], [m[0] for m in mats], [m[1] for m in mats], t.keyframe.sensor_to_ego,
-                               cfg.lidar.ground_z, cfg.image_width, cfg.image_height,
-                               from_keyframe=agg.source_file[seen] == 0, sensor=cfg.lidar.sensor)
+            ev = prep_evidence(agg.points, [m[0] for m in mats], [m[1] for m in mats], t.keyframe.sensor_to_ego,
+                               cfg.lidar.ground_z, cfg.image_width, cfg.image_height, surfaces=kept.surface_returns,
+                               from_keyframe=agg.source_file == 0, sensor=cfg.lidar.sensor)
             for m in sky_masks(smalls, cfg.sky, horizon_rows=[e[0] for e in ev], lidar_pixels=[e[1] for e in ev]):
                 encode_mask(m)
         elif sky_masks is not None:

@@ -86,9 +86,9 @@ def synthetic_items(root: Path) -> List[Item]:
         kind = keyframe_exposure(images)
         H, W = images[0].shape[:2]
         mats = [camera_matrices(cam, task.keyframe, ImageGeometry(1.0, 0), (W, H)) for cam in task.cameras]
-        evidence = prep_evidence(agg.points[seen], [m[0] for m in mats], [m[1] for m in mats],
+        evidence = prep_evidence(agg.points, [m[0] for m in mats], [m[1] for m in mats],
                                  task.keyframe.sensor_to_ego, lidar.ground_z, W, H,
-                                 from_keyframe=agg.source_file[seen] == 0, sensor=lidar.sensor)
+                                 surfaces=seen, from_keyframe=agg.source_file == 0, sensor=lidar.sensor)
         for cam, rgb, (horizon, pixels) in zip(task.cameras, images, evidence):
             stem = Path(cam.path).stem
             cls = cv2.imread(str(root / "ground_truth" / "cameras" / cam.channel / f"{stem}_class.png"),

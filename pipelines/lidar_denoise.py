@@ -57,7 +57,7 @@ How step 5 counts (``cfg.outlier_search``; the same criterion, found at differen
 
 Threads: the ``"spherical"`` search (numpy or numba), the transforms (see ``apply_transform``) and the
 range tests make no BLAS call and start no thread pool, so their results cannot depend on thread counts.
-Only the ``"open3d"`` search runs in parallel (keep ``OPENBLAS_NUM_THREADS=1`` in workers, DESIGN.md).
+Only the ``"open3d"`` search runs in parallel (keep ``OPENBLAS_NUM_THREADS=1`` in workers: two BLAS threads fight open3d's pool on 2 cores).
 """
 
 from __future__ import annotations
@@ -114,7 +114,7 @@ def apply_transform(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
     """(4, 4) transform on (N, >=3) points -> (N, 3) float64.
 
     Written as three scaled columns rather than ``xyz @ R.T``: the matrix product goes through BLAS,
-    whose threads fight open3d's on 2 cores (DESIGN.md), and for 3 columns it is about as fast (measured).
+    whose threads fight open3d's on 2 cores (measured), and for 3 columns it is about as fast (measured).
     """
     T = np.asarray(T, dtype=np.float64)
     x, y, z = (np.asarray(xyz[:, a], dtype=np.float64) for a in range(3))

@@ -75,10 +75,9 @@ def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
         l2i.append(lidar_to_img)
     # Sky masks with what prep knows: the horizon from each camera's calibration, every kept return of
     # the aggregated sweeps, and day or night from all the cameras of the moment together
-    seen = kept.surface_returns  # returns outside the grid are surfaces too
-    evidence = prep_evidence(agg.points[seen], Ks, sky_l2c, task.keyframe.sensor_to_ego, cfg.lidar.ground_z,
-                             cfg.image_width, cfg.image_height, from_keyframe=agg.source_file[seen] == 0,
-                             sensor=cfg.lidar.sensor)
+    evidence = prep_evidence(agg.points, Ks, sky_l2c, task.keyframe.sensor_to_ego, cfg.lidar.ground_z,
+                             cfg.image_width, cfg.image_height, surfaces=kept.surface_returns,  # outside the grid too
+                             from_keyframe=agg.source_file == 0, sensor=cfg.lidar.sensor)
     skies = sky_masks(smalls, cfg.sky, horizon_rows=[e[0] for e in evidence], lidar_pixels=[e[1] for e in evidence],
                       sources=[c.path for c in task.cameras])
     images = [encode_jpeg(small, cfg.jpeg_quality) for small in smalls]
@@ -202,7 +201,7 @@ def _shard_worker(args) -> ShardOutcome:
 def _init_worker(progress) -> None:
     global _progress
     _progress = progress
-    # numpy's BLAS pool and open3d's fight on small machines (DESIGN.md); the workers already use the
+    # numpy's BLAS pool and open3d's fight on small machines (measured); the workers already use the
     # cores, and OpenCV's own pool on 256-pixel images only adds hand-offs (the resize ran about 20%
     # faster with one OpenCV thread, measured in one process on 2 cores)
     os.environ["OPENBLAS_NUM_THREADS"] = "1"

@@ -144,28 +144,29 @@ def seen_through(points: np.ndarray, from_keyframe: np.ndarray, sensor: LidarSen
     its range plus 1 m and 5%: the keyframe's beams pass where it was (a vehicle that moved, or a surface
     the keyframe's beams missed, which the sky mask can spare). Elsewhere (above the top beam, below the
     bottom one) nothing is known and the return is kept."""
-    pts = np.asarray(points)[:, :3].astype(np.float64)
+    pts = np.asarray(points)[:, :3].astype(np.float32)  # float32 angles: a bin is 0.3 degrees at least
     kf = np.asarray(from_keyframe, bool)
     out = np.zeros(len(pts), bool)
     if kf.all() or not kf.any():
         return out
-    rng = np.sqrt((pts * pts).sum(axis=1))
-    az = np.arctan2(pts[:, 1], pts[:, 0])
-    el = np.arcsin(np.clip(pts[:, 2] / np.maximum(rng, 1e-9), -1.0, 1.0))
-    step_el = sensor.beam_step_rad
-    lo = np.deg2rad(sensor.elevation_min_deg)
+    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+    rng = np.sqrt(x * x + y * y + z * z)
+    az = np.arctan2(y, x)
+    el = np.arcsin(np.clip(z / np.maximum(rng, np.float32(1e-9)), np.float32(-1.0), np.float32(1.0)))
+    step_el = np.float32(sensor.beam_step_rad)
+    lo = np.float32(np.deg2rad(sensor.elevation_min_deg))
     n_el = sensor.beams
     n_az = max(8, int(round(2 * np.pi / (2 * sensor.azimuth_step_rad))))
-    e_bin = np.floor((el - lo) / step_el + 0.5).astype(np.int64)
-    a_bin = np.floor((az + np.pi) * (n_az / (2 * np.pi))).astype(np.int64) % n_az
+    e_bin = np.floor((el - lo) / step_el + np.float32(0.5)).astype(np.int64)
+    a_bin = np.floor((az + np.float32(np.pi)) * np.float32(n_az / (2 * np.pi))).astype(np.int64) % n_az
     inside = (e_bin >= 0) & (e_bin < n_el)
-    nearest = np.full(n_el * n_az, np.inf)
+    nearest = np.full(n_el * n_az, np.inf, np.float32)
     k = kf & inside
     np.minimum.at(nearest, e_bin[k] * n_az + a_bin[k], rng[k])
     nearest = nearest.reshape(n_el, n_az)
     near3 = np.minimum(np.minimum(nearest, np.roll(nearest, 1, axis=1)), np.roll(nearest, -1, axis=1))
     q = np.flatnonzero(~kf & inside)
-    out[q] = near3[e_bin[q], a_bin[q]] > rng[q] * (1.0 + SEEN_THROUGH_MARGIN_FRAC) + SEEN_THROUGH_MARGIN_M
+    out[q] = near3[e_bin[q], a_bin[q]] > rng[q] * np.float32(1.0 + SEEN_THROUGH_MARGIN_FRAC) + np.float32(SEEN_THROUGH_MARGIN_M)
     return out
 
 
@@ -197,21 +198,19 @@ def camera_height(lidar_to_ego: np.ndarray, lidars_to_camera, ground_z: float = 
 
 def prep_evidence(points: np.ndarray, Ks, lidars_to_camera, lidar_to_ego: np.ndarray, ground_z: float,
                   width: int, height: int, margin_deg: float = HORIZON_MARGIN_DEG, compiled: Optional[bool] = None,
-                  from_keyframe: Optional[np.ndarray] = None, sensor: Optional[LidarSensor] = None):
+                  surfaces: Optional[np.ndarray] = None, from_keyframe: Optional[np.ndarray] = None,
+                  sensor: Optional[LidarSensor] = None):
     """What prep passes to ``pipelines.sky.sky_masks`` for the cameras of one keyframe (each ``width`` x
-    ``height``): [(horizon_rows, lidar_pixels)], from the aggregated returns ``points`` (keyframe lidar
-    frame; ``DenoiseResult.surface_returns``) that the lowest camera can see above its horizon
-    (``sky_relevant_points``' test) projected into every camera. With ``from_keyframe`` ((N,) bool, the
-    keyframe sweep's own returns) and the ``sensor``, the earlier sweeps' returns the keyframe sees
-    through (``seen_through``) are left out. ``compiled``: one numba loop
-    (``pipelines.lidar_kernels.sky_pixels``; default where numba imports) or its numpy twin
-    ``sky_pixels_numpy``; the same pixels."""
+    ``height``): [(horizon_rows, lidar_pixels)], from the aggregated ``points`` (N, >=3) (keyframe lidar
+    frame) that the lowest camera can see above its horizon (``sky_relevant_points``' test) projected
+    into every camera. ``surfaces`` ((N,) bool, default all): the returns to use
+    (``DenoiseResult.surface_returns``). With ``from_keyframe`` ((N,) bool, the keyframe sweep's own
+    returns) and the ``sensor``, the earlier sweeps' returns the keyframe sees through
+    (``seen_through``) are left out. ``compiled``: one numba loop (``pipelines.lidar_kernels.sky_pixels``;
+    default where numba imports) or its numpy twin ``sky_pixels_numpy``; the same pixels."""
     from pipelines import lidar_kernels
 
     T = np.asarray(lidar_to_ego, dtype=np.float64)
-    if from_keyframe is not None and sensor is not None:
-        points = points[~_moved(points, np.asarray(from_keyframe, bool), T, ground_z,
-                                camera_height(T, lidars_to_camera, ground_z), margin_deg, sensor)]
     horizons, mats = [], []
     for K, l2c in zip(Ks, lidars_to_camera):
         K = np.asarray(K, dtype=np.float64)
@@ -220,7 +219,13 @@ def prep_evidence(points: np.ndarray, Ks, lidars_to_camera, lidar_to_ego: np.nda
         mats.append(K @ l2c[:3, :4])
     if not mats:
         return []
-    clear = camera_height(T, lidars_to_camera, ground_z) - 0.3
+    height_above = camera_height(T, lidars_to_camera, ground_z)
+    if from_keyframe is not None and sensor is not None:
+        use = _usable(points, surfaces, np.asarray(from_keyframe, bool), T, ground_z, height_above, margin_deg, sensor)
+        points = np.take(points, use, axis=0)
+    elif surfaces is not None:
+        points = np.take(points, np.flatnonzero(surfaces), axis=0)
+    clear = height_above - 0.3
     slope = float(np.tan(np.deg2rad(margin_deg + 1.0)))
     compiled = lidar_kernels.AVAILABLE if compiled is None else compiled
     run = lidar_kernels.sky_pixels if compiled else sky_pixels_numpy
@@ -228,13 +233,13 @@ def prep_evidence(points: np.ndarray, Ks, lidars_to_camera, lidar_to_ego: np.nda
     return list(zip(horizons, pixels))
 
 
-def _moved(points: np.ndarray, from_keyframe: np.ndarray, T: np.ndarray, ground_z: float, height: float,
-           margin_deg: float, sensor: LidarSensor) -> np.ndarray:
-    """(N,) bool ``seen_through``, looked up for the earlier returns the sky mask can use only
-    (``sky_relevant_points``' test; most returns are the road around the vehicle)."""
-    out = np.zeros(len(points), bool)
-    if from_keyframe.all() or not from_keyframe.any():
-        return out
+def _usable(points: np.ndarray, surfaces: Optional[np.ndarray], from_keyframe: np.ndarray, T: np.ndarray,
+            ground_z: float, height: float, margin_deg: float, sensor: LidarSensor) -> np.ndarray:
+    """(M,) indices of the ``surfaces`` the sky mask can use (``sky_relevant_points``' test, in float32:
+    most returns are the road around the vehicle) less the earlier ones the keyframe sees through,
+    looked up for those only (the keyframe's own surfaces all make its range image)."""
+    n = len(points)
+    surfaces = np.ones(n, bool) if surfaces is None else np.asarray(surfaces, bool)
     Tf = T.astype(np.float32)
     pts = np.asarray(points)[:, :3]
     if pts.dtype != np.float32:
@@ -243,10 +248,12 @@ def _moved(points: np.ndarray, from_keyframe: np.ndarray, T: np.ndarray, ground_
     ex += Tf[:3, 3]
     rho = np.sqrt(ex[:, 0] * ex[:, 0] + ex[:, 1] * ex[:, 1])
     slope = np.float32(np.tan(np.deg2rad(margin_deg + 1.0)))
-    relevant = ex[:, 2] - np.float32(ground_z) >= np.float32(height - 0.3) - slope * rho
-    look = np.flatnonzero(from_keyframe | relevant)
-    out[look] = seen_through(pts[look], from_keyframe[look], sensor)
-    return out
+    use = (ex[:, 2] - np.float32(ground_z) >= np.float32(height - 0.3) - slope * rho) & surfaces
+    keyframe = from_keyframe & surfaces
+    if keyframe.any() and not keyframe.all():
+        look = np.flatnonzero(keyframe | (use & ~from_keyframe))
+        use[look[seen_through(pts[look], from_keyframe[look], sensor)]] = False
+    return np.flatnonzero(use)
 
 
 def sky_pixels_numpy(points: np.ndarray, to_ego: np.ndarray, ground: float, clear: float, slope: float,

@@ -184,9 +184,9 @@ def _synth_keyframes(root: Path):
         images = [np.ascontiguousarray(read_image(cam.path, task.token)) for cam in task.cameras]
         H, W = images[0].shape[:2]
         mats = [camera_matrices(cam, task.keyframe, ImageGeometry(1.0, 0), (W, H)) for cam in task.cameras]
-        evidence = prep_evidence(agg.points[seen], [m[0] for m in mats], [m[1] for m in mats],
+        evidence = prep_evidence(agg.points, [m[0] for m in mats], [m[1] for m in mats],
                                  task.keyframe.sensor_to_ego, lidar.ground_z, W, H,
-                                 from_keyframe=agg.source_file[seen] == 0, sensor=lidar.sensor)
+                                 surfaces=seen, from_keyframe=agg.source_file == 0, sensor=lidar.sensor)
         truths = [cv2.imread(str(root / "ground_truth" / "cameras" / cam.channel / f"{Path(cam.path).stem}_class.png"),
                              cv2.IMREAD_UNCHANGED) == 255 for cam in task.cameras]
         yield lighting[task.scene_name], images, truths, evidence
