@@ -8,7 +8,8 @@ Synthetic: DATASET is a `tacocc-prep synth` output (default: one is generated in
 directory). Every keyframe camera image is read at its full size; the truth of
 ``samples/<CH>/<stem>.jpg`` is ``ground_truth/cameras/<CH>/<stem>_class.png == 255`` (no ray hit); its
 lighting and sky come from its scene (``ground_truth/scenes.json``). The evidence prep passes (the
-horizon from the calibration, the keyframe and its 9 sweeps aggregated and denoised, projected into the
+horizon from the calibration; the returns of the keyframe and its 9 sweeps that denoising keeps or drops
+only for lying outside the grid, less the earlier ones the keyframe sees through, projected into the
 image) is computed by prep's own functions.
 
 Real (``--real``, the real-data folder): the hand-drawn polygons of ``benchmarks/data/real_sky_labels.json``
