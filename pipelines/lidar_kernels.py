@@ -312,31 +312,48 @@ def voxel_means(keys: np.ndarray, rows: np.ndarray, points: np.ndarray, max_poin
 
 # --- aggregation -------------------------------------------------------------------------------------
 @_jit
-def _sweep_into(T, raw, out, scale, scaled, lag):
+def _sweep_into(T, raw, out, scale, scaled, lag, check, intensity_max, beams):
+    bad = -1
+    ring_col = raw.shape[1] > 4
     for i in range(raw.shape[0]):
         x, y, z = np.float64(raw[i, 0]), np.float64(raw[i, 1]), np.float64(raw[i, 2])
         for r in range(3):
             out[i, r] = T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3]
         out[i, 3] = raw[i, 3] * scale if scaled else raw[i, 3]
         out[i, 4] = lag
+        if check and bad < 0:
+            v = raw[i, 3]
+            if not (v >= 0 and v <= intensity_max):
+                bad = i
+            elif ring_col:
+                g = raw[i, 4]
+                if not (g >= 0 and g < beams and g == math.floor(g)):
+                    bad = i
+    return bad
 
 
-def sweep_into(T: np.ndarray, raw: np.ndarray, out: np.ndarray, intensity_scale: float, lag: float) -> None:
+def sweep_into(T: np.ndarray, raw: np.ndarray, out: np.ndarray, intensity_scale: float, lag: float,
+               sensor=None) -> int:
     """One sweep's rows of ``lidar.aggregate_refs``: ``out`` (N, 5) float32 gets x, y, z moved by the
     (4, 4) ``T`` (float64 arithmetic, as ``lidar._transform_into``), the intensity ``raw[:, 3]`` (times
-    ``intensity_scale`` in float32 unless it is 1) and the time lag."""
-    _sweep_into(np.ascontiguousarray(T, dtype=np.float64), raw, out, np.float32(intensity_scale),
-                intensity_scale != 1.0, float(lag))
+    ``intensity_scale`` in float32 unless it is 1) and the time lag. With a ``sensor``
+    (``pipelines.lidar_sensor.LidarSensor``), the same pass looks for the first row whose columns are not
+    that sensor's (``lidar_sensor.check_columns``' test) and returns it, -1 when there is none."""
+    check = sensor is not None
+    return int(_sweep_into(np.ascontiguousarray(T, dtype=np.float64), raw, out, np.float32(intensity_scale),
+                           intensity_scale != 1.0, float(lag), check,
+                           np.float32(sensor.intensity_max if check else 0.0),
+                           np.float32(sensor.beams if check and sensor.ring_column else 0)))
 
 
 # --- denoise: the cheap tests (steps 1-4 of lidar_denoise) in one pass ---------------------------------
 @_jit
 def _screen(points, files, origin, reach2, to_ego, box_lo, box_hi, min_range2, lower, upper, grown_lower,
-            grown_upper, codes):
+            grown_upper, codes, ground_z, ghost_margin, ghost_slope):
     n = points.shape[0]
     reason = np.zeros(n, np.uint8)
     candidate = np.zeros(n, np.bool_)
-    non_finite, too_close, ego, out_of_range = codes[0], codes[1], codes[2], codes[3]
+    non_finite, too_close, ego, below_ground, out_of_range = codes[0], codes[1], codes[2], codes[3], codes[4]
     for i in range(n):
         x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
         if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
@@ -363,6 +380,13 @@ def _screen(points, files, origin, reach2, to_ego, box_lo, box_hi, min_range2, l
             if inside:
                 reason[i] = ego
                 continue
+        T = to_ego[f]
+        e0 = T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3]
+        e1 = T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3]
+        e2 = T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3]
+        if e2 < ground_z - (ghost_margin + ghost_slope * math.sqrt(e0 * e0 + e1 * e1)):
+            reason[i] = below_ground
+            continue
         if (x >= lower[0] and x < upper[0] and y >= lower[1] and y < upper[1] and z >= lower[2] and z < upper[2]):
             candidate[i] = True
             continue
@@ -375,20 +399,21 @@ def _screen(points, files, origin, reach2, to_ego, box_lo, box_hi, min_range2, l
 def screen_points(points: np.ndarray, files: np.ndarray, origin: np.ndarray, reach2: np.ndarray,
                   to_ego: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, min_range: float, lower: np.ndarray,
                   upper: np.ndarray, grown_lower: np.ndarray, grown_upper: np.ndarray,
-                  codes: Tuple[int, int, int, int]) -> Tuple[np.ndarray, np.ndarray]:
-    """Steps 1-4 of ``lidar_denoise.denoise_points`` in one pass over (N, >=3) ``points``: (N,) uint8
-    reasons (``codes``: non_finite, too_close, ego, out_of_range; 0 kept) and (N,) bool outlier-search
-    candidates (kept, or out of range but inside the grown box ``[grown_lower, grown_upper)``).
+                  codes: Tuple[int, int, int, int, int], ghost: Tuple[float, float, float]) -> Tuple[np.ndarray, np.ndarray]:
+    """Steps 1-5 of ``lidar_denoise.denoise_points`` in one pass over (N, >=3) ``points``: (N,) uint8
+    reasons (``codes``: non_finite, too_close, ego, below_ground, out_of_range; 0 kept) and (N,) bool
+    outlier-search candidates (kept, or out of range but inside the grown box ``[grown_lower, grown_upper)``).
 
     Per sweep f = ``files[i]``: ``origin[f]`` (3,) its sensor in the keyframe frame, ``reach2[f]`` the
-    squared reach of the ego box from it, ``to_ego[f]`` (3, 4) keyframe frame -> its ego frame; the same
-    float64 arithmetic as the numpy steps, in the same order.
+    squared reach of the ego box from it, ``to_ego[f]`` (3, 4) keyframe frame -> its ego frame;
+    ``ghost`` = (ground_z, ghost_margin, ghost_slope). The same float64 arithmetic as the numpy steps,
+    in the same order.
     """
     return _screen(points, np.ascontiguousarray(files, dtype=np.int64), np.ascontiguousarray(origin, dtype=np.float64),
                    np.ascontiguousarray(reach2, dtype=np.float64), np.ascontiguousarray(to_ego, dtype=np.float64),
                    *(np.ascontiguousarray(v, dtype=np.float64) for v in (box_lo, box_hi)), float(min_range) ** 2,
                    *(np.ascontiguousarray(v, dtype=np.float64) for v in (lower, upper, grown_lower, grown_upper)),
-                   np.asarray(codes, dtype=np.uint8))
+                   np.asarray(codes, dtype=np.uint8), *(float(v) for v in ghost))
 
 
 @_jit
@@ -501,3 +526,44 @@ def voxel_keys(points: np.ndarray, lower: np.ndarray, upper: np.ndarray, size: n
     indices (x major) and (M,) their rows, by the same float64 arithmetic."""
     f64 = lambda v: np.ascontiguousarray(v, dtype=np.float64)  # noqa: E731
     return _voxel_keys(points, f64(lower), f64(upper), f64(size), np.asarray(shape, dtype=np.int64))
+
+
+# --- the sky mask's evidence: the returns a camera sees above its horizon, in pixels ------------------
+@_jit
+def _sky_pixels(points, to_ego, ground, clear, slope, mats, min_depth, width, height):
+    n = points.shape[0]
+    C = mats.shape[0]
+    us = np.empty((C, n), np.float32)
+    vs = np.empty((C, n), np.float32)
+    counts = np.zeros(C, np.int64)
+    for i in range(n):
+        x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
+        e0 = to_ego[0, 0] * x + to_ego[0, 1] * y + to_ego[0, 2] * z + to_ego[0, 3]
+        e1 = to_ego[1, 0] * x + to_ego[1, 1] * y + to_ego[1, 2] * z + to_ego[1, 3]
+        e2 = to_ego[2, 0] * x + to_ego[2, 1] * y + to_ego[2, 2] * z + to_ego[2, 3]
+        if not (e2 - ground >= clear - slope * math.sqrt(e0 * e0 + e1 * e1)):
+            continue
+        for c in range(C):
+            d = mats[c, 2, 0] * x + mats[c, 2, 1] * y + mats[c, 2, 2] * z + mats[c, 2, 3]
+            if not (d >= min_depth):
+                continue
+            u = (mats[c, 0, 0] * x + mats[c, 0, 1] * y + mats[c, 0, 2] * z + mats[c, 0, 3]) / d
+            v = (mats[c, 1, 0] * x + mats[c, 1, 1] * y + mats[c, 1, 2] * z + mats[c, 1, 3]) / d
+            if u >= 0 and u < width and v >= 0 and v < height:
+                k = counts[c]
+                us[c, k] = u
+                vs[c, k] = v
+                counts[c] = k + 1
+    return us, vs, counts
+
+
+def sky_pixels(points: np.ndarray, to_ego: np.ndarray, ground: float, clear: float, slope: float, mats: np.ndarray,
+               min_depth: float, width: int, height: int):
+    """``sky_evidence.sky_pixels_numpy`` as one loop: [(M_c, 2) float32 pixel (u, v)] per camera of the
+    (N, >=3) points above the horizon line (``ego z - ground >= clear - slope * rho``, ``to_ego`` (3, 4)),
+    projected by ``mats`` (C, 3, 4) (pixel u, v times depth; depth) when at least ``min_depth`` in front
+    and inside ``width`` x ``height``; float64 arithmetic in the twin's order, so the same values."""
+    us, vs, counts = _sky_pixels(points, np.ascontiguousarray(to_ego, dtype=np.float64), float(ground), float(clear),
+                                 float(slope), np.ascontiguousarray(mats, dtype=np.float64), float(min_depth),
+                                 float(width), float(height))
+    return [np.stack([us[c, :k], vs[c, :k]], axis=1) for c, k in enumerate(counts)]

@@ -1,79 +1,114 @@
-"""Sky masks from one image, unsupervised: no labels, no learned weights.
+"""Sky masks from one image, unsupervised (no labels, no learned weights), with what prep knows besides.
 
-The photometric rendering loss ignores sky pixels (nothing there for a Gaussian to explain); the masks
-are computed offline from the images alone. The method, at a reduced working resolution:
+A sky pixel is one whose ray leaves the scene: blue sky, clouds, white or grey overcast, haze, an
+overexposed sky. The photometric rendering loss ignores those pixels (nothing there for a Gaussian to
+explain). The mask is computed offline; prep adds two pieces of geometry when it has them
+(``pipelines/sky_evidence.py`` computes both):
 
-1. Lab colour; the colour gradient of a lightly blurred copy marks edges, and the median fine-scale
-   detail ``|L - blur(L)|`` marks texture (walls, foliage, gravel have it; a sky has only noise). The
-   texture threshold rises with the image's noise (Immerkaer's estimate), up to a cap.
-2. Seeds: 4-connected regions of edge-free, untextured pixels that touch the top border, cover a small
-   share of the image at least, stop above the bottom third, are not cracked (a wall's texture splits
-   it into flat cells with thin seams between them; a sky has few, wide edges), are not a saturated
-   colour and are brighter than the rest of the image. A second pass looks for a night sky the same
-   way but dark, darker than the rest and noisy (a stronger blur, texture not asked about); where both
-   passes find one, the larger seed wins.
-3. A sky colour model: per Lab channel a quadratic polynomial in the pixel position, fitted to the seeds
-   with inlier refits. A sky changes slowly across the frame (horizon to zenith), so a low-order field
-   fits it while walls, trees and poles do not lie on it. Fit, grow, refit: the mask becomes the
-   untextured, model-coloured pixels connected to the seeds; a few steps of growth on colour alone win
-   back the band that the texture window eats along edges; specks are opened away and small enclosed
-   holes closed. In the bottom third a pixel must match the model twice as closely.
-4. Upsampling: the mask is resized to full resolution and, in a band a few working pixels wide around
-   its boundary, re-decided pixel by pixel by the same model, so edges land on the pixel.
+- the **horizon** from the camera's calibration: on a road nothing below the horizon is sky (a margin
+  of a few degrees allows for pitch and slopes);
+- the **lidar returns** projected into the image (the aggregated sweeps): a pixel a return hits is a
+  surface, and so are the rows between the rings that cross one surface, the pixels above them that
+  continue its colour without an edge (a wall rises above the lidar's top ring), and a smooth region at
+  least half of which they cover (a white wall in the sun looks like an overexposed sky).
 
-The mask serves to exclude sky from a loss, so a missed sky pixel costs little and a wall pixel called
-sky costs supervision: the thresholds err towards "not sky" (clouds brighter than the model, slits of
-sky narrower than about three working pixels and sky enclosed by objects are left out), and an image
-with no qualifying region gets an all-False mask. Measured on the synthetic world:
-``benchmarks/bench_sky.py``.
+Without them (a single photo), the mask comes from the image alone. The method, at a reduced working
+resolution (``sky_measures`` measures, ``sky_regions`` decides the regions):
+
+1. **Day or night** is a property of the whole image (or of a keyframe's cameras together): its median
+   and bright-end luminance, never the darkness of one region. By day the sky is among the bright parts
+   of the image, so a dark canopy or a forested hill reaching the top of the frame is not a candidate
+   however smooth it is; by night it is on the unlit side. A dim image is tried by day first.
+2. **Candidates**: pixels above the horizon, not a lidar surface, smooth (the fine-scale detail below a
+   threshold that rises with the image's noise, no colour edge), on the sky's side of the brightness
+   split (Otsu on the whole image by day, above the horizon by night, with an absolute floor) and, by
+   day, not foliage-coloured. Clouds,
+   haze and overcast pass: none of the tests asks for blue.
+3. **Seeds**: connected regions of candidates that cover a small share of the image at least, end
+   above the bottom band, are not cracked into cells (a facade's texture is; a lidar hit is no crack)
+   and, by day, are brighter than the rest of the image. The main seed is the largest and smoothest
+   that touches the top border (with the lidar given, a blue one below a canopy may do); another region
+   joins it when its colour lies on the main seed's colour field or among its colours, when it is blue
+   (the sky between clouds), or when it is a white or grey cloud brighter than a blue main seed and
+   beside it.
+4. **Growth**: every pixel gets two reference colours, the local sky colour (a quadratic field fitted
+   to the sky plus its local departures: clouds, haze, the gradient from horizon to zenith) and the
+   local colour of what is surely not sky. A smooth pixel within ``sky_tolerance`` of its sky reference,
+   nearer to it than to the other and connected to the seeds joins the sky, as does smooth blue by day.
+   Holes the sky surrounds that are not textured (a cloud's core, the sun's glare) become sky.
+5. **Full resolution**: the mask is resized; in a band ``refine_band`` working pixels wide around its
+   boundary each pixel is re-decided by the same two references and kept when connected to the mask,
+   so a canopy's edge and the sky between twigs land on the pixel. The horizon and every lidar hit are
+   applied at full resolution too.
+
+The mask excludes sky from a loss, so a wall called sky costs supervision while a missed sky pixel
+costs little: the thresholds err towards "not sky", and an image with no qualifying region gets an
+all-False mask. ``benchmarks/bench_sky.py`` measures it on the synthetic world and on hand-labelled
+real frames; ``docs/prep.md`` has the figures.
 """
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
-from typing import Optional
+from typing import List, Optional, Sequence
 
 import cv2
 import numpy as np
 
+from pipelines import sky_measures as measure
+from pipelines import sky_regions as region
 from tacocc.errors import DataError
 
 
 @dataclass(frozen=True)
 class SkyMaskConfig:
     """Thresholds of :func:`sky_mask`. Colour distances are CIE Lab units (L in 0..100); lengths are
-    working pixels unless a name says otherwise. Set on the synthetic world (six generated datasets,
-    320 to 1600 pixels wide, day, dusk and night) and on hand-made photo-like images; a camera with
-    other noise or other skies may want texture_threshold and model_tolerance looked at."""
+    working pixels unless a name says otherwise."""
 
     work_width: int = 160  # working resolution across (height keeps the aspect ratio); never upscales
     blur_sigma: float = 1.0  # Gaussian denoising before the edge test
-    edge_threshold: float = 2.0  # colour gradient (Lab units per pixel) at and above which a pixel is an edge
-    texture_window: int = 3  # median window (3 or 5; other sizes: a mean) of the fine-scale detail
-    texture_threshold: float = 0.28  # median |L - blur(L)| at and above which a seed pixel is textured ...
+    edge_threshold: float = 4.5  # colour gradient (Lab units per working pixel) at and above which a pixel is an edge
+    texture_threshold: float = 1.4  # median |L - blur(L)| at and above which a pixel is textured ...
     texture_noise_gain: float = 0.5  # ... plus this times the image's noise at the working resolution ...
-    texture_noise_cap: float = 0.4  # ... taken at most this large (a night image is noise, not sky)
-    candidate_texture_scale: float = 1.5  # texture threshold of the grown mask, relative to the seeds'
-    min_seed_frac: float = 0.005  # a seed region covers at least this share of the image
-    max_crack_frac: float = 0.14  # a seed region's share of one-pixel cracks (see _seeds) is at most this
+    texture_noise_cap: float = 1.0  # ... taken at most this large
+    seed_texture: float = 0.22  # a seed region's median detail is below this plus the same noise term
+    night_median_l: float = 45.0  # an image whose median L reaches this is a day image, ...
+    night_bright_l: float = 60.0  # ... as is one whose 95th percentile reaches this with a median of dark_median_l;
+    day_bright_l: float = 70.0  # ... and any whose 95th percentile reaches this;
+    dark_median_l: float = 30.0  # one whose median L is below this ...
+    dark_bright_l: float = 48.0  # ... and whose 95th percentile L is below this a night image; others are dim
+    day_min_l: float = 25.0  # by day a sky pixel is at least this bright ...
+    day_split_scale: float = 0.9  # ... and at least this share of the image's brightness split (Otsu)
+    night_max_l: float = 40.0  # by night a sky pixel is at most this bright
+    foliage_chroma: float = 12.0  # a pixel whose hue is green (a* < 0 < b*) with this chroma is foliage
+    min_seed_frac: float = 0.004  # the main seed region covers at least this share of the image ...
+    min_part_frac: float = 0.1  # ... and another that joins it at least this share of that
+    max_crack_frac: float = 0.02  # a main seed region's share of one-pixel cracks is at most this ...
+    max_part_crack_frac: float = 0.15  # ... a region that joins it this ...
+    part_texture_scale: float = 1.5  # ... and its median detail at most this times the main seed's limit
     max_sky_frac: float = 0.85  # a region covering more than this is a wall in front of the camera
-    brightness_margin: float = 3.0  # seed mean L minus the median L of the rest of the image, at least
-    max_seed_chroma: float = 55.0  # a day seed's mean chroma is below this: no sky is a saturated paint
-    night_max_l: float = 22.0  # a night-sky seed has a mean L below this ...
-    night_margin: float = 8.0  # ... and is darker than the median of the rest by at least this
-    night_blur_scale: float = 1.5  # blur sigma multiplier of the night pass ...
-    night_edge_scale: float = 0.75  # ... and its edge threshold multiplier
-    model_tolerance: float = 7.0  # Lab distance to the sky model below which a pixel is sky-coloured
-    grow_rounds: int = 2  # rounds of fitting the model and growing the mask with it
-    robust_iterations: int = 2  # inlier refits within one model fit
-    max_fit_pixels: int = 3000  # pixels a fit uses at most (a fixed-stride subsample)
-    edge_grow_px: int = 6  # steps of growth into sky-coloured neighbours, texture and edges not asked about
-    bottom_frac: float = 1.0 / 3.0  # the bottom band: no seed reaches into it, and sky there must match ...
-    bottom_tolerance_scale: float = 0.5  # ... the model within this share of model_tolerance
+    brightness_margin: float = 3.0  # day seed mean L minus the median L of the rest, at least
+    lidar_gap_px: int = 5  # gaps between lidar hits up to this many working rows (3 columns) are surface too
+    min_surface_px: int = 3  # hits (gaps closed) covering fewer pixels than this are no surface to continue
+    lidar_region_frac: float = 0.5  # a smooth region this much of which the lidar shows to be a surface is one
+    surface_tolerance: float = 5.0  # a lidar surface continues upwards through pixels this close to its colour
+    reference_sigma: float = 6.0  # Gaussian sigma of the local reference colours
+    reference_fade: float = 0.05  # the sky's local departures from its field fade where its weight is below this
+    max_fit_pixels: int = 1500  # pixels a field fit uses at most (a fixed-stride subsample)
+    blue_b: float = -8.0  # a seed whose mean b* is below this is blue
+    cloud_chroma: float = 8.0  # a region beside a blue main seed, brighter and of lower chroma than this, ...
+    cloud_reach: int = 4  # ... within this many pixels of the seed, is a cloud
+    seed_consistency: float = 14.0  # a seed region apart from the main one must lie this close to its field
+    sky_tolerance: float = 15  # Lab distance to the local sky colour below which a pixel may be sky ...
+    reference_ratio: float = 1.0  # ... and at most this times its distance to the not-sky colour
+    grow_rounds: int = 1  # rounds of recomputing the references and growing the mask
+    bottom_frac: float = 0.25  # no seed reaches into the bottom band of the image
+    low_frac: float = 1.0 / 3.0  # without a horizon, sky in the bottom third must match its reference ...
+    low_tolerance_scale: float = 0.5  # ... within this share of sky_tolerance
     open_px: int = 1  # radius of the morphological opening that removes specks
-    hole_area_frac: float = 0.002  # enclosed non-sky holes smaller than this share of the image become sky
-    refine_band: int = 4  # half-width of the boundary band re-decided at full resolution
+    hole_area_frac: float = 0.1  # a region the sky surrounds (a cloud) covers at most this share of the image ...
+    surround_frac: float = 0.6  # ... and the sky at least this share of its boundary
+    refine_band: int = 6  # half-width of the boundary band re-decided at full resolution
 
 
 def _check_image(image_rgb: np.ndarray, source: Optional[str]) -> None:
@@ -87,247 +122,324 @@ def _check_image(image_rgb: np.ndarray, source: Optional[str]) -> None:
         raise DataError(source, f"image_rgb: {image_rgb.shape[1]}x{image_rgb.shape[0]} is too small (8x8 at least)")
 
 
-def _lab(rgb_u8: np.ndarray, sigma: float) -> np.ndarray:
-    lab = cv2.cvtColor(rgb_u8.astype(np.float32) * np.float32(1.0 / 255.0), cv2.COLOR_RGB2Lab)
-    return cv2.GaussianBlur(lab, (0, 0), sigma) if sigma > 0 else lab
+def _check_evidence(horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray], width: int,
+                    source: Optional[str]) -> None:
+    if horizon_rows is not None:
+        h = np.asarray(horizon_rows)
+        if h.shape != (width,) or not np.issubdtype(h.dtype, np.number):
+            raise DataError(source, f"horizon_rows: expected ({width},) numbers (one row per image column), got "
+                                    f"shape {h.shape}")
+    if lidar_pixels is not None:
+        p = np.asarray(lidar_pixels)
+        if p.ndim != 2 or p.shape[1] != 2 or not np.issubdtype(p.dtype, np.number):
+            raise DataError(source, f"lidar_pixels: expected (N, 2) pixel coordinates (u, v), got shape {p.shape}")
 
 
-def _sum3(x: np.ndarray) -> np.ndarray:
-    """``x.sum(-1)`` of an (..., 3) array, summed in the order numpy's reduction takes, so bit for bit
-    the same (tested), without the reduction's per-pixel overhead: about 6x faster on an image."""
-    return x[..., 0] + x[..., 1] + x[..., 2]
+def working_luminance(image_rgb: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig()) -> np.ndarray:
+    """(h, w) float32 L of the image at the working resolution (what ``exposure`` looks at)."""
+    H, W = image_rgb.shape[:2]
+    w = min(cfg.work_width, W)
+    h = max(8, int(round(H * w / W)))
+    small = cv2.resize(np.ascontiguousarray(image_rgb), (w, h), interpolation=cv2.INTER_AREA) if (w, h) != (W, H) else image_rgb
+    return measure.to_lab(small)[..., 0]
 
 
-def _norm3(x: np.ndarray) -> np.ndarray:
-    """``np.linalg.norm(x, axis=-1)`` of an (..., 3) array, bit for bit (tested)."""
-    return np.sqrt(_sum3(x * x))
+def keyframe_exposure(images_rgb, cfg: SkyMaskConfig = SkyMaskConfig()) -> str:
+    """``exposure`` of the cameras of one moment taken together: day or night holds for all six, and a
+    wall lit by the headlights in one of them does not make the night a day."""
+    return exposure(np.concatenate([working_luminance(im, cfg).ravel() for im in images_rgb]), cfg)
 
 
-def _gradient(lab: np.ndarray) -> np.ndarray:
-    """(h, w) colour gradient magnitude, Lab units per pixel."""
-    gx = cv2.Sobel(lab, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(lab, cv2.CV_32F, 0, 1, ksize=3)
-    return np.sqrt(_sum3(gx * gx + gy * gy)) * np.float32(0.125)  # a 3x3 Sobel weighs 8 differences
+def exposure(L: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig()) -> str:
+    """"day", "night" or "dim", from an image's L channel (any size): a property of the whole image
+    (its median and its bright end), never of one dark region such as a canopy. A dim image (dusk,
+    overcast, an unlit side street) is looked at by day first."""
+    median, bright = np.percentile(L, [50.0, 95.0])
+    if (median >= cfg.night_median_l or (median >= cfg.dark_median_l and bright >= cfg.night_bright_l)
+            or bright >= cfg.day_bright_l):
+        return "day"
+    if median < cfg.dark_median_l and bright < cfg.dark_bright_l:
+        return "night"
+    return "dim"
 
 
-def _texture(L: np.ndarray, window: int) -> np.ndarray:
-    detail = np.abs(L - cv2.GaussianBlur(L, (0, 0), 1.0))
-    # a median, not a mean: one edge line (a pole, a roof line) is no texture, a pattern is
-    return cv2.medianBlur(detail, window) if window in (3, 5) else cv2.blur(detail, (window, window))
+def _tolerance(h: int, w: int, has_horizon: bool, cfg: SkyMaskConfig) -> np.ndarray:
+    """(h, 1) the sky tolerance per row: tighter in the bottom third when no horizon says where the
+    ground begins (a distant road at night, a pale wall at dusk come close to the sky's colour)."""
+    tol = np.full((h, 1), cfg.sky_tolerance, np.float32)
+    if not has_horizon:
+        tol[int(round(h * (1.0 - cfg.low_frac))):] *= cfg.low_tolerance_scale
+    return tol
 
 
-_LAPLACE = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+@dataclass
+class _Frame:
+    """What both passes share: the working image and its measurements."""
+
+    raw: np.ndarray  # (h, w, 3) Lab
+    noise: float  # the sensor's noise at the working resolution, L units
+    texture: np.ndarray  # (h, w) fine-scale detail
+    textured: np.ndarray  # (h, w) bool
+    below: np.ndarray  # (h, w) bool: below the horizon
+    hit: np.ndarray  # (h, w) bool: a surface by the lidar
+    has_horizon: bool
+    full_h: int  # the working image's rows; h is fewer where the horizon crops the rows below it off
+    luminance: np.ndarray  # (full_h, w) L of the whole working image (for the exposure)
 
 
-def _noise_sigma(image_rgb: np.ndarray) -> float:
-    """Per-pixel noise of the full-resolution image, in L units: the median absolute response of
-    Immerkaer's noise-estimation mask (robust to texture and edges while they cover under half)."""
-    gray = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(100.0 / 255.0)
-    response = np.abs(cv2.filter2D(gray, -1, _LAPLACE)[1:-1:2, 1:-1:2])
-    return float(np.median(response)) / (6.0 * 0.6745)
-
-
-def _design(h: int, w: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """(N, 6) quadratic monomials of normalised coordinates (x, y in [-1, 1] across the working image).
-    A sky changes with elevation, whose lines of equal value bend in a pinhole image (hence x^2, xy)."""
-    x = cols * np.float32(2.0 / max(w - 1, 1)) - 1.0
-    y = rows * np.float32(2.0 / max(h - 1, 1)) - 1.0
-    return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], -1)
-
-
-@functools.lru_cache(maxsize=8)
-def _grid_design(h: int, w: int) -> np.ndarray:
-    """(h * w, 6) float32 ``_design`` of every working pixel, row-major; read-only, shared by the fits and
-    residuals of every image of this working size (a keyframe's six cameras share one)."""
-    rows, cols = np.mgrid[0:h, 0:w].astype(np.float32)
-    design = _design(h, w, rows.ravel(), cols.ravel())
-    design.flags.writeable = False
-    return design
-
-
-def _least_squares(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    # normal equations: 6 unknowns, a few thousand rows; a tiny ridge keeps a one-row seed solvable
-    AtA = A.T @ A
-    AtA[np.diag_indices_from(AtA)] += 1e-6 * A.shape[0]
-    return np.linalg.solve(AtA, A.T @ b)
-
-
-def _fit_model(lab: np.ndarray, region: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
-    """(6, 3) polynomial coefficients fitted to ``lab`` over ``region``, refitted on its inliers."""
-    h, w = region.shape
-    pixels = np.flatnonzero(region)  # row-major, as np.nonzero
-    pixels = pixels[:: max(1, pixels.size // cfg.max_fit_pixels)]
-    A = _grid_design(h, w)[pixels].astype(np.float64)
-    b = lab.reshape(h * w, -1)[pixels].astype(np.float64)
-    coef = _least_squares(A, b)
-    for _ in range(cfg.robust_iterations):
-        keep = _norm3(A @ coef - b) < cfg.model_tolerance
-        if keep.sum() < 4 * A.shape[1]:
-            break
-        coef = _least_squares(A[keep], b[keep])
-    return coef.astype(np.float32)
-
-
-def _residual(lab: np.ndarray, coef: np.ndarray) -> np.ndarray:
-    """(h, w) Lab distance of every pixel to the model."""
-    h, w = lab.shape[:2]
-    diff = lab.reshape(h * w, 3) - _grid_design(h, w) @ coef
-    diff *= diff
-    return np.sqrt(_sum3(diff)).reshape(h, w)
-
-
-def _seeds(lab: np.ndarray, smooth: np.ndarray, night: bool, cfg: SkyMaskConfig) -> np.ndarray:
-    """Union of the smooth pixels of the top-touching regions that pass the size, crack, brightness and
-    colour tests. A region is a component of ``smooth`` with its one-pixel cracks closed: a textured
-    wall breaks into flat cells split by faint seams, which closing joins back into one cracked region,
-    while a sky's edges are few and wide (objects in front of it)."""
-    h, w = smooth.shape
-    L = lab[..., 0]
-    s8 = smooth.astype(np.uint8)
-    joined = cv2.morphologyEx(s8, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) | s8
-    n, lbl, stats, _ = cv2.connectedComponentsWithStats(joined, connectivity=4)
-    seed = np.zeros((h, w), bool)
-    for t in np.unique(lbl[0][joined[0] > 0]):
-        area = stats[t, cv2.CC_STAT_AREA]
-        if t == 0 or area < cfg.min_seed_frac * h * w or area > cfg.max_sky_frac * h * w:
-            continue
-        if stats[t, cv2.CC_STAT_TOP] + stats[t, cv2.CC_STAT_HEIGHT] > h * (1.0 - cfg.bottom_frac):
-            continue  # smooth from the top border into the bottom band: a wall in front of the camera
-        region = lbl == t
-        flat = region & smooth
-        if not night and 1.0 - flat.sum() / area > cfg.max_crack_frac:  # night noise cracks anything
-            continue
-        mean_l = float(L[flat].mean())
-        gap = mean_l - float(np.median(L[~region]))
-        if night:
-            ok = mean_l < cfg.night_max_l and gap <= -cfg.night_margin
-        else:
-            chroma = float(np.sqrt((lab[flat][:, 1:] ** 2).sum(-1)).mean())
-            ok = gap >= cfg.brightness_margin and chroma < cfg.max_seed_chroma
-        if ok:
-            seed |= flat
-    return seed
-
-
-def _clean(sky: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
-    h, w = sky.shape
-    m = sky.astype(np.uint8)
-    if cfg.open_px > 0:
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.open_px + 1,) * 2)
-        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
-    # small enclosed holes (noise, a faint cloud edge) become sky; holes touching the border stay
-    n, lbl, stats, _ = cv2.connectedComponentsWithStats(1 - m, connectivity=4)
-    x, y, bw, bh, area = (stats[:, i] for i in range(5))
-    inner = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h) & (area < cfg.hole_area_frac * h * w)
-    inner[0] = False
-    return m.astype(bool) | inner[lbl]
-
-
-def _working_mask(image_rgb: np.ndarray, cfg: SkyMaskConfig) -> dict:
-    """Every stage at the working resolution, by name; ``coef`` is None and ``sky`` all False when no
-    region qualifies."""
+def _frame(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray],
+           cfg: SkyMaskConfig) -> _Frame:
     H, W = image_rgb.shape[:2]
     w = min(cfg.work_width, W)
     h = max(8, int(round(H * w / W)))
     small = cv2.resize(image_rgb, (w, h), interpolation=cv2.INTER_AREA) if (w, h) != (W, H) else image_rgb
-    raw = _lab(small, 0.0)
-    # noise left after area averaging by W / w: the texture threshold sits above what noise alone gives
-    noise = _noise_sigma(image_rgb) * (w / W)
-    texture_threshold = cfg.texture_threshold + cfg.texture_noise_gain * min(noise, cfg.texture_noise_cap)
-    out = dict(coef=None, sky=np.zeros((h, w), bool), night=False, noise=noise)
-    passes = []
-    for night in (False, True):
-        lab = cv2.GaussianBlur(raw, (0, 0), cfg.blur_sigma * (cfg.night_blur_scale if night else 1.0))
-        edge_free = _gradient(lab) < cfg.edge_threshold * (cfg.night_edge_scale if night else 1.0)
-        if night:  # a night sky is as noisy as the sensor gets: its noise is no texture
-            smooth = candidate = edge_free
-        else:
-            texture = _texture(raw[..., 0], cfg.texture_window)
-            smooth = edge_free & (texture < texture_threshold)
-            candidate = texture < texture_threshold * cfg.candidate_texture_scale
-        passes.append((_seeds(lab, smooth, night, cfg), night, lab, candidate))
-    # a bright sky by day, a dark one by night: where both passes find one (a lit wall at night, a dark
-    # truck by day), the larger seed wins, the day pass on a tie
-    seed, night, lab, candidate = max(passes, key=lambda p: (int(p[0].sum()), not p[1]))
-    out.update(seed=seed, night=night)
+    raw = measure.to_lab(small)
+    # the sensor's noise, measured at full resolution (at the working one texture swamps it), as it is
+    # left after area averaging by W / w
+    gray = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(100.0 / 255.0)
+    step = max(2, int(np.sqrt(H * W / 40000.0)))  # about 10,000 responses whatever the size
+    noise = min(measure.noise_sigma(gray, step) * (w / W), cfg.texture_noise_cap)
+    texture = measure.texture(raw[..., 0])
+    textured = texture >= cfg.texture_threshold + cfg.texture_noise_gain * noise
+    if horizon_rows is not None:  # the horizon at each working column, in working rows
+        cols = np.minimum(((np.arange(w) + 0.5) * (W / w)).astype(np.int64), W - 1)
+        rows = np.arange(h, dtype=np.float64)[:, None]
+        below = rows > (np.asarray(horizon_rows, np.float64)[cols][None, :] + 0.5) * (h / H) - 0.5
+    else:
+        below = np.zeros((h, w), bool)
+    hits = region.hit_grid(lidar_pixels, H, W, h, w)
+    hit = region.lidar_surface(hits, cfg) if hits is not None else np.zeros((h, w), bool)
+    luminance = raw[..., 0]
+    # below the horizon nothing is sky: the passes look at the rows above it only (a few more, in steps
+    # of 4 rows, so that the images of a rig share few working sizes)
+    open_rows = np.flatnonzero(~below.all(axis=1))
+    keep = min(h, max(8, -(-(int(open_rows[-1]) + 4 if len(open_rows) else 0) // 4) * 4))
+    if keep < h:
+        raw, texture, textured, below, hit = (a[:keep] for a in (raw, texture, textured, below, hit))
+    return _Frame(raw, noise, texture, textured, below, hit, horizon_rows is not None, h, luminance)
+
+
+def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
+    """One pass at the working resolution, for a bright sky by day or a dark one by night: the stages
+    by name; ``sky`` is all False when no region qualifies."""
+    raw, texture, textured, below, hit, noise = f.raw, f.texture, f.textured, f.below, f.hit, f.noise
+    h, w = raw.shape[:2]
+    image_area = f.full_h * w  # shares of the image are of the whole working image
+    L = raw[..., 0]
+    lab = cv2.GaussianBlur(raw, (0, 0), cfg.blur_sigma * (1.5 if night else 1.0))
+    above = ~below
+    if night:
+        # a night image is noise at the pixel level: texture, edges and the noise itself are measured on
+        # the denoised copy. The sky is not the darkest thing at night (clouds glow with the city's
+        # light, unlit trees and walls are darker): it is on the unlit side of the split.
+        texture = measure.texture(lab[..., 0])
+        noise = measure.noise_sigma(lab[..., 0])
+        textured = texture >= cfg.texture_threshold + cfg.texture_noise_gain * noise
+        split = measure.otsu(L[above]) if above.any() else cfg.night_max_l
+        tone = L <= max(cfg.night_max_l, split)
+        edge = measure.gradient(lab) >= cfg.edge_threshold * 0.75
+        smooth = ~textured & ~edge
+        foliage = np.zeros((h, w), bool)
+    else:
+        split = measure.otsu(f.luminance.ravel())
+        tone = L >= max(cfg.day_min_l, cfg.day_split_scale * split)
+        a, b = raw[..., 1], raw[..., 2]
+        foliage = (a < 0) & (b > 0) & (np.hypot(a, b) >= cfg.foliage_chroma)
+        tone &= ~foliage
+        # the gradient of the unblurred image: a blur spreads a wall's edge against the sky into a ramp
+        # as gentle as the sky's own change from horizon to zenith
+        edge = measure.gradient(raw) >= cfg.edge_threshold
+        smooth = ~textured & ~edge
+    candidate = tone & smooth & above
+    lone = np.zeros((h, w), bool)
+    if hit.any():
+        # a surface continues upwards and through its smooth region from hits of a few pixels at least:
+        # a lone return (a speck of dust, a stray far echo) hides its own pixel only
+        n, lbl, stats, _ = cv2.connectedComponentsWithStats(hit.astype(np.uint8), connectivity=8)
+        solid = (stats[:, cv2.CC_STAT_AREA] >= cfg.min_surface_px)[lbl] & hit
+        lone = hit & ~solid
+        hit = hit | region.surface_above(lab, solid, edge, cfg)
+        # a smooth region that runs into the lidar's surface without an edge is that surface, also
+        # above the lidar's top ring (a wall seen higher than the lidar reaches)
+        _, n, lbl, _ = region.components(candidate, edge.astype(np.uint8))
+        area = np.bincount(lbl.ravel(), minlength=n)
+        seen = np.bincount(lbl[solid], minlength=n)
+        surface = seen >= cfg.lidar_region_frac * np.maximum(area, 1)
+        surface[0] = False
+        hit = hit | (surface[lbl] & candidate)
+    candidate &= ~hit
+    # the main seed is smoother still: a surface's texture, faint at this resolution, shows in a window
+    strict = candidate & (cv2.medianBlur(texture, 5) < cfg.seed_texture + cfg.texture_noise_gain * noise)
+    surface = hit & ~lone  # what the lidar shows to be a surface, beyond the pixels it hits
+    out = dict(sky=np.zeros((h, w), bool), night=night, noise=noise, split=split, below=below, hit=hit,
+               surface=surface, candidate=candidate, sky_ref=None, other_ref=None, size=(w, f.full_h))
+    seed = region.seeds(lab, candidate, strict, edge, texture, noise, night, cfg, f.luminance, hit)
+    if night and seed.any():
+        # a dark wall in the dark merges with the sky where no edge parts them; its colour does not
+        # lie on the sky's field (fitted robustly, so on the sky, the larger part)
+        pure = (measure.norm3(lab - measure.sky_field(lab, seed, cfg)) < cfg.sky_tolerance) & seed
+        n, lbl = cv2.connectedComponents(pure.astype(np.uint8), connectivity=4)
+        top = np.unique(lbl[0][pure[0]])
+        seed = np.isin(lbl, top[top > 0])
+    out["seed"] = seed
     if not seed.any():
         return out
-    bottom = np.arange(h)[:, None] >= int(round(h * (1.0 - cfg.bottom_frac)))
-    tol = np.where(bottom, cfg.model_tolerance * cfg.bottom_tolerance_scale, cfg.model_tolerance)
+    # surely not sky: textured (by day), below the horizon, a lidar surface (a lone hit's colour says
+    # nothing: it may be the sky's), or well on the far side of the split
+    if night:
+        far_side = L > max(cfg.night_max_l, split) * 1.5
+    else:
+        far_side = (L < 0.7 * max(cfg.day_min_l, cfg.day_split_scale * split)) | textured | foliage
+    other = below | surface | far_side
     sky = seed
-    for _ in range(cfg.grow_rounds):  # fit, grow, refit on the grown region: the fit reaches further
-        coef = _fit_model(lab, sky, cfg)
-        resid = _residual(lab, coef)
-        inside = (candidate & (resid < tol)).astype(np.uint8)
+    loose = ~textured
+    tolerance = _tolerance(h, w, f.has_horizon, cfg)
+    for _ in range(cfg.grow_rounds):
+        sky_ref, other_ref = measure.references(lab, sky, other & ~sky, cfg)
+        d_sky = measure.norm3(lab - sky_ref)
+        d_other = measure.norm3(lab - other_ref)
+        inside = (loose & ~edge & above & ~hit & (d_sky < tolerance)
+                  & (d_sky <= cfg.reference_ratio * d_other))
+        if not night:  # smooth blue on the sky's side of the split is sky too, however white the sky grown so far
+            inside |= tone & smooth & above & ~hit & (lab[..., 2] < cfg.blue_b)
+        inside = inside.astype(np.uint8)
         _, lbl = cv2.connectedComponents(inside, connectivity=4)
         keep = np.unique(lbl[seed & (inside > 0)])
         sky = np.isin(lbl, keep[keep > 0]) | seed
-    # the texture window eats into the sky along its edges: win those pixels back on colour alone,
-    # judged unblurred (blur carries a wall's colour into the sky beside it), at night blurred (noise)
-    close = (_residual(lab if night else raw, coef) < tol).astype(np.uint8)
-    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
-    grown = sky.astype(np.uint8)
-    for _ in range(cfg.edge_grow_px):
-        grown = cv2.dilate(grown, cross) & close
-    sky = _clean(sky | grown.astype(bool), cfg)
-    if sky.any() and sky.sum() <= cfg.max_sky_frac * h * w:
-        out.update(sky=sky, coef=coef)
+    fillable = above & ~hit & ~textured
+    if not night:  # by day a hole must be on the sky's side of the brightness split (blue between clouds is)
+        fillable &= L >= min(float(np.percentile(L[sky], 10)), max(cfg.day_min_l, cfg.day_split_scale * split))
+    sky = region.fill_holes(sky, fillable, cfg, image_area)
+    if sky.any() and sky.sum() <= cfg.max_sky_frac * image_area:
+        # the grown sky's own colours for the band at full resolution; the other side has hardly changed
+        sky_ref = measure.sky_reference(lab, sky, cfg)
+        if h < f.full_h:  # back to the whole working image: nothing below the rows looked at is sky
+            rest = f.full_h - h
+            sky = np.pad(sky, ((0, rest), (0, 0)))
+            out["surface"] = np.pad(surface, ((0, rest), (0, 0)))
+            sky_ref, other_ref = (np.pad(r, ((0, rest), (0, 0), (0, 0)), mode="edge") for r in (sky_ref, other_ref))
+        out.update(sky=sky, sky_ref=sky_ref, other_ref=other_ref)
     return out
 
 
-def _upsample(sky: np.ndarray, image_rgb: np.ndarray, coef: np.ndarray, night: bool,
-              cfg: SkyMaskConfig) -> np.ndarray:
-    """The working mask at full resolution, its boundary band re-decided pixel by pixel by the model
-    (at night on a box-filtered copy: one noisy pixel says little). Only the band's pixels are
-    converted to Lab, so the cost grows with the length of the boundary, not with the image."""
+def _working_mask(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray],
+                  cfg: SkyMaskConfig, kind: Optional[str] = None, f: Optional[_Frame] = None) -> dict:
+    """The stages of the pass the exposure calls for (a dim image: by day if that finds a sky)."""
+    f = f or _frame(image_rgb, horizon_rows, lidar_pixels, cfg)
+    kind = kind or exposure(f.luminance, cfg)
+    if kind != "dim":
+        return _pass(f, kind == "night", cfg)
+    out = _pass(f, False, cfg)
+    return out if out["sky"].any() else _pass(f, True, cfg)
+
+
+def _upsample(stages: dict, image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray],
+              lidar_pixels: Optional[np.ndarray], cfg: SkyMaskConfig) -> np.ndarray:
+    """The working mask at full resolution, its boundary band re-decided pixel by pixel by the local
+    references (at night on a box-filtered copy: one noisy pixel says little). Only the band's pixels
+    are converted to Lab, so the cost grows with the length of the boundary, not with the image."""
     H, W = image_rgb.shape[:2]
-    h, w = sky.shape
-    up = cv2.resize(sky.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR) >= 0.5
-    if cfg.refine_band <= 0:
-        return up
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.refine_band + 1,) * 2)
-    s8 = sky.astype(np.uint8)
-    band = cv2.resize(cv2.dilate(s8, k) - cv2.erode(s8, k), (W, H), interpolation=cv2.INTER_NEAREST)
-    # flat indices, then rows and columns: np.nonzero's order at a fraction of its cost on a full image
-    flat = np.flatnonzero(band)
-    if flat.size == 0:
-        return up
-    rows, cols = np.divmod(flat, W)
-    source = image_rgb
-    if night:
-        size = 2 * int(round(cfg.blur_sigma * cfg.night_blur_scale * W / w)) + 1
-        source = cv2.blur(image_rgb, (size, size))
-    lab = _lab(np.take(source.reshape(H * W, 3), flat, axis=0)[:, None, :], 0.0)[:, 0, :]
-    # full-resolution pixel centres in working-pixel coordinates, where the model lives
-    r = ((rows + 0.5) * (h / H) - 0.5).astype(np.float32)
-    c = ((cols + 0.5) * (w / W) - 0.5).astype(np.float32)
-    bottom = rows >= int(round(H * (1.0 - cfg.bottom_frac)))
-    tol = np.where(bottom, cfg.model_tolerance * cfg.bottom_tolerance_scale, cfg.model_tolerance)
-    up.reshape(H * W)[flat] = _norm3(lab - _design(h, w, r, c) @ coef) < tol
+    sky = stages["sky"]
+    w, h = stages["size"]
+    up = cv2.resize(sky.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0  # the band re-decides edges
+    if cfg.refine_band > 0 and (w, h) != (W, H):
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.refine_band + 1,) * 2)
+        s8 = sky.astype(np.uint8)
+        band = cv2.dilate(s8, k) - cv2.erode(s8, k)
+        band = cv2.resize(band, (W, H), interpolation=cv2.INTER_NEAREST)
+        flat = np.flatnonzero(band)
+        if flat.size:
+            rows, cols = np.divmod(flat, W)
+            source = image_rgb
+            if stages["night"]:
+                size = 2 * int(round(1.5 * cfg.blur_sigma * W / w)) + 1
+                source = cv2.blur(image_rgb, (size, size))
+            lab = measure.to_lab(np.take(source.reshape(H * W, 3), flat, axis=0)[:, None, :])[:, 0, :]
+            # full-resolution pixel centres in working-pixel coordinates, where the references live
+            r = ((rows + 0.5) * (h / H) - 0.5).astype(np.float32)
+            c = ((cols + 0.5) * (w / W) - 0.5).astype(np.float32)
+            refs = [measure.bilinear(ref, r, c) for ref in (stages["sky_ref"], stages["other_ref"])]
+            d_sky, d_other = measure.norm3(lab - refs[0]), measure.norm3(lab - refs[1])
+            tolerance = _tolerance(H, W, horizon_rows is not None, cfg)[rows, 0]
+            test = (d_sky < tolerance) & (d_sky <= cfg.reference_ratio * d_other)
+            core = up.copy()  # the working mask where the band's test agrees: what a band pixel must reach
+            core.reshape(H * W)[flat] &= test
+            up.reshape(H * W)[flat] = test
+            _, lbl = cv2.connectedComponents(up.astype(np.uint8), connectivity=8)
+            keep = np.unique(lbl[core])
+            up = np.isin(lbl, keep[keep > 0])
+    if horizon_rows is not None:
+        up &= np.arange(H)[:, None] <= np.asarray(horizon_rows, np.float64)[None, :]
+    if lidar_pixels is not None:
+        p = np.asarray(lidar_pixels, dtype=np.float64)
+        u, v = np.floor(p[:, 0]).astype(np.int64), np.floor(p[:, 1]).astype(np.int64)
+        ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        up[v[ok], u[ok]] = False
     return up
 
 
 def sky_mask(image_rgb: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig(), *,
-             source: Optional[str] = None) -> np.ndarray:
+             horizon_rows: Optional[np.ndarray] = None, lidar_pixels: Optional[np.ndarray] = None,
+             exposure_class: Optional[str] = None, source: Optional[str] = None) -> np.ndarray:
     """Sky pixels of one image.
 
     Args:
         image_rgb: (H, W, 3) uint8, RGB channel order, at least 8 x 8.
         cfg: thresholds and the working resolution.
+        horizon_rows: optional (W,) float, per image column the row below which nothing is sky (the
+            horizon with a margin; ``pipelines.sky_evidence.horizon_rows`` computes it from the
+            calibration). Rows may lie outside the image.
+        lidar_pixels: optional (N, 2) float pixel coordinates (u, v) of lidar returns projected into
+            this image (``pipelines.sky_evidence.lidar_pixels``); those outside the image are ignored.
+        exposure_class: optional "day", "night" or "dim" (``keyframe_exposure`` of all the cameras of
+            the moment); by default this image's own ``exposure``.
         source: the image's file name, for error messages only.
     Returns:
         (H, W) bool, True where the pixel is sky; all False when no region qualifies.
     Raises:
-        DataError: on an input that is not an (H, W, 3) uint8 array.
+        DataError: on an input that is not an (H, W, 3) uint8 array, or evidence of the wrong shape.
     """
+    image_rgb = _checked(image_rgb, horizon_rows, lidar_pixels, source)
+    if exposure_class not in (None, "day", "night", "dim"):
+        raise DataError(source, f"exposure_class: expected day, night or dim, got {exposure_class!r}")
+    stages = _working_mask(image_rgb, horizon_rows, lidar_pixels, cfg, exposure_class)
+    if not stages["sky"].any():
+        return np.zeros(image_rgb.shape[:2], bool)
+    return _upsample(stages, image_rgb, horizon_rows, lidar_pixels, cfg)
+
+
+def _checked(image_rgb, horizon_rows, lidar_pixels, source) -> np.ndarray:
     _check_image(image_rgb, source)
+    _check_evidence(horizon_rows, lidar_pixels, image_rgb.shape[1], source)
     bgr = image_rgb[:, :, ::-1]
     if not image_rgb.flags.c_contiguous and bgr.flags.c_contiguous:
         # a channel-reversed view of a BGR buffer (what pipelines.cameras hands on) is welcome: OpenCV
         # swaps the channels several times faster than numpy copies the strided view
         image_rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    image_rgb = np.ascontiguousarray(image_rgb)
-    stages = _working_mask(image_rgb, cfg)
-    if stages["coef"] is None:
-        return np.zeros(image_rgb.shape[:2], bool)
-    return _upsample(stages["sky"], image_rgb, stages["coef"], stages["night"], cfg)
+    return np.ascontiguousarray(image_rgb)
+
+
+def sky_masks(images_rgb: Sequence[np.ndarray], cfg: SkyMaskConfig = SkyMaskConfig(), *,
+              horizon_rows: Optional[Sequence[Optional[np.ndarray]]] = None,
+              lidar_pixels: Optional[Sequence[Optional[np.ndarray]]] = None,
+              sources: Optional[Sequence[Optional[str]]] = None) -> List[np.ndarray]:
+    """``sky_mask`` of the cameras of one moment (a keyframe's six), with the exposure class taken
+    from all of them together (``keyframe_exposure``) and each image's working copy made once.
+    ``horizon_rows``, ``lidar_pixels`` and ``sources``: per image, as ``sky_mask`` takes them."""
+    n = len(images_rgb)
+    horizon_rows = list(horizon_rows) if horizon_rows is not None else [None] * n
+    lidar_pixels = list(lidar_pixels) if lidar_pixels is not None else [None] * n
+    sources = list(sources) if sources is not None else [None] * n
+    if not (len(horizon_rows) == len(lidar_pixels) == len(sources) == n):
+        raise DataError(None, f"sky_masks: {n} images but {len(horizon_rows)} horizons, {len(lidar_pixels)} "
+                              f"lidar pixel sets and {len(sources)} sources")
+    images = [_checked(im, hr, lp, src) for im, hr, lp, src in zip(images_rgb, horizon_rows, lidar_pixels, sources)]
+    frames = [_frame(im, hr, lp, cfg) for im, hr, lp in zip(images, horizon_rows, lidar_pixels)]
+    if not frames:
+        return []
+    kind = exposure(np.concatenate([f.luminance.ravel() for f in frames]), cfg)
+    out = []
+    for im, hr, lp, f in zip(images, horizon_rows, lidar_pixels, frames):
+        stages = _working_mask(im, hr, lp, cfg, kind, f)
+        out.append(_upsample(stages, im, hr, lp, cfg) if stages["sky"].any() else np.zeros(im.shape[:2], bool))
+    return out

@@ -13,8 +13,10 @@ Output, under ``out``:
     ground_truth/              what no real dataset has, for checking prep:
       cameras/<CHANNEL>/<image stem>_class.png  per-pixel class (255 = sky)
       cameras/<CHANNEL>/<image stem>_depth.png  uint16 z-depth in centimetres (0 = sky)
-      lidar/<pcd file name>.npy                 (N, 2) uint8 per point: flag (0 real, 1 injected noise,
-                                                2 ego body) and the class of the surface hit (255: none)
+      lidar/<pcd file name>.npy                 (N, 3) uint8 per point: flag (0 real, 1 injected noise,
+                                                2 ego body), the class of the surface hit (255: none) and
+                                                the effect that injected it (1 clutter, 2 mirror ghost;
+                                                pipelines/synth/lidar_effects.py)
       scenes.json                               per scene: lighting, weather, flavour, noise rate, ...
     synth_config.json          the config; written last, so its presence means the run finished
 
@@ -44,6 +46,7 @@ from .meshes import merge
 from .records import BoxRecord, MapRecord, SampleDataRecord, SampleRecord, SceneRecord
 from .scene_pool import LAYOUT_OUTPUTS, StageTimer, prepare_output, run_scenes
 from .rig import CAMERA_CHANNELS, LIDAR_CHANNEL, calibrations, lidar_ray_directions, lidar_to_ego, make_cameras
+from .lidar_effects import GHOST_RATE
 from .world import KEYFRAME_INTERVAL, SWEEP_INTERVAL, World, build_world
 
 BASE_TIMESTAMP = 1_600_000_000_000_000  # microseconds
@@ -128,7 +131,7 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
     with stage("world"):
         world = build_world(cfg, index, rng)
         grid = nuscenes_occ_grid()
-        caster = RayCaster(world.static_mesh, threads=threads)
+        caster = RayCaster(merge([world.static_mesh, world.backdrop]), threads=threads)
         voxelizer = LabelVoxelizer(world, grid, cfg.fill)
         occ3d = Occ3DLabeller(world, cfg.fill) if cfg.occ3d else None
     dirs, ring = lidar_ray_directions()
@@ -156,10 +159,11 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
         rel = f"{folder}/{LIDAR_CHANNEL}/{name}"
         lidar_to_global = world.ego.pose(t) @ l2e
         with stage("lidar ray casting"):
-            sweep = cast_lidar(caster, lidar_to_global, dirs, ring, dynamic(t), world.noise_rate, cfg.ego_returns, rng)
+            sweep = cast_lidar(caster, lidar_to_global, dirs, ring, dynamic(t), world.noise_rate, cfg.ego_returns, rng,
+                               GHOST_RATE[world.weather])
         with stage("writing files"):
             write_bytes_atomic(paths.dataroot / rel, sweep.points.astype("<f4").tobytes())
-            npy_atomic(paths.truth / "lidar" / f"{name}.npy", np.stack([sweep.flags, sweep.cls], axis=1))
+            npy_atomic(paths.truth / "lidar" / f"{name}.npy", np.stack([sweep.flags, sweep.cls, sweep.effect], axis=1))
         et, er = ego_record(t)
         return SampleDataRecord(LIDAR_CHANNEL, ts(t), rel, key, et, er), sweep, lidar_to_global
 
@@ -183,7 +187,8 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
         E = world.ego.pose(t_key)
         for cam in cams:
             with stage("camera rendering"):
-                image = render_camera(caster, cam, E @ cam.sensor_to_ego, rays[cam.channel], dyn, world.lighting, world.sun_direction, rng)
+                image = render_camera(caster, cam, E @ cam.sensor_to_ego, rays[cam.channel], dyn, world.lighting, world.sun_direction, rng,
+                                      world.sky)
             if occ3d is not None:
                 seen_by_cameras.append((E @ cam.sensor_to_ego, cam.intrinsic, image.depth))
             stem = f"{log}__{cam.channel}__{ts(t_key)}"
@@ -223,7 +228,7 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
     scene = SceneRecord(scene_name(index), f"synthetic {world.flavour}-target street, {world.lighting}, {world.weather}",
                         location, log.split("-", 1)[1][:10], f"synth-{cfg.seed:03d}", samples, sweeps)
     truth = {
-        "name": scene.name, "lighting": world.lighting, "weather": world.weather, "flavour": world.flavour,
+        "name": scene.name, "lighting": world.lighting, "sky": world.sky.to_dict(), "weather": world.weather, "flavour": world.flavour,
         "noise_rate": world.noise_rate, "agents": len(world.agents), "static_triangles": world.static_mesh.num_triangles,
         "notes": world.notes, "frames": truth_frames,
     }

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +62,41 @@ def test_read_pcd_bin_round_trip(tmp_path):
     out = read_pcd_bin(tmp_path / "a.pcd.bin")
     assert out.dtype == np.float32 and out.shape == (7, 5)
     np.testing.assert_array_equal(out, pts)
+
+
+def _sensor_file(tmp_path, rows) -> Path:
+    path = tmp_path / "n015__LIDAR_TOP__1533151603547590.pcd.bin"
+    path.write_bytes(np.asarray(rows, dtype="<f4").tobytes())
+    return path
+
+
+def test_read_pcd_bin_checks_the_sensors_columns(tmp_path):
+    """With the sensor named, a file is refused, naming it and the sample, when its ring column is no
+    beam index or its intensity is out of range: a 4-column file of a size that divides by 20 bytes
+    reads as 5 shifted columns and fails so, where the devkit reads it without a word."""
+    from pipelines.lidar_sensor import hdl32e, hdl64e
+
+    good = [[1.5, -2.0, 0.3, 17.0, 0.0], [10.0, 4.0, -1.2, 255.0, 31.0]]
+    np.testing.assert_array_equal(read_pcd_bin(_sensor_file(tmp_path, good), sensor=hdl32e()), np.float32(good))
+    four = np.array([[1.5, -2.0, 0.3, 17.0]] * 5, np.float32)  # 80 bytes: reads as 4 rows of 5
+    cases = [([[1.5, -2.0, 0.3, 17.0, 3.5]], "column 5 (ring) holds 3.5 at point 0, not a beam index 0..31"),
+             ([[1.5, -2.0, 0.3, 17.0, 3.0], [1.0, 1.0, 1.0, 1.0, 32.0]], "holds 32 at point 1"),
+             ([[1.5, -2.0, 0.3, 256.0, 3.0]], "column 4 (intensity) holds 256 at point 0, outside HDL-32E's 0..255"),
+             ([[1.5, -2.0, 0.3, -1.0, 3.0]], "holds -1 at point 0"),
+             (four.reshape(-1, 5), "or not 5 columns")]
+    for rows, words in cases:
+        path = _sensor_file(tmp_path, rows)
+        with pytest.raises(DataError) as err:
+            read_pcd_bin(path, token="tok9", sensor=hdl32e())
+        message = str(err.value)
+        assert message.startswith(f"{path} (sample tok9): ") and words in message and "\n" not in message, message
+    # KITTI's remission is 0..1 and its files have no ring column
+    kitti = tmp_path / "000000.bin"
+    kitti.write_bytes(np.array([[1.0, 2.0, 0.5, 0.4], [3.0, 1.0, 0.0, 1.0]], "<f4").tobytes())
+    assert read_pcd_bin(kitti, columns=4, sensor=hdl64e()).shape == (2, 4)
+    kitti.write_bytes(np.array([[1.0, 2.0, 0.5, 40.0]], "<f4").tobytes())  # an intensity in 0..255: not KITTI's
+    with pytest.raises(DataError, match="outside HDL-64E's 0..1"):
+        read_pcd_bin(kitti, columns=4, sensor=hdl64e())
 
 
 @pytest.mark.parametrize("content, words", [
@@ -172,6 +208,24 @@ def test_aggregate_refs_worked_by_hand(tmp_path):
     assert len(aggregate_refs(refs, "tok", LidarConfig(nsweeps=1)).points) == 1
 
 
+@pytest.mark.usefixtures("kernels")
+def test_aggregation_refuses_another_sensors_sweep_naming_it(tmp_path):
+    """The compiled loop checks the columns in the pass that moves them, numpy on reading: the same
+    refusal, naming the file, the sample and the first bad point, on both paths."""
+    up = make_transform(np.eye(3), (0.0, 0.0, 1.0))
+    good = np.array([[0.5, 0.0, 0.0, 7, 3], [1.0, 2.0, 0.0, 9, 30]], "<f4")
+    (tmp_path / "key.pcd.bin").write_bytes(good.tobytes())
+    bad = good.copy()
+    bad[1, 4] = 40.0  # ring 40 on a 32-beam sensor
+    (tmp_path / "sweep.pcd.bin").write_bytes(bad.tobytes())
+    refs = [LidarFileRef(str(tmp_path / "key.pcd.bin"), 1_000_000, up, np.eye(4)),
+            LidarFileRef(str(tmp_path / "sweep.pcd.bin"), 950_000, up, np.eye(4))]
+    with pytest.raises(DataError) as err:
+        aggregate_refs(refs, "tok7", LidarConfig(nsweeps=10))
+    assert str(err.value).startswith(f"{tmp_path / 'sweep.pcd.bin'} (sample tok7): column 5 (ring) holds 40 at point 1")
+    assert len(aggregate_refs(refs, "tok7", LidarConfig(nsweeps=10, check_files=False)).points) == 4
+
+
 def _transform(T, xyz):
     return xyz @ T[:3, :3].T + T[:3, 3]
 
@@ -191,7 +245,8 @@ def test_ego_box_in_each_sweeps_own_ego_frame():
     ]
     res = denoise_points(_cloud(_ego_to_lidar(p_ego)), NO_OUTLIERS, lidar_to_ego=LIDAR_TO_EGO)
     np.testing.assert_array_equal(res.reason, [CODE["ego"], CODE["ego"], 0, 0, 0, CODE["ego"], 0])
-    assert res.counts == {"non_finite": 0, "too_close": 0, "ego": 3, "out_of_range": 0, "outlier": 0, "kept": 4}
+    assert res.counts == {"non_finite": 0, "too_close": 0, "ego": 3, "below_ground": 0, "out_of_range": 0, "outlier": 0,
+                          "kept": 4}
 
     # A roof return of a sweep taken 5 m earlier lies 5 m behind the keyframe's car (lidar y is forward):
     # it is the ego's when it comes from that sweep, and a real point when it comes from the keyframe.
@@ -214,7 +269,9 @@ def test_non_finite_too_close_and_out_of_range_at_the_exact_boundary():
         (10.05, 10.05, float(np.nextafter(np.float32(3.0), np.float32(0.0)))), (10.05, 10.05, 3.0),
         (10.05, 10.05, -5.01),
     ]
-    res = denoise_points(_cloud(xyz), NO_OUTLIERS, lidar_to_ego=LIDAR_TO_EGO)
+    # the last point, 3.2 m below the road at 14 m, is also a mirror ghost: the range's bounds are what is
+    # tested here, so the ghost rule is set aside
+    res = denoise_points(_cloud(xyz), replace(NO_OUTLIERS, ghost_margin=100.0), lidar_to_ego=LIDAR_TO_EGO)
     nf, tc, oor = CODE["non_finite"], CODE["too_close"], CODE["out_of_range"]
     np.testing.assert_array_equal(res.reason, [nf, nf, tc, 0, 0, oor, 0, 0, oor, 0, oor, oor])
     np.testing.assert_array_equal(res.keep, res.reason == 0)
@@ -248,7 +305,7 @@ def test_outliers_count_neighbours_just_outside_the_grid(search):
     # r(14.1 m) = 0.25 m. Inside the top of the range (z < 3 m), a point whose two neighbours lie just above
     # it is kept; the same trio with the neighbours 2 m above the range leaves it isolated. The outside
     # points themselves are out_of_range, never outliers.
-    cfg = LidarConfig(outlier_search=search)
+    cfg = LidarConfig(outlier_search=search, outlier_min_neighbors=2, outlier_radius=0.03, outlier_radius_per_m=0.018)
     trio = [(10.0, 10.0, 2.95), (10.0, 10.05, 3.05), (10.05, 10.0, 3.1)]
     lifted = [(-10.0, 10.0, 2.95), (-10.0, 10.05, 5.05), (-10.05, 10.0, 5.1)]
     res = denoise_points(_cloud(trio + lifted), cfg, lidar_to_ego=FAR_EGO)
@@ -507,3 +564,58 @@ def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="ego_box_min"):
         LidarConfig(ego_box_min=NUSCENES_EGO_BOX_MAX, ego_box_max=NUSCENES_EGO_BOX_MIN)
     assert LidarConfig().lidar_grid.shape == (1000, 1000, 80)
+
+
+# --- the sensor's neighbourhood and mirror ghosts ----------------------------------------------------
+def test_neighbourhood_from_the_sensor_and_the_sweeps():
+    """r(d) / d is 1.5 beam steps or 0.035, the larger: the HDL-32E's 41.34 / 31 = 1.334 degrees give
+    1.5 x 0.02328 = 0.0349, so 0.035; the HDL-64E's 26.8 / 63 = 0.425 degrees give 0.0111, so 0.035
+    too (rough ground and leaves spread returns more than its beams are apart); a coarser 16-beam sensor
+    (2 degrees apart) gives 0.0524. The neighbour count: 1 for one sweep, one more per 3 sweeps added."""
+    from pipelines.lidar_sensor import LidarSensor, hdl32e, hdl64e
+
+    assert abs(hdl32e().beam_step_rad - np.deg2rad(41.34 / 31)) < 1e-12
+    assert LidarConfig(sensor=hdl32e()).outlier_slope == 0.035
+    assert LidarConfig(sensor=hdl64e(), point_columns=4).outlier_slope == 0.035
+    vlp16 = LidarSensor("VLP-16", 16, 15.0, -15.0, 0.2, 255.0, True)
+    assert abs(LidarConfig(sensor=vlp16).outlier_slope - 1.5 * np.deg2rad(2.0)) < 1e-12
+    assert LidarConfig(outlier_radius_per_m=0.018).outlier_slope == 0.018
+    assert [LidarConfig(nsweeps=n).outlier_neighbors for n in (1, 2, 3, 4, 7, 10)] == [1, 1, 1, 2, 3, 4]
+    assert LidarConfig(nsweeps=10, outlier_min_neighbors=0).outlier_neighbors == 0
+
+
+@pytest.mark.usefixtures("kernels")
+def test_a_sparse_real_return_at_40_m_survives_a_single_sweep():
+    """One HDL-32E sweep (1 neighbour within 0.035 d): two returns of one ring 0.33 degrees apart at 40 m
+    (0.23 m), and a return whose only neighbour is the next beam's, 1.33 degrees (0.93 m) up, stay
+    (r(40 m) = 1.4 m); a lone speck of rain 3 m away goes (r = 0.105 m, nothing within)."""
+    cfg = LidarConfig(nsweeps=1)
+    az = np.deg2rad([20.0, 20.33])
+    ring = [(40 * np.cos(a), 40 * np.sin(a), 0.0) for a in az]
+    up = np.deg2rad(1.33)
+    beams = [(-40.0, 5.0, 0.0), (-40.0 * np.cos(up), 5.0, 40.0 * np.sin(up))]
+    xyz = np.array(ring + beams + [(2.0, 2.2, 0.4)])
+    res = denoise_points(_cloud(xyz), cfg, lidar_to_ego=FAR_EGO)
+    np.testing.assert_array_equal(res.reason, [0, 0, 0, 0, CODE["outlier"]])
+
+
+@pytest.mark.usefixtures("kernels")
+def test_mirror_ghosts_below_the_road_by_hand():
+    """Below ``ground_z`` (0: the nuScenes ego frame's road) by more than 1 m + 0.1 rho: at rho = 10 m a
+    point 1.9 m down is a ditch or a falling road (kept), 2.1 m down a ghost; at rho = 20 m, 2.9 m down
+    is kept and 3.1 m down is not. KITTI's velodyne frame is its ego frame, its road at z = -1.73."""
+    p_ego = [(10.0, 0.0, -1.9), (10.0, 0.0, -2.1), (20.0, 0.0, -2.9), (20.0, 0.0, -3.1), (10.0, 3.0, 0.2)]
+    res = denoise_points(_cloud(_ego_to_lidar(p_ego)), NO_OUTLIERS, lidar_to_ego=LIDAR_TO_EGO)
+    bg = CODE["below_ground"]
+    np.testing.assert_array_equal(res.reason, [0, bg, 0, bg, 0])
+    kitti = replace(NO_OUTLIERS, ground_z=-1.73)
+    res = denoise_points(_cloud([(20.0, 0.0, -1.73 - 2.9), (20.0, 0.0, -1.73 - 3.1)]), kitti, lidar_to_ego=np.eye(4))
+    np.testing.assert_array_equal(res.reason, [0, bg])
+
+
+def test_surface_returns_are_the_kept_and_those_only_outside_the_grid():
+    xyz = [(10.05, 10.05, 0.05), (10.05, 60.0, 0.05), (10.05, 10.05, -5.01), (0.0, 0.6, 0.0), (np.nan, 1.0, 1.0)]
+    res = denoise_points(_cloud(xyz), replace(NO_OUTLIERS, ghost_margin=100.0), lidar_to_ego=LIDAR_TO_EGO)
+    np.testing.assert_array_equal(res.surface_returns, [True, True, True, False, False])
+    res = denoise_points(_cloud(xyz), NO_OUTLIERS, lidar_to_ego=LIDAR_TO_EGO)  # -5 m at rho 15: a ghost
+    np.testing.assert_array_equal(res.surface_returns, [True, True, False, False, False])

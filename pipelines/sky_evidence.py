@@ -1,0 +1,276 @@
+"""What prep knows about a camera image besides its colours, in the form `pipelines.sky.sky_mask` takes.
+
+- ``horizon_rows``: per image column, the row below which every ray points more than ``margin_deg``
+  below the horizontal plane of the vehicle. On a road nothing down there is sky; the margin leaves
+  room for the vehicle's pitch, a crest ahead and calibration error.
+- ``lidar_pixels``: the lidar returns that land in the image, as pixel coordinates. Every pixel a
+  return hits is a surface, whichever of the aggregated sweeps it came from, except a return of an
+  earlier sweep where the keyframe's own sweep sees through (``seen_through``): a vehicle that has
+  moved on since, whose old returns would otherwise fall on the sky behind where it was.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+from pipelines.lidar_sensor import LidarSensor
+
+import numpy as np
+
+from tacocc.errors import DataError
+from tacocc.geometry import invert_transform
+
+HORIZON_MARGIN_DEG = 3.0  # rays at most this far below the vehicle's horizontal plane may still be sky
+MIN_DEPTH = 0.5  # metres in front of the camera: nearer returns say nothing about the sky
+
+
+def horizon_rows(K: np.ndarray, camera_to_ego: np.ndarray, width: int, height: int,
+                 margin_deg: float = HORIZON_MARGIN_DEG) -> np.ndarray:
+    """(width,) float64: for each pixel column u, the largest row v (pixel centres at v + 0.5) whose
+    ray still points at most ``margin_deg`` below the horizontal plane of the ego frame (z up); rows
+    below it point lower. ``K`` (3, 3) belongs to the image of ``width`` x ``height``;
+    ``camera_to_ego`` (4, 4) or (3, 3): camera (x right, y down, z forward) -> ego. A column whose rays
+    all point lower gets -1, one whose rays never do gets ``height``.
+
+    Solved per column in closed form: the ray d = (p, q, 1) with p = (u - cx) / fx and q = (v - cy) / fy
+    has elevation asin(r3 . d / |d|), r3 the ego z row of the rotation; elevation = -margin is a
+    quadratic in q.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    R = np.asarray(camera_to_ego, dtype=np.float64)[:3, :3]
+    if K.shape != (3, 3) or abs(K[0, 1]) > 1e-9 * abs(K[0, 0]) or K[2, 2] != 1:
+        raise DataError(None, f"horizon_rows: K must be a (3, 3) pinhole matrix without skew, got {K.tolist()}")
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    p = (np.arange(width) + 0.5 - cx) / fx
+    A = R[2, 0] * p + R[2, 2]  # ego z of the ray at q = 0 ...
+    B = R[2, 1]  # ... and its change with q
+    s = np.sin(np.deg2rad(-margin_deg))
+    qa = B * B - s * s
+    qb = 2 * A * B
+    qc = A * A - s * s * (p * p + 1)
+    rows = np.full(width, np.nan)
+    disc = qb * qb - 4 * qa * qc
+    ok = disc >= 0
+    if abs(qa) > 1e-12:
+        for sign in (-1.0, 1.0):
+            q = (-qb + sign * np.sqrt(np.where(ok, disc, 0.0))) / (2 * qa)
+            root = ok & (np.sign(A + B * q) == np.sign(s)) & np.isnan(rows)
+            rows[root] = (q * fy + cy - 0.5)[root]
+    # the elevation of a column's rays falls with v when B < 0 (a camera the right way up)
+    top = _elevation(R, p, (0.5 - cy) / fy)
+    bottom = _elevation(R, p, (height - 0.5 - cy) / fy)
+    limit = -np.deg2rad(margin_deg)
+    all_low, none_low = np.maximum(top, bottom) < limit, np.minimum(top, bottom) >= limit
+    rows[none_low] = height
+    rows[all_low] = -1.0
+    rows[np.isnan(rows)] = height  # a camera on its side: no constraint rather than a wrong one
+    return np.clip(np.floor(rows), -1.0, float(height))
+
+
+def _elevation(R: np.ndarray, p: np.ndarray, q: float) -> np.ndarray:
+    d = np.stack([p, np.full_like(p, q), np.ones_like(p)], axis=1) @ R.T
+    return np.arcsin(np.clip(d[:, 2] / np.linalg.norm(d, axis=1), -1.0, 1.0))
+
+
+def lidar_pixels(points: np.ndarray, lidar_to_image: np.ndarray, width: int, height: int,
+                 min_depth: float = MIN_DEPTH) -> np.ndarray:
+    """(N, >=3) points in the lidar frame and the (4, 4) lidar -> image matrix (pixel u, v times depth,
+    then depth) -> (M, 2) float32 pixel coordinates of the points at least ``min_depth`` in front of the
+    camera that land inside the ``width`` x ``height`` image (float32 arithmetic: a pixel's worth of
+    precision is all a mask needs)."""
+    M = np.asarray(lidar_to_image, dtype=np.float32)
+    pts = np.asarray(points)[:, :3]
+    if pts.dtype != np.float32 or not pts.flags.c_contiguous:
+        pts = np.ascontiguousarray(pts, dtype=np.float32)
+    uvw = pts @ M[:3, :3].T
+    uvw += M[:3, 3]
+    front = uvw[:, 2] >= min_depth
+    uvw = uvw[front]
+    u = uvw[:, 0] / uvw[:, 2]
+    v = uvw[:, 1] / uvw[:, 2]
+    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    return np.stack([u[inside], v[inside]], axis=1)
+
+
+def camera_evidence(points: np.ndarray, K: np.ndarray, lidar_to_camera: np.ndarray, lidar_to_ego: np.ndarray,
+                    width: int, height: int, margin_deg: float = HORIZON_MARGIN_DEG):
+    """(horizon_rows (width,), lidar_pixels (M, 2)) for one camera image of ``width`` x ``height``: ``K``
+    (3, 3) its intrinsics, ``lidar_to_camera`` (4, 4), ``lidar_to_ego`` (4, 4) the keyframe lidar's
+    calibration (the ego frame is level: z up) and ``points`` (N, >=3) in the keyframe lidar frame."""
+    return keyframe_evidence(points, [K], [lidar_to_camera], lidar_to_ego, width, height, margin_deg)[0]
+
+
+def keyframe_evidence(points: np.ndarray, Ks, lidars_to_camera, lidar_to_ego: np.ndarray, width: int, height: int,
+                      margin_deg: float = HORIZON_MARGIN_DEG):
+    """``camera_evidence`` of several cameras of one moment: [(horizon_rows, lidar_pixels)] per camera,
+    the points taken to all the cameras in one matrix product."""
+    T = np.asarray(lidar_to_ego, dtype=np.float64)
+    mats = []
+    out = []
+    for K, l2c in zip(Ks, lidars_to_camera):
+        K = np.asarray(K, dtype=np.float64)
+        l2c = np.asarray(l2c, dtype=np.float64)
+        out.append(horizon_rows(K, T @ invert_transform(l2c), width, height, margin_deg))
+        mats.append(K @ l2c[:3, :4])  # (3, 4): lidar -> pixel u, v times depth, depth
+    pts = np.asarray(points)[:, :3]
+    if pts.dtype != np.float32 or not pts.flags.c_contiguous:
+        pts = np.ascontiguousarray(pts, dtype=np.float32)
+    M = np.concatenate(mats).astype(np.float32)  # (3 C, 4)
+    uvw = pts @ M[:, :3].T
+    uvw += M[:, 3]
+    pixels = []
+    for c in range(len(mats)):
+        depth = uvw[:, 3 * c + 2]
+        front = np.flatnonzero(depth >= MIN_DEPTH)
+        d = depth[front]
+        u = uvw[front, 3 * c] / d
+        v = uvw[front, 3 * c + 1] / d
+        inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        pixels.append(np.stack([u[inside], v[inside]], axis=1))
+    return [(hr, px) for hr, px in zip(out, pixels)]
+
+
+SEEN_THROUGH_MARGIN_M = 1.0  # the keyframe's return lies this much farther (plus 5% of the range) ...
+SEEN_THROUGH_MARGIN_FRAC = 0.05
+
+
+def seen_through(points: np.ndarray, from_keyframe: np.ndarray, sensor: LidarSensor) -> np.ndarray:
+    """(N,) bool: the returns of earlier sweeps that the keyframe's own sweep sees through.
+
+    ``points`` (N, >=3) aggregated in the keyframe lidar frame; ``from_keyframe`` (N,) bool marks the
+    keyframe sweep's own. The keyframe's returns are binned by direction (the sensor's beam step in
+    elevation, twice its azimuth step around); an earlier return inside the sensor's vertical field of
+    view is seen through when, in its bin and the two beside it, the keyframe has no return nearer than
+    its range plus 1 m and 5%: the keyframe's beams pass where it was (a vehicle that moved, or a surface
+    the keyframe's beams missed, which the sky mask can spare). Elsewhere (above the top beam, below the
+    bottom one) nothing is known and the return is kept."""
+    pts = np.asarray(points)[:, :3].astype(np.float32)  # float32 angles: a bin is 0.3 degrees at least
+    kf = np.asarray(from_keyframe, bool)
+    out = np.zeros(len(pts), bool)
+    if kf.all() or not kf.any():
+        return out
+    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+    rng = np.sqrt(x * x + y * y + z * z)
+    az = np.arctan2(y, x)
+    el = np.arcsin(np.clip(z / np.maximum(rng, np.float32(1e-9)), np.float32(-1.0), np.float32(1.0)))
+    step_el = np.float32(sensor.beam_step_rad)
+    lo = np.float32(np.deg2rad(sensor.elevation_min_deg))
+    n_el = sensor.beams
+    n_az = max(8, int(round(2 * np.pi / (2 * sensor.azimuth_step_rad))))
+    e_bin = np.floor((el - lo) / step_el + np.float32(0.5)).astype(np.int64)
+    a_bin = np.floor((az + np.float32(np.pi)) * np.float32(n_az / (2 * np.pi))).astype(np.int64) % n_az
+    inside = (e_bin >= 0) & (e_bin < n_el)
+    nearest = np.full(n_el * n_az, np.inf, np.float32)
+    k = kf & inside
+    np.minimum.at(nearest, e_bin[k] * n_az + a_bin[k], rng[k])
+    nearest = nearest.reshape(n_el, n_az)
+    near3 = np.minimum(np.minimum(nearest, np.roll(nearest, 1, axis=1)), np.roll(nearest, -1, axis=1))
+    q = np.flatnonzero(~kf & inside)
+    out[q] = near3[e_bin[q], a_bin[q]] > rng[q] * np.float32(1.0 + SEEN_THROUGH_MARGIN_FRAC) + np.float32(SEEN_THROUGH_MARGIN_M)
+    return out
+
+
+def sky_relevant_points(points: np.ndarray, lidar_to_ego: np.ndarray, ground_z: float = 0.0,
+                        camera_height: float = 1.5, margin_deg: float = HORIZON_MARGIN_DEG) -> np.ndarray:
+    """The (M, 3) float32 x, y, z of the (N, >=3) lidar-frame points a sky mask can use: those that a
+    camera ``camera_height`` above the road (``ground_z`` in the ego frame) sees above its horizon
+    ``margin_deg`` (plus a degree and 0.3 m of slack for pitch and the cameras' spread). The others
+    project where nothing is sky anyway, and they are most of the returns (the road around the vehicle)."""
+    T = np.asarray(lidar_to_ego, dtype=np.float32)
+    pts = np.asarray(points)[:, :3]
+    if pts.dtype != np.float32:
+        pts = pts.astype(np.float32)
+    e = pts @ T[:3, :3].T
+    e += T[:3, 3]
+    rho = np.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1])
+    slope = np.float32(np.tan(np.deg2rad(margin_deg + 1.0)))
+    keep = e[:, 2] - np.float32(ground_z) >= np.float32(camera_height - 0.3) - slope * rho
+    return np.ascontiguousarray(pts[keep])
+
+
+def camera_height(lidar_to_ego: np.ndarray, lidars_to_camera, ground_z: float = 0.0) -> float:
+    """The lowest camera's height above the road (``ground_z`` in the ego frame), from the keyframe
+    lidar's calibration and each camera's lidar -> camera transform; 1.5 m without cameras."""
+    T = np.asarray(lidar_to_ego, dtype=np.float64)
+    heights = [(T @ invert_transform(np.asarray(c, dtype=np.float64)))[2, 3] - ground_z for c in lidars_to_camera]
+    return float(min(heights)) if heights else 1.5
+
+
+def prep_evidence(points: np.ndarray, Ks, lidars_to_camera, lidar_to_ego: np.ndarray, ground_z: float,
+                  width: int, height: int, margin_deg: float = HORIZON_MARGIN_DEG, compiled: Optional[bool] = None,
+                  surfaces: Optional[np.ndarray] = None, from_keyframe: Optional[np.ndarray] = None,
+                  sensor: Optional[LidarSensor] = None):
+    """What prep passes to ``pipelines.sky.sky_masks`` for the cameras of one keyframe (each ``width`` x
+    ``height``): [(horizon_rows, lidar_pixels)], from the aggregated ``points`` (N, >=3) (keyframe lidar
+    frame) that the lowest camera can see above its horizon (``sky_relevant_points``' test) projected
+    into every camera. ``surfaces`` ((N,) bool, default all): the returns to use
+    (``DenoiseResult.surface_returns``). With ``from_keyframe`` ((N,) bool, the keyframe sweep's own
+    returns) and the ``sensor``, the earlier sweeps' returns the keyframe sees through
+    (``seen_through``) are left out. ``compiled``: one numba loop (``pipelines.lidar_kernels.sky_pixels``;
+    default where numba imports) or its numpy twin ``sky_pixels_numpy``; the same pixels."""
+    from pipelines import lidar_kernels
+
+    T = np.asarray(lidar_to_ego, dtype=np.float64)
+    horizons, mats = [], []
+    for K, l2c in zip(Ks, lidars_to_camera):
+        K = np.asarray(K, dtype=np.float64)
+        l2c = np.asarray(l2c, dtype=np.float64)
+        horizons.append(horizon_rows(K, T @ invert_transform(l2c), width, height, margin_deg))
+        mats.append(K @ l2c[:3, :4])
+    if not mats:
+        return []
+    height_above = camera_height(T, lidars_to_camera, ground_z)
+    if from_keyframe is not None and sensor is not None:
+        use = _usable(points, surfaces, np.asarray(from_keyframe, bool), T, ground_z, height_above, margin_deg, sensor)
+        points = np.take(points, use, axis=0)
+    elif surfaces is not None:
+        points = np.take(points, np.flatnonzero(surfaces), axis=0)
+    clear = height_above - 0.3
+    slope = float(np.tan(np.deg2rad(margin_deg + 1.0)))
+    compiled = lidar_kernels.AVAILABLE if compiled is None else compiled
+    run = lidar_kernels.sky_pixels if compiled else sky_pixels_numpy
+    pixels = run(np.asarray(points), T[:3], ground_z, clear, slope, np.stack(mats), MIN_DEPTH, width, height)
+    return list(zip(horizons, pixels))
+
+
+def _usable(points: np.ndarray, surfaces: Optional[np.ndarray], from_keyframe: np.ndarray, T: np.ndarray,
+            ground_z: float, height: float, margin_deg: float, sensor: LidarSensor) -> np.ndarray:
+    """(M,) indices of the ``surfaces`` the sky mask can use (``sky_relevant_points``' test, in float32:
+    most returns are the road around the vehicle) less the earlier ones the keyframe sees through,
+    looked up for those only (the keyframe's own surfaces all make its range image)."""
+    n = len(points)
+    surfaces = np.ones(n, bool) if surfaces is None else np.asarray(surfaces, bool)
+    Tf = T.astype(np.float32)
+    pts = np.asarray(points)[:, :3]
+    if pts.dtype != np.float32:
+        pts = pts.astype(np.float32)
+    ex = pts @ Tf[:3, :3].T
+    ex += Tf[:3, 3]
+    rho = np.sqrt(ex[:, 0] * ex[:, 0] + ex[:, 1] * ex[:, 1])
+    slope = np.float32(np.tan(np.deg2rad(margin_deg + 1.0)))
+    use = (ex[:, 2] - np.float32(ground_z) >= np.float32(height - 0.3) - slope * rho) & surfaces
+    keyframe = from_keyframe & surfaces
+    if keyframe.any() and not keyframe.all():
+        look = np.flatnonzero(keyframe | (use & ~from_keyframe))
+        use[look[seen_through(pts[look], from_keyframe[look], sensor)]] = False
+    return np.flatnonzero(use)
+
+
+def sky_pixels_numpy(points: np.ndarray, to_ego: np.ndarray, ground: float, clear: float, slope: float,
+                     mats: np.ndarray, min_depth: float, width: int, height: int):
+    """The numpy twin of ``lidar_kernels.sky_pixels`` (float64 arithmetic in the same order)."""
+    T = np.asarray(to_ego, dtype=np.float64)
+    x, y, z = (np.asarray(points[:, a], dtype=np.float64) for a in range(3))
+    e = [T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3] for r in range(3)]
+    keep = e[2] - ground >= clear - slope * np.sqrt(e[0] * e[0] + e[1] * e[1])
+    x, y, z = x[keep], y[keep], z[keep]
+    out = []
+    for M in np.asarray(mats, dtype=np.float64):
+        d = M[2, 0] * x + M[2, 1] * y + M[2, 2] * z + M[2, 3]
+        front = d >= min_depth
+        xf, yf, zf, df = x[front], y[front], z[front], d[front]
+        u = (M[0, 0] * xf + M[0, 1] * yf + M[0, 2] * zf + M[0, 3]) / df
+        v = (M[1, 0] * xf + M[1, 1] * yf + M[1, 2] * zf + M[1, 3]) / df
+        inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        out.append(np.stack([u[inside], v[inside]], axis=1).astype(np.float32))
+    return out
