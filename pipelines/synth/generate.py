@@ -6,6 +6,8 @@ Output, under ``out``:
       <version>/*.json         the 13 tables + splits.json (train / val scene names)
       samples/<CHANNEL>/...    keyframes: LIDAR_TOP .pcd.bin (5 float32 columns), CAM_* .jpg
       sweeps/LIDAR_TOP/...     the lidar sweeps between keyframes (20 Hz)
+      lidarseg/<version>/<token>_lidarseg.bin   nuScenes-lidarseg of the keyframes (uint8 per point, 32 classes;
+                               <version>/lidarseg.json lists them; pipelines/synth/lidarseg.py)
       maps/<location>.png      a semantic prior mask per map location
     occupancy/samples/<lidar file name>.npy   labels: (N, 4) uint8 rows x, y, z, class (lidar frame)
     occ3d/                     with --occ3d: Occ3D-nuScenes labels (gts/<scene>/<token>/labels.npz, annotations.json;
@@ -117,6 +119,8 @@ def _map_mask(world: World, path: Path) -> None:
 def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, progress: Optional[Callable[[], None]] = None) -> Tuple[SceneRecord, dict, Dict[str, float]]:
     """Generate one scene's files; returns its records, its hidden-truth summary and seconds per stage."""
     from .labels import LabelVoxelizer
+    from .lidarseg import point_labels as lidarseg_labels, write_labels as write_lidarseg
+    from .nuscenes_tables import make_token
     from .occ3d_labels import Occ3DLabeller, sample_token
     from .render import RayCaster, cast_lidar, pixel_rays, render_camera
 
@@ -142,6 +146,7 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
         return base + int(round(t * 1e6))
 
     offset = global_offset(world)
+    agent_categories = {int(a.instance_id.split("-")[-1]): a.category for a in world.agents}
 
     def ego_record(t: float):
         E = world.ego.pose(t)
@@ -175,6 +180,9 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
             if occ3d is not None:
                 seen_by_lidar.append((to_global, swept.points[swept.flags == 0, :3]))
         lidar_rec, sweep, lidar_to_global = lidar_file(t_key, key=True)
+        with stage("writing files"):
+            write_lidarseg(paths.dataroot, cfg.version, make_token(cfg.seed, "sample_data", scene_name(index), LIDAR_CHANNEL, ts(t_key)),
+                           lidarseg_labels(sweep.flags, sweep.cls, sweep.instance, agent_categories))
         if occ3d is not None:
             seen_by_lidar.append((lidar_to_global, sweep.points[sweep.flags == 0, :3]))
         seen_by_cameras = []
@@ -234,6 +242,7 @@ def generate(cfg: SynthConfig, out: Path, overwrite: bool = False, show_progress
     """Generate the whole dataset; returns a summary dict (also the content of ``synth_config.json``)."""
     from tqdm import tqdm
 
+    from .lidarseg import write_table as write_lidarseg_table
     from .nuscenes_tables import write_tables
 
     out = Path(out)
@@ -256,6 +265,7 @@ def generate(cfg: SynthConfig, out: Path, overwrite: bool = False, show_progress
     splits = {"train": names[: len(names) - n_val] if n_val else names, "val": names[len(names) - n_val:] if n_val else []}
     t0 = time.perf_counter()
     counts = write_tables(paths.dataroot, cfg.version, scenes, calibrations(cams), maps, splits, seed=cfg.seed)
+    counts["lidarseg"] = write_lidarseg_table(paths.dataroot, cfg.version, scenes, cfg.seed)
     write_text_atomic(paths.truth / "scenes.json", json.dumps(truths, indent=1, sort_keys=True))
     if cfg.occ3d:
         from .occ3d_labels import OCC3D_DIR, write_annotations
