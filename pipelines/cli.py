@@ -1,6 +1,7 @@
 """`tacocc-prep`: offline prep. `synth` writes a synthetic world in the nuScenes (or SemanticKITTI) layout;
 `nuscenes` builds the Parquet cache from a nuScenes dataroot and SurroundOcc labels; `semantickitti` from a
-SemanticKITTI SSC root; `merge` writes the manifest."""
+SemanticKITTI SSC root; `merge` writes the manifest; `labels` makes SurroundOcc-format occupancy labels from a
+nuScenes dataroot with nuScenes-lidarseg."""
 
 from __future__ import annotations
 
@@ -13,10 +14,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tacocc-prep", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     from pipelines import prep_cli
+    from pipelines.labels import cli as labels_cli
     from pipelines.synth import cli as synth_cli
 
     synth_cli.add_parser(sub)
     prep_cli.add_parsers(sub)
+    labels_cli.add_parser(sub)
     return parser
 
 
