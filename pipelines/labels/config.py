@@ -42,7 +42,6 @@ class LabelConfig:
     mirror_objects: bool = True  # add each object's points mirrored across its length axis (the side not seen)
     object_mesh: bool = False  # also reconstruct each object's surface in its box frame
     visibility: bool = False  # also write the lidar and camera visibility masks
-    camera_ray_step: float = 4.0  # pixels between the camera rays cast for the camera mask (at 1600 x 900)
     grid: GridSpec = field(default_factory=nuscenes_occ_grid)
 
     def __post_init__(self) -> None:
@@ -58,7 +57,6 @@ class LabelConfig:
             (0 <= self.min_density < 1, f"min_density must be in [0, 1), got {self.min_density}"),
             (self.normal_neighbors >= 3, f"normal_neighbors must be >= 3, got {self.normal_neighbors}"),
             (self.object_min_points >= 4, f"object_min_points must be >= 4, got {self.object_min_points}"),
-            (self.camera_ray_step > 0, f"camera_ray_step must be > 0, got {self.camera_ray_step}"),
         ]
         for ok, message in checks:
             if not ok:

@@ -130,7 +130,7 @@ def keyframe_visibility(task: SceneTask, out: KeyframeOutput, occupied: np.ndarr
         xyz = xyz[ego_filter(xyz, f.sensor_to_ego, cfg)]
         rays.append((T[:3, 3], xyz @ T[:3, :3].T + T[:3, 3]))
     cams = [(c.ego_to_global @ c.sensor_to_ego, c.intrinsic, c.width, c.height) for c in out.cameras]
-    return lidar_visible(rays, cfg.grid), cameras_visible(cams, l2g, occupied, cfg.grid, cfg.camera_ray_step)
+    return lidar_visible(rays, cfg.grid), cameras_visible(cams, l2g, occupied, cfg.grid)
 
 
 def label_scene(task: SceneTask, cfg: LabelConfig, threads: int = 1, on_error: str = "stop",

@@ -4,10 +4,10 @@
   the sweeps since the previous keyframe (the files a 10-sweep input aggregates), each traced from its
   own sensor position to each of its returns (`raycast.segment_cells`; the synthetic world's Occ3D
   masks trace the same cells with `pipelines.synth.kitti_visibility`);
-- ``mask_camera``: for each camera, a ray through every ``step``-th pixel (at 1600 px width; scaled to
-  the image's) walks the grid from the camera centre and marks every voxel up to and including the first
-  occupied voxel of the labels; a ray that meets none marks the voxels up to where it leaves the grid
-  (`raycast.first_hit_cells`).
+- ``mask_camera``: Occ3D's rule: for each camera, a ray from its centre to the centre of every occupied
+  voxel of the labels that projects into its image marks the voxels it crosses up to and including the
+  first occupied one (`raycast.first_hit_cells`); voxels no such ray reaches are not observed, so free
+  space towards the sky is not (no ray ends there).
 
 Both masks are written beside the label as ``<lidar file>.visibility.npz`` (``mask_lidar``,
 ``mask_camera``: uint8 0/1 on the label grid), byte-reproducibly.
@@ -27,7 +27,7 @@ from tacocc.occ3d import deterministic_npz
 
 from .raycast import first_hit_cells, segment_cells
 
-NUSCENES_WIDTH = 1600
+MIN_DEPTH = 0.1  # metres in front of a camera for a voxel centre to project
 
 
 def lidar_visible(rays: Sequence[Tuple[np.ndarray, np.ndarray]], grid: GridSpec) -> np.ndarray:
@@ -39,25 +39,25 @@ def lidar_visible(rays: Sequence[Tuple[np.ndarray, np.ndarray]], grid: GridSpec)
     return seen
 
 
-def pixel_directions(intrinsic: np.ndarray, width: int, height: int, step: float) -> np.ndarray:
-    """(R, 3) unit directions in the camera frame through pixels every ``step`` pixels (at 1600 px
-    width: the spacing scales with the image), offset half a step into the image."""
-    s = max(step * width / NUSCENES_WIDTH, 1.0)
-    u, v = np.meshgrid(np.arange(s / 2, width, s), np.arange(s / 2, height, s))
-    uv1 = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1)
-    d = uv1 @ np.linalg.inv(intrinsic).T
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
-
-
 def cameras_visible(cameras: Sequence[Tuple[np.ndarray, np.ndarray, int, int]], lidar_to_global: np.ndarray,
-                    occupied: np.ndarray, grid: GridSpec, step: float) -> np.ndarray:
-    """The camera mask over ``cameras``: (camera -> global (4, 4), intrinsic (3, 3), width, height) each."""
+                    occupied: np.ndarray, grid: GridSpec) -> np.ndarray:
+    """The camera mask (see the module docstring) over ``cameras``: (camera -> global (4, 4), intrinsic
+    (3, 3) for an image of width x height, width, height) each; ``occupied`` (X, Y, Z) bool."""
     g2l = invert_transform(lidar_to_global)
+    targets = grid.index_to_world(np.argwhere(occupied))
     seen = np.zeros(grid.shape, bool)
     for cam_to_global, intrinsic, width, height in cameras:
-        T = g2l @ cam_to_global
-        dirs = pixel_directions(intrinsic, width, height, step) @ T[:3, :3].T
-        seen |= first_hit_cells(T[:3, 3], dirs, occupied, grid)
+        T = g2l @ cam_to_global  # camera -> grid frame
+        Ti = invert_transform(T)
+        p = targets @ Ti[:3, :3].T + Ti[:3, 3]
+        z = p[:, 2]
+        front = z > MIN_DEPTH
+        u = intrinsic[0, 0] * p[front, 0] / z[front] + intrinsic[0, 2]
+        v = intrinsic[1, 1] * p[front, 1] / z[front] + intrinsic[1, 2]
+        shown = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        rays = targets[front][shown] - T[:3, 3]
+        if len(rays):
+            seen |= first_hit_cells(T[:3, 3], rays / np.linalg.norm(rays, axis=1, keepdims=True), occupied, grid)
     return seen
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pipelines.labels.raycast import first_hit_cells, segment_cells
-from pipelines.labels.visibility import cameras_visible, pixel_directions
+from pipelines.labels.visibility import cameras_visible
 from tacocc.grid import GridSpec, nuscenes_occ_grid
 
 GRID = nuscenes_occ_grid()
@@ -52,10 +52,14 @@ def test_compiled_and_numpy_walks_mark_the_same_cells():
 def test_a_camera_sees_a_wall_and_not_behind_it():
     grid = GridSpec((-10, -10, -2, 10, 10, 2), (0.5, 0.5, 0.5))
     occupied = np.zeros(grid.shape, bool)
-    occupied[30, :, :] = True  # a wall at x 5..5.5 m
+    occupied[30, 16:24, :] = True  # a wall at x 5..5.5 m, y -2..2 m
+    occupied[35, :, :] = True  # another at x 7.5..8 m, across the grid
     K = np.array([[100.0, 0, 100], [0, 100, 50], [0, 0, 1]])
-    cam_to_global = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1.0]])  # looking along +x
-    seen = cameras_visible([(cam_to_global, K, 200, 100)], np.eye(4), occupied, grid, step=4.0)
-    assert seen[30].any() and not seen[31:].any()  # the wall, nothing behind it
-    assert seen[20:31, 20, 4].all() and not seen[:20].any()  # along the optical axis up to the wall; nothing behind the camera
-    assert len(pixel_directions(K, 200, 100, 16.0)) == 200 * 100 // 4  # 16 px at 1600 px width: 2 px here
+    cam_to_global = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1.0]])  # at the origin, looking along +x
+    seen = cameras_visible([(cam_to_global, K, 200, 100)], np.eye(4), occupied, grid)
+    assert seen[30, 16:24].all()  # the near wall's face
+    assert seen[20:30, 20, 4].all()  # the free voxels in front of it, along the optical axis
+    assert not seen[31:35, 18:22].any()  # nothing behind it ...
+    # ... the far wall where it shows past the near one (|y| from 2.95 m to the 45 degree edge at 7.75 m), not behind it
+    assert seen[35, 5:14].all(axis=0).any() and seen[35, 26:35].any() and not seen[35, 17:23].any()
+    assert not seen[:20].any()  # nothing behind the camera
