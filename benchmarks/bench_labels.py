@@ -154,7 +154,6 @@ def visibility(world_dir: Path, nusc, tasks, labels_dir: Path, truth_objects: di
 
     from pipelines.labels.visibility import cameras_visible, read_visibility
     from pipelines.synth.occ3d_labels import Occ3DLabeller
-    from tacocc.geometry import pose_matrix
 
     world = Occ3DLabeller.__new__(Occ3DLabeller)
     world.grid = GRID

@@ -29,8 +29,6 @@ class LabelConfig:
     poisson_depth: int = 9  # octree depth per tile: a 140 m tile (with its overlap) in cells of 0.3 m
     poisson_tile: float = 120.0  # the static cloud is reconstructed in square tiles of this side ...
     poisson_overlap: float = 10.0  # ... each with this much of its neighbours' points around it
-    object_poisson_depth: int = 7  # per object, over its box frame cloud
-    object_min_points: int = 60  # fewer aggregated points than this: the object's points are used as they are
     mesh_reach: Optional[float] = 0.6  # drop mesh points farther than this from every input point
     min_density: float = 0.1  # remove the mesh vertices whose Poisson density is in this lowest quantile
     normal_neighbors: int = 20  # points per normal estimate
@@ -40,7 +38,6 @@ class LabelConfig:
     ground_radius: float = 60.0  # metres from observed ground that the fill reaches
     below_ground: Optional[float] = 0.1  # mesh points this far below the lowest ground seen in their cell are dropped
     mirror_objects: bool = True  # add each object's points mirrored across its length axis (the side not seen)
-    object_mesh: bool = False  # also reconstruct each object's surface in its box frame
     visibility: bool = False  # also write the lidar and camera visibility masks
     grid: GridSpec = field(default_factory=nuscenes_occ_grid)
 
@@ -53,10 +50,9 @@ class LabelConfig:
             (self.noise_cell > 0 and self.noise_min_frames >= 1, "noise_cell must be > 0 and noise_min_frames >= 1"),
             (self.cell > 0 and self.object_cell > 0 and self.surface_spacing > 0, "cell sizes must be > 0"),
             (self.poisson_tile > 0 and self.poisson_overlap >= 0, "poisson_tile must be > 0 and poisson_overlap >= 0"),
-            (5 <= self.poisson_depth <= 13 and 3 <= self.object_poisson_depth <= 12, "Poisson depths must be 5..13 and 3..12"),
+            (5 <= self.poisson_depth <= 13, f"poisson_depth must be 5..13, got {self.poisson_depth}"),
             (0 <= self.min_density < 1, f"min_density must be in [0, 1), got {self.min_density}"),
             (self.normal_neighbors >= 3, f"normal_neighbors must be >= 3, got {self.normal_neighbors}"),
-            (self.object_min_points >= 4, f"object_min_points must be >= 4, got {self.object_min_points}"),
         ]
         for ok, message in checks:
             if not ok:

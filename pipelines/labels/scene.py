@@ -1,9 +1,9 @@
 """One scene's labels, stage by stage: aggregate, clean, densify, then label and write every keyframe.
 
-The static scene is reconstructed once per scene in the global frame, and each object once in its box
-frame, then every keyframe takes its crop and places its objects. SurroundOcc instead reconstructs the
-whole crop again for every keyframe (static and objects together); the surfaces are the same
-everywhere a keyframe's grid reaches, at a fortieth of the cost (docs/labels.md).
+The static scene is reconstructed once per scene in the global frame and each object gathered once in
+its box frame; every keyframe then takes its crop and places its objects. SurroundOcc instead
+reconstructs each keyframe's whole crop again (static scene and objects together), which on the same CPU
+costs 66 times as much per keyframe as all of this (benchmarks/bench_labels.py, docs/labels.md).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from tacocc.occupancy import save_occupancy
 
 from ..lidar import read_pcd_bin
 from .aggregate import SceneClouds, aggregate_scene, ego_filter, repeated_cells, thin
-from .boxes import boxes_at, inside_box
+from .boxes import boxes_at
 from .config import LabelConfig
 from .ground import below_ground, ground_fill, ground_heights
 from .keyframe import SortedCloud, StaticSemantics, grid_reach, keyframe_labels
@@ -94,21 +94,15 @@ def tiled_surface(points: np.ndarray, normals: np.ndarray, cfg: LabelConfig) -> 
     return np.concatenate(out) if out else np.zeros((0, 3))
 
 
-def object_surface(points: np.ndarray, wlh: np.ndarray, cfg: LabelConfig) -> Tuple[np.ndarray, np.ndarray]:
-    """One instance's (thinned points, surface points) in its box frame. ``mirror_objects``: the points
-    and their mirror image across the box's length axis (vehicles, people, cones and barriers are left-right
-    symmetric, and a lidar passing by sees one side). With ``object_mesh``, the surface adds a Poisson
-    reconstruction whose normals face away from the box's centre (the sensors saw it from outside)."""
+def object_points(points: np.ndarray, cfg: LabelConfig) -> np.ndarray:
+    """One instance's points in its box frame, thinned to ``object_cell``; with ``mirror_objects`` also
+    their mirror image across the box's length axis (vehicles, people, cones and barriers are left-right
+    symmetric, and a lidar driving past sees one side). Objects are not reconstructed: gathered over a
+    whole scene in their box frame they are dense already (a Poisson surface per object, tried, added
+    0.2 to 0.4 points of mIoU on two 12-keyframe synthetic scenes, for 30 to 40 s more per scene)."""
     if cfg.mirror_objects:
         points = np.concatenate([points, points * np.array([1.0, -1.0, 1.0])])
-    pts, _ = thin(points, cfg.object_cell)
-    if not (cfg.mesh and cfg.object_mesh) or len(pts) < cfg.object_min_points:
-        return pts, pts
-    normals = oriented_normals(pts, 2.0 * pts, min(cfg.normal_neighbors, len(pts) - 1))  # away from the box centre
-    v, t = poisson_mesh(pts, normals, cfg.object_poisson_depth, cfg.min_density)
-    surf = surface_points(v, t, cfg.surface_spacing / 2)
-    surf = surf[inside_box(surf, wlh, cfg.box_scale, cfg.box_drop)] if len(surf) else surf
-    return pts, (np.concatenate([pts, surf]) if len(surf) else pts)
+    return thin(points, cfg.object_cell)[0]
 
 
 def keyframe_visibility(task: SceneTask, out: KeyframeOutput, occupied: np.ndarray, cfg: LabelConfig) -> Tuple[np.ndarray, np.ndarray]:
@@ -153,13 +147,8 @@ def label_scene(task: SceneTask, cfg: LabelConfig, threads: int = 1, on_error: s
     with stage("static surface"):
         surface, meshed = static_surface(clouds, cfg, threads)
     with stage("objects"):
-        sizes = {}
-        for a in range(len(ann.sample)):
-            sizes.setdefault(int(ann.instance[a]), ann.wlh[a])
-        obj_points, obj_surfaces = {}, {}
-        for inst, pts in clouds.objects.items():
-            obj_points[inst], obj_surfaces[inst] = object_surface(pts, sizes[inst], cfg)
-            obj_points[inst], _ = thin(obj_points[inst], SEMANTIC_CELL)
+        obj_surfaces = {inst: object_points(pts, cfg) for inst, pts in clouds.objects.items()}
+        obj_points = {inst: thin(pts, SEMANTIC_CELL)[0] for inst, pts in obj_surfaces.items()}
     labelled, labelled_class = clouds.labelled, clouds.labelled_class
     with stage("ground"):
         sensors = np.array([(task.frames[k.frame].ego_to_global @ task.frames[k.frame].sensor_to_ego)[:3, 3] for k in task.keyframes])

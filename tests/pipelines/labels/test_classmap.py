@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from pipelines.labels.classmap import category_class, lidarseg_lut
 from pipelines.synth.nuscenes_vocab import CATEGORIES
 from tacocc.classes import CLASS_INDEX
