@@ -102,9 +102,11 @@ def open_tables(dataroot: Path, version: str, without_lidarseg: bool = False):
             if table.name not in ("lidarseg.json", "panoptic.json"):
                 (Path(view) / table.name).symlink_to(table.resolve())
         try:
-            return NuScenes(version=str(Path(view).resolve()), dataroot=str(dataroot), verbose=False)
+            nusc = NuScenes(version=str(Path(view).resolve()), dataroot=str(dataroot), verbose=False)
         except (AssertionError, FileNotFoundError, KeyError, json.JSONDecodeError) as exc:
             raise DataError(table_root, f"nuscenes-devkit could not load the tables ({type(exc).__name__}: {exc})") from None
+    nusc.version = version  # the tables are in memory; paths in messages name the real folder
+    return nusc
 
 
 def build_scene_tasks(nusc, splits: Dict[str, List[str]], wanted_splits: Optional[Sequence[str]],

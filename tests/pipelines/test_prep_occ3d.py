@@ -118,7 +118,7 @@ def test_annotations_give_the_splits_without_splits_json(synth_dir, tmp_path):
     data = tmp_path / "nuscenes"
     shutil.copytree(synth_dir / "nuscenes" / "v1.0-trainval", data / "v1.0-trainval")
     (data / "v1.0-trainval" / "splits.json").unlink()
-    for sub in ("samples", "sweeps", "maps"):
+    for sub in ("samples", "sweeps", "maps", "lidarseg"):  # the folders the tables name
         (data / sub).symlink_to(synth_dir / "nuscenes" / sub)
     out = tmp_path / "c"
     assert run_cli(["nuscenes", "--dataroot", str(data), "--occ3d-root", str(synth_dir / "occ3d"), "--splits", "val",
