@@ -35,7 +35,8 @@ from .lidar import aggregate_refs, denoise, voxelize
 from .malloc import reuse_freed_memory
 from .nuscenes_reader import SampleTask
 from .prep_config import PrepConfig
-from .sky import sky_mask
+from .sky import sky_masks
+from .sky_evidence import prep_evidence
 
 
 # --- one sample ------------------------------------------------------------------------------------
@@ -55,7 +56,7 @@ def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
         lidar_cfg = replace(cfg.lidar, pc_range=grid.pc_range)
     vox = voxelize(points, lidar_cfg)
 
-    images, masks, Ks, l2c, l2i = [], [], [], [], []
+    smalls, Ks, l2c, l2i, sky_l2c = [], [], [], [], []
     for cam in task.cameras:
         # a JPEG much larger than the target is decoded at 1/r scale when the tables give its size
         r = decode_factor(cam.width, cam.height, cfg.image_width, cfg.image_height) if cam.width > 0 else 1
@@ -65,13 +66,22 @@ def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
         small, geo = resize_image(rgb, (cfg.image_width, cfg.image_height), cfg.crop)
         geo = ImageGeometry(geo.scale / r, geo.crop_top)  # relative to the file's full size
         K, lidar_to_cam, lidar_to_img = camera_matrices(cam, task.keyframe, geo, (rgb.shape[1] * r, rgb.shape[0] * r))
+        smalls.append(small)
+        sky_l2c.append(lidar_to_cam)  # the sky's evidence is in the keyframe lidar frame, as agg.points
         if to_label is not None:
             lidar_to_cam, lidar_to_img = lidar_to_cam @ invert_transform(to_label), lidar_to_img @ invert_transform(to_label)
-        images.append(encode_jpeg(small, cfg.jpeg_quality))
-        masks.append(encode_mask(sky_mask(small, cfg.sky)))
         Ks.append(K)
         l2c.append(lidar_to_cam)
         l2i.append(lidar_to_img)
+    # Sky masks with what prep knows: the horizon from each camera's calibration, every kept return of
+    # the aggregated sweeps, and day or night from all the cameras of the moment together
+    evidence = prep_evidence(agg.points, Ks, sky_l2c, task.keyframe.sensor_to_ego, cfg.lidar.ground_z,
+                             cfg.image_width, cfg.image_height, surfaces=kept.surface_returns,  # outside the grid too
+                             from_keyframe=agg.source_file == 0, sensor=cfg.lidar.sensor)
+    skies = sky_masks(smalls, cfg.sky, horizon_rows=[e[0] for e in evidence], lidar_pixels=[e[1] for e in evidence],
+                      sources=[c.path for c in task.cameras])
+    images = [encode_jpeg(small, cfg.jpeg_quality) for small in smalls]
+    masks = [encode_mask(m) for m in skies]
 
     labels, visibility = _load_labels(task, cfg.labelset, grid)
     if labels is None:  # a test frame: no labels, no tags
@@ -191,7 +201,7 @@ def _shard_worker(args) -> ShardOutcome:
 def _init_worker(progress) -> None:
     global _progress
     _progress = progress
-    # numpy's BLAS pool and open3d's fight on small machines (DESIGN.md); the workers already use the
+    # numpy's BLAS pool and open3d's fight on small machines (measured); the workers already use the
     # cores, and OpenCV's own pool on 256-pixel images only adds hand-offs (the resize ran about 20%
     # faster with one OpenCV thread, measured in one process on 2 cores)
     os.environ["OPENBLAS_NUM_THREADS"] = "1"

@@ -8,7 +8,7 @@ scene per sweep would cost more than casting it).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -16,6 +16,8 @@ from pipelines.open3d_import import import_open3d
 
 from .meshes import Mesh
 from .rig import EGO_BOX_MAX, EGO_BOX_MIN, LIDAR_MAX_RANGE, Camera
+from . import lidar_effects as fx
+from .sky import SkyStyle, atmosphere, camera_response, sky_radiance
 
 MISS = 4294967295  # open3d's primitive id for no hit
 
@@ -94,40 +96,64 @@ class RayCaster:
 @dataclass
 class LidarSweep:
     points: np.ndarray  # (N, 5) float32 x, y, z, intensity, ring in the LIDAR_TOP frame
-    flags: np.ndarray  # (N,) uint8: 0 real return, 1 injected spurious return (rain, dust), 2 ego body
+    flags: np.ndarray  # (N,) uint8: 0 real return, 1 injected spurious return (clutter, mirror ghost), 2 ego body
     cls: np.ndarray  # (N,) uint8 class of the surface hit (255 for noise / ego)
     instance: np.ndarray  # (N,) int32
+    effect: np.ndarray  # (N,) uint8: lidar_effects.EFFECT_* of an injected return, 0 otherwise
+
+
+_ROAD = 11  # driveable_surface (tacocc.classes): wet asphalt mirrors
+_SPECULAR = np.zeros(256, bool)
+_SPECULAR[[3, 4, 5, 9, 10]] = True  # bus, car, construction_vehicle, trailer, truck: paint and glass
 
 
 def cast_lidar(caster: RayCaster, lidar_to_global: np.ndarray, dirs_sensor: np.ndarray, ring: np.ndarray, dynamic: Mesh,
-               noise_rate: float, ego_returns: bool, rng: np.random.Generator) -> LidarSweep:
+               noise_rate: float, ego_returns: bool, rng: np.random.Generator, ghost_rate: float = 0.0) -> LidarSweep:
+    """One sweep of the HDL-32E: the cast rays with the real sensor's effects (pipelines.synth.lidar_effects):
+    returns lost with range, on dark and specular surfaces and at grazing angles; mirror ghosts below
+    the road (a share ``ghost_rate`` of the road's returns); clutter from rain and dust (a share
+    ``noise_rate`` of the rays), mostly near the sensor; and returns from the ego's own body."""
     R, o = lidar_to_global[:3, :3], lidar_to_global[:3, 3]
-    hits = caster.cast(o[None, :], dirs_sensor @ R.T, dynamic)
+    world_dirs = dirs_sensor @ R.T
+    hits = caster.cast(o[None, :], world_dirs, dynamic)
     t = hits.t.copy()
-    valid = np.isfinite(t) & (t > 1.0) & (t < LIDAR_MAX_RANGE)
-    cos_inc = np.abs(np.einsum("ij,ij->i", hits.normal, dirs_sensor @ R.T))
+    cos_inc = np.abs(np.einsum("ij,ij->i", hits.normal, world_dirs))
+    foliage = _is_foliage(hits.albedo)
+    valid = (t > 1.0) & (t < LIDAR_MAX_RANGE)
+    valid &= fx.detected(t, hits.albedo, cos_inc, _SPECULAR[hits.cls], foliage, rng)
     lum = hits.albedo @ np.array([0.3, 0.59, 0.11])
     intensity = np.clip(255 * (0.15 + 0.85 * lum) * (0.3 + 0.7 * cos_inc) * rng.uniform(0.85, 1.15, len(t)), 0, 255)
     flags = np.zeros(len(t), np.uint8)
+    effect = np.zeros(len(t), np.uint8)
     cls, inst = hits.cls.copy(), hits.instance.copy()
-    # Spurious returns: a raindrop or dust in the beam returns early; isolated points in the air.
-    spurious = rng.random(len(t)) < noise_rate
+    # mirror ghosts: a road return bounced to a facade or a car, placed beyond the road along the beam
+    rays, total = fx.mirror_ghosts(caster, o, world_dirs, np.where(valid, t, np.inf), hits.normal, cls == _ROAD,
+                                   ghost_rate, dynamic, LIDAR_MAX_RANGE, rng)
+    t[rays] = total
+    valid[rays] = np.isfinite(total)
+    intensity[rays] *= 0.3
+    flags[rays], effect[rays] = 1, fx.EFFECT_GHOST
+    cls[rays], inst[rays] = 255, -1
+    # clutter: a raindrop or dust in the beam returns early
+    spurious = (rng.random(len(t)) < noise_rate) & (effect == 0)
     far = np.where(valid, np.minimum(t, 40.0), 40.0)
-    t = np.where(spurious, rng.uniform(1.5, np.maximum(far, 1.6)), t)
+    t = np.where(spurious, fx.clutter_ranges(far, rng), t)
     intensity = np.where(spurious, rng.uniform(0, 30, len(t)), intensity)
-    flags[spurious] = 1
+    flags[spurious], effect[spurious] = 1, fx.EFFECT_CLUTTER
     cls[spurious], inst[spurious] = 255, -1
     keep = valid | spurious
     pts = dirs_sensor[keep] * t[keep, None]
     out = [np.concatenate([pts, intensity[keep, None], ring[keep, None]], axis=1)]
-    flag_list, cls_list, inst_list = [flags[keep]], [cls[keep]], [inst[keep]]
+    flag_list, cls_list, inst_list, eff_list = [flags[keep]], [cls[keep]], [inst[keep]], [effect[keep]]
     if ego_returns:
         out_e = _ego_body_points(lidar_to_global, rng)
         out.append(out_e)
         flag_list.append(np.full(len(out_e), 2, np.uint8))
         cls_list.append(np.full(len(out_e), 255, np.uint8))
         inst_list.append(np.full(len(out_e), -1, np.int32))
-    return LidarSweep(np.concatenate(out).astype(np.float32), np.concatenate(flag_list), np.concatenate(cls_list), np.concatenate(inst_list))
+        eff_list.append(np.zeros(len(out_e), np.uint8))
+    return LidarSweep(np.concatenate(out).astype(np.float32), np.concatenate(flag_list), np.concatenate(cls_list),
+                      np.concatenate(inst_list), np.concatenate(eff_list))
 
 
 def _ego_body_points(lidar_to_global: np.ndarray, rng: np.random.Generator, count: int = 40) -> np.ndarray:
@@ -144,15 +170,10 @@ def _ego_body_points(lidar_to_global: np.ndarray, rng: np.random.Generator, coun
 
 
 # --- cameras -------------------------------------------------------------------------------------
-_SKY = {  # (horizon, zenith) linear RGB
-    "day": ((0.75, 0.83, 0.95), (0.25, 0.45, 0.85)),
-    "dusk": ((0.95, 0.55, 0.3), (0.2, 0.18, 0.4)),
-    "night": ((0.03, 0.035, 0.06), (0.005, 0.007, 0.02)),
-}
 _LIGHT = {  # ambient, sun, tint
     "day": (0.45, 0.75, (1.0, 1.0, 0.97)),
     "dusk": (0.25, 0.6, (1.0, 0.72, 0.5)),
-    "night": (0.03, 0.0, (1.0, 0.9, 0.75)),
+    "night": (0.04, 0.0, (1.0, 0.9, 0.75)),  # the ambient of street lights
 }
 
 
@@ -161,6 +182,11 @@ def _hash_noise(p: np.ndarray, scale: float) -> np.ndarray:
     cell = np.floor(p * scale)
     h = np.sin(cell @ np.array([12.9898, 78.233, 37.719])) * 43758.5453
     return h - np.floor(h)
+
+
+def _is_foliage(albedo: np.ndarray) -> np.ndarray:
+    """(N, 3) albedos -> (N,) bool: green-dominated surfaces (canopies, bushes, grass, wooded hills)."""
+    return (albedo[:, 1] > 1.3 * albedo[:, 0]) & (albedo[:, 1] > 1.3 * albedo[:, 2])
 
 
 @dataclass
@@ -179,26 +205,31 @@ def pixel_rays(cam: Camera) -> np.ndarray:
 
 
 def render_camera(caster: RayCaster, cam: Camera, cam_to_global: np.ndarray, rays_cam: np.ndarray, dynamic: Mesh,
-                  lighting: str, sun: np.ndarray, rng: np.random.Generator) -> CameraImage:
+                  lighting: str, sun: np.ndarray, rng: np.random.Generator, sky: Optional[SkyStyle] = None) -> CameraImage:
+    """One camera image: shaded surfaces (leaves with a coarse and a fine texture, everything else with
+    a faint one), the scene's sky (`pipelines.synth.sky`), haze with distance, the sun's glare, the
+    exposure, sensor noise and the sensor's clipping."""
+    sky = sky or SkyStyle("clear", 0.0, 1.0, 3000.0, 0.0, (0.0, 0.0, 0.0))
     R, o = cam_to_global[:3, :3], cam_to_global[:3, 3]
     dirs = rays_cam @ R.T
     hits = caster.cast(o[None, :], dirs, dynamic)
     hit = hits.hit
     pts = o + dirs * np.where(hit, hits.t, 0.0)[:, None]
     ambient, sun_k, tint = _LIGHT[lighting]
-    tex = 0.82 + 0.22 * _hash_noise(pts, 2.0) + 0.08 * _hash_noise(pts, 9.0)
+    leaves = _is_foliage(hits.albedo)
+    # leaves: clumps of light and shade at two scales (a canopy's texture survives downsampling)
+    tex = np.where(leaves, 0.45 + 0.7 * _hash_noise(pts, 3.0) + 0.45 * _hash_noise(pts, 11.0),
+                   0.82 + 0.22 * _hash_noise(pts, 2.0) + 0.08 * _hash_noise(pts, 9.0))
     diffuse = np.clip(hits.normal @ sun, 0.0, 1.0)
     light = ambient + sun_k * diffuse
-    if lighting == "night":  # headlights and street light falling off with distance
-        light = light + 1.1 / (1.0 + (np.where(hit, hits.t, 1e3) / 9.0) ** 2)
+    if lighting == "night":  # the ego's headlights: ahead of it, falling off with distance
+        forward = (cam_to_global @ np.linalg.inv(cam.sensor_to_ego))[:3, 0]
+        ahead = np.clip(dirs @ forward, 0.0, 1.0) ** 2
+        light = light + 0.8 * ahead / (1.0 + (np.where(hit, hits.t, 1e3) / 8.0) ** 2)
     colour = hits.albedo * tex[:, None] * light[:, None] * np.asarray(tint)
-    horizon, zenith = (np.asarray(c) for c in _SKY[lighting])
-    elev = np.clip(dirs[:, 2] * 2.5, 0.0, 1.0)[:, None]
-    sky = horizon * (1 - elev) + zenith * elev
-    if lighting == "day":  # soft clouds
-        cloud = _hash_noise(dirs * np.array([1.0, 1.0, 3.0]), 3.0)
-        sky = sky + 0.18 * np.clip(cloud - 0.55, 0, 1)[:, None] * (elev > 0.05)
-    colour = np.where(hit[:, None], colour, sky)
+    colour[hit] = atmosphere(colour[hit], hits.t[hit], lighting, sky)
+    colour[~hit] = sky_radiance(dirs[~hit], lighting, sky)
+    colour = camera_response(colour, dirs, hit, sun, sky)
     sigma = 0.012 if lighting != "night" else 0.02
     colour = colour + rng.normal(0.0, sigma, colour.shape)
     srgb = np.clip(colour, 0.0, 1.0) ** (1 / 2.2)
