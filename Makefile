@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 # Override for a CUDA machine, e.g. `make setup TORCH_SPEC='torch==2.13.0'` with your index URL.
 TORCH_SPEC ?= torch==2.13.0
 DEMO_DIR ?= data/demo
-# Two OpenBLAS threads fight open3d's pool on 2 cores (DESIGN.md); one thread is as fast here.
+# Two OpenBLAS threads fight open3d's pool on 2 cores (docs/design.md); one thread is as fast here.
 export OPENBLAS_NUM_THREADS ?= 1
 
 .PHONY: setup test demo bench gpu-check gpu-cache clean
