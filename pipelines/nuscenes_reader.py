@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -144,6 +144,21 @@ def build_tasks(nusc, splits: Dict[str, List[str]], wanted: Optional[Sequence[st
     return tasks
 
 
+def camera_refs(nusc, sample: dict) -> Tuple[CameraRef, ...]:
+    """The sample's camera keyframes (those of `CAMERAS` it has, in that order) with their calibration and poses."""
+    cams = []
+    for ch in CAMERAS:
+        if ch not in sample["data"]:
+            continue
+        csd = nusc.get("sample_data", sample["data"][ch])
+        cs = nusc.get("calibrated_sensor", csd["calibrated_sensor_token"])
+        ep = nusc.get("ego_pose", csd["ego_pose_token"])
+        cams.append(CameraRef(ch, str(Path(nusc.dataroot) / csd["filename"]), int(csd["timestamp"]),
+                              np.asarray(cs["camera_intrinsic"], float), int(csd["width"]), int(csd["height"]),
+                              pose_matrix(cs), pose_matrix(ep)))
+    return tuple(cams)
+
+
 def _task(nusc, sample: dict, scene: dict, split: str, occ_root: Optional[Path], nsweeps: int,
           occ3d_root: Optional[Path] = None) -> SampleTask:
     sd = nusc.get("sample_data", sample["data"][LIDAR])
@@ -153,15 +168,7 @@ def _task(nusc, sample: dict, scene: dict, split: str, occ_root: Optional[Path],
         psd = nusc.get("sample_data", prev)
         sweeps.append(_sweep_ref(nusc, psd))
         prev = psd["prev"]
-    cams = []
-    for ch in CAMERAS:
-        if ch not in sample["data"]:
-            continue
-        csd = nusc.get("sample_data", sample["data"][ch])
-        cs = nusc.get("calibrated_sensor", csd["calibrated_sensor_token"])
-        ep = nusc.get("ego_pose", csd["ego_pose_token"])
-        cams.append(CameraRef(ch, str(Path(nusc.dataroot) / csd["filename"]), int(csd["timestamp"]), np.asarray(cs["camera_intrinsic"], float),
-                              int(csd["width"]), int(csd["height"]), pose_matrix(cs), pose_matrix(ep)))
+    cams = list(camera_refs(nusc, sample))
     labels = (occ3d_labels_path(occ3d_root, scene["name"], sample["token"]) if occ3d_root is not None
               else label_path(occ_root, sd["filename"]))
     return SampleTask(sample["token"], scene["token"], scene["name"], split, int(sample["timestamp"]), sweeps, cams,

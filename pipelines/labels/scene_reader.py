@@ -25,7 +25,7 @@ from tacocc.errors import DataError
 from tacocc.geometry import pose_matrix
 from tacocc.occupancy import label_path
 
-from ..nuscenes_reader import CAMERAS, LIDAR, CameraRef
+from ..nuscenes_reader import LIDAR, CameraRef, camera_refs
 from .boxes import SceneAnnotations
 from .classmap import category_class, lidarseg_lut
 
@@ -160,26 +160,12 @@ def _scene_task(nusc, scene: dict, split: str, occ_root: Path, lidarseg: Dict[st
             out = label_path(occ_root, sd["filename"])
             keyframes.append(KeyframeOutput(sample["token"], len(frames) - 1, str(out),
                                             str(out.with_name(out.name[: -len(".npy")] + VISIBILITY_SUFFIX)),
-                                            _cameras(nusc, sample) if with_cameras else ()))
+                                            camera_refs(nusc, sample) if with_cameras else ()))
         if not sd["next"] or sd["timestamp"] >= last_time:
             break
         sd = nusc.get("sample_data", sd["next"])
     return SceneTask(scene["name"], scene["token"], split, tuple(frames), tuple(keyframes),
                      _annotations(nusc, samples), lut)
-
-
-def _cameras(nusc, sample: dict) -> Tuple[CameraRef, ...]:
-    cams = []
-    for ch in CAMERAS:
-        if ch not in sample["data"]:
-            continue
-        csd = nusc.get("sample_data", sample["data"][ch])
-        cs = nusc.get("calibrated_sensor", csd["calibrated_sensor_token"])
-        ep = nusc.get("ego_pose", csd["ego_pose_token"])
-        cams.append(CameraRef(ch, str(Path(nusc.dataroot) / csd["filename"]), int(csd["timestamp"]),
-                              np.asarray(cs["camera_intrinsic"], float), int(csd["width"]), int(csd["height"]),
-                              pose_matrix(cs), pose_matrix(ep)))
-    return tuple(cams)
 
 
 def _annotations(nusc, samples: List[dict]) -> SceneAnnotations:
