@@ -9,7 +9,9 @@ angles) and, in the outlier search, arrays of every candidate pair where a loop 
 - ``screen_points``: steps 1-4 of the denoiser (non-finite, too close, ego, out of range) in one pass;
 - ``gather_candidates``, ``spherical_keys`` (angles by ``fast_atan2``), ``radix_sorted_order`` and
   ``isolated_sorted``: the "spherical" outlier search, each point stopping at its ``k``-th neighbour;
-- ``voxel_keys`` and ``voxel_means``: voxelization's keys and per-voxel means.
+- ``voxel_keys`` and ``voxel_means``: voxelization's keys and per-voxel means;
+- ``sky_usable`` and ``sky_pixels``: the sky mask's evidence (the returns above the horizon line, less
+  those the keyframe sees through, projected into every camera).
 
 Each returns exactly what its numpy twin returns: a stable sort has one answer; the tests and the
 outlier counts use the same float64 arithmetic in the same order; the search's decisions are exact
@@ -529,6 +531,80 @@ def voxel_keys(points: np.ndarray, lower: np.ndarray, upper: np.ndarray, size: n
 
 
 # --- the sky mask's evidence: the returns a camera sees above its horizon, in pixels ------------------
+@_jit
+def _sky_usable(points, surfaces, from_keyframe, to_ego, ground, clear, slope, el_bounds, az_cos, az_sin,
+                margin_frac, margin_m, check):
+    n = points.shape[0]
+    n_el = el_bounds.shape[0] - 1
+    n_az = az_cos.shape[0]
+    use = np.zeros(n, np.bool_)
+    nearest = np.full((n_el, n_az), np.inf)
+    cell = np.full(n, -1, np.int64)  # an earlier return's direction bin, -1 where none is looked up
+    dist = np.empty(n, np.float64)
+    # the elevation of the first bin's centre and the bins' spacing: fast_atan2 guesses each bin to within
+    # one, and the bounds' own sides (elementary arithmetic, as the twin's) decide
+    el_lo = 0.5 * (math.asin(el_bounds[0]) + math.asin(el_bounds[1]))
+    el_step = (math.asin(el_bounds[n_el]) - math.asin(el_bounds[0])) / n_el
+    for i in range(n):
+        if not surfaces[i]:
+            continue
+        x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
+        e0 = to_ego[0, 0] * x + to_ego[0, 1] * y + to_ego[0, 2] * z + to_ego[0, 3]
+        e1 = to_ego[1, 0] * x + to_ego[1, 1] * y + to_ego[1, 2] * z + to_ego[1, 3]
+        e2 = to_ego[2, 0] * x + to_ego[2, 1] * y + to_ego[2, 2] * z + to_ego[2, 3]
+        use[i] = e2 - ground >= clear - slope * math.sqrt(e0 * e0 + e1 * e1)
+        if not check or not (from_keyframe[i] or use[i]):
+            continue
+        r = math.sqrt(x * x + y * y + z * z)
+        s = z / r if r > 0 else 0.0
+        if not (s >= el_bounds[0] and s < el_bounds[n_el]):
+            continue
+        e = min(max(int(math.floor((fast_atan2(z, math.sqrt(x * x + y * y)) - el_lo) / el_step + 0.5)), 0), n_el - 1)
+        if s < el_bounds[e]:
+            e -= 1
+        elif s >= el_bounds[e + 1]:
+            e += 1
+        k = int(math.floor((fast_atan2(y, x) + math.pi) * (n_az / (2 * math.pi))))
+        k = k - n_az if k >= n_az else (k + n_az if k < 0 else k)
+        k1 = k + 1 if k + 1 < n_az else 0
+        if az_cos[k] * y - az_sin[k] * x < 0:
+            k = k - 1 if k > 0 else n_az - 1
+        elif az_cos[k1] * y - az_sin[k1] * x >= 0:
+            k = k1
+        if from_keyframe[i]:
+            if r < nearest[e, k]:
+                nearest[e, k] = r
+        else:
+            cell[i] = e * n_az + k
+            dist[i] = r
+    if not check:
+        return use
+    for i in range(n):
+        c = cell[i]
+        if c < 0:
+            continue
+        e, k = c // n_az, c % n_az
+        near = min(nearest[e, k], nearest[e, k - 1 if k > 0 else n_az - 1], nearest[e, k + 1 if k + 1 < n_az else 0])
+        if near > dist[i] * (1.0 + margin_frac) + margin_m:
+            use[i] = False
+    return use
+
+
+def sky_usable(points: np.ndarray, surfaces: np.ndarray, from_keyframe: np.ndarray, to_ego: np.ndarray,
+               ground: float, clear: float, slope: float, el_bounds: np.ndarray, az_cos: np.ndarray,
+               az_sin: np.ndarray, margin_frac: float, margin_m: float, check: bool) -> np.ndarray:
+    """``sky_evidence.sky_usable_numpy`` as two loops: (N,) bool, the ``surfaces`` among the (N, >=3)
+    points above the horizon line (``sky_pixels``' test) less, where ``check``, the earlier sweeps'
+    returns the keyframe's (``from_keyframe``) see through (``sky_evidence.seen_through``'s rule on the
+    direction bins ``el_bounds`` (n_el + 1) sines, ``az_cos``/``az_sin`` (n_az) the azimuth boundaries);
+    float64 arithmetic in the twin's order, so the same decisions."""
+    f64 = lambda v: np.ascontiguousarray(v, dtype=np.float64)  # noqa: E731
+    return _sky_usable(points, np.ascontiguousarray(surfaces, dtype=np.bool_),
+                       np.ascontiguousarray(from_keyframe, dtype=np.bool_), f64(to_ego), float(ground), float(clear),
+                       float(slope), f64(el_bounds), f64(az_cos), f64(az_sin), float(margin_frac), float(margin_m),
+                       bool(check))
+
+
 @_jit
 def _sky_pixels(points, to_ego, ground, clear, slope, mats, min_depth, width, height):
     n = points.shape[0]

@@ -134,40 +134,70 @@ SEEN_THROUGH_MARGIN_M = 1.0  # the keyframe's return lies this much farther (plu
 SEEN_THROUGH_MARGIN_FRAC = 0.05
 
 
+def direction_bins(sensor: LidarSensor):
+    """The direction bins of ``seen_through``: (n_el + 1,) the sines of the elevation bins' bounds (one
+    per beam, centred on the beams) and (n_az,) twice, the cosines and sines of the azimuth bins' lower
+    bounds (twice the sensor's azimuth step wide, from -pi)."""
+    step = sensor.beam_step_rad
+    lo = np.deg2rad(sensor.elevation_min_deg)
+    el_bounds = np.sin(lo + (np.arange(sensor.beams + 1) - 0.5) * step)
+    n_az = max(8, int(round(2 * np.pi / (2 * sensor.azimuth_step_rad))))
+    theta = -np.pi + np.arange(n_az) * (2 * np.pi / n_az)
+    return el_bounds, np.cos(theta), np.sin(theta)
+
+
+def _bins_numpy(x: np.ndarray, y: np.ndarray, z: np.ndarray, el_bounds: np.ndarray, az_cos: np.ndarray,
+                az_sin: np.ndarray):
+    """``lidar_kernels._direction_bin`` of float64 directions, whole arrays: (elevation bin, -1 outside;
+    azimuth bin). Only elementary arithmetic decides (a direction on a bound goes the same way in both)."""
+    r = np.sqrt(x * x + y * y + z * z)
+    s = np.divide(z, r, out=np.zeros_like(r), where=r > 0)
+    n_el = len(el_bounds) - 1
+    e = np.searchsorted(el_bounds, s, side="right") - 1
+    e[~((s >= el_bounds[0]) & (s < el_bounds[n_el]))] = -1
+    n_az = len(az_cos)
+    k = np.floor((np.arctan2(y, x) + np.pi) * (n_az / (2 * np.pi))).astype(np.int64) % n_az
+    down = az_cos[k] * y - az_sin[k] * x < 0
+    k1 = (k + 1) % n_az
+    up = ~down & (az_cos[k1] * y - az_sin[k1] * x >= 0)
+    k = np.where(down, (k - 1) % n_az, np.where(up, k1, k))
+    return e, k, r
+
+
+def _seen_through_numpy(pts64: np.ndarray, keyframe: np.ndarray, query: np.ndarray, bins,
+                        margin_frac: float = SEEN_THROUGH_MARGIN_FRAC, margin_m: float = SEEN_THROUGH_MARGIN_M) -> np.ndarray:
+    """(N,) bool: the ``query`` points whose direction bin and the two beside it hold no ``keyframe``
+    return nearer than the point's range plus ``margin_m`` and ``margin_frac`` of it (float64
+    arithmetic, as the kernel's)."""
+    el_bounds, az_cos, az_sin = bins
+    n_el, n_az = len(el_bounds) - 1, len(az_cos)
+    e, a, r = _bins_numpy(pts64[:, 0], pts64[:, 1], pts64[:, 2], el_bounds, az_cos, az_sin)
+    nearest = np.full(n_el * n_az, np.inf)
+    k = keyframe & (e >= 0)
+    np.minimum.at(nearest, e[k] * n_az + a[k], r[k])
+    nearest = nearest.reshape(n_el, n_az)
+    near3 = np.minimum(np.minimum(nearest, np.roll(nearest, 1, axis=1)), np.roll(nearest, -1, axis=1))
+    out = np.zeros(len(pts64), bool)
+    q = np.flatnonzero(query & (e >= 0))
+    out[q] = near3[e[q], a[q]] > r[q] * (1.0 + margin_frac) + margin_m
+    return out
+
+
 def seen_through(points: np.ndarray, from_keyframe: np.ndarray, sensor: LidarSensor) -> np.ndarray:
     """(N,) bool: the returns of earlier sweeps that the keyframe's own sweep sees through.
 
     ``points`` (N, >=3) aggregated in the keyframe lidar frame; ``from_keyframe`` (N,) bool marks the
-    keyframe sweep's own. The keyframe's returns are binned by direction (the sensor's beam step in
-    elevation, twice its azimuth step around); an earlier return inside the sensor's vertical field of
-    view is seen through when, in its bin and the two beside it, the keyframe has no return nearer than
-    its range plus 1 m and 5%: the keyframe's beams pass where it was (a vehicle that moved, or a surface
-    the keyframe's beams missed, which the sky mask can spare). Elsewhere (above the top beam, below the
-    bottom one) nothing is known and the return is kept."""
-    pts = np.asarray(points)[:, :3].astype(np.float32)  # float32 angles: a bin is 0.3 degrees at least
+    keyframe sweep's own. The keyframe's returns are binned by direction (``direction_bins``: the
+    sensor's beam step in elevation, twice its azimuth step around); an earlier return inside the
+    sensor's vertical field of view is seen through when, in its bin and the two beside it, the
+    keyframe has no return nearer than its range plus 1 m and 5%: the keyframe's beams pass where it
+    was (a vehicle that moved, or a surface the keyframe's beams missed, which the sky mask can spare).
+    Elsewhere (above the top beam, below the bottom one) nothing is known and the return is kept."""
+    pts = np.asarray(points)[:, :3].astype(np.float64)
     kf = np.asarray(from_keyframe, bool)
-    out = np.zeros(len(pts), bool)
     if kf.all() or not kf.any():
-        return out
-    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
-    rng = np.sqrt(x * x + y * y + z * z)
-    az = np.arctan2(y, x)
-    el = np.arcsin(np.clip(z / np.maximum(rng, np.float32(1e-9)), np.float32(-1.0), np.float32(1.0)))
-    step_el = np.float32(sensor.beam_step_rad)
-    lo = np.float32(np.deg2rad(sensor.elevation_min_deg))
-    n_el = sensor.beams
-    n_az = max(8, int(round(2 * np.pi / (2 * sensor.azimuth_step_rad))))
-    e_bin = np.floor((el - lo) / step_el + np.float32(0.5)).astype(np.int64)
-    a_bin = np.floor((az + np.float32(np.pi)) * np.float32(n_az / (2 * np.pi))).astype(np.int64) % n_az
-    inside = (e_bin >= 0) & (e_bin < n_el)
-    nearest = np.full(n_el * n_az, np.inf, np.float32)
-    k = kf & inside
-    np.minimum.at(nearest, e_bin[k] * n_az + a_bin[k], rng[k])
-    nearest = nearest.reshape(n_el, n_az)
-    near3 = np.minimum(np.minimum(nearest, np.roll(nearest, 1, axis=1)), np.roll(nearest, -1, axis=1))
-    q = np.flatnonzero(~kf & inside)
-    out[q] = near3[e_bin[q], a_bin[q]] > rng[q] * np.float32(1.0 + SEEN_THROUGH_MARGIN_FRAC) + np.float32(SEEN_THROUGH_MARGIN_M)
-    return out
+        return np.zeros(len(pts), bool)
+    return _seen_through_numpy(pts, kf, ~kf, direction_bins(sensor))
 
 
 def sky_relevant_points(points: np.ndarray, lidar_to_ego: np.ndarray, ground_z: float = 0.0,
@@ -220,40 +250,59 @@ def prep_evidence(points: np.ndarray, Ks, lidars_to_camera, lidar_to_ego: np.nda
     if not mats:
         return []
     height_above = camera_height(T, lidars_to_camera, ground_z)
+    compiled = lidar_kernels.AVAILABLE if compiled is None else compiled
     if from_keyframe is not None and sensor is not None:
-        use = _usable(points, surfaces, np.asarray(from_keyframe, bool), T, ground_z, height_above, margin_deg, sensor)
+        use = _usable(points, surfaces, np.asarray(from_keyframe, bool), T, ground_z, height_above, margin_deg, sensor,
+                      compiled)
         points = np.take(points, use, axis=0)
     elif surfaces is not None:
         points = np.take(points, np.flatnonzero(surfaces), axis=0)
     clear = height_above - 0.3
     slope = float(np.tan(np.deg2rad(margin_deg + 1.0)))
-    compiled = lidar_kernels.AVAILABLE if compiled is None else compiled
     run = lidar_kernels.sky_pixels if compiled else sky_pixels_numpy
     pixels = run(np.asarray(points), T[:3], ground_z, clear, slope, np.stack(mats), MIN_DEPTH, width, height)
     return list(zip(horizons, pixels))
 
 
 def _usable(points: np.ndarray, surfaces: Optional[np.ndarray], from_keyframe: np.ndarray, T: np.ndarray,
-            ground_z: float, height: float, margin_deg: float, sensor: LidarSensor) -> np.ndarray:
-    """(M,) indices of the ``surfaces`` the sky mask can use (``sky_relevant_points``' test, in float32:
+            ground_z: float, height: float, margin_deg: float, sensor: LidarSensor, compiled: bool) -> np.ndarray:
+    """(M,) indices of the ``surfaces`` the sky mask can use (the relevance test ``sky_pixels`` makes:
     most returns are the road around the vehicle) less the earlier ones the keyframe sees through,
     looked up for those only (the keyframe's own surfaces all make its range image)."""
+    from pipelines import lidar_kernels
+
     n = len(points)
     surfaces = np.ones(n, bool) if surfaces is None else np.asarray(surfaces, bool)
-    Tf = T.astype(np.float32)
-    pts = np.asarray(points)[:, :3]
-    if pts.dtype != np.float32:
-        pts = pts.astype(np.float32)
-    ex = pts @ Tf[:3, :3].T
-    ex += Tf[:3, 3]
-    rho = np.sqrt(ex[:, 0] * ex[:, 0] + ex[:, 1] * ex[:, 1])
-    slope = np.float32(np.tan(np.deg2rad(margin_deg + 1.0)))
-    use = (ex[:, 2] - np.float32(ground_z) >= np.float32(height - 0.3) - slope * rho) & surfaces
     keyframe = from_keyframe & surfaces
-    if keyframe.any() and not keyframe.all():
-        look = np.flatnonzero(keyframe | (use & ~from_keyframe))
-        use[look[seen_through(pts[look], from_keyframe[look], sensor)]] = False
-    return np.flatnonzero(use)
+    check = bool(keyframe.any() and not keyframe.all())
+    args = (np.asarray(points), surfaces, from_keyframe, T[:3], ground_z, height - 0.3,
+            float(np.tan(np.deg2rad(margin_deg + 1.0)))) + direction_bins(sensor)
+    run = lidar_kernels.sky_usable if compiled else sky_usable_numpy
+    return np.flatnonzero(run(*args, SEEN_THROUGH_MARGIN_FRAC, SEEN_THROUGH_MARGIN_M, check))
+
+
+def sky_usable_numpy(points: np.ndarray, surfaces: np.ndarray, from_keyframe: np.ndarray, to_ego: np.ndarray,
+                     ground: float, clear: float, slope: float, el_bounds: np.ndarray, az_cos: np.ndarray,
+                     az_sin: np.ndarray, margin_frac: float, margin_m: float, check: bool) -> np.ndarray:
+    """The numpy twin of ``lidar_kernels.sky_usable``: (N,) bool, the relevant ``surfaces`` less, where
+    ``check``, the earlier returns the keyframe sees through (``seen_through``'s rule)."""
+    use = sky_relevant_numpy(points, to_ego, ground, clear, slope) & surfaces
+    if check:
+        kf = from_keyframe & surfaces
+        look = np.flatnonzero(kf | (use & ~from_keyframe))
+        pts = np.asarray(points)[look, :3].astype(np.float64)
+        bins = (el_bounds, az_cos, az_sin)
+        use[look[_seen_through_numpy(pts, kf[look], ~kf[look], bins, margin_frac, margin_m)]] = False
+    return use
+
+
+def sky_relevant_numpy(points: np.ndarray, to_ego: np.ndarray, ground: float, clear: float, slope: float) -> np.ndarray:
+    """The numpy twin of ``lidar_kernels.sky_relevant`` (float64 arithmetic in the same order): (N,) bool,
+    the points above the horizon line, ``sky_pixels_numpy``'s test."""
+    T = np.asarray(to_ego, dtype=np.float64)
+    x, y, z = (np.asarray(points[:, a], dtype=np.float64) for a in range(3))
+    e = [T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3] for r in range(3)]
+    return e[2] - ground >= clear - slope * np.sqrt(e[0] * e[0] + e[1] * e[1])
 
 
 def sky_pixels_numpy(points: np.ndarray, to_ego: np.ndarray, ground: float, clear: float, slope: float,

@@ -10,8 +10,9 @@ import pytest
 from pipelines import lidar_kernels
 from pipelines.lidar_sensor import hdl32e
 from pipelines.sky import exposure, keyframe_exposure, sky_mask, sky_masks
-from pipelines.sky_evidence import (HORIZON_MARGIN_DEG, horizon_rows, prep_evidence, seen_through,
-                                    sky_pixels_numpy)
+from pipelines.sky_evidence import (HORIZON_MARGIN_DEG, SEEN_THROUGH_MARGIN_FRAC, SEEN_THROUGH_MARGIN_M,
+                                    direction_bins, horizon_rows, prep_evidence, seen_through, sky_pixels_numpy,
+                                    sky_usable_numpy)
 from tacocc.errors import DataError
 from tacocc.geometry import invert_transform
 
@@ -141,6 +142,61 @@ def test_seen_through_by_hand():
     assert not out[: len(wall)].any()
     assert out[len(wall):].tolist() == [True, False, True, False, False]
     assert not seen_through(pts, np.ones(len(pts), bool), sensor).any()  # one sweep: nothing to check
+
+
+def test_direction_bins_by_hand_and_on_their_bounds():
+    """A beam's elevation falls in its own bin (bins centred on the beams), azimuth bins are two firings
+    wide from -180 degrees; a direction on an azimuth bound is decided by the bound's side (the same
+    way by the kernel and its twin whatever atan2's last bit says: the next test)."""
+    from pipelines.sky_evidence import _bins_numpy
+
+    sensor = hdl32e()
+    el_bounds, az_cos, az_sin = direction_bins(sensor)
+    assert len(el_bounds) == 33 and len(az_cos) == int(round(360 / (2 * 0.33)))
+    n_az = len(az_cos)
+    el = sensor.elevation_min_deg + np.array([0, 7, 31]) * np.rad2deg(sensor.beam_step_rad)
+    p = _spherical(10.0, np.array([-179.9, 0.1, 179.9]), el)
+    e, a, _ = _bins_numpy(p[:, 0], p[:, 1], p[:, 2], el_bounds, az_cos, az_sin)
+    assert e.tolist() == [0, 7, 31]
+    assert a.tolist() == [0, n_az // 2, n_az - 1]
+    above = _spherical(10.0, 0.0, sensor.elevation_max_deg + 1.0)[None]
+    assert _bins_numpy(above[:, 0], above[:, 1], above[:, 2], el_bounds, az_cos, az_sin)[0].tolist() == [-1]
+    on_bound = np.stack([az_cos * 20.0, az_sin * 20.0, np.zeros(n_az)], 1)  # every azimuth bound itself
+    _, a, _ = _bins_numpy(on_bound[:, 0], on_bound[:, 1], on_bound[:, 2], el_bounds, az_cos, az_sin)
+    # on a bound (to rounding), a direction lies in the bin it opens or the one it closes, never further
+    assert set(((a - np.arange(n_az)) % n_az).tolist()) <= {0, n_az - 1}
+
+
+def test_sky_usable_numba_and_numpy_alike():
+    """The returns the sky mask may use, by the kernel and by its twin, on a cloud of 10 sweeps whose
+    earlier ones hold a vehicle that moved, and directions placed on the bins' bounds."""
+    rng = np.random.default_rng(3)
+    sensor = hdl32e()
+    pts = _cloud(rng, 30000).astype(np.float64)
+    el_bounds, az_cos, az_sin = direction_bins(sensor)
+    on = rng.integers(0, len(az_cos), 2000)
+    pts[:2000, 0], pts[:2000, 1] = az_cos[on] * 25.0, az_sin[on] * 25.0  # on the azimuth bounds
+    from_keyframe = rng.random(len(pts)) < 0.1
+    surfaces = rng.random(len(pts)) < 0.95
+    Ks, l2c, l2e = _rig()
+    args = (pts.astype(np.float32), surfaces, from_keyframe, l2e[:3], 0.0, 1.2, 0.07, el_bounds, az_cos, az_sin,
+            SEEN_THROUGH_MARGIN_FRAC, SEEN_THROUGH_MARGIN_M)
+    for check in (True, False):
+        ref = sky_usable_numpy(*args, check)
+        if lidar_kernels.AVAILABLE:
+            np.testing.assert_array_equal(lidar_kernels.sky_usable(*args, check), ref)
+    ref = sky_usable_numpy(*args, True)
+    relevant = sky_usable_numpy(*args, False)
+    assert relevant[~surfaces].sum() == 0 and (relevant & ~ref).sum() > 100  # some are seen through ...
+    assert not (ref & ~relevant).any() and (ref[from_keyframe] == relevant[from_keyframe]).all()  # ... none of the keyframe's
+    px_np = prep_evidence(pts, Ks, l2c, l2e, 0.0, 200, 120, compiled=False, surfaces=surfaces,
+                          from_keyframe=from_keyframe, sensor=sensor)
+    if lidar_kernels.AVAILABLE:
+        px_nb = prep_evidence(pts, Ks, l2c, l2e, 0.0, 200, 120, compiled=True, surfaces=surfaces,
+                              from_keyframe=from_keyframe, sensor=sensor)
+        for (h1, p1), (h2, p2) in zip(px_np, px_nb):
+            np.testing.assert_array_equal(h1, h2)
+            np.testing.assert_array_equal(p1, p2)
 
 
 def test_prep_evidence_leaves_out_what_the_keyframe_sees_through():
