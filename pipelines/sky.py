@@ -333,28 +333,48 @@ def _working_mask(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lid
     return out if out["sky"].any() else _pass(f, True, cfg)
 
 
+def _keep_labels(lbl: np.ndarray, n: int, keep: np.ndarray) -> np.ndarray:
+    """``np.isin(lbl, keep[keep > 0])`` for labels in 0..n-1, by a lookup table (a tenth of the time)."""
+    table = np.zeros(n, bool)
+    table[keep] = True
+    table[0] = False
+    return table[lbl]
+
+
 def _upsample(stages: dict, image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray],
               lidar_pixels: Optional[np.ndarray], cfg: SkyMaskConfig) -> np.ndarray:
     """The working mask at full resolution, its boundary band re-decided pixel by pixel by the local
     references (at night on a box-filtered copy: one noisy pixel says little). Only the band's pixels
-    are converted to Lab, so the cost grows with the length of the boundary, not with the image."""
+    are converted to Lab, so the cost grows with the length of the boundary, not with the image; only
+    the rows down to the lowest the mask or its band reaches are looked at (below them nothing is sky)."""
     H, W = image_rgb.shape[:2]
     sky = stages["sky"]
     w, h = stages["size"]
-    up = cv2.resize(sky.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0  # the band re-decides edges
+    out = np.zeros((H, W), bool)
+    band = None
     if cfg.refine_band > 0 and (w, h) != (W, H):
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.refine_band + 1,) * 2)
         s8 = sky.astype(np.uint8)
         band = cv2.dilate(s8, k) - cv2.erode(s8, k)
-        band = cv2.resize(band, (W, H), interpolation=cv2.INTER_NEAREST)
+        reach = np.flatnonzero((band > 0).any(axis=1) | sky.any(axis=1))
+    else:
+        reach = np.flatnonzero(sky.any(axis=1))
+    if not len(reach):
+        return out
+    # INTER_NEAREST takes full-resolution row y from working row floor(y h / H): the rows it fills
+    R = min(H, -(-(int(reach[-1]) + 1) * H // h) + 1)
+    up = (cv2.resize(sky.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0)[:R]
+    if band is not None:
+        band = cv2.resize(band, (W, H), interpolation=cv2.INTER_NEAREST)[:R]
         flat = np.flatnonzero(band)
         if flat.size:
             rows, cols = np.divmod(flat, W)
             source = image_rgb
             if stages["night"]:
                 size = 2 * int(round(1.5 * cfg.blur_sigma * W / w)) + 1
-                source = cv2.blur(image_rgb, (size, size))
-            lab = measure.to_lab(np.take(source.reshape(H * W, 3), flat, axis=0)[:, None, :])[:, 0, :]
+                # the box filter of the rows looked at and enough below them is that of the whole image
+                source = cv2.blur(image_rgb[: min(H, R + size)] if R + size < H else image_rgb, (size, size))
+            lab = measure.to_lab(np.take(source[:R].reshape(R * W, 3), flat, axis=0)[:, None, :])[:, 0, :]
             # full-resolution pixel centres in working-pixel coordinates, where the references live
             r = ((rows + 0.5) * (h / H) - 0.5).astype(np.float32)
             c = ((cols + 0.5) * (w / W) - 0.5).astype(np.float32)
@@ -363,19 +383,19 @@ def _upsample(stages: dict, image_rgb: np.ndarray, horizon_rows: Optional[np.nda
             tolerance = _tolerance(H, W, horizon_rows is not None, cfg)[rows, 0]
             test = (d_sky < tolerance) & (d_sky <= cfg.reference_ratio * d_other)
             core = up.copy()  # the working mask where the band's test agrees: what a band pixel must reach
-            core.reshape(H * W)[flat] &= test
-            up.reshape(H * W)[flat] = test
-            _, lbl = cv2.connectedComponents(up.astype(np.uint8), connectivity=8)
-            keep = np.unique(lbl[core])
-            up = np.isin(lbl, keep[keep > 0])
+            core.reshape(R * W)[flat] &= test
+            up.reshape(R * W)[flat] = test
+            n, lbl = cv2.connectedComponents(up.view(np.uint8), connectivity=8)
+            up = _keep_labels(lbl, n, np.unique(lbl[core]))
     if horizon_rows is not None:
-        up &= np.arange(H)[:, None] <= np.asarray(horizon_rows, np.float64)[None, :]
+        up &= np.arange(R)[:, None] <= np.asarray(horizon_rows, np.float64)[None, :]
     if lidar_pixels is not None:
         p = np.asarray(lidar_pixels, dtype=np.float64)
         u, v = np.floor(p[:, 0]).astype(np.int64), np.floor(p[:, 1]).astype(np.int64)
-        ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        ok = (u >= 0) & (u < W) & (v >= 0) & (v < R)
         up[v[ok], u[ok]] = False
-    return up
+    out[:R] = up
+    return out
 
 
 def sky_mask(image_rgb: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig(), *,
