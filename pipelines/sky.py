@@ -109,6 +109,9 @@ class SkyMaskConfig:
     hole_area_frac: float = 0.1  # a region the sky surrounds (a cloud) covers at most this share of the image ...
     surround_frac: float = 0.6  # ... and the sky at least this share of its boundary
     refine_band: int = 6  # half-width of the boundary band re-decided at full resolution
+    refine_steps: int = 4  # an image at least twice this many working widths wide is refined at 1/f of its
+    # size first, f the whole number of these it holds, ...
+    refine_fine_band: int = 2  # ... and then within this many of that level's pixels of its boundary
 
 
 def _check_image(image_rgb: np.ndarray, source: Optional[str]) -> None:
@@ -333,12 +336,79 @@ def _working_mask(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lid
     return out if out["sky"].any() else _pass(f, True, cfg)
 
 
-def _keep_labels(lbl: np.ndarray, n: int, keep: np.ndarray) -> np.ndarray:
-    """``np.isin(lbl, keep[keep > 0])`` for labels in 0..n-1, by a lookup table (a tenth of the time)."""
+def _keep_labels(lbl: np.ndarray, n: int, core: np.ndarray) -> np.ndarray:
+    """The pixels of the components (labels 1..n-1 of ``lbl``) that hold a pixel of ``core``: what
+    ``np.isin(lbl, np.unique(lbl[core]))`` gives, by a lookup table and without a sort."""
     table = np.zeros(n, bool)
-    table[keep] = True
+    table[lbl[core]] = True
     table[0] = False
     return table[lbl]
+
+
+def _redecide(up: np.ndarray, band: np.ndarray, image_rgb: np.ndarray, stages: dict, has_horizon: bool,
+              cfg: SkyMaskConfig) -> np.ndarray:
+    """``up`` (R, W) bool, a mask of the top R rows of ``image_rgb`` (H, W, 3), with the pixels of
+    ``band`` (R, W) re-decided by the local references and kept where connected to what the test keeps
+    of ``up``: the same rule at every resolution."""
+    H, W = image_rgb.shape[:2]
+    R = up.shape[0]
+    w, h = stages["size"]
+    flat = np.flatnonzero(band)
+    if not flat.size:
+        return up
+    rows, cols = np.divmod(flat, W)
+    source = image_rgb
+    if stages["night"]:
+        size = 2 * int(round(1.5 * cfg.blur_sigma * W / w)) + 1
+        # the box filter of the rows looked at and enough below them is that of the whole image
+        source = cv2.blur(image_rgb[: R + size] if R + size < H else image_rgb, (size, size))
+    lab = measure.to_lab(np.take(source[:R].reshape(R * W, 3), flat, axis=0)[:, None, :])[:, 0, :]
+    # pixel centres in working-pixel coordinates, where the references live
+    r = ((rows + 0.5) * (h / H) - 0.5).astype(np.float32)
+    c = ((cols + 0.5) * (w / W) - 0.5).astype(np.float32)
+    refs = [measure.bilinear(ref, r, c) for ref in (stages["sky_ref"], stages["other_ref"])]
+    d_sky, d_other = measure.norm3(lab - refs[0]), measure.norm3(lab - refs[1])
+    tolerance = _tolerance(H, W, has_horizon, cfg)[rows, 0]
+    test = (d_sky < tolerance) & (d_sky <= cfg.reference_ratio * d_other)
+    core = up.copy()  # the mask where the band's test agrees: what a band pixel must reach
+    core.reshape(R * W)[flat] &= test
+    up = up.copy()
+    up.reshape(R * W)[flat] = test
+    n, lbl = cv2.connectedComponents(up.view(np.uint8), connectivity=8)
+    return _keep_labels(lbl, n, core)
+
+
+def _band(mask: np.ndarray, radius: int) -> np.ndarray:
+    """(h, w) uint8: 1 within ``radius`` pixels of the mask's boundary."""
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1,) * 2)
+    m8 = mask.astype(np.uint8)
+    return cv2.dilate(m8, k) - cv2.erode(m8, k)
+
+
+def _rows_reached(mask: np.ndarray, band: Optional[np.ndarray], H: int) -> int:
+    """Rows of an (H, .) image that the (h, .) mask or its band fill when resized by INTER_NEAREST (which
+    takes row y from row floor(y h / H)); 0 when both are empty."""
+    reach = mask.any(axis=1) if band is None else mask.any(axis=1) | (band > 0).any(axis=1)
+    rows = np.flatnonzero(reach)
+    if not len(rows):
+        return 0
+    return min(H, -(-(int(rows[-1]) + 1) * H // mask.shape[0]) + 1)
+
+
+def _to_level(mask: np.ndarray, band: Optional[np.ndarray], image_rgb: np.ndarray, stages: dict,
+              has_horizon: bool, cfg: SkyMaskConfig) -> np.ndarray:
+    """The mask resized to ``image_rgb``'s size (nearest), its ``band`` (at the mask's size) re-decided."""
+    H, W = image_rgb.shape[:2]
+    out = np.zeros((H, W), bool)
+    R = _rows_reached(mask, band, H)
+    if R == 0:
+        return out
+    up = (cv2.resize(mask.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0)[:R]
+    if band is not None:
+        up = _redecide(up, cv2.resize(band, (W, H), interpolation=cv2.INTER_NEAREST)[:R], image_rgb, stages,
+                       has_horizon, cfg)
+    out[:R] = up
+    return out
 
 
 def _upsample(stages: dict, image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray],
@@ -346,56 +416,35 @@ def _upsample(stages: dict, image_rgb: np.ndarray, horizon_rows: Optional[np.nda
     """The working mask at full resolution, its boundary band re-decided pixel by pixel by the local
     references (at night on a box-filtered copy: one noisy pixel says little). Only the band's pixels
     are converted to Lab, so the cost grows with the length of the boundary, not with the image; only
-    the rows down to the lowest the mask or its band reaches are looked at (below them nothing is sky)."""
+    the rows down to the lowest the mask or its band reaches are looked at (below them nothing is sky).
+
+    Far above the working resolution (at least twice ``refine_steps`` times it, a factor f of whole
+    ``refine_steps`` working widths) the band is re-decided at 1/f of the full resolution first, and
+    then at full resolution only within ``refine_fine_band`` pixels of that level's boundary, as a
+    pyramid does: the wide band's pixels are many more at full resolution than a boundary can move there."""
     H, W = image_rgb.shape[:2]
     sky = stages["sky"]
     w, h = stages["size"]
-    out = np.zeros((H, W), bool)
-    band = None
-    if cfg.refine_band > 0 and (w, h) != (W, H):
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.refine_band + 1,) * 2)
-        s8 = sky.astype(np.uint8)
-        band = cv2.dilate(s8, k) - cv2.erode(s8, k)
-        reach = np.flatnonzero((band > 0).any(axis=1) | sky.any(axis=1))
+    has_horizon = horizon_rows is not None
+    if cfg.refine_band <= 0 or (w, h) == (W, H):
+        up = _to_level(sky, None, image_rgb, stages, has_horizon, cfg)
+    elif cfg.refine_steps > 1 and W >= 2 * cfg.refine_steps * w:
+        f = W // (cfg.refine_steps * w)  # a whole factor: the area filter then averages f x f blocks, fast
+        Wm, Hm = -(-W // f), -(-H // f)
+        mid_image = cv2.resize(image_rgb, (Wm, Hm), interpolation=cv2.INTER_AREA)
+        mid = _to_level(sky, _band(sky, cfg.refine_band), mid_image, stages, has_horizon, cfg)
+        up = _to_level(mid, _band(mid, cfg.refine_fine_band), image_rgb, stages, has_horizon, cfg)
     else:
-        reach = np.flatnonzero(sky.any(axis=1))
-    if not len(reach):
-        return out
-    # INTER_NEAREST takes full-resolution row y from working row floor(y h / H): the rows it fills
-    R = min(H, -(-(int(reach[-1]) + 1) * H // h) + 1)
-    up = (cv2.resize(sky.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0)[:R]
-    if band is not None:
-        band = cv2.resize(band, (W, H), interpolation=cv2.INTER_NEAREST)[:R]
-        flat = np.flatnonzero(band)
-        if flat.size:
-            rows, cols = np.divmod(flat, W)
-            source = image_rgb
-            if stages["night"]:
-                size = 2 * int(round(1.5 * cfg.blur_sigma * W / w)) + 1
-                # the box filter of the rows looked at and enough below them is that of the whole image
-                source = cv2.blur(image_rgb[: min(H, R + size)] if R + size < H else image_rgb, (size, size))
-            lab = measure.to_lab(np.take(source[:R].reshape(R * W, 3), flat, axis=0)[:, None, :])[:, 0, :]
-            # full-resolution pixel centres in working-pixel coordinates, where the references live
-            r = ((rows + 0.5) * (h / H) - 0.5).astype(np.float32)
-            c = ((cols + 0.5) * (w / W) - 0.5).astype(np.float32)
-            refs = [measure.bilinear(ref, r, c) for ref in (stages["sky_ref"], stages["other_ref"])]
-            d_sky, d_other = measure.norm3(lab - refs[0]), measure.norm3(lab - refs[1])
-            tolerance = _tolerance(H, W, horizon_rows is not None, cfg)[rows, 0]
-            test = (d_sky < tolerance) & (d_sky <= cfg.reference_ratio * d_other)
-            core = up.copy()  # the working mask where the band's test agrees: what a band pixel must reach
-            core.reshape(R * W)[flat] &= test
-            up.reshape(R * W)[flat] = test
-            n, lbl = cv2.connectedComponents(up.view(np.uint8), connectivity=8)
-            up = _keep_labels(lbl, n, np.unique(lbl[core]))
+        up = _to_level(sky, _band(sky, cfg.refine_band), image_rgb, stages, has_horizon, cfg)
+    R = _rows_reached(up, None, H)
     if horizon_rows is not None:
-        up &= np.arange(R)[:, None] <= np.asarray(horizon_rows, np.float64)[None, :]
+        up[:R] &= np.arange(R)[:, None] <= np.asarray(horizon_rows, np.float64)[None, :]
     if lidar_pixels is not None:
         p = np.asarray(lidar_pixels, dtype=np.float64)
         u, v = np.floor(p[:, 0]).astype(np.int64), np.floor(p[:, 1]).astype(np.int64)
         ok = (u >= 0) & (u < W) & (v >= 0) & (v < R)
         up[v[ok], u[ok]] = False
-    out[:R] = up
-    return out
+    return up
 
 
 def sky_mask(image_rgb: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig(), *,
