@@ -107,6 +107,20 @@ def test_skyline_photo_mask_matches_the_silhouette(seed):
     assert (mask & ~truth).sum() <= 0.002 * truth.sum()  # errs towards "not sky"
 
 
+def test_large_image_refined_in_two_steps_as_in_one():
+    """A 1280x720 skyline (8 working widths): the band re-decided at half size and then near that
+    level's boundary at full size gives the mask that re-deciding the whole band at full size gives
+    (to a few pixels along the boundary), and both match the silhouette."""
+    small, truth_small = _skyline(np.random.default_rng(4))
+    img = cv2.resize(small, (1280, 720), interpolation=cv2.INTER_CUBIC)
+    truth = cv2.resize(truth_small.astype(np.uint8), (1280, 720), interpolation=cv2.INTER_NEAREST) > 0
+    two = sky_mask(img)  # refine_steps=4: 1280 >= 2 * 4 * 160
+    one = sky_mask(img, SkyMaskConfig(refine_steps=1))
+    assert _iou(one, truth) >= 0.94 and _iou(two, truth) >= 0.94
+    assert (one != two).sum() <= 0.002 * truth.size
+    assert (two & ~truth).sum() <= 0.003 * truth.sum()
+
+
 def test_channel_reversed_view_is_accepted():
     img, _ = _skyline(np.random.default_rng(4))
     bgr = np.ascontiguousarray(img[..., ::-1])
