@@ -199,9 +199,8 @@ def _frame(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lidar_pixe
     raw = measure.to_lab(small)
     # the sensor's noise, measured at full resolution (at the working one texture swamps it), as it is
     # left after area averaging by W / w
-    gray = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(100.0 / 255.0)
     step = max(2, int(np.sqrt(H * W / 40000.0)))  # about 10,000 responses whatever the size
-    noise = min(measure.noise_sigma(gray, step) * (w / W), cfg.texture_noise_cap)
+    noise = min(measure.image_noise_sigma(image_rgb, step) * (w / W), cfg.texture_noise_cap)
     texture = measure.texture(raw[..., 0])
     textured = texture >= cfg.texture_threshold + cfg.texture_noise_gain * noise
     if horizon_rows is not None:  # the horizon at each working column, in working rows
@@ -411,6 +410,15 @@ def _to_level(mask: np.ndarray, band: Optional[np.ndarray], image_rgb: np.ndarra
     return out
 
 
+def _refine_factor(W: int, w: int, cfg: SkyMaskConfig) -> int:
+    """The whole factor f of an image W wide whose band is re-decided at 1/f of its size first (1: none):
+    at least twice ``refine_steps`` working widths wide, the number of those it holds (a whole factor,
+    so that the area filter averages f x f blocks, which is fast)."""
+    if cfg.refine_band <= 0 or cfg.refine_steps <= 1 or W < 2 * cfg.refine_steps * w:
+        return 1
+    return W // (cfg.refine_steps * w)
+
+
 def _upsample(stages: dict, image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray],
               lidar_pixels: Optional[np.ndarray], cfg: SkyMaskConfig) -> np.ndarray:
     """The working mask at full resolution, its boundary band re-decided pixel by pixel by the local
@@ -428,10 +436,9 @@ def _upsample(stages: dict, image_rgb: np.ndarray, horizon_rows: Optional[np.nda
     has_horizon = horizon_rows is not None
     if cfg.refine_band <= 0 or (w, h) == (W, H):
         up = _to_level(sky, None, image_rgb, stages, has_horizon, cfg)
-    elif cfg.refine_steps > 1 and W >= 2 * cfg.refine_steps * w:
-        f = W // (cfg.refine_steps * w)  # a whole factor: the area filter then averages f x f blocks, fast
-        Wm, Hm = -(-W // f), -(-H // f)
-        mid_image = cv2.resize(image_rgb, (Wm, Hm), interpolation=cv2.INTER_AREA)
+    elif _refine_factor(W, w, cfg) > 1:
+        f = _refine_factor(W, w, cfg)
+        mid_image = cv2.resize(image_rgb, (-(-W // f), -(-H // f)), interpolation=cv2.INTER_AREA)
         mid = _to_level(sky, _band(sky, cfg.refine_band), mid_image, stages, has_horizon, cfg)
         up = _to_level(mid, _band(mid, cfg.refine_fine_band), image_rgb, stages, has_horizon, cfg)
     else:

@@ -47,6 +47,22 @@ def noise_sigma(L: np.ndarray, step: int = 2) -> float:
     return float(np.median(np.abs(response))) / (6.0 * 0.6745)
 
 
+def image_noise_sigma(image_rgb: np.ndarray, step: int = 2) -> float:
+    """``noise_sigma`` of the (H, W, 3) uint8 image's grey L (0..100), which is what it gives on the
+    whole grey image: the grey value is per pixel, so only the pixels the mask reads (three rows and
+    three columns around every ``step``-th) are converted."""
+    H, W = image_rgb.shape[:2]
+    if H < 3 or W < 3:
+        return 0.0
+    def around(n):  # the centres 1, 1 + step, ... < n - 1 and their neighbours, in order
+        c = np.arange(1, n - 1, step)
+        return (c[:, None] + np.arange(-1, 2)[None, :]).ravel()
+    rows, cols = around(H), around(W)
+    part = np.ascontiguousarray(image_rgb[rows][:, cols])
+    gray = cv2.cvtColor(part, cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(100.0 / 255.0)
+    return noise_sigma(gray, 3)
+
+
 def gradient(lab: np.ndarray) -> np.ndarray:
     """(h, w) colour gradient magnitude, Lab units per pixel."""
     gx = cv2.Sobel(lab, cv2.CV_32F, 1, 0, ksize=3)

@@ -335,3 +335,21 @@ def test_evidence_of_the_wrong_shape_is_a_one_line_error_naming_it(kw, what):
         sky_mask(img, source="cam/y.jpg", **kw)
     msg = str(err.value)
     assert "\n" not in msg and msg.startswith(f"cam/y.jpg: {what}")
+
+
+@pytest.mark.parametrize("shape, step", [((896, 1600, 3), 5), ((376, 1241, 3), 3), ((144, 256, 3), 2), ((9, 10, 3), 2),
+                                         ((3, 3, 3), 2)])
+def test_image_noise_from_the_pixels_it_reads_is_the_whole_grey_images(shape, step):
+    """The noise from the rows and columns around every step-th pixel only is, to the bit, the noise of
+    the whole grey image; and it measures a known noise: a flat grey with Gaussian noise of sigma s
+    reads as s (in L units, 100 / 255 per grey level) to within 10%."""
+    from pipelines import sky_measures as measure
+
+    rng = np.random.default_rng(shape[0])
+    img = np.clip(128 + rng.normal(0, 4.0, shape), 0, 255).astype(np.uint8)
+    grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(100.0 / 255.0)
+    assert measure.image_noise_sigma(img, step) == measure.noise_sigma(grey, step)
+    if shape[0] >= 144:
+        # the three channels' independent noise averages in the grey value (weights 0.299, 0.587, 0.114)
+        expected = 4.0 * np.sqrt(0.299 ** 2 + 0.587 ** 2 + 0.114 ** 2) * 100.0 / 255.0
+        assert abs(measure.image_noise_sigma(img, step) - expected) <= 0.1 * expected
