@@ -48,19 +48,28 @@ def noise_sigma(L: np.ndarray, step: int = 2) -> float:
 
 
 def image_noise_sigma(image_rgb: np.ndarray, step: int = 2) -> float:
-    """``noise_sigma`` of the (H, W, 3) uint8 image's grey L (0..100), which is what it gives on the
-    whole grey image: the grey value is per pixel, so only the pixels the mask reads (three rows and
-    three columns around every ``step``-th) are converted."""
+    """``noise_sigma`` of the (H, W, 3) uint8 image's grey L (0..100), to the bit what it gives on the
+    whole grey image: the grey value is per pixel, so where ``step`` >= 4 only the rows the mask reads
+    (three around every ``step``-th) are converted, each set of rows a strided slice of the image."""
     H, W = image_rgb.shape[:2]
     if H < 3 or W < 3:
         return 0.0
-    def around(n):  # the centres 1, 1 + step, ... < n - 1 and their neighbours, in order
-        c = np.arange(1, n - 1, step)
-        return (c[:, None] + np.arange(-1, 2)[None, :]).ravel()
-    rows, cols = around(H), around(W)
-    part = np.ascontiguousarray(image_rgb[rows][:, cols])
-    gray = cv2.cvtColor(part, cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(100.0 / 255.0)
-    return noise_sigma(gray, 3)
+
+    def grey(rgb):
+        return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(100.0 / 255.0)
+
+    if step < 4:
+        return noise_sigma(grey(image_rgb), step)
+    n = len(range(1, H - 1, step))  # centre rows 1, 1 + step, ...; the rows above and below them
+    above, centre, below = (grey(image_rgb[k::step][:n]) for k in (0, 1, 2))
+    m = len(range(1, W - 1, step))
+
+    def at(rows, dx):
+        return rows[:, 1 + dx: 1 + dx + step * (m - 1) + 1: step]
+
+    response = (4 * at(centre, 0) - 2 * (at(above, 0) + at(below, 0) + at(centre, -1) + at(centre, 1))
+                + (at(above, -1) + at(above, 1) + at(below, -1) + at(below, 1)))
+    return float(np.median(np.abs(response))) / (6.0 * 0.6745)
 
 
 def gradient(lab: np.ndarray) -> np.ndarray:
