@@ -79,8 +79,8 @@ KEPT = 0  # reason code of a kept point; reason i + 1 is REASONS[i]
 OUTLIER_SEARCHES = ("spherical", "open3d")
 
 # Speed knobs of the "spherical" search; the decisions do not depend on them (tests vary them).
-_ROW_STEP = 0.02  # rows: ln(d) and elevation steps (r(d) / d = 0.018 by default: a row is about r wide)
-_WINDOW = 3  # sort-order neighbours each point is compared with before the full search
+_ROW_STEP = 0.035  # rows: ln(d) and elevation steps (r(d) / d = 0.035 by default: a row is about r wide)
+_WINDOW = 6  # sort-order neighbours each point is compared with before the full search (k is up to 4)
 _NEAR = 0.5  # metres: points nearer the keyframe sensor share the first range row
 _AZIMUTH_BITS = 20  # azimuth quantisation inside a row (2 pi / 2^20 rad: 0.4 mm at 70 m)
 _PAD = 1e-5  # slack (relative, and radians) on the search bounds: float32 angles err by ~1e-7
