@@ -23,6 +23,9 @@ from ..io import write_bytes_atomic, write_text_atomic
 from .schema import CACHE_FORMAT_VERSION, SCHEMA
 
 COMPRESSION = "zstd"
+# JPEG and PNG bytes are entropy-coded already: zstd saves a few percent on them (their headers) and
+# spends several ms per MB (a paper keyframe's images are 2.4 MB), so those columns are stored as they are.
+UNCOMPRESSED_COLUMNS = ("images", "sky_masks")
 # Dictionary encoding pays only for short repeated strings; on the binary blobs (points, images) it only
 # hashes megabytes per row before falling back to plain encoding.
 DICTIONARY_COLUMNS = ("sample_token", "scene_token", "scene_name", "split", "labelset", "camera_names", "target_scene")
@@ -74,14 +77,16 @@ def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
 
 
 def write_shard(cache_dir: Path, index: int, rows: Sequence[Dict[str, object]], skipped: Sequence[Skipped], row_group_size: int) -> ShardRecord:
-    """Write rows (dicts keyed by schema column) as one zstd Parquet shard plus its sidecar, atomically."""
+    """Write rows (dicts keyed by schema column) as one zstd Parquet shard (the JPEG and PNG columns
+    stored as they are) plus its sidecar, atomically."""
     cache_dir = Path(cache_dir)
     name = shard_name(index)
     table = pa.Table.from_pylist(list(rows), schema=SCHEMA)
     final = cache_dir / f"{name}.parquet"
     # Encoded in memory and hashed there (the rows are in memory already): one pass to disk, no read-back.
     sink = pa.BufferOutputStream()
-    pq.write_table(table, sink, compression=COMPRESSION, row_group_size=max(1, row_group_size), write_statistics=False,
+    compression = {f.name: "none" if f.name in UNCOMPRESSED_COLUMNS else COMPRESSION for f in SCHEMA}
+    pq.write_table(table, sink, compression=compression, row_group_size=max(1, row_group_size), write_statistics=False,
                    use_dictionary=list(DICTIONARY_COLUMNS))
     data = sink.getvalue()
     write_bytes_atomic(final, data)

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -21,6 +22,11 @@ from tacocc.grid import nuscenes_occ_grid
 from tacocc.occupancy import label_path, load_occupancy
 
 GRID = nuscenes_occ_grid()
+
+
+
+def zstd_compress(data: bytes) -> bytes:
+    return pa.compress(data, codec="zstd", asbytes=True)
 
 
 def prep_args(synth_dir: Path, out: Path, *extra: str):
@@ -56,9 +62,19 @@ def test_manifest_counts_and_records_the_build(cache):
 
 
 def test_shards_are_zstd_with_small_row_groups(cache):
+    """zstd on every column but the JPEG and PNG bytes, which are entropy-coded already: zstd would
+    make them under 5% smaller (the small fixture's repeated JPEG headers; measured 3.9%)."""
     pf = pq.ParquetFile(cache / "shard-00000.parquet")
     assert pf.metadata.num_rows == 4 and pf.metadata.num_row_groups == 2
-    assert pf.metadata.row_group(0).column(0).compression == "ZSTD"
+    codecs = {pf.metadata.schema.column(i).path.split(".")[0]: pf.metadata.row_group(0).column(i).compression
+              for i in range(pf.metadata.num_columns)}
+    assert codecs["sample_token"] == codecs["points"] == codecs["labels"] == "ZSTD"
+    assert codecs["images"] == codecs["sky_masks"] == "UNCOMPRESSED"
+    images = [i for i in range(pf.metadata.num_columns) if pf.metadata.schema.column(i).path.startswith("images.")][0]
+    column = pf.metadata.row_group(0).column(images)
+    raw = b"".join(b for row in pf.read_row_group(0, columns=["images"]).column("images").to_pylist() for b in row)
+    assert len(zstd_compress(raw)) > 0.95 * len(raw)  # what zstd would have saved
+    assert column.total_compressed_size >= len(raw)
 
 
 def test_dataset_rows_match_the_sources(cache, synth_dir, nusc):
