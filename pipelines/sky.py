@@ -38,8 +38,10 @@ resolution (``sky_measures`` measures, ``sky_regions`` decides the regions):
    Holes the sky surrounds that are not textured (a cloud's core, the sun's glare) become sky.
 5. **Full resolution**: the mask is resized; in a band ``refine_band`` working pixels wide around its
    boundary each pixel is re-decided by the same two references and kept when connected to the mask,
-   so a canopy's edge and the sky between twigs land on the pixel. The horizon and every lidar hit are
-   applied at full resolution too.
+   so a canopy's edge and the sky between twigs land on the pixel. An image at least 2 x
+   ``refine_steps`` working widths wide (1600 px: the paper preset) is refined as a pyramid: the band
+   at a whole fraction of the size first, then at full size within ``refine_fine_band`` pixels of
+   that level's boundary. The horizon and every lidar hit are applied at full resolution too.
 
 The mask excludes sky from a loss, so a wall called sky costs supervision while a missed sky pixel
 costs little: the thresholds err towards "not sky", and an image with no qualifying region gets an

@@ -84,25 +84,31 @@ def seeds(lab: np.ndarray, candidate: np.ndarray, strict: np.ndarray, edge: np.n
             continue
         if stats[t, cv2.CC_STAT_TOP] + stats[t, cv2.CC_STAT_HEIGHT] > full_h * (1.0 - cfg.bottom_frac):
             continue  # smooth from the top border into the bottom band: a wall in front of the camera
-        region = lbl == t
-        flat = region & candidate
-        crack = 1.0 - (flat.sum() + (region & hit).sum()) / area  # a lidar hit is no crack of a texture
-        detail = float(np.median(texture[flat]))
+        # the region's own box: the tests read its pixels only (in the same order as the whole image's)
+        y0, x0 = stats[t, cv2.CC_STAT_TOP], stats[t, cv2.CC_STAT_LEFT]
+        box = (slice(y0, y0 + stats[t, cv2.CC_STAT_HEIGHT]), slice(x0, x0 + stats[t, cv2.CC_STAT_WIDTH]))
+        region_box = lbl[box] == t
+        flat_box = region_box & candidate[box]
+        crack = 1.0 - (flat_box.sum() + (region_box & hit[box]).sum()) / area  # a lidar hit is no crack of a texture
+        detail = float(np.median(texture[box][flat_box]))
         limit = cfg.seed_texture + cfg.texture_noise_gain * noise
         # a main seed must be smooth throughout; a part that joins it (a pocket of sky between trees,
         # crossed by twigs) may be less so, for it must also have the main one's colour
         # it touches the top border, or, where the lidar says what is a surface, it is blue (the sky
         # seen below a canopy that fills the top of the frame)
-        high = t in top or (hit.any() and not night and float(np.median(lab[..., 2][flat])) < cfg.blue_b)
+        high = t in top or (hit.any() and not night and float(np.median(lab[box][..., 2][flat_box])) < cfg.blue_b)
         main_ok = high and crack <= cfg.max_crack_frac and detail < limit
         if not main_ok and (crack > cfg.max_part_crack_frac or detail >= cfg.part_texture_scale * limit):
             continue
-        mean_l = float(L[flat].mean())
-        gap = mean_l - measure.median_without(hist, L[region])  # against the rest of the whole image
+        mean_l = float(L[box][flat_box].mean())
+        gap = mean_l - measure.median_without(hist, L[box][region_box])  # against the rest of the whole image
         if night or gap >= cfg.brightness_margin:  # by day the sky is brighter than the rest
-            passed.append(region & strict if main_ok and (region & strict).any() else flat)
+            strict_box = region_box & strict[box]
+            part = np.zeros((h, w), bool)
+            part[box] = strict_box if main_ok and strict_box.any() else flat_box
+            passed.append(part)
             at_top.append(main_ok)
-            sizes.append(int(flat.sum()))
+            sizes.append(int(flat_box.sum()))
     if not any(at_top):
         return seed
     # One sky: the main seed touches the top border and is the largest and smoothest such region (a blue
