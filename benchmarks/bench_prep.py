@@ -121,10 +121,16 @@ def child(args) -> None:
     from pipelines.malloc import reuse_freed_memory
     from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
     from pipelines.prep import process_sample, run_prep
-    from pipelines.prep_config import PRESETS
+    try:
+        from pipelines.prep_config import for_preset
+    except ImportError:  # a baseline checkout from before tacocc.presets
+        from pipelines.prep_config import PRESETS
+
+        def for_preset(name):
+            return PRESETS[name]()
 
     reuse_freed_memory()
-    cfg = replace(PRESETS[args.preset](), samples_per_shard=4)
+    cfg = replace(for_preset(args.preset), samples_per_shard=4)
     dataroot = args.data / "nuscenes"
     nusc = open_nuscenes(dataroot, "v1.0-trainval")
     tasks = build_tasks(nusc, read_splits(dataroot, "v1.0-trainval"), None, args.data / "occupancy", cfg.lidar.nsweeps)

@@ -7,6 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from .argtypes import DefaultsHelpFormatter, image_size
+from .prep_config import for_preset, presets_for
 
 
 def add_parsers(sub) -> None:
@@ -29,8 +30,9 @@ def add_parsers(sub) -> None:
                                                        "(its annotations.json gives the splits when splits.json is absent)")
     p.add_argument("--out", type=Path, required=True, help="cache directory")
     p.add_argument("--splits", nargs="+", default=None, help="split names from <dataroot>/<version>/splits.json (default: all)")
-    p.add_argument("--preset", choices=("tiny", "paper"), default="tiny", help="image size and shard sizes")
-    p.add_argument("--image-size", type=image_size, default=None, metavar="WxH", help="override the preset's input size")
+    p.add_argument("--preset", choices=presets_for(("nuscenes", "occ3d")), default="tiny",
+                   help="the model preset the cache is for: its image size and shard size (tacocc.presets)")
+    p.add_argument("--image-size", type=image_size, default=None, metavar="WxH", help="override the preset's image size")
     p.add_argument("--samples-per-shard", type=int, default=None, help="override the preset's shard size")
     _add_job_options(p)
     p.set_defaults(run=run_nuscenes)
@@ -51,9 +53,10 @@ def add_parsers(sub) -> None:
     k.add_argument("--splits", nargs="+", default=None, help="only these splits (default: all)")
     k.add_argument("--split-file", type=Path, default=None,
                    help="JSON {split: [sequences]} (default: the SSC benchmark's: train 00-07 09 10, val 08, test 11-21)")
-    k.add_argument("--preset", choices=("kitti", "kitti-paper"), default="kitti", help="image size and shard sizes")
+    k.add_argument("--preset", choices=presets_for(("semantickitti",)), default="kitti",
+                   help="the model preset the cache is for: its image size and shard size (tacocc.presets)")
     k.add_argument("--sweeps", type=int, default=1, help="scans aggregated per frame (1: the SSC benchmark's single scan)")
-    k.add_argument("--image-size", type=image_size, default=None, metavar="WxH", help="override the preset's input size")
+    k.add_argument("--image-size", type=image_size, default=None, metavar="WxH", help="override the preset's image size")
     k.add_argument("--samples-per-shard", type=int, default=None, help="override the preset's shard size")
     _add_job_options(k)
     k.set_defaults(run=run_semantickitti)
@@ -71,14 +74,14 @@ def _add_job_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _config(args: argparse.Namespace, parser: argparse.ArgumentParser, presets: dict, **lidar):
+def _config(args: argparse.Namespace, parser: argparse.ArgumentParser, **lidar):
     """The preset with the command line's overrides; bad values are argument errors."""
     for name in ("workers", "num_shards"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
     if not 0 <= args.shard_index < args.num_shards:
         parser.error(f"--shard-index must be in 0..{args.num_shards - 1}")
-    cfg = presets[args.preset]()
+    cfg = for_preset(args.preset)
     try:
         if args.image_size:
             cfg = replace(cfg, image_width=args.image_size[0], image_height=args.image_size[1])
@@ -119,12 +122,11 @@ def _report(command: str, args: argparse.Namespace, run) -> int:
 
 def run_semantickitti(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from .prep import run_prep
-    from .prep_config import KITTI_PRESETS
     from .semantickitti_reader import build_kitti_tasks, read_split_file
 
     if args.sweeps < 1:
         parser.error("--sweeps must be >= 1")
-    cfg = _config(args, parser, KITTI_PRESETS, nsweeps=args.sweeps)
+    cfg = _config(args, parser, nsweeps=args.sweeps)
     if not (args.root / "sequences").is_dir():
         parser.error(f"--root {args.root}: no sequences/ folder in it")
 
@@ -142,18 +144,19 @@ def run_semantickitti(args: argparse.Namespace, parser: argparse.ArgumentParser)
 def run_nuscenes(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from .nuscenes_reader import build_tasks, open_nuscenes, read_splits
     from .prep import run_prep
-    from .prep_config import PRESETS
 
-    cfg = _config(args, parser, PRESETS)
+    cfg = _config(args, parser)
     if not args.dataroot.is_dir():
         parser.error(f"--dataroot {args.dataroot}: not a directory")
     labels_root = args.occ3d_root if args.occ3d_root is not None else args.occ_root
     if not labels_root.is_dir():
         parser.error(f"--{'occ3d' if args.occ3d_root is not None else 'occ'}-root {labels_root}: not a directory")
-    if args.occ3d_root is not None:
+    if cfg.labelset == "occ3d" and args.occ3d_root is None:
+        parser.error(f"--preset {args.preset} is for Occ3D-nuScenes labels: give --occ3d-root")
+    if args.occ3d_root is not None and cfg.labelset != "occ3d":
         from .prep_config import occ3d
 
-        cfg = occ3d(cfg)
+        cfg = occ3d(cfg)  # a nuScenes preset's images and shards with Occ3D's labels and frame
 
     def run():
         occ3d_root = None

@@ -1,12 +1,18 @@
-"""`PrepConfig`: what decides the bytes of a cache, and its presets (a preset is a function)."""
+"""`PrepConfig`: what decides the bytes of a cache, built from a named preset (`tacocc.presets`).
+
+The preset says the image size (the model's input, height x width) and the shard size; the label set
+it predicts decides the label grid and the lidar setting (nuScenes' 10 sweeps, or one HDL-64E scan for
+SemanticKITTI). The cache's manifest records the config, preset name included.
+"""
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
-from typing import Tuple
+from typing import Callable, Dict, Optional, Tuple
 
 from tacocc.grid import nuscenes_occ_grid, occ3d_grid, semantickitti_grid
 from tacocc.labelsets import LABELSETS
+from tacocc.presets import PRESETS, preset_by_name
 
 from .cameras import CROP_MODES
 from .lidar import KITTI_EGO_BOX_MAX, KITTI_EGO_BOX_MIN, LidarConfig
@@ -27,6 +33,7 @@ class PrepConfig:
     label_voxel: Tuple[float, ...] = nuscenes_occ_grid().voxel_size
     lidar: LidarConfig = field(default_factory=LidarConfig)
     sky: SkyMaskConfig = field(default_factory=SkyMaskConfig)
+    preset: Optional[str] = None  # the `tacocc.presets` name it was made from (None: built by hand)
 
     def __post_init__(self) -> None:
         if self.labelset not in LABELSETS:
@@ -37,6 +44,8 @@ class PrepConfig:
             raise ValueError(f"--image-size must be between 16x16 and 8192x8192, got {self.image_width}x{self.image_height}")
         if self.samples_per_shard < 1 or self.row_group_size < 1:
             raise ValueError("samples_per_shard and row_group_size must be >= 1")
+        if self.preset is not None and self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
         if not 1 <= self.jpeg_quality <= 100:
             raise ValueError(f"jpeg_quality must be 1..100, got {self.jpeg_quality}")
 
@@ -44,30 +53,18 @@ class PrepConfig:
         return asdict(self)
 
 
-def tiny() -> PrepConfig:
-    """For CPU training: 256x144 images (the `tiny` model preset)."""
+def _nuscenes() -> PrepConfig:
+    """nuScenes with SurroundOcc labels: 10 lidar sweeps, the 200 x 200 x 16 grid at 0.5 m."""
     return PrepConfig()
 
 
-def paper() -> PrepConfig:
-    """The paper's input: 1600x896 images (900-row nuScenes images scaled 1:1 and 4 top rows cropped)."""
-    return replace(PrepConfig(), image_width=1600, image_height=896, samples_per_shard=64, row_group_size=2)
-
-
-def kitti() -> PrepConfig:
-    """SemanticKITTI for CPU training (the `kitti` model preset): image_2 (about 1241 x 376) scaled to
-    384 x 116 and cropped to 384 x 112 from the top; one velodyne scan (the SSC benchmark's input); the
-    256 x 256 x 32 label grid."""
+def _semantickitti() -> PrepConfig:
+    """SemanticKITTI: image_2 (about 1241 x 376) scaled to the preset's width and cropped from the top;
+    one velodyne scan (the SSC benchmark's input); the 256 x 256 x 32 label grid."""
     grid = semantickitti_grid()
     lidar = LidarConfig(nsweeps=1, sensor=hdl64e(), point_columns=4, intensity_scale=255.0, pc_range=grid.pc_range,
                         ego_box_min=KITTI_EGO_BOX_MIN, ego_box_max=KITTI_EGO_BOX_MAX, ground_z=KITTI_EGO_BOX_MIN[2])
-    return PrepConfig(labelset="semantickitti", image_width=384, image_height=112, label_range=grid.pc_range,
-                      label_voxel=grid.voxel_size, lidar=lidar)
-
-
-def kitti_paper() -> PrepConfig:
-    """SemanticKITTI at full resolution: 1216 x 352 (every KITTI image size scales to at least 367 rows)."""
-    return replace(kitti(), image_width=1216, image_height=352, samples_per_shard=64)
+    return PrepConfig(labelset="semantickitti", label_range=grid.pc_range, label_voxel=grid.voxel_size, lidar=lidar)
 
 
 # Where prep keeps points, in the keyframe's lidar frame, before moving them to the ego frame of Occ3D's
@@ -85,5 +82,27 @@ def occ3d(base: PrepConfig) -> PrepConfig:
                    lidar=replace(base.lidar, pc_range=OCC3D_LIDAR_RANGE))
 
 
-PRESETS = {"tiny": tiny, "paper": paper}
-KITTI_PRESETS = {"kitti": kitti, "kitti-paper": kitti_paper}
+def _occ3d() -> PrepConfig:
+    return occ3d(_nuscenes())
+
+
+_BY_LABELSET: Dict[str, Callable[[], PrepConfig]] = {"nuscenes": _nuscenes, "semantickitti": _semantickitti, "occ3d": _occ3d}
+
+
+def for_preset(name: str) -> PrepConfig:
+    """The prep config of a `tacocc.presets` preset: its label set's setting at its image size and shard size.
+    (nuScenes images, 1600 x 900, scaled 1:1 and 4 top rows cropped give `paper`'s 896 x 1600.)"""
+    preset = preset_by_name(name)
+    h, w = preset.image_hw
+    return replace(_BY_LABELSET[preset.labelset](), preset=preset.name, image_width=w, image_height=h,
+                   samples_per_shard=preset.samples_per_shard)
+
+
+def presets_for(labelsets) -> Tuple[str, ...]:
+    """The preset names whose label set is one of ``labelsets`` (a prep subcommand's choices)."""
+    return tuple(n for n, p in PRESETS.items() if p.labelset in labelsets)
+
+
+def tiny() -> PrepConfig:
+    """The `tiny` preset's prep config (256 x 144 images for CPU training)."""
+    return for_preset("tiny")

@@ -1,5 +1,6 @@
 """`TACOccConfig` and its presets. A preset is a function returning a config; an ablation is a function
-from a config to a config. Names map to those functions in two plain dicts, nothing more.
+from a config to a config. Preset names map to these functions in `tacocc.presets.PRESETS` (beside each
+preset's image size and training defaults), ablation names to theirs in `ABLATIONS`.
 
 - ``tiny``: fits a CPU (2 cores): 144 x 256 images, ResNet-18, a 100 x 100 x 8 volume (1 m x 1 m x 1 m),
   32 channels per modality, k in 1..4, cascade 2 to the 200 x 200 x 16 label grid.
@@ -24,6 +25,8 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Callable, Dict, Optional, Tuple
 
 from ..labelsets import NUSCENES, OCC3D, SEMANTICKITTI, LabelSet, labelset_by_name
+from ..overrides import from_dict
+from ..presets import PRESETS
 from .fuser import FuserConfig
 from .head import HeadConfig
 from .image_branch import ImageBranchConfig, paper_image_branch, tiny_image_branch
@@ -32,6 +35,7 @@ from .rendering import RenderingConfig, paper_rendering, tiny_rendering
 
 
 VISIBILITY_MASKS = ("none", "camera", "lidar")
+RENDERING_PRESETS: Dict[str, Callable[[], RenderingConfig]] = {"tiny": tiny_rendering, "paper": paper_rendering}
 
 
 @dataclass(frozen=True)
@@ -64,8 +68,13 @@ class TACOccConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     rendering: Optional[RenderingConfig] = None  # the volume rendering module (training only); None: off
     labelset: str = "nuscenes"  # the classes and label grid it predicts (tacocc/labelsets.py)
+    # the size of the rendering module an ablation row (l_rgb, l_pc) adds to a config without one
+    rendering_preset: str = "tiny"
 
     def __post_init__(self) -> None:
+        if self.rendering_preset not in RENDERING_PRESETS:
+            raise ValueError(f"{self.name}: rendering_preset must be one of {', '.join(RENDERING_PRESETS)}, "
+                             f"got {self.rendering_preset!r}")
         vol = self.image.grid.shape
         if tuple(vol) != tuple(self.lidar.out_shape):
             raise ValueError(f"{self.name}: image volume {vol} and lidar volume {self.lidar.out_shape} must match")
@@ -86,6 +95,12 @@ class TACOccConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "TACOccConfig":
+        """The config back from its `to_dict()` form (as stored in checkpoints and run folders); fields
+        added since a checkpoint was written take their defaults."""
+        return from_dict(cls, d)
+
 
 # Coarse voxels refined per sample in training at the paper's size: 262k fine voxels of the 2.1M fine
 # grid (OpenOccupancy samples 15k-30k coarse voxels of ratio 4, 1-2M fine voxels, on its larger grid).
@@ -93,17 +108,19 @@ PAPER_MAX_REFINE = 32768
 
 
 def _assemble(name: str, image: ImageBranchConfig, lidar: LidarBranchConfig, fuser: FuserConfig, head: HeadConfig, loss: LossConfig,
-              rendering: Optional[RenderingConfig] = None, labelset: LabelSet = NUSCENES) -> TACOccConfig:
+              rendering: Optional[RenderingConfig] = None, labelset: LabelSet = NUSCENES,
+              rendering_preset: str = "tiny") -> TACOccConfig:
     grid = labelset.grid
     head = replace(head, in_channels=fuser.out_channels, label_shape=grid.shape, num_classes=labelset.num_classes)
-    return TACOccConfig(name, grid.pc_range, grid.voxel_size, image, lidar, fuser, head, loss, rendering, labelset.name)
+    return TACOccConfig(name, grid.pc_range, grid.voxel_size, image, lidar, fuser, head, loss, rendering, labelset.name,
+                        rendering_preset)
 
 
 def tiny() -> TACOccConfig:
     c = 32
     return _assemble(
         "tiny",
-        tiny_image_branch(context_channels=c, voxel_size=(1.0, 1.0, 1.0)),
+        tiny_image_branch(context_channels=c, image_size=PRESETS["tiny"].image_hw, voxel_size=(1.0, 1.0, 1.0)),
         replace(tiny_lidar_branch(), out_shape=(100, 100, 8), channels=(16, 32, 32), out_channels=c),
         FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4)),
         HeadConfig(channels=32, blocks=1, cascade_ratio=2, fine_hidden=64),
@@ -115,12 +132,13 @@ def paper() -> TACOccConfig:
     c = 128
     return _assemble(
         "paper",
-        paper_image_branch(context_channels=c),
+        paper_image_branch(context_channels=c, image_size=PRESETS["paper"].image_hw),
         replace(paper_lidar_branch(), out_channels=c),
         FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4), hidden=128),
         HeadConfig(channels=128, blocks=3, cascade_ratio=2, fine_hidden=128, max_refine=PAPER_MAX_REFINE),
         LossConfig(),
         paper_rendering(),
+        rendering_preset="paper",
     )
 
 
@@ -130,7 +148,7 @@ def kitti() -> TACOccConfig:
     c, grid = 32, SEMANTICKITTI.grid
     return _assemble(
         "kitti",
-        tiny_image_branch(context_channels=c, image_size=(112, 384), pc_range=grid.pc_range, voxel_size=(0.8, 0.8, 0.8)),
+        tiny_image_branch(context_channels=c, image_size=PRESETS["kitti"].image_hw, pc_range=grid.pc_range, voxel_size=(0.8, 0.8, 0.8)),
         replace(tiny_lidar_branch(), pc_range=grid.pc_range, out_shape=(64, 64, 8), channels=(16, 32, 32), out_channels=c),
         FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4)),
         HeadConfig(channels=32, blocks=1, cascade_ratio=4, fine_hidden=64),
@@ -146,13 +164,14 @@ def kitti_paper() -> TACOccConfig:
     c, grid = 128, SEMANTICKITTI.grid
     return _assemble(
         "kitti-paper",
-        paper_image_branch(context_channels=c, image_size=(352, 1216), pc_range=grid.pc_range, voxel_size=(0.4, 0.4, 0.4)),
+        paper_image_branch(context_channels=c, image_size=PRESETS["kitti-paper"].image_hw, pc_range=grid.pc_range, voxel_size=(0.4, 0.4, 0.4)),
         replace(paper_lidar_branch(), pc_range=grid.pc_range, out_channels=c),
         FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4), hidden=128),
         HeadConfig(channels=128, blocks=3, cascade_ratio=2, fine_hidden=128, max_refine=PAPER_MAX_REFINE),
         LossConfig(coarse_labels="occupied"),
         paper_rendering(),
         labelset=SEMANTICKITTI,
+        rendering_preset="paper",
     )
 
 
@@ -162,7 +181,8 @@ def occ3d() -> TACOccConfig:
     c, grid = 32, OCC3D.grid
     return _assemble(
         "occ3d",
-        tiny_image_branch(context_channels=c, pc_range=grid.pc_range, voxel_size=(0.8, 0.8, 0.8)),
+        tiny_image_branch(context_channels=c, image_size=PRESETS["occ3d"].image_hw, pc_range=grid.pc_range,
+                          voxel_size=(0.8, 0.8, 0.8)),
         replace(tiny_lidar_branch(), pc_range=grid.pc_range, out_shape=(100, 100, 8), channels=(16, 32, 32), out_channels=c),
         FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4)),
         HeadConfig(channels=32, blocks=1, cascade_ratio=2, fine_hidden=64),
@@ -180,7 +200,7 @@ def _fusion(cfg: TACOccConfig, suffix: str, **fuser) -> TACOccConfig:
 def _rendering(cfg: TACOccConfig, suffix: str, rgb: bool, pc: bool) -> TACOccConfig:
     """A rendering row of Tab. 3: dynamic k plus the module with L_rgb (and L_pc)."""
     base = _fusion(cfg, suffix, mode="dynamic", k_candidates=(1, 2, 3, 4))
-    preset = cfg.rendering or (paper_rendering() if "paper" in cfg.name else tiny_rendering())
+    preset = cfg.rendering or RENDERING_PRESETS[cfg.rendering_preset]()
     return replace(base, rendering=replace(preset, rgb=rgb, pc=pc))
 
 
@@ -197,18 +217,10 @@ ABLATIONS: Dict[str, Callable[[TACOccConfig], TACOccConfig]] = {
     "l_rgb": lambda c: _rendering(c, "l_rgb", rgb=True, pc=False),
     "l_pc": lambda c: _rendering(c, "l_pc", rgb=True, pc=True),
 }
-PRESETS: Dict[str, Callable[[], TACOccConfig]] = {"tiny": tiny, "paper": paper, "kitti": kitti, "kitti-paper": kitti_paper,
-                                                  "occ3d": occ3d}
 
 
 def config_by_name(name: str) -> TACOccConfig:
-    """``tiny``, ``paper``, or a preset and an ablation joined by ``/`` (``tiny/fix_k``)."""
-    preset, _, ablation = name.partition("/")
-    if preset not in PRESETS:
-        raise ValueError(f"unknown config {name!r}: presets are {', '.join(PRESETS)}")
-    cfg = PRESETS[preset]()
-    if ablation:
-        if ablation not in ABLATIONS:
-            raise ValueError(f"unknown ablation {ablation!r} in {name!r}: ablations are {', '.join(ABLATIONS)}")
-        cfg = ABLATIONS[ablation](cfg)
-    return cfg
+    """``tiny``, ``paper``, or a preset and an ablation joined by ``/`` (``tiny/fix_k``): `tacocc.presets`."""
+    from ..presets import model_config  # the presets import this module
+
+    return model_config(name)

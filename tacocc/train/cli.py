@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import List, Optional
 
 from ..errors import DataError
+from ..presets import PRESETS
 
 
 def _train_parser() -> argparse.ArgumentParser:
@@ -17,10 +18,10 @@ def _train_parser() -> argparse.ArgumentParser:
         "torchrun --nproc-per-node N $(which tacocc-train) ... (DistributedDataParallel).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--config", default="tiny", help="model preset, optionally with an ablation: tiny, paper, kitti, kitti-paper, "
-                                                    "occ3d, tiny/fix_k, ...")
-    p.add_argument("--train-preset", choices=("tiny", "paper", "kitti", "kitti-paper", "occ3d"), default=None,
-                   help="optimiser preset (default: the model preset's)")
+    p.add_argument("--preset", "--config", dest="preset", default="tiny",
+                   help="preset, optionally with an ablation: " + ", ".join(PRESETS) + ", tiny/fix_k, ...")
+    p.add_argument("--train-preset", choices=tuple(PRESETS), default=None,
+                   help="training defaults of another preset (default: those of --preset)")
     p.add_argument("--loss-mask", choices=("none", "camera", "lidar"), default=None,
                    help="Occ3D caches: supervise only the voxels the camera (or lidar) visibility mask marks, as the Occ3D "
                         "baselines train (default: the preset's, none: every voxel)")
@@ -29,7 +30,8 @@ def _train_parser() -> argparse.ArgumentParser:
                    "timing.json, tensorboard/)")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     p.add_argument("--steps", type=int, default=None, help="override the number of steps")
-    p.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="KEY=VALUE", help="override TrainConfig fields, e.g. lr=1e-3")
+    p.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="KEY=VALUE", help="override config fields: training's (lr=1e-3) or the model's, dotted "
+                   "(head.max_refine=8192, loss.lambda_pc=0.1)")
     p.add_argument("--backbone-weights", type=Path, default=None, help="a local torchvision ImageNet ResNet .pth (never downloaded)")
     p.add_argument("--tensorboard", choices=("auto", "on", "off"), default=argparse.SUPPRESS,
                    help="TensorBoard event files in OUT/tensorboard beside log.csv (loss terms, learning rate, samples/s, "
@@ -42,20 +44,18 @@ def _train_parser() -> argparse.ArgumentParser:
 def train_main(argv: Optional[List[str]] = None) -> int:
     from dataclasses import replace
 
-    from ..model.config import config_by_name
-    from .config import TRAIN_PRESETS, apply_overrides
+    from ..presets import apply_run_overrides, model_config, train_config
     from .loop import TrainingDiverged, train
     from .tensorboard import TensorBoardUnavailable
 
     parser = _train_parser()
     args = parser.parse_args(argv)
     try:
-        model_cfg = config_by_name(args.config)
-        preset = args.train_preset or args.config.partition("/")[0]
-        train_cfg = TRAIN_PRESETS[preset if preset in TRAIN_PRESETS else "tiny"]()
+        model_cfg = model_config(args.preset)
+        train_cfg = train_config(args.train_preset or args.preset)
         overrides = list(args.overrides) + ([f"steps={args.steps}"] if args.steps else [])
         overrides += [f"tensorboard={args.tensorboard}"] if hasattr(args, "tensorboard") else []
-        train_cfg = apply_overrides(train_cfg, overrides)
+        model_cfg, train_cfg = apply_run_overrides(model_cfg, train_cfg, overrides)
         if args.loss_mask is not None:
             model_cfg = replace(model_cfg, loss=replace(model_cfg.loss, visibility_mask=args.loss_mask))
         if args.backbone_weights:

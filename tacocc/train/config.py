@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
-from typing import Dict, List
+from dataclasses import asdict, dataclass
+from typing import List
+
+from ..overrides import apply_overrides as _apply
 
 
 @dataclass(frozen=True)
@@ -48,27 +50,6 @@ def paper_train() -> TrainConfig:
     return TrainConfig(steps=24 * 3517, batch_size=1, lr=1e-4, weight_decay=0.01, warmup_steps=500, checkpoint_every=2000, log_every=50)
 
 
-# the kitti and occ3d presets train like their nuScenes counterparts of the same size
-TRAIN_PRESETS = {"tiny": tiny_train, "paper": paper_train, "kitti": tiny_train, "kitti-paper": paper_train, "occ3d": tiny_train}
-
-
 def apply_overrides(cfg: TrainConfig, overrides: List[str]) -> TrainConfig:
     """``["lr=1e-3", "steps=50"]`` -> a new config; unknown keys and bad values are errors."""
-    known: Dict[str, type] = {f.name: type(getattr(cfg, f.name)) for f in fields(cfg)}
-    changes = {}
-    for item in overrides:
-        key, sep, value = item.partition("=")
-        key = key.strip().replace("-", "_")
-        if not sep or key not in known:
-            raise ValueError(f"override {item!r}: expected KEY=VALUE with KEY one of {', '.join(sorted(known))}")
-        kind = known[key]
-        try:
-            if kind is bool:
-                if value.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError(value)
-                changes[key] = value.lower() in ("true", "1")
-            else:
-                changes[key] = kind(value)
-        except ValueError:
-            raise ValueError(f"override {item!r}: {value!r} is not a {kind.__name__}") from None
-    return replace(cfg, **changes)
+    return _apply(cfg, overrides)

@@ -28,13 +28,13 @@ from ..model.batch import collate
 from ..model.config import TACOccConfig
 from ..model.objective import class_weights_from_label_counts, training_loss
 from ..model.tacocc import TACOcc
+from ..presets import PRESET_FOR_LABELSET
 from .checkpoint import latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from .config import TrainConfig
 from .data import StepBatchSampler
 from .tensorboard import open_tensorboard
 from .timing import StepTimer
 
-PRESET_FOR_LABELSET = {"nuscenes": "tiny", "semantickitti": "kitti", "occ3d": "occ3d"}
 LOG_FIELDS = ("step", "loss", "occ", "ce", "lovasz", "coarse_ce", "coarse_lovasz", "pc", "rgb", "lr", "samples_per_s")
 
 
@@ -74,7 +74,7 @@ def check_cache(cache_dir: Path, cfg: TACOccConfig) -> dict:
     have_set = manifest.get("labelset", "nuscenes")
     if have_set != cfg.labelset:
         problems.append(f"its labels are {have_set}, the {cfg.name} model predicts {cfg.labelset} classes "
-                        f"(use a {have_set} preset, e.g. --config {PRESET_FOR_LABELSET.get(have_set, 'tiny')})")
+                        f"(use a {have_set} preset, e.g. --preset {PRESET_FOR_LABELSET.get(have_set, 'tiny')})")
     if cfg.loss.visibility_mask != "none" and have_set != "occ3d":
         problems.append(f"the loss is restricted to {cfg.loss.visibility_mask}-visible voxels, but {have_set} labels carry "
                         "no visibility masks (build the cache with tacocc-prep nuscenes --occ3d-root, or --loss-mask none)")

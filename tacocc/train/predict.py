@@ -23,23 +23,7 @@ from .checkpoint import latest_checkpoint, load_checkpoint
 
 def config_from_dict(d: dict) -> TACOccConfig:
     """Rebuild a `TACOccConfig` from its `to_dict()` form (as stored in checkpoints)."""
-    from ..model.config import LossConfig
-    from ..model.fuser import FuserConfig
-    from ..model.head import HeadConfig
-    from ..model.image_branch import ImageBranchConfig
-    from ..model.lidar_branch import LidarBranchConfig
-    from ..model.rendering import RenderingConfig
-
-    def tup(x):
-        return tuple(tup(v) for v in x) if isinstance(x, list) else x
-
-    def make(cls, values):
-        return cls(**{k: tup(v) for k, v in values.items()})
-
-    return TACOccConfig(d["name"], tup(d["pc_range"]), tup(d["label_voxel"]), make(ImageBranchConfig, d["image"]),
-                        make(LidarBranchConfig, d["lidar"]), make(FuserConfig, d["fuser"]), make(HeadConfig, d["head"]),
-                        make(LossConfig, d["loss"]), None if d.get("rendering") is None else make(RenderingConfig, d["rendering"]),
-                        d.get("labelset", "nuscenes"))
+    return TACOccConfig.from_dict(d)
 
 
 def _peak_rss_mb() -> float:

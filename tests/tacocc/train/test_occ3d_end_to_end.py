@@ -78,7 +78,7 @@ def test_presets_and_cache_checks(occ3d_cache, synth_cache):
 
         t = tiny()
         check_cache(synth_cache, replace(t, loss=replace(t.loss, visibility_mask="camera")))
-    with pytest.raises(DataError, match="--config occ3d"):
+    with pytest.raises(DataError, match="--preset occ3d"):
         from tacocc.model.config import tiny
 
         check_cache(occ3d_cache, tiny())
