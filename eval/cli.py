@@ -15,26 +15,25 @@ import sys
 from pathlib import Path
 from typing import List, Optional
 
+from tacocc.cli_options import add_output_options, formatter, output_mode
 from tacocc.errors import DataError
 from tacocc.labelsets import LABELSETS, labelset_by_name
 from tacocc.occ3d import MASKS
 
-from .evaluate import EvalConfig, evaluate
+from .evaluate import EvalConfig
 from .kfreq import KFREQ_GROUPINGS, KFREQ_RULES
 from .labels import CacheLabels, NuScenesOccLabels, SemanticKittiLabels
 from .metrics import ABSENT_CLASSES
-from .published import paper_method, published_tables
 from .ranges import RANGE_MODES, check_ranges
-from .render import FORMATS, render_terminal, results_document, write_outputs
+from .render import FORMATS
+from .report import print_tables, score_runs, write_report
 from .runs import MISSING_POLICIES, check_names, parse_run
-from .tables import build_tables
 
 GRIDS = tuple(LABELSETS)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tacocc-eval", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="tacocc-eval", description=__doc__, formatter_class=formatter(raw_description=True))
     p.add_argument("--pred", action="append", required=True, metavar="[NAME=]DIR",
                    help="a folder of <token>.npz prediction files (docs/prediction_format.md); repeat to put runs "
                         "side by side (the first is the baseline of the deltas); NAME defaults to the folder name")
@@ -81,8 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--figures", action="store_true", help="write the per-class IoU bar chart under --out/figures")
     p.add_argument("--bev", nargs="+", default=[], metavar="TOKEN",
                    help="write a bird's-eye view of labels vs predictions of these samples under --out/figures")
-    p.add_argument("--progress", action="store_true", help="show a progress bar on stderr")
-    p.add_argument("--quiet", action="store_true", help="do not print the tables")
+    add_output_options(p)
     return p
 
 
@@ -179,31 +177,17 @@ def run(args: argparse.Namespace) -> int:
             else:
                 save_bev(figure_dir / f"bev_{token}.png", token, gt, preds, extent, labelset)
 
-    results = evaluate(source, runs, config, observer=observer, progress=args.progress)
+    progress, report = output_mode(args)
+    results, tables = score_runs(source, runs, config, args.compare_published, observer, progress)
     for r in results:
         for line in r.inventory.describe(r.run):
             print(f"tacocc-eval: warning: {line}", file=sys.stderr)
-
-    tables = build_tables(results, args.range_mode, args.kfreq_rule, args.kfreq_by, args.compare_published, labelset)
-    if not args.quiet:
-        print(f"labels: {source.description}")
-        print("\n\n".join(render_terminal(t) for t in tables))
+    if report:
+        print_tables(source.description, tables)
     if args.out is not None:
-        formats = args.format or list(FORMATS)
-        document = results_document(results, config, source.description, tables)
-        written = write_outputs(args.out, formats, tables, document)
-        if args.figures:
-            from .figures import save_class_iou_bars
-
-            paper, paper_name = None, "paper"
-            rows = published_tables()[labelset.published_key]["rows"]
-            if args.compare_published and any(r["method"].startswith("TACOcc") for r in rows):
-                paper_name = paper_method(labelset.published_key)
-                paper = next(r["per_class"] for r in rows if r["method"] == paper_name)
-                paper_name += " (paper)"
-            bars = save_class_iou_bars(figure_dir / "per_class_iou.png", results, paper, paper_name, labelset)
-            written.append(bars)
-        if not args.quiet:
+        written = write_report(args.out, args.format or list(FORMATS), results, config, source.description, tables,
+                               args.figures, args.compare_published)
+        if report:
             print(f"\nwrote {len(written)} files under {args.out}")
     return 0
 
