@@ -61,7 +61,7 @@ def make_world(root: Path, n: int, with_k: bool, seed: int = 0):
         flip = rng.random(grid.shape) < 0.03
         pred[flip] = rng.integers(0, 17, int(flip.sum()), dtype=np.uint8)
         k = {1: 30000, 2: 40000, 3: 20000, 4: 10000} if with_k else None
-        write_prediction(root / "pred", token, pred, k, latency_ms=500.0, peak_mem_mb=11000.0)
+        write_prediction(root / "pred", token, pred, k, latency_ms=500.0, peak_mem_mb=11000.0, num_classes=17)
     (tables / "scene.json").write_text(json.dumps([{"token": "s0", "name": "scene-bench"}]))
     (tables / "sample.json").write_text(json.dumps(samples))
     (tables / "sample_data.json").write_text(json.dumps(sample_data))
@@ -103,7 +103,7 @@ def main() -> None:
         def decode():
             for lab, pred in files:
                 load_occupancy(lab, grid)
-                read_prediction(pred, grid)
+                read_prediction(pred, grid, 17)
 
         cases = [
             ("load files (floor)", floor),

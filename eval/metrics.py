@@ -24,7 +24,7 @@ from typing import Optional
 
 import numpy as np
 
-from tacocc.classes import IGNORE, NUM_CLASSES
+from tacocc.labelsets import IGNORE
 
 ABSENT_CLASSES = ("skip", "zero")
 
@@ -52,7 +52,7 @@ class ConfusionCoder:
 
     LANES = 4
 
-    def __init__(self, num_classes: int = NUM_CLASSES, regions: Optional[np.ndarray] = None, num_regions: int = 1):
+    def __init__(self, num_classes: int, regions: Optional[np.ndarray] = None, num_regions: int = 1):
         if not 2 <= num_classes <= 255:
             raise ValueError(f"num_classes must be 2..255, got {num_classes}")
         self.num_classes = c = num_classes
@@ -116,7 +116,7 @@ class ConfusionCoder:
 class ConfusionAccumulator:
     """Streaming sum of (R, C, C) confusion matrices: memory independent of the number of samples."""
 
-    def __init__(self, num_classes: int = NUM_CLASSES, num_regions: int = 1):
+    def __init__(self, num_classes: int, num_regions: int = 1):
         self.matrix = np.zeros((num_regions, num_classes, num_classes), dtype=np.int64)
         self.num_samples = 0
 
@@ -125,7 +125,7 @@ class ConfusionAccumulator:
         self.num_samples += 1
 
 
-def confusion_matrix(gt: np.ndarray, pred: np.ndarray, num_classes: int = NUM_CLASSES) -> np.ndarray:
+def confusion_matrix(gt: np.ndarray, pred: np.ndarray, num_classes: int) -> np.ndarray:
     """(C, C) int64 confusion ``cm[gt, pred]`` of one pair of label arrays (any equal shape, uint8),
     ground truth 255 left out."""
     gt, pred = np.asarray(gt), np.asarray(pred)
@@ -165,7 +165,7 @@ def scores(cm: np.ndarray, absent: str = "skip") -> Scores:
     return Scores(geometry, class_iou, miou, int(defined.sum()))
 
 
-def reference_scores(gts, preds, num_classes: int = NUM_CLASSES) -> Scores:
+def reference_scores(gts, preds, num_classes: int) -> Scores:
     """A slow, literal transcription of SurroundOcc's ``evaluation_semantic`` + its summation
     (per-class loops over boolean masks, summed over samples): the check for the fast path."""
     score = np.zeros((num_classes, 3), dtype=np.int64)  # (intersection, gt count, pred count)

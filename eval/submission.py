@@ -20,7 +20,9 @@ from typing import List, Optional, Sequence
 from tqdm import tqdm
 
 from tacocc import semantickitti as kitti
+from tacocc.cli_options import add_output_options, formatter, output_mode
 from tacocc.errors import DataError
+from tacocc.labelsets import SEMANTICKITTI
 from tacocc.predictions import SUFFIX, read_prediction
 
 
@@ -47,7 +49,7 @@ def write_submission(pred_dir: Path, out_dir: Path, tokens: Optional[Sequence[st
     missing = [t for t in tokens if not (pred_dir / f"{t}{SUFFIX}").is_file()]
     if missing:
         raise DataError(pred_dir, f"{len(missing)} of {len(tokens)} frames have no prediction, e.g. {', '.join(missing[:5])}")
-    grid = kitti.grid()
+    grid = SEMANTICKITTI.grid
     written = []
     for token in tqdm(tokens, desc="submission", unit="frame", disable=not show_progress):
         try:
@@ -74,7 +76,7 @@ def zip_submission(out_dir: Path) -> Path:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tacocc-submit", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="tacocc-submit", description=__doc__, formatter_class=formatter(raw_description=True))
     p.add_argument("--pred", type=Path, required=True, help="folder of <XX_NNNNNN>.npz predictions (tacocc-predict --out)")
     p.add_argument("--out", type=Path, required=True, help="submission folder (gets sequences/XX/predictions/)")
     p.add_argument("--kitti-root", type=Path, default=None,
@@ -82,20 +84,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sequences", nargs="+", default=list(kitti.DEFAULT_SPLITS["test"]), metavar="XX",
                    help="with --kitti-root: the sequences to cover (default: the test set, 11-21)")
     p.add_argument("--zip", action="store_true", help="also write <out>.zip for the benchmark server")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_output_options(p)
     return p
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
+    progress, report = output_mode(args)
     try:
         tokens = expected_frames(args.kitti_root, args.sequences) if args.kitti_root is not None else None
-        written = write_submission(args.pred, args.out, tokens, show_progress=not args.quiet)
+        written = write_submission(args.pred, args.out, tokens, show_progress=progress)
         archive = zip_submission(args.out) if args.zip else None
     except DataError as exc:
         print(f"tacocc-submit: error: {exc}", file=sys.stderr)
         return 1
-    print(f"wrote {len(written)} prediction files under {args.out / 'sequences'}" + (f" and {archive}" if archive else ""))
+    if report:
+        print(f"wrote {len(written)} prediction files under {args.out / 'sequences'}" + (f" and {archive}" if archive else ""))
     return 0
 
 

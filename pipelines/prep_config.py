@@ -10,8 +10,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from typing import Callable, Dict, Optional, Tuple
 
-from tacocc.grid import nuscenes_occ_grid, occ3d_grid, semantickitti_grid
-from tacocc.labelsets import LABELSETS
+from tacocc.labelsets import LABELSETS, NUSCENES, OCC3D, SEMANTICKITTI
 from tacocc.presets import PRESETS, preset_by_name
 
 from .cameras import CROP_MODES
@@ -29,8 +28,8 @@ class PrepConfig:
     jpeg_quality: int = 95
     samples_per_shard: int = 16
     row_group_size: int = 2  # samples per Parquet row group: the unit a reader seeks to
-    label_range: Tuple[float, ...] = nuscenes_occ_grid().pc_range
-    label_voxel: Tuple[float, ...] = nuscenes_occ_grid().voxel_size
+    label_range: Tuple[float, ...] = NUSCENES.grid.pc_range
+    label_voxel: Tuple[float, ...] = NUSCENES.grid.voxel_size
     lidar: LidarConfig = field(default_factory=LidarConfig)
     sky: SkyMaskConfig = field(default_factory=SkyMaskConfig)
     preset: Optional[str] = None  # the `tacocc.presets` name it was made from (None: built by hand)
@@ -61,7 +60,7 @@ def _nuscenes() -> PrepConfig:
 def _semantickitti() -> PrepConfig:
     """SemanticKITTI: image_2 (about 1241 x 376) scaled to the preset's width and cropped from the top;
     one velodyne scan (the SSC benchmark's input); the 256 x 256 x 32 label grid."""
-    grid = semantickitti_grid()
+    grid = SEMANTICKITTI.grid
     lidar = LidarConfig(nsweeps=1, sensor=hdl64e(), point_columns=4, intensity_scale=255.0, pc_range=grid.pc_range,
                         ego_box_min=KITTI_EGO_BOX_MIN, ego_box_max=KITTI_EGO_BOX_MAX, ground_z=KITTI_EGO_BOX_MIN[2])
     return PrepConfig(labelset="semantickitti", label_range=grid.pc_range, label_voxel=grid.voxel_size, lidar=lidar)
@@ -77,7 +76,7 @@ OCC3D_LIDAR_RANGE = (-42.0, -42.0, -3.5, 42.0, 42.0, 4.5)
 def occ3d(base: PrepConfig) -> PrepConfig:
     """``base`` (image size, shards) with Occ3D-nuScenes labels: the 200 x 200 x 16 grid at 0.4 m in the ego
     frame; points, voxels and camera matrices in that frame too."""
-    grid = occ3d_grid()
+    grid = OCC3D.grid
     return replace(base, labelset="occ3d", label_range=grid.pc_range, label_voxel=grid.voxel_size,
                    lidar=replace(base.lidar, pc_range=OCC3D_LIDAR_RANGE))
 

@@ -1,6 +1,7 @@
 """The nuScenes-Occupancy class table (SurroundOcc labels): indices, names, the paper's palette.
 
-Index 0 is empty (free space), 1..16 are the semantic classes, 255 is ignore (noise in the label file).
+Index 0 is empty (free space), 1..16 are the semantic classes, 255 is ignore (noise in the label file);
+`EMPTY` and `IGNORE` are `tacocc.labelsets`' (every label set shares them).
 """
 
 from __future__ import annotations
@@ -9,8 +10,6 @@ from typing import Dict, Tuple
 
 import numpy as np
 
-EMPTY: int = 0
-IGNORE: int = 255
 NUM_CLASSES: int = 17  # empty + 16 semantic classes
 
 CLASS_NAMES: Tuple[str, ...] = (
@@ -103,6 +102,8 @@ def palette_array() -> np.ndarray:
     unused rows are magenta-grey so that an invalid label is visible in a picture."""
     lut = np.full((256, 3), (128, 0, 128), dtype=np.uint8)
     lut[: len(PALETTE)] = np.asarray(PALETTE, dtype=np.uint8)
+    from .labelsets import IGNORE  # labelsets imports this table
+
     lut[IGNORE] = IGNORE_COLOR
     return lut
 
@@ -115,3 +116,13 @@ def colorize(labels: np.ndarray) -> np.ndarray:
     idx = labels.astype(np.int64)
     idx = np.where((idx < 0) | (idx > 255), 254, idx)  # 254 is unused: drawn as 'invalid'
     return palette_array()[idx]
+
+
+def __getattr__(name: str):
+    # `from tacocc.classes import IGNORE` as before; the values live in tacocc.labelsets, which imports
+    # this module (so this one cannot import it at the top)
+    if name in ("EMPTY", "IGNORE"):
+        from . import labelsets
+
+        return getattr(labelsets, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -12,10 +12,11 @@ from typing import Union
 
 import numpy as np
 
-from .classes import EMPTY, IGNORE, NUM_CLASSES
+from .classes import NUM_CLASSES
 from .errors import DataError
 from .grid import GridSpec
 from .io import atomic_path
+from .labelsets import EMPTY, IGNORE
 
 PathLike = Union[str, Path]
 

@@ -25,7 +25,6 @@ from typing import Mapping, Optional, Union
 
 import numpy as np
 
-from .classes import NUM_CLASSES
 from .errors import DataError
 from .grid import GridSpec
 from .io import atomic_path
@@ -96,7 +95,8 @@ def write_prediction(
     k_hist: Optional[KHistogram] = None,
     latency_ms: Optional[float] = None,
     peak_mem_mb: Optional[float] = None,
-    num_classes: int = NUM_CLASSES,
+    *,
+    num_classes: int,
 ) -> Path:
     """Write ``<directory>/<token>.npz`` atomically and return its path.
 
@@ -126,7 +126,7 @@ def write_prediction(
     return path
 
 
-def read_prediction(path: PathLike, grid: GridSpec, num_classes: int = NUM_CLASSES) -> Prediction:
+def read_prediction(path: PathLike, grid: GridSpec, num_classes: int) -> Prediction:
     """Read and validate one prediction file (shape ``grid.shape``, uint8, values 0..num_classes-1).
     Every problem is a ``DataError`` naming the file."""
     path = Path(path)

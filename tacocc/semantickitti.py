@@ -25,14 +25,13 @@ from typing import Dict, Optional, Tuple, Union
 import numpy as np
 
 from .errors import DataError
-from .grid import GridSpec, semantickitti_grid
+from .grid import semantickitti_grid
 
 PathLike = Union[str, Path]
 
-GRID_SHAPE: Tuple[int, int, int] = (256, 256, 32)
-NUM_VOXELS: int = 256 * 256 * 32
+GRID_SHAPE: Tuple[int, int, int] = semantickitti_grid().shape  # 256 x 256 x 32; the label set's grid
+NUM_VOXELS: int = GRID_SHAPE[0] * GRID_SHAPE[1] * GRID_SHAPE[2]
 PACKED_BYTES: int = NUM_VOXELS // 8
-IGNORE: int = 255
 NUM_CLASSES: int = 20  # empty + 19 semantic classes
 # The split of the SSC benchmark (MonoScene, SSCNet): 08 is the validation sequence, 11-21 the test set.
 DEFAULT_SPLITS: Dict[str, Tuple[str, ...]] = {
@@ -71,6 +70,8 @@ def learning_map_inv() -> Dict[int, int]:
 @lru_cache(maxsize=1)
 def remap_lut() -> np.ndarray:
     """(65536,) int16 lookup raw id -> SSC label (0 empty, 1..19, 255 ignore); -1 for ids not in the map."""
+    from .labelsets import IGNORE  # labelsets imports this module
+
     lut = np.full(65536, -1, dtype=np.int16)
     for raw, cls in learning_map().items():
         lut[raw] = IGNORE if cls == 0 else cls
@@ -155,6 +156,8 @@ def read_raw_label(path: PathLike, shape: Tuple[int, int, int] = GRID_SHAPE) -> 
 def load_ssc_labels(label_path: PathLike, invalid_path: Optional[PathLike] = None,
                     shape: Tuple[int, int, int] = GRID_SHAPE) -> np.ndarray:
     """``.label`` (+ ``.invalid``) -> (X, Y, Z) uint8 SSC labels, 255 where unknown or invalid."""
+    from .labelsets import IGNORE
+
     labels = remap_labels(read_raw_label(label_path, shape), label_path)
     if invalid_path is not None:
         labels[read_packed(invalid_path, shape)] = IGNORE
@@ -267,5 +270,11 @@ def split_token(token: str) -> Tuple[str, int]:
     return seq, int(frame)
 
 
-def grid() -> GridSpec:
-    return semantickitti_grid()
+def __getattr__(name: str):
+    # `from tacocc.semantickitti import IGNORE` as before; the value lives in tacocc.labelsets, which
+    # imports this module (so this one cannot import it at the top)
+    if name == "IGNORE":
+        from .labelsets import IGNORE
+
+        return IGNORE
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -19,11 +19,12 @@ from typing import Dict, List, Tuple
 
 import numpy as np
 
-from tacocc.classes import IGNORE
 from tacocc.geometry import invert_transform
 from tacocc.grid import GridSpec
+from tacocc.labelsets import IGNORE
 
-from .boxes import Boxes, from_box_frame, inside_box, points_in_boxes as box_owner
+from .boxes import Boxes, from_box_frame, inside_box
+from .boxes import points_in_boxes as box_owner
 
 _BEV_REACH = 1.0  # metres beyond the grid's corners kept by the pre-crop
 

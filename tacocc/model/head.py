@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..classes import EMPTY, IGNORE, NUM_CLASSES
+from ..labelsets import EMPTY, IGNORE, NUSCENES
 
 Shape3 = Tuple[int, int, int]
 
@@ -39,7 +39,7 @@ class HeadConfig:
     blocks: int = 2
     cascade_ratio: int = 2
     label_shape: Shape3 = (200, 200, 16)
-    num_classes: int = NUM_CLASSES
+    num_classes: int = NUSCENES.num_classes  # the presets set it from their label set
     fine_hidden: int = 64
     empty_threshold: float = 0.5  # a coarse voxel is refined when P(non-empty) exceeds this
     max_refine: int = 4096  # coarse voxels refined per sample in training (0: no bound); all at inference
@@ -78,7 +78,7 @@ class _ResBlock3d(nn.Module):
 COARSE_LABEL_RULES = ("nearest", "occupied")
 
 
-def downsample_labels(labels: Tensor, shape: Shape3, rule: str = "nearest", num_classes: int = NUM_CLASSES) -> Tensor:
+def downsample_labels(labels: Tensor, shape: Shape3, rule: str = "nearest", *, num_classes: int) -> Tensor:
     """(B, X, Y, Z) labels -> (B, *shape) for supervising a coarser grid.
 
     ``nearest``: one voxel of each block (nearest sampling). ``occupied``: a block is occupied when any
@@ -108,15 +108,15 @@ def downsample_labels(labels: Tensor, shape: Shape3, rule: str = "nearest", num_
     return out.reshape(B, x, y, z)
 
 
-def coarse_targets(labels: Tensor, coarse_shape: Shape3, ratio: int, rule: str = "occupied",
-                   num_classes: int = NUM_CLASSES) -> Tensor:
+def coarse_targets(labels: Tensor, coarse_shape: Shape3, ratio: int, rule: str = "occupied", *,
+                   num_classes: int) -> Tensor:
     """(B, *label_shape) labels -> (B, *coarse_shape) labels of the coarse stage by ``rule``
     (:func:`downsample_labels`). When the fine grid (``coarse_shape * ratio``) is not the label grid, the
     labels are first read at the fine voxels' centres (:func:`labels_at`), then downsampled."""
     fine_shape = tuple(s * ratio for s in coarse_shape)
     if rule == "occupied" and tuple(labels.shape[1:]) != fine_shape:
         labels = F.interpolate(labels[:, None].float(), size=fine_shape, mode="nearest-exact")[:, 0].long()
-    return downsample_labels(labels, coarse_shape, rule, num_classes)
+    return downsample_labels(labels, coarse_shape, rule, num_classes=num_classes)
 
 
 def nearest_index(fine_idx: Tensor, fine_shape: Shape3, target_shape: Shape3) -> Tensor:

@@ -41,7 +41,7 @@ def training_loss(out: TACOccOutput, batch: Batch, cfg: LossConfig, class_weight
         coarse_logits = _at_least_float32(head.coarse_logits)
         ratio = head.fine_shape[0] // coarse_logits.shape[2]
         coarse_labels = coarse_targets(labels, tuple(coarse_logits.shape[2:]), ratio, cfg.coarse_labels,
-                                       coarse_logits.shape[1])
+                                       num_classes=coarse_logits.shape[1])
         coarse = occupancy_loss(coarse_logits, coarse_labels, class_weights, lovasz=cfg.lovasz, scal=cfg.scal)
         terms.update({f"coarse_{k}": v for k, v in coarse.items() if k != "total"})
         l_occ = l_occ + cfg.coarse_weight * coarse["total"]

@@ -18,8 +18,7 @@ from typing import Dict, Optional
 import numpy as np
 from torch import Tensor
 
-from ..classes import EMPTY, IGNORE
-from ..labelsets import labelset_by_name
+from ..labelsets import EMPTY, IGNORE, labelset_by_name
 
 TENSORBOARD_MODES = ("auto", "on", "off")
 

@@ -7,9 +7,9 @@ import shutil
 
 import numpy as np
 import pytest
+from eval_testdata import noisy_prediction, random_labels, write_tiny_nuscenes
 
 from eval.cli import main
-from eval_testdata import noisy_prediction, random_labels, write_tiny_nuscenes
 from tacocc.grid import nuscenes_occ_grid
 from tacocc.predictions import write_prediction
 
@@ -25,9 +25,9 @@ def world(tmp_path_factory):
     noisy = {}
     for t in w.tokens:
         write_prediction(root / "perfect", t, np.where(w.labels[t] == 255, 0, w.labels[t]), {1: 5, 3: 2},
-                         latency_ms=600.0, peak_mem_mb=11 * 1024)
+                         latency_ms=600.0, peak_mem_mb=11 * 1024, num_classes=17)
         noisy[t] = noisy_prediction(rng, w.labels[t], 0.1)
-        write_prediction(root / "noisy", t, noisy[t])
+        write_prediction(root / "noisy", t, noisy[t], num_classes=17)
     return w, root, noisy
 
 

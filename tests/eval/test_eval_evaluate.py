@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from eval_testdata import MemoryLabels, noisy_prediction, random_labels
 
 from eval.evaluate import EvalConfig, evaluate
 from eval.metrics import reference_scores
 from eval.runs import PredictionRun
-from eval_testdata import MemoryLabels, noisy_prediction, random_labels
 from tacocc.errors import DataError
 from tacocc.predictions import write_prediction
 
@@ -34,7 +34,7 @@ def _data(grid, n=6, seed=0, flip=0.3):
 
 def _write(directory, preds, **extra):
     for t, p in preds.items():
-        write_prediction(directory, t, p, **extra)
+        write_prediction(directory, t, p, **extra, num_classes=17)
     return PredictionRun(directory.name, directory)
 
 
@@ -96,7 +96,7 @@ def test_bad_prediction_file_is_named(tmp_path, small_grid):
     gts, preds = _data(small_grid, n=2)
     run = _write(tmp_path / "run", preds)
     wrong = np.zeros((16, 16, 5), dtype=np.uint8)
-    write_prediction(tmp_path / "run", "tok1", wrong)
+    write_prediction(tmp_path / "run", "tok1", wrong, num_classes=17)
     with pytest.raises(DataError, match="shape") as info:
         evaluate(MemoryLabels(gts), [run], EvalConfig(small_grid))
     assert str(tmp_path / "run" / "tok1.npz") in str(info.value)
@@ -107,8 +107,8 @@ def test_kfreq_efficiency_and_observer(tmp_path, small_grid):
     gts["a"][1, 1, 0] = 7  # a pedestrian: small
     gts["b"][2:6, 2:4, 0] = 4  # a car: large
     run = tmp_path / "run"
-    write_prediction(run, "a", gts["a"], {1: 30, 2: 10}, latency_ms=100.0, peak_mem_mb=1000.0)
-    write_prediction(run, "b", gts["b"], np.array([4, 4, 3]), latency_ms=300.0, peak_mem_mb=3000.0)
+    write_prediction(run, "a", gts["a"], {1: 30, 2: 10}, latency_ms=100.0, peak_mem_mb=1000.0, num_classes=17)
+    write_prediction(run, "b", gts["b"], np.array([4, 4, 3]), latency_ms=300.0, peak_mem_mb=3000.0, num_classes=17)
     seen = []
     [res] = evaluate(MemoryLabels(gts), [PredictionRun("r", run)], EvalConfig(small_grid),
                      observer=lambda tok, gt, preds: seen.append((tok, preds["r"].sum())))

@@ -144,7 +144,7 @@ def test_wrong_grid_or_shape(tmp_path, capsys):
     with pytest.raises(SystemExit):
         eval_main(["--pred", str(tmp_path / "p"), "--kitti-root", str(root), "--mask", "camera"])
     assert "--mask applies to Occ3D labels" in capsys.readouterr().err
-    write_prediction(tmp_path / "small", "08_000000", np.zeros((200, 200, 16), np.uint8))
+    write_prediction(tmp_path / "small", "08_000000", np.zeros((200, 200, 16), np.uint8), num_classes=17)
     assert eval_main(["--pred", str(tmp_path / "small"), "--kitti-root", str(root), "--sequences", "08", "--quiet"]) == 1
     assert "the grid is (256, 256, 32)" in capsys.readouterr().err
 
@@ -170,7 +170,7 @@ def test_submission_checks_coverage(tmp_path, capsys):
     assert submit_main(["--pred", str(tmp_path / "pred"), "--out", str(tmp_path / "sub"), "--kitti-root", str(root),
                         "--sequences", "11", "--quiet"]) == 1
     assert "1 of 2 frames have no prediction, e.g. 11_000000" in capsys.readouterr().err
-    write_prediction(tmp_path / "bad", "11_000000", np.zeros((256, 256, 32), np.uint8))
+    write_prediction(tmp_path / "bad", "11_000000", np.zeros((256, 256, 32), np.uint8), num_classes=17)
     (tmp_path / "bad" / "notatoken.npz").write_bytes((tmp_path / "bad" / "11_000000.npz").read_bytes())
     assert submit_main(["--pred", str(tmp_path / "bad"), "--out", str(tmp_path / "s2"), "--quiet"]) == 1
     assert "notatoken" in capsys.readouterr().err

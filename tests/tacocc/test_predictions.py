@@ -25,10 +25,10 @@ def _raw(path, **arrays):
 
 
 def test_round_trip_with_everything(tmp_path):
-    path = write_prediction(tmp_path / "run", "tok-1", _labels(), {4: 7, 1: 3, 2: 0}, latency_ms=12.5, peak_mem_mb=2048)
+    path = write_prediction(tmp_path / "run", "tok-1", _labels(), {4: 7, 1: 3, 2: 0}, latency_ms=12.5, peak_mem_mb=2048, num_classes=17)
     assert path == tmp_path / "run" / "tok-1.npz"
     assert sorted(p.name for p in path.parent.iterdir()) == ["tok-1.npz"]  # no temporary left behind
-    pred = read_prediction(path, GRID)
+    pred = read_prediction(path, GRID, 17)
     assert pred.token == "tok-1"
     np.testing.assert_array_equal(pred.labels, _labels())
     assert pred.labels.dtype == np.uint8
@@ -37,7 +37,7 @@ def test_round_trip_with_everything(tmp_path):
 
 
 def test_optional_fields_absent(tmp_path):
-    pred = read_prediction(write_prediction(tmp_path, "t", _labels()), GRID)
+    pred = read_prediction(write_prediction(tmp_path, "t", _labels(), num_classes=17), GRID, 17)
     assert pred.k_values is None and pred.k_counts is None and pred.latency_ms is None and pred.peak_memory_mb is None
 
 
@@ -49,7 +49,7 @@ def test_k_histogram_from_per_query_values():
 
 
 def test_writer_accepts_int64_labels_and_stores_uint8(tmp_path):
-    pred = read_prediction(write_prediction(tmp_path, "t", _labels().astype(np.int64)), GRID)
+    pred = read_prediction(write_prediction(tmp_path, "t", _labels().astype(np.int64), num_classes=17), GRID, 17)
     assert pred.labels.dtype == np.uint8
 
 
@@ -61,7 +61,7 @@ def test_writer_accepts_int64_labels_and_stores_uint8(tmp_path):
 ])
 def test_writer_rejects_bad_labels(tmp_path, labels, message):
     with pytest.raises(DataError, match=message) as info:
-        write_prediction(tmp_path, "tok", labels)
+        write_prediction(tmp_path, "tok", labels, num_classes=17)
     assert str(tmp_path / "tok.npz") in str(info.value)
     assert not list(tmp_path.iterdir())
 
@@ -74,14 +74,14 @@ def test_tokens_that_cannot_be_file_names(tmp_path, token):
 
 def test_writer_rejects_negative_latency(tmp_path):
     with pytest.raises(DataError, match="latency_ms"):
-        write_prediction(tmp_path, "t", _labels(), latency_ms=-1.0)
+        write_prediction(tmp_path, "t", _labels(), latency_ms=-1.0, num_classes=17)
 
 
 def test_reader_on_the_real_grid(tmp_path):
     grid = nuscenes_occ_grid()
     labels = np.zeros(grid.shape, dtype=np.uint8)
     labels[100, 100, 3] = 4
-    pred = read_prediction(write_prediction(tmp_path, "t", labels), grid)
+    pred = read_prediction(write_prediction(tmp_path, "t", labels, num_classes=17), grid, 17)
     assert pred.labels.shape == (200, 200, 16) and pred.labels[100, 100, 3] == 4 and pred.labels.sum() == 4
 
 
@@ -102,7 +102,7 @@ def test_reader_on_the_real_grid(tmp_path):
 def test_reader_rejects_bad_files(tmp_path, arrays, message):
     path = _raw(tmp_path / "bad.npz", **arrays)
     with pytest.raises(DataError, match=message) as info:
-        read_prediction(path, GRID)
+        read_prediction(path, GRID, 17)
     text = str(info.value)
     assert text.startswith(str(path)) and "\n" not in text
 
@@ -111,7 +111,7 @@ def test_reader_rejects_unreadable_and_absent_files(tmp_path):
     garbage = tmp_path / "junk.npz"
     garbage.write_bytes(b"not a zip file at all")
     with pytest.raises(DataError, match="cannot read") as info:
-        read_prediction(garbage, GRID)
+        read_prediction(garbage, GRID, 17)
     assert str(garbage) in str(info.value)
     with pytest.raises(DataError, match="not found"):
-        read_prediction(tmp_path / "nothing.npz", GRID)
+        read_prediction(tmp_path / "nothing.npz", GRID, 17)

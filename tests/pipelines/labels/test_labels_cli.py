@@ -48,7 +48,7 @@ def test_one_label_file_per_keyframe_in_the_surroundocc_format(labels_dir, synth
 
 
 def test_labels_agree_with_the_worlds_labels(labels_dir, synth_dir):
-    acc, coder = ConfusionAccumulator(), ConfusionCoder()
+    acc, coder = ConfusionAccumulator(17), ConfusionCoder(17)
     for f in sorted((labels_dir / "samples").glob("*.npy")):
         ours = load_occupancy(f, GRID)
         ours[ours == 255] = 0

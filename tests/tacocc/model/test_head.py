@@ -7,8 +7,17 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from tacocc.model.head import (CascadedOccupancyHead, HeadConfig, coarse_targets, downsample_labels, fine_children,
-                               labels_at, nearest_index, pointwise_at_active, refine_parents)
+from tacocc.model.head import (
+    CascadedOccupancyHead,
+    HeadConfig,
+    coarse_targets,
+    downsample_labels,
+    fine_children,
+    labels_at,
+    nearest_index,
+    pointwise_at_active,
+    refine_parents,
+)
 
 
 def _head(label_shape=(8, 8, 4), ratio=2):
@@ -115,7 +124,7 @@ def test_labels_at_reads_the_label_voxel_holding_each_fine_centre():
 def test_coarse_targets_of_a_label_grid_that_is_not_the_fine_grid():
     labels = torch.zeros(1, 5, 4, 2, dtype=torch.long)
     labels[0, 4, 0, 0] = 7  # read by fine x 6 and 7 (centres 6.5 * 5/8 = 4.06, 7.5 * 5/8 = 4.69), coarse x 3
-    out = coarse_targets(labels, (4, 2, 1), 2)
+    out = coarse_targets(labels, (4, 2, 1), 2, num_classes=17)
     assert out.shape == (1, 4, 2, 1) and out[0, 3, 0, 0] == 7 and int((out != 0).sum()) == 1
 
 
@@ -138,7 +147,7 @@ def test_pointwise_at_active_equals_the_dense_1x1_convolution():
 
 def test_downsample_labels_nearest():
     labels = torch.arange(16).reshape(1, 4, 4, 1)
-    assert torch.equal(downsample_labels(labels, (2, 2, 1))[0, :, :, 0], torch.tensor([[0, 2], [8, 10]]))
+    assert torch.equal(downsample_labels(labels, (2, 2, 1), num_classes=17)[0, :, :, 0], torch.tensor([[0, 2], [8, 10]]))
 
 
 def test_sample_fine_equals_full_trilinear_upsampling():
@@ -163,11 +172,11 @@ def test_downsample_labels_keeps_every_occupied_block():
     labels[0, 2:, :, :] = 255  # block 1: all ignore -> 255
     out = downsample_labels(labels, (2, 1, 1), "occupied", num_classes=20)
     assert out[0, :, 0, 0].tolist() == [9, 255]
-    assert downsample_labels(labels, (2, 1, 1))[0, 0, 0, 0].item() in (0, 9)
+    assert downsample_labels(labels, (2, 1, 1), num_classes=17)[0, 0, 0, 0].item() in (0, 9)
     # majority among the occupied voxels, the lowest class on a tie; ignore and empty do not vote
     labels = torch.tensor([[1, 1, 4, 4], [4, 255, 0, 0]]).reshape(1, 2, 2, 2)
-    assert downsample_labels(labels, (1, 1, 1), "occupied")[0, 0, 0, 0].item() == 4
+    assert downsample_labels(labels, (1, 1, 1), "occupied", num_classes=17)[0, 0, 0, 0].item() == 4
     labels = torch.tensor([[1, 1, 4, 4], [255, 255, 0, 0]]).reshape(1, 2, 2, 2)
-    assert downsample_labels(labels, (1, 1, 1), "occupied")[0, 0, 0, 0].item() == 1
+    assert downsample_labels(labels, (1, 1, 1), "occupied", num_classes=17)[0, 0, 0, 0].item() == 1
     with pytest.raises(ValueError, match="coarse label rule"):
-        downsample_labels(labels, (1, 1, 1), "mode")
+        downsample_labels(labels, (1, 1, 1), "mode", num_classes=17)
