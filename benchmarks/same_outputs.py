@@ -7,7 +7,7 @@ shards, the same tacocc-eval tables and the same per-step training losses.
 takes an existing checkout instead. Both checkouts run in fresh processes of this interpreter, each with its
 own tree first on ``PYTHONPATH``, on the same machine in the same run:
 
-1. ``tacocc-prep synth`` (nuScenes layout, seed 3, 2 scenes x 3 keyframes, 4 lidar scans per keyframe,
+1. ``tacocc-prep synth`` (nuScenes layout, seed 3, 2 scenes x 3 keyframes, 3 sweeps between keyframes,
    320x180): the sha256 of every file of the world.
 2. ``tacocc-prep nuscenes`` (tiny preset, 4 samples per shard) over the baseline's world, so that a
    difference is prep's own: the sha256 of every shard file. A shard holds no timestamp (its bytes are a
@@ -47,19 +47,13 @@ TIMING_COLUMNS = {"samples_per_s"}
 
 def _run(src: Path, module: str, function: str, argv: List[str], log: Path) -> str:
     """``module.function(argv)`` in a fresh process with ``src`` first on the path; its stdout."""
-    env = dict(os.environ, PYTHONPATH=str(src), OPENBLAS_NUM_THREADS="1", TACOCC_PROGRESS="0")
+    env = dict(os.environ, PYTHONPATH=str(src), OPENBLAS_NUM_THREADS="1")
     code = f"import sys; from {module} import {function}; sys.exit({function}(sys.argv[1:]))"
     r = subprocess.run([sys.executable, "-c", code, *argv], cwd=src, env=env, capture_output=True, text=True)
     log.write_text(f"$ {module}.{function} {' '.join(argv)}\n--- stdout\n{r.stdout}\n--- stderr\n{r.stderr}")
     if r.returncode != 0:
         raise SystemExit(f"same_outputs: {module}.{function} failed in {src} (rc {r.returncode}); see {log}")
     return r.stdout
-
-
-def _counts_keyframe(src: Path) -> bool:
-    """Whether this checkout's ``tacocc-prep synth --sweeps`` counts the keyframe (the shared CLI
-    convention, tacocc/cli_options.py) or the sweeps before it (the older one)."""
-    return (src / "tacocc" / "cli_options.py").is_file()
 
 
 def _sha256(path: Path) -> str:
@@ -113,8 +107,7 @@ def check(checkouts: List[Tuple[str, Path]], work: Path, steps: int) -> List[Tup
     worlds, caches, runs = {}, {}, {}
     for i, (name, src) in enumerate(checkouts):
         world = work / f"world{i}"
-        sweeps = "4" if _counts_keyframe(src) else "3"  # 4 lidar scans per keyframe either way
-        _run(src, "pipelines.cli", "main", ["synth", "--out", str(world), "--scenes", "2", "--frames", "3", "--sweeps", sweeps,
+        _run(src, "pipelines.cli", "main", ["synth", "--out", str(world), "--scenes", "2", "--frames", "3", "--sweeps", "3",
                                             "--image-size", "320x180", "--seed", "3", "--quiet"], logs / f"synth{i}.log")
         worlds[name] = tree_digests(world)
     base_world = work / "world0"

@@ -6,7 +6,7 @@ paper prints them); ``render.py`` formats them. Published rows carry ``source = 
 - ``summary``: one row per run, side by side, with the change from the first run (ablations, Tab. 3-4).
 - ``per_class``: IoU, mIoU and the 16 classes in the paper's column order (Tab. 1).
 - ``ranges``: IoU and mIoU within each BEV window (appendix table; the paper's rows only for the
-  square windows, the reading DESIGN.md gives them).
+  square windows, read as a centred square of side M, docs/evaluation.md).
 - ``kfreq``: queries per chosen k, overall and in small-/large-target groups (Tab. 5-6).
 - ``efficiency``: latency and peak memory when the prediction files carry them (Tab. 7).
 - ``paper_components`` / ``paper_k_range``: the paper's ablation tables, for reference.

@@ -9,9 +9,11 @@ import argparse
 import sys
 from typing import List, Optional
 
+from tacocc.cli_options import formatter
+
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="tacocc-prep", description=__doc__)
+    parser = argparse.ArgumentParser(prog="tacocc-prep", description=__doc__, formatter_class=formatter())
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     from pipelines import prep_cli
     from pipelines.labels import cli as labels_cli

@@ -7,7 +7,8 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from ..argtypes import DefaultsHelpFormatter
+from tacocc.cli_options import add_output_options, formatter, output_mode
+
 from .config import LabelConfig
 
 
@@ -37,15 +38,16 @@ def add_parser(sub) -> None:
         "ground completed, and every voxel labelled by the nearest labelled point (lidarseg through the official "
         "32-to-16 merge, box classes for objects). Needs nuScenes-lidarseg in the dataroot. Rerun the same command "
         "to resume: finished scenes are verified and skipped. See docs/labels.md.",
-        formatter_class=DefaultsHelpFormatter,
+        formatter_class=formatter(),
     )
     p.add_argument("--dataroot", type=Path, required=True, help="the nuScenes dataroot (samples/, sweeps/, lidarseg/, <version>/)")
     p.add_argument("--version", default="v1.0-trainval", help="table folder under the dataroot")
     p.add_argument("--out", type=Path, required=True, help="the label root OCC_ROOT (labels go to OCC_ROOT/samples/)")
-    p.add_argument("--splits", nargs="+", default=None, help="split names from <dataroot>/<version>/splits.json (default: all)")
+    p.add_argument("--split", "--splits", dest="split", nargs="+", default=None, metavar="NAME",
+                   help="split names from <dataroot>/<version>/splits.json (default: all)")
     p.add_argument("--scenes", nargs="+", default=None, metavar="NAME", help="only these scenes of the chosen splits")
     p.add_argument("--sweeps", type=_sweeps, default="all", metavar="N|all",
-                   help="sweeps used between two keyframes (0: keyframes only)")
+                   help="lidar sweeps used between two keyframes (0: keyframes only)")
     p.add_argument("--no-mesh", action="store_true", help="voxelize the aggregated points as they are (no surface reconstruction)")
     p.add_argument("--no-ground-fill", action="store_true", help="leave the ground the lidar never saw free")
     p.add_argument("--no-mirror", action="store_true", help="do not complete objects by their left-right mirror image")
@@ -58,7 +60,7 @@ def add_parser(sub) -> None:
     p.add_argument("--num-shards", type=int, default=1, help="split the scenes into this many jobs (e.g. a Slurm array)")
     p.add_argument("--shard-index", type=int, default=0, help="which job this is, 0..num-shards-1")
     p.add_argument("--on-error", choices=("stop", "skip"), default="stop", help="stop at bad input, or skip the sample and record it")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_output_options(p)
     p.set_defaults(run=run)
 
 
@@ -97,15 +99,19 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         if len(index_to_name) != len(nusc.category):
             raise DataError(args.dataroot / args.version / "category.json",
                             "every category needs its lidarseg 'index' (use the category.json of nuScenes-lidarseg)")
-        tasks = build_scene_tasks(nusc, splits, args.splits, args.scenes, args.out, lidarseg, index_to_name, cfg.visibility)
+        tasks = build_scene_tasks(nusc, splits, args.split, args.scenes, args.out, lidarseg, index_to_name, cfg.visibility)
         source = {"dataroot": str(args.dataroot.resolve()), "version": args.version,
-                  "splits": args.splits or sorted(splits), "scenes": args.scenes}
+                  "splits": args.split or sorted(splits), "scenes": args.scenes}
         result = run_labels(tasks, cfg, args.out, source, workers=args.workers, num_shards=args.num_shards,
-                            shard_index=args.shard_index, on_error=args.on_error, show_progress=not args.quiet)
+                            shard_index=args.shard_index, on_error=args.on_error, show_progress=output_mode(args)[0])
     except DataError as exc:
         print(f"tacocc-prep labels: error: {exc}", file=sys.stderr)
         print("finished scenes are kept; fix the input (or pass --on-error skip) and rerun the same command", file=sys.stderr)
         return 1
+    if not output_mode(args)[1]:  # --quiet: the skipped samples are warnings
+        for scene, token, reason in result.skipped:
+            print(f"tacocc-prep labels: warning: skipped {scene} {token}: {reason}", file=sys.stderr)
+        return 0
     print(f"labels: {result.scenes_done} scenes labelled ({result.keyframes} keyframes), {result.scenes_reused} already "
           f"finished, in {result.seconds:.1f} s; {len(result.skipped)} skipped")
     for scene, token, reason in result.skipped:

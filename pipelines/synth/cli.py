@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
-from ..argtypes import DefaultsHelpFormatter, image_size
+
+from tacocc.cli_options import add_output_options, formatter, image_size, output_mode
+
 from .config import FILL_MODES, LIGHTINGS, SynthConfig
 from .kitti_config import KittiSynthConfig
 
@@ -25,7 +27,7 @@ def add_parser(sub) -> None:
         "SurroundOcc-style occupancy labels, and hidden ground truth (per-pixel class and depth, lidar noise flags); "
         "or, with --layout semantickitti, the same kind of world as SemanticKITTI SSC sequences (velodyne/, image_2/, "
         "calib.txt, poses.txt, times.txt, voxels/) with hidden ground truth beside them.",
-        formatter_class=DefaultsHelpFormatter,
+        formatter_class=formatter(),
     )
     p.add_argument("--out", type=Path, required=True,
                    help="output directory (nuscenes/, occupancy/, ground_truth/; or semantickitti/, semantickitti_truth/)")
@@ -34,7 +36,8 @@ def add_parser(sub) -> None:
     p.add_argument("--frames", type=int, default=d.frames,
                    help="keyframes per scene (2 Hz; semantickitti: labelled frames, 5 velodyne scans apart)")
     p.add_argument("--sweeps", type=int, default=argparse.SUPPRESS,
-                   help=f"nuscenes only: lidar sweeps before each keyframe (20 Hz; 9 as in nuScenes) (default: {d.sweeps})")
+                   help=f"nuscenes only: lidar sweeps between two keyframes and before the first (20 Hz lidar, 2 Hz "
+                   f"keyframes: 9 as in nuScenes) (default: {d.sweeps})")
     p.add_argument("--seed", type=int, default=d.seed, help="random seed; the same seed gives identical bytes")
     p.add_argument("--image-size", type=image_size, default=argparse.SUPPRESS, metavar="WxH",
                    help=f"camera image size (default: {d.image_width}x{d.image_height}; semantickitti "
@@ -54,7 +57,7 @@ def add_parser(sub) -> None:
                         "lidar and camera visibility masks by ray casting, and occ3d/annotations.json)")
     p.add_argument("--workers", type=int, default=d.workers, help="processes (scenes run in parallel)")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty directory that holds something else")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_output_options(p)
     p.set_defaults(run=run)
 
 
@@ -74,7 +77,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             parser.error(f"{_option(name)} applies to --layout semantickitti only")
     if args.test_scenes:
         parser.error("--test-scenes applies to --layout semantickitti only (nuScenes splits are train / val)")
-    w, h = getattr(args, "image_size", (d.image_width, d.image_height))
+    h, w = getattr(args, "image_size", (d.image_height, d.image_width))
     try:
         cfg = SynthConfig(
             scenes=args.scenes, frames=args.frames, seed=args.seed, image_width=w, image_height=h,
@@ -95,7 +98,7 @@ def _run_semantickitti(args: argparse.Namespace, parser: argparse.ArgumentParser
     for name in _NUSCENES_ONLY:
         if hasattr(args, name):
             parser.error(f"{_option(name)} applies to --layout nuscenes only")
-    w, h = getattr(args, "image_size", (k.image_width, k.image_height))
+    h, w = getattr(args, "image_size", (k.image_height, k.image_width))
     try:
         cfg = KittiSynthConfig(
             scenes=args.scenes, frames=args.frames, seed=args.seed, image_width=w, image_height=h,
@@ -111,11 +114,12 @@ def _run_semantickitti(args: argparse.Namespace, parser: argparse.ArgumentParser
 def _generate_and_report(generate, summary, cfg, args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     """Run one layout's generator; a bad --out is an error line, the summary follows unless --quiet."""
     t0 = time.perf_counter()
+    progress, report = output_mode(args)
     try:
-        generate(cfg, args.out, overwrite=args.overwrite, show_progress=not args.quiet)
+        generate(cfg, args.out, overwrite=args.overwrite, show_progress=progress)
     except ValueError as exc:
         parser.exit(2, f"tacocc-prep synth: error: {exc}\n")
-    print(f"wrote {args.out} in {time.perf_counter() - t0:.1f} s")
-    if not args.quiet:
+    if report:
+        print(f"wrote {args.out} in {time.perf_counter() - t0:.1f} s")
         print(summary(args.out))
     return 0

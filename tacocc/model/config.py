@@ -33,7 +33,6 @@ from .image_branch import ImageBranchConfig, paper_image_branch, tiny_image_bran
 from .lidar_branch import LidarBranchConfig, paper_lidar_branch, tiny_lidar_branch
 from .rendering import RenderingConfig, paper_rendering, tiny_rendering
 
-
 VISIBILITY_MASKS = ("none", "camera", "lidar")
 RENDERING_PRESETS: Dict[str, Callable[[], RenderingConfig]] = {"tiny": tiny_rendering, "paper": paper_rendering}
 

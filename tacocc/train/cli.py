@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 from typing import List, Optional
 
+from ..cli_options import add_output_options, add_preset_option, formatter, output_mode
 from ..errors import DataError
 from ..presets import PRESETS
 
@@ -16,10 +17,9 @@ def _train_parser() -> argparse.ArgumentParser:
         prog="tacocc-train",
         description="Train TACOcc on a tacocc Parquet cache (tacocc-prep nuscenes or semantickitti). Many GPUs: "
         "torchrun --nproc-per-node N $(which tacocc-train) ... (DistributedDataParallel).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=formatter(),
     )
-    p.add_argument("--preset", "--config", dest="preset", default="tiny",
-                   help="preset, optionally with an ablation: " + ", ".join(PRESETS) + ", tiny/fix_k, ...")
+    add_preset_option(p, allow_ablation=True, help="the preset (tacocc.presets), optionally with an ablation: tiny/fix_k, ...")
     p.add_argument("--train-preset", choices=tuple(PRESETS), default=None,
                    help="training defaults of another preset (default: those of --preset)")
     p.add_argument("--loss-mask", choices=("none", "camera", "lidar"), default=None,
@@ -37,7 +37,7 @@ def _train_parser() -> argparse.ArgumentParser:
                    help="TensorBoard event files in OUT/tensorboard beside log.csv (loss terms, learning rate, samples/s, "
                    "the chosen-k histogram, pictures every image_every steps); auto, the default: when tensorboard "
                    "is installed")
-    p.add_argument("--quiet", action="store_true", help="no progress bar and no timing summary")
+    add_output_options(p)
     return p
 
 
@@ -50,6 +50,7 @@ def train_main(argv: Optional[List[str]] = None) -> int:
 
     parser = _train_parser()
     args = parser.parse_args(argv)
+    progress, report = output_mode(args)
     try:
         model_cfg = model_config(args.preset)
         train_cfg = train_config(args.train_preset or args.preset)
@@ -63,11 +64,12 @@ def train_main(argv: Optional[List[str]] = None) -> int:
     except ValueError as exc:
         parser.error(str(exc))
     try:
-        rows = train(model_cfg, train_cfg, args.cache, args.out, resume=args.resume, show_progress=not args.quiet)
+        rows = train(model_cfg, train_cfg, args.cache, args.out, resume=args.resume, show_progress=progress,
+                     report=report)
     except (DataError, TrainingDiverged, TensorBoardUnavailable) as exc:
         print(f"tacocc-train: error: {exc}", file=sys.stderr)
         return 1
-    if rows:
+    if rows and report:
         print(f"tacocc-train: step {rows[-1]['step']}, loss {rows[-1]['loss']:.4f}; run in {args.out}")
     return 0
 
@@ -77,20 +79,22 @@ def predict_main(argv: Optional[List[str]] = None) -> int:
 
     p = argparse.ArgumentParser(prog="tacocc-predict", description="Write the prediction files of a trained run for one split "
                                 "(labels, chosen-k histogram, latency, peak memory), for tacocc-eval --pred.",
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=formatter())
     p.add_argument("--run", type=Path, required=True, help="a tacocc-train run directory")
     p.add_argument("--cache", type=Path, required=True, help="the cache to predict on")
     p.add_argument("--split", default="val", help="split of the cache")
     p.add_argument("--out", type=Path, required=True, help="directory for <token>.npz files")
     p.add_argument("--checkpoint", type=Path, default=None, help="a checkpoint file (default: the run's newest)")
-    p.add_argument("--quiet", action="store_true")
+    add_output_options(p)
     args = p.parse_args(argv)
+    progress, report = output_mode(args)
     try:
-        n = predict(args.run, args.cache, args.out, args.split, args.checkpoint, show_progress=not args.quiet)
+        n = predict(args.run, args.cache, args.out, args.split, args.checkpoint, show_progress=progress)
     except DataError as exc:
         print(f"tacocc-predict: error: {exc}", file=sys.stderr)
         return 1
-    print(f"tacocc-predict: {n} predictions in {args.out}")
+    if report:
+        print(f"tacocc-predict: {n} predictions in {args.out}")
     return 0
 
 

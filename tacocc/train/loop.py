@@ -172,9 +172,11 @@ def unused_parameters(model: torch.nn.Module, batch, loss_fn) -> List[str]:
 
 def train(model_cfg: TACOccConfig, train_cfg: TrainConfig, cache_dir: Path, run_dir: Path, resume: bool = False,
           device: Optional[torch.device] = None, show_progress: bool = True, stop_after: Optional[int] = None,
+          report: Optional[bool] = None,
           build_model=TACOcc) -> List[Dict[str, float]]:
     """Train; returns the logged rows of this call. ``stop_after`` ends the call early at that step
-    (as an interruption would), leaving a checkpoint, so tests can resume."""
+    (as an interruption would), leaving a checkpoint, so tests can resume. ``report``: print where the
+    time went at the end (default: when ``show_progress``)."""
     from tqdm import tqdm
 
     dist = init_distributed()
@@ -312,7 +314,7 @@ def train(model_cfg: TACOccConfig, train_cfg: TrainConfig, cache_dir: Path, run_
         board.close()
     if dist.main and timer.steps:
         write_text_atomic(run_dir / "timing.json", json.dumps(timer.as_dict(), indent=1))
-        if show_progress:
+        if show_progress if report is None else report:
             print(f"tacocc-train: where the time went: {timer.report()}")
     if dist.main and step == train_cfg.steps:
         try:

@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
 import torch
 
 from ..cache.dataset import CacheDataset

@@ -260,7 +260,7 @@ def test_bad_input_is_named_and_skippable(case, synth_dir, tmp_path, capsys):
     key = _keyframe(files, "LIDAR_TOP")
     CASES[case](root, files)
     token = key["sample_token"]
-    base = ["nuscenes", "--dataroot", str(root / "nuscenes"), "--occ-root", str(root / "occupancy"), "--splits", "val", "--quiet",
+    base = ["nuscenes", "--dataroot", str(root / "nuscenes"), "--occ-root", str(root / "occupancy"), "--split", "val", "--quiet",
             "--samples-per-shard", "1"]
     # default: stop with a non-zero exit and one line naming the file and the sample; keep what was finished
     assert run_cli([*base, "--out", str(tmp_path / "stop")]) == 1
@@ -281,7 +281,7 @@ def test_bad_input_with_two_workers(synth_dir, tmp_path, capsys):
     files = _val_files(root)
     token = _keyframe(files, "LIDAR_TOP")["sample_token"]
     CASES["truncated pcd"](root, files)
-    base = ["nuscenes", "--dataroot", str(root / "nuscenes"), "--occ-root", str(root / "occupancy"), "--splits", "val", "--quiet",
+    base = ["nuscenes", "--dataroot", str(root / "nuscenes"), "--occ-root", str(root / "occupancy"), "--split", "val", "--quiet",
             "--samples-per-shard", "1", "--workers", "2"]
     assert run_cli([*base, "--out", str(tmp_path / "stop")]) == 1
     err = capsys.readouterr().err.strip().splitlines()[0]
@@ -302,7 +302,7 @@ def test_bad_arguments(synth_dir, tmp_path, capsys):
     with pytest.raises(SystemExit):
         run_cli(["nuscenes", "--dataroot", str(tmp_path / "nope"), "--occ-root", str(tmp_path), "--out", str(tmp_path / "x")])
     assert "not a directory" in capsys.readouterr().err
-    assert run_cli(prep_args(synth_dir, tmp_path / "x", "--splits", "test")) == 1
+    assert run_cli(prep_args(synth_dir, tmp_path / "x", "--split", "test")) == 1
     assert "no split 'test'" in capsys.readouterr().err
 
 

@@ -103,7 +103,7 @@ def test_bad_labels_are_named_and_skippable(case, synth_dir, tmp_path, capsys):
     damage, message = CASES[case]
     bad = labels_path(root, scene, token)
     damage(bad)
-    base = ["nuscenes", "--dataroot", str(synth_dir / "nuscenes"), "--occ3d-root", str(root), "--splits", "val",
+    base = ["nuscenes", "--dataroot", str(synth_dir / "nuscenes"), "--occ3d-root", str(root), "--split", "val",
             "--quiet", "--samples-per-shard", "1"]
     assert run_cli([*base, "--out", str(tmp_path / "stop")]) == 1
     err = capsys.readouterr().err.strip().splitlines()[0]
@@ -121,7 +121,7 @@ def test_annotations_give_the_splits_without_splits_json(synth_dir, tmp_path):
     for sub in ("samples", "sweeps", "maps", "lidarseg"):  # the folders the tables name
         (data / sub).symlink_to(synth_dir / "nuscenes" / sub)
     out = tmp_path / "c"
-    assert run_cli(["nuscenes", "--dataroot", str(data), "--occ3d-root", str(synth_dir / "occ3d"), "--splits", "val",
+    assert run_cli(["nuscenes", "--dataroot", str(data), "--occ3d-root", str(synth_dir / "occ3d"), "--split", "val",
                     "--out", str(out), "--quiet"]) == 0
     assert json.loads((out / "manifest.json").read_text())["counts"]["by_split"] == {"val": 3}
 

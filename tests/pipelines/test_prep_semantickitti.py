@@ -22,12 +22,12 @@ def kitti_root(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def kitti_cache(kitti_root, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("kcache") / "c"
-    assert main(["semantickitti", "--root", str(kitti_root), "--out", str(out), "--quiet"]) == 0
+    assert main(["semantickitti", "--kitti-root", str(kitti_root), "--out", str(out), "--quiet"]) == 0
     return out
 
 
 def _prep(root, out, *extra) -> int:
-    return main(["semantickitti", "--root", str(root), "--out", str(out), "--quiet", *extra])
+    return main(["semantickitti", "--kitti-root", str(root), "--out", str(out), "--quiet", *extra])
 
 
 def test_tasks_follow_the_benchmark_split(kitti_root):
@@ -131,5 +131,5 @@ def test_split_file(tmp_path):
     write_sequence(root, "01")
     split_file = tmp_path / "splits.json"
     split_file.write_text(json.dumps({"train": ["00"], "val": ["01"]}))
-    assert _prep(root, tmp_path / "c", "--split-file", str(split_file), "--splits", "val") == 0
+    assert _prep(root, tmp_path / "c", "--split-file", str(split_file), "--split", "val") == 0
     assert json.loads((tmp_path / "c" / "manifest.json").read_text())["counts"]["by_split"] == {"val": 2}

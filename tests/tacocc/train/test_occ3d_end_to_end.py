@@ -16,11 +16,11 @@ from micro_config import FAST, micro_occ3d
 from eval.cli import main as eval_main
 from tacocc.cache.dataset import CacheDataset
 from tacocc.errors import DataError
+from tacocc.grid import occ3d_grid
 from tacocc.model.batch import collate
 from tacocc.model.config import LossConfig, occ3d
 from tacocc.model.objective import visible_labels
 from tacocc.predictions import read_prediction
-from tacocc.grid import occ3d_grid
 from tacocc.train.loop import check_cache, train
 from tacocc.train.predict import predict
 

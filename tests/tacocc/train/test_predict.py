@@ -17,7 +17,6 @@ from tacocc.train.loop import train
 from tacocc.train.predict import config_from_dict, predict
 
 
-
 @pytest.fixture(scope="module")
 def trained(synth_cache, tmp_path_factory):
     run = tmp_path_factory.mktemp("run") / "r"
@@ -36,7 +35,7 @@ def test_predictions_carry_labels_k_latency_and_memory(trained, synth_cache, tmp
     assert n == 3
     files = sorted((tmp_path / "pred").glob("*.npz"))
     assert len(files) == 3
-    p = read_prediction(files[0], nuscenes_occ_grid())
+    p = read_prediction(files[0], nuscenes_occ_grid(), 17)
     assert p.labels.shape == (200, 200, 16) and p.labels.dtype == np.uint8
     assert p.k_counts is not None and set(p.k_values.tolist()) <= {1, 2, 3, 4} and p.k_counts.sum() > 100
     assert p.latency_ms > 0 and p.peak_memory_mb > 0
@@ -57,6 +56,10 @@ def test_eval_reads_the_predictions(trained, synth_cache, tmp_path, capsys):
 def test_cli_errors(synth_cache, tmp_path, capsys):
     assert predict_main(["--run", str(tmp_path / "none"), "--cache", str(synth_cache), "--out", str(tmp_path / "p")]) == 1
     assert "no checkpoint" in capsys.readouterr().err
+    for flag in ("--preset", "--config"):  # --config: the older name
+        with pytest.raises(SystemExit):
+            train_main([flag, "huge", "--cache", str(synth_cache), "--out", str(tmp_path / "r")])
+        assert "unknown preset 'huge': presets are tiny, paper, kitti, kitti-paper, occ3d" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        train_main(["--config", "huge", "--cache", str(synth_cache), "--out", str(tmp_path / "r")])
-    assert "unknown config 'huge'" in capsys.readouterr().err
+        train_main(["--set", "head.max_refin=8", "--cache", str(synth_cache), "--out", str(tmp_path / "r")])
+    assert "'max_refin' is not one of" in capsys.readouterr().err
