@@ -6,10 +6,10 @@ PY := $(VENV)/bin/python
 # Override for a CUDA machine, e.g. `make setup TORCH_SPEC='torch==2.13.0'` with your index URL.
 TORCH_SPEC ?= torch==2.13.0
 DEMO_DIR ?= data/demo
-# Two OpenBLAS threads fight open3d's pool on 2 cores (DESIGN.md); one thread is as fast here.
+# Two OpenBLAS threads fight open3d's pool on 2 cores (measured: ray casting up to 5x slower); one thread is as fast here.
 export OPENBLAS_NUM_THREADS ?= 1
 
-.PHONY: setup test demo bench gpu-check gpu-cache clean
+.PHONY: setup test test-fast lint demo bench gpu-check gpu-cache clean
 
 setup: $(VENV)/.installed
 
@@ -20,8 +20,19 @@ $(VENV)/.installed: pyproject.toml Makefile
 	@$(PY) -m pipelines.check_env
 	@touch $@
 
-test: setup
+# `make test`: ruff, then every test. `make test-fast`: ruff, then the tests that need no synthetic world,
+# cache or training run (pytest marker `slow`, registered in pyproject.toml).
+test: setup lint
 	$(PY) -m pytest -q tests
+
+test-fast: setup lint
+	$(PY) -m pytest -q -m "not slow" tests
+
+# Lint only the files that follow the project's ruff settings so far; `ruff format` has not run over the tree.
+RUFF_FILES ?= tacocc/presets.py tacocc/overrides.py tacocc/cli_options.py eval/ablate.py eval/report.py \
+	benchmarks/same_outputs.py tests/tacocc/test_presets.py tests/eval/test_eval_ablate.py
+lint: setup
+	$(PY) -m ruff check $(RUFF_FILES)
 
 # The main job on the embedded default, end to end: a synthetic nuScenes world (summary and two pictures),
 # the Parquet cache built from it through nuscenes-devkit exactly as from a real dataroot, a `tiny` training
@@ -37,7 +48,7 @@ demo: setup
 	$(VENV)/bin/tacocc-prep nuscenes --dataroot $(DEMO_DIR)/synth/nuscenes --occ-root $(DEMO_DIR)/synth/occupancy \
 		--out $(DEMO_DIR)/cache --workers 2
 	rm -rf $(DEMO_DIR)/run $(DEMO_DIR)/pred
-	$(VENV)/bin/tacocc-train --config tiny --cache $(DEMO_DIR)/cache --out $(DEMO_DIR)/run --steps $(DEMO_STEPS) \
+	$(VENV)/bin/tacocc-train --preset tiny --cache $(DEMO_DIR)/cache --out $(DEMO_DIR)/run --steps $(DEMO_STEPS) \
 		--set threads=$(DEMO_THREADS) warmup_steps=10 log_every=10 checkpoint_every=50
 	$(VENV)/bin/tacocc-predict --run $(DEMO_DIR)/run --cache $(DEMO_DIR)/cache --split val --out $(DEMO_DIR)/pred
 	$(VENV)/bin/tacocc-eval --pred tiny=$(DEMO_DIR)/pred --cache $(DEMO_DIR)/cache --split val --ranges 25 50 100 \

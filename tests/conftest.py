@@ -65,3 +65,17 @@ def occ3d_cache(synth_dir, tmp_path_factory) -> Path:
             "--out", str(out), "--quiet", "--samples-per-shard", "4"]
     assert main(args) == 0
     return out
+
+
+# Tests that read the session's synthetic world or caches are `slow` (make test-fast leaves them out):
+# building them is most of a full run's time. Modules that build their own data mark themselves.
+_DATA_FIXTURES = {"synth_dir", "nusc", "keyframe_tokens", "synth_cache", "occ3d_cache"}
+# modules whose own fixtures build a synthetic world (nuScenes or SemanticKITTI layout) or a cache
+_DATA_MODULES = {"test_kitti_layout.py", "test_nuscenes_tables.py", "test_prep_semantickitti.py", "test_kitti_end_to_end.py",
+                 "test_generate.py"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if _DATA_FIXTURES & set(getattr(item, "fixturenames", ())) or item.path.name in _DATA_MODULES:
+            item.add_marker(pytest.mark.slow)

@@ -35,7 +35,7 @@ def test_rows_are_the_base_config_with_each_ablation():
 
 def test_micro_ablation_scores_match_a_reference_and_reruns_reuse_the_rows(synth_cache, tmp_path, capsys):
     out = tmp_path / "abl"
-    train_cfg = replace(FAST, steps=2, checkpoint_every=2)
+    train_cfg = replace(FAST, steps=1, checkpoint_every=1)
     results, tables = run_ablation(micro(), ["base", "fix_k"], train_cfg, synth_cache, out, "val", ranges=[25],
                                    show_progress=False)
     assert [r.name for r in results] == ["base", "fix_k"]
@@ -51,7 +51,7 @@ def test_micro_ablation_scores_match_a_reference_and_reruns_reuse_the_rows(synth
         assert json.loads((run / "config.json").read_text())["model"]["fuser"]["mode"] == \
             {"base": "none", "fix_k": "fixed"}[r.name]
         preds = [read_prediction(run / "pred" / f"{t}.npz", grid, 17).labels for t in tokens]
-        want = reference_scores([labels.labels(t) for t in tokens], preds)
+        want = reference_scores([labels.labels(t) for t in tokens], preds, 17)
         got = r.scores()
         assert got.geometry_iou == pytest.approx(want.geometry_iou, abs=1e-12)
         assert got.miou == pytest.approx(want.miou, abs=1e-12) or (np.isnan(got.miou) and np.isnan(want.miou))

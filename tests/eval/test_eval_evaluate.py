@@ -47,7 +47,7 @@ def test_streaming_equals_direct_computation(tmp_path, small_grid, mode):
     expected = direct_confusion(list(gts.values()), list(preds.values()), small_grid, ranges, mode)
     np.testing.assert_array_equal(res.confusion, expected)
     assert res.range_names == ("2m", "5m", "6.5m", "all") and res.samples_scored == 6
-    ref = reference_scores(list(gts.values()), list(preds.values()))
+    ref = reference_scores(list(gts.values()), list(preds.values()), 17)
     np.testing.assert_array_equal(res.scores().class_iou, ref.class_iou)
     assert res.scores().geometry_iou == ref.geometry_iou
     assert 0 < expected[0].sum() < expected[1].sum() < expected[3].sum()  # the windows really cut

@@ -117,11 +117,12 @@ def test_a_killed_run_resumes_to_the_same_bytes(labels_dir, synth_dir, tmp_path)
 
 def test_jobs_split_the_scenes_and_the_last_writes_the_manifest(synth_dir, tmp_path, capsys):
     out = tmp_path / "occ"
-    base = ["labels", "--dataroot", str(synth_dir / "nuscenes"), "--out", str(out), "--num-shards", "2", "--no-mesh", "--quiet"]
-    assert main([*base, "--shard-index", "1"]) == 0
+    base = ["labels", "--dataroot", str(synth_dir / "nuscenes"), "--out", str(out), "--num-shards", "2", "--no-mesh"]
+    assert main([*base, "--shard-index", "1", "--no-progress"]) == 0
     assert "other jobs' scenes are not finished" in capsys.readouterr().out
     assert len(list((out / "samples").glob("*.npy"))) == 3 and not (out / "labels_manifest.json").exists()
-    assert main([*base, "--shard-index", "0"]) == 0
+    assert main([*base, "--shard-index", "0", "--quiet"]) == 0
+    assert capsys.readouterr().out == ""  # --quiet: no summary
     assert json.loads((out / "labels_manifest.json").read_text())["counts"]["labels"] == 6
 
 

@@ -27,11 +27,13 @@ def test_tiny_forward_backward_on_a_synthetic_cache_batch(synth_cache):
     terms = training_loss(out, batch, cfg.loss)
     assert torch.isfinite(terms["total"]) and set(terms) >= {"ce", "lovasz", "coarse_ce", "coarse_lovasz", "occ", "total"}
     terms["total"].backward()
-    for name in ("image.backbone.conv1.weight", "lidar.input_block.0.conv1.weight", "fuser.k_image.mlp.0.weight", "head.fine.0.weight"):
-        param = dict(model.named_parameters()).get(name)
-        if param is None:  # names of the branches' first layers are theirs; find a weight under the prefix
-            param = next(p for n, p in model.named_parameters() if n.startswith(name.split(".")[0] + ".") and p.ndim > 1)
-        assert param.grad is not None and param.grad.abs().sum() > 0, name
+    params = dict(model.named_parameters())
+    # the first layer of each branch, the fuser's k and weight networks, the head's first and last stages:
+    # the loss reaches the start of every path
+    for name in ("image.backbone.conv1.weight", "lidar.stem.conv.weight", "fuser.k_image.mlp.0.weight",
+                 "fuser.weight_image.weight", "fuser.weight_lidar.weight", "head.stem.0.weight", "head.fine.0.weight"):
+        assert name in params, f"{name} is not a parameter of the model"
+        assert params[name].grad is not None and params[name].grad.abs().sum() > 0, name
 
 
 def test_eval_predictions_are_deterministic(synth_cache):
@@ -54,11 +56,33 @@ def test_paper_preset_builds_with_the_published_shapes():
 PAPER_PARAMETERS = 51_108_223  # 44,558 of them in the training-only rendering network
 
 
+# paper Tab. 3 and 4, row by row: (fuser mode, k candidates or fixed k, L_rgb, L_pc)
+ABLATION_ROWS = {
+    "base": ("none", None, None, None), "fix_k": ("fixed", 4, None, None), "dynamic_k": ("dynamic", (1, 2, 3, 4), None, None),
+    "k1": ("fixed", 1, None, None), "k2": ("fixed", 2, None, None), "k3": ("fixed", 3, None, None),
+    "k1-2": ("dynamic", (1, 2), None, None), "k1-3": ("dynamic", (1, 2, 3), None, None),
+    "k1-4": ("dynamic", (1, 2, 3, 4), None, None),
+    "l_rgb": ("dynamic", (1, 2, 3, 4), True, False), "l_pc": ("dynamic", (1, 2, 3, 4), True, True),
+}
+
+
 @pytest.mark.parametrize("name", sorted(ABLATIONS))
-def test_every_ablation_builds(name):
+def test_every_ablation_builds_the_row_it_names(name):
+    assert set(ABLATION_ROWS) == set(ABLATIONS)
     cfg = config_by_name(f"tiny/{name}")
-    assert cfg.name == f"tiny-{name}"
-    TACOcc(cfg)
+    mode, k, rgb, pc = ABLATION_ROWS[name]
+    assert cfg.name == f"tiny-{name}" and cfg.fuser.mode == mode
+    if mode == "fixed":
+        assert cfg.fuser.fixed_k == k
+    elif mode == "dynamic":
+        assert cfg.fuser.k_candidates == k
+    assert (cfg.rendering is None) == (rgb is None)
+    if rgb is not None:
+        assert (cfg.rendering.rgb, cfg.rendering.pc) == (rgb, pc)
+    model = TACOcc(cfg)
+    assert (model.rendering is None) == (rgb is None)
+    # the head takes what the fuser gives: Concat(F_I, F_L) without fusion, 4 C with it
+    assert cfg.head.in_channels == (2 if mode == "none" else 4) * cfg.fuser.channels
 
 
 def test_unknown_names_are_clear_errors():
