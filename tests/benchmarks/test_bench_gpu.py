@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 STAGES = ["environment", "tests", "op:knn", "op:voxelize", "op:sparse_conv", "op:lss_pool", "op:rasterize", "op:spconv",
           "train", "infer fp32"]
@@ -31,6 +33,7 @@ def test_dry_run_on_a_cache_runs_every_stage(synth_cache, tmp_path):
     assert "| op:rasterize | yes |" in (tmp_path / "check" / "report.md").read_text()
 
 
+@pytest.mark.slow  # trains a few steps
 def test_dry_run_without_a_cache_trains_on_a_fabricated_batch(tmp_path):
     res = _run("--dry-run", "--skip", "tests", "ops", "--steps", "1", "--out", tmp_path / "check")
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]

@@ -7,8 +7,8 @@ from dataclasses import replace
 
 import pytest
 import torch
-
 from micro_config import FAST, micro
+
 from tacocc.errors import DataError
 from tacocc.train.checkpoint import latest_checkpoint, load_checkpoint
 from tacocc.train.config import apply_overrides
@@ -28,7 +28,7 @@ def test_data_order_is_a_function_of_seed_and_step():
 def test_overrides():
     cfg = apply_overrides(FAST, ["lr=0.5", "amp=false", "steps=9"])
     assert (cfg.lr, cfg.amp, cfg.steps) == (0.5, False, 9)
-    with pytest.raises(ValueError, match="KEY one of"):
+    with pytest.raises(ValueError, match="'nope' is not one of amp, batch_size"):
         apply_overrides(FAST, ["nope=1"])
     with pytest.raises(ValueError, match="not a int"):
         apply_overrides(FAST, ["steps=many"])
