@@ -29,7 +29,7 @@ test-fast: setup lint
 	$(PY) -m pytest -q -m "not slow" tests
 
 # Lint only the files that follow the project's ruff settings so far; `ruff format` has not run over the tree.
-RUFF_FILES ?= tacocc/presets.py tacocc/overrides.py tacocc/cli_options.py eval/ablate.py eval/report.py \
+RUFF_FILES ?= tacocc/presets.py tacocc/overrides.py tacocc/cli_options.py eval/ablate.py eval/report.py tests/tacocc/test_cli_options.py \
 	benchmarks/same_outputs.py tests/tacocc/test_presets.py tests/eval/test_eval_ablate.py
 lint: setup
 	$(PY) -m ruff check $(RUFF_FILES)

@@ -51,6 +51,7 @@ def test_manifest_counts_and_records_the_build(cache):
     assert m["counts"]["by_split"] == {"train": 3, "val": 3}
     assert [s["samples"] for s in m["shards"]] == [4, 2]
     assert m["config"]["image_width"] == 256 and m["versions"]["numpy"]
+    assert m["config"]["preset"] == "tiny"  # the cache records the preset it was built for
     for s in m["shards"]:
         assert len(s["sha256"]) == 64 and (cache / s["file"]).stat().st_size == s["bytes"]
 
