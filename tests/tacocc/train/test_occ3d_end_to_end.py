@@ -16,11 +16,11 @@ from micro_config import FAST, micro_occ3d
 from eval.cli import main as eval_main
 from tacocc.cache.dataset import CacheDataset
 from tacocc.errors import DataError
+from tacocc.grid import occ3d_grid
 from tacocc.model.batch import collate
 from tacocc.model.config import LossConfig, occ3d
 from tacocc.model.objective import visible_labels
 from tacocc.predictions import read_prediction
-from tacocc.grid import occ3d_grid
 from tacocc.train.loop import check_cache, train
 from tacocc.train.predict import predict
 
@@ -78,7 +78,7 @@ def test_presets_and_cache_checks(occ3d_cache, synth_cache):
 
         t = tiny()
         check_cache(synth_cache, replace(t, loss=replace(t.loss, visibility_mask="camera")))
-    with pytest.raises(DataError, match="--config occ3d"):
+    with pytest.raises(DataError, match="--preset occ3d"):
         from tacocc.model.config import tiny
 
         check_cache(occ3d_cache, tiny())
