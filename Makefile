@@ -28,11 +28,10 @@ test: setup lint
 test-fast: setup lint
 	$(PY) -m pytest -q -m "not slow" tests
 
-# Lint only the files that follow the project's ruff settings so far; `ruff format` has not run over the tree.
-RUFF_FILES ?= tacocc/presets.py tacocc/overrides.py tacocc/cli_options.py eval/ablate.py eval/report.py tests/tacocc/test_cli_options.py \
-	benchmarks/same_outputs.py tests/tacocc/test_presets.py tests/eval/test_eval_ablate.py
+# ruff over the whole tree (settings in pyproject.toml): the lint rules, and the formatting as `ruff format` leaves it.
 lint: setup
-	$(PY) -m ruff check $(RUFF_FILES)
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
 
 # The main job on the embedded default, end to end: a synthetic nuScenes world (summary and two pictures),
 # the Parquet cache built from it through nuscenes-devkit exactly as from a real dataroot, a `tiny` training

@@ -49,8 +49,9 @@ def make_world(root: Path, n: int, with_k: bool, seed: int = 0):
     for i in range(n):
         token, lidar = f"{i:032x}", f"bench__LIDAR_TOP__{1_000_000 + i}.pcd.bin"
         samples.append({"token": token, "scene_token": "s0", "timestamp": 1_000_000 + i})
-        sample_data.append({"token": f"sd{i}", "sample_token": token, "is_key_frame": True,
-                            "filename": f"samples/LIDAR_TOP/{lidar}"})
+        sample_data.append(
+            {"token": f"sd{i}", "sample_token": token, "is_key_frame": True, "filename": f"samples/LIDAR_TOP/{lidar}"}
+        )
         u = rng.random(grid.shape)
         gt = np.zeros(grid.shape, np.uint8)
         occ = u < 0.08
@@ -65,7 +66,9 @@ def make_world(root: Path, n: int, with_k: bool, seed: int = 0):
     (tables / "scene.json").write_text(json.dumps([{"token": "s0", "name": "scene-bench"}]))
     (tables / "sample.json").write_text(json.dumps(samples))
     (tables / "sample_data.json").write_text(json.dumps(sample_data))
-    return NuScenesOccLabels(root / "occ", root / "nuscenes", VERSION, "all", grid), PredictionRun("bench", root / "pred")
+    return NuScenesOccLabels(root / "occ", root / "nuscenes", VERSION, "all", grid), PredictionRun(
+        "bench", root / "pred"
+    )
 
 
 def timed(fn, repeats: int):
@@ -119,9 +122,11 @@ def main() -> None:
         pred_kb = np.mean([os.path.getsize(p) for _, p in files]) / 1024
 
     floor_rate = rows[0][1]
-    print(f"tacocc-eval throughput, {args.samples} samples of 200x200x16 (label file {label_kb:.0f} KB, "
-          f"prediction file {pred_kb:.0f} KB), median of {args.repeats}, OPENBLAS_NUM_THREADS="
-          f"{os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}")
+    print(
+        f"tacocc-eval throughput, {args.samples} samples of 200x200x16 (label file {label_kb:.0f} KB, "
+        f"prediction file {pred_kb:.0f} KB), median of {args.repeats}, OPENBLAS_NUM_THREADS="
+        f"{os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}"
+    )
     print(f"{'path':<22}{'samples/s':>11}{'ms/sample':>11}{'x floor':>9}{'peak MB':>9}")
     for name, rate, ms, peak in rows:
         print(f"{name:<22}{rate:>11.1f}{ms:>11.2f}{floor_rate / rate:>9.2f}{peak:>9.1f}")

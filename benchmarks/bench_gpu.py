@@ -36,7 +36,6 @@ import statistics
 import subprocess
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Dict, List, Optional
 
@@ -91,15 +90,27 @@ def stage_environment(rep: Report, device: torch.device) -> None:
     from tacocc.ops.spconv_backend import spconv_unavailable_reason
 
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
-    info = {"python": platform.python_version(), "torch": torch.__version__, "cuda": torch.version.cuda,
-            "device": str(device), "card": card, "numpy": np.__version__,
-            "gsplat": gsplat_unavailable_reason() or "available", "spconv": spconv_unavailable_reason() or "available"}
+    info = {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "cuda": torch.version.cuda,
+        "device": str(device),
+        "card": card,
+        "numpy": np.__version__,
+        "gsplat": gsplat_unavailable_reason() or "available",
+        "spconv": spconv_unavailable_reason() or "available",
+    }
     if device.type == "cuda":
         props = torch.cuda.get_device_properties(device)
         info["memory_gb"] = round(props.total_memory / 1e9, 1)
         info["capability"] = f"{props.major}.{props.minor}"
-    rep.add("environment", True, f"{card}, torch {torch.__version__} (CUDA {torch.version.cuda}), Python "
-            f"{info['python']}, numpy {info['numpy']}; gsplat: {info['gsplat']}; spconv: {info['spconv']}", **info)
+    rep.add(
+        "environment",
+        True,
+        f"{card}, torch {torch.__version__} (CUDA {torch.version.cuda}), Python "
+        f"{info['python']}, numpy {info['numpy']}; gsplat: {info['gsplat']}; spconv: {info['spconv']}",
+        **info,
+    )
 
 
 # --- 2. tests ------------------------------------------------------------------------------------------
@@ -126,7 +137,9 @@ def stage_tests(rep: Report, dry_run: bool, timeout: float) -> None:
         detail = res.stdout[-4000:] if not ok else ""
     except subprocess.TimeoutExpired:
         tail, skips, ok, detail = [f"timed out after {timeout:.0f} s"], [], False, ""
-    rep.add("tests", ok, f"{len(files)} files: {tail[0]} ({time.perf_counter() - t:.0f} s)", skipped=skips, output=detail)
+    rep.add(
+        "tests", ok, f"{len(files)} files: {tail[0]} ({time.perf_counter() - t:.0f} s)", skipped=skips, output=detail
+    )
 
 
 # --- 3. operators --------------------------------------------------------------------------------------
@@ -159,8 +172,14 @@ def op_knn(device, small):
     (ref_i, ref_d), cpu_s = _timed(lambda: knn_voxels(q, t, 4, shape, batch_size=2), torch.device("cpu"))
     (idx, d2), dev_s = _timed(lambda: knn_voxels(q.to(device), t.to(device), 4, shape, batch_size=2), device)
     ok = torch.equal(idx.cpu(), ref_i) and torch.equal(d2.cpu(), ref_d)
-    return {"ok": ok, "diff": 0.0 if ok else 1.0, "tol": 0.0, "cpu_s": cpu_s, "dev_s": dev_s,
-            "what": f"{q.shape[0]} queries x {t.shape[0]} targets on {shape}, k=4: indices and distances equal"}
+    return {
+        "ok": ok,
+        "diff": 0.0 if ok else 1.0,
+        "tol": 0.0,
+        "cpu_s": cpu_s,
+        "dev_s": dev_s,
+        "what": f"{q.shape[0]} queries x {t.shape[0]} targets on {shape}, k=4: indices and distances equal",
+    }
 
 
 def op_voxelize(device, small):
@@ -170,13 +189,21 @@ def op_voxelize(device, small):
     gen = torch.Generator().manual_seed(1)
     n = 20000 if small else 300000
     pts = torch.rand(n, 5, generator=gen) * torch.tensor([100, 100, 8, 255, 0.5]) - torch.tensor([50, 50, 5, 0, 0])
-    grid = GridSpec((-50.0, -50.0, -5.0, 50.0, 50.0, 3.0), (0.5, 0.5, 0.5) if small else (100 / 1024, 100 / 1024, 0.125))
+    grid = GridSpec(
+        (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0), (0.5, 0.5, 0.5) if small else (100 / 1024, 100 / 1024, 0.125)
+    )
     (rc, rf, rp), cpu_s = _timed(lambda: dynamic_voxelize([pts.double()], grid), torch.device("cpu"))
     (c, f, p), dev_s = _timed(lambda: dynamic_voxelize([pts.to(device)], grid), device)
     same_sites = torch.equal(c.cpu(), rc) and torch.equal(p.cpu(), rp)
     diff = _rel(f, rf) if same_sites else 1.0
-    return {"ok": same_sites and diff < 1e-5, "diff": diff, "tol": 1e-5, "cpu_s": cpu_s, "dev_s": dev_s,
-            "what": f"{n} points, {rc.shape[0]} voxels: sites equal, features (float32 vs float64)"}
+    return {
+        "ok": same_sites and diff < 1e-5,
+        "diff": diff,
+        "tol": 1e-5,
+        "cpu_s": cpu_s,
+        "dev_s": dev_s,
+        "what": f"{n} points, {rc.shape[0]} voxels: sites equal, features (float32 vs float64)",
+    }
 
 
 def _sparse_case(device, small, dtype):
@@ -185,7 +212,9 @@ def _sparse_case(device, small, dtype):
     gen = torch.Generator().manual_seed(2)
     shape = (64, 64, 16) if small else (256, 256, 32)
     coords = _random_voxels(3000 if small else 40000, shape, 2, gen)
-    coords = coords[torch.argsort(((coords[:, 0] * shape[0] + coords[:, 1]) * shape[1] + coords[:, 2]) * shape[2] + coords[:, 3])]
+    coords = coords[
+        torch.argsort(((coords[:, 0] * shape[0] + coords[:, 1]) * shape[1] + coords[:, 2]) * shape[2] + coords[:, 3])
+    ]
     feats = torch.randn(coords.shape[0], 16, generator=gen, dtype=torch.float64)
     x = SparseVoxelTensor(_leaf(feats, device, dtype), coords.to(device), shape, 2)
     return x, gen
@@ -195,7 +224,10 @@ def op_sparse_conv(device, small):
     from tacocc.ops.sparse_conv import SparseConv3d, SubMConv3d
 
     rows = []
-    for name, make in (("subm", lambda: SubMConv3d(16, 32, 3)), ("strided", lambda: SparseConv3d(16, 32, 3, stride=2, padding=1))):
+    for name, make in (
+        ("subm", lambda: SubMConv3d(16, 32, 3)),
+        ("strided", lambda: SparseConv3d(16, 32, 3, stride=2, padding=1)),
+    ):
         torch.manual_seed(3)
         conv = make()
         results = {}
@@ -211,9 +243,14 @@ def op_sparse_conv(device, small):
         diff = max(_rel(got[0].features, ref[0].features), _rel(got[1], ref[1]), _rel(got[2], ref[2]))
         same = torch.equal(got[0].coords.cpu(), ref[0].coords)
         rows.append((name, same and diff < 1e-4, diff, ref[3], got[3], ref[0].features.shape[0]))
-    return {"ok": all(r[1] for r in rows), "diff": max(r[2] for r in rows), "tol": 1e-4, "cpu_s": sum(r[3] for r in rows),
-            "dev_s": sum(r[4] for r in rows),
-            "what": ", ".join(f"{r[0]} ({r[5]} sites)" for r in rows) + ": sites equal, outputs and gradients"}
+    return {
+        "ok": all(r[1] for r in rows),
+        "diff": max(r[2] for r in rows),
+        "tol": 1e-4,
+        "cpu_s": sum(r[3] for r in rows),
+        "dev_s": sum(r[4] for r in rows),
+        "what": ", ".join(f"{r[0]} ({r[5]} sites)" for r in rows) + ": sites equal, outputs and gradients",
+    }
 
 
 def op_lss(device, small):
@@ -242,9 +279,15 @@ def op_lss(device, small):
     ref, got = res["cpu"], res["dev"]
     diff = max(_rel(got[0], ref[0]), _rel(got[2], ref[2]), _rel(got[3], ref[3]))
     ok = torch.equal(got[1].cpu(), ref[1]) and diff < 1e-5
-    return {"ok": ok, "diff": diff, "tol": 1e-5, "cpu_s": ref[4], "dev_s": got[4],
-            "what": f"6 x {D} x {hf} x {wf} frustum points, C={C}, {grid.shape}, float32 on both: hits equal, volume "
-                    "and gradients (sums in another order)"}
+    return {
+        "ok": ok,
+        "diff": diff,
+        "tol": 1e-5,
+        "cpu_s": ref[4],
+        "dev_s": got[4],
+        "what": f"6 x {D} x {hf} x {wf} frustum points, C={C}, {grid.shape}, float32 on both: hits equal, volume "
+        "and gradients (sums in another order)",
+    }
 
 
 def _gaussian_case(n, H, W, gen):
@@ -255,7 +298,9 @@ def _gaussian_case(n, H, W, gen):
 
     r = 3 + 30 * torch.rand(n, generator=gen, dtype=torch.float64)
     a = 2 * math.pi * torch.rand(n, generator=gen, dtype=torch.float64)
-    means = torch.stack([r * torch.cos(a), r * torch.sin(a), -1.5 + 3 * torch.rand(n, generator=gen, dtype=torch.float64)], 1)
+    means = torch.stack(
+        [r * torch.cos(a), r * torch.sin(a), -1.5 + 3 * torch.rand(n, generator=gen, dtype=torch.float64)], 1
+    )
     scales = 0.2 + 0.5 * torch.rand(n, 3, generator=gen, dtype=torch.float64)
     quats = torch.randn(n, 4, generator=gen, dtype=torch.float64)
     opac = 0.05 + 0.9 * torch.rand(n, generator=gen, dtype=torch.float64)
@@ -276,15 +321,32 @@ def op_rasterize(device, small):
     for key, dev, dtype in (("cpu", torch.device("cpu"), torch.float64), ("dev", device, torch.float32)):
         m2, con = _leaf(proj.means2d, dev, dtype), _leaf(proj.conics, dev, dtype)
         col, op = _leaf(colors, dev, dtype), _leaf(opac, dev, dtype)
-        (rgb, alpha), s = _timed(lambda: rasterize(m2, con, col, op, proj.depths.to(device=dev, dtype=dtype),
-                                                   proj.radii.to(dev), (H, W)), dev)
+        (rgb, alpha), s = _timed(
+            lambda: rasterize(m2, con, col, op, proj.depths.to(device=dev, dtype=dtype), proj.radii.to(dev), (H, W)),
+            dev,
+        )
         (rgb * g.to(device=dev, dtype=dtype)).sum().backward()
-        res[key] = (rgb, alpha, m2.grad, con.grad, col.grad, op.grad, s, (m2, con, col, op, proj.depths.to(device=dev, dtype=dtype), proj.radii.to(dev)))
+        res[key] = (
+            rgb,
+            alpha,
+            m2.grad,
+            con.grad,
+            col.grad,
+            op.grad,
+            s,
+            (m2, con, col, op, proj.depths.to(device=dev, dtype=dtype), proj.radii.to(dev)),
+        )
     ref, got = res["cpu"], res["dev"]
     # float32 on the device against float64: the compositing of a few hundred layers per pixel
     diff = max(_rel(got[i], ref[i]) for i in range(6))
-    out = {"ok": diff < 2e-3, "diff": diff, "tol": 2e-3, "cpu_s": ref[6], "dev_s": got[6],
-           "what": f"{n} Gaussians, 6 views of {W}x{H}: image, alpha and gradients (means, conics, colours, opacities)"}
+    out = {
+        "ok": diff < 2e-3,
+        "diff": diff,
+        "tol": 2e-3,
+        "cpu_s": ref[6],
+        "dev_s": got[6],
+        "what": f"{n} Gaussians, 6 views of {W}x{H}: image, alpha and gradients (means, conics, colours, opacities)",
+    }
     from tacocc.ops.gsplat_backend import gsplat_unavailable_reason
 
     if device.type == "cuda" and gsplat_unavailable_reason() is None:
@@ -303,7 +365,15 @@ def op_spconv(device, small):
 
     reason = spconv_unavailable_reason() if device.type == "cuda" else "the dry run is on the CPU"
     if reason is not None:
-        return {"ok": True, "diff": 0.0, "tol": 0.0, "cpu_s": 0.0, "dev_s": 0.0, "what": f"not run: {reason}", "skipped": True}
+        return {
+            "ok": True,
+            "diff": 0.0,
+            "tol": 0.0,
+            "cpu_s": 0.0,
+            "dev_s": 0.0,
+            "what": f"not run: {reason}",
+            "skipped": True,
+        }
     from tacocc.ops.sparse_conv import SubMConv3d
 
     torch.manual_seed(6)
@@ -313,12 +383,24 @@ def op_spconv(device, small):
     a, sa = _timed(lambda: ours(x), device)
     b, sb = _timed(lambda: theirs(x), device)
     diff = _rel(b.features, a.features)
-    return {"ok": diff < 1e-4, "diff": diff, "tol": 1e-4, "cpu_s": sa, "dev_s": sb,
-            "what": "spconv's SubMConv3d against ours on the device (the cpu_s column holds ours)"}
+    return {
+        "ok": diff < 1e-4,
+        "diff": diff,
+        "tol": 1e-4,
+        "cpu_s": sa,
+        "dev_s": sb,
+        "what": "spconv's SubMConv3d against ours on the device (the cpu_s column holds ours)",
+    }
 
 
-OPS = {"knn": op_knn, "voxelize": op_voxelize, "sparse_conv": op_sparse_conv, "lss_pool": op_lss,
-       "rasterize": op_rasterize, "spconv": op_spconv}
+OPS = {
+    "knn": op_knn,
+    "voxelize": op_voxelize,
+    "sparse_conv": op_sparse_conv,
+    "lss_pool": op_lss,
+    "rasterize": op_rasterize,
+    "spconv": op_spconv,
+}
 
 
 def stage_operators(rep: Report, device: torch.device, small: bool) -> None:
@@ -349,14 +431,16 @@ def fabricated_batch(cfg, seed: int = 0):
     az = torch.rand(300_000, generator=gen) * 2 * math.pi
     elev = torch.deg2rad(-30.67 + 41.33 * torch.rand(300_000, generator=gen))
     r = torch.where(elev < 0, (1.84 / torch.tan(-elev)).clamp(max=60.0), 20 + 30 * torch.rand(300_000, generator=gen))
-    xyz = torch.stack([r * torch.cos(az) * torch.cos(elev), r * torch.sin(az) * torch.cos(elev), 1.84 + r * torch.sin(elev) - 1.84], 1)
+    xyz = torch.stack(
+        [r * torch.cos(az) * torch.cos(elev), r * torch.sin(az) * torch.cos(elev), 1.84 + r * torch.sin(elev) - 1.84], 1
+    )
     pts = torch.cat([xyz, 255 * torch.rand(300_000, 1, generator=gen), 0.45 * torch.rand(300_000, 1, generator=gen)], 1)
     X, Y, Z = cfg.head.label_shape
     labels = torch.zeros(1, X, Y, Z, dtype=torch.long)
     labels[0, :, :, Z // 2 - 2] = 11  # the road at z about -1.8 m
     for _ in range(40):
         i, j = (int(v) for v in torch.randint(0, X - 10, (2,), generator=gen))
-        labels[0, i:i + 9, j:j + 4, Z // 2 - 1:Z // 2 + 2] = int(torch.randint(1, 11, (1,), generator=gen))
+        labels[0, i : i + 9, j : j + 4, Z // 2 - 1 : Z // 2 + 2] = int(torch.randint(1, 11, (1,), generator=gen))
     sky = torch.zeros(1, 6, H, W, dtype=torch.bool)
     sky[:, :, : H // 3] = True
     return Batch(images, camera_rig(6, H, W), [pts], labels, sky, ["fabricated"], ["large"])
@@ -367,18 +451,31 @@ def _peak(device) -> Dict[str, float]:
         import resource
 
         return {"peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, "kind": "process peak RSS"}
-    return {"peak_gb": torch.cuda.max_memory_allocated(device) / 1e9,
-            "reserved_gb": torch.cuda.max_memory_reserved(device) / 1e9, "kind": "CUDA peak allocated"}
+    return {
+        "peak_gb": torch.cuda.max_memory_allocated(device) / 1e9,
+        "reserved_gb": torch.cuda.max_memory_reserved(device) / 1e9,
+        "kind": "CUDA peak allocated",
+    }
 
 
-def stage_training(rep: Report, device: torch.device, cfg, cache: Optional[Path], out: Path, steps: int) -> Optional[Path]:
+def stage_training(
+    rep: Report, device: torch.device, cfg, cache: Optional[Path], out: Path, steps: int
+) -> Optional[Path]:
     from tacocc.train.config import TrainConfig
 
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     # one CPU thread in the dry run: two fight over a shared CI machine's cores
-    tc = TrainConfig(steps=steps, lr=1e-4, warmup_steps=1, amp=True, log_every=1, checkpoint_every=steps,
-                     threads=1 if device.type == "cpu" else 0, tensorboard="off")
+    tc = TrainConfig(
+        steps=steps,
+        lr=1e-4,
+        warmup_steps=1,
+        amp=True,
+        log_every=1,
+        checkpoint_every=steps,
+        threads=1 if device.type == "cpu" else 0,
+        tensorboard="off",
+    )
     bf16 = "bf16 autocast" if device.type == "cuda" else "fp32 (autocast is CUDA-only in tacocc-train)"
     if cache is not None:
         from tacocc.train.loop import train
@@ -396,10 +493,17 @@ def stage_training(rep: Report, device: torch.device, cfg, cache: Optional[Path]
         timing = json.loads((run / "timing.json").read_text())
         peak = _peak(device)
         ok = len(rows) == steps and all(math.isfinite(v) for v in losses)
-        rep.add("train", ok, f"{cfg.name}, {steps} steps on {cache.name} in {bf16}: {statistics.median(per_step[1:] or per_step):.2f} "
-                f"s/step after the first ({per_step[0]:.1f} s), loss {losses[0]:.2f} -> {losses[-1]:.2f}, peak "
-                f"{peak['peak_gb']:.2f} GB ({peak['kind']}); {total:.0f} s with model build and checkpoint",
-                losses=losses, seconds_per_step=per_step, timing=timing, **peak)
+        rep.add(
+            "train",
+            ok,
+            f"{cfg.name}, {steps} steps on {cache.name} in {bf16}: {statistics.median(per_step[1:] or per_step):.2f} "
+            f"s/step after the first ({per_step[0]:.1f} s), loss {losses[0]:.2f} -> {losses[-1]:.2f}, peak "
+            f"{peak['peak_gb']:.2f} GB ({peak['kind']}); {total:.0f} s with model build and checkpoint",
+            losses=losses,
+            seconds_per_step=per_step,
+            timing=timing,
+            **peak,
+        )
         return run
     # no cache: the same model, objective and optimiser on a fabricated batch
     from tacocc.model.objective import training_loss
@@ -412,6 +516,7 @@ def stage_training(rep: Report, device: torch.device, cfg, cache: Optional[Path]
     batch = fabricated_batch(cfg).to(device)
     losses, per_step = [], []
     for _ in range(steps):
+
         def step():
             with _autocast(device, True):
                 loss = training_loss(model(batch), batch, cfg.loss)["total"]
@@ -419,19 +524,27 @@ def stage_training(rep: Report, device: torch.device, cfg, cache: Optional[Path]
             loss.backward()
             opt.step()
             return float(loss.detach())
+
         loss, s = _timed(step, device)
         losses.append(loss)
         per_step.append(s)
     peak = _peak(device)
     ok = all(math.isfinite(v) for v in losses)
-    rep.add("train", ok, f"{cfg.name}, {steps} steps on a fabricated batch in {bf16}: {statistics.median(per_step[1:] or per_step):.2f} "
-            f"s/step after the first, loss {losses[0]:.2f} -> {losses[-1]:.2f}, peak {peak['peak_gb']:.2f} GB ({peak['kind']})",
-            losses=losses, seconds_per_step=per_step, **peak)
+    rep.add(
+        "train",
+        ok,
+        f"{cfg.name}, {steps} steps on a fabricated batch in {bf16}: {statistics.median(per_step[1:] or per_step):.2f} "
+        f"s/step after the first, loss {losses[0]:.2f} -> {losses[-1]:.2f}, peak {peak['peak_gb']:.2f} GB ({peak['kind']})",
+        losses=losses,
+        seconds_per_step=per_step,
+        **peak,
+    )
     return None
 
 
-def stage_inference(rep: Report, device: torch.device, cfg, cache: Optional[Path], run: Optional[Path], out: Path,
-                    repeats: int) -> None:
+def stage_inference(
+    rep: Report, device: torch.device, cfg, cache: Optional[Path], run: Optional[Path], out: Path, repeats: int
+) -> None:
     from tacocc.model.tacocc import TACOcc
 
     paper = f"paper: {PAPER['latency_s']} s, {PAPER['memory_gb']} GB on an {PAPER['card']}"
@@ -447,8 +560,14 @@ def stage_inference(rep: Report, device: torch.device, cfg, cache: Optional[Path
         lat = [p.latency_ms / 1e3 for p in preds]
         mem = [p.peak_memory_mb * 2**20 / 1e9 for p in preds]
         kind = "CUDA peak allocated" if device.type == "cuda" else "process peak RSS"
-        rep.add("infer fp32", n > 0, f"{n} val keyframes through tacocc-predict: median {statistics.median(lat):.3f} s per keyframe, "
-                f"peak {max(mem):.2f} GB ({kind}); {paper}", latency_s=lat, peak_gb=max(mem))
+        rep.add(
+            "infer fp32",
+            n > 0,
+            f"{n} val keyframes through tacocc-predict: median {statistics.median(lat):.3f} s per keyframe, "
+            f"peak {max(mem):.2f} GB ({kind}); {paper}",
+            latency_s=lat,
+            peak_gb=max(mem),
+        )
         from tacocc.cache.dataset import CacheDataset
         from tacocc.model.batch import collate
         from tacocc.train.checkpoint import latest_checkpoint, load_checkpoint
@@ -464,12 +583,16 @@ def stage_inference(rep: Report, device: torch.device, cfg, cache: Optional[Path
         torch.set_num_threads(1)
     model.eval()
     # bf16 on the CPU runs on slow reference kernels (no bf16 convolutions here): the dry run times fp32 only
-    precisions = (() if run is not None and cache is not None else ("fp32",)) + (("bf16",) if device.type == "cuda" else ())
+    precisions = (() if run is not None and cache is not None else ("fp32",)) + (
+        ("bf16",) if device.type == "cuda" else ()
+    )
     for precision in precisions:
+
         def ctx():
             if precision == "bf16":
                 return torch.autocast(device.type, dtype=torch.bfloat16)
             return torch.autocast(device.type, enabled=False)
+
         with torch.no_grad():
             with ctx():
                 model(batch)  # warm-up
@@ -481,20 +604,32 @@ def stage_inference(rep: Report, device: torch.device, cfg, cache: Optional[Path
                     _, s = _timed(lambda: model(batch), device)
                 times.append(s)
         peak = _peak(device)
-        rep.add(f"infer {precision}", True, f"median {statistics.median(times):.3f} s per keyframe over {repeats}, peak "
-                f"{peak['peak_gb']:.2f} GB ({peak['kind']}); {paper}", latency_s=times, **peak)
+        rep.add(
+            f"infer {precision}",
+            True,
+            f"median {statistics.median(times):.3f} s per keyframe over {repeats}, peak "
+            f"{peak['peak_gb']:.2f} GB ({peak['kind']}); {paper}",
+            latency_s=times,
+            **peak,
+        )
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cache", type=Path, default=None, help="a cache built for --config (default: data/gpu_cache when "
-                    "it exists and this is not a dry run)")
+    ap.add_argument(
+        "--cache",
+        type=Path,
+        default=None,
+        help="a cache built for --config (default: data/gpu_cache when it exists and this is not a dry run)",
+    )
     ap.add_argument("--config", default=None, help="model preset (default: paper; tiny with --dry-run)")
     ap.add_argument("--out", type=Path, default=ROOT / "data" / "gpu_check", help="report.json, report.md, the run")
     ap.add_argument("--steps", type=int, default=None, help="training steps (default: 4; 2 with --dry-run)")
     ap.add_argument("--repeats", type=int, default=None, help="inference repeats (default: 5; 1 with --dry-run)")
     ap.add_argument("--dry-run", action="store_true", help="every stage on the CPU at small sizes")
-    ap.add_argument("--skip", nargs="*", default=[], choices=("tests", "ops", "train", "infer"), help="stages to leave out")
+    ap.add_argument(
+        "--skip", nargs="*", default=[], choices=("tests", "ops", "train", "infer"), help="stages to leave out"
+    )
     ap.add_argument("--budget-s", type=float, default=450.0, help="start no new stage after this many seconds")
     args = ap.parse_args(argv)
 
@@ -536,12 +671,19 @@ def main(argv: Optional[List[str]] = None) -> int:
             rep.add(stage, False, f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc()[-3000:])
     total = rep.elapsed()
     ok = all(r["ok"] for r in rep.rows)
-    text = (f"bench_gpu on {rep.rows[0].get('card', device)} ({'dry run, CPU' if args.dry_run else 'CUDA'}), "
-            f"{name}, {total:.0f} s\n\n{rep.markdown()}\n")
+    text = (
+        f"bench_gpu on {rep.rows[0].get('card', device)} ({'dry run, CPU' if args.dry_run else 'CUDA'}), "
+        f"{name}, {total:.0f} s\n\n{rep.markdown()}\n"
+    )
     print("\n" + text)
     (args.out / "report.md").write_text(text)
-    (args.out / "report.json").write_text(json.dumps({"ok": ok, "seconds": total, "config": name, "dry_run": args.dry_run,
-                                                      "rows": rep.rows}, indent=1, default=str))
+    (args.out / "report.json").write_text(
+        json.dumps(
+            {"ok": ok, "seconds": total, "config": name, "dry_run": args.dry_run, "rows": rep.rows},
+            indent=1,
+            default=str,
+        )
+    )
     return 0 if ok else 1
 
 

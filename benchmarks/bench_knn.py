@@ -47,7 +47,7 @@ def bruteforce(query, target, k, chunk=1024):
     qf, tf = query[:, 1:].float(), target[:, 1:].float()
     idx, d2 = [], []
     for s in range(0, qf.shape[0], chunk):
-        d = torch.cdist(qf[s:s + chunk], tf)
+        d = torch.cdist(qf[s : s + chunk], tf)
         v, i = torch.topk(d, k, dim=1, largest=False, sorted=True)
         idx.append(i)
         d2.append((v * v).round())
@@ -63,9 +63,11 @@ def ours(query, target, k, method="auto"):
 def _worker(args, name, scenario, queue):
     torch.set_num_threads(args.threads)
     query, target = make_sets(scenario, args.n, args.seed)
-    fn = {"brute force (cdist+topk)": lambda: bruteforce(query, target, args.k),
-          "ours, dense table": lambda: ours(query, target, args.k, "dense"),
-          "ours, sorted keys": lambda: ours(query, target, args.k, "sorted")}[name]
+    fn = {
+        "brute force (cdist+topk)": lambda: bruteforce(query, target, args.k),
+        "ours, dense table": lambda: ours(query, target, args.k, "dense"),
+        "ours, sorted keys": lambda: ours(query, target, args.k, "sorted"),
+    }[name]
     fn()  # warm-up
     peak, (_, d2) = peak_rss_mib(fn)
     times = time_calls(fn, args.repeat)
@@ -81,8 +83,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     ctx = mp.get_context("spawn")
-    print(f"grid {GRID}, {args.n} query x {args.n} target voxels, k={args.k}, torch {torch.__version__}, "
-          f"{args.threads} threads")
+    print(
+        f"grid {GRID}, {args.n} query x {args.n} target voxels, k={args.k}, torch {torch.__version__}, "
+        f"{args.threads} threads"
+    )
     print(f"{'scenario':<10} {'method':<26} {'time s':>8} {'peak MiB':>9} {'speed-up':>9} {'same d2':>8}")
     for scenario in ("uniform", "clustered"):
         rows = {}

@@ -56,8 +56,24 @@ VARIANTS = [  # (name, LabelConfig changes)
 def _synth(out: Path, scenes: int, frames: int, seed: int, image: str, val: int) -> Path:
     from pipelines.cli import main
 
-    args = ["synth", "--out", str(out), "--scenes", str(scenes), "--frames", str(frames), "--seed", str(seed),
-            "--image-size", image, "--val-scenes", str(val), "--workers", str(min(2, scenes)), "--quiet"]
+    args = [
+        "synth",
+        "--out",
+        str(out),
+        "--scenes",
+        str(scenes),
+        "--frames",
+        str(frames),
+        "--seed",
+        str(seed),
+        "--image-size",
+        image,
+        "--val-scenes",
+        str(val),
+        "--workers",
+        str(min(2, scenes)),
+        "--quiet",
+    ]
     assert main(args) == 0
     return out
 
@@ -67,8 +83,16 @@ def _tasks(dataroot: Path, out: Path, cameras: bool):
     from pipelines.nuscenes_reader import read_splits
 
     nusc = open_tables(dataroot, "v1.0-trainval")
-    return nusc, build_scene_tasks(nusc, read_splits(dataroot, "v1.0-trainval"), None, None, out,
-                                   read_lidarseg_table(dataroot, "v1.0-trainval"), nusc.lidarseg_idx2name_mapping, cameras)
+    return nusc, build_scene_tasks(
+        nusc,
+        read_splits(dataroot, "v1.0-trainval"),
+        None,
+        None,
+        out,
+        read_lidarseg_table(dataroot, "v1.0-trainval"),
+        nusc.lidarseg_idx2name_mapping,
+        cameras,
+    )
 
 
 def world_labels(world_dir: Path, fill: str) -> dict:
@@ -86,7 +110,10 @@ def world_labels(world_dir: Path, fill: str) -> dict:
     for i in range(cfg.scenes):
         world = build_world(cfg, i, np.random.default_rng([cfg.seed, i]))  # the generator's own stream
         vox = LabelVoxelizer(world, GRID, fill)
-        names = sorted((n for n in files if n.startswith(log_name(cfg, i) + "__")), key=lambda n: int(n.split("__")[-1].split(".")[0]))
+        names = sorted(
+            (n for n in files if n.startswith(log_name(cfg, i) + "__")),
+            key=lambda n: int(n.split("__")[-1].split(".")[0]),
+        )
         for k, name in enumerate(names):
             t = cfg.sweeps * SWEEP_INTERVAL + k * KEYFRAME_INTERVAL
             out[name] = vox.labels(t, world.ego.pose(t) @ lidar_to_ego())
@@ -157,16 +184,21 @@ def visibility(world_dir: Path, nusc, tasks, labels_dir: Path, truth_objects: di
 
     world = Occ3DLabeller.__new__(Occ3DLabeller)
     world.grid = GRID
-    names = ("lidar: ours (keyframe and 9 sweeps) / world", "lidar baseline: the keyframe alone / world",
-             "camera: ours / world (depth test)", "camera: ours on the world's labels / world (depth test)",
-             "camera baseline: frusta, no occlusion / world (depth test)", "camera: ours / ours on the world's labels")
+    names = (
+        "lidar: ours (keyframe and 9 sweeps) / world",
+        "lidar baseline: the keyframe alone / world",
+        "camera: ours / world (depth test)",
+        "camera: ours on the world's labels / world (depth test)",
+        "camera baseline: frusta, no occlusion / world (depth test)",
+        "camera: ours / ours on the world's labels",
+    )
     rows = {k: np.zeros(3, np.int64) for k in names}
     for task in tasks:
         for k in task.keyframes:
             f = task.frames[k.frame]
             l2g = f.ego_to_global @ f.sensor_to_ego
             sweeps = []
-            for g in task.frames[max(0, k.frame - 9): k.frame + 1]:
+            for g in task.frames[max(0, k.frame - 9) : k.frame + 1]:
                 name = Path(g.path).name
                 pts = np.fromfile(g.path, np.float32).reshape(-1, 5)[:, :3].astype(np.float64)
                 flags = np.load(world_dir / "ground_truth" / "lidar" / f"{name}.npy")[:, 0]
@@ -175,7 +207,9 @@ def visibility(world_dir: Path, nusc, tasks, labels_dir: Path, truth_objects: di
             cams, cams_walk = [], []
             for c in k.cameras:
                 stem = Path(c.path).stem
-                depth = cv2.imread(str(world_dir / "ground_truth" / "cameras" / c.channel / f"{stem}_depth.png"), cv2.IMREAD_UNCHANGED)
+                depth = cv2.imread(
+                    str(world_dir / "ground_truth" / "cameras" / c.channel / f"{stem}_depth.png"), cv2.IMREAD_UNCHANGED
+                )
                 cams.append((c.ego_to_global @ c.sensor_to_ego, c.intrinsic, depth.astype(np.float64) / 100.0))
                 cams_walk.append((c.ego_to_global @ c.sensor_to_ego, c.intrinsic, c.width, c.height))
             truth_camera = world.camera_mask(l2g, cams)
@@ -184,21 +218,27 @@ def visibility(world_dir: Path, nusc, tasks, labels_dir: Path, truth_objects: di
             world_occ = truth_objects[Path(k.label_path).name] > 0
             walk_world = cameras_visible(cams_walk, l2g, world_occ, GRID)
             frusta = frustum_cells(cams_walk, l2g)
-            for name, ours, truth in zip(names, (ours_lidar, key_only, ours_camera, walk_world, frusta, ours_camera),
-                                         (truth_lidar, truth_lidar, truth_camera, truth_camera, truth_camera, walk_world)):
+            for name, ours, truth in zip(
+                names,
+                (ours_lidar, key_only, ours_camera, walk_world, frusta, ours_camera),
+                (truth_lidar, truth_lidar, truth_camera, truth_camera, truth_camera, walk_world),
+            ):
                 rows[name] += _mask_scores(ours, truth)
     return {k: (v[0] / (v[1] + v[2] - v[0]), v[0] / v[1], v[0] / v[2]) for k, v in rows.items()}
 
 
 def _speed_worker(dataroot: str, out: str, visibility: bool, queue) -> None:
     from memory import peak_rss_mib  # benchmarks/memory.py
+
     from pipelines.labels.run import run_labels
 
     def job():
         t0 = time.perf_counter()
         nusc, tasks = _tasks(Path(dataroot), Path(out), visibility)
         read = time.perf_counter() - t0
-        run = run_labels(tasks, replace(LabelConfig(), visibility=visibility), Path(out), {}, workers=1, show_progress=False)
+        run = run_labels(
+            tasks, replace(LabelConfig(), visibility=visibility), Path(out), {}, workers=1, show_progress=False
+        )
         return read, time.perf_counter() - t0, dict(run.stage_seconds), len(tasks[0].frames)
 
     peak, (read, wall, stages, files) = peak_rss_mib(job)
@@ -223,7 +263,7 @@ def surroundocc_per_keyframe(tasks, keyframes: int) -> float:
     cfg = LabelConfig()
     clouds = aggregate_scene(task.frames, task.annotations, task.lidarseg_lut, cfg)
     times = []
-    for k in task.keyframes[len(task.keyframes) // 2: len(task.keyframes) // 2 + keyframes]:
+    for k in task.keyframes[len(task.keyframes) // 2 : len(task.keyframes) // 2 + keyframes]:
         t0 = time.perf_counter()
         f = task.frames[k.frame]
         g2l = invert_transform(f.ego_to_global @ f.sensor_to_ego)
@@ -254,13 +294,17 @@ def _table(rows, header):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenes", type=int, default=2, help="held-out scenes for the quality rows (large- and small-target)")
+    ap.add_argument(
+        "--scenes", type=int, default=2, help="held-out scenes for the quality rows (large- and small-target)"
+    )
     ap.add_argument("--frames", type=int, default=20, help="keyframes per quality scene")
     ap.add_argument("--seed", type=int, default=11, help="a seed nothing was tuned on")
     ap.add_argument("--image-size", default="320x180")
     ap.add_argument("--speed-frames", type=int, default=40, help="keyframes of the speed scene (0: no speed rows)")
     ap.add_argument("--surroundocc-keyframes", type=int, default=2, help="keyframes of the SurroundOcc-way timing")
-    ap.add_argument("--figure", type=Path, default=None, help="write a bird's-eye-view figure (world, ours, no mesh) here")
+    ap.add_argument(
+        "--figure", type=Path, default=None, help="write a bird's-eye-view figure (world, ours, no mesh) here"
+    )
     ap.add_argument("--keep", type=Path, default=None, help="work here and keep it (default: a temporary folder)")
     args = ap.parse_args()
     from pipelines.labels.run import run_labels
@@ -289,24 +333,40 @@ def main() -> None:
                 per_class = (s_obj, s_none)
         single = tmp / "single_scan"
         single_scan(tasks, single, LabelConfig())
-        quality.insert(3, ("baseline: a single scan (the keyframe's points)", score(single, truth["objects"]), score(single, truth["none"])))
+        quality.insert(
+            3,
+            (
+                "baseline: a single scan (the keyframe's points)",
+                score(single, truth["objects"]),
+                score(single, truth["none"]),
+            ),
+        )
         vis = visibility(world, nusc, tasks, tmp / "labels_0", truth["objects"])
         if args.figure:
             from eval.figures import save_bev
 
             name = sorted(truth["objects"])[len(truth["objects"]) // 4]
-            save_bev(args.figure, name.split("__")[-1][:-8], truth["objects"][name], {
-                "world, surfaces only (--fill none)": truth["none"][name],
-                "tacocc-prep labels": load_occupancy(tmp / "labels_0" / "samples" / name, GRID),
-                "--no-mesh": load_occupancy(tmp / "labels_1" / "samples" / name, GRID),
-                "a single scan": load_occupancy(single / "samples" / name, GRID)}, extent=(-50, 50, -50, 50))
+            save_bev(
+                args.figure,
+                name.split("__")[-1][:-8],
+                truth["objects"][name],
+                {
+                    "world, surfaces only (--fill none)": truth["none"][name],
+                    "tacocc-prep labels": load_occupancy(tmp / "labels_0" / "samples" / name, GRID),
+                    "--no-mesh": load_occupancy(tmp / "labels_1" / "samples" / name, GRID),
+                    "a single scan": load_occupancy(single / "samples" / name, GRID),
+                },
+                extent=(-50, 50, -50, 50),
+            )
 
         speed = None
         if args.speed_frames:
             from memory import in_fresh_process  # benchmarks/memory.py
 
             sworld = _synth(tmp / "speed_world", 1, args.speed_frames, args.seed + 1, "160x90", 0)
-            points = np.mean([p.stat().st_size / 20 for p in (sworld / "nuscenes" / "sweeps" / "LIDAR_TOP").glob("*.bin")])
+            points = np.mean(
+                [p.stat().st_size / 20 for p in (sworld / "nuscenes" / "sweeps" / "LIDAR_TOP").glob("*.bin")]
+            )
             runs = {}
             for vis_on in (False, True):
                 out = tmp / f"speed_{vis_on}"
@@ -319,35 +379,71 @@ def main() -> None:
             shutil.rmtree(tmp, ignore_errors=True)
 
     keyframes = len(truth["objects"])
-    print(f"\nquality: {args.scenes} held-out synthetic scenes (seed {args.seed}) x {args.frames} keyframes, 9 sweeps between "
-          f"keyframes; scored as tacocc-eval scores (one confusion matrix over {keyframes} keyframes)")
-    rows = [[n, f"{100 * a.geometry_iou:.1f}", f"{100 * a.miou:.1f}", f"{100 * b.geometry_iou:.1f}", f"{100 * b.miou:.1f}",
-             f"{walls[n]:.0f}" if n in walls else "-"] for n, a, b in quality]
-    print(_table(rows, ["labels", "IoU (world)", "mIoU (world)", "IoU (surfaces)", "mIoU (surfaces)", "wall s (2 workers)"]))
+    print(
+        f"\nquality: {args.scenes} held-out synthetic scenes (seed {args.seed}) x {args.frames} keyframes, 9 sweeps between "
+        f"keyframes; scored as tacocc-eval scores (one confusion matrix over {keyframes} keyframes)"
+    )
+    rows = [
+        [
+            n,
+            f"{100 * a.geometry_iou:.1f}",
+            f"{100 * a.miou:.1f}",
+            f"{100 * b.geometry_iou:.1f}",
+            f"{100 * b.miou:.1f}",
+            f"{walls[n]:.0f}" if n in walls else "-",
+        ]
+        for n, a, b in quality
+    ]
+    print(
+        _table(
+            rows, ["labels", "IoU (world)", "mIoU (world)", "IoU (surfaces)", "mIoU (surfaces)", "wall s (2 workers)"]
+        )
+    )
     print("\n(world: the generator's labels, --fill objects; surfaces: the same world with --fill none)")
     print("\nper class, tacocc-prep labels (default), IoU % against the world / its surfaces:")
-    print(_table([[c, f"{100 * per_class[0].class_iou[i]:.1f}", f"{100 * per_class[1].class_iou[i]:.1f}"]
-                  for i, c in enumerate(SEMANTIC_CLASSES)], ["class", "world", "surfaces"]))
+    print(
+        _table(
+            [
+                [c, f"{100 * per_class[0].class_iou[i]:.1f}", f"{100 * per_class[1].class_iou[i]:.1f}"]
+                for i, c in enumerate(SEMANTIC_CLASSES)
+            ],
+            ["class", "world", "surfaces"],
+        )
+    )
     print(f"\nvisibility masks against the world's ray casting ({keyframes} keyframes, pooled voxel counts):")
-    print(_table([[k, f"{100 * v[0]:.1f}", f"{100 * v[1]:.1f}", f"{100 * v[2]:.1f}"] for k, v in vis.items()],
-                 ["mask", "IoU %", "precision %", "recall %"]))
+    print(
+        _table(
+            [[k, f"{100 * v[0]:.1f}", f"{100 * v[1]:.1f}", f"{100 * v[2]:.1f}"] for k, v in vis.items()],
+            ["mask", "IoU %", "precision %", "recall %"],
+        )
+    )
     print(f"\n(the held-out world took {synth_s:.0f} s to generate; machine: {os.cpu_count()} cpus, shared)")
     if speed is not None:
         runs, so, points = speed
         for vis_on, (read, wall, stages, peak, files) in runs.items():
-            print(f"\nspeed: one scene of {args.speed_frames} keyframes, {files} lidar files ({points:.0f} points per sweep), "
-                  f"one process{' with --visibility' if vis_on else ''}: {wall:.1f} s wall "
-                  f"({wall / args.speed_frames:.2f} s per keyframe), peak memory {peak:.0f} MiB")
-            print(_table([["reading the tables (devkit)", f"{read:.1f}"]] + [[k, f"{v:.1f}"] for k, v in stages.items()],
-                         ["stage", "s"]))
+            print(
+                f"\nspeed: one scene of {args.speed_frames} keyframes, {files} lidar files ({points:.0f} points per sweep), "
+                f"one process{' with --visibility' if vis_on else ''}: {wall:.1f} s wall "
+                f"({wall / args.speed_frames:.2f} s per keyframe), peak memory {peak:.0f} MiB"
+            )
+            print(
+                _table(
+                    [["reading the tables (devkit)", f"{read:.1f}"]] + [[k, f"{v:.1f}"] for k, v in stages.items()],
+                    ["stage", "s"],
+                )
+            )
         wall = runs[False][1]
         if so is not None:
-            print(f"\nSurroundOcc's way on this CPU (the whole crop reconstructed per keyframe at depth 10, every core): "
-                  f"{so:.1f} s per keyframe against {wall / args.speed_frames:.2f} s here ({so * args.speed_frames / wall:.0f}x), "
-                  f"measured on {args.surroundocc_keyframes} keyframes")
+            print(
+                f"\nSurroundOcc's way on this CPU (the whole crop reconstructed per keyframe at depth 10, every core): "
+                f"{so:.1f} s per keyframe against {wall / args.speed_frames:.2f} s here ({so * args.speed_frames / wall:.0f}x), "
+                f"measured on {args.surroundocc_keyframes} keyframes"
+            )
         trainval = 850 * wall / 32 / 3600
-        print(f"\nnuScenes trainval (850 scenes of about 40 keyframes and 390 sweeps) at this rate, 32 processes on 32 cores: "
-              f"{trainval:.1f} h, if each real scene costs what this one does (SurroundOcc's authors: 10-14 days)")
+        print(
+            f"\nnuScenes trainval (850 scenes of about 40 keyframes and 390 sweeps) at this rate, 32 processes on 32 cores: "
+            f"{trainval:.1f} h, if each real scene costs what this one does (SurroundOcc's authors: 10-14 days)"
+        )
 
 
 if __name__ == "__main__":

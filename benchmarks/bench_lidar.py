@@ -62,8 +62,10 @@ def synthetic(root: Path, timing: bool) -> None:
     nusc = open_nuscenes(root / "nuscenes", "v1.0-trainval")
     tasks = build_tasks(nusc, read_splits(root / "nuscenes", "v1.0-trainval"), None, root / "occupancy", 10)
     print(f"\nsynthetic world: {len(tasks)} keyframes of {root}, the HDL-32E with the real sensor's effects\n")
-    print("| sweeps | rule | neighbours within r(d) | clutter removed | ghosts removed | injected removed | "
-          "real kept | real kept beyond 30 m |")
+    print(
+        "| sweeps | rule | neighbours within r(d) | clutter removed | ghosts removed | injected removed | "
+        "real kept | real kept beyond 30 m |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for nsweeps in (1, 10):
         now = LidarConfig(nsweeps=nsweeps)
@@ -79,33 +81,52 @@ def synthetic(root: Path, timing: bool) -> None:
                 far = real & (np.linalg.norm(agg.points[:, :3], axis=1) > 30)
                 clutter, ghost = (truth[:, 2] == 1) & inside, (truth[:, 2] == 2) & inside
                 injected = (truth[:, 0] == 1) & inside
-                acc += [(~keep[clutter]).sum(), clutter.sum(), (~keep[ghost]).sum(), ghost.sum(),
-                        (~keep[injected]).sum(), injected.sum(), keep[real].sum(), real.sum(), keep[far].sum(), far.sum()]
+                acc += [
+                    (~keep[clutter]).sum(),
+                    clutter.sum(),
+                    (~keep[ghost]).sum(),
+                    ghost.sum(),
+                    (~keep[injected]).sum(),
+                    injected.sum(),
+                    keep[real].sum(),
+                    real.sum(),
+                    keep[far].sum(),
+                    far.sum(),
+                ]
             rule = f"{cfg.outlier_neighbors} within max({cfg.outlier_radius:g}, {cfg.outlier_slope:.3f} d)"
-            print(f"| {nsweeps} | {name} | {rule} | {acc[0] / acc[1]:.3f} ({int(acc[1])}) | {acc[2] / max(acc[3], 1):.3f} "
-                  f"({int(acc[3])}) | **{acc[4] / acc[5]:.3f}** | **{acc[6] / acc[7]:.4f}** | {acc[8] / max(acc[9], 1):.4f} |")
+            print(
+                f"| {nsweeps} | {name} | {rule} | {acc[0] / acc[1]:.3f} ({int(acc[1])}) | {acc[2] / max(acc[3], 1):.3f} "
+                f"({int(acc[3])}) | **{acc[4] / acc[5]:.3f}** | **{acc[6] / acc[7]:.4f}** | {acc[8] / max(acc[9], 1):.4f} |"
+            )
     if not timing:
         return
     cfg = LidarConfig()
-    runs = {"numba loops": dict(compiled=True), "numpy twins": dict(compiled=False),
-            "open3d kNN search": dict(cfg=replace(cfg, outlier_search="open3d"))}
+    runs = {
+        "numba loops": dict(compiled=True),
+        "numpy twins": dict(compiled=False),
+        "open3d kNN search": dict(cfg=replace(cfg, outlier_search="open3d")),
+    }
     times = defaultdict(list)
     aggs = [aggregate_refs(t.sweeps, t.token, cfg) for t in tasks]
     denoise(aggs[0], cfg)  # numba's loops loaded before any clock
     for i, agg in enumerate(aggs):
         out = {}
         order = list(runs.items())
-        for name, kw in order[i % 3:] + order[: i % 3]:  # rotate who runs first: the machine is shared
+        for name, kw in order[i % 3 :] + order[: i % 3]:  # rotate who runs first: the machine is shared
             c = kw.get("cfg", cfg)
             t0 = time.perf_counter()
             out[name] = denoise(agg, c, compiled=kw.get("compiled")).reason
             times[name].append(time.perf_counter() - t0)
         for name in out:
             if not np.array_equal(out[name], out["numba loops"]):
-                raise SystemExit(f"{tasks[i].token}: the {name} decided {int((out[name] != out['numba loops']).sum())} "
-                                 f"points differently")
-    print(f"\ndenoise, 10 sweeps ({np.mean([len(a.points) for a in aggs]) / 1e3:.0f}k points), ms per keyframe (median; "
-          "the three decided every point the same):\n")
+                raise SystemExit(
+                    f"{tasks[i].token}: the {name} decided {int((out[name] != out['numba loops']).sum())} "
+                    f"points differently"
+                )
+    print(
+        f"\ndenoise, 10 sweeps ({np.mean([len(a.points) for a in aggs]) / 1e3:.0f}k points), ms per keyframe (median; "
+        "the three decided every point the same):\n"
+    )
     for name in runs:
         print(f"| {name} | {1e3 * float(np.median(times[name])):.1f} |")
 
@@ -119,8 +140,11 @@ def real(root: Path) -> None:
     seqs = sorted((root / "semantickitti" / "sequences").iterdir())
     print(f"\nreal SemanticKITTI scans (HDL-64E, one sweep, the whole scan), {len(seqs)} scans\n")
     bands = [(b, b + 10) for b in range(0, 50, 10)]
-    print("| scan | rule | labelled points kept | worst 10 m band | " + " | ".join(f"{a}-{b} m" for a, b in bands)
-          + " | outliers removed (ghosts below the road) |")
+    print(
+        "| scan | rule | labelled points kept | worst 10 m band | "
+        + " | ".join(f"{a}-{b} m" for a, b in bands)
+        + " | outliers removed (ghosts below the road) |"
+    )
     print("|---|---|---|---|" + "---|" * len(bands) + "---|")
     total = defaultdict(lambda: np.zeros(4))
     for seq in seqs:
@@ -142,16 +166,24 @@ def real(root: Path) -> None:
             ghosts = (res.reason[outlier] == 1 + REASONS.index("below_ground")).sum()
             removed = (~res.keep[outlier]).sum()
             total[name] += [res.keep[labelled].sum(), labelled.sum(), removed, outlier.sum()]
-            print(f"| {seq.name} | {name} | {res.keep[labelled].mean():.4f} | {worst:.4f} | " + " | ".join(cells)
-                  + f" | {removed} / {outlier.sum()} ({ghosts}) |")
+            print(
+                f"| {seq.name} | {name} | {res.keep[labelled].mean():.4f} | {worst:.4f} | "
+                + " | ".join(cells)
+                + f" | {removed} / {outlier.sum()} ({ghosts}) |"
+            )
     for name, _ in rules:
         k, n, r, o = total[name]
-        print(f"| all | {name} | **{k / n:.4f}** | | " + " | ".join("" for _ in bands) + f" | **{int(r)} / {int(o)}** |")
+        print(
+            f"| all | {name} | **{k / n:.4f}** | | " + " | ".join("" for _ in bands) + f" | **{int(r)} / {int(o)}** |"
+        )
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog=__doc__.split("\n\n", 1)[1])
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 1)[1],
+    )
     ap.add_argument("--data", type=Path, help="an existing `tacocc-prep synth` output (else one is generated)")
     ap.add_argument("--scenes", type=int, default=4)
     ap.add_argument("--frames", type=int, default=4)
@@ -170,8 +202,19 @@ def main() -> None:
 
                 tmp = Path(tempfile.mkdtemp(prefix="bench_lidar_"))
                 data = tmp / "data"
-                generate(SynthConfig(scenes=args.scenes, frames=args.frames, sweeps=9, seed=args.seed, image_width=64,
-                                     image_height=36, workers=2), data, show_progress=False)
+                generate(
+                    SynthConfig(
+                        scenes=args.scenes,
+                        frames=args.frames,
+                        sweeps=9,
+                        seed=args.seed,
+                        image_width=64,
+                        image_height=36,
+                        workers=2,
+                    ),
+                    data,
+                    show_progress=False,
+                )
             synthetic(data, not args.no_timing)
         if args.real is not None:
             real(args.real)

@@ -122,10 +122,14 @@ def main() -> None:
     points = points_cpu.to(device)
     coords, _, _ = dynamic_voxelize([points], cfg.input_grid)
     out = model([points])
-    print(f"torch {torch.__version__}, {args.threads} threads, float32, {device}; preset {args.preset}: "
-          f"input {cfg.input_shape} -> output {cfg.out_shape}, {sum(p.numel() for p in model.parameters())} params")
-    print(f"{len(points)} points, {coords.shape[0]} input voxels, {out.coords.shape[0]} output voxels, "
-          f"{out.features.shape[1]} channels")
+    print(
+        f"torch {torch.__version__}, {args.threads} threads, float32, {device}; preset {args.preset}: "
+        f"input {cfg.input_shape} -> output {cfg.out_shape}, {sum(p.numel() for p in model.parameters())} params"
+    )
+    print(
+        f"{len(points)} points, {coords.shape[0]} input voxels, {out.coords.shape[0]} output voxels, "
+        f"{out.features.shape[1]} channels"
+    )
 
     from pipelines.lidar import LidarConfig, voxelize  # the baseline; pipelines is not a tacocc dependency
 
@@ -149,7 +153,7 @@ def main() -> None:
     print(f"{'step':<52} {'median s':>9} {'points/s':>12}")
     for name, t in rows:
         print(f"{name:<52} {t:>9.3f} {len(points) / t:>12,.0f}")
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 10
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**10
     print(f"peak resident memory of the process: {peak:.0f} MiB")
 
 

@@ -49,10 +49,19 @@ def camera_rig(num: int, H: int, W: int) -> torch.Tensor:
 
 CASES = {  # N, D (bins from 1 m at 'step'), Hf, Wf, C, grid (range, voxel)
     "small": dict(N=2, D=8, step=4.0, hf=4, wf=8, C=16, rng=(-16.0, -16.0, -4.0, 16.0, 16.0, 4.0), vox=(2.0, 2.0, 2.0)),
-    "tiny": dict(N=6, D=50, step=1.0, hf=9, wf=16, C=32, rng=(-50.0, -50.0, -5.0, 50.0, 50.0, 3.0),
-                 vox=(1.0, 1.0, 1.0)),
-    "paper": dict(N=6, D=119, step=0.5, hf=56, wf=100, C=64, rng=(-50.0, -50.0, -5.0, 50.0, 50.0, 3.0),
-                  vox=(100 / 128, 100 / 128, 0.5)),
+    "tiny": dict(
+        N=6, D=50, step=1.0, hf=9, wf=16, C=32, rng=(-50.0, -50.0, -5.0, 50.0, 50.0, 3.0), vox=(1.0, 1.0, 1.0)
+    ),
+    "paper": dict(
+        N=6,
+        D=119,
+        step=0.5,
+        hf=56,
+        wf=100,
+        C=64,
+        rng=(-50.0, -50.0, -5.0, 50.0, 50.0, 3.0),
+        vox=(100 / 128, 100 / 128, 0.5),
+    ),
 }
 
 
@@ -173,8 +182,10 @@ def main() -> None:
     ap.add_argument("--paper", action="store_true", help="also pool at the paper's size (several GiB)")
     args = ap.parse_args()
     print(f"torch {torch.__version__}, {args.threads} threads, CPU")
-    print(f"{'case':<6} {'pass':<9} {'method':<20} {'points':>9} {'in grid':>9} {'time s':>9} {'peak MiB':>9} "
-          f"{'speed-up':>9} {'max |diff|':>11}")
+    print(
+        f"{'case':<6} {'pass':<9} {'method':<20} {'points':>9} {'in grid':>9} {'time s':>9} {'peak MiB':>9} "
+        f"{'speed-up':>9} {'max |diff|':>11}"
+    )
     cases = ["small", "tiny"] + (["paper"] if args.paper else [])
     for case in cases:
         baseline = "naive Python loop" if case == "small" else "plain autograd"

@@ -54,8 +54,15 @@ print(json.dumps({"ms": 1000 * seconds / len(clouds), "sys_ms": 1000 * (r1.ru_st
 def run(tuned: bool, data: Path, keyframes: int, side_by_side: int) -> dict:
     """``side_by_side`` fresh processes at once; the slowest one's figures."""
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-    procs = [subprocess.Popen([sys.executable, "-c", _CHILD, "1" if tuned else "0", str(data), str(keyframes)],
-                              stdout=subprocess.PIPE, text=True, env=env) for _ in range(side_by_side)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _CHILD, "1" if tuned else "0", str(data), str(keyframes)],
+            stdout=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        for _ in range(side_by_side)
+    ]
     results = []
     for p in procs:
         out, _ = p.communicate()
@@ -78,16 +85,22 @@ def main() -> None:
 
         data = Path(tempfile.mkdtemp(prefix="bench_malloc_")) / "synth"
         generate(SynthConfig(scenes=1, frames=args.keyframes, sweeps=9, workers=2), data, show_progress=False)
-    rows = [("1 process, glibc's defaults", False, 1), ("1 process, reuse_freed_memory", True, 1),
-            ("2 processes side by side, glibc's defaults", False, 2), ("2 processes side by side, reuse_freed_memory", True, 2)]
+    rows = [
+        ("1 process, glibc's defaults", False, 1),
+        ("1 process, reuse_freed_memory", True, 1),
+        ("2 processes side by side, glibc's defaults", False, 2),
+        ("2 processes side by side, reuse_freed_memory", True, 2),
+    ]
     best: dict = {}
     for _ in range(args.repeat):
         for name, tuned, n in rows:
             r = run(tuned, data, args.keyframes, n)
             if name not in best or r["ms"] < best[name]["ms"]:
                 best[name] = r
-    print(f"\ndenoise + voxelize, {args.keyframes} keyframes, fastest of {args.repeat} runs "
-          f"(side by side: the slower process)")
+    print(
+        f"\ndenoise + voxelize, {args.keyframes} keyframes, fastest of {args.repeat} runs "
+        f"(side by side: the slower process)"
+    )
     print(f"{'':<48}{'ms/keyframe':>12}{'of it system':>14}{'page faults':>13}")
     for name, _, _ in rows:
         r = best[name]

@@ -60,13 +60,13 @@ def synthetic_batch(cfg):
 def worker(args) -> dict:
     """Runs in the measured checkout's process: prints one JSON line of medians."""
     import torch
+    from step_profile import staged_step, whole_step
 
     import tacocc
     from tacocc.model.batch import collate
     from tacocc.model.config import config_by_name
     from tacocc.model.objective import training_loss
     from tacocc.model.tacocc import TACOcc, count_parameters
-    from step_profile import staged_step, whole_step
 
     torch.set_num_threads(args.threads)
     cfg = config_by_name(args.config)
@@ -96,14 +96,32 @@ def worker(args) -> dict:
     staged = [staged_step(model, batch, loss_fn, opt) for _ in range(args.repeats)]
     whole = [whole_step(model, batch, loss_fn, opt) for _ in range(args.repeats)]
     best = {k: [min(s[k][i] for s in staged) for i in (0, 1)] for k in staged[0]}
-    return {"module_file": tacocc.__file__, "params": count_parameters(model), "staged": best,
-            "staged_total": min(sum(f + b for f, b in s.values()) for s in staged), "step": min(whole),
-            "step_median": statistics.median(whole)}
+    return {
+        "module_file": tacocc.__file__,
+        "params": count_parameters(model),
+        "staged": best,
+        "staged_total": min(sum(f + b for f, b in s.values()) for s in staged),
+        "step": min(whole),
+        "step_median": statistics.median(whole),
+    }
 
 
 def run_checkout(src: Path, args, threads: int) -> dict:
-    cmd = [sys.executable, str(HERE / "bench_model.py"), "--worker", "--threads", str(threads), "--config", args.config,
-           "--repeats", str(args.repeats), "--sample", str(args.sample), "--device", args.device]
+    cmd = [
+        sys.executable,
+        str(HERE / "bench_model.py"),
+        "--worker",
+        "--threads",
+        str(threads),
+        "--config",
+        args.config,
+        "--repeats",
+        str(args.repeats),
+        "--sample",
+        str(args.sample),
+        "--device",
+        args.device,
+    ]
     if args.cache:
         cmd += ["--cache", str(args.cache)]
     if args.checkpoint:
@@ -123,8 +141,13 @@ def _best(a: dict, b: dict) -> dict:
     if a is None:
         return b
     staged = {k: [min(a["staged"][k][i], b["staged"][k][i]) for i in (0, 1)] for k in a["staged"]}
-    return dict(a, staged=staged, staged_total=min(a["staged_total"], b["staged_total"]), step=min(a["step"], b["step"]),
-                step_median=min(a["step_median"], b["step_median"]))
+    return dict(
+        a,
+        staged=staged,
+        staged_total=min(a["staged_total"], b["staged_total"]),
+        step=min(a["step"], b["step"]),
+        step_median=min(a["step_median"], b["step_median"]),
+    )
 
 
 def _row(name: str, threads: int, r: dict) -> str:
@@ -132,16 +155,22 @@ def _row(name: str, threads: int, r: dict) -> str:
     for c in COLUMNS:
         f, b = r["staged"].get(c, (0.0, 0.0))
         cells.append(f"{f:5.2f} / {b:5.2f}" if c != "optimizer" else f"{f:5.2f}")
-    return (f"| {name} | {threads} | " + " | ".join(cells) + f" | {r['staged_total']:.2f} | **{r['step']:.2f}** "
-            f"({r.get('step_median', r['step']):.2f}) |")
+    return (
+        f"| {name} | {threads} | " + " | ".join(cells) + f" | {r['staged_total']:.2f} | **{r['step']:.2f}** "
+        f"({r.get('step_median', r['step']):.2f}) |"
+    )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cache", default=None, help="a tacocc cache; its first training sample (or --sample) is the batch")
+    ap.add_argument(
+        "--cache", default=None, help="a tacocc cache; its first training sample (or --sample) is the batch"
+    )
     ap.add_argument("--sample", type=int, default=0, help="row of the cache's training split")
     ap.add_argument("--config", default="tiny", help="model preset (tiny, tiny/l_pc, ...)")
-    ap.add_argument("--baseline", default=None, metavar="REF", help="a git ref to measure beside this checkout (e.g. main)")
+    ap.add_argument(
+        "--baseline", default=None, metavar="REF", help="a git ref to measure beside this checkout (e.g. main)"
+    )
     ap.add_argument("--baseline-dir", type=Path, default=None, help="an existing checkout to measure beside this one")
     ap.add_argument("--checkpoint", default=None, help="start from a trained run's checkpoint instead of seed 0")
     ap.add_argument("--repeats", type=int, default=5, help="steps timed per process")
@@ -161,12 +190,19 @@ def main() -> None:
         checkouts.append((f"baseline ({args.baseline_dir})", args.baseline_dir))
     elif args.baseline is not None:
         tmp = Path(tempfile.mkdtemp(prefix="tacocc-baseline-")) / "tree"
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "--quiet", str(tmp), args.baseline], check=True)
-        rev = subprocess.run(["git", "-C", str(tmp), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+        subprocess.run(
+            ["git", "-C", str(ROOT), "worktree", "add", "--detach", "--quiet", str(tmp), args.baseline], check=True
+        )
+        rev = subprocess.run(
+            ["git", "-C", str(tmp), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+        ).stdout.strip()
         checkouts.append((f"{args.baseline} ({rev})", tmp))
-    rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                           text=True).stdout.strip()
+    rev = subprocess.run(
+        ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    dirty = subprocess.run(
+        ["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True
+    ).stdout.strip()
     checkouts.append((f"this checkout ({rev}{'+changes' if dirty else ''})", ROOT))
     try:
         results = {}
@@ -176,15 +212,19 @@ def main() -> None:
             for round_ in range(args.rounds):
                 for name, src in checkouts:
                     r = run_checkout(src, args, threads)
-                    print(f"measured {name}, {threads} thread(s), round {round_ + 1}: step {r['step']:.2f} s", flush=True)
+                    print(
+                        f"measured {name}, {threads} thread(s), round {round_ + 1}: step {r['step']:.2f} s", flush=True
+                    )
                     results[(name, threads)] = _best(results.get((name, threads)), r)
     finally:
         if tmp is not None:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tmp)], check=False)
     source = f"cache {args.cache}, sample {args.sample}" if args.cache else "synthetic batch"
     weights = f"weights of {args.checkpoint}" if args.checkpoint else "untrained (seed 0)"
-    print(f"\n{args.config}, {source}, batch 1, {weights}, {args.device}, {os.cpu_count()} cpus; "
-          f"seconds per stage, forward / backward, best of {args.repeats} steps x {args.rounds} round(s)")
+    print(
+        f"\n{args.config}, {source}, batch 1, {weights}, {args.device}, {os.cpu_count()} cpus; "
+        f"seconds per stage, forward / backward, best of {args.repeats} steps x {args.rounds} round(s)"
+    )
     print("| checkout | threads | " + " | ".join(COLUMNS) + " | staged sum | training step (median) |")
     print("|---" * (len(COLUMNS) + 4) + "|")
     for threads in args.threads:
@@ -193,10 +233,15 @@ def main() -> None:
     if len(checkouts) == 2:
         for threads in args.threads:
             base, new = (results[(name, threads)] for name, _ in checkouts)
-            per = ", ".join(f"{c} {sum(base['staged'][c]) / max(sum(new['staged'][c]), 1e-9):.1f}x" for c in COLUMNS
-                            if sum(base["staged"].get(c, (0, 0))) > 0.005)
-            print(f"\n{threads} thread(s): training step {base['step']:.2f} s -> {new['step']:.2f} s, "
-                  f"{base['step'] / new['step']:.1f}x faster ({per})")
+            per = ", ".join(
+                f"{c} {sum(base['staged'][c]) / max(sum(new['staged'][c]), 1e-9):.1f}x"
+                for c in COLUMNS
+                if sum(base["staged"].get(c, (0, 0))) > 0.005
+            )
+            print(
+                f"\n{threads} thread(s): training step {base['step']:.2f} s -> {new['step']:.2f} s, "
+                f"{base['step'] / new['step']:.1f}x faster ({per})"
+            )
 
 
 if __name__ == "__main__":

@@ -38,8 +38,15 @@ def main() -> None:
     try:
         synth = {}
         for occ3d in (False, True):
-            cfg = SynthConfig(scenes=args.scenes, frames=args.frames, sweeps=args.sweeps, image_width=w, image_height=h,
-                              workers=1, occ3d=occ3d)
+            cfg = SynthConfig(
+                scenes=args.scenes,
+                frames=args.frames,
+                sweeps=args.sweeps,
+                image_width=w,
+                image_height=h,
+                workers=1,
+                occ3d=occ3d,
+            )
             t0 = time.perf_counter()
             summary = generate(cfg, tmp / f"synth_{occ3d}", show_progress=False)
             synth[occ3d] = (time.perf_counter() - t0, summary["seconds_by_stage"])
@@ -48,28 +55,41 @@ def main() -> None:
         # process also pays for importing the devkit and loading numba's compiled loops
         prep = {}
         for rep in range(2):
-            for name, labels in (("--occ-root", ["--occ-root", str(world / "occupancy")]),
-                                 ("--occ3d-root", ["--occ3d-root", str(world / "occ3d")])):
+            for name, labels in (
+                ("--occ-root", ["--occ-root", str(world / "occupancy")]),
+                ("--occ3d-root", ["--occ3d-root", str(world / "occ3d")]),
+            ):
                 out = tmp / f"{name.strip('-')}_{rep}"
                 t0 = time.perf_counter()
-                assert prep_main(["nuscenes", "--dataroot", str(world / "nuscenes"), *labels, "--out", str(out), "--quiet"]) == 0
+                assert (
+                    prep_main(
+                        ["nuscenes", "--dataroot", str(world / "nuscenes"), *labels, "--out", str(out), "--quiet"]
+                    )
+                    == 0
+                )
                 prep[name] = min(prep.get(name, float("inf")), time.perf_counter() - t0)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
-    print(f"\n{args.scenes} scenes x {args.frames} keyframes, {args.sweeps} sweeps per keyframe, 6 cameras at "
-          f"{args.image_size}, one worker, {os.cpu_count()} cpus")
+    print(
+        f"\n{args.scenes} scenes x {args.frames} keyframes, {args.sweeps} sweeps per keyframe, 6 cameras at "
+        f"{args.image_size}, one worker, {os.cpu_count()} cpus"
+    )
     print(f"{'step':<34} {'wall s':>8} {'ms / keyframe':>14}")
     for occ3d, label in ((False, "synth (baseline)"), (True, "synth --occ3d")):
         wall = synth[occ3d][0]
         print(f"{label:<34} {wall:>8.1f} {1000 * wall / keyframes:>14.0f}")
     for name, wall in prep.items():
-        print(f"{'prep nuscenes ' + name + (' (baseline)' if name == '--occ-root' else ''):<34} {wall:>8.1f} "
-              f"{1000 * wall / keyframes:>14.0f}")
+        print(
+            f"{'prep nuscenes ' + name + (' (baseline)' if name == '--occ-root' else ''):<34} {wall:>8.1f} "
+            f"{1000 * wall / keyframes:>14.0f}"
+        )
     extra = synth[True][1].get("occ3d labels", 0.0)
-    print(f"\nsynth --occ3d: its 'occ3d labels' stage took {extra:.1f} s ({1000 * extra / keyframes:.0f} ms per keyframe); "
-          f"the other stages, {sum(v for k, v in synth[True][1].items() if k != 'occ3d labels'):.1f} s, as without it "
-          f"({sum(synth[False][1].values()):.1f} s)")
+    print(
+        f"\nsynth --occ3d: its 'occ3d labels' stage took {extra:.1f} s ({1000 * extra / keyframes:.0f} ms per keyframe); "
+        f"the other stages, {sum(v for k, v in synth[True][1].items() if k != 'occ3d labels'):.1f} s, as without it "
+        f"({sum(synth[False][1].values()):.1f} s)"
+    )
 
 
 if __name__ == "__main__":

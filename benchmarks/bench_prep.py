@@ -77,22 +77,41 @@ def _stage_pass(tasks, cfg) -> dict:
             rgb = read_image(c.path, t.token, r)
             b = time.perf_counter()
             small, geo = resize_image(rgb, (cfg.image_width, cfg.image_height), cfg.crop)
-            mats.append(camera_matrices(c, t.keyframe, ImageGeometry(geo.scale / r, geo.crop_top),
-                                        (rgb.shape[1] * r, rgb.shape[0] * r)))
+            mats.append(
+                camera_matrices(
+                    c, t.keyframe, ImageGeometry(geo.scale / r, geo.crop_top), (rgb.shape[1] * r, rgb.shape[0] * r)
+                )
+            )
             smalls.append(small)
             d = time.perf_counter()
             sec["cameras: decode"] += b - a
             sec["cameras: resize + matrices"] += d - b
         a = time.perf_counter()
         if sky_masks is not None and hasattr(kept, "surface_returns"):  # as process_sample calls it
-            ev = prep_evidence(agg.points, [m[0] for m in mats], [m[1] for m in mats], t.keyframe.sensor_to_ego,
-                               cfg.lidar.ground_z, cfg.image_width, cfg.image_height, surfaces=kept.surface_returns,
-                               from_keyframe=agg.source_file == 0, sensor=cfg.lidar.sensor)
+            ev = prep_evidence(
+                agg.points,
+                [m[0] for m in mats],
+                [m[1] for m in mats],
+                t.keyframe.sensor_to_ego,
+                cfg.lidar.ground_z,
+                cfg.image_width,
+                cfg.image_height,
+                surfaces=kept.surface_returns,
+                from_keyframe=agg.source_file == 0,
+                sensor=cfg.lidar.sensor,
+            )
             for m in sky_masks(smalls, cfg.sky, horizon_rows=[e[0] for e in ev], lidar_pixels=[e[1] for e in ev]):
                 encode_mask(m)
         elif sky_masks is not None:
-            ev = prep_evidence(points, [m[0] for m in mats], [m[1] for m in mats], t.keyframe.sensor_to_ego,
-                               cfg.lidar.ground_z, cfg.image_width, cfg.image_height)
+            ev = prep_evidence(
+                points,
+                [m[0] for m in mats],
+                [m[1] for m in mats],
+                t.keyframe.sensor_to_ego,
+                cfg.lidar.ground_z,
+                cfg.image_width,
+                cfg.image_height,
+            )
             for m in sky_masks(smalls, cfg.sky, horizon_rows=[e[0] for e in ev], lidar_pixels=[e[1] for e in ev]):
                 encode_mask(m)
         else:
@@ -121,6 +140,7 @@ def child(args) -> None:
     from pipelines.malloc import reuse_freed_memory
     from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
     from pipelines.prep import process_sample, run_prep
+
     try:
         from pipelines.prep_config import for_preset
     except ImportError:  # a baseline checkout from before tacocc.presets
@@ -149,8 +169,9 @@ def child(args) -> None:
 # --- the driver ------------------------------------------------------------------------------------
 def _export(ref: str, into: Path) -> Path:
     """The ref's ``tacocc`` and ``pipelines`` packages, exported into ``into``."""
-    archive = subprocess.run(["git", "-C", str(REPO), "archive", ref, "tacocc", "pipelines"], check=True,
-                             capture_output=True).stdout
+    archive = subprocess.run(
+        ["git", "-C", str(REPO), "archive", ref, "tacocc", "pipelines"], check=True, capture_output=True
+    ).stdout
     into.mkdir(parents=True)
     subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
     return into
@@ -158,16 +179,24 @@ def _export(ref: str, into: Path) -> Path:
 
 def _measure(path_first: Path, data: Path, preset: str) -> dict:
     env = dict(os.environ, PYTHONPATH=str(path_first), OPENBLAS_NUM_THREADS="1")
-    res = subprocess.run([sys.executable, __file__, "--child", "--data", str(data), "--presets", preset],
-                         env=env, capture_output=True, text=True, cwd=str(path_first))
+    res = subprocess.run(
+        [sys.executable, __file__, "--child", "--data", str(data), "--presets", preset],
+        env=env,
+        capture_output=True,
+        text=True,
+        cwd=str(path_first),
+    )
     if res.returncode != 0:
         raise SystemExit(f"measurement in {path_first} failed:\n{res.stderr[-3000:]}")
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog=__doc__.split("\n\n", 1)[1])
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 1)[1],
+    )
     ap.add_argument("--data", type=Path, default=None, help="a tacocc-prep synth output (default: generate one)")
     ap.add_argument("--image-size", default="1600x900", help="camera size of the generated world (WxH)")
     ap.add_argument("--presets", nargs="+", choices=["tiny", "paper"], default=["tiny", "paper"])
@@ -189,8 +218,11 @@ def main() -> None:
 
             data = tmp / "synth"
             w, h = (int(v) for v in args.image_size.lower().split("x"))
-            generate(SynthConfig(scenes=2, frames=8, sweeps=9, workers=2, image_width=w, image_height=h), data,
-                     show_progress=False)
+            generate(
+                SynthConfig(scenes=2, frames=8, sweeps=9, workers=2, image_width=w, image_height=h),
+                data,
+                show_progress=False,
+            )
         before = _export(args.before, tmp / "before")
         sides = [(f"before ({args.before})", before), ("after (this tree)", REPO)]
         for f in data.rglob("*"):  # the page cache warm for both
@@ -209,8 +241,10 @@ def main() -> None:
                         old["prep"] = max(old["prep"], m["prep"])
                         old["stages"] = {k: min(v, m["stages"].get(k, v)) for k, v in old["stages"].items()}
         cams = next(iter(best.values()))["keyframes"]
-        print(f"\nprep per keyframe on {cams} synthetic keyframes (10 lidar files, 6 cameras at {args.image_size}), "
-              f"one worker, {os.cpu_count()} cpus (shared machine), fastest of {args.repeat}")
+        print(
+            f"\nprep per keyframe on {cams} synthetic keyframes (10 lidar files, 6 cameras at {args.image_size}), "
+            f"one worker, {os.cpu_count()} cpus (shared machine), fastest of {args.repeat}"
+        )
         for preset in args.presets:
             b, a = best[(preset, sides[0][0])], best[(preset, sides[1][0])]
             print(f"\npreset {preset}:\n")
@@ -223,8 +257,10 @@ def main() -> None:
                 total_a += va
                 print(f"| {k} | {vb:.1f} | {va:.1f} | {va / vb:.2f} |")
             print(f"| sum of the stages | {total_b:.1f} | {total_a:.1f} | {total_a / total_b:.2f} |")
-            print(f"| **prep, one worker (keyframes/s, shards written)** | {b['prep']:.2f} | {a['prep']:.2f} | "
-                  f"{a['prep'] / b['prep']:.2f} |")
+            print(
+                f"| **prep, one worker (keyframes/s, shards written)** | {b['prep']:.2f} | {a['prep']:.2f} | "
+                f"{a['prep'] / b['prep']:.2f} |"
+            )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

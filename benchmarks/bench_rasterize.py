@@ -212,11 +212,43 @@ def make_figure(path: str, cache: str, iterations: int, threads: int) -> None:
         from pipelines.cli import main as prep
 
         root = Path(tempfile.mkdtemp(prefix="bench_rasterize_"))
-        assert prep(["synth", "--out", str(root / "data"), "--scenes", "1", "--frames", "2", "--sweeps", "3",
-                     "--image-size", "320x180", "--seed", "7", "--quiet"]) == 0
+        assert (
+            prep(
+                [
+                    "synth",
+                    "--out",
+                    str(root / "data"),
+                    "--scenes",
+                    "1",
+                    "--frames",
+                    "2",
+                    "--sweeps",
+                    "3",
+                    "--image-size",
+                    "320x180",
+                    "--seed",
+                    "7",
+                    "--quiet",
+                ]
+            )
+            == 0
+        )
         cache = str(root / "cache")
-        assert prep(["nuscenes", "--dataroot", str(root / "data" / "nuscenes"), "--occ-root", str(root / "data" / "occupancy"),
-                     "--out", cache, "--quiet"]) == 0
+        assert (
+            prep(
+                [
+                    "nuscenes",
+                    "--dataroot",
+                    str(root / "data" / "nuscenes"),
+                    "--occ-root",
+                    str(root / "data" / "occupancy"),
+                    "--out",
+                    cache,
+                    "--quiet",
+                ]
+            )
+            == 0
+        )
     ds = CacheDataset(cache)
     batch = collate([ds[0]])
     torch.manual_seed(0)
@@ -229,9 +261,11 @@ def make_figure(path: str, cache: str, iterations: int, threads: int) -> None:
     module = RenderingModule(cfg, model.cfg.fuser.out_channels)
     t0 = time.perf_counter()
     res = module.run(fused, batch, lidar, keep_images=True)
-    print(f"figure: {res.anchors.voxels.shape[0]} anchors ({int(res.anchors.from_points.sum())} lidar), "
-          f"{iterations} inner iterations in {time.perf_counter() - t0:.1f} s, "
-          f"L_rgb {res.rgb_initial:.3f} -> {res.rgb_final:.3f}")
+    print(
+        f"figure: {res.anchors.voxels.shape[0]} anchors ({int(res.anchors.from_points.sum())} lidar), "
+        f"{iterations} inner iterations in {time.perf_counter() - t0:.1f} s, "
+        f"L_rgb {res.rgb_initial:.3f} -> {res.rgb_final:.3f}"
+    )
     save_render_grid(path, res.rendered[0], res.target[0], res.valid[0])
     print(f"wrote {path}")
 
@@ -242,14 +276,18 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--anchors", type=int, nargs="*", default=[2048, 8192], help="rasterizer rows (none: skip them)")
     ap.add_argument("--no-step", action="store_true", help="skip the rendering-module rows")
-    ap.add_argument("--model-step", action="store_true", help="also time the tiny model's training step without and with it")
+    ap.add_argument(
+        "--model-step", action="store_true", help="also time the tiny model's training step without and with it"
+    )
     ap.add_argument("--figure", help="also write a rendered-vs-real PNG here")
     ap.add_argument("--cache", help="the cache for --figure (default: a fresh synthetic one)")
     ap.add_argument("--figure-iterations", type=int, default=100)
     args = ap.parse_args()
     print(f"torch {torch.__version__}, {args.threads} threads, CPU; 6 cameras x {H} x {W}")
-    print(f"{'gaussians':>9} {'visible':>8} {'tile pairs':>10}  {'method':<18} {'fwd+bwd s':>10} {'peak MiB':>9} "
-          f"{'speed-up':>9} {'max |diff|':>11}")
+    print(
+        f"{'gaussians':>9} {'visible':>8} {'tile pairs':>10}  {'method':<18} {'fwd+bwd s':>10} {'peak MiB':>9} "
+        f"{'speed-up':>9} {'max |diff|':>11}"
+    )
     for n in args.anchors:
         methods = ["dense reference", "tiled", "tiled, recompute"]
         rows = {m: in_fresh_process(_raster_worker, args, n, m) for m in methods}

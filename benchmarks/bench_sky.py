@@ -87,16 +87,33 @@ def synthetic_items(root: Path) -> List[Item]:
         kind = keyframe_exposure(images)
         H, W = images[0].shape[:2]
         mats = [camera_matrices(cam, task.keyframe, ImageGeometry(1.0, 0), (W, H)) for cam in task.cameras]
-        evidence = prep_evidence(agg.points, [m[0] for m in mats], [m[1] for m in mats],
-                                 task.keyframe.sensor_to_ego, lidar.ground_z, W, H,
-                                 surfaces=seen, from_keyframe=agg.source_file == 0, sensor=lidar.sensor)
+        evidence = prep_evidence(
+            agg.points,
+            [m[0] for m in mats],
+            [m[1] for m in mats],
+            task.keyframe.sensor_to_ego,
+            lidar.ground_z,
+            W,
+            H,
+            surfaces=seen,
+            from_keyframe=agg.source_file == 0,
+            sensor=lidar.sensor,
+        )
         for cam, rgb, (horizon, pixels) in zip(task.cameras, images, evidence):
             stem = Path(cam.path).stem
-            cls = cv2.imread(str(root / "ground_truth" / "cameras" / cam.channel / f"{stem}_class.png"),
-                             cv2.IMREAD_UNCHANGED)
-            items.append(Item(scene["lighting"], str(scene.get("sky", {}).get("kind", "")), rgb, cls == 255,
-                              np.zeros((H, W), bool),
-                              {"horizon_rows": horizon, "lidar_pixels": pixels, "exposure_class": kind}))
+            cls = cv2.imread(
+                str(root / "ground_truth" / "cameras" / cam.channel / f"{stem}_class.png"), cv2.IMREAD_UNCHANGED
+            )
+            items.append(
+                Item(
+                    scene["lighting"],
+                    str(scene.get("sky", {}).get("kind", "")),
+                    rgb,
+                    cls == 255,
+                    np.zeros((H, W), bool),
+                    {"horizon_rows": horizon, "lidar_pixels": pixels, "exposure_class": kind},
+                )
+            )
     return items
 
 
@@ -165,8 +182,15 @@ def real_items(real: Path) -> List[Item]:
             horizon, pixels = prep_evidence(xyz, [K], [l2c], np.eye(4), ground, W, H)[0]
             rings = kitti_rings(scan)
             halves = [prep_evidence(xyz[rings % 2 == r], [K], [l2c], np.eye(4), ground, W, H)[0][1] for r in (0, 1)]
-            item = Item("KITTI", rel, rgb, truth, ignore, {"horizon_rows": horizon, "lidar_pixels": pixels},
-                        [(halves[1], halves[0]), (halves[0], halves[1])])
+            item = Item(
+                "KITTI",
+                rel,
+                rgb,
+                truth,
+                ignore,
+                {"horizon_rows": horizon, "lidar_pixels": pixels},
+                [(halves[1], halves[0]), (halves[0], halves[1])],
+            )
         items.append(item)
     return items
 
@@ -194,13 +218,16 @@ class Tally:
 
     def row(self, name: str, group: str) -> str:
         hit = f"{self.hits_sky / self.hits:.4f}" if self.hits else "-"
-        return (f"| {name} | {group} | {self.n} | {self.inter / max(self.union, 1):.3f} | "
-                f"{self.inter / max(self.pred, 1):.3f} | {self.inter / max(self.true, 1):.3f} | "
-                f"{self.nosky_ok}/{self.nosky} | {hit} | {1e3 * self.seconds / max(self.n, 1):.1f} |")
+        return (
+            f"| {name} | {group} | {self.n} | {self.inter / max(self.union, 1):.3f} | "
+            f"{self.inter / max(self.pred, 1):.3f} | {self.inter / max(self.true, 1):.3f} | "
+            f"{self.nosky_ok}/{self.nosky} | {hit} | {1e3 * self.seconds / max(self.n, 1):.1f} |"
+        )
 
 
-def evaluate(method: Callable, items: List[Item], evidence: bool, pictures: Optional[Path] = None,
-             tag: str = "") -> Dict[str, Tally]:
+def evaluate(
+    method: Callable, items: List[Item], evidence: bool, pictures: Optional[Path] = None, tag: str = ""
+) -> Dict[str, Tally]:
     """{group: Tally}, also {"group / name": Tally} (a synthetic image's name is its sky's kind); the
     first call is a warm-up, not timed."""
     method(items[0].image, **(items[0].evidence if evidence else {}))
@@ -223,8 +250,11 @@ def evaluate(method: Callable, items: List[Item], evidence: bool, pictures: Opti
                 t.nosky_ok += int(mask.mean() < 0.005)
         if "lidar_pixels" in it.evidence:
             # with the lidar given, score held-out rings only; without it, every return is held out
-            pairs = [(given, scored) for given, scored in it.held_out] if evidence else \
-                [(None, it.evidence["lidar_pixels"])]
+            pairs = (
+                [(given, scored) for given, scored in it.held_out]
+                if evidence
+                else [(None, it.evidence["lidar_pixels"])]
+            )
             for given, scored in pairs:
                 m = mask if given is None else method(it.image, **{**kw, "lidar_pixels": given})
                 hit = _hit_mask(scored, mask.shape)
@@ -259,15 +289,20 @@ def top_fraction(image_rgb: np.ndarray, fraction: float = 0.4, **_) -> np.ndarra
 
 def print_table(title: str, rows: List[str]) -> None:
     print(f"\n{title}\n")
-    print("| method | group | images | pooled IoU | precision | recall | no-sky ok | lidar-hit pixels marked sky | cpu ms/image |")
+    print(
+        "| method | group | images | pooled IoU | precision | recall | no-sky ok | lidar-hit pixels marked sky | cpu ms/image |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(r)
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=__doc__.split("\n\n", 2)[2])
+    p = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 2)[2],
+    )
     p.add_argument("--data", type=Path, help="a tacocc-prep synth output (default: generate one)")
     p.add_argument("--scenes", type=int, default=8, help="scenes to generate (lighting cycles day, dusk, day, night)")
     p.add_argument("--frames", type=int, default=2, help="keyframes per generated scene")
@@ -286,8 +321,12 @@ def main() -> None:
     def before(image, **_):
         return sky_before.sky_mask(image)
 
-    methods = [("before (image only)", before, False), ("image only", sky_mask, False),
-               ("prep (horizon + lidar)", sky_mask, True), ("top 40%", top_fraction, False)]
+    methods = [
+        ("before (image only)", before, False),
+        ("image only", sky_mask, False),
+        ("prep (horizon + lidar)", sky_mask, True),
+        ("top 40%", top_fraction, False),
+    ]
 
     if not args.skip_synthetic:
         with tempfile.TemporaryDirectory() as tmp:
@@ -296,8 +335,24 @@ def main() -> None:
                 from pipelines.cli import main as prep
 
                 root = Path(tmp) / "synth"
-                prep(["synth", "--out", str(root), "--scenes", str(args.scenes), "--frames", str(args.frames),
-                      "--sweeps", "9", "--image-size", args.image_size, "--seed", str(args.seed), "--quiet"])
+                prep(
+                    [
+                        "synth",
+                        "--out",
+                        str(root),
+                        "--scenes",
+                        str(args.scenes),
+                        "--frames",
+                        str(args.frames),
+                        "--sweeps",
+                        "9",
+                        "--image-size",
+                        args.image_size,
+                        "--seed",
+                        str(args.seed),
+                        "--quiet",
+                    ]
+                )
             items = synthetic_items(root)
         h, w = items[0].image.shape[:2]
         rows, kinds = [], []
@@ -315,8 +370,11 @@ def main() -> None:
             res = evaluate(fn, items, ev, args.pictures, name.split(" ")[0])
             rows += [res[g].row(name, g) for g in ("KITTI", "single", "all") if g in res]
         n_kitti = sum(it.group == "KITTI" for it in items)
-        print_table(f"real frames: {len(items)} hand-labelled images ({n_kitti} SemanticKITTI image_2 with "
-                    f"calibration and lidar, {len(items) - n_kitti} single images without)", rows)
+        print_table(
+            f"real frames: {len(items)} hand-labelled images ({n_kitti} SemanticKITTI image_2 with "
+            f"calibration and lidar, {len(items) - n_kitti} single images without)",
+            rows,
+        )
         if args.pictures is not None:
             print(f"\npictures of every mask: {args.pictures}")
 

@@ -19,8 +19,13 @@ import time
 import torch
 import torch.nn.functional as F
 
-from tacocc.ops.sparse_conv import SparseVoxelTensor, sparse_conv3d, strided_rulebook, submanifold_conv3d, \
-    submanifold_rulebook
+from tacocc.ops.sparse_conv import (
+    SparseVoxelTensor,
+    sparse_conv3d,
+    strided_rulebook,
+    submanifold_conv3d,
+    submanifold_rulebook,
+)
 
 
 def timed(fn, repeat):
@@ -51,10 +56,14 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} threads, float32, CPU")
-    print(f"{'case':<28} {'op':<22} {'sites':>7} {'rulebook s':>10} {'ours fwd':>9} {'dense fwd':>9} "
-          f"{'ours f+b':>9} {'dense f+b':>9} {'speed-up f+b':>12}")
-    for name, shape, cin, cout in (("tiny-like 100x100x8", (100, 100, 8), 16, 16),
-                                   ("nuScenes 200x200x16", (200, 200, 16), 16, 32)):
+    print(
+        f"{'case':<28} {'op':<22} {'sites':>7} {'rulebook s':>10} {'ours fwd':>9} {'dense fwd':>9} "
+        f"{'ours f+b':>9} {'dense f+b':>9} {'speed-up f+b':>12}"
+    )
+    for name, shape, cin, cout in (
+        ("tiny-like 100x100x8", (100, 100, 8), 16, 16),
+        ("nuScenes 200x200x16", (200, 200, 16), 16, 32),
+    ):
         x = make(shape, 0.05, cin)
         gen = torch.Generator().manual_seed(1)
         w = torch.randn(3, 3, 3, cin, cout, generator=gen) * 0.1
@@ -63,16 +72,21 @@ def main() -> None:
         for op in ("SubM 3x3x3", "SparseConv 3x3x3 s2 p1"):
             if op.startswith("SubM"):
                 t_rb = timed(lambda: submanifold_rulebook(SparseVoxelTensor(x.features, x.coords, shape, 1)), 1)
+
                 def sparse(f):
                     return submanifold_conv3d(x.replace_features(f), w).features
+
                 def dense_op(d):
                     return F.conv3d(d, wd, padding=1)
             else:
                 t_rb = timed(lambda: strided_rulebook(SparseVoxelTensor(x.features, x.coords, shape, 1), 3, 2, 1), 1)
+
                 def sparse(f):
                     return sparse_conv3d(x.replace_features(f), w, stride=2, padding=1).features
+
                 def dense_op(d):
                     return F.conv3d(d, wd, stride=2, padding=1)
+
             sparse(x.features)  # fills the rulebook cache
             t_sf = timed(lambda: sparse(x.features), args.repeat)
             t_df = timed(lambda: dense_op(dense), args.repeat)
@@ -80,8 +94,11 @@ def main() -> None:
             def sparse_fb():
                 f = x.features.clone().requires_grad_(True)
                 wr = w.clone().requires_grad_(True)
-                out = (submanifold_conv3d(x.replace_features(f), wr) if op.startswith("SubM")
-                       else sparse_conv3d(x.replace_features(f), wr, stride=2, padding=1)).features
+                out = (
+                    submanifold_conv3d(x.replace_features(f), wr)
+                    if op.startswith("SubM")
+                    else sparse_conv3d(x.replace_features(f), wr, stride=2, padding=1)
+                ).features
                 out.sum().backward()
 
             def dense_fb():
@@ -92,8 +109,10 @@ def main() -> None:
 
             t_sfb = timed(sparse_fb, args.repeat)
             t_dfb = timed(dense_fb, args.repeat)
-            print(f"{name:<28} {op:<22} {x.coords.shape[0]:7d} {t_rb:10.4f} {t_sf:9.4f} {t_df:9.4f} "
-                  f"{t_sfb:9.4f} {t_dfb:9.4f} {t_dfb / t_sfb:11.1f}x")
+            print(
+                f"{name:<28} {op:<22} {x.coords.shape[0]:7d} {t_rb:10.4f} {t_sf:9.4f} {t_df:9.4f} "
+                f"{t_sfb:9.4f} {t_dfb:9.4f} {t_dfb / t_sfb:11.1f}x"
+            )
 
 
 if __name__ == "__main__":

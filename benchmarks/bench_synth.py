@@ -30,7 +30,9 @@ def main() -> None:
     w, h = (int(v) for v in args.image_size.split("x"))
     rows = []
     for workers in args.workers:
-        cfg = SynthConfig(scenes=args.scenes, frames=args.frames, sweeps=args.sweeps, image_width=w, image_height=h, workers=workers)
+        cfg = SynthConfig(
+            scenes=args.scenes, frames=args.frames, sweeps=args.sweeps, image_width=w, image_height=h, workers=workers
+        )
         out = Path(tempfile.mkdtemp(prefix="bench_synth_"))
         t0 = time.perf_counter()
         summary = generate(cfg, out / "data", show_progress=False)
@@ -38,14 +40,18 @@ def main() -> None:
         size = sum(p.stat().st_size for p in (out / "data").rglob("*") if p.is_file()) / 1e6
         rows.append((workers, wall, size, summary["seconds_by_stage"]))
         shutil.rmtree(out)
-    print(f"\nsynth: {args.scenes} scenes x {args.frames} keyframes, {args.sweeps} sweeps/keyframe, 6 cameras at {args.image_size}, {os.cpu_count()} cpus")
+    print(
+        f"\nsynth: {args.scenes} scenes x {args.frames} keyframes, {args.sweeps} sweeps/keyframe, 6 cameras at {args.image_size}, {os.cpu_count()} cpus"
+    )
     print(f"{'workers':>8} {'wall s':>8} {'MB':>8}   keyframes/s")
     for workers, wall, size, _ in rows:
         print(f"{workers:>8} {wall:>8.1f} {size:>8.0f}   {args.scenes * args.frames / wall:.2f}")
     print("\nwhere the time goes (cpu-seconds summed over workers):")
     for workers, wall, _, stages in rows:
         total = sum(stages.values())
-        parts = ", ".join(f"{k} {v:.1f} s ({100 * v / total:.0f}%)" for k, v in sorted(stages.items(), key=lambda kv: -kv[1]))
+        parts = ", ".join(
+            f"{k} {v:.1f} s ({100 * v / total:.0f}%)" for k, v in sorted(stages.items(), key=lambda kv: -kv[1])
+        )
         print(f"  {workers} worker(s): {parts}")
 
 

@@ -107,61 +107,180 @@ def check(checkouts: List[Tuple[str, Path]], work: Path, steps: int) -> List[Tup
     worlds, caches, runs = {}, {}, {}
     for i, (name, src) in enumerate(checkouts):
         world = work / f"world{i}"
-        _run(src, "pipelines.cli", "main", ["synth", "--out", str(world), "--scenes", "2", "--frames", "3", "--sweeps", "3",
-                                            "--image-size", "320x180", "--seed", "3", "--quiet"], logs / f"synth{i}.log")
+        _run(
+            src,
+            "pipelines.cli",
+            "main",
+            [
+                "synth",
+                "--out",
+                str(world),
+                "--scenes",
+                "2",
+                "--frames",
+                "3",
+                "--sweeps",
+                "3",
+                "--image-size",
+                "320x180",
+                "--seed",
+                "3",
+                "--quiet",
+            ],
+            logs / f"synth{i}.log",
+        )
         worlds[name] = tree_digests(world)
     base_world = work / "world0"
     for i, (name, src) in enumerate(checkouts):
         cache = work / f"cache{i}"
-        _run(src, "pipelines.cli", "main", ["nuscenes", "--dataroot", str(base_world / "nuscenes"), "--occ-root",
-                                            str(base_world / "occupancy"), "--out", str(cache), "--preset", "tiny",
-                                            "--samples-per-shard", "4", "--quiet"], logs / f"prep{i}.log")
+        _run(
+            src,
+            "pipelines.cli",
+            "main",
+            [
+                "nuscenes",
+                "--dataroot",
+                str(base_world / "nuscenes"),
+                "--occ-root",
+                str(base_world / "occupancy"),
+                "--out",
+                str(cache),
+                "--preset",
+                "tiny",
+                "--samples-per-shard",
+                "4",
+                "--quiet",
+            ],
+            logs / f"prep{i}.log",
+        )
         caches[name] = cache
     # the baseline's cache once more: shards that differ between two builds of one checkout hold a timestamp
     again = work / "cache0-again"
-    _run(checkouts[0][1], "pipelines.cli", "main", ["nuscenes", "--dataroot", str(base_world / "nuscenes"), "--occ-root",
-                                                    str(base_world / "occupancy"), "--out", str(again), "--preset", "tiny",
-                                                    "--samples-per-shard", "4", "--quiet"], logs / "prep0-again.log")
+    _run(
+        checkouts[0][1],
+        "pipelines.cli",
+        "main",
+        [
+            "nuscenes",
+            "--dataroot",
+            str(base_world / "nuscenes"),
+            "--occ-root",
+            str(base_world / "occupancy"),
+            "--out",
+            str(again),
+            "--preset",
+            "tiny",
+            "--samples-per-shard",
+            "4",
+            "--quiet",
+        ],
+        logs / "prep0-again.log",
+    )
     base_cache = caches[names[0]]
     for i, (name, src) in enumerate(checkouts):
         run = work / f"run{i}"
-        _run(src, "tacocc.train.cli", "train_main", ["--config", "tiny", "--cache", str(base_cache), "--out", str(run),
-                                                     "--steps", str(steps), "--quiet", "--set", "threads=1", "log_every=1",
-                                                     f"checkpoint_every={steps}", "tensorboard=off"], logs / f"train{i}.log")
+        _run(
+            src,
+            "tacocc.train.cli",
+            "train_main",
+            [
+                "--config",
+                "tiny",
+                "--cache",
+                str(base_cache),
+                "--out",
+                str(run),
+                "--steps",
+                str(steps),
+                "--quiet",
+                "--set",
+                "threads=1",
+                "log_every=1",
+                f"checkpoint_every={steps}",
+                "tensorboard=off",
+            ],
+            logs / f"train{i}.log",
+        )
         runs[name] = read_losses(run / "log.csv")
     pred = work / "pred"
-    _run(checkouts[0][1], "tacocc.train.cli", "predict_main", ["--run", str(work / "run0"), "--cache", str(base_cache),
-                                                                "--split", "val", "--out", str(pred), "--quiet"], logs / "predict.log")
+    _run(
+        checkouts[0][1],
+        "tacocc.train.cli",
+        "predict_main",
+        ["--run", str(work / "run0"), "--cache", str(base_cache), "--split", "val", "--out", str(pred), "--quiet"],
+        logs / "predict.log",
+    )
     tables = {}
     for i, (name, src) in enumerate(checkouts):
-        tables[name] = _run(src, "eval.cli", "main", ["--pred", f"tiny={pred}", "--cache", str(base_cache), "--split", "val",
-                                                      "--ranges", "25", "50", "100"], logs / f"eval{i}.log")
+        tables[name] = _run(
+            src,
+            "eval.cli",
+            "main",
+            ["--pred", f"tiny={pred}", "--cache", str(base_cache), "--split", "val", "--ranges", "25", "50", "100"],
+            logs / f"eval{i}.log",
+        )
 
     a, b = names
     rows = []
     d = _digest_diff(worlds[a], worlds[b])
-    rows.append(("synthetic world: sha256 of every file", f"{len(worlds[a])} files", f"{len(worlds[b])} files, {len(d)} differ"
-                 + (f" ({', '.join(d[:3])}...)" if d else ""), not d))
+    rows.append(
+        (
+            "synthetic world: sha256 of every file",
+            f"{len(worlds[a])} files",
+            f"{len(worlds[b])} files, {len(d)} differ" + (f" ({', '.join(d[:3])}...)" if d else ""),
+            not d,
+        )
+    )
     sa, sb = (tree_digests(caches[n], "*.parquet") for n in names)
     s2 = tree_digests(again, "*.parquet")
-    rows.append(("prep determinism: baseline built twice", f"{len(sa)} shards", f"{len(_digest_diff(sa, s2))} differ",
-                 not _digest_diff(sa, s2)))
+    rows.append(
+        (
+            "prep determinism: baseline built twice",
+            f"{len(sa)} shards",
+            f"{len(_digest_diff(sa, s2))} differ",
+            not _digest_diff(sa, s2),
+        )
+    )
     d = _digest_diff(sa, sb)
-    rows.append(("prep shards: sha256 of each shard file", ", ".join(f"{k} {v[:12]}" for k, v in sa.items()),
-                 ", ".join(f"{k} {v[:12]}" for k, v in sb.items()), bool(sa) and not d))
+    rows.append(
+        (
+            "prep shards: sha256 of each shard file",
+            ", ".join(f"{k} {v[:12]}" for k, v in sa.items()),
+            ", ".join(f"{k} {v[:12]}" for k, v in sb.items()),
+            bool(sa) and not d,
+        )
+    )
     ma, mb = (json.loads((caches[n] / "manifest.json").read_text()) for n in names)
     diffs, allowed = compare_manifests(ma, mb)
-    rows.append(("prep manifest (JSON keys)", f"{len(_flatten(ma))} keys", f"{len(_flatten(mb))} keys; differ: "
-                 f"{', '.join(diffs) or 'none'}; new (allowed): {', '.join(allowed) or 'none'}", not diffs))
+    rows.append(
+        (
+            "prep manifest (JSON keys)",
+            f"{len(_flatten(ma))} keys",
+            f"{len(_flatten(mb))} keys; differ: "
+            f"{', '.join(diffs) or 'none'}; new (allowed): {', '.join(allowed) or 'none'}",
+            not diffs,
+        )
+    )
     la, lb = runs[a], runs[b]
     first = next((r1["step"] for r1, r2 in zip(la, lb) if r1 != r2), None)
-    rows.append((f"training: {steps}-step tiny losses (every term, every step)",
-                 f"{len(la)} steps, last loss {la[-1]['loss'] if la else '-'}",
-                 f"{len(lb)} steps, last loss {lb[-1]['loss'] if lb else '-'}"
-                 + (f"; first difference at step {first}" if first else ""), la == lb and len(la) == steps))
+    rows.append(
+        (
+            f"training: {steps}-step tiny losses (every term, every step)",
+            f"{len(la)} steps, last loss {la[-1]['loss'] if la else '-'}",
+            f"{len(lb)} steps, last loss {lb[-1]['loss'] if lb else '-'}"
+            + (f"; first difference at step {first}" if first else ""),
+            la == lb and len(la) == steps,
+        )
+    )
     ta, tb = tables[a], tables[b]
-    rows.append(("tacocc-eval: printed tables (same predictions)", f"{len(ta.splitlines())} lines",
-                 f"{len(tb.splitlines())} lines, " + ("identical" if ta == tb else "different"), ta == tb and bool(ta.strip())))
+    rows.append(
+        (
+            "tacocc-eval: printed tables (same predictions)",
+            f"{len(ta.splitlines())} lines",
+            f"{len(tb.splitlines())} lines, " + ("identical" if ta == tb else "different"),
+            ta == tb and bool(ta.strip()),
+        )
+    )
     return rows
 
 
@@ -169,7 +288,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--baseline", default="integ", metavar="REF", help="a git ref to compare this checkout with")
     ap.add_argument("--baseline-dir", type=Path, default=None, help="an existing checkout instead of --baseline")
-    ap.add_argument("--work", type=Path, default=None, help="folder for the worlds, caches and runs (default: a temporary one)")
+    ap.add_argument(
+        "--work", type=Path, default=None, help="folder for the worlds, caches and runs (default: a temporary one)"
+    )
     ap.add_argument("--steps", type=int, default=20, help="training steps")
     ap.add_argument("--keep", action="store_true", help="keep --work afterwards")
     args = ap.parse_args(argv)
@@ -181,12 +302,19 @@ def main(argv=None) -> int:
         base = (f"baseline ({args.baseline_dir})", args.baseline_dir.resolve())
     else:
         tmp = Path(tempfile.mkdtemp(prefix="tacocc-baseline-")) / "tree"
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "--quiet", str(tmp), args.baseline], check=True)
-        rev = subprocess.run(["git", "-C", str(tmp), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+        subprocess.run(
+            ["git", "-C", str(ROOT), "worktree", "add", "--detach", "--quiet", str(tmp), args.baseline], check=True
+        )
+        rev = subprocess.run(
+            ["git", "-C", str(tmp), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+        ).stdout.strip()
         base = (f"{args.baseline} ({rev})", tmp)
-    rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                           text=True).stdout.strip()
+    rev = subprocess.run(
+        ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    dirty = subprocess.run(
+        ["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True
+    ).stdout.strip()
     this = (f"this checkout ({rev}{'+changes' if dirty else ''})", ROOT)
     try:
         rows = check([base, this], work, args.steps)

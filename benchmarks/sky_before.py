@@ -278,8 +278,7 @@ def _working_mask(image_rgb: np.ndarray, cfg: SkyMaskConfig) -> dict:
     return out
 
 
-def _upsample(sky: np.ndarray, image_rgb: np.ndarray, coef: np.ndarray, night: bool,
-              cfg: SkyMaskConfig) -> np.ndarray:
+def _upsample(sky: np.ndarray, image_rgb: np.ndarray, coef: np.ndarray, night: bool, cfg: SkyMaskConfig) -> np.ndarray:
     """The working mask at full resolution, its boundary band re-decided pixel by pixel by the model
     (at night on a box-filtered copy: one noisy pixel says little). Only the band's pixels are
     converted to Lab, so the cost grows with the length of the boundary, not with the image."""
@@ -310,8 +309,9 @@ def _upsample(sky: np.ndarray, image_rgb: np.ndarray, coef: np.ndarray, night: b
     return up
 
 
-def sky_mask(image_rgb: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig(), *,
-             source: Optional[str] = None) -> np.ndarray:
+def sky_mask(
+    image_rgb: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig(), *, source: Optional[str] = None
+) -> np.ndarray:
     """Sky pixels of one image.
 
     Args:

@@ -99,8 +99,13 @@ def staged_step(model, batch, loss_fn: Callable, optimizer) -> Dict[str, Tuple[f
     t = clock()
     loss.backward()
     times["loss"][1] = clock() - t
-    for stage, pairs in (("head", head_pairs), ("rendering", render_pairs), ("fuser", fused_pairs),
-                         ("lidar", lidar_pairs), ("image", image_pairs)):
+    for stage, pairs in (
+        ("head", head_pairs),
+        ("rendering", render_pairs),
+        ("fuser", fused_pairs),
+        ("lidar", lidar_pairs),
+        ("image", image_pairs),
+    ):
         t = clock()
         _backward(pairs)
         times[stage][1] = clock() - t

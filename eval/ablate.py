@@ -32,8 +32,17 @@ def ablation_configs(base: TACOccConfig, rows: Sequence[str]) -> dict:
     return {row: ABLATIONS[row](base) for row in rows}
 
 
-def run_ablation(base: TACOccConfig, rows: Sequence[str], train_cfg: TrainConfig, cache: Path, out: Path, split: str = "val",
-                 ranges: Optional[Sequence[float]] = None, show_progress: bool = True, print_results: bool = True):
+def run_ablation(
+    base: TACOccConfig,
+    rows: Sequence[str],
+    train_cfg: TrainConfig,
+    cache: Path,
+    out: Path,
+    split: str = "val",
+    ranges: Optional[Sequence[float]] = None,
+    show_progress: bool = True,
+    print_results: bool = True,
+):
     """Train, predict and score every row of ``base``; returns (results, tables) as `eval.report.score_runs`.
 
     ``ranges``: per-range windows in metres (None: the label set's defaults). The tables and the per-class
@@ -66,8 +75,12 @@ def run_ablation(base: TACOccConfig, rows: Sequence[str], train_cfg: TrainConfig
 
     labelset = labelset_by_name(read_manifest(cache).get("labelset", "nuscenes"))
     windows = labelset.default_ranges if ranges is None else ranges
-    config = EvalConfig(grid=labelset.grid, ranges=tuple(check_ranges(list(windows), "square")) if windows else (),
-                        labelset=labelset, absent_classes="zero" if labelset.name == "semantickitti" else "skip")
+    config = EvalConfig(
+        grid=labelset.grid,
+        ranges=tuple(check_ranges(list(windows), "square")) if windows else (),
+        labelset=labelset,
+        absent_classes="zero" if labelset.name == "semantickitti" else "skip",
+    )
     source = CacheLabels(cache, split, labelset.grid, "camera" if labelset.name == "occ3d" else "none")
     results, tables = score_runs(source, runs, config, compare_published=True, progress=show_progress)
     for r in results:
@@ -75,25 +88,39 @@ def run_ablation(base: TACOccConfig, rows: Sequence[str], train_cfg: TrainConfig
             print(f"tacocc-ablate: warning: {line}", file=sys.stderr)
     if print_results:
         print_tables(source.description, tables)
-    written = write_report(out / "tables", TABLE_FORMATS, results, config, source.description, tables, figures=True,
-                           compare_published=True)
+    written = write_report(
+        out / "tables", TABLE_FORMATS, results, config, source.description, tables, figures=True, compare_published=True
+    )
     if print_results:
         print(f"\nwrote {len(written)} files under {out / 'tables'}")
     return results, tables
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tacocc-ablate", description=__doc__, formatter_class=formatter(raw_description=True))
+    p = argparse.ArgumentParser(
+        prog="tacocc-ablate", description=__doc__, formatter_class=formatter(raw_description=True)
+    )
     p.add_argument("--cache", type=Path, required=True, help="the cache to train on and evaluate")
     p.add_argument("--out", type=Path, required=True, help="folder for the rows' runs and the tables")
     add_preset_option(p, help="the preset the rows modify")
     p.add_argument("--rows", nargs="+", default=list(DEFAULT_ROWS), help=f"ablation names: {', '.join(ABLATIONS)}")
     p.add_argument("--steps", type=int, default=None, help="training steps per row (default: the preset's)")
-    p.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="config overrides for every row: training's (lr=1e-3) or the model's (head.max_refine=8192)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config overrides for every row: training's (lr=1e-3) or the model's (head.max_refine=8192)",
+    )
     p.add_argument("--split", default="val", help="the split to evaluate")
-    p.add_argument("--ranges", nargs="*", type=float, default=None,
-                   help="per-range windows in metres (default: the label set's: 25 50 100 for nuScenes, none for SemanticKITTI)")
+    p.add_argument(
+        "--ranges",
+        nargs="*",
+        type=float,
+        default=None,
+        help="per-range windows in metres (default: the label set's: 25 50 100 for nuScenes, none for SemanticKITTI)",
+    )
     add_output_options(p)
     return p
 
@@ -114,8 +141,17 @@ def main(argv: Optional[List[str]] = None) -> int:
     except ValueError as exc:
         p.error(str(exc))
     try:
-        run_ablation(base, args.rows, train_cfg, args.cache, args.out, args.split, args.ranges, show_progress=progress,
-                     print_results=print_results)
+        run_ablation(
+            base,
+            args.rows,
+            train_cfg,
+            args.cache,
+            args.out,
+            args.split,
+            args.ranges,
+            show_progress=progress,
+            print_results=print_results,
+        )
     except (DataError, TrainingDiverged) as exc:
         print(f"tacocc-ablate: error: {exc}", file=sys.stderr)
         return 1

@@ -33,53 +33,121 @@ GRIDS = tuple(LABELSETS)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tacocc-eval", description=__doc__, formatter_class=formatter(raw_description=True))
-    p.add_argument("--pred", action="append", required=True, metavar="[NAME=]DIR",
-                   help="a folder of <token>.npz prediction files (docs/prediction_format.md); repeat to put runs "
-                        "side by side (the first is the baseline of the deltas); NAME defaults to the folder name")
+    p = argparse.ArgumentParser(
+        prog="tacocc-eval", description=__doc__, formatter_class=formatter(raw_description=True)
+    )
+    p.add_argument(
+        "--pred",
+        action="append",
+        required=True,
+        metavar="[NAME=]DIR",
+        help="a folder of <token>.npz prediction files (docs/prediction_format.md); repeat to put runs "
+        "side by side (the first is the baseline of the deltas); NAME defaults to the folder name",
+    )
     src = p.add_argument_group("labels (one source)")
     src.add_argument("--occ-root", type=Path, help="SurroundOcc labels: <occ-root>/samples/<lidar file>.npy")
-    src.add_argument("--dataroot", type=Path, help="nuScenes dataroot holding <version>/{scene,sample,sample_data}.json")
+    src.add_argument(
+        "--dataroot", type=Path, help="nuScenes dataroot holding <version>/{scene,sample,sample_data}.json"
+    )
     src.add_argument("--version", help="nuScenes version folder, e.g. v1.0-trainval")
-    src.add_argument("--split", default="val",
-                     help="a split of <dataroot>/<version>/splits.json, or 'all' for every scene (default: val)")
-    src.add_argument("--cache", type=Path, help="a tacocc Parquet cache (tacocc-prep nuscenes|semantickitti --out); "
-                                                "labels and scenes from it")
+    src.add_argument(
+        "--split",
+        default="val",
+        help="a split of <dataroot>/<version>/splits.json, or 'all' for every scene (default: val)",
+    )
+    src.add_argument(
+        "--cache",
+        type=Path,
+        help="a tacocc Parquet cache (tacocc-prep nuscenes|semantickitti --out); labels and scenes from it",
+    )
     src.add_argument("--kitti-root", type=Path, help="a SemanticKITTI root: sequences/XX/voxels/*.label + *.invalid")
-    src.add_argument("--split-file", type=Path, help="with --kitti-root: JSON {split: [sequences]} (default: the SSC "
-                                                     "benchmark's, val = 08)")
-    src.add_argument("--sequences", nargs="+", metavar="XX", help="with --kitti-root: these sequences instead of --split")
-    src.add_argument("--occ3d-root", type=Path, metavar="DIR",
-                     help="Occ3D-nuScenes labels: DIR holds gts/<scene>/<token>/labels.npz and annotations.json (its "
-                          "<split>_split lists give --split; or add --dataroot and --version for splits.json)")
-    p.add_argument("--mask", choices=MASKS, default=None,
-                   help="Occ3D labels: score the voxels the cameras observe (camera, the challenge's and the default), the "
-                        "accumulated lidar observes (lidar), or every voxel (none)")
-    p.add_argument("--grid", choices=GRIDS, default=None,
-                   help="label set and grid: nuscenes (200x200x16, 17 classes), occ3d (200x200x16 in the ego frame, 18 "
-                        "classes) or semantickitti (256x256x32, 20 classes); default: the cache's, occ3d with "
-                        "--occ3d-root, semantickitti with --kitti-root, else nuscenes")
-    p.add_argument("--absent-classes", choices=ABSENT_CLASSES, default=None,
-                   help="a class in neither labels nor predictions: zero counts it as IoU 0 in the mean (default for "
-                        "semantickitti, as the SSC benchmark), skip leaves it out (default for nuscenes and occ3d)")
-    p.add_argument("--ranges", type=float, nargs="*", default=None, metavar="M",
-                   help="BEV windows in metres for the per-range table (default: 25 50 100 for nuScenes, none for "
-                        "SemanticKITTI; give none to drop the table)")
-    p.add_argument("--range-mode", choices=RANGE_MODES, default="square",
-                   help="square: |x|,|y| <= M/2 (default); radial: sqrt(x^2+y^2) <= M/2")
-    p.add_argument("--missing", choices=MISSING_POLICIES, default="error",
-                   help="samples without a prediction: error (default), empty (score as all-free), skip (leave out)")
-    p.add_argument("--kfreq-rule", choices=KFREQ_RULES, default="objects",
-                   help="small- vs large-target groups by counted objects (default) or by voxels")
-    p.add_argument("--kfreq-by", choices=KFREQ_GROUPINGS, default="sample",
-                   help="assign each sample (default) or each whole scene to small/large")
+    src.add_argument(
+        "--split-file",
+        type=Path,
+        help="with --kitti-root: JSON {split: [sequences]} (default: the SSC benchmark's, val = 08)",
+    )
+    src.add_argument(
+        "--sequences", nargs="+", metavar="XX", help="with --kitti-root: these sequences instead of --split"
+    )
+    src.add_argument(
+        "--occ3d-root",
+        type=Path,
+        metavar="DIR",
+        help="Occ3D-nuScenes labels: DIR holds gts/<scene>/<token>/labels.npz and annotations.json (its "
+        "<split>_split lists give --split; or add --dataroot and --version for splits.json)",
+    )
+    p.add_argument(
+        "--mask",
+        choices=MASKS,
+        default=None,
+        help="Occ3D labels: score the voxels the cameras observe (camera, the challenge's and the default), the "
+        "accumulated lidar observes (lidar), or every voxel (none)",
+    )
+    p.add_argument(
+        "--grid",
+        choices=GRIDS,
+        default=None,
+        help="label set and grid: nuscenes (200x200x16, 17 classes), occ3d (200x200x16 in the ego frame, 18 "
+        "classes) or semantickitti (256x256x32, 20 classes); default: the cache's, occ3d with "
+        "--occ3d-root, semantickitti with --kitti-root, else nuscenes",
+    )
+    p.add_argument(
+        "--absent-classes",
+        choices=ABSENT_CLASSES,
+        default=None,
+        help="a class in neither labels nor predictions: zero counts it as IoU 0 in the mean (default for "
+        "semantickitti, as the SSC benchmark), skip leaves it out (default for nuscenes and occ3d)",
+    )
+    p.add_argument(
+        "--ranges",
+        type=float,
+        nargs="*",
+        default=None,
+        metavar="M",
+        help="BEV windows in metres for the per-range table (default: 25 50 100 for nuScenes, none for "
+        "SemanticKITTI; give none to drop the table)",
+    )
+    p.add_argument(
+        "--range-mode",
+        choices=RANGE_MODES,
+        default="square",
+        help="square: |x|,|y| <= M/2 (default); radial: sqrt(x^2+y^2) <= M/2",
+    )
+    p.add_argument(
+        "--missing",
+        choices=MISSING_POLICIES,
+        default="error",
+        help="samples without a prediction: error (default), empty (score as all-free), skip (leave out)",
+    )
+    p.add_argument(
+        "--kfreq-rule",
+        choices=KFREQ_RULES,
+        default="objects",
+        help="small- vs large-target groups by counted objects (default) or by voxels",
+    )
+    p.add_argument(
+        "--kfreq-by",
+        choices=KFREQ_GROUPINGS,
+        default="sample",
+        help="assign each sample (default) or each whole scene to small/large",
+    )
     p.add_argument("--compare-published", action="store_true", help="add the paper's rows to the tables")
     p.add_argument("--out", type=Path, help="folder for table files and figures")
-    p.add_argument("--format", nargs="+", choices=FORMATS, metavar="FMT",
-                   help=f"table files to write under --out: {' '.join(FORMATS)} (default with --out: all)")
+    p.add_argument(
+        "--format",
+        nargs="+",
+        choices=FORMATS,
+        metavar="FMT",
+        help=f"table files to write under --out: {' '.join(FORMATS)} (default with --out: all)",
+    )
     p.add_argument("--figures", action="store_true", help="write the per-class IoU bar chart under --out/figures")
-    p.add_argument("--bev", nargs="+", default=[], metavar="TOKEN",
-                   help="write a bird's-eye view of labels vs predictions of these samples under --out/figures")
+    p.add_argument(
+        "--bev",
+        nargs="+",
+        default=[],
+        metavar="TOKEN",
+        help="write a bird's-eye view of labels vs predictions of these samples under --out/figures",
+    )
     add_output_options(p)
     return p
 
@@ -87,14 +155,22 @@ def build_parser() -> argparse.ArgumentParser:
 def _check_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     nuscenes = [args.occ_root, args.dataroot, args.version]
     occ3d = args.occ3d_root is not None
-    given = [name for name, on in (("--cache", args.cache is not None), ("--kitti-root", args.kitti_root is not None),
-                                   ("--occ3d-root", occ3d),
-                                   ("--occ-root/--dataroot/--version", not occ3d and any(v is not None for v in nuscenes)))
-             if on]
+    given = [
+        name
+        for name, on in (
+            ("--cache", args.cache is not None),
+            ("--kitti-root", args.kitti_root is not None),
+            ("--occ3d-root", occ3d),
+            ("--occ-root/--dataroot/--version", not occ3d and any(v is not None for v in nuscenes)),
+        )
+        if on
+    ]
     if len(given) > 1:
         parser.error(f"give one label source, not {' and '.join(given)}")
     if not given or (given == ["--occ-root/--dataroot/--version"] and not all(v is not None for v in nuscenes)):
-        parser.error("the labels need --cache, --kitti-root, --occ3d-root, or all of --occ-root, --dataroot and --version")
+        parser.error(
+            "the labels need --cache, --kitti-root, --occ3d-root, or all of --occ-root, --dataroot and --version"
+        )
     if occ3d and (args.occ_root is not None or (args.dataroot is None) != (args.version is None)):
         parser.error("--occ3d-root goes with neither --occ-root nor only one of --dataroot and --version")
     if occ3d and args.grid not in (None, "occ3d"):
@@ -127,14 +203,20 @@ def _open_source(args: argparse.Namespace):
         labelset = labelset_by_name(name)
         if args.mask is not None and name != "occ3d":
             raise DataError(args.cache, f"--mask: the cache holds {name} labels, which carry no visibility masks")
-        return CacheLabels(args.cache, args.split, labelset.grid, (args.mask or "camera") if name == "occ3d" else "none"), labelset
+        return CacheLabels(
+            args.cache, args.split, labelset.grid, (args.mask or "camera") if name == "occ3d" else "none"
+        ), labelset
     if args.occ3d_root is not None:
         from .occ3d import Occ3DLabels
 
-        return (Occ3DLabels(args.occ3d_root, args.split, args.mask or "camera", args.dataroot, args.version),
-                labelset_by_name("occ3d"))
+        return (
+            Occ3DLabels(args.occ3d_root, args.split, args.mask or "camera", args.dataroot, args.version),
+            labelset_by_name("occ3d"),
+        )
     if args.kitti_root is not None:
-        return SemanticKittiLabels(args.kitti_root, args.split, args.split_file, args.sequences), labelset_by_name("semantickitti")
+        return SemanticKittiLabels(args.kitti_root, args.split, args.split_file, args.sequences), labelset_by_name(
+            "semantickitti"
+        )
     labelset = labelset_by_name("nuscenes")
     return NuScenesOccLabels(args.occ_root, args.dataroot, args.version, args.split, labelset.grid), labelset
 
@@ -145,7 +227,9 @@ def run(args: argparse.Namespace) -> int:
     source, labelset = _open_source(args)
     grid = labelset.grid
     if args.ranges is None:
-        args.ranges = list(check_ranges(list(labelset.default_ranges), args.range_mode)) if labelset.default_ranges else []
+        args.ranges = (
+            list(check_ranges(list(labelset.default_ranges), args.range_mode)) if labelset.default_ranges else []
+        )
     unknown = sorted(set(args.bev) - set(source.tokens()))
     if unknown:
         raise DataError(None, f"--bev: {len(unknown)} tokens are not in the split, e.g. {unknown[:3]}")
@@ -155,9 +239,17 @@ def run(args: argparse.Namespace) -> int:
         from tacocc.occ3d import read_occ3d_prediction
 
         reader = {"read_prediction": read_occ3d_prediction}  # the challenge's format and tacocc's
-    config = EvalConfig(grid=grid, ranges=tuple(args.ranges), range_mode=args.range_mode, missing=args.missing,
-                        kfreq_rule=args.kfreq_rule, kfreq_by=args.kfreq_by, labelset=labelset, absent_classes=absent,
-                        **reader)
+    config = EvalConfig(
+        grid=grid,
+        ranges=tuple(args.ranges),
+        range_mode=args.range_mode,
+        missing=args.missing,
+        kfreq_rule=args.kfreq_rule,
+        kfreq_by=args.kfreq_by,
+        labelset=labelset,
+        absent_classes=absent,
+        **reader,
+    )
 
     figure_dir = None if args.out is None else Path(args.out) / "figures"
     observer = None
@@ -172,8 +264,9 @@ def run(args: argparse.Namespace) -> int:
                 return
             if labelset.name == "occ3d":  # labels and predictions in full, the voxels outside the mask shaded
                 labels, mask = source.unmasked(token)
-                save_masked_bev(figure_dir / f"bev_{token}.png", token, labels, mask, preds, extent, labelset,
-                                args.mask or "camera")
+                save_masked_bev(
+                    figure_dir / f"bev_{token}.png", token, labels, mask, preds, extent, labelset, args.mask or "camera"
+                )
             else:
                 save_bev(figure_dir / f"bev_{token}.png", token, gt, preds, extent, labelset)
 
@@ -185,8 +278,16 @@ def run(args: argparse.Namespace) -> int:
     if report:
         print_tables(source.description, tables)
     if args.out is not None:
-        written = write_report(args.out, args.format or list(FORMATS), results, config, source.description, tables,
-                               args.figures, args.compare_published)
+        written = write_report(
+            args.out,
+            args.format or list(FORMATS),
+            results,
+            config,
+            source.description,
+            tables,
+            args.figures,
+            args.compare_published,
+        )
         if report:
             print(f"\nwrote {len(written)} files under {args.out}")
     return 0

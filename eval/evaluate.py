@@ -23,9 +23,10 @@ from tacocc.errors import DataError
 from tacocc.grid import GridSpec
 from tacocc.labelsets import NUSCENES, LabelSet
 from tacocc.predictions import Prediction, prediction_path, read_prediction
+from tacocc.targets import target_counts
 
 from .efficiency import Efficiency, EfficiencySummary
-from .kfreq import KFREQ_RULES, KFrequency, KHist, target_counts
+from .kfreq import KFREQ_RULES, KFrequency, KHist
 from .labels import LabelSource
 from .metrics import ABSENT_CLASSES, ConfusionAccumulator, ConfusionCoder, Scores, scores
 from .ranges import cumulative, range_rings
@@ -99,13 +100,17 @@ def evaluate(
     if config.missing == "error":
         for run, inv in zip(runs, inventories):
             if inv.missing:
-                raise DataError(run.directory, f"{len(inv.missing)} of {len(tokens)} samples have no prediction, e.g. "
-                                               f"{', '.join(inv.missing[:5])} (--missing empty scores them as all-free, "
-                                               f"--missing skip leaves them out)")
+                raise DataError(
+                    run.directory,
+                    f"{len(inv.missing)} of {len(tokens)} samples have no prediction, e.g. "
+                    f"{', '.join(inv.missing[:5])} (--missing empty scores them as all-free, "
+                    f"--missing skip leaves them out)",
+                )
 
     rings = range_rings(config.grid, config.ranges, config.range_mode) if config.ranges else None
-    coder = ConfusionCoder(config.num_classes, None if rings is None else rings.rings,
-                           1 if rings is None else rings.num_rings)
+    coder = ConfusionCoder(
+        config.num_classes, None if rings is None else rings.rings, 1 if rings is None else rings.num_rings
+    )
     acc = [ConfusionAccumulator(config.num_classes, coder.num_regions) for _ in runs]
     kfreq = [KFrequency(config.kfreq_by) for _ in runs]
     eff = [Efficiency() for _ in runs]
@@ -114,8 +119,12 @@ def evaluate(
         gt = source.labels(token)
         if gt.shape != tuple(config.grid.shape) or gt.dtype != np.uint8:
             raise DataError(None, f"labels are {gt.dtype} {gt.shape}, expected uint8 {tuple(config.grid.shape)}", token)
-        preds = [config.read_prediction(prediction_path(run.directory, token), config.grid, config.num_classes)
-                 if token in inv.present else None for run, inv in zip(runs, inventories)]
+        preds = [
+            config.read_prediction(prediction_path(run.directory, token), config.grid, config.num_classes)
+            if token in inv.present
+            else None
+            for run, inv in zip(runs, inventories)
+        ]
         return gt, preds
 
     # One thread reads and validates sample i + 1 (file reads and zlib release the GIL) while this one
@@ -141,8 +150,12 @@ def evaluate(
                 has_k = pred is not None and pred.k_values is not None
                 if (has_k or kfreq[i].needs_targets_without_k) and not targets:
                     targets.append(target_counts(gt, config.kfreq_rule, config.labelset))
-                kfreq[i].add(scene, targets[0] if targets else None,
-                             pred.k_values if has_k else None, pred.k_counts if has_k else None)
+                kfreq[i].add(
+                    scene,
+                    targets[0] if targets else None,
+                    pred.k_values if has_k else None,
+                    pred.k_counts if has_k else None,
+                )
                 seen[run.name] = None if pred is None else pred.labels
             if observer is not None:
                 observer(token, gt, seen)
@@ -150,16 +163,18 @@ def evaluate(
     names = rings.labels if rings is not None else ("all",)
     results = []
     for i, (run, inv) in enumerate(zip(runs, inventories)):
-        results.append(RunResult(
-            run=run,
-            range_names=names,
-            confusion=cumulative(acc[i].matrix),
-            samples_scored=acc[i].num_samples,
-            inventory=inv,
-            missing_policy=config.missing,
-            kfreq=kfreq[i].finish(),
-            samples_with_k=kfreq[i].samples_with_k,
-            efficiency=eff[i].summary(),
-            absent_classes=config.absent_classes,
-        ))
+        results.append(
+            RunResult(
+                run=run,
+                range_names=names,
+                confusion=cumulative(acc[i].matrix),
+                samples_scored=acc[i].num_samples,
+                inventory=inv,
+                missing_policy=config.missing,
+                kfreq=kfreq[i].finish(),
+                samples_with_k=kfreq[i].samples_with_k,
+                efficiency=eff[i].summary(),
+                absent_classes=config.absent_classes,
+            )
+        )
     return results

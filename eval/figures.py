@@ -59,12 +59,20 @@ def _save(fig, path: Path) -> Path:
 def _legend_handles(labelset: LabelSet):
     from matplotlib.patches import Patch
 
-    return [Patch(facecolor=np.asarray(labelset.palette[i + 1]) / 255.0, edgecolor="0.5", label=name)
-            for i, name in enumerate(labelset.semantic_classes)] + [Patch(facecolor="black", label="ignore (255)")]
+    return [
+        Patch(facecolor=np.asarray(labelset.palette[i + 1]) / 255.0, edgecolor="0.5", label=name)
+        for i, name in enumerate(labelset.semantic_classes)
+    ] + [Patch(facecolor="black", label="ignore (255)")]
 
 
-def save_bev(path: Path, token: str, gt: np.ndarray, predictions: Dict[str, Optional[np.ndarray]],
-             extent: Optional[Sequence[float]] = None, labelset: LabelSet = NUSCENES) -> Path:
+def save_bev(
+    path: Path,
+    token: str,
+    gt: np.ndarray,
+    predictions: Dict[str, Optional[np.ndarray]],
+    extent: Optional[Sequence[float]] = None,
+    labelset: LabelSet = NUSCENES,
+) -> Path:
     """One row of panels: the labels, then each run's prediction (a blank panel when it has none).
     ``extent``: (x_min, x_max, y_min, y_max) in metres for the axes."""
     panels = [("labels", gt)] + list(predictions.items())
@@ -97,7 +105,9 @@ def unscored_columns(labels: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return ~np.where(occupied.any(axis=2), top_seen, mask.any(axis=2))
 
 
-def masked_bev_image(labels: np.ndarray, mask: Optional[np.ndarray], labelset: LabelSet, shade: float = 0.45) -> np.ndarray:
+def masked_bev_image(
+    labels: np.ndarray, mask: Optional[np.ndarray], labelset: LabelSet, shade: float = 0.45
+) -> np.ndarray:
     """(X, Y, Z) labels -> (Y, X, 3) uint8 RGB seen from above (as `bev_image`), darkened by ``shade`` in
     the columns the evaluation does not score (`unscored_columns`)."""
     rgb = bev_image(labels, labelset).astype(np.float64)
@@ -106,9 +116,16 @@ def masked_bev_image(labels: np.ndarray, mask: Optional[np.ndarray], labelset: L
     return rgb.round().astype(np.uint8)
 
 
-def save_masked_bev(path: Path, token: str, labels: np.ndarray, mask: Optional[np.ndarray],
-                    predictions: Dict[str, Optional[np.ndarray]], extent: Optional[Sequence[float]] = None,
-                    labelset: LabelSet = NUSCENES, mask_name: str = "camera") -> Path:
+def save_masked_bev(
+    path: Path,
+    token: str,
+    labels: np.ndarray,
+    mask: Optional[np.ndarray],
+    predictions: Dict[str, Optional[np.ndarray]],
+    extent: Optional[Sequence[float]] = None,
+    labelset: LabelSet = NUSCENES,
+    mask_name: str = "camera",
+) -> Path:
     """Labels and each run's prediction from above over every voxel, darkened and hatched where the
     evaluation's ``mask`` (X, Y, Z) bool leaves them out, then the share of each column inside the mask."""
     panels = [("labels", labels)] + list(predictions.items())
@@ -127,8 +144,14 @@ def save_masked_bev(path: Path, token: str, labels: np.ndarray, mask: Optional[n
                 lo = extent or (0, hidden.shape[1], 0, hidden.shape[0])
                 xs = np.linspace(lo[0], lo[1], hidden.shape[1] + 1)
                 ys = np.linspace(lo[2], lo[3], hidden.shape[0] + 1)
-                ax.contourf(0.5 * (xs[1:] + xs[:-1]), 0.5 * (ys[1:] + ys[:-1]), hidden, levels=[0.5, 1.5],
-                            colors="none", hatches=["////"])
+                ax.contourf(
+                    0.5 * (xs[1:] + xs[:-1]),
+                    0.5 * (ys[1:] + ys[:-1]),
+                    hidden,
+                    levels=[0.5, 1.5],
+                    colors="none",
+                    hatches=["////"],
+                )
             if extent is not None:
                 ax.set_xlabel("x (m)")
                 if i == 0:
@@ -136,15 +159,19 @@ def save_masked_bev(path: Path, token: str, labels: np.ndarray, mask: Optional[n
         ax.set_title(name, fontsize=9)
     if mask is not None:
         ax = fig.add_subplot(1, n, n)
-        im = ax.imshow(mask.mean(axis=2).T[::-1], extent=extent, cmap="gray", vmin=0.0, vmax=1.0, interpolation="nearest")
+        im = ax.imshow(
+            mask.mean(axis=2).T[::-1], extent=extent, cmap="gray", vmin=0.0, vmax=1.0, interpolation="nearest"
+        )
         ax.set_title(f"{mask_name} mask: share of each column", fontsize=9)
         if extent is not None:
             ax.set_xlabel("x (m)")
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
     from matplotlib.patches import Patch
 
-    handles = [Patch(facecolor=np.asarray(labelset.palette[i + 1]) / 255.0, edgecolor="0.5", label=name)
-               for i, name in enumerate(labelset.semantic_classes)]
+    handles = [
+        Patch(facecolor=np.asarray(labelset.palette[i + 1]) / 255.0, edgecolor="0.5", label=name)
+        for i, name in enumerate(labelset.semantic_classes)
+    ]
     if mask is not None:
         handles.append(Patch(facecolor="white", edgecolor="0.3", hatch="////", label="not scored"))
     fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.02), ncol=10, fontsize=6, frameon=False)
@@ -153,8 +180,13 @@ def save_masked_bev(path: Path, token: str, labels: np.ndarray, mask: Optional[n
     return _save(fig, path)
 
 
-def save_class_iou_bars(path: Path, results: Sequence[RunResult], paper_row: Optional[Dict[str, float]] = None,
-                        paper_name: str = "paper", labelset: LabelSet = NUSCENES) -> Path:
+def save_class_iou_bars(
+    path: Path,
+    results: Sequence[RunResult],
+    paper_row: Optional[Dict[str, float]] = None,
+    paper_name: str = "paper",
+    labelset: LabelSet = NUSCENES,
+) -> Path:
     """Grouped bars of IoU (%) per class in the paper's column order, one bar per run (and the paper's
     row when given); each class's bars are filled with its palette colour, runs told apart by hatching."""
     names, order = labelset.table_order, [i - 1 for i in labelset.table_indices]
@@ -168,8 +200,16 @@ def save_class_iou_bars(path: Path, results: Sequence[RunResult], paper_row: Opt
     ax = fig.add_subplot(1, 1, 1)
     x = np.arange(len(names))
     for j, (name, values) in enumerate(series):
-        ax.bar(x - 0.4 + width * (j + 0.5), np.nan_to_num(values), width, color=colors, edgecolor="0.3",
-               linewidth=0.5, hatch=hatches[j % len(hatches)], label=name)
+        ax.bar(
+            x - 0.4 + width * (j + 0.5),
+            np.nan_to_num(values),
+            width,
+            color=colors,
+            edgecolor="0.3",
+            linewidth=0.5,
+            hatch=hatches[j % len(hatches)],
+            label=name,
+        )
     ax.set_xticks(x)
     ax.set_xticklabels(names, rotation=45, ha="right", fontsize=8)
     ax.set_ylabel("IoU (%)")
@@ -179,4 +219,3 @@ def save_class_iou_bars(path: Path, results: Sequence[RunResult], paper_row: Opt
         for handle in legend.legend_handles if hasattr(legend, "legend_handles") else legend.legendHandles:
             handle.set_facecolor("white")
     return _save(fig, path)
-

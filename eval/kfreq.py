@@ -21,7 +21,7 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 
-from tacocc.targets import TARGET_RULES, assign, target_counts
+from tacocc.targets import TARGET_RULES, assign
 
 KFREQ_RULES = TARGET_RULES
 KFREQ_GROUPINGS = ("sample", "scene")
@@ -67,8 +67,13 @@ class KFrequency:
         self.samples_with_k = 0
         self._pending: Dict[str, _Pending] = {}
 
-    def add(self, scene: str, targets: Optional[Tuple[int, int]], k_values: Optional[np.ndarray],
-            k_counts: Optional[np.ndarray]) -> None:
+    def add(
+        self,
+        scene: str,
+        targets: Optional[Tuple[int, int]],
+        k_values: Optional[np.ndarray],
+        k_counts: Optional[np.ndarray],
+    ) -> None:
         """One sample: its scene name, its (small, large) target counts (None when it has no k, since
         then they are only needed to assign its scene) and its k histogram (or None)."""
         has_k = k_values is not None

@@ -61,9 +61,12 @@ def split_scene_names(dataroot: PathLike, version: str, split: str) -> Optional[
         return None
     path = Path(dataroot) / version / "splits.json"
     if not path.is_file():
-        raise DataError(path, f"splits file not found (needed for split {split!r}; '--split all' uses every scene). "
-                              "For the official splits write it from the devkit: json.dump(nuscenes.utils.splits."
-                              "create_splits_scenes(), open(PATH, 'w'))")
+        raise DataError(
+            path,
+            f"splits file not found (needed for split {split!r}; '--split all' uses every scene). "
+            "For the official splits write it from the devkit: json.dump(nuscenes.utils.splits."
+            "create_splits_scenes(), open(PATH, 'w'))",
+        )
     try:
         splits = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
@@ -102,8 +105,10 @@ def keyframes(dataroot: PathLike, version: str, split: str) -> List[Tuple[str, s
         wanted = [s["name"] for s in scenes]
     unknown = sorted(set(wanted) - set(scene_name.values()))
     if unknown:
-        raise DataError(table_dir / "scene.json", f"split {split!r} names {len(unknown)} scenes not in the table, "
-                                                  f"e.g. {unknown[:3]}")
+        raise DataError(
+            table_dir / "scene.json",
+            f"split {split!r} names {len(unknown)} scenes not in the table, e.g. {unknown[:3]}",
+        )
     order = {name: i for i, name in enumerate(wanted)}
     chosen = sorted((r for r in rows if r[1] in order), key=lambda r: (order[r[1]], r[2], r[0]))
     out = []
@@ -128,8 +133,11 @@ class NuScenesOccLabels:
         self._path = {t: label_path(self.occ_root, f) for t, _, f in rows}
         missing = [t for t in self._tokens if not self._path[t].is_file()]
         if missing:  # fail before a long run, not at the first missing file
-            raise DataError(self._path[missing[0]], f"label file not found ({len(missing)} of {len(self._tokens)} "
-                                                    f"samples of split {split!r} have none)", missing[0])
+            raise DataError(
+                self._path[missing[0]],
+                f"label file not found ({len(missing)} of {len(self._tokens)} samples of split {split!r} have none)",
+                missing[0],
+            )
         self.description = f"SurroundOcc labels {self.occ_root} ({version}, split {split}, {len(self._tokens)} samples)"
 
     def tokens(self) -> Sequence[str]:
@@ -169,7 +177,8 @@ class CacheLabels:
         self._row = {t: i for i, t in enumerate(self.dataset.tokens)}
         self._scene: Dict[str, str] = {}
         self.description = f"Parquet cache {cache} (split {split}, {len(self._row)} samples" + (
-            f", mask {mask})" if self.mask_column else ")")
+            f", mask {mask})" if self.mask_column else ")"
+        )
 
     def tokens(self) -> Sequence[str]:
         return list(self.dataset.tokens)
@@ -181,12 +190,18 @@ class CacheLabels:
             raise DataError(self.dataset.cache_dir, "this sample has no labels (a test split): nothing to score", token)
         labels = sample["labels"]
         if labels.shape != self.grid.shape:
-            raise DataError(self.dataset.cache_dir, f"cached labels have shape {labels.shape}, the grid is {self.grid.shape}", token)
+            raise DataError(
+                self.dataset.cache_dir, f"cached labels have shape {labels.shape}, the grid is {self.grid.shape}", token
+            )
         mask = None
         if self.mask_column:
             if self.mask_column not in sample:
-                raise DataError(self.dataset.cache_dir, f"this sample has no {self.mask_column} (only Occ3D labels carry "
-                                                        "visibility masks): use --mask none", token)
+                raise DataError(
+                    self.dataset.cache_dir,
+                    f"this sample has no {self.mask_column} (only Occ3D labels carry "
+                    "visibility masks): use --mask none",
+                    token,
+                )
             mask = sample[self.mask_column]
         self._scene[token] = str(sample["scene_name"])
         return labels, mask
@@ -206,8 +221,13 @@ class SemanticKittiLabels:
     ``<root>/sequences/XX/voxels/NNNNNN.label`` remapped to the 20 classes, 255 where unlabelled or
     ``.invalid`` (as the SSC benchmark masks them). Tokens are ``XX_NNNNNN``; the scene is the sequence."""
 
-    def __init__(self, root: PathLike, split: str, split_file: Optional[PathLike] = None,
-                 sequences: Optional[Sequence[str]] = None):
+    def __init__(
+        self,
+        root: PathLike,
+        split: str,
+        split_file: Optional[PathLike] = None,
+        sequences: Optional[Sequence[str]] = None,
+    ):
         from tacocc import semantickitti as kitti
 
         self.root = Path(root)
@@ -228,11 +248,15 @@ class SemanticKittiLabels:
                 token = kitti.frame_token(seq, int(path.stem))
                 self._label[token], self._scene[token] = path, seq
         if not self._label:
-            raise DataError(self.root / "sequences", f"no voxels/*.label files in sequences {', '.join(chosen)} "
-                                                     "(the test set has no labels: score it on the benchmark server)")
+            raise DataError(
+                self.root / "sequences",
+                f"no voxels/*.label files in sequences {', '.join(chosen)} "
+                "(the test set has no labels: score it on the benchmark server)",
+            )
         self._tokens = list(self._label)
-        self.description = (f"SemanticKITTI voxel labels {self.root} (sequences {', '.join(chosen)}, "
-                            f"{len(self._tokens)} frames)")
+        self.description = (
+            f"SemanticKITTI voxel labels {self.root} (sequences {', '.join(chosen)}, {len(self._tokens)} frames)"
+        )
 
     def tokens(self) -> Sequence[str]:
         return list(self._tokens)

@@ -23,8 +23,16 @@ import numpy as np
 
 from tacocc.errors import DataError
 from tacocc.labelsets import IGNORE
-from tacocc.occ3d import (MASKS, Occ3DFrame, from_challenge, labels_path, read_annotations, read_labels, resolve_root,
-                          scan_gts)
+from tacocc.occ3d import (
+    MASKS,
+    Occ3DFrame,
+    from_challenge,
+    labels_path,
+    read_annotations,
+    read_labels,
+    resolve_root,
+    scan_gts,
+)
 
 from .labels import ALL_SCENES, keyframes
 
@@ -48,8 +56,14 @@ class Occ3DLabels:
     does); ``all`` takes every scene under ``gts/``. Every label file is checked to exist before the run.
     """
 
-    def __init__(self, root: PathLike, split: str, mask: str = "camera", dataroot: Optional[PathLike] = None,
-                 version: Optional[str] = None):
+    def __init__(
+        self,
+        root: PathLike,
+        split: str,
+        mask: str = "camera",
+        dataroot: Optional[PathLike] = None,
+        version: Optional[str] = None,
+    ):
         if mask not in MASKS:
             raise ValueError(f"mask must be one of {', '.join(MASKS)}, got {mask!r}")
         self.root = resolve_root(root)
@@ -59,11 +73,15 @@ class Occ3DLabels:
         self._scene = dict(rows)
         missing = [t for t in self._tokens if not self.label_file(t).is_file()]
         if missing:  # fail before a long run, not at the first missing file
-            raise DataError(self.label_file(missing[0]), f"no Occ3D labels for this sample ({len(missing)} of "
-                                                         f"{len(self._tokens)} samples of split {split!r} have none)",
-                            missing[0])
-        self.description = (f"Occ3D-nuScenes labels {self.root} (split {split}, {len(self._tokens)} samples, "
-                            f"mask {mask})")
+            raise DataError(
+                self.label_file(missing[0]),
+                f"no Occ3D labels for this sample ({len(missing)} of "
+                f"{len(self._tokens)} samples of split {split!r} have none)",
+                missing[0],
+            )
+        self.description = (
+            f"Occ3D-nuScenes labels {self.root} (split {split}, {len(self._tokens)} samples, mask {mask})"
+        )
 
     def _samples(self, split: str, dataroot: Optional[PathLike], version: Optional[str]) -> List[Tuple[str, str]]:
         if dataroot is not None:
@@ -78,8 +96,11 @@ class Occ3DLabels:
         else:
             where = self.root / "annotations.json"
             have = sorted(ann["splits"]) if ann else []
-            raise DataError(where, f"no scene list for split {split!r} ({'it lists ' + ', '.join(have) if ann else 'no such file'}); "
-                                   "use --split all, or --dataroot and --version to take the split from splits.json")
+            raise DataError(
+                where,
+                f"no scene list for split {split!r} ({'it lists ' + ', '.join(have) if ann else 'no such file'}); "
+                "use --split all, or --dataroot and --version to take the split from splits.json",
+            )
         rows = []
         for scene in scenes:
             tokens = listed.get(scene) or on_disk.get(scene, [])

@@ -55,8 +55,10 @@ def render_terminal(table: Table) -> str:
 
     def line(cells: Sequence[str], is_header: bool = False) -> str:
         # numbers right-aligned, words left-aligned, cell by cell (a transposed table mixes them)
-        return "  ".join(c.rjust(w) if (numeric_col[i] if is_header else i > 0 and _is_numeric([c])) else c.ljust(w)
-                         for i, (c, w) in enumerate(zip(cells, widths))).rstrip()
+        return "  ".join(
+            c.rjust(w) if (numeric_col[i] if is_header else i > 0 and _is_numeric([c])) else c.ljust(w)
+            for i, (c, w) in enumerate(zip(cells, widths))
+        ).rstrip()
 
     out = [table.title, line(header, True), "  ".join("-" * w for w in widths)]
     out += [line(row) for row in body]
@@ -82,13 +84,31 @@ def render_csv(table: Table) -> str:
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(table.columns)
     for row in table.rows:
-        writer.writerow(["" if v is None or (isinstance(v, float) and math.isnan(v))
-                         else f"{v:.6g}" if isinstance(v, (float, np.floating)) else v for v in row])
+        writer.writerow(
+            [
+                ""
+                if v is None or (isinstance(v, float) and math.isnan(v))
+                else f"{v:.6g}"
+                if isinstance(v, (float, np.floating))
+                else v
+                for v in row
+            ]
+        )
     return buf.getvalue()
 
 
-_LATEX_ESCAPES = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
-                  "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}"}
+_LATEX_ESCAPES = {
+    "\\": r"\textbackslash{}",
+    "&": r"\&",
+    "%": r"\%",
+    "$": r"\$",
+    "#": r"\#",
+    "_": r"\_",
+    "{": r"\{",
+    "}": r"\}",
+    "~": r"\textasciitilde{}",
+    "^": r"\textasciicircum{}",
+}
 
 
 def latex_escape(text: str) -> str:
@@ -102,12 +122,25 @@ def render_latex(tables: Sequence[Table]) -> str:
         rows = formatted_rows(t)
         align = "".join("r" if i and _is_numeric([r[i] for r in rows]) else "l" for i in range(len(t.columns)))
         body = [" & ".join(latex_escape(c) for c in r) + r" \\" for r in rows]
-        parts.append("\n".join([
-            r"\begin{table}[t]", r"\centering", r"\small",
-            f"\\caption{{{latex_escape(t.title)}}}", f"\\label{{tab:tacocc-{t.key.replace('_', '-')}}}",
-            f"\\begin{{tabular}}{{{align}}}", r"\toprule",
-            " & ".join(latex_escape(c) for c in t.columns) + r" \\", r"\midrule", *body,
-            r"\bottomrule", r"\end{tabular}", r"\end{table}"]))
+        parts.append(
+            "\n".join(
+                [
+                    r"\begin{table}[t]",
+                    r"\centering",
+                    r"\small",
+                    f"\\caption{{{latex_escape(t.title)}}}",
+                    f"\\label{{tab:tacocc-{t.key.replace('_', '-')}}}",
+                    f"\\begin{{tabular}}{{{align}}}",
+                    r"\toprule",
+                    " & ".join(latex_escape(c) for c in t.columns) + r" \\",
+                    r"\midrule",
+                    *body,
+                    r"\bottomrule",
+                    r"\end{tabular}",
+                    r"\end{table}",
+                ]
+            )
+        )
     return "\n\n".join(parts) + "\n"
 
 
@@ -123,8 +156,9 @@ def _pct_or_none(x: float) -> Any:
     return None if math.isnan(x) else 100.0 * x
 
 
-def results_document(results: Sequence[RunResult], config: EvalConfig, source: str,
-                     tables: Sequence[Table]) -> Dict[str, Any]:
+def results_document(
+    results: Sequence[RunResult], config: EvalConfig, source: str, tables: Sequence[Table]
+) -> Dict[str, Any]:
     """Everything as plain JSON values: settings, per-run scores, confusion matrices and the tables.
     IoUs are percentages; ``confusion[range][gt][pred]`` counts voxels (ground truth 255 left out)."""
     runs = []
@@ -133,33 +167,62 @@ def results_document(results: Sequence[RunResult], config: EvalConfig, source: s
         for i, name in enumerate(r.range_names):
             s = r.scores(name)
             per_range[name] = {
-                "IoU": _pct_or_none(s.geometry_iou), "mIoU": _pct_or_none(s.miou), "classes_with_iou": s.num_defined,
+                "IoU": _pct_or_none(s.geometry_iou),
+                "mIoU": _pct_or_none(s.miou),
+                "classes_with_iou": s.num_defined,
                 "per_class": {c: _pct_or_none(v) for c, v in zip(config.labelset.semantic_classes, s.class_iou)},
                 "confusion": r.confusion[i].tolist(),
             }
         e = r.efficiency
-        runs.append({
-            "name": r.name, "directory": str(r.run.directory), "samples_scored": r.samples_scored,
-            "missing": list(r.inventory.missing), "extra_files": list(r.inventory.extra),
-            "ranges": per_range, "samples_with_k": r.samples_with_k,
-            "kfreq": {b: {"groups": h.groups, "queries": h.queries,
-                          "counts": {str(k): n for k, n in sorted(h.counts.items())}} for b, h in r.kfreq.items()},
-            "efficiency": None if e is None else {k: _json_value(v) for k, v in asdict(e).items()},
-        })
+        runs.append(
+            {
+                "name": r.name,
+                "directory": str(r.run.directory),
+                "samples_scored": r.samples_scored,
+                "missing": list(r.inventory.missing),
+                "extra_files": list(r.inventory.extra),
+                "ranges": per_range,
+                "samples_with_k": r.samples_with_k,
+                "kfreq": {
+                    b: {
+                        "groups": h.groups,
+                        "queries": h.queries,
+                        "counts": {str(k): n for k, n in sorted(h.counts.items())},
+                    }
+                    for b, h in r.kfreq.items()
+                },
+                "efficiency": None if e is None else {k: _json_value(v) for k, v in asdict(e).items()},
+            }
+        )
     return {
         "tool": "tacocc-eval",
         "label_source": source,
-        "grid": {"pc_range": list(config.grid.pc_range), "voxel_size": list(config.grid.voxel_size),
-                 "shape": list(config.grid.shape)},
-        "ranges_m": list(config.ranges), "range_mode": config.range_mode, "missing_policy": config.missing,
-        "kfreq_rule": config.kfreq_rule, "kfreq_by": config.kfreq_by,
+        "grid": {
+            "pc_range": list(config.grid.pc_range),
+            "voxel_size": list(config.grid.voxel_size),
+            "shape": list(config.grid.shape),
+        },
+        "ranges_m": list(config.ranges),
+        "range_mode": config.range_mode,
+        "missing_policy": config.missing,
+        "kfreq_rule": config.kfreq_rule,
+        "kfreq_by": config.kfreq_by,
         "runs": runs,
-        "tables": {t.key: {"title": t.title, "columns": t.columns, "rows": [[_json_value(v) for v in row] for row in t.rows],
-                           "notes": t.notes} for t in tables},
+        "tables": {
+            t.key: {
+                "title": t.title,
+                "columns": t.columns,
+                "rows": [[_json_value(v) for v in row] for row in t.rows],
+                "notes": t.notes,
+            }
+            for t in tables
+        },
     }
 
 
-def write_outputs(out_dir: Path, formats: Sequence[str], tables: Sequence[Table], document: Dict[str, Any]) -> List[Path]:
+def write_outputs(
+    out_dir: Path, formats: Sequence[str], tables: Sequence[Table], document: Dict[str, Any]
+) -> List[Path]:
     """Write the chosen formats under ``out_dir`` atomically; returns the files written."""
     out_dir = Path(out_dir)
     written = []

@@ -21,11 +21,19 @@ from .runs import PredictionRun
 from .tables import Table, build_tables
 
 
-def score_runs(source: LabelSource, runs: Sequence[PredictionRun], config: EvalConfig, compare_published: bool = False,
-               observer: Optional[SampleObserver] = None, progress: bool = False) -> Tuple[List[RunResult], List[Table]]:
+def score_runs(
+    source: LabelSource,
+    runs: Sequence[PredictionRun],
+    config: EvalConfig,
+    compare_published: bool = False,
+    observer: Optional[SampleObserver] = None,
+    progress: bool = False,
+) -> Tuple[List[RunResult], List[Table]]:
     """(one result per run, the tables) for ``runs`` on ``source``'s split (``config.labelset``'s classes)."""
     results = evaluate(source, runs, config, observer=observer, progress=progress)
-    tables = build_tables(results, config.range_mode, config.kfreq_rule, config.kfreq_by, compare_published, config.labelset)
+    tables = build_tables(
+        results, config.range_mode, config.kfreq_rule, config.kfreq_by, compare_published, config.labelset
+    )
     return results, tables
 
 
@@ -34,8 +42,16 @@ def print_tables(description: str, tables: Sequence[Table]) -> None:
     print("\n\n".join(render_terminal(t) for t in tables))
 
 
-def write_report(out: Path, formats: Sequence[str], results: Sequence[RunResult], config: EvalConfig, description: str,
-                 tables: Sequence[Table], figures: bool = False, compare_published: bool = False) -> List[Path]:
+def write_report(
+    out: Path,
+    formats: Sequence[str],
+    results: Sequence[RunResult],
+    config: EvalConfig,
+    description: str,
+    tables: Sequence[Table],
+    figures: bool = False,
+    compare_published: bool = False,
+) -> List[Path]:
     """The table files in ``formats`` under ``out`` (and ``out/figures/per_class_iou.png`` with ``figures``);
     returns the paths written."""
     document = results_document(results, config, description, tables)
@@ -50,5 +66,7 @@ def write_report(out: Path, formats: Sequence[str], results: Sequence[RunResult]
             paper_name = paper_method(labelset.published_key)
             paper = next(r["per_class"] for r in rows if r["method"] == paper_name)
             paper_name += " (paper)"
-        written.append(save_class_iou_bars(Path(out) / "figures" / "per_class_iou.png", results, paper, paper_name, labelset))
+        written.append(
+            save_class_iou_bars(Path(out) / "figures" / "per_class_iou.png", results, paper, paper_name, labelset)
+        )
     return written

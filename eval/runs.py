@@ -35,11 +35,15 @@ class Inventory:
     def describe(self, run: PredictionRun, limit: int = 5) -> List[str]:
         lines = []
         if self.missing:
-            lines.append(f"run {run.name!r}: {len(self.missing)} of {len(self.missing) + len(self.present)} samples have "
-                         f"no prediction in {run.directory}, e.g. {', '.join(self.missing[:limit])}")
+            lines.append(
+                f"run {run.name!r}: {len(self.missing)} of {len(self.missing) + len(self.present)} samples have "
+                f"no prediction in {run.directory}, e.g. {', '.join(self.missing[:limit])}"
+            )
         if self.extra:
-            lines.append(f"run {run.name!r}: {len(self.extra)} files in {run.directory} are not predictions of this "
-                         f"split (ignored), e.g. {', '.join(self.extra[:limit])}")
+            lines.append(
+                f"run {run.name!r}: {len(self.extra)} files in {run.directory} are not predictions of this "
+                f"split (ignored), e.g. {', '.join(self.extra[:limit])}"
+            )
         return lines
 
 
@@ -62,8 +66,9 @@ def check_names(runs: Sequence[PredictionRun]) -> None:
     seen = {}
     for run in runs:
         if run.name in seen:
-            raise DataError(run.directory, f"run name {run.name!r} is also used by {seen[run.name]}; "
-                                           "name them with --pred NAME=DIR")
+            raise DataError(
+                run.directory, f"run name {run.name!r} is also used by {seen[run.name]}; name them with --pred NAME=DIR"
+            )
         seen[run.name] = run.directory
 
 

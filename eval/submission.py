@@ -37,8 +37,9 @@ def expected_frames(root: Path, sequences: Sequence[str]) -> List[str]:
     return tokens
 
 
-def write_submission(pred_dir: Path, out_dir: Path, tokens: Optional[Sequence[str]] = None,
-                     show_progress: bool = False) -> List[Path]:
+def write_submission(
+    pred_dir: Path, out_dir: Path, tokens: Optional[Sequence[str]] = None, show_progress: bool = False
+) -> List[Path]:
     """Write ``out_dir/sequences/XX/predictions/NNNNNN.label`` for ``tokens`` (default: every prediction
     file in ``pred_dir``); each prediction is validated on the SSC grid first. Returns the files written."""
     pred_dir, out_dir = Path(pred_dir), Path(out_dir)
@@ -48,7 +49,9 @@ def write_submission(pred_dir: Path, out_dir: Path, tokens: Optional[Sequence[st
         raise DataError(pred_dir, f"no {SUFFIX} prediction files")
     missing = [t for t in tokens if not (pred_dir / f"{t}{SUFFIX}").is_file()]
     if missing:
-        raise DataError(pred_dir, f"{len(missing)} of {len(tokens)} frames have no prediction, e.g. {', '.join(missing[:5])}")
+        raise DataError(
+            pred_dir, f"{len(missing)} of {len(tokens)} frames have no prediction, e.g. {', '.join(missing[:5])}"
+        )
     grid = SEMANTICKITTI.grid
     written = []
     for token in tqdm(tokens, desc="submission", unit="frame", disable=not show_progress):
@@ -76,13 +79,26 @@ def zip_submission(out_dir: Path) -> Path:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tacocc-submit", description=__doc__, formatter_class=formatter(raw_description=True))
-    p.add_argument("--pred", type=Path, required=True, help="folder of <XX_NNNNNN>.npz predictions (tacocc-predict --out)")
+    p = argparse.ArgumentParser(
+        prog="tacocc-submit", description=__doc__, formatter_class=formatter(raw_description=True)
+    )
+    p.add_argument(
+        "--pred", type=Path, required=True, help="folder of <XX_NNNNNN>.npz predictions (tacocc-predict --out)"
+    )
     p.add_argument("--out", type=Path, required=True, help="submission folder (gets sequences/XX/predictions/)")
-    p.add_argument("--kitti-root", type=Path, default=None,
-                   help="check that every test frame (sequences/XX/voxels/*.bin) has a prediction, and write exactly those")
-    p.add_argument("--sequences", nargs="+", default=list(kitti.DEFAULT_SPLITS["test"]), metavar="XX",
-                   help="with --kitti-root: the sequences to cover (default: the test set, 11-21)")
+    p.add_argument(
+        "--kitti-root",
+        type=Path,
+        default=None,
+        help="check that every test frame (sequences/XX/voxels/*.bin) has a prediction, and write exactly those",
+    )
+    p.add_argument(
+        "--sequences",
+        nargs="+",
+        default=list(kitti.DEFAULT_SPLITS["test"]),
+        metavar="XX",
+        help="with --kitti-root: the sequences to cover (default: the test set, 11-21)",
+    )
     p.add_argument("--zip", action="store_true", help="also write <out>.zip for the benchmark server")
     add_output_options(p)
     return p
@@ -99,7 +115,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         print(f"tacocc-submit: error: {exc}", file=sys.stderr)
         return 1
     if report:
-        print(f"wrote {len(written)} prediction files under {args.out / 'sequences'}" + (f" and {archive}" if archive else ""))
+        print(
+            f"wrote {len(written)} prediction files under {args.out / 'sequences'}"
+            + (f" and {archive}" if archive else "")
+        )
     return 0
 
 

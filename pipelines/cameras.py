@@ -30,14 +30,21 @@ class ImageGeometry:
         scale = dst_w / src_w
         scaled_h = int(round(src_h * scale))
         if scaled_h < dst_h:
-            raise ValueError(f"an image of {src_w}x{src_h} scaled to width {dst_w} is {scaled_h} rows, fewer than the {dst_h} asked for")
+            raise ValueError(
+                f"an image of {src_w}x{src_h} scaled to width {dst_w} is {scaled_h} rows, fewer than the {dst_h} asked for"
+            )
         spare = scaled_h - dst_h
         # 'top' removes rows from the top (mostly sky), as LSS-style pipelines do
         top = {"top": spare, "center": spare // 2, "bottom": 0}[crop]
         return ImageGeometry(scale, top)
 
 
-_REDUCED_FLAGS = {1: "IMREAD_COLOR", 2: "IMREAD_REDUCED_COLOR_2", 4: "IMREAD_REDUCED_COLOR_4", 8: "IMREAD_REDUCED_COLOR_8"}
+_REDUCED_FLAGS = {
+    1: "IMREAD_COLOR",
+    2: "IMREAD_REDUCED_COLOR_2",
+    4: "IMREAD_REDUCED_COLOR_4",
+    8: "IMREAD_REDUCED_COLOR_8",
+}
 
 
 def decode_factor(src_w: int, src_h: int, dst_w: int, dst_h: int) -> int:
@@ -83,13 +90,17 @@ def resize_image(rgb: np.ndarray, size: Tuple[int, int], crop: str) -> Tuple[np.
     if (dst_w, scaled_h) == (w, h):
         resized = source
     else:
-        resized = cv2.resize(source, (dst_w, scaled_h), interpolation=cv2.INTER_AREA if geo.scale < 1 else cv2.INTER_LINEAR)
+        resized = cv2.resize(
+            source, (dst_w, scaled_h), interpolation=cv2.INTER_AREA if geo.scale < 1 else cv2.INTER_LINEAR
+        )
     if reverse:
         resized = resized[:, :, ::-1]
-    return resized[geo.crop_top: geo.crop_top + dst_h], geo
+    return resized[geo.crop_top : geo.crop_top + dst_h], geo
 
 
-def camera_matrices(cam: CameraRef, keyframe: SweepRef, geo: ImageGeometry, src_size: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+def camera_matrices(
+    cam: CameraRef, keyframe: SweepRef, geo: ImageGeometry, src_size: Tuple[int, int]
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(K' (3, 3) for the resized image, lidar -> camera (4, 4), lidar -> image (4, 4)).
 
     The intrinsics in the tables belong to the file's size; when the file on disk differs (a user's

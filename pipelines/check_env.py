@@ -14,8 +14,12 @@ def main() -> int:
             problems.append(f"numpy {numpy.__version__}: nuscenes-devkit needs numpy < 2")
     except ImportError:
         problems.append("numpy is missing")
-    for mod, hint in [("pyarrow", "pyarrow < 26 beside numpy 1.x"), ("nuscenes", "nuscenes-devkit"), ("torch", "torch"),
-                      ("numba", "numba: prep's lidar loops (pipelines/lidar_kernels.py)")]:
+    for mod, hint in [
+        ("pyarrow", "pyarrow < 26 beside numpy 1.x"),
+        ("nuscenes", "nuscenes-devkit"),
+        ("torch", "torch"),
+        ("numba", "numba: prep's lidar loops (pipelines/lidar_kernels.py)"),
+    ]:
         try:
             __import__(mod)
         except Exception as exc:  # pyarrow 26 raises at import with numpy 1.x

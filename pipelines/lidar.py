@@ -33,8 +33,20 @@ from tacocc.geometry import invert_transform, pose_matrix
 from tacocc.grid import GridSpec, Range6, Vec3, nuscenes_occ_grid
 
 __all__ = [
-    "LidarConfig", "LidarSensor", "read_pcd_bin", "LidarFileRef", "AggregatedSweeps", "aggregate_refs", "aggregate_sweeps",
-    "denoise", "DenoiseResult", "REASONS", "LidarVoxels", "voxelize", "NUSCENES_EGO_BOX_MIN", "NUSCENES_EGO_BOX_MAX",
+    "LidarConfig",
+    "LidarSensor",
+    "read_pcd_bin",
+    "LidarFileRef",
+    "AggregatedSweeps",
+    "aggregate_refs",
+    "aggregate_sweeps",
+    "denoise",
+    "DenoiseResult",
+    "REASONS",
+    "LidarVoxels",
+    "voxelize",
+    "NUSCENES_EGO_BOX_MIN",
+    "NUSCENES_EGO_BOX_MAX",
 ]
 
 LIDAR_CHANNEL = "LIDAR_TOP"
@@ -101,23 +113,37 @@ class LidarConfig:
         checks = [
             (self.nsweeps >= 1, f"nsweeps must be >= 1, got {self.nsweeps}"),
             (self.point_columns >= 4, f"point_columns must be >= 4 (x, y, z, intensity), got {self.point_columns}"),
-            (not self.check_files or self.point_columns == self.sensor.columns,
-             f"point_columns {self.point_columns} is not the {self.sensor.name}'s {self.sensor.columns}"),
-            (all(lo < hi for lo, hi in zip(self.ego_box_min, self.ego_box_max)),
-             f"ego_box_min {self.ego_box_min} must be below ego_box_max {self.ego_box_max}"),
-            (0 <= 2 * self.ego_box_margin < self.ego_box_max[2] - self.ego_box_min[2],
-             f"ego_box_margin must be >= 0 and below half the box height, got {self.ego_box_margin}"),
+            (
+                not self.check_files or self.point_columns == self.sensor.columns,
+                f"point_columns {self.point_columns} is not the {self.sensor.name}'s {self.sensor.columns}",
+            ),
+            (
+                all(lo < hi for lo, hi in zip(self.ego_box_min, self.ego_box_max)),
+                f"ego_box_min {self.ego_box_min} must be below ego_box_max {self.ego_box_max}",
+            ),
+            (
+                0 <= 2 * self.ego_box_margin < self.ego_box_max[2] - self.ego_box_min[2],
+                f"ego_box_margin must be >= 0 and below half the box height, got {self.ego_box_margin}",
+            ),
             (self.ghost_margin >= 0 and self.ghost_slope >= 0, "ghost_margin and ghost_slope must be >= 0"),
             (self.min_range >= 0, f"min_range must be >= 0, got {self.min_range}"),
-            (self.outlier_min_neighbors is None or self.outlier_min_neighbors >= 0,
-             f"outlier_min_neighbors must be >= 0, got {self.outlier_min_neighbors}"),
+            (
+                self.outlier_min_neighbors is None or self.outlier_min_neighbors >= 0,
+                f"outlier_min_neighbors must be >= 0, got {self.outlier_min_neighbors}",
+            ),
             (self.outlier_radius > 0, f"outlier_radius must be > 0, got {self.outlier_radius}"),
-            (self.outlier_radius_per_m is None or self.outlier_radius_per_m >= 0,
-             f"outlier_radius_per_m must be >= 0, got {self.outlier_radius_per_m}"),
-            (self.outlier_beam_factor >= 0 and self.outlier_spread >= 0,
-             "outlier_beam_factor and outlier_spread must be >= 0"),
-            (self.outlier_search in OUTLIER_SEARCHES,
-             f"outlier_search must be one of {', '.join(OUTLIER_SEARCHES)}, got {self.outlier_search!r}"),
+            (
+                self.outlier_radius_per_m is None or self.outlier_radius_per_m >= 0,
+                f"outlier_radius_per_m must be >= 0, got {self.outlier_radius_per_m}",
+            ),
+            (
+                self.outlier_beam_factor >= 0 and self.outlier_spread >= 0,
+                "outlier_beam_factor and outlier_spread must be >= 0",
+            ),
+            (
+                self.outlier_search in OUTLIER_SEARCHES,
+                f"outlier_search must be one of {', '.join(OUTLIER_SEARCHES)}, got {self.outlier_search!r}",
+            ),
             (self.max_points_per_voxel >= 1, f"max_points_per_voxel must be >= 1, got {self.max_points_per_voxel}"),
         ]
         for ok, message in checks:
@@ -157,8 +183,9 @@ class LidarConfig:
 
 
 # --- reading ----------------------------------------------------------------------------------------
-def read_pcd_bin(path: PathLike, token: Optional[str] = None, columns: int = PCD_COLUMNS,
-                 sensor: Optional[LidarSensor] = None) -> np.ndarray:
+def read_pcd_bin(
+    path: PathLike, token: Optional[str] = None, columns: int = PCD_COLUMNS, sensor: Optional[LidarSensor] = None
+) -> np.ndarray:
     """A nuScenes ``.pcd.bin`` -> (N, 5) float32 x, y, z, intensity, ring (``columns=4``: a KITTI
     velodyne ``.bin``, x, y, z, remission).
 
@@ -181,8 +208,12 @@ def read_pcd_bin(path: PathLike, token: Optional[str] = None, columns: int = PCD
     if size == 0:
         raise DataError(p, "lidar file is empty", token)
     if size % row:
-        raise DataError(p, f"lidar file has {size} bytes, not a multiple of {row} ({columns} float32 per point): "
-                           f"truncated, or not {columns} columns", token)
+        raise DataError(
+            p,
+            f"lidar file has {size} bytes, not a multiple of {row} ({columns} float32 per point): "
+            f"truncated, or not {columns} columns",
+            token,
+        )
     try:
         data = np.fromfile(p, dtype="<f4")
     except OSError as exc:
@@ -235,7 +266,9 @@ class AggregatedSweeps:
     lidar_to_ego: np.ndarray  # (F, 4, 4) float64
 
 
-def aggregate_refs(refs: Sequence[_FileRefLike], sample_token: str, cfg: LidarConfig = LidarConfig()) -> AggregatedSweeps:
+def aggregate_refs(
+    refs: Sequence[_FileRefLike], sample_token: str, cfg: LidarConfig = LidarConfig()
+) -> AggregatedSweeps:
     """The first ``cfg.nsweeps`` of ``refs`` (the keyframe first, then earlier sweeps, newest first) in the
     keyframe's sensor frame: sweep sensor -> ego -> global at the sweep's pose -> the keyframe's ego ->
     the keyframe's sensor, as the devkit's ``from_file_multisweep``. Files are read with ``read_pcd_bin``
@@ -247,8 +280,10 @@ def aggregate_refs(refs: Sequence[_FileRefLike], sample_token: str, cfg: LidarCo
     key_from_global = invert_transform(np.asarray(key.ego_to_global) @ np.asarray(key.sensor_to_ego))
     sensor = cfg.sensor if cfg.check_files else None
     # the compiled loop checks the columns in the pass that moves them; numpy checks on reading
-    raws = [read_pcd_bin(ref.path, sample_token, cfg.point_columns, None if lidar_kernels.AVAILABLE else sensor)
-            for ref in refs]
+    raws = [
+        read_pcd_bin(ref.path, sample_token, cfg.point_columns, None if lidar_kernels.AVAILABLE else sensor)
+        for ref in refs
+    ]
     sizes = np.array([len(raw) for raw in raws], dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(sizes)])
     points = np.empty((int(starts[-1]), 5), dtype=np.float32)  # filled in place: no per-file blocks to join
@@ -256,11 +291,11 @@ def aggregate_refs(refs: Sequence[_FileRefLike], sample_token: str, cfg: LidarCo
     for f, (ref, raw) in enumerate(zip(refs, raws)):
         key_from_sweep = key_from_global @ np.asarray(ref.ego_to_global) @ np.asarray(ref.sensor_to_ego)
         lag = (int(key.timestamp) - int(ref.timestamp)) * 1e-6
-        block = points[starts[f]: starts[f + 1]]
+        block = points[starts[f] : starts[f + 1]]
         if lidar_kernels.AVAILABLE:
             bad = lidar_kernels.sweep_into(key_from_sweep, raw, block, cfg.intensity_scale, lag, sensor)
             if bad >= 0:  # the same message as the numpy check's, from the offending row
-                check_columns(raw[bad: bad + 1], sensor, Path(ref.path), sample_token, first=bad)
+                check_columns(raw[bad : bad + 1], sensor, Path(ref.path), sample_token, first=bad)
         else:
             _transform_into(key_from_sweep, raw, block)
             block[:, 3] = raw[:, 3] if cfg.intensity_scale == 1.0 else raw[:, 3] * np.float32(cfg.intensity_scale)
@@ -301,22 +336,31 @@ def aggregate_sweeps(nusc: Any, sample_token: str, cfg: LidarConfig = LidarConfi
     while records[-1]["prev"] and len(records) < cfg.nsweeps:
         records.append(nusc.get("sample_data", records[-1]["prev"]))
     refs = [
-        LidarFileRef(os.path.join(nusc.dataroot, r["filename"]), int(r["timestamp"]),
-                     pose_matrix(nusc.get("calibrated_sensor", r["calibrated_sensor_token"])),
-                     pose_matrix(nusc.get("ego_pose", r["ego_pose_token"])))
+        LidarFileRef(
+            os.path.join(nusc.dataroot, r["filename"]),
+            int(r["timestamp"]),
+            pose_matrix(nusc.get("calibrated_sensor", r["calibrated_sensor_token"])),
+            pose_matrix(nusc.get("ego_pose", r["ego_pose_token"])),
+        )
         for r in records
     ]
     return replace(aggregate_refs(refs, sample_token, cfg), files=tuple(r["filename"] for r in records))
 
 
-def denoise(sweeps: AggregatedSweeps, cfg: LidarConfig = LidarConfig(),
-            compiled: Optional[bool] = None) -> DenoiseResult:
+def denoise(
+    sweeps: AggregatedSweeps, cfg: LidarConfig = LidarConfig(), compiled: Optional[bool] = None
+) -> DenoiseResult:
     """Which aggregated points to keep, and why the others go (``pipelines.lidar_denoise``): not finite,
     too close to their sweep's sensor, on the vehicle (in their own sweep's ego frame), outside the grid's
     range, or isolated. ``compiled``: numba loops or numpy (default: numba when it imports); the same result."""
-    return denoise_points(sweeps.points, cfg, lidar_to_ego=sweeps.lidar_to_ego,
-                          sweep_to_keyframe=sweeps.sweep_to_keyframe, source_file=sweeps.source_file,
-                          compiled=compiled)
+    return denoise_points(
+        sweeps.points,
+        cfg,
+        lidar_to_ego=sweeps.lidar_to_ego,
+        sweep_to_keyframe=sweeps.sweep_to_keyframe,
+        source_file=sweeps.source_file,
+        compiled=compiled,
+    )
 
 
 # --- voxelization -----------------------------------------------------------------------------------
@@ -385,8 +429,9 @@ def _no_voxels(num_columns: int, grid: GridSpec) -> LidarVoxels:
     return LidarVoxels(np.zeros((0, 3), np.int32), empty, empty.copy(), np.zeros((0, num_columns), np.float32), grid)
 
 
-def _voxels(keys: np.ndarray, counts: np.ndarray, num_points: np.ndarray, features: np.ndarray,
-            grid: GridSpec) -> LidarVoxels:
+def _voxels(
+    keys: np.ndarray, counts: np.ndarray, num_points: np.ndarray, features: np.ndarray, grid: GridSpec
+) -> LidarVoxels:
     _, Y, Z = grid.shape
     coords = np.stack([keys // (Y * Z), (keys // Z) % Y, keys % Z], axis=1).astype(np.int32)
     return LidarVoxels(coords, counts.astype(np.int32), num_points.astype(np.int32), features, grid)

@@ -164,9 +164,15 @@ def _per_file(transforms: np.ndarray, num_files: int, name: str) -> np.ndarray:
     return T[:num_files]
 
 
-def denoise_points(points: np.ndarray, cfg: LidarConfig, *, lidar_to_ego: np.ndarray,
-                   sweep_to_keyframe: Optional[np.ndarray] = None, source_file: Optional[np.ndarray] = None,
-                   compiled: Optional[bool] = None) -> DenoiseResult:
+def denoise_points(
+    points: np.ndarray,
+    cfg: LidarConfig,
+    *,
+    lidar_to_ego: np.ndarray,
+    sweep_to_keyframe: Optional[np.ndarray] = None,
+    source_file: Optional[np.ndarray] = None,
+    compiled: Optional[bool] = None,
+) -> DenoiseResult:
     """Which of (N, >=3) points in the keyframe lidar frame to keep, and why the others go.
 
     ``lidar_to_ego`` (4, 4) or (F, 4, 4): each sweep's calibration (sensor -> ego). ``sweep_to_keyframe``
@@ -196,10 +202,25 @@ def denoise_points(points: np.ndarray, cfg: LidarConfig, *, lidar_to_ego: np.nda
     compiled = lidar_kernels.AVAILABLE if compiled is None else compiled
     if compiled and cfg.outlier_search == "spherical":
         to_ego = np.stack([(calib[f] @ invert_transform(to_key[f]))[:3] for f in range(num_files)])
-        codes = tuple(1 + REASONS.index(why) for why in ("non_finite", "too_close", "ego", "below_ground", "out_of_range"))
+        codes = tuple(
+            1 + REASONS.index(why) for why in ("non_finite", "too_close", "ego", "below_ground", "out_of_range")
+        )
         reason, is_candidate = lidar_kernels.screen_points(
-            pts, files, to_key[:, :3, 3], reach2, to_ego, lo, hi, cfg.min_range, lower, upper, lower - r_max,
-            upper + r_max, codes, (cfg.ground_z, cfg.ghost_margin, cfg.ghost_slope))
+            pts,
+            files,
+            to_key[:, :3, 3],
+            reach2,
+            to_ego,
+            lo,
+            hi,
+            cfg.min_range,
+            lower,
+            upper,
+            lower - r_max,
+            upper + r_max,
+            codes,
+            (cfg.ground_z, cfg.ghost_margin, cfg.ghost_slope),
+        )
         if cfg.outlier_neighbors > 0:
             candidates = np.flatnonzero(is_candidate)
             decide = reason[candidates] == KEPT
@@ -225,7 +246,7 @@ def denoise_points(points: np.ndarray, cfg: LidarConfig, *, lidar_to_ego: np.nda
     # the ego box is no farther from that sensor than the box's farthest corner.
     origin = to_key[:, :3, 3]
     own2, reach = _per_point_origin_tests(x, y, z, files, origin, reach2)
-    drop(own2 < cfg.min_range ** 2, "too_close")
+    drop(own2 < cfg.min_range**2, "too_close")
     near = np.flatnonzero(reach & (reason == KEPT))
     for f in np.unique(files[near]):
         rows = near[files[near] == f]
@@ -266,8 +287,9 @@ def denoise_points(points: np.ndarray, cfg: LidarConfig, *, lidar_to_ego: np.nda
     return DenoiseResult(reason == KEPT, reason)
 
 
-def _per_point_origin_tests(x: np.ndarray, y: np.ndarray, z: np.ndarray, files: np.ndarray, origin: np.ndarray,
-                            reach2: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+def _per_point_origin_tests(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, files: np.ndarray, origin: np.ndarray, reach2: np.ndarray
+) -> Tuple[np.ndarray, np.ndarray]:
     """(N,) squared distance of each point to its sweep's sensor (``origin[files]``, (F, 3)) and whether it
     is within ``reach2[files]`` of it. Aggregated sweeps come file by file, so the usual case works on
     one slice per file with scalar origins; any other order gathers the origins per point (the same
@@ -309,9 +331,18 @@ def _radius(cfg: LidarConfig, d: np.ndarray) -> np.ndarray:
 
 
 # --- the "spherical" search -------------------------------------------------------------------------
-def isolated_spherical(x: np.ndarray, y: np.ndarray, z: np.ndarray, dist: np.ndarray, decide: np.ndarray,
-                       cfg: LidarConfig, *, row_step: float = _ROW_STEP, window: int = _WINDOW,
-                       compiled: Optional[bool] = None) -> np.ndarray:
+def isolated_spherical(
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray,
+    dist: np.ndarray,
+    decide: np.ndarray,
+    cfg: LidarConfig,
+    *,
+    row_step: float = _ROW_STEP,
+    window: int = _WINDOW,
+    compiled: Optional[bool] = None,
+) -> np.ndarray:
     """(M,) coordinates of the candidates (float32 or float64 arrays), their ranges ``dist`` (M,) and which
     of them to decide for (M,) bool -> (M,) bool: isolated, i.e. fewer than ``cfg.outlier_neighbors``
     other candidates within ``r(d)``, distances taken in float64.
@@ -333,8 +364,25 @@ def isolated_spherical(x: np.ndarray, y: np.ndarray, z: np.ndarray, dist: np.nda
     if compiled:
         keys, elevation, azimuth = lidar_kernels.spherical_keys(x, y, z, dist, row_step, _NEAR, num_elev, _AZIMUTH_BITS)
         order, keys = sorted_order(keys, True)
-        return lidar_kernels.isolated_sorted(x, y, z, r, dist, elevation, azimuth, decide, order, keys, k, window,
-                                             row_step, _NEAR, num_elev, _AZIMUTH_BITS, _PAD)
+        return lidar_kernels.isolated_sorted(
+            x,
+            y,
+            z,
+            r,
+            dist,
+            elevation,
+            azimuth,
+            decide,
+            order,
+            keys,
+            k,
+            window,
+            row_step,
+            _NEAR,
+            num_elev,
+            _AZIMUTH_BITS,
+            _PAD,
+        )
     r2 = r * r
     # Spherical rows (float32 angles: the search bounds carry slack for their rounding).
     float32_exact = all(c.dtype == np.float32 for c in (x, y, z))
@@ -387,8 +435,9 @@ def isolated_spherical(x: np.ndarray, y: np.ndarray, z: np.ndarray, dist: np.nda
     wrap_lo, wrap_hi = a < 0, b >= num_azim
     seg_owner = np.concatenate([owner, owner[wrap_lo], owner[wrap_hi]])
     seg_lo = np.concatenate([base + np.maximum(a, 0), base[wrap_lo] + a[wrap_lo] + num_azim, base[wrap_hi]])
-    seg_hi = np.concatenate([base + np.minimum(b, num_azim - 1), base[wrap_lo] + num_azim - 1,
-                             base[wrap_hi] + b[wrap_hi] - num_azim])
+    seg_hi = np.concatenate(
+        [base + np.minimum(b, num_azim - 1), base[wrap_lo] + num_azim - 1, base[wrap_hi] + b[wrap_hi] - num_azim]
+    )
     start = np.searchsorted(keys, seg_lo, "left")
     size = np.searchsorted(keys, seg_hi, "right") - start
 
@@ -421,8 +470,9 @@ def _range_row(log_d: np.ndarray, ln_near: float, row_step: float) -> np.ndarray
     return ((np.asarray(log_d, dtype=np.float64) - ln_near) / row_step).astype(np.int64)
 
 
-def _window_counts(x: np.ndarray, y: np.ndarray, z: np.ndarray, r2: np.ndarray, order: np.ndarray, window: int,
-                   float32: bool) -> np.ndarray:
+def _window_counts(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, r2: np.ndarray, order: np.ndarray, window: int, float32: bool
+) -> np.ndarray:
     """For each point (in sort order), how many of the ``window`` points before and after it in ``order``
     lie within its radius. In float32 the squared radius is shrunk by 1e-6: the float32 squared distance of
     exact float32 coordinates errs by less than 4e-7 relative, so every pair counted is truly within."""
@@ -456,7 +506,7 @@ def _crowded(xyz: np.ndarray, dist: np.ndarray, k: int, cfg: LidarConfig) -> np.
     """
     d0 = cfg.outlier_radius / cfg.outlier_slope if cfg.outlier_slope > 0 else np.inf
     band = np.floor(np.log(np.maximum(dist, d0) / d0) / np.log(_BAND_RATIO)) if np.isfinite(d0) else np.zeros(len(dist))
-    side = 0.999 * _radius(cfg, d0 * _BAND_RATIO ** band) / np.sqrt(3.0)
+    side = 0.999 * _radius(cfg, d0 * _BAND_RATIO**band) / np.sqrt(3.0)
     cells = np.concatenate([band[:, None], np.floor(xyz / side[:, None])], axis=1).astype(np.int64)
     lo = cells.min(axis=0)
     span = cells.max(axis=0) - lo + 1

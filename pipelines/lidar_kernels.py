@@ -164,8 +164,27 @@ def _count_segment(keys, start, end, xs, ys, zs, qx, qy, qz, r2q, p, lo_key, hi_
 
 
 @_jit
-def _isolated_sorted(x, y, z, r, r2, dist, elevation, azimuth, decide, order, keys, k, window, row_step,
-                     ln_near, near, num_elev, az_bits, pad):
+def _isolated_sorted(
+    x,
+    y,
+    z,
+    r,
+    r2,
+    dist,
+    elevation,
+    azimuth,
+    decide,
+    order,
+    keys,
+    k,
+    window,
+    row_step,
+    ln_near,
+    near,
+    num_elev,
+    az_bits,
+    pad,
+):
     m = order.shape[0]
     num_azim = 1 << az_bits
     scale = num_azim / (2 * math.pi)
@@ -228,14 +247,45 @@ def _isolated_sorted(x, y, z, r, r2, dist, elevation, azimuth, decide, order, ke
                 if start == end:
                     continue
                 base = cell_row << az_bits
-                found = _count_segment(keys, start, end, xs, ys, zs, qx, qy, qz, r2q, p, base + max(a, 0),
-                                       base + min(b, num_azim - 1), found, k)
+                found = _count_segment(
+                    keys,
+                    start,
+                    end,
+                    xs,
+                    ys,
+                    zs,
+                    qx,
+                    qy,
+                    qz,
+                    r2q,
+                    p,
+                    base + max(a, 0),
+                    base + min(b, num_azim - 1),
+                    found,
+                    k,
+                )
                 if a < 0:
-                    found = _count_segment(keys, start, end, xs, ys, zs, qx, qy, qz, r2q, p, base + a + num_azim,
-                                           base + num_azim - 1, found, k)
+                    found = _count_segment(
+                        keys,
+                        start,
+                        end,
+                        xs,
+                        ys,
+                        zs,
+                        qx,
+                        qy,
+                        qz,
+                        r2q,
+                        p,
+                        base + a + num_azim,
+                        base + num_azim - 1,
+                        found,
+                        k,
+                    )
                 if b >= num_azim:
-                    found = _count_segment(keys, start, end, xs, ys, zs, qx, qy, qz, r2q, p, base,
-                                           base + b - num_azim, found, k)
+                    found = _count_segment(
+                        keys, start, end, xs, ys, zs, qx, qy, qz, r2q, p, base, base + b - num_azim, found, k
+                    )
                 if found >= k:
                     break
             if found >= k:
@@ -244,10 +294,25 @@ def _isolated_sorted(x, y, z, r, r2, dist, elevation, azimuth, decide, order, ke
     return out
 
 
-def isolated_sorted(x: np.ndarray, y: np.ndarray, z: np.ndarray, r: np.ndarray, dist: np.ndarray,
-                    elevation: np.ndarray, azimuth: np.ndarray, decide: np.ndarray, order: np.ndarray,
-                    keys: np.ndarray, k: int, window: int, row_step: float, near: float, num_elev: int,
-                    az_bits: int, pad: float) -> np.ndarray:
+def isolated_sorted(
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray,
+    r: np.ndarray,
+    dist: np.ndarray,
+    elevation: np.ndarray,
+    azimuth: np.ndarray,
+    decide: np.ndarray,
+    order: np.ndarray,
+    keys: np.ndarray,
+    k: int,
+    window: int,
+    row_step: float,
+    near: float,
+    num_elev: int,
+    az_bits: int,
+    pad: float,
+) -> np.ndarray:
     """The outlier decision of ``lidar_denoise.isolated_spherical`` once its points are sorted: (M,) bool,
     True where a point to ``decide`` has fewer than ``k`` others within its ``r`` (float64 distances).
 
@@ -256,13 +321,27 @@ def isolated_sorted(x: np.ndarray, y: np.ndarray, z: np.ndarray, r: np.ndarray, 
     ``k``-th neighbour: first among its ``window`` sort-order neighbours, then in the full search.
     """
     r = np.ascontiguousarray(r, dtype=np.float64)
-    return _isolated_sorted(x, y, z, r, r * r, np.ascontiguousarray(dist, dtype=np.float64),
-                            np.ascontiguousarray(elevation, dtype=np.float64),
-                            np.ascontiguousarray(azimuth, dtype=np.float64),
-                            np.ascontiguousarray(decide, dtype=np.bool_),
-                            np.ascontiguousarray(order, dtype=np.int64), np.ascontiguousarray(keys, dtype=np.int64),
-                            int(k), int(window), float(row_step), math.log(near), float(near), int(num_elev),
-                            int(az_bits), float(pad))
+    return _isolated_sorted(
+        x,
+        y,
+        z,
+        r,
+        r * r,
+        np.ascontiguousarray(dist, dtype=np.float64),
+        np.ascontiguousarray(elevation, dtype=np.float64),
+        np.ascontiguousarray(azimuth, dtype=np.float64),
+        np.ascontiguousarray(decide, dtype=np.bool_),
+        np.ascontiguousarray(order, dtype=np.int64),
+        np.ascontiguousarray(keys, dtype=np.int64),
+        int(k),
+        int(window),
+        float(row_step),
+        math.log(near),
+        float(near),
+        int(num_elev),
+        int(az_bits),
+        float(pad),
+    )
 
 
 @_jit
@@ -308,8 +387,12 @@ def voxel_means(keys: np.ndarray, rows: np.ndarray, points: np.ndarray, max_poin
     the row of each in ``points`` (N_in, C) -> (unique keys (V,), counts (V,), num_points
     (V,), features (V, C) float32): each voxel's mean of its first ``max_points`` rows, summed in float64
     in input order as the numpy path's ``bincount`` sums them."""
-    return _voxel_means(np.ascontiguousarray(keys, dtype=np.int64), np.ascontiguousarray(rows, dtype=np.int64),
-                        np.ascontiguousarray(points), int(max_points))
+    return _voxel_means(
+        np.ascontiguousarray(keys, dtype=np.int64),
+        np.ascontiguousarray(rows, dtype=np.int64),
+        np.ascontiguousarray(points),
+        int(max_points),
+    )
 
 
 # --- aggregation -------------------------------------------------------------------------------------
@@ -334,24 +417,48 @@ def _sweep_into(T, raw, out, scale, scaled, lag, check, intensity_max, beams):
     return bad
 
 
-def sweep_into(T: np.ndarray, raw: np.ndarray, out: np.ndarray, intensity_scale: float, lag: float,
-               sensor=None) -> int:
+def sweep_into(T: np.ndarray, raw: np.ndarray, out: np.ndarray, intensity_scale: float, lag: float, sensor=None) -> int:
     """One sweep's rows of ``lidar.aggregate_refs``: ``out`` (N, 5) float32 gets x, y, z moved by the
     (4, 4) ``T`` (float64 arithmetic, as ``lidar._transform_into``), the intensity ``raw[:, 3]`` (times
     ``intensity_scale`` in float32 unless it is 1) and the time lag. With a ``sensor``
     (``pipelines.lidar_sensor.LidarSensor``), the same pass looks for the first row whose columns are not
     that sensor's (``lidar_sensor.check_columns``' test) and returns it, -1 when there is none."""
     check = sensor is not None
-    return int(_sweep_into(np.ascontiguousarray(T, dtype=np.float64), raw, out, np.float32(intensity_scale),
-                           intensity_scale != 1.0, float(lag), check,
-                           np.float32(sensor.intensity_max if check else 0.0),
-                           np.float32(sensor.beams if check and sensor.ring_column else 0)))
+    return int(
+        _sweep_into(
+            np.ascontiguousarray(T, dtype=np.float64),
+            raw,
+            out,
+            np.float32(intensity_scale),
+            intensity_scale != 1.0,
+            float(lag),
+            check,
+            np.float32(sensor.intensity_max if check else 0.0),
+            np.float32(sensor.beams if check and sensor.ring_column else 0),
+        )
+    )
 
 
 # --- denoise: the cheap tests (steps 1-4 of lidar_denoise) in one pass ---------------------------------
 @_jit
-def _screen(points, files, origin, reach2, to_ego, box_lo, box_hi, min_range2, lower, upper, grown_lower,
-            grown_upper, codes, ground_z, ghost_margin, ghost_slope):
+def _screen(
+    points,
+    files,
+    origin,
+    reach2,
+    to_ego,
+    box_lo,
+    box_hi,
+    min_range2,
+    lower,
+    upper,
+    grown_lower,
+    grown_upper,
+    codes,
+    ground_z,
+    ghost_margin,
+    ghost_slope,
+):
     n = points.shape[0]
     reason = np.zeros(n, np.uint8)
     candidate = np.zeros(n, np.bool_)
@@ -389,19 +496,37 @@ def _screen(points, files, origin, reach2, to_ego, box_lo, box_hi, min_range2, l
         if e2 < ground_z - (ghost_margin + ghost_slope * math.sqrt(e0 * e0 + e1 * e1)):
             reason[i] = below_ground
             continue
-        if (x >= lower[0] and x < upper[0] and y >= lower[1] and y < upper[1] and z >= lower[2] and z < upper[2]):
+        if x >= lower[0] and x < upper[0] and y >= lower[1] and y < upper[1] and z >= lower[2] and z < upper[2]:
             candidate[i] = True
             continue
         reason[i] = out_of_range
-        candidate[i] = (x >= grown_lower[0] and x < grown_upper[0] and y >= grown_lower[1] and y < grown_upper[1]
-                        and z >= grown_lower[2] and z < grown_upper[2])
+        candidate[i] = (
+            x >= grown_lower[0]
+            and x < grown_upper[0]
+            and y >= grown_lower[1]
+            and y < grown_upper[1]
+            and z >= grown_lower[2]
+            and z < grown_upper[2]
+        )
     return reason, candidate
 
 
-def screen_points(points: np.ndarray, files: np.ndarray, origin: np.ndarray, reach2: np.ndarray,
-                  to_ego: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, min_range: float, lower: np.ndarray,
-                  upper: np.ndarray, grown_lower: np.ndarray, grown_upper: np.ndarray,
-                  codes: Tuple[int, int, int, int, int], ghost: Tuple[float, float, float]) -> Tuple[np.ndarray, np.ndarray]:
+def screen_points(
+    points: np.ndarray,
+    files: np.ndarray,
+    origin: np.ndarray,
+    reach2: np.ndarray,
+    to_ego: np.ndarray,
+    box_lo: np.ndarray,
+    box_hi: np.ndarray,
+    min_range: float,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    grown_lower: np.ndarray,
+    grown_upper: np.ndarray,
+    codes: Tuple[int, int, int, int, int],
+    ghost: Tuple[float, float, float],
+) -> Tuple[np.ndarray, np.ndarray]:
     """Steps 1-5 of ``lidar_denoise.denoise_points`` in one pass over (N, >=3) ``points``: (N,) uint8
     reasons (``codes``: non_finite, too_close, ego, below_ground, out_of_range; 0 kept) and (N,) bool
     outlier-search candidates (kept, or out of range but inside the grown box ``[grown_lower, grown_upper)``).
@@ -411,11 +536,18 @@ def screen_points(points: np.ndarray, files: np.ndarray, origin: np.ndarray, rea
     ``ghost`` = (ground_z, ghost_margin, ghost_slope). The same float64 arithmetic as the numpy steps,
     in the same order.
     """
-    return _screen(points, np.ascontiguousarray(files, dtype=np.int64), np.ascontiguousarray(origin, dtype=np.float64),
-                   np.ascontiguousarray(reach2, dtype=np.float64), np.ascontiguousarray(to_ego, dtype=np.float64),
-                   *(np.ascontiguousarray(v, dtype=np.float64) for v in (box_lo, box_hi)), float(min_range) ** 2,
-                   *(np.ascontiguousarray(v, dtype=np.float64) for v in (lower, upper, grown_lower, grown_upper)),
-                   np.asarray(codes, dtype=np.uint8), *(float(v) for v in ghost))
+    return _screen(
+        points,
+        np.ascontiguousarray(files, dtype=np.int64),
+        np.ascontiguousarray(origin, dtype=np.float64),
+        np.ascontiguousarray(reach2, dtype=np.float64),
+        np.ascontiguousarray(to_ego, dtype=np.float64),
+        *(np.ascontiguousarray(v, dtype=np.float64) for v in (box_lo, box_hi)),
+        float(min_range) ** 2,
+        *(np.ascontiguousarray(v, dtype=np.float64) for v in (lower, upper, grown_lower, grown_upper)),
+        np.asarray(codes, dtype=np.uint8),
+        *(float(v) for v in ghost),
+    )
 
 
 @_jit
@@ -490,13 +622,30 @@ def _spherical_keys(x, y, z, dist, row_step, ln_near, near, num_elev, az_bits):
     return keys, elevation, azimuth
 
 
-def spherical_keys(x: np.ndarray, y: np.ndarray, z: np.ndarray, dist: np.ndarray, row_step: float, near: float,
-                   num_elev: int, az_bits: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+def spherical_keys(
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray,
+    dist: np.ndarray,
+    row_step: float,
+    near: float,
+    num_elev: int,
+    az_bits: int,
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The sort keys of ``lidar_denoise.isolated_spherical`` ((ln d row, elevation row) << az_bits | azimuth
     cell), with ``fast_atan2`` angles: (M,) int64 keys, (M,) float64 elevation and azimuth. The search
     bounds carry 1e-5 rad of slack, so angles within 2e-7 of the true ones keep them sound."""
-    return _spherical_keys(x, y, z, np.ascontiguousarray(dist, dtype=np.float64), float(row_step), math.log(near),
-                           float(near), int(num_elev), int(az_bits))
+    return _spherical_keys(
+        x,
+        y,
+        z,
+        np.ascontiguousarray(dist, dtype=np.float64),
+        float(row_step),
+        math.log(near),
+        float(near),
+        int(num_elev),
+        int(az_bits),
+    )
 
 
 # --- voxelize: the linear voxel key -------------------------------------------------------------------
@@ -522,8 +671,9 @@ def _voxel_keys(points, lower, upper, size, shape):
     return keys[:m].copy(), rows[:m].copy()
 
 
-def voxel_keys(points: np.ndarray, lower: np.ndarray, upper: np.ndarray, size: np.ndarray,
-               shape: Tuple[int, int, int]) -> Tuple[np.ndarray, np.ndarray]:
+def voxel_keys(
+    points: np.ndarray, lower: np.ndarray, upper: np.ndarray, size: np.ndarray, shape: Tuple[int, int, int]
+) -> Tuple[np.ndarray, np.ndarray]:
     """``lidar.voxelize``'s keys: for the (N, >=3) points inside ``[lower, upper)``, (M,) int64 linear voxel
     indices (x major) and (M,) their rows, by the same float64 arithmetic."""
     f64 = lambda v: np.ascontiguousarray(v, dtype=np.float64)  # noqa: E731
@@ -532,8 +682,21 @@ def voxel_keys(points: np.ndarray, lower: np.ndarray, upper: np.ndarray, size: n
 
 # --- the sky mask's evidence: the returns a camera sees above its horizon, in pixels ------------------
 @_jit
-def _sky_usable(points, surfaces, from_keyframe, to_ego, ground, clear, slope, el_bounds, az_cos, az_sin,
-                margin_frac, margin_m, check):
+def _sky_usable(
+    points,
+    surfaces,
+    from_keyframe,
+    to_ego,
+    ground,
+    clear,
+    slope,
+    el_bounds,
+    az_cos,
+    az_sin,
+    margin_frac,
+    margin_m,
+    check,
+):
     n = points.shape[0]
     n_el = el_bounds.shape[0] - 1
     n_az = az_cos.shape[0]
@@ -590,19 +753,42 @@ def _sky_usable(points, surfaces, from_keyframe, to_ego, ground, clear, slope, e
     return use
 
 
-def sky_usable(points: np.ndarray, surfaces: np.ndarray, from_keyframe: np.ndarray, to_ego: np.ndarray,
-               ground: float, clear: float, slope: float, el_bounds: np.ndarray, az_cos: np.ndarray,
-               az_sin: np.ndarray, margin_frac: float, margin_m: float, check: bool) -> np.ndarray:
+def sky_usable(
+    points: np.ndarray,
+    surfaces: np.ndarray,
+    from_keyframe: np.ndarray,
+    to_ego: np.ndarray,
+    ground: float,
+    clear: float,
+    slope: float,
+    el_bounds: np.ndarray,
+    az_cos: np.ndarray,
+    az_sin: np.ndarray,
+    margin_frac: float,
+    margin_m: float,
+    check: bool,
+) -> np.ndarray:
     """``sky_evidence.sky_usable_numpy`` as two loops: (N,) bool, the ``surfaces`` among the (N, >=3)
     points above the horizon line (``sky_pixels``' test) less, where ``check``, the earlier sweeps'
     returns the keyframe's (``from_keyframe``) see through (``sky_evidence.seen_through``'s rule on the
     direction bins ``el_bounds`` (n_el + 1) sines, ``az_cos``/``az_sin`` (n_az) the azimuth boundaries);
     float64 arithmetic in the twin's order, so the same decisions."""
     f64 = lambda v: np.ascontiguousarray(v, dtype=np.float64)  # noqa: E731
-    return _sky_usable(points, np.ascontiguousarray(surfaces, dtype=np.bool_),
-                       np.ascontiguousarray(from_keyframe, dtype=np.bool_), f64(to_ego), float(ground), float(clear),
-                       float(slope), f64(el_bounds), f64(az_cos), f64(az_sin), float(margin_frac), float(margin_m),
-                       bool(check))
+    return _sky_usable(
+        points,
+        np.ascontiguousarray(surfaces, dtype=np.bool_),
+        np.ascontiguousarray(from_keyframe, dtype=np.bool_),
+        f64(to_ego),
+        float(ground),
+        float(clear),
+        float(slope),
+        f64(el_bounds),
+        f64(az_cos),
+        f64(az_sin),
+        float(margin_frac),
+        float(margin_m),
+        bool(check),
+    )
 
 
 @_jit
@@ -633,13 +819,30 @@ def _sky_pixels(points, to_ego, ground, clear, slope, mats, min_depth, width, he
     return us, vs, counts
 
 
-def sky_pixels(points: np.ndarray, to_ego: np.ndarray, ground: float, clear: float, slope: float, mats: np.ndarray,
-               min_depth: float, width: int, height: int):
+def sky_pixels(
+    points: np.ndarray,
+    to_ego: np.ndarray,
+    ground: float,
+    clear: float,
+    slope: float,
+    mats: np.ndarray,
+    min_depth: float,
+    width: int,
+    height: int,
+):
     """``sky_evidence.sky_pixels_numpy`` as one loop: [(M_c, 2) float32 pixel (u, v)] per camera of the
     (N, >=3) points above the horizon line (``ego z - ground >= clear - slope * rho``, ``to_ego`` (3, 4)),
     projected by ``mats`` (C, 3, 4) (pixel u, v times depth; depth) when at least ``min_depth`` in front
     and inside ``width`` x ``height``; float64 arithmetic in the twin's order, so the same values."""
-    us, vs, counts = _sky_pixels(points, np.ascontiguousarray(to_ego, dtype=np.float64), float(ground), float(clear),
-                                 float(slope), np.ascontiguousarray(mats, dtype=np.float64), float(min_depth),
-                                 float(width), float(height))
+    us, vs, counts = _sky_pixels(
+        points,
+        np.ascontiguousarray(to_ego, dtype=np.float64),
+        float(ground),
+        float(clear),
+        float(slope),
+        np.ascontiguousarray(mats, dtype=np.float64),
+        float(min_depth),
+        float(width),
+        float(height),
+    )
     return [np.stack([us[c, :k], vs[c, :k]], axis=1) for c, k in enumerate(counts)]

@@ -35,8 +35,9 @@ class LidarSensor:
 
     def __post_init__(self) -> None:
         if self.beams < 1 or self.elevation_max_deg <= self.elevation_min_deg or self.azimuth_step_deg <= 0:
-            raise ValueError(f"LidarSensor {self.name!r}: beams >= 1, max elevation above min and a positive "
-                             f"azimuth step needed")
+            raise ValueError(
+                f"LidarSensor {self.name!r}: beams >= 1, max elevation above min and a positive azimuth step needed"
+            )
 
     @property
     def beam_step_rad(self) -> float:
@@ -62,8 +63,9 @@ def hdl64e() -> LidarSensor:
     return LidarSensor("HDL-64E", 64, 2.0, -24.8, 0.17, 1.0, False)
 
 
-def check_columns(data: np.ndarray, sensor: LidarSensor, path: Path, token: Optional[str] = None,
-                  first: int = 0) -> None:
+def check_columns(
+    data: np.ndarray, sensor: LidarSensor, path: Path, token: Optional[str] = None, first: int = 0
+) -> None:
     """Raise ``DataError(path, ..., token)`` unless the (N, columns) float32 ``data`` looks like the
     sensor's: the intensity (column 4, in the file's units) within [0, intensity_max] and, where the
     sensor writes one, the ring (column 5) an integer in [0, beams). A file of another column count
@@ -74,15 +76,23 @@ def check_columns(data: np.ndarray, sensor: LidarSensor, path: Path, token: Opti
     bad = ~((intensity >= 0) & (intensity <= sensor.intensity_max))
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise DataError(path, f"column 4 (intensity) holds {float(intensity[i]):.6g} at point {first + i}, outside "
-                              f"{sensor.name}'s 0..{sensor.intensity_max:g}: not this sensor's file, or not "
-                              f"{sensor.columns} columns", token)
+        raise DataError(
+            path,
+            f"column 4 (intensity) holds {float(intensity[i]):.6g} at point {first + i}, outside "
+            f"{sensor.name}'s 0..{sensor.intensity_max:g}: not this sensor's file, or not "
+            f"{sensor.columns} columns",
+            token,
+        )
     if sensor.ring_column:
         ring = data[:, 4]
         bad = ~((ring >= 0) & (ring < sensor.beams) & (ring == np.floor(ring)))
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            raise DataError(path, f"column 5 (ring) holds {float(ring[i]):.6g} at point {first + i}, not a beam index "
-                                  f"0..{sensor.beams - 1} of the {sensor.name}: not this sensor's file, or not "
-                                  f"{sensor.columns} columns (a 4-column file of a size that divides by 20 bytes "
-                                  f"reads like this)", token)
+            raise DataError(
+                path,
+                f"column 5 (ring) holds {float(ring[i]):.6g} at point {first + i}, not a beam index "
+                f"0..{sensor.beams - 1} of the {sensor.name}: not this sensor's file, or not "
+                f"{sensor.columns} columns (a 4-column file of a size that divides by 20 bytes "
+                f"reads like this)",
+                token,
+            )

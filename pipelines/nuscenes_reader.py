@@ -68,12 +68,14 @@ def read_splits(dataroot: Path, version: str) -> Dict[str, List[str]]:
     """``<dataroot>/<version>/splits.json``: {split name: [scene names]}; a clear error if malformed."""
     path = Path(dataroot) / version / "splits.json"
     if not path.is_file():
-        raise DataError(path, "no splits.json: list your splits there as {\"train\": [scene names], \"val\": [...]}")
+        raise DataError(path, 'no splits.json: list your splits there as {"train": [scene names], "val": [...]}')
     try:
         splits = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise DataError(path, f"not valid JSON ({exc})") from None
-    if not isinstance(splits, dict) or not all(isinstance(v, list) and all(isinstance(s, str) for s in v) for v in splits.values()):
+    if not isinstance(splits, dict) or not all(
+        isinstance(v, list) and all(isinstance(s, str) for s in v) for v in splits.values()
+    ):
         raise DataError(path, "must map split names to lists of scene names")
     return splits
 
@@ -92,9 +94,13 @@ def open_nuscenes(dataroot: Path, version: str):
         bad = _unparsable_table(table_root)
         if bad is not None:
             raise DataError(bad[0], f"not valid JSON: {bad[1]} (a truncated or damaged table file)") from None
-        raise DataError(table_root, f"nuscenes-devkit could not load the tables ({type(exc).__name__}: {exc})") from None
+        raise DataError(
+            table_root, f"nuscenes-devkit could not load the tables ({type(exc).__name__}: {exc})"
+        ) from None
     except (AssertionError, FileNotFoundError, KeyError) as exc:
-        raise DataError(table_root, f"nuscenes-devkit could not load the tables ({type(exc).__name__}: {exc})") from None
+        raise DataError(
+            table_root, f"nuscenes-devkit could not load the tables ({type(exc).__name__}: {exc})"
+        ) from None
 
 
 def _unparsable_table(table_root: Path):
@@ -117,8 +123,14 @@ def _sweep_ref(nusc, sd: dict) -> SweepRef:
     return SweepRef(str(Path(nusc.dataroot) / sd["filename"]), int(sd["timestamp"]), pose_matrix(cs), pose_matrix(ep))
 
 
-def build_tasks(nusc, splits: Dict[str, List[str]], wanted: Optional[Sequence[str]], occ_root: Optional[Path], nsweeps: int,
-                occ3d_root: Optional[Path] = None) -> List[SampleTask]:
+def build_tasks(
+    nusc,
+    splits: Dict[str, List[str]],
+    wanted: Optional[Sequence[str]],
+    occ_root: Optional[Path],
+    nsweeps: int,
+    occ3d_root: Optional[Path] = None,
+) -> List[SampleTask]:
     """Work items for every keyframe of the wanted splits, in a fixed order: split as listed, scene as
     listed in the split, keyframes in time order. Unknown split or scene names are errors. The labels are
     SurroundOcc's under ``occ_root``, or Occ3D's ``gts/<scene>/<token>/labels.npz`` under ``occ3d_root``."""
@@ -128,10 +140,15 @@ def build_tasks(nusc, splits: Dict[str, List[str]], wanted: Optional[Sequence[st
     seen = set()
     for split in names:
         if split not in splits:
-            raise DataError(Path(nusc.dataroot) / nusc.version / "splits.json", f"no split {split!r} (has: {', '.join(splits)})")
+            raise DataError(
+                Path(nusc.dataroot) / nusc.version / "splits.json", f"no split {split!r} (has: {', '.join(splits)})"
+            )
         for scene_name in splits[split]:
             if scene_name not in by_name:
-                raise DataError(Path(nusc.dataroot) / nusc.version / "splits.json", f"split {split!r} lists unknown scene {scene_name!r}")
+                raise DataError(
+                    Path(nusc.dataroot) / nusc.version / "splits.json",
+                    f"split {split!r} lists unknown scene {scene_name!r}",
+                )
             if scene_name in seen:
                 continue
             seen.add(scene_name)
@@ -153,14 +170,30 @@ def camera_refs(nusc, sample: dict) -> Tuple[CameraRef, ...]:
         csd = nusc.get("sample_data", sample["data"][ch])
         cs = nusc.get("calibrated_sensor", csd["calibrated_sensor_token"])
         ep = nusc.get("ego_pose", csd["ego_pose_token"])
-        cams.append(CameraRef(ch, str(Path(nusc.dataroot) / csd["filename"]), int(csd["timestamp"]),
-                              np.asarray(cs["camera_intrinsic"], float), int(csd["width"]), int(csd["height"]),
-                              pose_matrix(cs), pose_matrix(ep)))
+        cams.append(
+            CameraRef(
+                ch,
+                str(Path(nusc.dataroot) / csd["filename"]),
+                int(csd["timestamp"]),
+                np.asarray(cs["camera_intrinsic"], float),
+                int(csd["width"]),
+                int(csd["height"]),
+                pose_matrix(cs),
+                pose_matrix(ep),
+            )
+        )
     return tuple(cams)
 
 
-def _task(nusc, sample: dict, scene: dict, split: str, occ_root: Optional[Path], nsweeps: int,
-          occ3d_root: Optional[Path] = None) -> SampleTask:
+def _task(
+    nusc,
+    sample: dict,
+    scene: dict,
+    split: str,
+    occ_root: Optional[Path],
+    nsweeps: int,
+    occ3d_root: Optional[Path] = None,
+) -> SampleTask:
     sd = nusc.get("sample_data", sample["data"][LIDAR])
     sweeps = [_sweep_ref(nusc, sd)]
     prev = sd["prev"]
@@ -169,7 +202,11 @@ def _task(nusc, sample: dict, scene: dict, split: str, occ_root: Optional[Path],
         sweeps.append(_sweep_ref(nusc, psd))
         prev = psd["prev"]
     cams = list(camera_refs(nusc, sample))
-    labels = (occ3d_labels_path(occ3d_root, scene["name"], sample["token"]) if occ3d_root is not None
-              else label_path(occ_root, sd["filename"]))
-    return SampleTask(sample["token"], scene["token"], scene["name"], split, int(sample["timestamp"]), sweeps, cams,
-                      str(labels))
+    labels = (
+        occ3d_labels_path(occ3d_root, scene["name"], sample["token"])
+        if occ3d_root is not None
+        else label_path(occ_root, sd["filename"])
+    )
+    return SampleTask(
+        sample["token"], scene["token"], scene["name"], split, int(sample["timestamp"]), sweeps, cams, str(labels)
+    )

@@ -25,7 +25,8 @@ from tacocc.errors import DataError
 from tacocc.geometry import invert_transform
 from tacocc.grid import GridSpec
 from tacocc.labelsets import IGNORE, labelset_by_name
-from tacocc.occ3d import from_challenge, read_labels as read_occ3d_labels
+from tacocc.occ3d import from_challenge
+from tacocc.occ3d import read_labels as read_occ3d_labels
 from tacocc.occupancy import load_occupancy
 from tacocc.semantickitti import load_ssc_labels
 from tacocc.targets import assign, target_counts
@@ -69,17 +70,34 @@ def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
         smalls.append(small)
         sky_l2c.append(lidar_to_cam)  # the sky's evidence is in the keyframe lidar frame, as agg.points
         if to_label is not None:
-            lidar_to_cam, lidar_to_img = lidar_to_cam @ invert_transform(to_label), lidar_to_img @ invert_transform(to_label)
+            lidar_to_cam, lidar_to_img = (
+                lidar_to_cam @ invert_transform(to_label),
+                lidar_to_img @ invert_transform(to_label),
+            )
         Ks.append(K)
         l2c.append(lidar_to_cam)
         l2i.append(lidar_to_img)
     # Sky masks with what prep knows: the horizon from each camera's calibration, every kept return of
     # the aggregated sweeps, and day or night from all the cameras of the moment together
-    evidence = prep_evidence(agg.points, Ks, sky_l2c, task.keyframe.sensor_to_ego, cfg.lidar.ground_z,
-                             cfg.image_width, cfg.image_height, surfaces=kept.surface_returns,  # outside the grid too
-                             from_keyframe=agg.source_file == 0, sensor=cfg.lidar.sensor)
-    skies = sky_masks(smalls, cfg.sky, horizon_rows=[e[0] for e in evidence], lidar_pixels=[e[1] for e in evidence],
-                      sources=[c.path for c in task.cameras])
+    evidence = prep_evidence(
+        agg.points,
+        Ks,
+        sky_l2c,
+        task.keyframe.sensor_to_ego,
+        cfg.lidar.ground_z,
+        cfg.image_width,
+        cfg.image_height,
+        surfaces=kept.surface_returns,  # outside the grid too
+        from_keyframe=agg.source_file == 0,
+        sensor=cfg.lidar.sensor,
+    )
+    skies = sky_masks(
+        smalls,
+        cfg.sky,
+        horizon_rows=[e[0] for e in evidence],
+        lidar_pixels=[e[1] for e in evidence],
+        sources=[c.path for c in task.cameras],
+    )
     images = [encode_jpeg(small, cfg.jpeg_quality) for small in smalls]
     masks = [encode_mask(m) for m in skies]
 
@@ -169,8 +187,14 @@ class ShardOutcome:
     failed: Optional[str] = None  # with --on-error stop: the first error; the shard was not written
 
 
-def build_shard(out: Path, index: int, tasks: Sequence[SampleTask], cfg: PrepConfig, on_error: str,
-                tick: Callable[[], None] = lambda: None) -> ShardOutcome:
+def build_shard(
+    out: Path,
+    index: int,
+    tasks: Sequence[SampleTask],
+    cfg: PrepConfig,
+    on_error: str,
+    tick: Callable[[], None] = lambda: None,
+) -> ShardOutcome:
     """Process a shard's samples in order and write the shard (atomically, with its sidecar). With
     ``on_error="stop"`` the first bad sample ends the shard unwritten; with ``"skip"`` it is recorded."""
     rows, skipped = [], []
@@ -216,7 +240,17 @@ def library_versions() -> Dict[str, str]:
     import importlib.metadata as md
 
     out = {"python": platform.python_version()}
-    for dist in ("tacocc", "numpy", "pyarrow", "nuscenes-devkit", "opencv-python-headless", "open3d-cpu", "open3d", "scipy", "numba"):
+    for dist in (
+        "tacocc",
+        "numpy",
+        "pyarrow",
+        "nuscenes-devkit",
+        "opencv-python-headless",
+        "open3d-cpu",
+        "open3d",
+        "scipy",
+        "numba",
+    ):
         try:
             out[dist] = md.version(dist)
         except md.PackageNotFoundError:
@@ -226,7 +260,7 @@ def library_versions() -> Dict[str, str]:
 
 def make_plan(tasks: Sequence[SampleTask], cfg: PrepConfig, source: dict) -> dict:
     tokens = [t.token for t in tasks]
-    shards = [tokens[i: i + cfg.samples_per_shard] for i in range(0, len(tokens), cfg.samples_per_shard)]
+    shards = [tokens[i : i + cfg.samples_per_shard] for i in range(0, len(tokens), cfg.samples_per_shard)]
     return {
         "config": cfg.to_dict(),
         "versions": library_versions(),
@@ -278,8 +312,17 @@ def _collect(pending, count: int, queue, bar) -> List[ShardOutcome]:
     return outcomes
 
 
-def run_prep(tasks: Sequence[SampleTask], cfg: PrepConfig, out: Path, source: dict, workers: int = 1, num_shards: int = 1,
-             shard_index: int = 0, on_error: str = "stop", show_progress: bool = True) -> PrepResult:
+def run_prep(
+    tasks: Sequence[SampleTask],
+    cfg: PrepConfig,
+    out: Path,
+    source: dict,
+    workers: int = 1,
+    num_shards: int = 1,
+    shard_index: int = 0,
+    on_error: str = "stop",
+    show_progress: bool = True,
+) -> PrepResult:
     """Build (or finish) the cache at ``out`` from ``tasks``; see the module docstring. The processes
     that build shards (this one with ``workers <= 1``) keep freed memory for reuse
     (``pipelines/malloc.py``); the bytes written do not depend on it."""

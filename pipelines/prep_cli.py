@@ -23,17 +23,29 @@ def add_parsers(sub) -> None:
         "and skipped.",
         formatter_class=formatter(),
     )
-    p.add_argument("--dataroot", type=Path, required=True, help="the nuScenes dataroot (holds samples/, sweeps/, <version>/)")
+    p.add_argument(
+        "--dataroot", type=Path, required=True, help="the nuScenes dataroot (holds samples/, sweeps/, <version>/)"
+    )
     p.add_argument("--version", default="v1.0-trainval", help="table folder under the dataroot")
     labels = p.add_mutually_exclusive_group(required=True)
     labels.add_argument("--occ-root", type=Path, help="SurroundOcc labels: <occ-root>/samples/<lidar file>.npy")
-    labels.add_argument("--occ3d-root", type=Path, help="Occ3D-nuScenes labels: <occ3d-root>/gts/<scene>/<token>/labels.npz "
-                                                       "(its annotations.json gives the splits when splits.json is absent)")
+    labels.add_argument(
+        "--occ3d-root",
+        type=Path,
+        help="Occ3D-nuScenes labels: <occ3d-root>/gts/<scene>/<token>/labels.npz "
+        "(its annotations.json gives the splits when splits.json is absent)",
+    )
     p.add_argument("--out", type=Path, required=True, help="cache directory")
     _add_split_option(p, "split names from <dataroot>/<version>/splits.json (default: all)")
-    add_preset_option(p, "tiny", presets_for(("nuscenes", "occ3d")),
-                      help="the model preset the cache is for: its image size and shard size (tacocc.presets)")
-    p.add_argument("--image-size", type=image_size, default=None, metavar="WxH", help="override the preset's image size")
+    add_preset_option(
+        p,
+        "tiny",
+        presets_for(("nuscenes", "occ3d")),
+        help="the model preset the cache is for: its image size and shard size (tacocc.presets)",
+    )
+    p.add_argument(
+        "--image-size", type=image_size, default=None, metavar="WxH", help="override the preset's image size"
+    )
     p.add_argument("--samples-per-shard", type=int, default=None, help="override the preset's shard size")
     _add_job_options(p)
     p.set_defaults(run=run_nuscenes)
@@ -48,25 +60,48 @@ def add_parsers(sub) -> None:
         "Same shards, manifest, resume and fault handling as `tacocc-prep nuscenes`.",
         formatter_class=formatter(),
     )
-    k.add_argument("--kitti-root", "--root", dest="kitti_root", type=Path, required=True,
-                   help="the SemanticKITTI root (holds sequences/)")
+    k.add_argument(
+        "--kitti-root",
+        "--root",
+        dest="kitti_root",
+        type=Path,
+        required=True,
+        help="the SemanticKITTI root (holds sequences/)",
+    )
     k.add_argument("--out", type=Path, required=True, help="cache directory")
-    k.add_argument("--sequences", nargs="+", default=None, metavar="XX", help="only these sequences (default: all of the splits)")
+    k.add_argument(
+        "--sequences", nargs="+", default=None, metavar="XX", help="only these sequences (default: all of the splits)"
+    )
     _add_split_option(k, "only these splits (default: all)")
-    k.add_argument("--split-file", type=Path, default=None,
-                   help="JSON {split: [sequences]} (default: the SSC benchmark's: train 00-07 09 10, val 08, test 11-21)")
-    add_preset_option(k, "kitti", presets_for(("semantickitti",)),
-                      help="the model preset the cache is for: its image size and shard size (tacocc.presets)")
-    k.add_argument("--scans", type=int, default=1,
-                   help="lidar scans aggregated into each frame, its own included (1: the SSC benchmark's single scan)")
+    k.add_argument(
+        "--split-file",
+        type=Path,
+        default=None,
+        help="JSON {split: [sequences]} (default: the SSC benchmark's: train 00-07 09 10, val 08, test 11-21)",
+    )
+    add_preset_option(
+        k,
+        "kitti",
+        presets_for(("semantickitti",)),
+        help="the model preset the cache is for: its image size and shard size (tacocc.presets)",
+    )
+    k.add_argument(
+        "--scans",
+        type=int,
+        default=1,
+        help="lidar scans aggregated into each frame, its own included (1: the SSC benchmark's single scan)",
+    )
     k.add_argument("--sweeps", dest="scans", type=int, default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # older name
-    k.add_argument("--image-size", type=image_size, default=None, metavar="WxH", help="override the preset's image size")
+    k.add_argument(
+        "--image-size", type=image_size, default=None, metavar="WxH", help="override the preset's image size"
+    )
     k.add_argument("--samples-per-shard", type=int, default=None, help="override the preset's shard size")
     _add_job_options(k)
     k.set_defaults(run=run_semantickitti)
 
-    m = sub.add_parser("merge", help="write manifest.json once every planned shard of a cache is finished",
-                       formatter_class=formatter())
+    m = sub.add_parser(
+        "merge", help="write manifest.json once every planned shard of a cache is finished", formatter_class=formatter()
+    )
     m.add_argument("--out", type=Path, required=True, help="cache directory")
     m.set_defaults(run=run_merge)
 
@@ -75,7 +110,9 @@ def _add_job_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1, help="processes")
     p.add_argument("--num-shards", type=int, default=1, help="split the work into this many jobs (e.g. a Slurm array)")
     p.add_argument("--shard-index", type=int, default=0, help="which job this is, 0..num-shards-1")
-    p.add_argument("--on-error", choices=("stop", "skip"), default="stop", help="stop at a bad sample, or skip and record it")
+    p.add_argument(
+        "--on-error", choices=("stop", "skip"), default="stop", help="stop at a bad sample, or skip and record it"
+    )
     add_output_options(p)
 
 
@@ -115,15 +152,20 @@ def _report(command: str, args: argparse.Namespace, run) -> int:
         result = run()
     except (DataError, PrepFailed) as exc:
         print(f"tacocc-prep {command}: error: {exc}", file=sys.stderr)
-        print("finished shards are kept; fix the input (or pass --on-error skip) and rerun the same command", file=sys.stderr)
+        print(
+            "finished shards are kept; fix the input (or pass --on-error skip) and rerun the same command",
+            file=sys.stderr,
+        )
         return 1
     if not output_mode(args)[1]:  # --quiet: the skipped samples are warnings
         for s in result.skipped:
             print(f"tacocc-prep {command}: warning: skipped {s.token}: {s.reason}", file=sys.stderr)
         return 0
     rate = result.samples / result.seconds if result.seconds > 0 else float("nan")
-    print(f"prep: {result.written} shards written, {result.reused} already finished, {result.samples} samples "
-          f"in {result.seconds:.1f} s ({rate:.2f} samples/s), {len(result.skipped)} skipped")
+    print(
+        f"prep: {result.written} shards written, {result.reused} already finished, {result.samples} samples "
+        f"in {result.seconds:.1f} s ({rate:.2f} samples/s), {len(result.skipped)} skipped"
+    )
     for s in result.skipped:
         print(f"  skipped {s.token}: {s.reason}")
     if result.manifest is None:
@@ -146,10 +188,23 @@ def run_semantickitti(args: argparse.Namespace, parser: argparse.ArgumentParser)
     def run():
         splits = read_split_file(args.split_file)
         tasks = build_kitti_tasks(args.kitti_root, splits, args.split, args.sequences, cfg.lidar.nsweeps)
-        source = {"root": str(args.kitti_root.resolve()), "splits": splits, "sequences": args.sequences,
-                  "split_file": None if args.split_file is None else str(args.split_file.resolve())}
-        return run_prep(tasks, cfg, args.out, source, workers=args.workers, num_shards=args.num_shards,
-                        shard_index=args.shard_index, on_error=args.on_error, show_progress=output_mode(args)[0])
+        source = {
+            "root": str(args.kitti_root.resolve()),
+            "splits": splits,
+            "sequences": args.sequences,
+            "split_file": None if args.split_file is None else str(args.split_file.resolve()),
+        }
+        return run_prep(
+            tasks,
+            cfg,
+            args.out,
+            source,
+            workers=args.workers,
+            num_shards=args.num_shards,
+            shard_index=args.shard_index,
+            on_error=args.on_error,
+            show_progress=output_mode(args)[0],
+        )
 
     return _report("semantickitti", args, run)
 
@@ -184,13 +239,26 @@ def run_nuscenes(args: argparse.Namespace, parser: argparse.ArgumentParser) -> i
             splits = read_splits(args.dataroot, args.version)
         nusc = open_nuscenes(args.dataroot, args.version)
         tasks = build_tasks(nusc, splits, args.split, args.occ_root, cfg.lidar.nsweeps, occ3d_root)
-        source = {"dataroot": str(args.dataroot.resolve()), "version": args.version, "splits": args.split or sorted(splits)}
+        source = {
+            "dataroot": str(args.dataroot.resolve()),
+            "version": args.version,
+            "splits": args.split or sorted(splits),
+        }
         if occ3d_root is not None:
             source["occ3d_root"] = str(occ3d_root.resolve())
         else:
             source["occ_root"] = str(args.occ_root.resolve())
-        return run_prep(tasks, cfg, args.out, source, workers=args.workers, num_shards=args.num_shards,
-                        shard_index=args.shard_index, on_error=args.on_error, show_progress=output_mode(args)[0])
+        return run_prep(
+            tasks,
+            cfg,
+            args.out,
+            source,
+            workers=args.workers,
+            num_shards=args.num_shards,
+            shard_index=args.shard_index,
+            on_error=args.on_error,
+            show_progress=output_mode(args)[0],
+        )
 
     return _report("nuscenes", args, run)
 

@@ -40,7 +40,9 @@ class PrepConfig:
         if self.crop not in CROP_MODES:
             raise ValueError(f"crop must be one of {', '.join(CROP_MODES)}, got {self.crop!r}")
         if not (16 <= self.image_width <= 8192 and 16 <= self.image_height <= 8192):
-            raise ValueError(f"--image-size must be between 16x16 and 8192x8192, got {self.image_width}x{self.image_height}")
+            raise ValueError(
+                f"--image-size must be between 16x16 and 8192x8192, got {self.image_width}x{self.image_height}"
+            )
         if self.samples_per_shard < 1 or self.row_group_size < 1:
             raise ValueError("samples_per_shard and row_group_size must be >= 1")
         if self.preset is not None and self.preset not in PRESETS:
@@ -61,8 +63,16 @@ def _semantickitti() -> PrepConfig:
     """SemanticKITTI: image_2 (about 1241 x 376) scaled to the preset's width and cropped from the top;
     one velodyne scan (the SSC benchmark's input); the 256 x 256 x 32 label grid."""
     grid = SEMANTICKITTI.grid
-    lidar = LidarConfig(nsweeps=1, sensor=hdl64e(), point_columns=4, intensity_scale=255.0, pc_range=grid.pc_range,
-                        ego_box_min=KITTI_EGO_BOX_MIN, ego_box_max=KITTI_EGO_BOX_MAX, ground_z=KITTI_EGO_BOX_MIN[2])
+    lidar = LidarConfig(
+        nsweeps=1,
+        sensor=hdl64e(),
+        point_columns=4,
+        intensity_scale=255.0,
+        pc_range=grid.pc_range,
+        ego_box_min=KITTI_EGO_BOX_MIN,
+        ego_box_max=KITTI_EGO_BOX_MAX,
+        ground_z=KITTI_EGO_BOX_MIN[2],
+    )
     return PrepConfig(labelset="semantickitti", label_range=grid.pc_range, label_voxel=grid.voxel_size, lidar=lidar)
 
 
@@ -77,15 +87,24 @@ def occ3d(base: PrepConfig) -> PrepConfig:
     """``base`` (image size, shards) with Occ3D-nuScenes labels: the 200 x 200 x 16 grid at 0.4 m in the ego
     frame; points, voxels and camera matrices in that frame too."""
     grid = OCC3D.grid
-    return replace(base, labelset="occ3d", label_range=grid.pc_range, label_voxel=grid.voxel_size,
-                   lidar=replace(base.lidar, pc_range=OCC3D_LIDAR_RANGE))
+    return replace(
+        base,
+        labelset="occ3d",
+        label_range=grid.pc_range,
+        label_voxel=grid.voxel_size,
+        lidar=replace(base.lidar, pc_range=OCC3D_LIDAR_RANGE),
+    )
 
 
 def _occ3d() -> PrepConfig:
     return occ3d(_nuscenes())
 
 
-_BY_LABELSET: Dict[str, Callable[[], PrepConfig]] = {"nuscenes": _nuscenes, "semantickitti": _semantickitti, "occ3d": _occ3d}
+_BY_LABELSET: Dict[str, Callable[[], PrepConfig]] = {
+    "nuscenes": _nuscenes,
+    "semantickitti": _semantickitti,
+    "occ3d": _occ3d,
+}
 
 
 def for_preset(name: str) -> PrepConfig:
@@ -93,8 +112,13 @@ def for_preset(name: str) -> PrepConfig:
     (nuScenes images, 1600 x 900, scaled 1:1 and 4 top rows cropped give `paper`'s 896 x 1600.)"""
     preset = preset_by_name(name)
     h, w = preset.image_hw
-    return replace(_BY_LABELSET[preset.labelset](), preset=preset.name, image_width=w, image_height=h,
-                   samples_per_shard=preset.samples_per_shard)
+    return replace(
+        _BY_LABELSET[preset.labelset](),
+        preset=preset.name,
+        image_width=w,
+        image_height=h,
+        samples_per_shard=preset.samples_per_shard,
+    )
 
 
 def presets_for(labelsets) -> Tuple[str, ...]:

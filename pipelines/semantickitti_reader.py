@@ -33,7 +33,9 @@ def read_split_file(path: Optional[Path]) -> Dict[str, List[str]]:
 def _frames(seq_dir: Path) -> List[int]:
     vox = seq_dir / "voxels"
     if not vox.is_dir():
-        raise DataError(vox, "no voxels/ folder: SemanticKITTI SSC needs the voxel data (voxels/*.bin, *.label, *.invalid)")
+        raise DataError(
+            vox, "no voxels/ folder: SemanticKITTI SSC needs the voxel data (voxels/*.bin, *.label, *.invalid)"
+        )
     ids = {int(p.stem) for p in vox.iterdir() if p.suffix in (".bin", ".label") and p.stem.isdigit()}
     return sorted(ids)
 
@@ -78,19 +80,38 @@ def sequence_tasks(root: Path, sequence: str, split: str, nsweeps: int) -> List[
     tasks = []
     for f in frames:
         token = kitti.frame_token(sequence, f)
-        sweeps = [SweepRef(str(seq_dir / "velodyne" / f"{s:06d}.bin"), int(times[s]), identity, velo_poses[s])
-                  for s in range(f, max(-1, f - nsweeps), -1)]
-        camera = CameraRef(CAMERA, str(seq_dir / CAMERA / f"{f:06d}.png"), int(times[f]), K, 0, 0, cam_to_lidar, velo_poses[f])
+        sweeps = [
+            SweepRef(str(seq_dir / "velodyne" / f"{s:06d}.bin"), int(times[s]), identity, velo_poses[s])
+            for s in range(f, max(-1, f - nsweeps), -1)
+        ]
+        camera = CameraRef(
+            CAMERA, str(seq_dir / CAMERA / f"{f:06d}.png"), int(times[f]), K, 0, 0, cam_to_lidar, velo_poses[f]
+        )
         label = seq_dir / "voxels" / f"{f:06d}.label"
         has_label = label.is_file()
-        tasks.append(SampleTask(token, f"semantickitti-{sequence}", sequence, split, int(times[f]), sweeps, [camera],
-                                str(label) if has_label else "",
-                                str(seq_dir / "voxels" / f"{f:06d}.invalid") if has_label else ""))
+        tasks.append(
+            SampleTask(
+                token,
+                f"semantickitti-{sequence}",
+                sequence,
+                split,
+                int(times[f]),
+                sweeps,
+                [camera],
+                str(label) if has_label else "",
+                str(seq_dir / "voxels" / f"{f:06d}.invalid") if has_label else "",
+            )
+        )
     return tasks
 
 
-def build_kitti_tasks(root: Path, splits: Dict[str, Sequence[str]], wanted_splits: Optional[Sequence[str]],
-                      sequences: Optional[Sequence[str]], nsweeps: int) -> List[SampleTask]:
+def build_kitti_tasks(
+    root: Path,
+    splits: Dict[str, Sequence[str]],
+    wanted_splits: Optional[Sequence[str]],
+    sequences: Optional[Sequence[str]],
+    nsweeps: int,
+) -> List[SampleTask]:
     """Work items for the wanted splits (default: all) and, if given, only these sequences, in a fixed order:
     split as listed, sequence as listed, scans in order. A sequence in no split is an error."""
     names = list(wanted_splits) if wanted_splits else list(splits)

@@ -127,13 +127,15 @@ def _check_image(image_rgb: np.ndarray, source: Optional[str]) -> None:
         raise DataError(source, f"image_rgb: {image_rgb.shape[1]}x{image_rgb.shape[0]} is too small (8x8 at least)")
 
 
-def _check_evidence(horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray], width: int,
-                    source: Optional[str]) -> None:
+def _check_evidence(
+    horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray], width: int, source: Optional[str]
+) -> None:
     if horizon_rows is not None:
         h = np.asarray(horizon_rows)
         if h.shape != (width,) or not np.issubdtype(h.dtype, np.number):
-            raise DataError(source, f"horizon_rows: expected ({width},) numbers (one row per image column), got "
-                                    f"shape {h.shape}")
+            raise DataError(
+                source, f"horizon_rows: expected ({width},) numbers (one row per image column), got shape {h.shape}"
+            )
     if lidar_pixels is not None:
         p = np.asarray(lidar_pixels)
         if p.ndim != 2 or p.shape[1] != 2 or not np.issubdtype(p.dtype, np.number):
@@ -145,7 +147,11 @@ def working_luminance(image_rgb: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig(
     H, W = image_rgb.shape[:2]
     w = min(cfg.work_width, W)
     h = max(8, int(round(H * w / W)))
-    small = cv2.resize(np.ascontiguousarray(image_rgb), (w, h), interpolation=cv2.INTER_AREA) if (w, h) != (W, H) else image_rgb
+    small = (
+        cv2.resize(np.ascontiguousarray(image_rgb), (w, h), interpolation=cv2.INTER_AREA)
+        if (w, h) != (W, H)
+        else image_rgb
+    )
     return measure.to_lab(small)[..., 0]
 
 
@@ -156,12 +162,15 @@ def keyframe_exposure(images_rgb, cfg: SkyMaskConfig = SkyMaskConfig()) -> str:
 
 
 def exposure(L: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig()) -> str:
-    """"day", "night" or "dim", from an image's L channel (any size): a property of the whole image
+    """ "day", "night" or "dim", from an image's L channel (any size): a property of the whole image
     (its median and its bright end), never of one dark region such as a canopy. A dim image (dusk,
     overcast, an unlit side street) is looked at by day first."""
     median, bright = np.percentile(L, [50.0, 95.0])
-    if (median >= cfg.night_median_l or (median >= cfg.dark_median_l and bright >= cfg.night_bright_l)
-            or bright >= cfg.day_bright_l):
+    if (
+        median >= cfg.night_median_l
+        or (median >= cfg.dark_median_l and bright >= cfg.night_bright_l)
+        or bright >= cfg.day_bright_l
+    ):
         return "day"
     if median < cfg.dark_median_l and bright < cfg.dark_bright_l:
         return "night"
@@ -173,7 +182,7 @@ def _tolerance(h: int, w: int, has_horizon: bool, cfg: SkyMaskConfig) -> np.ndar
     ground begins (a distant road at night, a pale wall at dusk come close to the sky's colour)."""
     tol = np.full((h, 1), cfg.sky_tolerance, np.float32)
     if not has_horizon:
-        tol[int(round(h * (1.0 - cfg.low_frac))):] *= cfg.low_tolerance_scale
+        tol[int(round(h * (1.0 - cfg.low_frac))) :] *= cfg.low_tolerance_scale
     return tol
 
 
@@ -192,8 +201,9 @@ class _Frame:
     luminance: np.ndarray  # (full_h, w) L of the whole working image (for the exposure)
 
 
-def _frame(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray],
-           cfg: SkyMaskConfig) -> _Frame:
+def _frame(
+    image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray], cfg: SkyMaskConfig
+) -> _Frame:
     H, W = image_rgb.shape[:2]
     w = min(cfg.work_width, W)
     h = max(8, int(round(H * w / W)))
@@ -275,8 +285,19 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
     # the main seed is smoother still: a surface's texture, faint at this resolution, shows in a window
     strict = candidate & (cv2.medianBlur(texture, 5) < cfg.seed_texture + cfg.texture_noise_gain * noise)
     surface = hit & ~lone  # what the lidar shows to be a surface, beyond the pixels it hits
-    out = dict(sky=np.zeros((h, w), bool), night=night, noise=noise, split=split, below=below, hit=hit,
-               surface=surface, candidate=candidate, sky_ref=None, other_ref=None, size=(w, f.full_h))
+    out = dict(
+        sky=np.zeros((h, w), bool),
+        night=night,
+        noise=noise,
+        split=split,
+        below=below,
+        hit=hit,
+        surface=surface,
+        candidate=candidate,
+        sky_ref=None,
+        other_ref=None,
+        size=(w, f.full_h),
+    )
     seed = region.seeds(lab, candidate, strict, edge, texture, noise, night, cfg, f.luminance, hit)
     if night and seed.any():
         # a dark wall in the dark merges with the sky where no edge parts them; its colour does not
@@ -302,8 +323,7 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         sky_ref, other_ref = measure.references(lab, sky, other & ~sky, cfg)
         d_sky = measure.norm3(lab - sky_ref)
         d_other = measure.norm3(lab - other_ref)
-        inside = (loose & ~edge & above & ~hit & (d_sky < tolerance)
-                  & (d_sky <= cfg.reference_ratio * d_other))
+        inside = loose & ~edge & above & ~hit & (d_sky < tolerance) & (d_sky <= cfg.reference_ratio * d_other)
         if not night:  # smooth blue on the sky's side of the split is sky too, however white the sky grown so far
             inside |= tone & smooth & above & ~hit & (lab[..., 2] < cfg.blue_b)
         inside = inside.astype(np.uint8)
@@ -326,8 +346,14 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
     return out
 
 
-def _working_mask(image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray],
-                  cfg: SkyMaskConfig, kind: Optional[str] = None, f: Optional[_Frame] = None) -> dict:
+def _working_mask(
+    image_rgb: np.ndarray,
+    horizon_rows: Optional[np.ndarray],
+    lidar_pixels: Optional[np.ndarray],
+    cfg: SkyMaskConfig,
+    kind: Optional[str] = None,
+    f: Optional[_Frame] = None,
+) -> dict:
     """The stages of the pass the exposure calls for (a dim image: by day if that finds a sky)."""
     f = f or _frame(image_rgb, horizon_rows, lidar_pixels, cfg)
     kind = kind or exposure(f.luminance, cfg)
@@ -346,8 +372,9 @@ def _keep_labels(lbl: np.ndarray, n: int, core: np.ndarray) -> np.ndarray:
     return table[lbl]
 
 
-def _redecide(up: np.ndarray, band: np.ndarray, image_rgb: np.ndarray, stages: dict, has_horizon: bool,
-              cfg: SkyMaskConfig) -> np.ndarray:
+def _redecide(
+    up: np.ndarray, band: np.ndarray, image_rgb: np.ndarray, stages: dict, has_horizon: bool, cfg: SkyMaskConfig
+) -> np.ndarray:
     """``up`` (R, W) bool, a mask of the top R rows of ``image_rgb`` (H, W, 3), with the pixels of
     ``band`` (R, W) re-decided by the local references and kept where connected to what the test keeps
     of ``up``: the same rule at every resolution."""
@@ -396,8 +423,14 @@ def _rows_reached(mask: np.ndarray, band: Optional[np.ndarray], H: int) -> int:
     return min(H, -(-(int(rows[-1]) + 1) * H // mask.shape[0]) + 1)
 
 
-def _to_level(mask: np.ndarray, band: Optional[np.ndarray], image_rgb: np.ndarray, stages: dict,
-              has_horizon: bool, cfg: SkyMaskConfig) -> np.ndarray:
+def _to_level(
+    mask: np.ndarray,
+    band: Optional[np.ndarray],
+    image_rgb: np.ndarray,
+    stages: dict,
+    has_horizon: bool,
+    cfg: SkyMaskConfig,
+) -> np.ndarray:
     """The mask resized to ``image_rgb``'s size (nearest), its ``band`` (at the mask's size) re-decided."""
     H, W = image_rgb.shape[:2]
     out = np.zeros((H, W), bool)
@@ -406,8 +439,9 @@ def _to_level(mask: np.ndarray, band: Optional[np.ndarray], image_rgb: np.ndarra
         return out
     up = (cv2.resize(mask.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0)[:R]
     if band is not None:
-        up = _redecide(up, cv2.resize(band, (W, H), interpolation=cv2.INTER_NEAREST)[:R], image_rgb, stages,
-                       has_horizon, cfg)
+        up = _redecide(
+            up, cv2.resize(band, (W, H), interpolation=cv2.INTER_NEAREST)[:R], image_rgb, stages, has_horizon, cfg
+        )
     out[:R] = up
     return out
 
@@ -421,8 +455,13 @@ def _refine_factor(W: int, w: int, cfg: SkyMaskConfig) -> int:
     return W // (cfg.refine_steps * w)
 
 
-def _upsample(stages: dict, image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray],
-              lidar_pixels: Optional[np.ndarray], cfg: SkyMaskConfig) -> np.ndarray:
+def _upsample(
+    stages: dict,
+    image_rgb: np.ndarray,
+    horizon_rows: Optional[np.ndarray],
+    lidar_pixels: Optional[np.ndarray],
+    cfg: SkyMaskConfig,
+) -> np.ndarray:
     """The working mask at full resolution, its boundary band re-decided pixel by pixel by the local
     references (at night on a box-filtered copy: one noisy pixel says little). Only the band's pixels
     are converted to Lab, so the cost grows with the length of the boundary, not with the image; only
@@ -456,9 +495,15 @@ def _upsample(stages: dict, image_rgb: np.ndarray, horizon_rows: Optional[np.nda
     return up
 
 
-def sky_mask(image_rgb: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig(), *,
-             horizon_rows: Optional[np.ndarray] = None, lidar_pixels: Optional[np.ndarray] = None,
-             exposure_class: Optional[str] = None, source: Optional[str] = None) -> np.ndarray:
+def sky_mask(
+    image_rgb: np.ndarray,
+    cfg: SkyMaskConfig = SkyMaskConfig(),
+    *,
+    horizon_rows: Optional[np.ndarray] = None,
+    lidar_pixels: Optional[np.ndarray] = None,
+    exposure_class: Optional[str] = None,
+    source: Optional[str] = None,
+) -> np.ndarray:
     """Sky pixels of one image.
 
     Args:
@@ -497,10 +542,14 @@ def _checked(image_rgb, horizon_rows, lidar_pixels, source) -> np.ndarray:
     return np.ascontiguousarray(image_rgb)
 
 
-def sky_masks(images_rgb: Sequence[np.ndarray], cfg: SkyMaskConfig = SkyMaskConfig(), *,
-              horizon_rows: Optional[Sequence[Optional[np.ndarray]]] = None,
-              lidar_pixels: Optional[Sequence[Optional[np.ndarray]]] = None,
-              sources: Optional[Sequence[Optional[str]]] = None) -> List[np.ndarray]:
+def sky_masks(
+    images_rgb: Sequence[np.ndarray],
+    cfg: SkyMaskConfig = SkyMaskConfig(),
+    *,
+    horizon_rows: Optional[Sequence[Optional[np.ndarray]]] = None,
+    lidar_pixels: Optional[Sequence[Optional[np.ndarray]]] = None,
+    sources: Optional[Sequence[Optional[str]]] = None,
+) -> List[np.ndarray]:
     """``sky_mask`` of the cameras of one moment (a keyframe's six), with the exposure class taken
     from all of them together (``keyframe_exposure``) and each image's working copy made once.
     ``horizon_rows``, ``lidar_pixels`` and ``sources``: per image, as ``sky_mask`` takes them."""
@@ -509,8 +558,11 @@ def sky_masks(images_rgb: Sequence[np.ndarray], cfg: SkyMaskConfig = SkyMaskConf
     lidar_pixels = list(lidar_pixels) if lidar_pixels is not None else [None] * n
     sources = list(sources) if sources is not None else [None] * n
     if not (len(horizon_rows) == len(lidar_pixels) == len(sources) == n):
-        raise DataError(None, f"sky_masks: {n} images but {len(horizon_rows)} horizons, {len(lidar_pixels)} "
-                              f"lidar pixel sets and {len(sources)} sources")
+        raise DataError(
+            None,
+            f"sky_masks: {n} images but {len(horizon_rows)} horizons, {len(lidar_pixels)} "
+            f"lidar pixel sets and {len(sources)} sources",
+        )
     images = [_checked(im, hr, lp, src) for im, hr, lp, src in zip(images_rgb, horizon_rows, lidar_pixels, sources)]
     frames = [_frame(im, hr, lp, cfg) for im, hr, lp in zip(images, horizon_rows, lidar_pixels)]
     if not frames:

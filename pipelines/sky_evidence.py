@@ -13,10 +13,9 @@ from __future__ import annotations
 
 from typing import Optional
 
-from pipelines.lidar_sensor import LidarSensor
-
 import numpy as np
 
+from pipelines.lidar_sensor import LidarSensor
 from tacocc.errors import DataError
 from tacocc.geometry import invert_transform
 
@@ -24,8 +23,9 @@ HORIZON_MARGIN_DEG = 3.0  # rays at most this far below the vehicle's horizontal
 MIN_DEPTH = 0.5  # metres in front of the camera: nearer returns say nothing about the sky
 
 
-def horizon_rows(K: np.ndarray, camera_to_ego: np.ndarray, width: int, height: int,
-                 margin_deg: float = HORIZON_MARGIN_DEG) -> np.ndarray:
+def horizon_rows(
+    K: np.ndarray, camera_to_ego: np.ndarray, width: int, height: int, margin_deg: float = HORIZON_MARGIN_DEG
+) -> np.ndarray:
     """(width,) float64: for each pixel column u, the largest row v (pixel centres at v + 0.5) whose
     ray still points at most ``margin_deg`` below the horizontal plane of the ego frame (z up); rows
     below it point lower. ``K`` (3, 3) belongs to the image of ``width`` x ``height``;
@@ -72,8 +72,9 @@ def _elevation(R: np.ndarray, p: np.ndarray, q: float) -> np.ndarray:
     return np.arcsin(np.clip(d[:, 2] / np.linalg.norm(d, axis=1), -1.0, 1.0))
 
 
-def lidar_pixels(points: np.ndarray, lidar_to_image: np.ndarray, width: int, height: int,
-                 min_depth: float = MIN_DEPTH) -> np.ndarray:
+def lidar_pixels(
+    points: np.ndarray, lidar_to_image: np.ndarray, width: int, height: int, min_depth: float = MIN_DEPTH
+) -> np.ndarray:
     """(N, >=3) points in the lidar frame and the (4, 4) lidar -> image matrix (pixel u, v times depth,
     then depth) -> (M, 2) float32 pixel coordinates of the points at least ``min_depth`` in front of the
     camera that land inside the ``width`` x ``height`` image (float32 arithmetic: a pixel's worth of
@@ -92,16 +93,30 @@ def lidar_pixels(points: np.ndarray, lidar_to_image: np.ndarray, width: int, hei
     return np.stack([u[inside], v[inside]], axis=1)
 
 
-def camera_evidence(points: np.ndarray, K: np.ndarray, lidar_to_camera: np.ndarray, lidar_to_ego: np.ndarray,
-                    width: int, height: int, margin_deg: float = HORIZON_MARGIN_DEG):
+def camera_evidence(
+    points: np.ndarray,
+    K: np.ndarray,
+    lidar_to_camera: np.ndarray,
+    lidar_to_ego: np.ndarray,
+    width: int,
+    height: int,
+    margin_deg: float = HORIZON_MARGIN_DEG,
+):
     """(horizon_rows (width,), lidar_pixels (M, 2)) for one camera image of ``width`` x ``height``: ``K``
     (3, 3) its intrinsics, ``lidar_to_camera`` (4, 4), ``lidar_to_ego`` (4, 4) the keyframe lidar's
     calibration (the ego frame is level: z up) and ``points`` (N, >=3) in the keyframe lidar frame."""
     return keyframe_evidence(points, [K], [lidar_to_camera], lidar_to_ego, width, height, margin_deg)[0]
 
 
-def keyframe_evidence(points: np.ndarray, Ks, lidars_to_camera, lidar_to_ego: np.ndarray, width: int, height: int,
-                      margin_deg: float = HORIZON_MARGIN_DEG):
+def keyframe_evidence(
+    points: np.ndarray,
+    Ks,
+    lidars_to_camera,
+    lidar_to_ego: np.ndarray,
+    width: int,
+    height: int,
+    margin_deg: float = HORIZON_MARGIN_DEG,
+):
     """``camera_evidence`` of several cameras of one moment: [(horizon_rows, lidar_pixels)] per camera,
     the points taken to all the cameras in one matrix product."""
     T = np.asarray(lidar_to_ego, dtype=np.float64)
@@ -146,8 +161,9 @@ def direction_bins(sensor: LidarSensor):
     return el_bounds, np.cos(theta), np.sin(theta)
 
 
-def _bins_numpy(x: np.ndarray, y: np.ndarray, z: np.ndarray, el_bounds: np.ndarray, az_cos: np.ndarray,
-                az_sin: np.ndarray):
+def _bins_numpy(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, el_bounds: np.ndarray, az_cos: np.ndarray, az_sin: np.ndarray
+):
     """``lidar_kernels._direction_bin`` of float64 directions, whole arrays: (elevation bin, -1 outside;
     azimuth bin). Only elementary arithmetic decides (a direction on a bound goes the same way in both)."""
     r = np.sqrt(x * x + y * y + z * z)
@@ -164,8 +180,14 @@ def _bins_numpy(x: np.ndarray, y: np.ndarray, z: np.ndarray, el_bounds: np.ndarr
     return e, k, r
 
 
-def _seen_through_numpy(pts64: np.ndarray, keyframe: np.ndarray, query: np.ndarray, bins,
-                        margin_frac: float = SEEN_THROUGH_MARGIN_FRAC, margin_m: float = SEEN_THROUGH_MARGIN_M) -> np.ndarray:
+def _seen_through_numpy(
+    pts64: np.ndarray,
+    keyframe: np.ndarray,
+    query: np.ndarray,
+    bins,
+    margin_frac: float = SEEN_THROUGH_MARGIN_FRAC,
+    margin_m: float = SEEN_THROUGH_MARGIN_M,
+) -> np.ndarray:
     """(N,) bool: the ``query`` points whose direction bin and the two beside it hold no ``keyframe``
     return nearer than the point's range plus ``margin_m`` and ``margin_frac`` of it (float64
     arithmetic, as the kernel's)."""
@@ -200,8 +222,13 @@ def seen_through(points: np.ndarray, from_keyframe: np.ndarray, sensor: LidarSen
     return _seen_through_numpy(pts, kf, ~kf, direction_bins(sensor))
 
 
-def sky_relevant_points(points: np.ndarray, lidar_to_ego: np.ndarray, ground_z: float = 0.0,
-                        camera_height: float = 1.5, margin_deg: float = HORIZON_MARGIN_DEG) -> np.ndarray:
+def sky_relevant_points(
+    points: np.ndarray,
+    lidar_to_ego: np.ndarray,
+    ground_z: float = 0.0,
+    camera_height: float = 1.5,
+    margin_deg: float = HORIZON_MARGIN_DEG,
+) -> np.ndarray:
     """The (M, 3) float32 x, y, z of the (N, >=3) lidar-frame points a sky mask can use: those that a
     camera ``camera_height`` above the road (``ground_z`` in the ego frame) sees above its horizon
     ``margin_deg`` (plus a degree and 0.3 m of slack for pitch and the cameras' spread). The others
@@ -226,10 +253,20 @@ def camera_height(lidar_to_ego: np.ndarray, lidars_to_camera, ground_z: float = 
     return float(min(heights)) if heights else 1.5
 
 
-def prep_evidence(points: np.ndarray, Ks, lidars_to_camera, lidar_to_ego: np.ndarray, ground_z: float,
-                  width: int, height: int, margin_deg: float = HORIZON_MARGIN_DEG, compiled: Optional[bool] = None,
-                  surfaces: Optional[np.ndarray] = None, from_keyframe: Optional[np.ndarray] = None,
-                  sensor: Optional[LidarSensor] = None):
+def prep_evidence(
+    points: np.ndarray,
+    Ks,
+    lidars_to_camera,
+    lidar_to_ego: np.ndarray,
+    ground_z: float,
+    width: int,
+    height: int,
+    margin_deg: float = HORIZON_MARGIN_DEG,
+    compiled: Optional[bool] = None,
+    surfaces: Optional[np.ndarray] = None,
+    from_keyframe: Optional[np.ndarray] = None,
+    sensor: Optional[LidarSensor] = None,
+):
     """What prep passes to ``pipelines.sky.sky_masks`` for the cameras of one keyframe (each ``width`` x
     ``height``): [(horizon_rows, lidar_pixels)], from the aggregated ``points`` (N, >=3) (keyframe lidar
     frame) that the lowest camera can see above its horizon (``sky_relevant_points``' test) projected
@@ -252,8 +289,9 @@ def prep_evidence(points: np.ndarray, Ks, lidars_to_camera, lidar_to_ego: np.nda
     height_above = camera_height(T, lidars_to_camera, ground_z)
     compiled = lidar_kernels.AVAILABLE if compiled is None else compiled
     if from_keyframe is not None and sensor is not None:
-        use = _usable(points, surfaces, np.asarray(from_keyframe, bool), T, ground_z, height_above, margin_deg, sensor,
-                      compiled)
+        use = _usable(
+            points, surfaces, np.asarray(from_keyframe, bool), T, ground_z, height_above, margin_deg, sensor, compiled
+        )
         points = np.take(points, use, axis=0)
     elif surfaces is not None:
         points = np.take(points, np.flatnonzero(surfaces), axis=0)
@@ -264,8 +302,17 @@ def prep_evidence(points: np.ndarray, Ks, lidars_to_camera, lidar_to_ego: np.nda
     return list(zip(horizons, pixels))
 
 
-def _usable(points: np.ndarray, surfaces: Optional[np.ndarray], from_keyframe: np.ndarray, T: np.ndarray,
-            ground_z: float, height: float, margin_deg: float, sensor: LidarSensor, compiled: bool) -> np.ndarray:
+def _usable(
+    points: np.ndarray,
+    surfaces: Optional[np.ndarray],
+    from_keyframe: np.ndarray,
+    T: np.ndarray,
+    ground_z: float,
+    height: float,
+    margin_deg: float,
+    sensor: LidarSensor,
+    compiled: bool,
+) -> np.ndarray:
     """(M,) indices of the ``surfaces`` the sky mask can use (the relevance test ``sky_pixels`` makes:
     most returns are the road around the vehicle) less the earlier ones the keyframe sees through,
     looked up for those only (the keyframe's own surfaces all make its range image)."""
@@ -275,15 +322,34 @@ def _usable(points: np.ndarray, surfaces: Optional[np.ndarray], from_keyframe: n
     surfaces = np.ones(n, bool) if surfaces is None else np.asarray(surfaces, bool)
     keyframe = from_keyframe & surfaces
     check = bool(keyframe.any() and not keyframe.all())
-    args = (np.asarray(points), surfaces, from_keyframe, T[:3], ground_z, height - 0.3,
-            float(np.tan(np.deg2rad(margin_deg + 1.0)))) + direction_bins(sensor)
+    args = (
+        np.asarray(points),
+        surfaces,
+        from_keyframe,
+        T[:3],
+        ground_z,
+        height - 0.3,
+        float(np.tan(np.deg2rad(margin_deg + 1.0))),
+    ) + direction_bins(sensor)
     run = lidar_kernels.sky_usable if compiled else sky_usable_numpy
     return np.flatnonzero(run(*args, SEEN_THROUGH_MARGIN_FRAC, SEEN_THROUGH_MARGIN_M, check))
 
 
-def sky_usable_numpy(points: np.ndarray, surfaces: np.ndarray, from_keyframe: np.ndarray, to_ego: np.ndarray,
-                     ground: float, clear: float, slope: float, el_bounds: np.ndarray, az_cos: np.ndarray,
-                     az_sin: np.ndarray, margin_frac: float, margin_m: float, check: bool) -> np.ndarray:
+def sky_usable_numpy(
+    points: np.ndarray,
+    surfaces: np.ndarray,
+    from_keyframe: np.ndarray,
+    to_ego: np.ndarray,
+    ground: float,
+    clear: float,
+    slope: float,
+    el_bounds: np.ndarray,
+    az_cos: np.ndarray,
+    az_sin: np.ndarray,
+    margin_frac: float,
+    margin_m: float,
+    check: bool,
+) -> np.ndarray:
     """The numpy twin of ``lidar_kernels.sky_usable``: (N,) bool, the relevant ``surfaces`` less, where
     ``check``, the earlier returns the keyframe sees through (``seen_through``'s rule)."""
     use = sky_relevant_numpy(points, to_ego, ground, clear, slope) & surfaces
@@ -305,8 +371,17 @@ def sky_relevant_numpy(points: np.ndarray, to_ego: np.ndarray, ground: float, cl
     return e[2] - ground >= clear - slope * np.sqrt(e[0] * e[0] + e[1] * e[1])
 
 
-def sky_pixels_numpy(points: np.ndarray, to_ego: np.ndarray, ground: float, clear: float, slope: float,
-                     mats: np.ndarray, min_depth: float, width: int, height: int):
+def sky_pixels_numpy(
+    points: np.ndarray,
+    to_ego: np.ndarray,
+    ground: float,
+    clear: float,
+    slope: float,
+    mats: np.ndarray,
+    min_depth: float,
+    width: int,
+    height: int,
+):
     """The numpy twin of ``lidar_kernels.sky_pixels`` (float64 arithmetic in the same order)."""
     T = np.asarray(to_ego, dtype=np.float64)
     x, y, z = (np.asarray(points[:, a], dtype=np.float64) for a in range(3))

@@ -37,13 +37,15 @@ def noise_sigma(L: np.ndarray, step: int = 2) -> float:
     h, w = L.shape
     if h < 3 or w < 3:
         return 0.0
-    c = L[1:h - 1:step, 1:w - 1:step]
+    c = L[1 : h - 1 : step, 1 : w - 1 : step]
     n, m = c.shape
 
     def at(dy, dx):
-        return L[1 + dy: 1 + dy + step * (n - 1) + 1: step, 1 + dx: 1 + dx + step * (m - 1) + 1: step]
+        return L[1 + dy : 1 + dy + step * (n - 1) + 1 : step, 1 + dx : 1 + dx + step * (m - 1) + 1 : step]
 
-    response = 4 * c - 2 * (at(-1, 0) + at(1, 0) + at(0, -1) + at(0, 1)) + (at(-1, -1) + at(-1, 1) + at(1, -1) + at(1, 1))
+    response = (
+        4 * c - 2 * (at(-1, 0) + at(1, 0) + at(0, -1) + at(0, 1)) + (at(-1, -1) + at(-1, 1) + at(1, -1) + at(1, 1))
+    )
     return float(np.median(np.abs(response))) / (6.0 * 0.6745)
 
 
@@ -56,7 +58,9 @@ def image_noise_sigma(image_rgb: np.ndarray, step: int = 2) -> float:
         return 0.0
 
     def grey(rgb):
-        return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(100.0 / 255.0)
+        return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(
+            100.0 / 255.0
+        )
 
     if step < 4:
         return noise_sigma(grey(image_rgb), step)
@@ -65,10 +69,13 @@ def image_noise_sigma(image_rgb: np.ndarray, step: int = 2) -> float:
     m = len(range(1, W - 1, step))
 
     def at(rows, dx):
-        return rows[:, 1 + dx: 1 + dx + step * (m - 1) + 1: step]
+        return rows[:, 1 + dx : 1 + dx + step * (m - 1) + 1 : step]
 
-    response = (4 * at(centre, 0) - 2 * (at(above, 0) + at(below, 0) + at(centre, -1) + at(centre, 1))
-                + (at(above, -1) + at(above, 1) + at(below, -1) + at(below, 1)))
+    response = (
+        4 * at(centre, 0)
+        - 2 * (at(above, 0) + at(below, 0) + at(centre, -1) + at(centre, 1))
+        + (at(above, -1) + at(above, 1) + at(below, -1) + at(below, 1))
+    )
     return float(np.median(np.abs(response))) / (6.0 * 0.6745)
 
 
@@ -87,8 +94,8 @@ def texture(L: np.ndarray) -> np.ndarray:
     pad = cv2.copyMakeBorder(L, p, p, p, p, cv2.BORDER_REFLECT_101)
     pad[:p] = 2 * pad[p] - pad[:p]
     pad[-p:] = 2 * pad[-p - 1] - pad[-p:]
-    pad[:, :p] = 2 * pad[:, p:p + 1] - pad[:, :p]
-    pad[:, -p:] = 2 * pad[:, -p - 1:-p] - pad[:, -p:]
+    pad[:, :p] = 2 * pad[:, p : p + 1] - pad[:, :p]
+    pad[:, -p:] = 2 * pad[:, -p - 1 : -p] - pad[:, -p:]
     detail = np.abs(L - cv2.GaussianBlur(pad, (0, 0), 1.0)[p:-p, p:-p])
     return cv2.medianBlur(detail, 3)
 
@@ -213,6 +220,7 @@ def bilinear(image: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
     map_x = np.zeros(rows * cols, np.float32)
     map_y = np.zeros(rows * cols, np.float32)
     map_x[:n], map_y[:n] = c, r
-    out = cv2.remap(image, map_x.reshape(rows, cols), map_y.reshape(rows, cols), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_REPLICATE)
+    out = cv2.remap(
+        image, map_x.reshape(rows, cols), map_y.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
     return out.reshape(rows * cols, -1)[:n]

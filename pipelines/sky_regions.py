@@ -62,8 +62,18 @@ def components(mask: np.ndarray, edge: np.ndarray):
     return joined, n, lbl, stats
 
 
-def seeds(lab: np.ndarray, candidate: np.ndarray, strict: np.ndarray, edge: np.ndarray, texture: np.ndarray,
-           noise: float, night: bool, cfg: SkyMaskConfig, luminance: np.ndarray, hit: np.ndarray) -> np.ndarray:
+def seeds(
+    lab: np.ndarray,
+    candidate: np.ndarray,
+    strict: np.ndarray,
+    edge: np.ndarray,
+    texture: np.ndarray,
+    noise: float,
+    night: bool,
+    cfg: SkyMaskConfig,
+    luminance: np.ndarray,
+    hit: np.ndarray,
+) -> np.ndarray:
     """The candidate pixels of the regions that pass the size, crack, texture and brightness tests and
     belong to one sky (below). A region is a component of the candidates with one-pixel cracks closed
     (never across an edge): a textured wall breaks into flat cells with faint seams, which closing
@@ -116,9 +126,13 @@ def seeds(lab: np.ndarray, candidate: np.ndarray, strict: np.ndarray, edge: np.n
     # top or below it (the sky between clouds, or split by a tree or a pole), joins only if its colour
     # lies on the main one's field or among its colours. A sunlit white wall beside a blue sky is a
     # region of its own, far off that field; the parts of a sky split by a tree lie on it.
-    score = [f.sum() * (2.0 if lab[f][:, 2].mean() < cfg.blue_b else 1.0)
-             / (float(np.median(texture[f])) + cfg.texture_noise_gain * noise + 0.05) * (1.0 if up else 0.0)
-             for f, up in zip(passed, at_top)]
+    score = [
+        f.sum()
+        * (2.0 if lab[f][:, 2].mean() < cfg.blue_b else 1.0)
+        / (float(np.median(texture[f])) + cfg.texture_noise_gain * noise + 0.05)
+        * (1.0 if up else 0.0)
+        for f, up in zip(passed, at_top)
+    ]
     best = int(np.argmax(score))
     main = passed[best]
     if sizes[best] < cfg.min_seed_frac * area_all:
@@ -140,8 +154,13 @@ def seeds(lab: np.ndarray, candidate: np.ndarray, strict: np.ndarray, edge: np.n
                 in_palette = measure.norm3(palette - colour).min() < cfg.seed_consistency
                 blue = not night and colour[2] < cfg.blue_b  # blue between white clouds: sky all the same
                 # a white or grey cloud beside a blue sky (across the edge between them), brighter than it
-                cloud = (not night and main_blue and np.hypot(colour[1], colour[2]) < cfg.cloud_chroma
-                         and colour[0] >= main_l and (f & near).any())
+                cloud = (
+                    not night
+                    and main_blue
+                    and np.hypot(colour[1], colour[2]) < cfg.cloud_chroma
+                    and colour[0] >= main_l
+                    and (f & near).any()
+                )
                 if on_field or in_palette or blue or cloud:
                     seed |= f
                 else:
@@ -169,9 +188,9 @@ def fill_holes(sky: np.ndarray, fillable: np.ndarray, cfg: SkyMaskConfig, area_a
         return sky
     touching, total = np.zeros(n), np.zeros(n)
     for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):  # 4-neighbours across the region's boundary
-        a = lbl[max(0, -dy): h - max(0, dy), max(0, -dx): w - max(0, dx)]
-        b = lbl[max(0, dy): h - max(0, -dy), max(0, dx): w - max(0, -dx)]
-        nb_sky = sky[max(0, dy): h - max(0, -dy), max(0, dx): w - max(0, -dx)]
+        a = lbl[max(0, -dy) : h - max(0, dy), max(0, -dx) : w - max(0, dx)]
+        b = lbl[max(0, dy) : h - max(0, -dy), max(0, dx) : w - max(0, -dx)]
+        nb_sky = sky[max(0, dy) : h - max(0, -dy), max(0, dx) : w - max(0, -dx)]
         edge = (a > 0) & (b != a)
         total += np.bincount(a[edge], minlength=n)
         touching += np.bincount(a[edge], weights=nb_sky[edge], minlength=n)

@@ -39,8 +39,12 @@ def formatter(raw_description: bool = False) -> Type[argparse.HelpFormatter]:
 
 def add_output_options(p: argparse.ArgumentParser) -> None:
     """``--quiet`` and ``--progress`` / ``--no-progress`` (the module docstring says what they mean)."""
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                   help="progress bars on stderr (default: when stderr is a terminal)")
+    p.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="progress bars on stderr (default: when stderr is a terminal)",
+    )
     p.add_argument("--quiet", action="store_true", help="print only warnings and errors: no progress bars, no tables")
 
 
@@ -67,8 +71,13 @@ def _preset_name(allow_ablation: bool, choices: Optional[Tuple[str, ...]]):
     return parse
 
 
-def add_preset_option(p: argparse.ArgumentParser, default: str = "tiny", choices: Optional[Tuple[str, ...]] = None,
-                      allow_ablation: bool = False, help: str = "the preset (tacocc.presets)") -> None:
+def add_preset_option(
+    p: argparse.ArgumentParser,
+    default: str = "tiny",
+    choices: Optional[Tuple[str, ...]] = None,
+    allow_ablation: bool = False,
+    help: str = "the preset (tacocc.presets)",
+) -> None:
     """``--preset NAME`` from `tacocc.presets.PRESETS` (``choices``: a subset), ``NAME/ABLATION`` where
     ``allow_ablation``; ``--config``, its older name, still works and is not listed."""
     names = choices if choices is not None else tuple(PRESETS)

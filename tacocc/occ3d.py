@@ -40,9 +40,24 @@ OTHERS = 0  # the challenge's index of "others"
 FREE = 17  # the challenge's index of "free"
 # The challenge's class names by its index (nuScenes-lidarseg's 16 classes between others and free).
 CHALLENGE_CLASS_NAMES: Tuple[str, ...] = (
-    "others", "barrier", "bicycle", "bus", "car", "construction_vehicle", "motorcycle", "pedestrian",
-    "traffic_cone", "trailer", "truck", "driveable_surface", "other_flat", "sidewalk", "terrain", "manmade",
-    "vegetation", "free",
+    "others",
+    "barrier",
+    "bicycle",
+    "bus",
+    "car",
+    "construction_vehicle",
+    "motorcycle",
+    "pedestrian",
+    "traffic_cone",
+    "trailer",
+    "truck",
+    "driveable_surface",
+    "other_flat",
+    "sidewalk",
+    "terrain",
+    "manmade",
+    "vegetation",
+    "free",
 )
 MASKS = ("camera", "lidar", "none")
 LABEL_ARRAYS = ("semantics", "mask_lidar", "mask_camera")
@@ -102,8 +117,12 @@ def read_labels(path: PathLike, token: Optional[str] = None) -> Occ3DFrame:
             names = set(npz.files)
             missing = [n for n in LABEL_ARRAYS if n not in names]
             if missing:
-                raise DataError(path, f"missing array {missing[0]!r} (an Occ3D labels.npz holds "
-                                      f"{', '.join(LABEL_ARRAYS)}; it has {', '.join(sorted(names)) or 'none'})", token)
+                raise DataError(
+                    path,
+                    f"missing array {missing[0]!r} (an Occ3D labels.npz holds "
+                    f"{', '.join(LABEL_ARRAYS)}; it has {', '.join(sorted(names)) or 'none'})",
+                    token,
+                )
             arrays = {n: npz[n] for n in LABEL_ARRAYS}
     except DataError:
         raise
@@ -123,7 +142,9 @@ def read_labels(path: PathLike, token: Optional[str] = None) -> Occ3DFrame:
         if m.dtype != np.bool_ and not np.issubdtype(m.dtype, np.integer):
             raise DataError(path, f"{name} must be uint8 0/1 (or bool), got {m.dtype}", token)
         if m.dtype != np.bool_ and ((m != 0) & (m != 1)).any():
-            raise DataError(path, f"{name} must hold only 0 and 1, found {np.unique(m[(m != 0) & (m != 1)])[:5].tolist()}", token)
+            raise DataError(
+                path, f"{name} must hold only 0 and 1, found {np.unique(m[(m != 0) & (m != 1)])[:5].tolist()}", token
+            )
         masks.append(m.astype(bool))
     return Occ3DFrame(sem, masks[0], masks[1])
 
@@ -144,8 +165,11 @@ def deterministic_npz(arrays: Dict[str, np.ndarray]) -> bytes:
 
 def write_labels(path: PathLike, semantics: np.ndarray, mask_lidar: np.ndarray, mask_camera: np.ndarray) -> Path:
     """Write a ``labels.npz`` as the release does (uint8 arrays), atomically and byte-reproducibly."""
-    arrays = {"semantics": np.asarray(semantics, np.uint8), "mask_lidar": np.asarray(mask_lidar, np.uint8),
-              "mask_camera": np.asarray(mask_camera, np.uint8)}
+    arrays = {
+        "semantics": np.asarray(semantics, np.uint8),
+        "mask_lidar": np.asarray(mask_lidar, np.uint8),
+        "mask_camera": np.asarray(mask_camera, np.uint8),
+    }
     for name, arr in arrays.items():
         if arr.shape != GRID_SHAPE:
             raise ValueError(f"{name} must have shape {GRID_SHAPE}, got {arr.shape}")
@@ -193,8 +217,11 @@ def scan_gts(root: PathLike) -> Dict[str, List[str]]:
     """{scene: [sample tokens]} from the folders under ``<root>/gts`` (tokens sorted by name: the folders
     carry no time)."""
     gts = Path(root) / "gts"
-    return {scene.name: sorted(t.name for t in scene.iterdir() if t.is_dir())
-            for scene in sorted(gts.iterdir()) if scene.is_dir()}
+    return {
+        scene.name: sorted(t.name for t in scene.iterdir() if t.is_dir())
+        for scene in sorted(gts.iterdir())
+        if scene.is_dir()
+    }
 
 
 # --- predictions -----------------------------------------------------------------------------------
@@ -224,8 +251,12 @@ def read_occ3d_prediction(path: PathLike, grid=None, num_classes: int = NUM_CLAS
             elif "semantics" in names or names == ["arr_0"]:
                 arr = npz["semantics" if "semantics" in names else "arr_0"]
             else:
-                raise DataError(path, f"neither an Occ3D prediction (an array 'semantics') nor a tacocc one ('labels'); "
-                                      f"it holds {', '.join(names) or 'nothing'}", token)
+                raise DataError(
+                    path,
+                    f"neither an Occ3D prediction (an array 'semantics') nor a tacocc one ('labels'); "
+                    f"it holds {', '.join(names) or 'nothing'}",
+                    token,
+                )
     except DataError:
         raise
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:

@@ -35,7 +35,9 @@ def sparse_to_dense(rows: np.ndarray, grid: GridSpec, path: PathLike = None) -> 
     inside = grid.contains_index(idx)
     if not inside.all():
         bad = idx[~inside][0]
-        raise DataError(path, f"{int((~inside).sum())} voxel indices outside the grid {grid.shape}, e.g. {bad.tolist()}")
+        raise DataError(
+            path, f"{int((~inside).sum())} voxel indices outside the grid {grid.shape}, e.g. {bad.tolist()}"
+        )
     label = rows[:, 3].astype(np.int64)
     valid = (label >= 0) & (label < NUM_CLASSES)
     if not valid.all():

@@ -69,8 +69,11 @@ def k_histogram(k_hist: KHistogram, where: Optional[PathLike] = None) -> tuple:
     else:
         per_query = np.asarray(k_hist)
         if per_query.ndim != 1 or not (np.issubdtype(per_query.dtype, np.integer) or per_query.size == 0):
-            raise DataError(where, f"k_hist must be a {{k: count}} mapping or a 1-D integer array of per-query k, "
-                                   f"got {per_query.dtype} of shape {per_query.shape}")
+            raise DataError(
+                where,
+                f"k_hist must be a {{k: count}} mapping or a 1-D integer array of per-query k, "
+                f"got {per_query.dtype} of shape {per_query.shape}",
+            )
         values, counts = np.unique(per_query.astype(np.int64), return_counts=True)
         counts = counts.astype(np.int64)
     if np.any(values < 0) or np.any(counts < 0):
@@ -162,8 +165,9 @@ def read_prediction(path: PathLike, grid: GridSpec, num_classes: int) -> Predict
     if "k_values" in data:
         k_values, k_counts = data["k_values"], data["k_counts"]
         if k_values.ndim != 1 or k_counts.shape != k_values.shape:
-            raise DataError(path, f"k_values {k_values.shape} and k_counts {k_counts.shape} must be 1-D of one length",
-                            token)
+            raise DataError(
+                path, f"k_values {k_values.shape} and k_counts {k_counts.shape} must be 1-D of one length", token
+            )
         if not (np.issubdtype(k_values.dtype, np.integer) and np.issubdtype(k_counts.dtype, np.integer)):
             raise DataError(path, f"k_values/k_counts must be integers, got {k_values.dtype}/{k_counts.dtype}", token)
         k_values, k_counts = k_values.astype(np.int64), k_counts.astype(np.int64)
@@ -176,6 +180,8 @@ def read_prediction(path: PathLike, grid: GridSpec, num_classes: int) -> Predict
     for name in ("latency_ms", "peak_memory_mb"):
         if name in data:
             if data[name].shape != () or not np.issubdtype(data[name].dtype, np.number):
-                raise DataError(path, f"{name} must be a number, got {data[name].dtype} of shape {data[name].shape}", token)
+                raise DataError(
+                    path, f"{name} must be a number, got {data[name].dtype} of shape {data[name].shape}", token
+                )
             scalars[name] = _check_scalar(data[name].item(), name, path)
     return Prediction(token, labels, k_values, k_counts, scalars.get("latency_ms"), scalars.get("peak_memory_mb"))

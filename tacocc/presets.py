@@ -107,8 +107,9 @@ def train_config(name: str) -> TrainConfig:
     return preset_by_name(name).train()
 
 
-def apply_run_overrides(model: "TACOccConfig", train: TrainConfig,
-                        overrides: Sequence[str]) -> Tuple["TACOccConfig", TrainConfig]:
+def apply_run_overrides(
+    model: "TACOccConfig", train: TrainConfig, overrides: Sequence[str]
+) -> Tuple["TACOccConfig", TrainConfig]:
     """``--set`` for a run: a key naming a `TrainConfig` field (``lr=1e-3``) sets training, any other key is
     the model's (``head.max_refine=8192``, ``loss.lambda_pc=0.1``); the two configs share no field name."""
     train_fields = {f.name for f in fields(train)}

@@ -148,13 +148,16 @@ def read_raw_label(path: PathLike, shape: Tuple[int, int, int] = GRID_SHAPE) -> 
     except OSError as exc:
         raise DataError(path, f"cannot read: {exc.strerror or exc}") from None
     if data.size != expected or path.stat().st_size != 2 * expected:
-        raise DataError(path, f"{path.stat().st_size} bytes, expected {2 * expected} (uint16 per voxel of "
-                              f"{'x'.join(map(str, shape))})")
+        raise DataError(
+            path,
+            f"{path.stat().st_size} bytes, expected {2 * expected} (uint16 per voxel of {'x'.join(map(str, shape))})",
+        )
     return data.reshape(shape)
 
 
-def load_ssc_labels(label_path: PathLike, invalid_path: Optional[PathLike] = None,
-                    shape: Tuple[int, int, int] = GRID_SHAPE) -> np.ndarray:
+def load_ssc_labels(
+    label_path: PathLike, invalid_path: Optional[PathLike] = None, shape: Tuple[int, int, int] = GRID_SHAPE
+) -> np.ndarray:
     """``.label`` (+ ``.invalid``) -> (X, Y, Z) uint8 SSC labels, 255 where unknown or invalid."""
     from .labelsets import IGNORE
 
@@ -235,7 +238,9 @@ def velodyne_to_camera2(calib: Dict[str, np.ndarray]) -> Tuple[np.ndarray, np.nd
 
 def format_calib(P: Dict[str, np.ndarray], Tr: np.ndarray) -> str:
     """Write calib.txt's text: ``P0..P3`` (3 x 4) then ``Tr`` (velodyne -> camera 0, 3 x 4)."""
-    lines = [f"{k}: " + " ".join(f"{v:.12e}" for v in np.asarray(P[k]).reshape(-1)[:12]) for k in ("P0", "P1", "P2", "P3")]
+    lines = [
+        f"{k}: " + " ".join(f"{v:.12e}" for v in np.asarray(P[k]).reshape(-1)[:12]) for k in ("P0", "P1", "P2", "P3")
+    ]
     lines.append("Tr: " + " ".join(f"{v:.12e}" for v in np.asarray(Tr)[:3, :4].reshape(-1)))
     return "\n".join(lines) + "\n"
 
@@ -252,8 +257,10 @@ def read_splits(path: Optional[PathLike] = None) -> Dict[str, list]:
         raise DataError(path, f"cannot read the split file ({exc.strerror or exc})") from None
     except json.JSONDecodeError as exc:
         raise DataError(path, f"not valid JSON ({exc})") from None
-    if not isinstance(splits, dict) or not all(isinstance(v, list) and all(isinstance(s, str) for s in v) for v in splits.values()):
-        raise DataError(path, "must map split names to lists of sequence names, e.g. {\"val\": [\"08\"]}")
+    if not isinstance(splits, dict) or not all(
+        isinstance(v, list) and all(isinstance(s, str) for s in v) for v in splits.values()
+    ):
+        raise DataError(path, 'must map split names to lists of sequence names, e.g. {"val": ["08"]}')
     return splits
 
 

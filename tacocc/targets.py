@@ -31,7 +31,6 @@ KFREQ_GROUPINGS = ("sample", "scene")
 BUCKETS = ("all", "small", "large", "tie")
 
 
-
 @lru_cache(maxsize=None)
 def _slots(labelset: LabelSet) -> Tuple[int, int, np.ndarray, int, int]:
     small = tuple(labelset.index(c) for c in labelset.small_targets)
@@ -72,5 +71,3 @@ def target_counts(labels: np.ndarray, rule: str = "objects", labelset: LabelSet 
 def assign(small: int, large: int) -> str:
     """'small', 'large' or 'tie'."""
     return "small" if small > large else "large" if large > small else "tie"
-
-

@@ -10,7 +10,20 @@ from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
 
-SYNTH_ARGS = ["--scenes", "2", "--frames", "3", "--sweeps", "3", "--image-size", "320x180", "--seed", "7", "--occ3d", "--quiet"]
+SYNTH_ARGS = [
+    "--scenes",
+    "2",
+    "--frames",
+    "3",
+    "--sweeps",
+    "3",
+    "--image-size",
+    "320x180",
+    "--seed",
+    "7",
+    "--occ3d",
+    "--quiet",
+]
 
 
 @pytest.fixture(scope="session")
@@ -49,8 +62,18 @@ def synth_cache(synth_dir, tmp_path_factory) -> Path:
     from pipelines.cli import main
 
     out = tmp_path_factory.mktemp("cache") / "c"
-    args = ["nuscenes", "--dataroot", str(synth_dir / "nuscenes"), "--occ-root", str(synth_dir / "occupancy"),
-            "--out", str(out), "--quiet", "--samples-per-shard", "4"]
+    args = [
+        "nuscenes",
+        "--dataroot",
+        str(synth_dir / "nuscenes"),
+        "--occ-root",
+        str(synth_dir / "occupancy"),
+        "--out",
+        str(out),
+        "--quiet",
+        "--samples-per-shard",
+        "4",
+    ]
     assert main(args) == 0
     return out
 
@@ -61,8 +84,18 @@ def occ3d_cache(synth_dir, tmp_path_factory) -> Path:
     from pipelines.cli import main
 
     out = tmp_path_factory.mktemp("occ3d_cache") / "c"
-    args = ["nuscenes", "--dataroot", str(synth_dir / "nuscenes"), "--occ3d-root", str(synth_dir / "occ3d"),
-            "--out", str(out), "--quiet", "--samples-per-shard", "4"]
+    args = [
+        "nuscenes",
+        "--dataroot",
+        str(synth_dir / "nuscenes"),
+        "--occ3d-root",
+        str(synth_dir / "occ3d"),
+        "--out",
+        str(out),
+        "--quiet",
+        "--samples-per-shard",
+        "4",
+    ]
     assert main(args) == 0
     return out
 
@@ -71,8 +104,13 @@ def occ3d_cache(synth_dir, tmp_path_factory) -> Path:
 # building them is most of a full run's time. Modules that build their own data mark themselves.
 _DATA_FIXTURES = {"synth_dir", "nusc", "keyframe_tokens", "synth_cache", "occ3d_cache"}
 # modules whose own fixtures build a synthetic world (nuScenes or SemanticKITTI layout) or a cache
-_DATA_MODULES = {"test_kitti_layout.py", "test_nuscenes_tables.py", "test_prep_semantickitti.py", "test_kitti_end_to_end.py",
-                 "test_generate.py"}
+_DATA_MODULES = {
+    "test_kitti_layout.py",
+    "test_nuscenes_tables.py",
+    "test_prep_semantickitti.py",
+    "test_kitti_end_to_end.py",
+    "test_generate.py",
+}
 
 
 def pytest_collection_modifyitems(config, items):

@@ -66,7 +66,7 @@ def ego_filter(xyz: np.ndarray, sensor_to_ego: np.ndarray, cfg: LabelConfig) -> 
     lo, hi = ego_box(LidarConfig(ego_box_margin=cfg.ego_margin))
     ego = xyz @ sensor_to_ego[:3, :3].T + sensor_to_ego[:3, 3]
     body = np.all((ego >= lo) & (ego <= hi), axis=1)
-    near = np.einsum("ij,ij->i", xyz, xyz) < cfg.min_range ** 2
+    near = np.einsum("ij,ij->i", xyz, xyz) < cfg.min_range**2
     return ~(body | near)
 
 
@@ -77,7 +77,11 @@ def read_lidarseg(path: str, num_points: int, lut: np.ndarray, token: str) -> np
 
     p = Path(path) if path else None
     if p is None or not p.is_file():
-        raise DataError(path or "lidarseg.json", "no lidarseg labels for this keyframe" if p is None else "lidarseg file not found", token)
+        raise DataError(
+            path or "lidarseg.json",
+            "no lidarseg labels for this keyframe" if p is None else "lidarseg file not found",
+            token,
+        )
     raw = np.fromfile(p, dtype=np.uint8)
     if len(raw) != num_points:
         raise DataError(p, f"{len(raw)} labels for {num_points} lidar points", token)
@@ -87,8 +91,9 @@ def read_lidarseg(path: str, num_points: int, lut: np.ndarray, token: str) -> np
     return cls
 
 
-def aggregate_scene(frames: Sequence[LidarFrame], ann: SceneAnnotations, lut: np.ndarray, cfg: LabelConfig,
-                    skip: Optional[Skip] = None) -> SceneClouds:
+def aggregate_scene(
+    frames: Sequence[LidarFrame], ann: SceneAnnotations, lut: np.ndarray, cfg: LabelConfig, skip: Optional[Skip] = None
+) -> SceneClouds:
     """Read and split every selected lidar file of a scene (see the module docstring). Bad input raises a
     DataError naming the file (and the sample); with ``skip`` given, a bad file is left out and reported
     through ``skip(sample token, reason)``, and a keyframe whose lidar or lidarseg is bad is marked in
@@ -136,10 +141,14 @@ def aggregate_scene(frames: Sequence[LidarFrame], ann: SceneAnnotations, lut: np
     if not static:
         raise DataError(frames[0].path if frames else None, "no readable lidar file in the scene")
     return SceneClouds(
-        np.concatenate(static), np.concatenate(static_frame), origins,
+        np.concatenate(static),
+        np.concatenate(static_frame),
+        origins,
         np.concatenate(labelled) if labelled else np.zeros((0, 3)),
         np.concatenate(labelled_cls) if labelled_cls else np.zeros(0, np.uint8),
-        {k: np.concatenate(v) for k, v in sorted(objects.items())}, keyframe_ok)
+        {k: np.concatenate(v) for k, v in sorted(objects.items())},
+        keyframe_ok,
+    )
 
 
 def cell_keys(points: np.ndarray, cell: float) -> Tuple[np.ndarray, np.ndarray]:
@@ -167,7 +176,9 @@ def repeated_cells(points: np.ndarray, frame: np.ndarray, cell: float, min_frame
     return (seen[pos] == keys) if len(seen) else np.zeros(len(points), bool)
 
 
-def thin(points: np.ndarray, cell: float, extra: Optional[np.ndarray] = None) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+def thin(
+    points: np.ndarray, cell: float, extra: Optional[np.ndarray] = None
+) -> Tuple[np.ndarray, Optional[np.ndarray]]:
     """One point per cell of size ``cell``: the mean of the cell's points (and ``extra`` of the cell's
     first point), cells in key order."""
     if not len(points):
@@ -175,5 +186,7 @@ def thin(points: np.ndarray, cell: float, extra: Optional[np.ndarray] = None) ->
     keys, _ = cell_keys(points, cell)
     uniq, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
     counts = np.bincount(inverse, minlength=len(uniq)).astype(np.float64)
-    means = np.stack([np.bincount(inverse, points[:, a], minlength=len(uniq)) for a in range(3)], axis=1) / counts[:, None]
+    means = (
+        np.stack([np.bincount(inverse, points[:, a], minlength=len(uniq)) for a in range(3)], axis=1) / counts[:, None]
+    )
     return means, None if extra is None else extra[first]

@@ -69,11 +69,14 @@ def quaternions_to_matrices(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, np.float64).reshape(-1, 4)
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
     w, x, y, z = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], axis=1)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=1,
+    )
 
 
 def slerp(q0: np.ndarray, q1: np.ndarray, amount: float) -> np.ndarray:
@@ -143,7 +146,9 @@ def grown_extent(wlh: np.ndarray, scale: float = 1.0, drop: float = 0.0) -> Tupl
     from the lowered bottom)."""
     w, l, h = np.asarray(wlh, np.float64)
     bottom = -h / 2 - drop
-    return np.array([-scale * l / 2, -scale * w / 2, bottom]), np.array([scale * l / 2, scale * w / 2, bottom + scale * h])
+    return np.array([-scale * l / 2, -scale * w / 2, bottom]), np.array(
+        [scale * l / 2, scale * w / 2, bottom + scale * h]
+    )
 
 
 def points_in_boxes(points: np.ndarray, boxes: Boxes, scale: float = 1.0, drop: float = 0.0) -> np.ndarray:

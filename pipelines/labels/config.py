@@ -22,7 +22,9 @@ class LabelConfig:
     min_range: float = 1.0  # metres from the sensor: closer returns are dropped (the devkit's remove_close)
     ego_margin: float = 0.1  # the ego body box (pipelines.lidar) grown by this; its returns are dropped
     noise_cell: float = 0.2  # static points: a cell of this size ...
-    noise_min_frames: int = 2  # ... must hold returns of at least this many lidar files (spurious returns do not repeat)
+    noise_min_frames: int = (
+        2  # ... must hold returns of at least this many lidar files (spurious returns do not repeat)
+    )
     cell: float = 0.2  # the static cloud is thinned to one point per cell of this size before meshing
     object_cell: float = 0.05  # and each object's cloud (in its box frame)
     mesh: bool = True  # densify by surface reconstruction (False: the aggregated points voxelized as they are)

@@ -25,7 +25,9 @@ import numpy as np
 FLAT_CLASSES = (11, 12, 13, 14)  # driveable_surface, other_flat, sidewalk, terrain
 
 
-def ground_heights(points: np.ndarray, classes: np.ndarray, lo_xy: np.ndarray, hi_xy: np.ndarray, cell: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+def ground_heights(
+    points: np.ndarray, classes: np.ndarray, lo_xy: np.ndarray, hi_xy: np.ndarray, cell: float
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The observed ground on the BEV grid over [lo_xy, hi_xy] (shape (I, J) of ``cell`` metres):
     (median height (I, J), lowest height (I, J), most frequent flat class (I, J) uint8), NaN / 0 where no
     flat point fell."""
@@ -51,7 +53,9 @@ def ground_heights(points: np.ndarray, classes: np.ndarray, lo_xy: np.ndarray, h
     return median.reshape(shape), lowest.reshape(shape), cls.reshape(shape)
 
 
-def ground_fill(median: np.ndarray, cls: np.ndarray, lo_xy: np.ndarray, cell: float, radius: float) -> Tuple[np.ndarray, np.ndarray]:
+def ground_fill(
+    median: np.ndarray, cls: np.ndarray, lo_xy: np.ndarray, cell: float, radius: float
+) -> Tuple[np.ndarray, np.ndarray]:
     """(G, 3) points and (G,) uint8 classes filling the unobserved cells (NaN in ``median``) of a
     `ground_heights` grid within ``radius`` of an observed one; see the module docstring."""
     from scipy.ndimage import distance_transform_edt

@@ -73,7 +73,9 @@ def occupied(points_lidar: np.ndarray, grid: GridSpec) -> np.ndarray:
     return np.unique(np.ravel_multi_index(idx.T, grid.shape)) if len(idx) else np.zeros(0, np.int64)
 
 
-def place_objects(objects: Dict[int, np.ndarray], boxes: Boxes, scale: float, drop: float) -> List[Tuple[int, np.ndarray]]:
+def place_objects(
+    objects: Dict[int, np.ndarray], boxes: Boxes, scale: float, drop: float
+) -> List[Tuple[int, np.ndarray]]:
     """[(box index, (M, 3) global points)] for the boxes whose instance has points, cropped to the grown box."""
     out = []
     for k, inst in enumerate(boxes.instance):
@@ -86,9 +88,18 @@ def place_objects(objects: Dict[int, np.ndarray], boxes: Boxes, scale: float, dr
     return out
 
 
-def keyframe_labels(static_surface: SortedCloud, object_surfaces: Dict[int, np.ndarray], object_points: Dict[int, np.ndarray],
-                    boxes: Boxes, instance_class: np.ndarray, lidar_to_global: np.ndarray, semantics: StaticSemantics,
-                    grid: GridSpec, scale: float, drop: float) -> np.ndarray:
+def keyframe_labels(
+    static_surface: SortedCloud,
+    object_surfaces: Dict[int, np.ndarray],
+    object_points: Dict[int, np.ndarray],
+    boxes: Boxes,
+    instance_class: np.ndarray,
+    lidar_to_global: np.ndarray,
+    semantics: StaticSemantics,
+    grid: GridSpec,
+    scale: float,
+    drop: float,
+) -> np.ndarray:
     """(X, Y, Z) uint8 labels of one keyframe: 0 free, 1..16 classes, 255 noise (see the module docstring).
 
     ``static_surface``: the scene's static surface points (global); ``object_surfaces`` / ``object_points``:

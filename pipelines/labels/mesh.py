@@ -34,7 +34,9 @@ def oriented_normals(points: np.ndarray, viewpoints: np.ndarray, neighbors: int)
     return normals
 
 
-def poisson_mesh(points: np.ndarray, normals: np.ndarray, depth: int, min_density: float) -> Tuple[np.ndarray, np.ndarray]:
+def poisson_mesh(
+    points: np.ndarray, normals: np.ndarray, depth: int, min_density: float
+) -> Tuple[np.ndarray, np.ndarray]:
     """Screened Poisson surface of oriented points -> (vertices (V, 3), triangles (T, 3) int64), with
     the vertices in the lowest ``min_density`` quantile of density (and their triangles) removed."""
     o3d = import_open3d()

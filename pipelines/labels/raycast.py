@@ -129,25 +129,43 @@ def segment_cells(origin: np.ndarray, ends: np.ndarray, grid: GridSpec, compiled
 
         return observed_voxels(origin, ends, grid)
     seen = np.zeros(grid.num_voxels, np.bool_)
-    _segments(np.asarray(origin, np.float64), np.ascontiguousarray(ends, np.float64), grid.lower, grid.upper, grid.size,
-              np.asarray(grid.shape, np.int64), seen)
+    _segments(
+        np.asarray(origin, np.float64),
+        np.ascontiguousarray(ends, np.float64),
+        grid.lower,
+        grid.upper,
+        grid.size,
+        np.asarray(grid.shape, np.int64),
+        seen,
+    )
     return seen.reshape(grid.shape)
 
 
-def first_hit_cells(origin: np.ndarray, directions: np.ndarray, occupied: np.ndarray, grid: GridSpec,
-                    compiled: bool = None) -> np.ndarray:
+def first_hit_cells(
+    origin: np.ndarray, directions: np.ndarray, occupied: np.ndarray, grid: GridSpec, compiled: bool = None
+) -> np.ndarray:
     """(X, Y, Z) bool: the cells rays from ``origin`` (3,) along unit ``directions`` (R, 3) (grid frame)
     cross up to and including their first cell of ``occupied`` (X, Y, Z) bool, from where they enter
     the grid to where they leave it."""
     if not (AVAILABLE if compiled is None else compiled):
         return first_hit_cells_numpy(origin, directions, occupied, grid)
     seen = np.zeros(grid.num_voxels, np.bool_)
-    _first_hits(np.asarray(origin, np.float64), np.ascontiguousarray(directions, np.float64), grid.lower, grid.upper,
-                grid.size, np.asarray(grid.shape, np.int64), np.ascontiguousarray(occupied, np.bool_).reshape(-1), seen)
+    _first_hits(
+        np.asarray(origin, np.float64),
+        np.ascontiguousarray(directions, np.float64),
+        grid.lower,
+        grid.upper,
+        grid.size,
+        np.asarray(grid.shape, np.int64),
+        np.ascontiguousarray(occupied, np.bool_).reshape(-1),
+        seen,
+    )
     return seen.reshape(grid.shape)
 
 
-def first_hit_cells_numpy(origin: np.ndarray, directions: np.ndarray, occupied: np.ndarray, grid: GridSpec) -> np.ndarray:
+def first_hit_cells_numpy(
+    origin: np.ndarray, directions: np.ndarray, occupied: np.ndarray, grid: GridSpec
+) -> np.ndarray:
     """`first_hit_cells` in numpy: every live ray advances one cell per step."""
     shape = np.asarray(grid.shape)
     lo, size = grid.lower, grid.size

@@ -76,10 +76,15 @@ def finished(out: Path, task: SceneTask, cfg: LabelConfig) -> Optional[dict]:
 
 
 def _write_record(out: Path, task: SceneTask, cfg: LabelConfig, result: SceneResult) -> dict:
-    rec = {"format": FORMAT, "scene": task.name, "split": task.split, "config": cfg.to_dict(),
-           "keyframes": len(task.keyframes),
-           "files": {Path(p).name: _sha256(Path(p)) for p in sorted(result.written)},
-           "skipped": [{"token": t, "reason": r} for t, r in result.skipped]}
+    rec = {
+        "format": FORMAT,
+        "scene": task.name,
+        "split": task.split,
+        "config": cfg.to_dict(),
+        "keyframes": len(task.keyframes),
+        "files": {Path(p).name: _sha256(Path(p)) for p in sorted(result.written)},
+        "skipped": [{"token": t, "reason": r} for t, r in result.skipped],
+    }
     write_text_atomic(record_path(out, task.name), json.dumps(rec, indent=1, sort_keys=True) + "\n")
     return rec
 
@@ -91,8 +96,13 @@ def _versions() -> Dict[str, str]:
 
     from ..open3d_import import import_open3d
 
-    out = {"python": platform.python_version(), "numpy": numpy.__version__, "scipy": scipy.__version__,
-           "trimesh": trimesh.__version__, "open3d": import_open3d().__version__}
+    out = {
+        "python": platform.python_version(),
+        "numpy": numpy.__version__,
+        "scipy": scipy.__version__,
+        "trimesh": trimesh.__version__,
+        "open3d": import_open3d().__version__,
+    }
     try:
         from importlib.metadata import version
 
@@ -109,12 +119,24 @@ def write_manifest(out: Path, tasks: Sequence[SceneTask], cfg: LabelConfig, sour
         rec = finished(out, task, cfg)
         if rec is None:
             return None
-        scenes[task.name] = {"split": rec["split"], "keyframes": rec["keyframes"],
-                             "labels": sum(1 for n in rec["files"] if n.endswith(".npy")), "skipped": rec["skipped"]}
-    manifest = {"format": FORMAT, "config": cfg.to_dict(), "source": source, "versions": _versions(),
-                "counts": {"scenes": len(scenes), "labels": sum(s["labels"] for s in scenes.values()),
-                           "skipped": sum(len(s["skipped"]) for s in scenes.values())},
-                "scenes": scenes}
+        scenes[task.name] = {
+            "split": rec["split"],
+            "keyframes": rec["keyframes"],
+            "labels": sum(1 for n in rec["files"] if n.endswith(".npy")),
+            "skipped": rec["skipped"],
+        }
+    manifest = {
+        "format": FORMAT,
+        "config": cfg.to_dict(),
+        "source": source,
+        "versions": _versions(),
+        "counts": {
+            "scenes": len(scenes),
+            "labels": sum(s["labels"] for s in scenes.values()),
+            "skipped": sum(len(s["skipped"]) for s in scenes.values()),
+        },
+        "scenes": scenes,
+    }
     write_text_atomic(Path(out) / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     return manifest
 
@@ -131,13 +153,24 @@ def _init_worker(ticks) -> None:
 def _run_one(args) -> Tuple[str, SceneResult, Optional[dict]]:
     task, cfg, out, on_error = args
     ticks = _TICKS
-    result = label_scene(task, cfg, threads=1, on_error=on_error, progress=(lambda: ticks.put(1)) if ticks is not None else None)
+    result = label_scene(
+        task, cfg, threads=1, on_error=on_error, progress=(lambda: ticks.put(1)) if ticks is not None else None
+    )
     return task.name, result, _write_record(Path(out), task, cfg, result)
 
 
-def run_labels(tasks: Sequence[SceneTask], cfg: LabelConfig, out: Path, source: dict, workers: int = 1,
-               num_shards: int = 1, shard_index: int = 0, on_error: str = "stop", show_progress: bool = True,
-               threads: int = 0) -> LabelsRun:
+def run_labels(
+    tasks: Sequence[SceneTask],
+    cfg: LabelConfig,
+    out: Path,
+    source: dict,
+    workers: int = 1,
+    num_shards: int = 1,
+    shard_index: int = 0,
+    on_error: str = "stop",
+    show_progress: bool = True,
+    threads: int = 0,
+) -> LabelsRun:
     """Label this job's scenes of ``tasks`` (see the module docstring). ``threads``: for one worker, the
     threads of its KD-trees (0: the machine's cores). A DataError in a scene stops the run (unless
     ``on_error="skip"``); the scenes finished before it keep their records."""
@@ -166,8 +199,13 @@ def run_labels(tasks: Sequence[SceneTask], cfg: LabelConfig, out: Path, source: 
     try:
         if workers <= 1 or len(todo) <= 1:
             for task in todo:
-                result = label_scene(task, cfg, threads=threads or (os.cpu_count() or 1), on_error=on_error,
-                                     progress=lambda: bar.update(1))
+                result = label_scene(
+                    task,
+                    cfg,
+                    threads=threads or (os.cpu_count() or 1),
+                    on_error=on_error,
+                    progress=lambda: bar.update(1),
+                )
                 _write_record(out, task, cfg, result)
                 collect(task.name, result)
         else:

@@ -31,7 +31,6 @@ from .mesh import oriented_normals, poisson_mesh, surface_points
 from .scene_reader import KeyframeOutput, SceneTask
 from .visibility import cameras_visible, lidar_visible, write_visibility
 
-
 VISIBILITY_SWEEPS = 9  # sweeps before a keyframe whose rays its lidar mask traces (a 10-sweep input)
 SEMANTIC_CELL = 0.15  # an object's labelled points, thinned: its class is one, only their places matter
 
@@ -105,7 +104,9 @@ def object_points(points: np.ndarray, cfg: LabelConfig) -> np.ndarray:
     return thin(points, cfg.object_cell)[0]
 
 
-def keyframe_visibility(task: SceneTask, out: KeyframeOutput, occupied: np.ndarray, cfg: LabelConfig) -> Tuple[np.ndarray, np.ndarray]:
+def keyframe_visibility(
+    task: SceneTask, out: KeyframeOutput, occupied: np.ndarray, cfg: LabelConfig
+) -> Tuple[np.ndarray, np.ndarray]:
     """(mask_lidar, mask_camera) of one keyframe (pipelines/labels/visibility.py): the rays of the keyframe
     and of the sweeps since the previous keyframe (at most 9), and the keyframe's cameras."""
     frame = task.frames[out.frame]
@@ -115,7 +116,7 @@ def keyframe_visibility(task: SceneTask, out: KeyframeOutput, occupied: np.ndarr
     while first > 0 and not task.frames[first - 1].is_key_frame and out.frame - first < VISIBILITY_SWEEPS:
         first -= 1
     rays = []
-    for f in task.frames[first: out.frame + 1]:
+    for f in task.frames[first : out.frame + 1]:
         try:
             xyz = read_pcd_bin(f.path, f.sample_token)[:, :3].astype(np.float64)
         except DataError:
@@ -127,8 +128,13 @@ def keyframe_visibility(task: SceneTask, out: KeyframeOutput, occupied: np.ndarr
     return lidar_visible(rays, cfg.grid), cameras_visible(cams, l2g, occupied, cfg.grid)
 
 
-def label_scene(task: SceneTask, cfg: LabelConfig, threads: int = 1, on_error: str = "stop",
-                progress: Optional[Callable[[], None]] = None) -> SceneResult:
+def label_scene(
+    task: SceneTask,
+    cfg: LabelConfig,
+    threads: int = 1,
+    on_error: str = "stop",
+    progress: Optional[Callable[[], None]] = None,
+) -> SceneResult:
     """Write the labels of every keyframe of ``task`` (atomic per file); see the module docstring."""
     result = SceneResult(task.name)
     stage = _Stages(result.seconds)
@@ -139,7 +145,9 @@ def label_scene(task: SceneTask, cfg: LabelConfig, threads: int = 1, on_error: s
         frame = task.frames[out.frame]
         if ann.count(frame.sample_index) == 0:
             if skip is None:
-                raise DataError(frame.path, "keyframe has no annotated boxes (its objects cannot be placed)", out.sample_token)
+                raise DataError(
+                    frame.path, "keyframe has no annotated boxes (its objects cannot be placed)", out.sample_token
+                )
             skip(out.sample_token, f"{frame.path}: keyframe has no annotated boxes (its objects cannot be placed)")
             boxless.add(out.frame)
     with stage("read + split by boxes"):
@@ -151,10 +159,14 @@ def label_scene(task: SceneTask, cfg: LabelConfig, threads: int = 1, on_error: s
         obj_points = {inst: thin(pts, SEMANTIC_CELL)[0] for inst, pts in obj_surfaces.items()}
     labelled, labelled_class = clouds.labelled, clouds.labelled_class
     with stage("ground"):
-        sensors = np.array([(task.frames[k.frame].ego_to_global @ task.frames[k.frame].sensor_to_ego)[:3, 3] for k in task.keyframes])
+        sensors = np.array(
+            [(task.frames[k.frame].ego_to_global @ task.frames[k.frame].sensor_to_ego)[:3, 3] for k in task.keyframes]
+        )
         reach = grid_reach(cfg.grid)
         lo_xy = sensors[:, :2].min(0) - reach
-        median, lowest, ground_class = ground_heights(labelled, labelled_class, lo_xy, sensors[:, :2].max(0) + reach, cfg.ground_cell)
+        median, lowest, ground_class = ground_heights(
+            labelled, labelled_class, lo_xy, sensors[:, :2].max(0) + reach, cfg.ground_cell
+        )
         if cfg.mesh and cfg.below_ground is not None:
             surface = surface[~below_ground(surface, lowest, lo_xy, cfg.ground_cell, cfg.below_ground)]
         if cfg.ground_fill:
@@ -164,8 +176,12 @@ def label_scene(task: SceneTask, cfg: LabelConfig, threads: int = 1, on_error: s
     with stage("semantics index"):
         static = SortedCloud(surface)
         semantics = StaticSemantics(labelled, labelled_class, threads)
-    result.counts = {"static_points": int(len(clouds.static)), "meshed_points": int(meshed),
-                     "surface_points": int(len(surface)), "objects": len(clouds.objects)}
+    result.counts = {
+        "static_points": int(len(clouds.static)),
+        "meshed_points": int(meshed),
+        "surface_points": int(len(surface)),
+        "objects": len(clouds.objects),
+    }
     for out in task.keyframes:
         frame = task.frames[out.frame]
         if out.frame in boxless or not clouds.keyframe_ok.get(out.frame, False):
@@ -174,9 +190,18 @@ def label_scene(task: SceneTask, cfg: LabelConfig, threads: int = 1, on_error: s
             continue  # reported above or while aggregating
         boxes = boxes_at(ann, frame.sample_index, frame.timestamp, True)
         with stage("keyframe labels"):
-            labels = keyframe_labels(static, obj_surfaces, obj_points, boxes, ann.instance_class,
-                                     frame.ego_to_global @ frame.sensor_to_ego, semantics, cfg.grid,
-                                     cfg.box_scale, cfg.box_drop)
+            labels = keyframe_labels(
+                static,
+                obj_surfaces,
+                obj_points,
+                boxes,
+                ann.instance_class,
+                frame.ego_to_global @ frame.sensor_to_ego,
+                semantics,
+                cfg.grid,
+                cfg.box_scale,
+                cfg.box_drop,
+            )
         with stage("writing"):
             save_occupancy(out.label_path, labels)
         result.written.append(out.label_path)

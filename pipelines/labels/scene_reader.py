@@ -74,8 +74,11 @@ def read_lidarseg_table(dataroot: Path, version: str) -> Dict[str, str]:
     table when it is missing (nuScenes-lidarseg is a separate download) or malformed."""
     path = Path(dataroot) / version / "lidarseg.json"
     if not path.is_file():
-        raise DataError(path, "no nuScenes-lidarseg table: the labels need per-point semantics of the keyframes "
-                              "(unpack nuScenes-lidarseg into the dataroot)")
+        raise DataError(
+            path,
+            "no nuScenes-lidarseg table: the labels need per-point semantics of the keyframes "
+            "(unpack nuScenes-lidarseg into the dataroot)",
+        )
     try:
         rows = json.loads(path.read_text())
         return {r["sample_data_token"]: str(Path(dataroot) / r["filename"]) for r in rows}
@@ -104,14 +107,23 @@ def open_tables(dataroot: Path, version: str, without_lidarseg: bool = False):
         try:
             nusc = NuScenes(version=str(Path(view).resolve()), dataroot=str(dataroot), verbose=False)
         except (AssertionError, FileNotFoundError, KeyError, json.JSONDecodeError) as exc:
-            raise DataError(table_root, f"nuscenes-devkit could not load the tables ({type(exc).__name__}: {exc})") from None
+            raise DataError(
+                table_root, f"nuscenes-devkit could not load the tables ({type(exc).__name__}: {exc})"
+            ) from None
     nusc.version = version  # the tables are in memory; paths in messages name the real folder
     return nusc
 
 
-def build_scene_tasks(nusc, splits: Dict[str, List[str]], wanted_splits: Optional[Sequence[str]],
-                      wanted_scenes: Optional[Sequence[str]], occ_root: Path, lidarseg: Dict[str, str],
-                      index_to_name: Dict[int, str], with_cameras: bool) -> List[SceneTask]:
+def build_scene_tasks(
+    nusc,
+    splits: Dict[str, List[str]],
+    wanted_splits: Optional[Sequence[str]],
+    wanted_scenes: Optional[Sequence[str]],
+    occ_root: Path,
+    lidarseg: Dict[str, str],
+    index_to_name: Dict[int, str],
+    with_cameras: bool,
+) -> List[SceneTask]:
     """Work items for the scenes of the wanted splits (all by default), in split order, optionally only
     the scenes named in ``wanted_scenes``; unknown split or scene names are DataErrors."""
     table = Path(nusc.dataroot) / nusc.version / "splits.json"
@@ -135,8 +147,9 @@ def build_scene_tasks(nusc, splits: Dict[str, List[str]], wanted_splits: Optiona
     return [_scene_task(nusc, by_name[name], split, occ_root, lidarseg, lut, with_cameras) for name, split in chosen]
 
 
-def _scene_task(nusc, scene: dict, split: str, occ_root: Path, lidarseg: Dict[str, str], lut: np.ndarray,
-                with_cameras: bool) -> SceneTask:
+def _scene_task(
+    nusc, scene: dict, split: str, occ_root: Path, lidarseg: Dict[str, str], lut: np.ndarray, with_cameras: bool
+) -> SceneTask:
     samples = []
     token = scene["first_sample_token"]
     while token:
@@ -152,20 +165,37 @@ def _scene_task(nusc, scene: dict, split: str, occ_root: Path, lidarseg: Dict[st
         cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
         ep = nusc.get("ego_pose", sd["ego_pose_token"])
         key = bool(sd["is_key_frame"])
-        frames.append(LidarFrame(str(Path(nusc.dataroot) / sd["filename"]), sd["token"], int(sd["timestamp"]),
-                                 sample_index[sd["sample_token"]], sd["sample_token"], key, pose_matrix(cs), pose_matrix(ep),
-                                 lidarseg.get(sd["token"], "") if key else ""))
+        frames.append(
+            LidarFrame(
+                str(Path(nusc.dataroot) / sd["filename"]),
+                sd["token"],
+                int(sd["timestamp"]),
+                sample_index[sd["sample_token"]],
+                sd["sample_token"],
+                key,
+                pose_matrix(cs),
+                pose_matrix(ep),
+                lidarseg.get(sd["token"], "") if key else "",
+            )
+        )
         if key:
             sample = samples[sample_index[sd["sample_token"]]]
             out = label_path(occ_root, sd["filename"])
-            keyframes.append(KeyframeOutput(sample["token"], len(frames) - 1, str(out),
-                                            str(out.with_name(out.name[: -len(".npy")] + VISIBILITY_SUFFIX)),
-                                            camera_refs(nusc, sample) if with_cameras else ()))
+            keyframes.append(
+                KeyframeOutput(
+                    sample["token"],
+                    len(frames) - 1,
+                    str(out),
+                    str(out.with_name(out.name[: -len(".npy")] + VISIBILITY_SUFFIX)),
+                    camera_refs(nusc, sample) if with_cameras else (),
+                )
+            )
         if not sd["next"] or sd["timestamp"] >= last_time:
             break
         sd = nusc.get("sample_data", sd["next"])
-    return SceneTask(scene["name"], scene["token"], split, tuple(frames), tuple(keyframes),
-                     _annotations(nusc, samples), lut)
+    return SceneTask(
+        scene["name"], scene["token"], split, tuple(frames), tuple(keyframes), _annotations(nusc, samples), lut
+    )
 
 
 def _annotations(nusc, samples: List[dict]) -> SceneAnnotations:
@@ -181,6 +211,11 @@ def _annotations(nusc, samples: List[dict]) -> SceneAnnotations:
             rows.append((k, instances[ann["instance_token"]], ann["translation"], ann["size"], ann["rotation"]))
     return SceneAnnotations(
         np.array([s["timestamp"] for s in samples], np.int64),
-        np.array([r[0] for r in rows], np.int64), np.array([r[1] for r in rows], np.int64),
-        np.array([r[2] for r in rows], np.float64).reshape(-1, 3), np.array([r[3] for r in rows], np.float64).reshape(-1, 3),
-        np.array([r[4] for r in rows], np.float64).reshape(-1, 4), np.array(classes, np.uint8), tuple(instances))
+        np.array([r[0] for r in rows], np.int64),
+        np.array([r[1] for r in rows], np.int64),
+        np.array([r[2] for r in rows], np.float64).reshape(-1, 3),
+        np.array([r[3] for r in rows], np.float64).reshape(-1, 3),
+        np.array([r[4] for r in rows], np.float64).reshape(-1, 4),
+        np.array(classes, np.uint8),
+        tuple(instances),
+    )

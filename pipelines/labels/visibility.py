@@ -39,8 +39,12 @@ def lidar_visible(rays: Sequence[Tuple[np.ndarray, np.ndarray]], grid: GridSpec)
     return seen
 
 
-def cameras_visible(cameras: Sequence[Tuple[np.ndarray, np.ndarray, int, int]], lidar_to_global: np.ndarray,
-                    occupied: np.ndarray, grid: GridSpec) -> np.ndarray:
+def cameras_visible(
+    cameras: Sequence[Tuple[np.ndarray, np.ndarray, int, int]],
+    lidar_to_global: np.ndarray,
+    occupied: np.ndarray,
+    grid: GridSpec,
+) -> np.ndarray:
     """The camera mask (see the module docstring) over ``cameras``: (camera -> global (4, 4), intrinsic
     (3, 3) for an image of width x height, width, height) each; ``occupied`` (X, Y, Z) bool."""
     g2l = invert_transform(lidar_to_global)
@@ -63,8 +67,11 @@ def cameras_visible(cameras: Sequence[Tuple[np.ndarray, np.ndarray, int, int]], 
 
 def write_visibility(path: Path, mask_lidar: np.ndarray, mask_camera: np.ndarray) -> Path:
     with atomic_path(path) as tmp:
-        tmp.write_bytes(deterministic_npz({"mask_lidar": np.asarray(mask_lidar, np.uint8),
-                                           "mask_camera": np.asarray(mask_camera, np.uint8)}))
+        tmp.write_bytes(
+            deterministic_npz(
+                {"mask_lidar": np.asarray(mask_lidar, np.uint8), "mask_camera": np.asarray(mask_camera, np.uint8)}
+            )
+        )
     return Path(path)
 
 

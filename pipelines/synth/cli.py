@@ -29,34 +29,84 @@ def add_parser(sub) -> None:
         "calib.txt, poses.txt, times.txt, voxels/) with hidden ground truth beside them.",
         formatter_class=formatter(),
     )
-    p.add_argument("--out", type=Path, required=True,
-                   help="output directory (nuscenes/, occupancy/, ground_truth/; or semantickitti/, semantickitti_truth/)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="output directory (nuscenes/, occupancy/, ground_truth/; or semantickitti/, semantickitti_truth/)",
+    )
     p.add_argument("--layout", choices=LAYOUTS, default="nuscenes", help="which dataset layout to write")
-    p.add_argument("--scenes", type=int, default=d.scenes, help="number of scenes (semantickitti: sequences 00, 01, ...)")
-    p.add_argument("--frames", type=int, default=d.frames,
-                   help="keyframes per scene (2 Hz; semantickitti: labelled frames, 5 velodyne scans apart)")
-    p.add_argument("--sweeps", type=int, default=argparse.SUPPRESS,
-                   help=f"nuscenes only: lidar sweeps between two keyframes and before the first (20 Hz lidar, 2 Hz "
-                   f"keyframes: 9 as in nuScenes) (default: {d.sweeps})")
+    p.add_argument(
+        "--scenes", type=int, default=d.scenes, help="number of scenes (semantickitti: sequences 00, 01, ...)"
+    )
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=d.frames,
+        help="keyframes per scene (2 Hz; semantickitti: labelled frames, 5 velodyne scans apart)",
+    )
+    p.add_argument(
+        "--sweeps",
+        type=int,
+        default=argparse.SUPPRESS,
+        help=f"nuscenes only: lidar sweeps between two keyframes and before the first (20 Hz lidar, 2 Hz "
+        f"keyframes: 9 as in nuScenes) (default: {d.sweeps})",
+    )
     p.add_argument("--seed", type=int, default=d.seed, help="random seed; the same seed gives identical bytes")
-    p.add_argument("--image-size", type=image_size, default=argparse.SUPPRESS, metavar="WxH",
-                   help=f"camera image size (default: {d.image_width}x{d.image_height}; semantickitti "
-                   f"{k.image_width}x{k.image_height})")
-    p.add_argument("--version", default=argparse.SUPPRESS, help=f"nuscenes only: version folder name (default: {d.version})")
-    p.add_argument("--val-scenes", type=int, default=d.val_scenes, help="the last N scenes (before any test scenes) form the val split")
-    p.add_argument("--test-scenes", type=int, default=0,
-                   help="semantickitti only: the last N scenes form the test split (no .label/.invalid/.occluded)")
-    p.add_argument("--azimuth-step", type=float, default=argparse.SUPPRESS,
-                   help=f"semantickitti only: degrees between the HDL-64E's columns (default: {k.azimuth_step_deg})")
+    p.add_argument(
+        "--image-size",
+        type=image_size,
+        default=argparse.SUPPRESS,
+        metavar="WxH",
+        help=f"camera image size (default: {d.image_width}x{d.image_height}; semantickitti "
+        f"{k.image_width}x{k.image_height})",
+    )
+    p.add_argument(
+        "--version", default=argparse.SUPPRESS, help=f"nuscenes only: version folder name (default: {d.version})"
+    )
+    p.add_argument(
+        "--val-scenes",
+        type=int,
+        default=d.val_scenes,
+        help="the last N scenes (before any test scenes) form the val split",
+    )
+    p.add_argument(
+        "--test-scenes",
+        type=int,
+        default=0,
+        help="semantickitti only: the last N scenes form the test split (no .label/.invalid/.occluded)",
+    )
+    p.add_argument(
+        "--azimuth-step",
+        type=float,
+        default=argparse.SUPPRESS,
+        help=f"semantickitti only: degrees between the HDL-64E's columns (default: {k.azimuth_step_deg})",
+    )
     p.add_argument("--fill", choices=FILL_MODES, default=d.fill, help="which solid interiors the labels fill")
-    p.add_argument("--lighting", choices=("cycle",) + LIGHTINGS, default=d.lighting, help="lighting of every scene (cycle: day, dusk, day, night)")
-    p.add_argument("--noise-rate", type=float, default=d.noise_rate, help="fraction of lidar rays turned into spurious returns (<0: by weather)")
+    p.add_argument(
+        "--lighting",
+        choices=("cycle",) + LIGHTINGS,
+        default=d.lighting,
+        help="lighting of every scene (cycle: day, dusk, day, night)",
+    )
+    p.add_argument(
+        "--noise-rate",
+        type=float,
+        default=d.noise_rate,
+        help="fraction of lidar rays turned into spurious returns (<0: by weather)",
+    )
     p.add_argument("--no-ego-returns", action="store_true", help="no lidar returns from the ego's own body")
-    p.add_argument("--occ3d", action="store_true", default=argparse.SUPPRESS,
-                   help="nuscenes only: also write Occ3D-nuScenes labels (occ3d/gts/<scene>/<token>/labels.npz with "
-                        "lidar and camera visibility masks by ray casting, and occ3d/annotations.json)")
+    p.add_argument(
+        "--occ3d",
+        action="store_true",
+        default=argparse.SUPPRESS,
+        help="nuscenes only: also write Occ3D-nuScenes labels (occ3d/gts/<scene>/<token>/labels.npz with "
+        "lidar and camera visibility masks by ray casting, and occ3d/annotations.json)",
+    )
     p.add_argument("--workers", type=int, default=d.workers, help="processes (scenes run in parallel)")
-    p.add_argument("--overwrite", action="store_true", help="write into a non-empty directory that holds something else")
+    p.add_argument(
+        "--overwrite", action="store_true", help="write into a non-empty directory that holds something else"
+    )
     add_output_options(p)
     p.set_defaults(run=run)
 
@@ -80,10 +130,20 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     h, w = getattr(args, "image_size", (d.image_height, d.image_width))
     try:
         cfg = SynthConfig(
-            scenes=args.scenes, frames=args.frames, seed=args.seed, image_width=w, image_height=h,
-            sweeps=getattr(args, "sweeps", d.sweeps), version=getattr(args, "version", d.version), val_scenes=args.val_scenes,
-            fill=args.fill, lighting=args.lighting, noise_rate=args.noise_rate, ego_returns=not args.no_ego_returns,
-            workers=args.workers, occ3d=getattr(args, "occ3d", False),
+            scenes=args.scenes,
+            frames=args.frames,
+            seed=args.seed,
+            image_width=w,
+            image_height=h,
+            sweeps=getattr(args, "sweeps", d.sweeps),
+            version=getattr(args, "version", d.version),
+            val_scenes=args.val_scenes,
+            fill=args.fill,
+            lighting=args.lighting,
+            noise_rate=args.noise_rate,
+            ego_returns=not args.no_ego_returns,
+            workers=args.workers,
+            occ3d=getattr(args, "occ3d", False),
         )
     except ValueError as exc:
         parser.error(str(exc))
@@ -101,10 +161,19 @@ def _run_semantickitti(args: argparse.Namespace, parser: argparse.ArgumentParser
     h, w = getattr(args, "image_size", (k.image_height, k.image_width))
     try:
         cfg = KittiSynthConfig(
-            scenes=args.scenes, frames=args.frames, seed=args.seed, image_width=w, image_height=h,
-            val_scenes=args.val_scenes, test_scenes=args.test_scenes, fill=args.fill, lighting=args.lighting,
-            noise_rate=args.noise_rate, ego_returns=not args.no_ego_returns,
-            azimuth_step_deg=getattr(args, "azimuth_step", k.azimuth_step_deg), workers=args.workers,
+            scenes=args.scenes,
+            frames=args.frames,
+            seed=args.seed,
+            image_width=w,
+            image_height=h,
+            val_scenes=args.val_scenes,
+            test_scenes=args.test_scenes,
+            fill=args.fill,
+            lighting=args.lighting,
+            noise_rate=args.noise_rate,
+            ego_returns=not args.no_ego_returns,
+            azimuth_step_deg=getattr(args, "azimuth_step", k.azimuth_step_deg),
+            workers=args.workers,
         )
     except ValueError as exc:
         parser.error(str(exc))

@@ -31,14 +31,24 @@ class SynthConfig:
         checks = [
             (self.scenes >= 1, f"--scenes must be >= 1, got {self.scenes}"),
             (self.frames >= 1, f"--frames must be >= 1, got {self.frames}"),
-            (0 <= self.sweeps <= 9, f"--sweeps must be 0..9 (sweeps between 2 Hz keyframes of a 20 Hz lidar), got {self.sweeps}"),
-            (0 <= self.val_scenes < self.scenes or self.scenes == 1 and self.val_scenes <= 1,
-             f"--val-scenes must be in 0..scenes-1, got {self.val_scenes} of {self.scenes}"),
+            (
+                0 <= self.sweeps <= 9,
+                f"--sweeps must be 0..9 (sweeps between 2 Hz keyframes of a 20 Hz lidar), got {self.sweeps}",
+            ),
+            (
+                0 <= self.val_scenes < self.scenes or self.scenes == 1 and self.val_scenes <= 1,
+                f"--val-scenes must be in 0..scenes-1, got {self.val_scenes} of {self.scenes}",
+            ),
             (self.fill in FILL_MODES, f"--fill must be one of {', '.join(FILL_MODES)}, got {self.fill!r}"),
-            (self.lighting in LIGHTINGS + ("cycle",), f"--lighting must be cycle or one of {', '.join(LIGHTINGS)}, got {self.lighting!r}"),
+            (
+                self.lighting in LIGHTINGS + ("cycle",),
+                f"--lighting must be cycle or one of {', '.join(LIGHTINGS)}, got {self.lighting!r}",
+            ),
             (self.noise_rate < 0 or self.noise_rate <= 0.2, f"--noise-rate must be <= 0.2, got {self.noise_rate}"),
-            (16 <= self.image_width <= 4096 and 16 <= self.image_height <= 4096,
-             f"--image-size must be between 16x16 and 4096x4096, got {self.image_width}x{self.image_height}"),
+            (
+                16 <= self.image_width <= 4096 and 16 <= self.image_height <= 4096,
+                f"--image-size must be between 16x16 and 4096x4096, got {self.image_width}x{self.image_height}",
+            ),
             (self.workers >= 1, f"--workers must be >= 1, got {self.workers}"),
             (1 <= self.jpeg_quality <= 100, f"--jpeg-quality must be 1..100, got {self.jpeg_quality}"),
         ]

@@ -42,15 +42,20 @@ def save_png(path: Path, rgb: np.ndarray, scale: int = 1) -> None:
     cv2.imwrite(str(path), rgb[:, :, ::-1])
 
 
-def sample_pictures(dataroot: Path, occ_root: Path, version: str, sample_index: int, out_dir: Path, grid: GridSpec) -> Sequence[Path]:
+def sample_pictures(
+    dataroot: Path, occ_root: Path, version: str, sample_index: int, out_dir: Path, grid: GridSpec
+) -> Sequence[Path]:
     """Write ``cameras.png`` and ``labels_bev.png`` for the n-th sample (in table order) of a dataset."""
-    import cv2
     import json
+
+    import cv2
 
     samples = json.loads((dataroot / version / "sample.json").read_text())
     data = json.loads((dataroot / version / "sample_data.json").read_text())
     token = samples[sample_index]["token"]
-    files = {d["filename"].split("/")[1]: d["filename"] for d in data if d["sample_token"] == token and d["is_key_frame"]}
+    files = {
+        d["filename"].split("/")[1]: d["filename"] for d in data if d["sample_token"] == token and d["is_key_frame"]
+    }
     images = {ch: cv2.imread(str(dataroot / files[ch]))[:, :, ::-1] for row in CAMERA_GRID for ch in row}
     labels = load_occupancy(occ_root / "samples" / (Path(files["LIDAR_TOP"]).name + ".npy"), grid)
     out_dir = Path(out_dir)
@@ -73,8 +78,14 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="where to write the PNGs (default: DATA/figures)")
     args = ap.parse_args(argv)
     summary = json.loads((args.data / "synth_config.json").read_text())
-    paths = sample_pictures(args.data / summary["dataroot"], args.data / summary["occ_root"], summary["config"]["version"],
-                            args.sample, args.out or args.data / "figures", nuscenes_occ_grid())
+    paths = sample_pictures(
+        args.data / summary["dataroot"],
+        args.data / summary["occ_root"],
+        summary["config"]["version"],
+        args.sample,
+        args.out or args.data / "figures",
+        nuscenes_occ_grid(),
+    )
     for p in paths:
         print(f"wrote {p}")
     return 0

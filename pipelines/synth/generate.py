@@ -44,11 +44,11 @@ from tacocc.io import atomic_path, write_bytes_atomic, write_text_atomic
 from tacocc.occupancy import save_occupancy
 
 from .config import SynthConfig
+from .lidar_effects import GHOST_RATE
 from .meshes import merge
 from .records import BoxRecord, MapRecord, SampleDataRecord, SampleRecord, SceneRecord
-from .scene_pool import LAYOUT_OUTPUTS, StageTimer, prepare_output, run_scenes
 from .rig import CAMERA_CHANNELS, LIDAR_CHANNEL, calibrations, lidar_ray_directions, lidar_to_ego, make_cameras
-from .lidar_effects import GHOST_RATE
+from .scene_pool import LAYOUT_OUTPUTS, StageTimer, prepare_output, run_scenes
 from .world import KEYFRAME_INTERVAL, SWEEP_INTERVAL, World, build_world
 
 BASE_TIMESTAMP = 1_600_000_000_000_000  # microseconds
@@ -119,10 +119,13 @@ def _map_mask(world: World, path: Path) -> None:
     imwrite_atomic(path, img)
 
 
-def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, progress: Optional[Callable[[], None]] = None) -> Tuple[SceneRecord, dict, Dict[str, float]]:
+def generate_scene(
+    cfg: SynthConfig, index: int, out: Path, threads: int = 0, progress: Optional[Callable[[], None]] = None
+) -> Tuple[SceneRecord, dict, Dict[str, float]]:
     """Generate one scene's files; returns its records, its hidden-truth summary and seconds per stage."""
     from .labels import LabelVoxelizer
-    from .lidarseg import point_labels as lidarseg_labels, write_labels as write_lidarseg
+    from .lidarseg import point_labels as lidarseg_labels
+    from .lidarseg import write_labels as write_lidarseg
     from .nuscenes_tables import make_token
     from .occ3d_labels import Occ3DLabeller, sample_token
     from .render import RayCaster, cast_lidar, pixel_rays, render_camera
@@ -164,8 +167,17 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
         rel = f"{folder}/{LIDAR_CHANNEL}/{name}"
         lidar_to_global = world.ego.pose(t) @ l2e
         with stage("lidar ray casting"):
-            sweep = cast_lidar(caster, lidar_to_global, dirs, ring, dynamic(t), world.noise_rate, cfg.ego_returns, rng,
-                               GHOST_RATE[world.weather])
+            sweep = cast_lidar(
+                caster,
+                lidar_to_global,
+                dirs,
+                ring,
+                dynamic(t),
+                world.noise_rate,
+                cfg.ego_returns,
+                rng,
+                GHOST_RATE[world.weather],
+            )
         with stage("writing files"):
             write_bytes_atomic(paths.dataroot / rel, sweep.points.astype("<f4").tobytes())
             npy_atomic(paths.truth / "lidar" / f"{name}.npy", np.stack([sweep.flags, sweep.cls, sweep.effect], axis=1))
@@ -185,8 +197,12 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
                 seen_by_lidar.append((to_global, swept.points[swept.flags == 0, :3]))
         lidar_rec, sweep, lidar_to_global = lidar_file(t_key, key=True)
         with stage("writing files"):
-            write_lidarseg(paths.dataroot, cfg.version, make_token(cfg.seed, "sample_data", scene_name(index), LIDAR_CHANNEL, ts(t_key)),
-                           lidarseg_labels(sweep.flags, sweep.cls, sweep.instance, agent_categories))
+            write_lidarseg(
+                paths.dataroot,
+                cfg.version,
+                make_token(cfg.seed, "sample_data", scene_name(index), LIDAR_CHANNEL, ts(t_key)),
+                lidarseg_labels(sweep.flags, sweep.cls, sweep.instance, agent_categories),
+            )
         if occ3d is not None:
             seen_by_lidar.append((lidar_to_global, sweep.points[sweep.flags == 0, :3]))
         seen_by_cameras = []
@@ -195,14 +211,25 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
         E = world.ego.pose(t_key)
         for cam in cams:
             with stage("camera rendering"):
-                image = render_camera(caster, cam, E @ cam.sensor_to_ego, rays[cam.channel], dyn, world.lighting, world.sun_direction, rng,
-                                      world.sky)
+                image = render_camera(
+                    caster,
+                    cam,
+                    E @ cam.sensor_to_ego,
+                    rays[cam.channel],
+                    dyn,
+                    world.lighting,
+                    world.sun_direction,
+                    rng,
+                    world.sky,
+                )
             if occ3d is not None:
                 seen_by_cameras.append((E @ cam.sensor_to_ego, cam.intrinsic, image.depth))
             stem = f"{log}__{cam.channel}__{ts(t_key)}"
             rel = f"samples/{cam.channel}/{stem}.jpg"
             with stage("writing files"):
-                imwrite_atomic(paths.dataroot / rel, image.rgb[:, :, ::-1], [1, cfg.jpeg_quality])  # cv2.IMWRITE_JPEG_QUALITY
+                imwrite_atomic(
+                    paths.dataroot / rel, image.rgb[:, :, ::-1], [1, cfg.jpeg_quality]
+                )  # cv2.IMWRITE_JPEG_QUALITY
                 imwrite_atomic(paths.truth / "cameras" / cam.channel / f"{stem}_class.png", image.cls)
                 depth_cm = np.clip(np.round(image.depth * 100.0), 0, 65535).astype(np.uint16)
                 imwrite_atomic(paths.truth / "cameras" / cam.channel / f"{stem}_depth.png", depth_cm)
@@ -213,8 +240,14 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
             save_occupancy(paths.occ_root / "samples" / (os.path.basename(lidar_rec.filename) + ".npy"), labels)
         if occ3d is not None:
             with stage("occ3d labels"):
-                occ3d.write(out, scene_name(index), sample_token(cfg.seed, scene_name(index), ts(t_key)),
-                            occ3d.semantics(t_key, E), occ3d.lidar_mask(E, seen_by_lidar), occ3d.camera_mask(E, seen_by_cameras))
+                occ3d.write(
+                    out,
+                    scene_name(index),
+                    sample_token(cfg.seed, scene_name(index), ts(t_key)),
+                    occ3d.semantics(t_key, E),
+                    occ3d.lidar_mask(E, seen_by_lidar),
+                    occ3d.camera_mask(E, seen_by_cameras),
+                )
         boxes = []
         ego_xy = E[:2, 3]
         for a in world.agents:
@@ -223,22 +256,50 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, threads: int = 0, pr
                 continue
             n_pts = int(np.sum(sweep.instance == int(a.instance_id.split("-")[-1])))
             l, w, h = (float(v) for v in a.size_lwh)
-            boxes.append(BoxRecord(a.instance_id, a.category, tuple(float(v) for v in c + offset), (w, l, h),
-                                   tuple(float(v) for v in yaw_to_quaternion(a.yaw)), n_pts, a.attribute or None))
+            boxes.append(
+                BoxRecord(
+                    a.instance_id,
+                    a.category,
+                    tuple(float(v) for v in c + offset),
+                    (w, l, h),
+                    tuple(float(v) for v in yaw_to_quaternion(a.yaw)),
+                    n_pts,
+                    a.attribute or None,
+                )
+            )
         samples.append(SampleRecord(ts(t_key), key_data, boxes))
         counts = np.bincount(labels.ravel(), minlength=256)
-        truth_frames.append({"lidar": os.path.basename(lidar_rec.filename), "label_counts": {int(c): int(n) for c, n in enumerate(counts[1:17], 1) if n}})
+        truth_frames.append(
+            {
+                "lidar": os.path.basename(lidar_rec.filename),
+                "label_counts": {int(c): int(n) for c, n in enumerate(counts[1:17], 1) if n},
+            }
+        )
         if progress:
             progress()
     location = f"synth-town-{cfg.seed:03d}-{index:04d}"
     with stage("writing files"):
         _map_mask(world, paths.dataroot / "maps" / f"{location}.png")
-    scene = SceneRecord(scene_name(index), f"synthetic {world.flavour}-target street, {world.lighting}, {world.weather}",
-                        location, log.split("-", 1)[1][:10], f"synth-{cfg.seed:03d}", samples, sweeps)
+    scene = SceneRecord(
+        scene_name(index),
+        f"synthetic {world.flavour}-target street, {world.lighting}, {world.weather}",
+        location,
+        log.split("-", 1)[1][:10],
+        f"synth-{cfg.seed:03d}",
+        samples,
+        sweeps,
+    )
     truth = {
-        "name": scene.name, "lighting": world.lighting, "sky": world.sky.to_dict(), "weather": world.weather, "flavour": world.flavour,
-        "noise_rate": world.noise_rate, "agents": len(world.agents), "static_triangles": world.static_mesh.num_triangles,
-        "notes": world.notes, "frames": truth_frames,
+        "name": scene.name,
+        "lighting": world.lighting,
+        "sky": world.sky.to_dict(),
+        "weather": world.weather,
+        "flavour": world.flavour,
+        "noise_rate": world.noise_rate,
+        "agents": len(world.agents),
+        "static_triangles": world.static_mesh.num_triangles,
+        "notes": world.notes,
+        "frames": truth_frames,
     }
     return scene, truth, dict(seconds)
 
@@ -255,7 +316,8 @@ def generate(cfg: SynthConfig, out: Path, overwrite: bool = False, show_progress
     paths = paths_for(out)
     bar = tqdm(total=cfg.scenes * cfg.frames, unit="frame", desc="synth", disable=not show_progress, dynamic_ncols=True)
     results: List[Tuple[SceneRecord, dict, Dict[str, float]]] = run_scenes(
-        generate_scene, cfg, out, cfg.scenes, cfg.workers, bar, cfg.scenes * cfg.frames)
+        generate_scene, cfg, out, cfg.scenes, cfg.workers, bar, cfg.scenes * cfg.frames
+    )
     bar.close()
     scenes = [results[i][0] for i in range(cfg.scenes)]
     truths = [results[i][1] for i in range(cfg.scenes)]
@@ -267,7 +329,10 @@ def generate(cfg: SynthConfig, out: Path, overwrite: bool = False, show_progress
     maps = [MapRecord(s.location, f"maps/{s.location}.png") for s in scenes]
     n_val = cfg.val_scenes
     names = [s.name for s in scenes]
-    splits = {"train": names[: len(names) - n_val] if n_val else names, "val": names[len(names) - n_val:] if n_val else []}
+    splits = {
+        "train": names[: len(names) - n_val] if n_val else names,
+        "val": names[len(names) - n_val :] if n_val else [],
+    }
     t0 = time.perf_counter()
     counts = write_tables(paths.dataroot, cfg.version, scenes, calibrations(cams), maps, splits, seed=cfg.seed)
     counts["lidarseg"] = write_lidarseg_table(paths.dataroot, cfg.version, scenes, cfg.seed)
@@ -277,8 +342,15 @@ def generate(cfg: SynthConfig, out: Path, overwrite: bool = False, show_progress
 
         write_annotations(out, scenes, calibrations(cams), splits, cfg.seed)
     seconds["tables"] += time.perf_counter() - t0
-    summary = {"config": cfg.to_dict(), "tables": counts, "splits": splits, "dataroot": "nuscenes", "occ_root": "occupancy",
-               "ground_truth": "ground_truth", "camera_channels": list(CAMERA_CHANNELS)}
+    summary = {
+        "config": cfg.to_dict(),
+        "tables": counts,
+        "splits": splits,
+        "dataroot": "nuscenes",
+        "occ_root": "occupancy",
+        "ground_truth": "ground_truth",
+        "camera_channels": list(CAMERA_CHANNELS),
+    }
     if cfg.occ3d:
         summary["occ3d_root"] = OCC3D_DIR
     write_text_atomic(out / CONFIG_FILE, json.dumps(summary, indent=1, sort_keys=True))

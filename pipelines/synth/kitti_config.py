@@ -39,14 +39,24 @@ class KittiSynthConfig:
             (self.scenes >= 1, f"--scenes must be >= 1, got {self.scenes}"),
             (self.frames >= 1, f"--frames must be >= 1, got {self.frames}"),
             (self.val_scenes >= 0 and self.test_scenes >= 0, "--val-scenes and --test-scenes must be >= 0"),
-            (held_out < self.scenes or self.scenes == 1 and held_out <= 1,
-             f"--val-scenes + --test-scenes must leave a train scene: {self.val_scenes} + {self.test_scenes} of {self.scenes}"),
+            (
+                held_out < self.scenes or self.scenes == 1 and held_out <= 1,
+                f"--val-scenes + --test-scenes must leave a train scene: {self.val_scenes} + {self.test_scenes} of {self.scenes}",
+            ),
             (self.fill in FILL_MODES, f"--fill must be one of {', '.join(FILL_MODES)}, got {self.fill!r}"),
-            (self.lighting in LIGHTINGS + ("cycle",), f"--lighting must be cycle or one of {', '.join(LIGHTINGS)}, got {self.lighting!r}"),
+            (
+                self.lighting in LIGHTINGS + ("cycle",),
+                f"--lighting must be cycle or one of {', '.join(LIGHTINGS)}, got {self.lighting!r}",
+            ),
             (self.noise_rate < 0 or self.noise_rate <= 0.2, f"--noise-rate must be <= 0.2, got {self.noise_rate}"),
-            (16 <= self.image_width <= 4096 and 16 <= self.image_height <= 4096,
-             f"--image-size must be between 16x16 and 4096x4096, got {self.image_width}x{self.image_height}"),
-            (0.05 <= self.azimuth_step_deg <= 5.0, f"--azimuth-step must be 0.05..5 degrees, got {self.azimuth_step_deg}"),
+            (
+                16 <= self.image_width <= 4096 and 16 <= self.image_height <= 4096,
+                f"--image-size must be between 16x16 and 4096x4096, got {self.image_width}x{self.image_height}",
+            ),
+            (
+                0.05 <= self.azimuth_step_deg <= 5.0,
+                f"--azimuth-step must be 0.05..5 degrees, got {self.azimuth_step_deg}",
+            ),
             (self.workers >= 1, f"--workers must be >= 1, got {self.workers}"),
         ]
         for ok, msg in checks:
@@ -60,9 +70,19 @@ class KittiSynthConfig:
 
     def world_config(self) -> SynthConfig:
         """The `SynthConfig` the shared world builder reads (flavour, lighting, weather, duration)."""
-        return SynthConfig(scenes=self.scenes, frames=self.frames, seed=self.seed, image_width=self.image_width,
-                           image_height=self.image_height, sweeps=0, val_scenes=0, fill=self.fill, lighting=self.lighting,
-                           noise_rate=self.noise_rate, ego_returns=self.ego_returns)
+        return SynthConfig(
+            scenes=self.scenes,
+            frames=self.frames,
+            seed=self.seed,
+            image_width=self.image_width,
+            image_height=self.image_height,
+            sweeps=0,
+            val_scenes=0,
+            fill=self.fill,
+            lighting=self.lighting,
+            noise_rate=self.noise_rate,
+            ego_returns=self.ego_returns,
+        )
 
     def split_of(self, index: int) -> str:
         """train for the first scenes, then --val-scenes val scenes, then --test-scenes test scenes."""

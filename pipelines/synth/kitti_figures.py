@@ -15,7 +15,15 @@ from typing import Optional, Sequence, Tuple
 import numpy as np
 
 from tacocc.grid import GridSpec, semantickitti_grid
-from tacocc.semantickitti import IGNORE, palette, read_calib, read_packed, read_raw_label, remap_labels, velodyne_to_camera2
+from tacocc.semantickitti import (
+    IGNORE,
+    palette,
+    read_calib,
+    read_packed,
+    read_raw_label,
+    remap_labels,
+    velodyne_to_camera2,
+)
 
 INVALID_GREY = (200, 200, 200)
 
@@ -27,8 +35,9 @@ def _lut() -> np.ndarray:
     return lut
 
 
-def overlay_labels(image: np.ndarray, ssc: np.ndarray, K: np.ndarray, velo_to_cam: np.ndarray, grid: GridSpec,
-                   alpha: float = 0.6) -> np.ndarray:
+def overlay_labels(
+    image: np.ndarray, ssc: np.ndarray, K: np.ndarray, velo_to_cam: np.ndarray, grid: GridSpec, alpha: float = 0.6
+) -> np.ndarray:
     """(H, W, 3) RGB with the occupied voxels of (X, Y, Z) SSC labels splatted on it in the SSC palette:
     far voxels first so that near ones cover them; each splat about the voxel's projected size."""
     H, W = image.shape[:2]
@@ -47,7 +56,7 @@ def overlay_labels(image: np.ndarray, ssc: np.ndarray, K: np.ndarray, velo_to_ca
         y0, y1 = int(v[i]) - half[i] + 1, int(v[i]) + half[i]
         if x1 < 0 or y1 < 0 or x0 >= W or y0 >= H:
             continue
-        colour[max(0, y0):min(H, y1), max(0, x0):min(W, x1)] = lut[ssc[tuple(idx[i])]]
+        colour[max(0, y0) : min(H, y1), max(0, x0) : min(W, x1)] = lut[ssc[tuple(idx[i])]]
     painted = colour[:, :, 0] >= 0
     out = image.astype(np.float64)
     out[painted] = (1 - alpha) * out[painted] + alpha * colour[painted]

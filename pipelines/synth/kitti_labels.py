@@ -26,10 +26,26 @@ from .world import Solid
 
 # Low to high: the later a raw id, the more it wins a shared voxel (as labels.PRIORITY_ORDER).
 PRIORITY_ORDER: Tuple[int, ...] = (
-    40, 44, 72, 48,  # road, parking, terrain, sidewalk
-    70, 50, 71, 80, 81,  # vegetation, building, trunk, pole, traffic-sign
-    20, 13, 18, 10, 15, 32, 11, 31,  # other-vehicle, bus, truck, car, motorcycle(ist), bicycle / bicyclist
-    51, 99, 30,  # fence (barriers), other-object (cones), person
+    40,
+    44,
+    72,
+    48,  # road, parking, terrain, sidewalk
+    70,
+    50,
+    71,
+    80,
+    81,  # vegetation, building, trunk, pole, traffic-sign
+    20,
+    13,
+    18,
+    10,
+    15,
+    32,
+    11,
+    31,  # other-vehicle, bus, truck, car, motorcycle(ist), bicycle / bicyclist
+    51,
+    99,
+    30,  # fence (barriers), other-object (cones), person
 )
 _RANK = np.zeros(256, np.int64)
 _RAW_OF_RANK = np.zeros(len(PRIORITY_ORDER) + 1, np.uint16)
@@ -44,7 +60,9 @@ AGENT_RANGE = 40.0  # metres beyond the grid's farthest corner: agents further a
 
 def region_of(grid: GridSpec, velo_to_world: List[np.ndarray], margin: float = 0.5) -> Tuple[np.ndarray, np.ndarray]:
     """World-frame axis-aligned box (lo (3,), hi (3,)) around the grid at every given pose."""
-    corners = np.array([[x, y, z] for x in grid.pc_range[0::3] for y in grid.pc_range[1::3] for z in grid.pc_range[2::3]])
+    corners = np.array(
+        [[x, y, z] for x in grid.pc_range[0::3] for y in grid.pc_range[1::3] for z in grid.pc_range[2::3]]
+    )
     pts = np.concatenate([corners @ T[:3, :3].T + T[:3, 3] for T in velo_to_world])
     return pts.min(0) - margin, pts.max(0) + margin
 

@@ -32,7 +32,6 @@ in kitti_world.py. Voxel semantics and the observation approximation: kitti_visi
 from __future__ import annotations
 
 import json
-import time
 from collections import defaultdict
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Tuple
@@ -43,12 +42,12 @@ from tacocc.grid import semantickitti_grid
 from tacocc.io import write_bytes_atomic, write_text_atomic
 from tacocc.semantickitti import format_calib, write_packed, write_raw_label
 
+from . import meshes as M
 from .generate import imwrite_atomic, npy_atomic
 from .kitti_config import SCAN_INTERVAL, SCANS_PER_FRAME, KittiSynthConfig, scan_name, sequence_name
 from .kitti_rig import KittiPoses, calib_matrices, camera2, hdl64_ray_directions
-from . import meshes as M
+from .kitti_world import NUSCENES_TO_RAW, POLE, TRAFFIC_SIGN, TRUNK, kitti_world
 from .lidar_effects import GHOST_RATE
-from .kitti_world import NUSCENES_TO_RAW, TRAFFIC_SIGN, TRUNK, POLE, kitti_world
 from .scene_pool import LAYOUT_OUTPUTS, StageTimer, prepare_output, run_scenes
 from .world import build_world
 
@@ -59,8 +58,9 @@ def _matrix_line(T: np.ndarray) -> str:
     return " ".join(f"{v:.9e}" for v in np.asarray(T)[:3, :4].reshape(-1))
 
 
-def generate_sequence(cfg: KittiSynthConfig, index: int, out: Path, threads: int = 0,
-                      progress: Optional[Callable[[], None]] = None) -> Tuple[dict, Dict[str, float]]:
+def generate_sequence(
+    cfg: KittiSynthConfig, index: int, out: Path, threads: int = 0, progress: Optional[Callable[[], None]] = None
+) -> Tuple[dict, Dict[str, float]]:
     """Write one sequence; returns its hidden-truth summary and seconds per stage."""
     from .kitti_labels import KittiLabeler, region_of
     from .kitti_lidar import cast_hdl64
@@ -95,10 +95,21 @@ def generate_sequence(cfg: KittiSynthConfig, index: int, out: Path, threads: int
         V = poses.velodyne_to_world(t)
         dyn = kw.dynamic(t)
         with stage("lidar ray casting"):
-            scan = cast_hdl64(caster, V, dirs, ring, dyn, world.noise_rate, cfg.ego_returns, rng, GHOST_RATE[world.weather])
+            scan = cast_hdl64(
+                caster, V, dirs, ring, dyn, world.noise_rate, cfg.ego_returns, rng, GHOST_RATE[world.weather]
+            )
         with stage("camera rendering"):
-            image = render_camera(caster, cam, world.ego.pose(t) @ cam.sensor_to_ego, rays, dyn, world.lighting,
-                                  world.sun_direction, rng, world.sky)
+            image = render_camera(
+                caster,
+                cam,
+                world.ego.pose(t) @ cam.sensor_to_ego,
+                rays,
+                dyn,
+                world.lighting,
+                world.sun_direction,
+                rng,
+                world.sky,
+            )
         with stage("writing files"):
             write_bytes_atomic(root / "velodyne" / f"{name}.bin", scan.points.astype("<f4").tobytes())
             npy_atomic(truth_root / "velodyne" / f"{name}.npy", np.stack([scan.flags, scan.raw, scan.effect], axis=1))
@@ -135,14 +146,28 @@ def generate_sequence(cfg: KittiSynthConfig, index: int, out: Path, threads: int
             write_packed(label_root / f"{name}.invalid", invalid)
             write_packed(label_root / f"{name}.occluded", ~current)
         ids, counts = np.unique(labels, return_counts=True)
-        frames.append({"scan": name, "label_counts": {int(i): int(n) for i, n in zip(ids, counts) if i},
-                       "invalid": int(invalid.sum()), "occluded": int((~current).sum())})
+        frames.append(
+            {
+                "scan": name,
+                "label_counts": {int(i): int(n) for i, n in zip(ids, counts) if i},
+                "invalid": int(invalid.sum()),
+                "occluded": int((~current).sum()),
+            }
+        )
         tick()
     truth = {
-        "sequence": seq, "split": cfg.split_of(index), "lighting": world.lighting, "sky": world.sky.to_dict(),
+        "sequence": seq,
+        "split": cfg.split_of(index),
+        "lighting": world.lighting,
+        "sky": world.sky.to_dict(),
         "weather": world.weather,
-        "flavour": world.flavour, "noise_rate": world.noise_rate, "ego_speed": world.ego.speed,
-        "agents": len(world.agents), "scans": cfg.scans, "notes": world.notes, "frames": frames,
+        "flavour": world.flavour,
+        "noise_rate": world.noise_rate,
+        "ego_speed": world.ego.speed,
+        "agents": len(world.agents),
+        "scans": cfg.scans,
+        "notes": world.notes,
+        "frames": frames,
     }
     write_text_atomic(truth_root / "truth.json", json.dumps(truth, indent=1, sort_keys=True))
     return truth, dict(seconds)
@@ -150,20 +175,36 @@ def generate_sequence(cfg: KittiSynthConfig, index: int, out: Path, threads: int
 
 def class_table() -> dict:
     """The nuScenes-Occupancy -> raw SemanticKITTI table this layout uses (written with the config)."""
-    return {"nuscenes_to_raw": dict(NUSCENES_TO_RAW), "tree_trunk": TRUNK, "pole": POLE, "sign_panel": TRAFFIC_SIGN,
-            "moving_bicycle": 31, "moving_motorcycle": 32, "empty": 0}
+    return {
+        "nuscenes_to_raw": dict(NUSCENES_TO_RAW),
+        "tree_trunk": TRUNK,
+        "pole": POLE,
+        "sign_panel": TRAFFIC_SIGN,
+        "moving_bicycle": 31,
+        "moving_motorcycle": 32,
+        "empty": 0,
+    }
 
 
-def generate_semantickitti(cfg: KittiSynthConfig, out: Path, overwrite: bool = False, show_progress: bool = True) -> dict:
+def generate_semantickitti(
+    cfg: KittiSynthConfig, out: Path, overwrite: bool = False, show_progress: bool = True
+) -> dict:
     """Generate the whole dataset; returns a summary dict (also the content of ``semantickitti_synth.json``)."""
     from tqdm import tqdm
 
     out = Path(out)
     prepare_output(out, overwrite, "semantickitti")
     per_scene = cfg.scans + cfg.frames  # ticks: every scan rendered, every labelled frame voxelized
-    bar = tqdm(total=cfg.scenes * per_scene, unit="step", desc="synth semantickitti", disable=not show_progress, dynamic_ncols=True)
+    bar = tqdm(
+        total=cfg.scenes * per_scene,
+        unit="step",
+        desc="synth semantickitti",
+        disable=not show_progress,
+        dynamic_ncols=True,
+    )
     results: List[Tuple[dict, Dict[str, float]]] = run_scenes(
-        generate_sequence, cfg, out, cfg.scenes, cfg.workers, bar, cfg.scenes * per_scene)
+        generate_sequence, cfg, out, cfg.scenes, cfg.workers, bar, cfg.scenes * per_scene
+    )
     bar.close()
     seconds: Dict[str, float] = defaultdict(float)
     for i in range(cfg.scenes):
@@ -171,9 +212,16 @@ def generate_semantickitti(cfg: KittiSynthConfig, out: Path, overwrite: bool = F
             seconds[k] += v
     splits = cfg.splits()
     write_text_atomic(out / KITTI_DIR / "splits.json", json.dumps(splits, indent=1))
-    summary = {"layout": "semantickitti", "config": cfg.to_dict(), "splits": splits, "root": KITTI_DIR,
-               "ground_truth": TRUTH_DIR, "scans_per_sequence": cfg.scans, "labelled_every": SCANS_PER_FRAME,
-               "classes": class_table()}
+    summary = {
+        "layout": "semantickitti",
+        "config": cfg.to_dict(),
+        "splits": splits,
+        "root": KITTI_DIR,
+        "ground_truth": TRUTH_DIR,
+        "scans_per_sequence": cfg.scans,
+        "labelled_every": SCANS_PER_FRAME,
+        "classes": class_table(),
+    }
     write_text_atomic(out / CONFIG_FILE, json.dumps(summary, indent=1, sort_keys=True))
     summary["seconds_by_stage"] = dict(seconds)  # cpu-seconds summed over workers; not written (not deterministic)
     return summary

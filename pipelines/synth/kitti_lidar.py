@@ -19,9 +19,9 @@ import numpy as np
 
 from pipelines.lidar import KITTI_EGO_BOX_MAX, KITTI_EGO_BOX_MIN
 
+from . import lidar_effects as fx
 from .kitti_rig import LIDAR_MAX_RANGE, LIDAR_MIN_RANGE
 from .kitti_world import UNLABELED
-from . import lidar_effects as fx
 from .meshes import Mesh
 from .render import RayCaster, _is_foliage
 
@@ -29,8 +29,28 @@ FLAG_REAL, FLAG_NOISE, FLAG_EGO = 0, 1, 2
 EGO_RETURNS = 30  # per scan
 # Typical remission per raw id (road ~0.25, vegetation bright in the near infrared, signs retroreflective).
 _REMISSION = np.full(256, 0.3)
-for _raw, _r in {10: 0.28, 11: 0.2, 13: 0.32, 15: 0.22, 18: 0.3, 20: 0.3, 30: 0.2, 31: 0.2, 32: 0.22, 40: 0.22, 44: 0.24,
-                 48: 0.3, 50: 0.3, 51: 0.35, 70: 0.45, 71: 0.3, 72: 0.38, 80: 0.35, 81: 0.9, 99: 0.6}.items():
+for _raw, _r in {
+    10: 0.28,
+    11: 0.2,
+    13: 0.32,
+    15: 0.22,
+    18: 0.3,
+    20: 0.3,
+    30: 0.2,
+    31: 0.2,
+    32: 0.22,
+    40: 0.22,
+    44: 0.24,
+    48: 0.3,
+    50: 0.3,
+    51: 0.35,
+    70: 0.45,
+    71: 0.3,
+    72: 0.38,
+    80: 0.35,
+    81: 0.9,
+    99: 0.6,
+}.items():
     _REMISSION[_raw] = _r
 
 
@@ -48,8 +68,17 @@ _SPECULAR = np.zeros(256, bool)
 _SPECULAR[[10, 13, 18, 20]] = True  # car, bus, truck, other-vehicle: paint and glass
 
 
-def cast_hdl64(caster: RayCaster, velo_to_world: np.ndarray, dirs: np.ndarray, ring: np.ndarray, dynamic: Mesh,
-               noise_rate: float, ego_returns: bool, rng: np.random.Generator, ghost_rate: float = 0.0) -> VelodyneScan:
+def cast_hdl64(
+    caster: RayCaster,
+    velo_to_world: np.ndarray,
+    dirs: np.ndarray,
+    ring: np.ndarray,
+    dynamic: Mesh,
+    noise_rate: float,
+    ego_returns: bool,
+    rng: np.random.Generator,
+    ghost_rate: float = 0.0,
+) -> VelodyneScan:
     """Cast (N, 3) unit velodyne-frame rays from the sensor pose ``velo_to_world`` (4, 4), with the real
     sensor's effects (pipelines.synth.lidar_effects): lost returns, mirror ghosts (``ghost_rate`` of the
     road's returns), clutter (``noise_rate`` of the rays)."""
@@ -66,8 +95,18 @@ def cast_hdl64(caster: RayCaster, velo_to_world: np.ndarray, dirs: np.ndarray, r
     raw = np.where(valid, hits.cls, UNLABELED).astype(np.uint8)
     flags = np.zeros(len(t), np.uint8)
     effect = np.zeros(len(t), np.uint8)
-    rays, total = fx.mirror_ghosts(caster, o, world_dirs, np.where(valid, t, np.inf), hits.normal, hits.cls == _ROAD,
-                                   ghost_rate, dynamic, LIDAR_MAX_RANGE, rng)
+    rays, total = fx.mirror_ghosts(
+        caster,
+        o,
+        world_dirs,
+        np.where(valid, t, np.inf),
+        hits.normal,
+        hits.cls == _ROAD,
+        ghost_rate,
+        dynamic,
+        LIDAR_MAX_RANGE,
+        rng,
+    )
     t[rays] = total
     valid[rays] = np.isfinite(total)
     remission[rays] *= 0.3
@@ -89,8 +128,13 @@ def cast_hdl64(caster: RayCaster, velo_to_world: np.ndarray, dirs: np.ndarray, r
         eff_list.append(np.zeros(EGO_RETURNS, np.uint8))
     points = np.concatenate(pts)
     points[:, 3] = np.clip(points[:, 3], 0.0, 1.0)
-    return VelodyneScan(points.astype(np.float32), np.concatenate(flag_list), np.concatenate(raw_list),
-                        np.concatenate(ring_list), np.concatenate(eff_list))
+    return VelodyneScan(
+        points.astype(np.float32),
+        np.concatenate(flag_list),
+        np.concatenate(raw_list),
+        np.concatenate(ring_list),
+        np.concatenate(eff_list),
+    )
 
 
 def ego_body_points(rng: np.random.Generator, count: int = EGO_RETURNS) -> np.ndarray:

@@ -39,11 +39,13 @@ CAMERA2_OFFSET = (0.05993858, -0.00113119, 0.003779761)
 CAMERA1_OFFSET = (-0.53716572, 0.0, 0.0)  # the grey right camera, 0.54 m baseline (P1[0, 3] = -386.1448)
 CAMERA3_OFFSET = (-0.47335236, 0.00202917, 0.004915215)  # the colour right camera (P3 of sequence 00)
 # Velodyne -> unrectified camera 0 of the 2011_09_26 recordings (KITTI raw calib_velo_to_cam.txt).
-_TR_ROTATION = np.array([
-    [7.533745e-03, -9.999714e-01, -6.166020e-04],
-    [1.480249e-02, 7.280733e-04, -9.998902e-01],
-    [9.998621e-01, 7.523790e-03, 1.480755e-02],
-])
+_TR_ROTATION = np.array(
+    [
+        [7.533745e-03, -9.999714e-01, -6.166020e-04],
+        [1.480249e-02, 7.280733e-04, -9.998902e-01],
+        [9.998621e-01, 7.523790e-03, 1.480755e-02],
+    ]
+)
 _TR_TRANSLATION = (-4.069766e-03, -7.631618e-02, -2.717806e-01)
 
 

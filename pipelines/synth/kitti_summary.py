@@ -16,7 +16,9 @@ def format_kitti_summary(out: Path) -> str:
     out = Path(out)
     cfg_path = out / CONFIG_FILE
     if not cfg_path.is_file():
-        raise FileNotFoundError(f"{cfg_path}: not found (is {out} a finished `tacocc-prep synth --layout semantickitti` output?)")
+        raise FileNotFoundError(
+            f"{cfg_path}: not found (is {out} a finished `tacocc-prep synth --layout semantickitti` output?)"
+        )
     summary = json.loads(cfg_path.read_text())
     cfg = summary["config"]
     root, truth_root = out / summary["root"], out / summary["ground_truth"]
@@ -37,8 +39,10 @@ def format_kitti_summary(out: Path) -> str:
         n = max(1, len(t["frames"]))
         inv = sum(f["invalid"] for f in t["frames"]) / n / 2**21
         occ = sum(f["occluded"] for f in t["frames"]) / n / 2**21
-        lines.append(f"  {seq:<5}{t['split']:<7}{t['flavour']:<9}{t['lighting']:<9}{t['weather']:<8}{t['noise_rate']:>7.3f}"
-                     f"{t['agents']:>8}{inv:>9.1%}{occ:>10.1%}")
+        lines.append(
+            f"  {seq:<5}{t['split']:<7}{t['flavour']:<9}{t['lighting']:<9}{t['weather']:<8}{t['noise_rate']:>7.3f}"
+            f"{t['agents']:>8}{inv:>9.1%}{occ:>10.1%}"
+        )
         for f in t["frames"]:
             for raw, c in f["label_counts"].items():
                 cls = int(lut[int(raw)])
@@ -48,8 +52,7 @@ def format_kitti_summary(out: Path) -> str:
     lines += ["", "  occupied label voxels per SSC class (all labelled frames, test sequences included):"]
     row = [f"{names[c]} {totals[c]}" for c in range(1, 20)]
     for i in range(0, 19, 4):
-        lines.append("    " + "  ".join(f"{r:<24}" for r in row[i:i + 4]))
+        lines.append("    " + "  ".join(f"{r:<24}" for r in row[i : i + 4]))
     size = sum(p.stat().st_size for d in (root, truth_root) for p in d.rglob("*") if p.is_file())
     lines.append(f"  {size / 1e6:.1f} MB on disk")
     return "\n".join(lines)
-

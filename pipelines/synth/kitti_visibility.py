@@ -54,7 +54,9 @@ def _clip(origin: np.ndarray, ends: np.ndarray, lo: np.ndarray, hi: np.ndarray):
     return u[hit], t0[hit], t1[hit], end_pts
 
 
-def traversed_cells(origin: np.ndarray, ends: np.ndarray, lo: np.ndarray, hi: np.ndarray, cell: np.ndarray) -> Iterator[np.ndarray]:
+def traversed_cells(
+    origin: np.ndarray, ends: np.ndarray, lo: np.ndarray, hi: np.ndarray, cell: np.ndarray
+) -> Iterator[np.ndarray]:
     """Yield (M, 3) int64 chunks of the indices of the cells (size ``cell`` (3,), corner ``lo``) that the
     segments origin -> ends[i] (N, 3) pass through or end in, within the box [lo, hi]. Cells may repeat;
     indices on the box's far faces may fall just outside it (callers filter with the grid's shape)."""
@@ -129,7 +131,9 @@ class ObservationGrid:
             ok = np.all((idx >= 0) & (idx < np.asarray(self.shape)), axis=1)
             flat[np.ravel_multi_index(idx[ok].T, self.shape)] = True
 
-    def observed(self, grid: GridSpec, grid_to_world: np.ndarray, slab: int = 16, upright_path: bool = True) -> np.ndarray:
+    def observed(
+        self, grid: GridSpec, grid_to_world: np.ndarray, slab: int = 16, upright_path: bool = True
+    ) -> np.ndarray:
         """(X, Y, Z) bool: voxels of ``grid`` (posed by ``grid_to_world``, 4 x 4) with a sub-voxel centre
         in a marked cell. Works through ``slab`` x-layers of voxels at a time; a pose turned about z
         only takes a faster path with the same answer (``upright_path=False`` forces the general one)."""
@@ -151,7 +155,9 @@ class ObservationGrid:
             out[x0:x1] = hit.reshape(x1 - x0, 2, Y, 2, Z, 2).any(axis=(1, 3, 5))
         return out
 
-    def _observed_upright(self, grid: GridSpec, R: np.ndarray, t: np.ndarray, sub_y: np.ndarray, sub_z: np.ndarray) -> np.ndarray:
+    def _observed_upright(
+        self, grid: GridSpec, R: np.ndarray, t: np.ndarray, sub_y: np.ndarray, sub_z: np.ndarray
+    ) -> np.ndarray:
         """`observed` for a grid turned about z only (the ego drives on flat ground): a sub-voxel's cell
         is a BEV cell (from x, y) and a height cell (from z alone), so the lookup gathers whole cell
         columns once per BEV position instead of once per sub-voxel (10x faster)."""

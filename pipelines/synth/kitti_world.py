@@ -30,7 +30,8 @@ from typing import Dict, List
 
 import numpy as np
 
-from tacocc.classes import CLASS_NAMES, CLASS_INDEX as C
+from tacocc.classes import CLASS_INDEX as C
+from tacocc.classes import CLASS_NAMES
 
 from . import meshes as M
 from .meshes import Mesh
@@ -38,9 +39,22 @@ from .world import SIDEWALK_HEIGHT, Agent, Solid, World
 
 UNLABELED = 0
 NUSCENES_TO_RAW: Dict[str, int] = {
-    "car": 10, "bus": 13, "truck": 18, "trailer": 20, "construction_vehicle": 20, "bicycle": 11, "motorcycle": 15,
-    "pedestrian": 30, "traffic_cone": 99, "barrier": 51, "driveable_surface": 40, "other_flat": 44, "sidewalk": 48,
-    "terrain": 72, "manmade": 50, "vegetation": 70,
+    "car": 10,
+    "bus": 13,
+    "truck": 18,
+    "trailer": 20,
+    "construction_vehicle": 20,
+    "bicycle": 11,
+    "motorcycle": 15,
+    "pedestrian": 30,
+    "traffic_cone": 99,
+    "barrier": 51,
+    "driveable_surface": 40,
+    "other_flat": 44,
+    "sidewalk": 48,
+    "terrain": 72,
+    "manmade": 50,
+    "vegetation": 70,
 }
 MOVING_RAW: Dict[str, int] = {"bicycle": 31, "motorcycle": 32}  # a moving cycle carries its rider
 TRUNK, POLE, TRAFFIC_SIGN = 71, 80, 81

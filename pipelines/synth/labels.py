@@ -21,8 +21,22 @@ from .world import Solid, World
 
 # Low to high: the later a class, the more it wins a shared voxel.
 PRIORITY_ORDER = (
-    "driveable_surface", "other_flat", "terrain", "sidewalk", "vegetation", "manmade", "trailer", "bus", "truck",
-    "construction_vehicle", "car", "motorcycle", "bicycle", "barrier", "traffic_cone", "pedestrian",
+    "driveable_surface",
+    "other_flat",
+    "terrain",
+    "sidewalk",
+    "vegetation",
+    "manmade",
+    "trailer",
+    "bus",
+    "truck",
+    "construction_vehicle",
+    "car",
+    "motorcycle",
+    "bicycle",
+    "barrier",
+    "traffic_cone",
+    "pedestrian",
 )
 _PRIORITY = np.zeros(256, np.int64)
 for _rank, _name in enumerate(PRIORITY_ORDER):

@@ -40,8 +40,14 @@ def reflectance(albedo: np.ndarray, foliage: np.ndarray) -> np.ndarray:
     return np.where(foliage, np.maximum(0.08 + 0.9 * lum, 0.45), 0.08 + 0.9 * lum)
 
 
-def detected(t: np.ndarray, albedo: np.ndarray, cos_inc: np.ndarray, specular: np.ndarray, foliage: np.ndarray,
-             rng: np.random.Generator) -> np.ndarray:
+def detected(
+    t: np.ndarray,
+    albedo: np.ndarray,
+    cos_inc: np.ndarray,
+    specular: np.ndarray,
+    foliage: np.ndarray,
+    rng: np.random.Generator,
+) -> np.ndarray:
     """(N,) ranges (inf: no hit), albedos (N, 3), |cos| of the incidence, specular and leaf flags -> (N,)
     bool: the return comes back (drawn once per ray)."""
     diffuse = reflectance(albedo, foliage) * cos_inc
@@ -61,9 +67,18 @@ def clutter_ranges(far: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.where((rng.random(len(far)) < NEAR_CLUTTER_SHARE) & (near < cap), near, anywhere)
 
 
-def mirror_ghosts(caster, origin: np.ndarray, dirs: np.ndarray, t: np.ndarray, normal: np.ndarray,
-                  mirror: np.ndarray, rate: float, dynamic, max_range: float,
-                  rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray]:
+def mirror_ghosts(
+    caster,
+    origin: np.ndarray,
+    dirs: np.ndarray,
+    t: np.ndarray,
+    normal: np.ndarray,
+    mirror: np.ndarray,
+    rate: float,
+    dynamic,
+    max_range: float,
+    rng: np.random.Generator,
+) -> Tuple[np.ndarray, np.ndarray]:
     """Which of the (N,) rays bounce: ``mirror`` marks the rays that hit a reflecting surface (the road),
     of which a share ``rate`` (the grazing ones likelier) reflect about the surface ``normal`` (N, 3)
     from the hit at ``t`` (N,) along unit ``dirs`` (N, 3) from ``origin`` (3,) (world frame).

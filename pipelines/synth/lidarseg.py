@@ -80,7 +80,9 @@ def write_labels(dataroot: Path, version: str, sample_data_token: str, labels: n
     return path
 
 
-def write_table(dataroot: Path, version: str, scenes: Sequence[SceneRecord], seed: int, channel: str = "LIDAR_TOP") -> int:
+def write_table(
+    dataroot: Path, version: str, scenes: Sequence[SceneRecord], seed: int, channel: str = "LIDAR_TOP"
+) -> int:
     """``<version>/lidarseg.json`` for every keyframe of ``scenes`` (token = sample_data token, as in
     nuScenes-lidarseg); every file must exist. Returns the number of records."""
     from .nuscenes_tables import make_token
@@ -92,7 +94,8 @@ def write_table(dataroot: Path, version: str, scenes: Sequence[SceneRecord], see
             path = label_path(dataroot, version, token)
             if not path.is_file():
                 raise FileNotFoundError(f"{path}: lidarseg file missing for {scene.name}")
-            rows.append({"token": token, "sample_data_token": token,
-                         "filename": f"{LIDARSEG_DIR}/{version}/{path.name}"})
+            rows.append(
+                {"token": token, "sample_data_token": token, "filename": f"{LIDARSEG_DIR}/{version}/{path.name}"}
+            )
     write_text_atomic(Path(dataroot) / version / TABLE, json.dumps(rows, indent=2, sort_keys=True) + "\n")
     return len(rows)

@@ -34,7 +34,11 @@ class Mesh:
 
 def empty_mesh() -> Mesh:
     return Mesh(
-        np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.uint8), np.zeros((0, 3), np.float32), np.zeros(0, np.int32)
+        np.zeros((0, 3)),
+        np.zeros((0, 3), np.int64),
+        np.zeros(0, np.uint8),
+        np.zeros((0, 3), np.float32),
+        np.zeros(0, np.int32),
     )
 
 
@@ -64,22 +68,40 @@ def _finish(vertices: np.ndarray, triangles: np.ndarray, cls: int, albedo: Seque
 
 
 # Outward-facing winding (counter-clockwise seen from outside) for the 8 corners of a unit box.
-_BOX_CORNERS = np.array(
-    [[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1], [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], dtype=np.float64
-) * 0.5
+_BOX_CORNERS = (
+    np.array(
+        [[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1], [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]],
+        dtype=np.float64,
+    )
+    * 0.5
+)
 _BOX_FACES = np.array(
     [
-        [0, 2, 1], [0, 3, 2],  # bottom
-        [4, 5, 6], [4, 6, 7],  # top
-        [0, 1, 5], [0, 5, 4],  # -y
-        [2, 3, 7], [2, 7, 6],  # +y
-        [1, 2, 6], [1, 6, 5],  # +x
-        [3, 0, 4], [3, 4, 7],  # -x
+        [0, 2, 1],
+        [0, 3, 2],  # bottom
+        [4, 5, 6],
+        [4, 6, 7],  # top
+        [0, 1, 5],
+        [0, 5, 4],  # -y
+        [2, 3, 7],
+        [2, 7, 6],  # +y
+        [1, 2, 6],
+        [1, 6, 5],  # +x
+        [3, 0, 4],
+        [3, 4, 7],  # -x
     ]
 )
 
 
-def box(center: Sequence[float], size: Sequence[float], yaw: float, cls: int, albedo: Sequence[float], instance: int = -1, bottom: bool = True) -> Mesh:
+def box(
+    center: Sequence[float],
+    size: Sequence[float],
+    yaw: float,
+    cls: int,
+    albedo: Sequence[float],
+    instance: int = -1,
+    bottom: bool = True,
+) -> Mesh:
     """An oriented box: ``size`` = (length along heading x, width along y, height), yawed about z."""
     v = _BOX_CORNERS * np.asarray(size, dtype=np.float64)
     c, s = np.cos(yaw), np.sin(yaw)
@@ -109,7 +131,15 @@ def heightfield(xs: np.ndarray, ys: np.ndarray, zs: np.ndarray, cls: int, albedo
     return _finish(v, tris, cls, albedo, -1)
 
 
-def cone(center_base: Sequence[float], radius: float, height: float, cls: int, albedo: Sequence[float], instance: int = -1, sides: int = 8) -> Mesh:
+def cone(
+    center_base: Sequence[float],
+    radius: float,
+    height: float,
+    cls: int,
+    albedo: Sequence[float],
+    instance: int = -1,
+    sides: int = 8,
+) -> Mesh:
     """A cone (pyramid with ``sides`` faces) standing on its base."""
     a = np.linspace(0, 2 * np.pi, sides, endpoint=False)
     base = np.stack([radius * np.cos(a), radius * np.sin(a), np.zeros(sides)], 1)
@@ -120,20 +150,55 @@ def cone(center_base: Sequence[float], radius: float, height: float, cls: int, a
 
 
 def _icosahedron() -> Tuple[np.ndarray, np.ndarray]:
-    p = (1 + 5 ** 0.5) / 2
+    p = (1 + 5**0.5) / 2
     v = np.array(
-        [[-1, p, 0], [1, p, 0], [-1, -p, 0], [1, -p, 0], [0, -1, p], [0, 1, p], [0, -1, -p], [0, 1, -p], [p, 0, -1], [p, 0, 1], [-p, 0, -1], [-p, 0, 1]],
+        [
+            [-1, p, 0],
+            [1, p, 0],
+            [-1, -p, 0],
+            [1, -p, 0],
+            [0, -1, p],
+            [0, 1, p],
+            [0, -1, -p],
+            [0, 1, -p],
+            [p, 0, -1],
+            [p, 0, 1],
+            [-p, 0, -1],
+            [-p, 0, 1],
+        ],
         dtype=np.float64,
     )
     v /= np.linalg.norm(v, axis=1, keepdims=True)
     f = np.array(
-        [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
-         [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]]
+        [
+            [0, 11, 5],
+            [0, 5, 1],
+            [0, 1, 7],
+            [0, 7, 10],
+            [0, 10, 11],
+            [1, 5, 9],
+            [5, 11, 4],
+            [11, 10, 2],
+            [10, 7, 6],
+            [7, 1, 8],
+            [3, 9, 4],
+            [3, 4, 2],
+            [3, 2, 6],
+            [3, 6, 8],
+            [3, 8, 9],
+            [4, 9, 5],
+            [2, 4, 11],
+            [6, 2, 10],
+            [8, 6, 7],
+            [9, 8, 1],
+        ]
     )
     return v, f
 
 
-def ellipsoid(center: Sequence[float], radii: Sequence[float], cls: int, albedo: Sequence[float], instance: int = -1) -> Mesh:
+def ellipsoid(
+    center: Sequence[float], radii: Sequence[float], cls: int, albedo: Sequence[float], instance: int = -1
+) -> Mesh:
     """An icosahedron scaled to the given radii (a tree crown, a bush)."""
     v, f = _icosahedron()
     return _finish(v * np.asarray(radii) + np.asarray(center, dtype=np.float64), f, cls, albedo, instance)

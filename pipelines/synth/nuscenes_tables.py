@@ -42,8 +42,19 @@ from tacocc.errors import DataError
 from tacocc.io import write_bytes_atomic, write_text_atomic
 
 TABLES: Tuple[str, ...] = (
-    "attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
-    "sample_annotation", "sample_data", "scene", "sensor", "visibility",
+    "attribute",
+    "calibrated_sensor",
+    "category",
+    "ego_pose",
+    "instance",
+    "log",
+    "map",
+    "sample",
+    "sample_annotation",
+    "sample_data",
+    "scene",
+    "sensor",
+    "visibility",
 )
 EXTENSIONS: Dict[str, str] = {"camera": "jpg", "lidar": "pcd.bin", "radar": "pcd"}
 LIDAR_POINT_BYTES = 5 * 4  # the devkit reshapes a .pcd.bin to (-1, 5) float32
@@ -98,19 +109,28 @@ def write_tables(
         raise DataError("version", f"must be a plain folder name, got {version!r}")
     modality = _check_sensors(sensors)
     tables: Dict[str, Rows] = {name: [] for name in TABLES}
-    tables["category"] = [{"token": make_token("category", name), "name": name, "description": text,
-                           "index": index} for index, name, text in vocab.CATEGORIES]
-    tables["attribute"] = [{"token": make_token("attribute", name), "name": name, "description": text}
-                           for name, text in vocab.ATTRIBUTES]
-    tables["visibility"] = [{"token": token, "level": level, "description": text}
-                            for token, level, text in vocab.VISIBILITIES]
+    tables["category"] = [
+        {"token": make_token("category", name), "name": name, "description": text, "index": index}
+        for index, name, text in vocab.CATEGORIES
+    ]
+    tables["attribute"] = [
+        {"token": make_token("attribute", name), "name": name, "description": text} for name, text in vocab.ATTRIBUTES
+    ]
+    tables["visibility"] = [
+        {"token": token, "level": level, "description": text} for token, level, text in vocab.VISIBILITIES
+    ]
     for s in sensors:
         sensor_token = make_token("sensor", s.channel)
         tables["sensor"].append({"token": sensor_token, "channel": s.channel, "modality": s.modality})
-        tables["calibrated_sensor"].append({
-            "token": make_token(seed, "calibrated_sensor", s.channel), "sensor_token": sensor_token,
-            "translation": _vec(s.translation), "rotation": _vec(s.rotation),
-            "camera_intrinsic": [] if s.camera_intrinsic is None else [_vec(r) for r in s.camera_intrinsic]})
+        tables["calibrated_sensor"].append(
+            {
+                "token": make_token(seed, "calibrated_sensor", s.channel),
+                "sensor_token": sensor_token,
+                "translation": _vec(s.translation),
+                "rotation": _vec(s.rotation),
+                "camera_intrinsic": [] if s.camera_intrinsic is None else [_vec(r) for r in s.camera_intrinsic],
+            }
+        )
 
     if not scenes:
         raise DataError("scenes", "no scenes given")
@@ -122,11 +142,17 @@ def write_tables(
             raise DataError(where, f"scene name must be non-empty and unique, got {scene.name!r}")
         names.add(scene.name)
         logfile = _add_scene(tables, scene, where, sensors, modality, seed)
-        log = {"token": make_token(seed, "log", logfile), "logfile": logfile, "vehicle": scene.vehicle,
-               "date_captured": scene.date_captured, "location": scene.location}
+        log = {
+            "token": make_token(seed, "log", logfile),
+            "logfile": logfile,
+            "vehicle": scene.vehicle,
+            "date_captured": scene.date_captured,
+            "location": scene.location,
+        }
         if logfile in logs and logs[logfile] != log:
-            raise DataError(where, f"shares log {logfile!r} with another scene but not its vehicle, "
-                                   "date_captured and location")
+            raise DataError(
+                where, f"shares log {logfile!r} with another scene but not its vehicle, date_captured and location"
+            )
         logs[logfile] = log
         tables["scene"][-1]["log_token"] = log["token"]
     tables["log"] = list(logs.values())
@@ -150,8 +176,14 @@ def write_tables(
     return {name: len(tables[name]) for name in TABLES}
 
 
-def _add_scene(tables: Dict[str, Rows], scene: SceneRecord, where: str, sensors: Sequence[SensorCalibration],
-               modality: Dict[str, str], seed: int) -> str:
+def _add_scene(
+    tables: Dict[str, Rows],
+    scene: SceneRecord,
+    where: str,
+    sensors: Sequence[SensorCalibration],
+    modality: Dict[str, str],
+    seed: int,
+) -> str:
     """Append one scene's scene/sample/sample_data/ego_pose/instance/sample_annotation rows; return its
     log name (parsed from the file names)."""
     if not scene.samples:
@@ -166,8 +198,10 @@ def _add_scene(tables: Dict[str, Rows], scene: SceneRecord, where: str, sensors:
     times = [_timestamp(f"{where} sample {k}", s.timestamp) for k, s in enumerate(scene.samples)]
     for k in range(1, len(times)):
         if times[k] <= times[k - 1]:
-            raise DataError(where, f"sample timestamps not increasing: sample {k} at {times[k]} "
-                                   f"after sample {k - 1} at {times[k - 1]}")
+            raise DataError(
+                where,
+                f"sample timestamps not increasing: sample {k} at {times[k]} after sample {k - 1} at {times[k - 1]}",
+            )
     sample_tokens = [make_token(seed, "sample", scene.name, t) for t in times]
     scene_token = make_token(seed, "scene", scene.name)
     extra = sorted(set(scene.sweeps) - set(modality))
@@ -205,30 +239,60 @@ def _add_scene(tables: Dict[str, Rows], scene: SceneRecord, where: str, sensors:
             owners.append(next_key)
         owners.reverse()
         for j, ((rec, k), token) in enumerate(zip(files, tokens)):
-            tables["sample_data"].append({
-                "token": token, "sample_token": sample_tokens[owners[j]], "ego_pose_token": token,
-                "calibrated_sensor_token": make_token(seed, "calibrated_sensor", channel),
-                "timestamp": int(rec.timestamp), "fileformat": rec.fileformat, "is_key_frame": k is not None,
-                "height": int(rec.height), "width": int(rec.width), "filename": rec.filename,
-                "prev": tokens[j - 1] if j > 0 else "", "next": tokens[j + 1] if j + 1 < len(files) else ""})
-            tables["ego_pose"].append({"token": token, "timestamp": int(rec.timestamp),
-                                       "translation": _vec(rec.ego_translation), "rotation": _vec(rec.ego_rotation)})
+            tables["sample_data"].append(
+                {
+                    "token": token,
+                    "sample_token": sample_tokens[owners[j]],
+                    "ego_pose_token": token,
+                    "calibrated_sensor_token": make_token(seed, "calibrated_sensor", channel),
+                    "timestamp": int(rec.timestamp),
+                    "fileformat": rec.fileformat,
+                    "is_key_frame": k is not None,
+                    "height": int(rec.height),
+                    "width": int(rec.width),
+                    "filename": rec.filename,
+                    "prev": tokens[j - 1] if j > 0 else "",
+                    "next": tokens[j + 1] if j + 1 < len(files) else "",
+                }
+            )
+            tables["ego_pose"].append(
+                {
+                    "token": token,
+                    "timestamp": int(rec.timestamp),
+                    "translation": _vec(rec.ego_translation),
+                    "rotation": _vec(rec.ego_rotation),
+                }
+            )
     if len(logfiles) != 1:
         raise DataError(where, f"files name more than one log: {', '.join(sorted(logfiles))}")
 
     for k, token in enumerate(sample_tokens):
-        tables["sample"].append({"token": token, "timestamp": times[k], "scene_token": scene_token,
-                                 "prev": sample_tokens[k - 1] if k > 0 else "",
-                                 "next": sample_tokens[k + 1] if k + 1 < len(times) else ""})
-    tables["scene"].append({"token": scene_token, "name": scene.name, "description": scene.description,
-                            "nbr_samples": len(times), "first_sample_token": sample_tokens[0],
-                            "last_sample_token": sample_tokens[-1]})
+        tables["sample"].append(
+            {
+                "token": token,
+                "timestamp": times[k],
+                "scene_token": scene_token,
+                "prev": sample_tokens[k - 1] if k > 0 else "",
+                "next": sample_tokens[k + 1] if k + 1 < len(times) else "",
+            }
+        )
+    tables["scene"].append(
+        {
+            "token": scene_token,
+            "name": scene.name,
+            "description": scene.description,
+            "nbr_samples": len(times),
+            "first_sample_token": sample_tokens[0],
+            "last_sample_token": sample_tokens[-1],
+        }
+    )
     _add_annotations(tables, scene, where, sample_tokens, seed)
     return logfiles.pop()
 
 
-def _add_annotations(tables: Dict[str, Rows], scene: SceneRecord, where: str, sample_tokens: List[str],
-                     seed: int) -> None:
+def _add_annotations(
+    tables: Dict[str, Rows], scene: SceneRecord, where: str, sample_tokens: List[str], seed: int
+) -> None:
     """Instances (one per instance_id in the scene) and their annotations, chained over keyframes."""
     tracks: Dict[str, List[Tuple[int, BoxRecord]]] = {}
     for k, sample in enumerate(scene.samples):
@@ -239,23 +303,37 @@ def _add_annotations(tables: Dict[str, Rows], scene: SceneRecord, where: str, sa
             if track and track[-1][0] == k:
                 raise DataError(what, "instance_id appears twice in one sample")
             if track and track[0][1].category != box.category:
-                raise DataError(what, f"category {box.category!r} differs from the instance's "
-                                      f"{track[0][1].category!r}")
+                raise DataError(what, f"category {box.category!r} differs from the instance's {track[0][1].category!r}")
             track.append((k, box))
     for instance_id, track in tracks.items():
         instance_token = make_token(seed, "instance", scene.name, instance_id)
         tokens = [make_token(seed, "sample_annotation", scene.name, instance_id, k) for k, _ in track]
         for j, (k, box) in enumerate(track):
-            tables["sample_annotation"].append({
-                "token": tokens[j], "sample_token": sample_tokens[k], "instance_token": instance_token,
-                "visibility_token": box.visibility,
-                "attribute_tokens": [] if box.attribute is None else [make_token("attribute", box.attribute)],
-                "translation": _vec(box.translation), "size": _vec(box.size), "rotation": _vec(box.rotation),
-                "prev": tokens[j - 1] if j > 0 else "", "next": tokens[j + 1] if j + 1 < len(track) else "",
-                "num_lidar_pts": int(box.num_lidar_pts), "num_radar_pts": 0})
-        tables["instance"].append({
-            "token": instance_token, "category_token": make_token("category", track[0][1].category),
-            "nbr_annotations": len(track), "first_annotation_token": tokens[0], "last_annotation_token": tokens[-1]})
+            tables["sample_annotation"].append(
+                {
+                    "token": tokens[j],
+                    "sample_token": sample_tokens[k],
+                    "instance_token": instance_token,
+                    "visibility_token": box.visibility,
+                    "attribute_tokens": [] if box.attribute is None else [make_token("attribute", box.attribute)],
+                    "translation": _vec(box.translation),
+                    "size": _vec(box.size),
+                    "rotation": _vec(box.rotation),
+                    "prev": tokens[j - 1] if j > 0 else "",
+                    "next": tokens[j + 1] if j + 1 < len(track) else "",
+                    "num_lidar_pts": int(box.num_lidar_pts),
+                    "num_radar_pts": 0,
+                }
+            )
+        tables["instance"].append(
+            {
+                "token": instance_token,
+                "category_token": make_token("category", track[0][1].category),
+                "nbr_annotations": len(track),
+                "first_annotation_token": tokens[0],
+                "last_annotation_token": tokens[-1],
+            }
+        )
 
 
 def _check_sensors(sensors: Sequence[SensorCalibration]) -> Dict[str, str]:
@@ -273,8 +351,13 @@ def _check_sensors(sensors: Sequence[SensorCalibration]) -> Dict[str, str]:
         _check_quat(where, "rotation", s.rotation)
         if s.modality == "camera":
             K = np.asarray(s.camera_intrinsic if s.camera_intrinsic is not None else [], dtype=np.float64)
-            if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0 \
-                    or not np.allclose(K[2], [0, 0, 1]):
+            if (
+                K.shape != (3, 3)
+                or not np.isfinite(K).all()
+                or K[0, 0] <= 0
+                or K[1, 1] <= 0
+                or not np.allclose(K[2], [0, 0, 1])
+            ):
                 raise DataError(where, "camera_intrinsic must be a 3x3 [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0")
         elif s.camera_intrinsic is not None:
             raise DataError(where, f"a {s.modality} sensor has no camera_intrinsic (use None)")
@@ -291,8 +374,14 @@ def _check_file(where: str, rec: SampleDataRecord, channel: str, sensor: SensorC
     ts = _timestamp(where, rec.timestamp)
     m = _FILENAME.match(rec.filename) if isinstance(rec.filename, str) else None
     expected = sample_data_filename("<log>", channel, sensor.modality, ts, key)
-    if m is None or m.group(1) != ("samples" if key else "sweeps") or m.group(2) != channel \
-            or m.group(4) != channel or int(m.group(5)) != ts or m.group(6) != EXTENSIONS[sensor.modality]:
+    if (
+        m is None
+        or m.group(1) != ("samples" if key else "sweeps")
+        or m.group(2) != channel
+        or m.group(4) != channel
+        or int(m.group(5)) != ts
+        or m.group(6) != EXTENSIONS[sensor.modality]
+    ):
         raise DataError(where, f"filename {rec.filename!r} is not like {expected!r}")
     _check_vec(where, "ego_translation", rec.ego_translation, 3)
     _check_quat(where, "ego_rotation", rec.ego_rotation)
@@ -324,8 +413,9 @@ def _check_box(where: str, box: BoxRecord) -> None:
         family = vocab.attribute_family(box.category)
         if box.attribute not in vocab.ATTRIBUTE_NAMES or box.attribute.split(".")[0] != family:
             allowed = [a for a in vocab.ATTRIBUTE_NAMES if a.split(".")[0] == family] or ["None"]
-            raise DataError(where, f"attribute {box.attribute!r} does not apply to {box.category}; "
-                                   f"use one of {', '.join(allowed)}")
+            raise DataError(
+                where, f"attribute {box.attribute!r} does not apply to {box.category}; use one of {', '.join(allowed)}"
+            )
     if box.visibility not in vocab.VISIBILITY_TOKENS:
         raise DataError(where, f"visibility must be one of '1'..'4', got {box.visibility!r}")
 
@@ -342,9 +432,15 @@ def _map_rows(maps: Sequence[MapRecord], logs: Rows, seed: int) -> Rows:
         name = record.filename if isinstance(record.filename, str) else ""
         if not re.fullmatch(r"maps/[^/\\]+\.png", name):
             raise DataError(where, f"filename must be like 'maps/<name>.png', got {record.filename!r}")
-        rows.append({"token": make_token(seed, "map", record.location), "category": record.category,
-                     "filename": name, "location": record.location,
-                     "log_tokens": [log["token"] for log in logs if log["location"] == record.location]})
+        rows.append(
+            {
+                "token": make_token(seed, "map", record.location),
+                "category": record.category,
+                "filename": name,
+                "location": record.location,
+                "log_tokens": [log["token"] for log in logs if log["location"] == record.location],
+            }
+        )
     for log in logs:
         if not any(row["location"] == log["location"] for row in rows):
             raise DataError("maps", f"no map for location {log['location']!r} (log {log['logfile']})")

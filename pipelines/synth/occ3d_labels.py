@@ -64,7 +64,9 @@ class Occ3DLabeller:
             seen |= observed_voxels(T[:3, 3], returns @ T[:3, :3].T + T[:3, 3], self.grid)
         return seen
 
-    def camera_mask(self, ego_to_global: np.ndarray, cameras: Sequence[Tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np.ndarray:
+    def camera_mask(
+        self, ego_to_global: np.ndarray, cameras: Sequence[Tuple[np.ndarray, np.ndarray, np.ndarray]]
+    ) -> np.ndarray:
         """``cameras``: (camera -> global (4, 4), intrinsics (3, 3), z-depth of the surface seen at each
         pixel (H, W), 0 for sky) of each camera at the keyframe."""
         centres = self.grid.centers().reshape(-1, 3)
@@ -89,8 +91,9 @@ class Occ3DLabeller:
             seen[np.ravel_multi_index(cells.T, self.grid.shape)] = True
         return seen.reshape(self.grid.shape)
 
-    def write(self, out: Path, scene: str, token: str, semantics: np.ndarray, mask_lidar: np.ndarray,
-              mask_camera: np.ndarray) -> Path:
+    def write(
+        self, out: Path, scene: str, token: str, semantics: np.ndarray, mask_lidar: np.ndarray, mask_camera: np.ndarray
+    ) -> Path:
         return write_labels(labels_path(Path(out) / OCC3D_DIR, scene, token), semantics, mask_lidar, mask_camera)
 
 
@@ -101,8 +104,13 @@ def sample_token(seed: int, scene: str, timestamp: int) -> str:
     return make_token(seed, "sample", scene, timestamp)
 
 
-def write_annotations(out: Path, scenes: Sequence[SceneRecord], sensors: Sequence[SensorCalibration],
-                      splits: Dict[str, List[str]], seed: int) -> Path:
+def write_annotations(
+    out: Path,
+    scenes: Sequence[SceneRecord],
+    sensors: Sequence[SensorCalibration],
+    splits: Dict[str, List[str]],
+    seed: int,
+) -> Path:
     """``<out>/occ3d/annotations.json`` in the release's layout, from the scenes' records."""
     from .nuscenes_tables import make_token
 
@@ -118,15 +126,20 @@ def write_annotations(out: Path, scenes: Sequence[SceneRecord], sensors: Sequenc
                 if cal.modality != "camera":
                     continue
                 cams[make_token(seed, "sample_data", scene.name, channel, rec.timestamp)] = {
-                    "img_path": rec.filename, "intrinsic": cal.camera_intrinsic,
+                    "img_path": rec.filename,
+                    "intrinsic": cal.camera_intrinsic,
                     "extrinsic": {"translation": list(cal.translation), "rotation": list(cal.rotation)},
-                    "ego_pose": {"translation": list(rec.ego_translation), "rotation": list(rec.ego_rotation)}}
+                    "ego_pose": {"translation": list(rec.ego_translation), "rotation": list(rec.ego_rotation)},
+                }
             key = next(r for r in sample.key_data.values() if calib[r.channel].modality == "lidar")
             frames[token] = {
-                "timestamp": str(sample.timestamp), "camera_sensor": cams,
+                "timestamp": str(sample.timestamp),
+                "camera_sensor": cams,
                 "ego_pose": {"translation": list(key.ego_translation), "rotation": list(key.ego_rotation)},
                 "gt_path": f"gts/{scene.name}/{token}/labels.npz",
-                "prev": tokens[k - 1] if k > 0 else "", "next": tokens[k + 1] if k + 1 < len(tokens) else ""}
+                "prev": tokens[k - 1] if k > 0 else "",
+                "next": tokens[k + 1] if k + 1 < len(tokens) else "",
+            }
         infos[scene.name] = frames
     doc = {f"{name}_split": list(names) for name, names in splits.items()}
     doc["scene_infos"] = infos

@@ -14,9 +14,9 @@ import numpy as np
 
 from pipelines.open3d_import import import_open3d
 
+from . import lidar_effects as fx
 from .meshes import Mesh
 from .rig import EGO_BOX_MAX, EGO_BOX_MIN, LIDAR_MAX_RANGE, Camera
-from . import lidar_effects as fx
 from .sky import SkyStyle, atmosphere, camera_response, sky_radiance
 
 MISS = 4294967295  # open3d's primitive id for no hit
@@ -107,8 +107,17 @@ _SPECULAR = np.zeros(256, bool)
 _SPECULAR[[3, 4, 5, 9, 10]] = True  # bus, car, construction_vehicle, trailer, truck: paint and glass
 
 
-def cast_lidar(caster: RayCaster, lidar_to_global: np.ndarray, dirs_sensor: np.ndarray, ring: np.ndarray, dynamic: Mesh,
-               noise_rate: float, ego_returns: bool, rng: np.random.Generator, ghost_rate: float = 0.0) -> LidarSweep:
+def cast_lidar(
+    caster: RayCaster,
+    lidar_to_global: np.ndarray,
+    dirs_sensor: np.ndarray,
+    ring: np.ndarray,
+    dynamic: Mesh,
+    noise_rate: float,
+    ego_returns: bool,
+    rng: np.random.Generator,
+    ghost_rate: float = 0.0,
+) -> LidarSweep:
     """One sweep of the HDL-32E: the cast rays with the real sensor's effects (pipelines.synth.lidar_effects):
     returns lost with range, on dark and specular surfaces and at grazing angles; mirror ghosts below
     the road (a share ``ghost_rate`` of the road's returns); clutter from rain and dust (a share
@@ -127,8 +136,18 @@ def cast_lidar(caster: RayCaster, lidar_to_global: np.ndarray, dirs_sensor: np.n
     effect = np.zeros(len(t), np.uint8)
     cls, inst = hits.cls.copy(), hits.instance.copy()
     # mirror ghosts: a road return bounced to a facade or a car, placed beyond the road along the beam
-    rays, total = fx.mirror_ghosts(caster, o, world_dirs, np.where(valid, t, np.inf), hits.normal, cls == _ROAD,
-                                   ghost_rate, dynamic, LIDAR_MAX_RANGE, rng)
+    rays, total = fx.mirror_ghosts(
+        caster,
+        o,
+        world_dirs,
+        np.where(valid, t, np.inf),
+        hits.normal,
+        cls == _ROAD,
+        ghost_rate,
+        dynamic,
+        LIDAR_MAX_RANGE,
+        rng,
+    )
     t[rays] = total
     valid[rays] = np.isfinite(total)
     intensity[rays] *= 0.3
@@ -152,8 +171,13 @@ def cast_lidar(caster: RayCaster, lidar_to_global: np.ndarray, dirs_sensor: np.n
         cls_list.append(np.full(len(out_e), 255, np.uint8))
         inst_list.append(np.full(len(out_e), -1, np.int32))
         eff_list.append(np.zeros(len(out_e), np.uint8))
-    return LidarSweep(np.concatenate(out).astype(np.float32), np.concatenate(flag_list), np.concatenate(cls_list),
-                      np.concatenate(inst_list), np.concatenate(eff_list))
+    return LidarSweep(
+        np.concatenate(out).astype(np.float32),
+        np.concatenate(flag_list),
+        np.concatenate(cls_list),
+        np.concatenate(inst_list),
+        np.concatenate(eff_list),
+    )
 
 
 def _ego_body_points(lidar_to_global: np.ndarray, rng: np.random.Generator, count: int = 40) -> np.ndarray:
@@ -204,8 +228,17 @@ def pixel_rays(cam: Camera) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def render_camera(caster: RayCaster, cam: Camera, cam_to_global: np.ndarray, rays_cam: np.ndarray, dynamic: Mesh,
-                  lighting: str, sun: np.ndarray, rng: np.random.Generator, sky: Optional[SkyStyle] = None) -> CameraImage:
+def render_camera(
+    caster: RayCaster,
+    cam: Camera,
+    cam_to_global: np.ndarray,
+    rays_cam: np.ndarray,
+    dynamic: Mesh,
+    lighting: str,
+    sun: np.ndarray,
+    rng: np.random.Generator,
+    sky: Optional[SkyStyle] = None,
+) -> CameraImage:
     """One camera image: shaded surfaces (leaves with a coarse and a fine texture, everything else with
     a faint one), the scene's sky (`pipelines.synth.sky`), haze with distance, the sun's glare, the
     exposure, sensor noise and the sensor's clipping."""
@@ -218,8 +251,11 @@ def render_camera(caster: RayCaster, cam: Camera, cam_to_global: np.ndarray, ray
     ambient, sun_k, tint = _LIGHT[lighting]
     leaves = _is_foliage(hits.albedo)
     # leaves: clumps of light and shade at two scales (a canopy's texture survives downsampling)
-    tex = np.where(leaves, 0.45 + 0.7 * _hash_noise(pts, 3.0) + 0.45 * _hash_noise(pts, 11.0),
-                   0.82 + 0.22 * _hash_noise(pts, 2.0) + 0.08 * _hash_noise(pts, 9.0))
+    tex = np.where(
+        leaves,
+        0.45 + 0.7 * _hash_noise(pts, 3.0) + 0.45 * _hash_noise(pts, 11.0),
+        0.82 + 0.22 * _hash_noise(pts, 2.0) + 0.08 * _hash_noise(pts, 9.0),
+    )
     diffuse = np.clip(hits.normal @ sun, 0.0, 1.0)
     light = ambient + sun_k * diffuse
     if lighting == "night":  # the ego's headlights: ahead of it, falling off with distance

@@ -79,7 +79,9 @@ def prepare_output(out: Path, overwrite: bool, layout: str) -> None:
     if out.is_dir() and any(out.iterdir()):
         ours = any((out / name).exists() for dirs, config in LAYOUT_OUTPUTS.values() for name in dirs + (config,))
         if not ours and not overwrite:
-            raise ValueError(f"--out {out}: directory is not empty and holds no synthetic dataset; pass --overwrite to write into it")
+            raise ValueError(
+                f"--out {out}: directory is not empty and holds no synthetic dataset; pass --overwrite to write into it"
+            )
         dirs, config = LAYOUT_OUTPUTS[layout]
         for d in dirs:
             shutil.rmtree(out / d, ignore_errors=True)

@@ -46,8 +46,13 @@ class SkyStyle:
     offset: Tuple[float, float, float]  # where the cloud noise is sampled
 
     def to_dict(self) -> dict:
-        return {"kind": self.kind, "cover": round(self.cover, 3), "exposure": round(self.exposure, 3),
-                "visibility": round(self.visibility, 1), "glare": round(self.glare, 3)}
+        return {
+            "kind": self.kind,
+            "cover": round(self.cover, 3),
+            "exposure": round(self.exposure, 3),
+            "visibility": round(self.visibility, 1),
+            "glare": round(self.glare, 3),
+        }
 
 
 def draw_sky_style(lighting: str, rng: np.random.Generator) -> SkyStyle:
@@ -109,7 +114,9 @@ def sky_radiance(dirs: np.ndarray, lighting: str, style: SkyStyle) -> np.ndarray
         horizon = haze_colour(lighting) * 1.05
     sky = horizon * (1 - elev) + zenith * elev
     if style.kind in _OVERCAST:
-        grey = np.asarray(_OVERCAST[style.kind]) * (0.2 if lighting == "night" else (0.8 if lighting == "dusk" else 1.0))
+        grey = np.asarray(_OVERCAST[style.kind]) * (
+            0.2 if lighting == "night" else (0.8 if lighting == "dusk" else 1.0)
+        )
         mottle = fbm(dirs * 2.0 + np.asarray(style.offset), 3)[:, None]
         sky = grey * (0.93 + 0.14 * mottle) * (1 - 0.15 * elev)
     elif style.kind == "clouds":
@@ -130,8 +137,9 @@ def atmosphere(colour: np.ndarray, distance: np.ndarray, lighting: str, style: S
     return colour * t + haze_colour(lighting) * (1 - t)
 
 
-def camera_response(colour: np.ndarray, dirs: np.ndarray, hit: np.ndarray, sun: np.ndarray,
-                    style: SkyStyle) -> np.ndarray:
+def camera_response(
+    colour: np.ndarray, dirs: np.ndarray, hit: np.ndarray, sun: np.ndarray, style: SkyStyle
+) -> np.ndarray:
     """(N, 3) linear colours, (N, 3) ray directions, (N,) whether a surface was hit and the sun's unit
     direction -> the colours with the sun's disc, its halo and the exposure (not yet clipped)."""
     out = colour

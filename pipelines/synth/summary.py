@@ -32,14 +32,16 @@ def format_summary(out: Path) -> str:
     ]
     totals = np.zeros(17, np.int64)
     for t in truths:
-        lines.append(f"  {t['name']:<11}{t['flavour']:<9}{t['lighting']:<9}{t['weather']:<8}{t['noise_rate']:>7.3f}{t['agents']:>8}")
+        lines.append(
+            f"  {t['name']:<11}{t['flavour']:<9}{t['lighting']:<9}{t['weather']:<8}{t['noise_rate']:>7.3f}{t['agents']:>8}"
+        )
         for f in t["frames"]:
             for c, n in f["label_counts"].items():
                 totals[int(c)] += n
     lines += ["", "  occupied label voxels per class (all keyframes):"]
     row = [f"{CLASS_NAMES[c]} {totals[c]}" for c in range(1, 17)]
     for i in range(0, 16, 4):
-        lines.append("    " + "  ".join(f"{r:<28}" for r in row[i:i + 4]))
+        lines.append("    " + "  ".join(f"{r:<28}" for r in row[i : i + 4]))
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     lines.append(f"  {size / 1e6:.1f} MB on disk")
     return "\n".join(lines)

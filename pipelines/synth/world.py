@@ -148,33 +148,60 @@ def _agent_parts(name: str, l: float, w: float, h: float) -> List[Tuple[np.ndarr
     """Box parts in the agent's frame (centre, size, albedo scale): a recognisable silhouette."""
     z0 = -h / 2
     if name == "car":
-        return [(*_part((0, 0, z0 + 0.1 + 0.25 * h), (l, w, 0.5 * h)), 1.0),
-                (*_part((-0.1 * l, 0, z0 + 0.1 + 0.71 * h), (0.55 * l, 0.92 * w, 0.42 * h)), 0.35)]
+        return [
+            (*_part((0, 0, z0 + 0.1 + 0.25 * h), (l, w, 0.5 * h)), 1.0),
+            (*_part((-0.1 * l, 0, z0 + 0.1 + 0.71 * h), (0.55 * l, 0.92 * w, 0.42 * h)), 0.35),
+        ]
     if name == "truck":
-        return [(*_part((0.37 * l, 0, 0), (0.26 * l, w, 0.85 * h)), 1.0), (*_part((-0.13 * l, 0, 0.05 * h), (0.72 * l, w, 0.9 * h)), 0.8)]
+        return [
+            (*_part((0.37 * l, 0, 0), (0.26 * l, w, 0.85 * h)), 1.0),
+            (*_part((-0.13 * l, 0, 0.05 * h), (0.72 * l, w, 0.9 * h)), 0.8),
+        ]
     if name == "bus":
         return [(*_part((0, 0, 0.03 * h), (l, w, 0.94 * h)), 1.0)]
     if name == "trailer":
-        return [(*_part((0, 0, 0.1 * h), (l, w, 0.8 * h)), 1.0), (*_part((0, 0, -0.4 * h), (0.3 * l, 0.8 * w, 0.2 * h)), 0.3)]
+        return [
+            (*_part((0, 0, 0.1 * h), (l, w, 0.8 * h)), 1.0),
+            (*_part((0, 0, -0.4 * h), (0.3 * l, 0.8 * w, 0.2 * h)), 0.3),
+        ]
     if name == "construction_vehicle":
-        return [(*_part((0, 0, -0.2 * h), (l, w, 0.6 * h)), 1.0), (*_part((-0.2 * l, 0, 0.3 * h), (0.35 * l, 0.7 * w, 0.4 * h)), 0.6),
-                (*_part((0.3 * l, 0, 0.15 * h), (0.5 * l, 0.2 * w, 0.15 * h)), 0.8)]
+        return [
+            (*_part((0, 0, -0.2 * h), (l, w, 0.6 * h)), 1.0),
+            (*_part((-0.2 * l, 0, 0.3 * h), (0.35 * l, 0.7 * w, 0.4 * h)), 0.6),
+            (*_part((0.3 * l, 0, 0.15 * h), (0.5 * l, 0.2 * w, 0.15 * h)), 0.8),
+        ]
     if name in ("motorcycle", "bicycle"):
-        return [(*_part((0, 0, -0.1 * h), (l, 0.35 * w, 0.6 * h)), 1.0), (*_part((0.35 * l, 0, 0.3 * h), (0.12 * l, w, 0.15 * h)), 0.5)]
+        return [
+            (*_part((0, 0, -0.1 * h), (l, 0.35 * w, 0.6 * h)), 1.0),
+            (*_part((0.35 * l, 0, 0.3 * h), (0.12 * l, w, 0.15 * h)), 0.5),
+        ]
     if name == "pedestrian":
-        return [(*_part((0, 0, z0 + 0.24 * h), (0.5 * l, 0.6 * w, 0.48 * h)), 0.5), (*_part((0, 0, z0 + 0.64 * h), (0.6 * l, w, 0.32 * h)), 1.0),
-                (*_part((0, 0, z0 + 0.9 * h), (0.4 * l, 0.4 * w, 0.2 * h)), 0.8)]
+        return [
+            (*_part((0, 0, z0 + 0.24 * h), (0.5 * l, 0.6 * w, 0.48 * h)), 0.5),
+            (*_part((0, 0, z0 + 0.64 * h), (0.6 * l, w, 0.32 * h)), 1.0),
+            (*_part((0, 0, z0 + 0.9 * h), (0.4 * l, 0.4 * w, 0.2 * h)), 0.8),
+        ]
     if name == "barrier":
         return [(*_part((0, 0, 0), (l, w, h)), 1.0)]
     raise ValueError(name)
 
 
-def make_agent(name: str, instance_id: str, center_xy: Tuple[float, float], yaw: float, speed: float, rng: np.random.Generator,
-               ground_z: float = 0.0, attribute: str = "") -> Agent:
+def make_agent(
+    name: str,
+    instance_id: str,
+    center_xy: Tuple[float, float],
+    yaw: float,
+    speed: float,
+    rng: np.random.Generator,
+    ground_z: float = 0.0,
+    attribute: str = "",
+) -> Agent:
     l, w, h = np.asarray(_AGENT_SIZES[name]) * rng.uniform(0.9, 1.1, 3)
     cls = C[name]
     if name == "car":
-        colour = rng.choice([(0.8, 0.1, 0.1), (0.1, 0.2, 0.6), (0.85, 0.85, 0.85), (0.1, 0.1, 0.1), (0.5, 0.5, 0.55), (0.2, 0.45, 0.3)])
+        colour = rng.choice(
+            [(0.8, 0.1, 0.1), (0.1, 0.2, 0.6), (0.85, 0.85, 0.85), (0.1, 0.1, 0.1), (0.5, 0.5, 0.55), (0.2, 0.45, 0.3)]
+        )
     elif name == "bus":
         colour = rng.choice([(0.9, 0.75, 0.1), (0.85, 0.2, 0.15), (0.9, 0.9, 0.9)])
     elif name == "construction_vehicle":
@@ -237,7 +264,12 @@ def build_world(cfg: SynthConfig, scene_index: int, rng: np.random.Generator) ->
     parking_lane = bool(rng.random() < 0.6)
     lane_half = lanes * LANE_WIDTH
     road_half = lane_half + (2.5 if parking_lane else 0.0)
-    ego = EgoPath(lane_y=-LANE_WIDTH / 2, speed=float(rng.uniform(4.0, 7.0)), sway=float(rng.uniform(0.0, 0.35)), sway_period=float(rng.uniform(6, 12)))
+    ego = EgoPath(
+        lane_y=-LANE_WIDTH / 2,
+        speed=float(rng.uniform(4.0, 7.0)),
+        sway=float(rng.uniform(0.0, 0.35)),
+        sway_period=float(rng.uniform(6, 12)),
+    )
     x0, x1 = -75.0, ego.speed * duration + 75.0
     sw = float(rng.uniform(2.5, 4.0))
     strip = float(rng.uniform(7.0, 13.0))
@@ -256,14 +288,32 @@ def build_world(cfg: SynthConfig, scene_index: int, rng: np.random.Generator) ->
     if lanes == 2:
         for side in (-1, 1):
             for xs in np.arange(x0 + 4.5, x1, 9.0):
-                stat.append(M.rect_xy(xs, xs + 3.0, side * LANE_WIDTH - 0.06, side * LANE_WIDTH + 0.06, 0.005, C["driveable_surface"], white))
+                stat.append(
+                    M.rect_xy(
+                        xs,
+                        xs + 3.0,
+                        side * LANE_WIDTH - 0.06,
+                        side * LANE_WIDTH + 0.06,
+                        0.005,
+                        C["driveable_surface"],
+                        white,
+                    )
+                )
 
     placer = _Placer()
     for side in (-1, 1):
         # kerb + sidewalk as a slab, top at SIDEWALK_HEIGHT
         y0, y1 = sorted((side * road_half, side * (road_half + sw)))
-        stat.append(M.box(((x0 + x1) / 2, (y0 + y1) / 2, SIDEWALK_HEIGHT / 2), (x1 - x0, y1 - y0, SIDEWALK_HEIGHT), 0.0,
-                          C["sidewalk"], np.array([0.55, 0.54, 0.52]) * rng.uniform(0.9, 1.1), bottom=False))
+        stat.append(
+            M.box(
+                ((x0 + x1) / 2, (y0 + y1) / 2, SIDEWALK_HEIGHT / 2),
+                (x1 - x0, y1 - y0, SIDEWALK_HEIGHT),
+                0.0,
+                C["sidewalk"],
+                np.array([0.55, 0.54, 0.52]) * rng.uniform(0.9, 1.1),
+                bottom=False,
+            )
+        )
         # strip of terrain / other_flat segments
         ya, yb = sorted((side * (road_half + sw), side * zone))
         x = x0
@@ -271,9 +321,13 @@ def build_world(cfg: SynthConfig, scene_index: int, rng: np.random.Generator) ->
             seg = float(rng.uniform(15, 40))
             xe = min(x1, x + seg)
             if rng.random() < 0.45:
-                stat.append(M.rect_xy(x, xe, ya, yb, 0.0, C["other_flat"], np.array([0.35, 0.33, 0.3]) * rng.uniform(0.9, 1.2)))
+                stat.append(
+                    M.rect_xy(x, xe, ya, yb, 0.0, C["other_flat"], np.array([0.35, 0.33, 0.3]) * rng.uniform(0.9, 1.2))
+                )
             else:
-                stat.append(M.rect_xy(x, xe, ya, yb, 0.0, C["terrain"], np.array([0.25, 0.38, 0.12]) * rng.uniform(0.8, 1.2)))
+                stat.append(
+                    M.rect_xy(x, xe, ya, yb, 0.0, C["terrain"], np.array([0.25, 0.38, 0.12]) * rng.uniform(0.8, 1.2))
+                )
             x = xe
         # building zone ground
         ya, yb = sorted((side * zone, side * WORLD_HALF_WIDTH))
@@ -288,9 +342,20 @@ def build_world(cfg: SynthConfig, scene_index: int, rng: np.random.Generator) ->
             yc = side * (zone + setback + depth / 2)
             cx = x + bw / 2
             if cx < x1:
-                colour = rng.choice([(0.6, 0.55, 0.5), (0.7, 0.68, 0.62), (0.45, 0.3, 0.25), (0.55, 0.6, 0.65), (0.8, 0.78, 0.7)])
+                colour = rng.choice(
+                    [(0.6, 0.55, 0.5), (0.7, 0.68, 0.62), (0.45, 0.3, 0.25), (0.55, 0.6, 0.65), (0.8, 0.78, 0.7)]
+                )
                 stat.append(M.box((cx, yc, height / 2), (bw, depth, height), 0.0, C["manmade"], colour, bottom=False))
-                solids.append(Solid("box", np.array([cx, yc, height / 2]), np.array([bw, depth, height]), 0.0, C["manmade"], "building"))
+                solids.append(
+                    Solid(
+                        "box",
+                        np.array([cx, yc, height / 2]),
+                        np.array([bw, depth, height]),
+                        0.0,
+                        C["manmade"],
+                        "building",
+                    )
+                )
                 placer.add(cx, yc, np.hypot(bw, depth) / 2)
             x += bw + float(rng.uniform(2, 12))
         # poles and signs on the sidewalk's road edge
@@ -299,7 +364,16 @@ def build_world(cfg: SynthConfig, scene_index: int, rng: np.random.Generator) ->
             y = side * (road_half + 0.5)
             ph = float(rng.uniform(4.5, 8.0))
             stat.append(M.box((x, y, SIDEWALK_HEIGHT + ph / 2), (0.22, 0.22, ph), 0.0, C["manmade"], (0.5, 0.5, 0.5)))
-            solids.append(Solid("box", np.array([x, y, SIDEWALK_HEIGHT + ph / 2]), np.array([0.22, 0.22, ph]), 0.0, C["manmade"], "object"))
+            solids.append(
+                Solid(
+                    "box",
+                    np.array([x, y, SIDEWALK_HEIGHT + ph / 2]),
+                    np.array([0.22, 0.22, ph]),
+                    0.0,
+                    C["manmade"],
+                    "object",
+                )
+            )
             placer.add(x, y, 0.4)
             x += float(rng.uniform(18, 35))
         # trees on the strip and in the zone, bushes
@@ -316,12 +390,23 @@ def build_world(cfg: SynthConfig, scene_index: int, rng: np.random.Generator) ->
             if tall:
                 trunk_h *= float(detail.uniform(1.3, 1.8))
             stat.append(M.box((x, y, trunk_h / 2), (0.35, 0.35, trunk_h), 0.0, C["vegetation"], (0.3, 0.2, 0.1)))
-            solids.append(Solid("box", np.array([x, y, trunk_h / 2]), np.array([0.35, 0.35, trunk_h]), 0.0, C["vegetation"], "object"))
+            solids.append(
+                Solid(
+                    "box",
+                    np.array([x, y, trunk_h / 2]),
+                    np.array([0.35, 0.35, trunk_h]),
+                    0.0,
+                    C["vegetation"],
+                    "object",
+                )
+            )
             radii = np.array([r, r, r * rng.uniform(0.8, 1.1)])
             if tall:
                 radii[2] *= float(detail.uniform(1.4, 2.0))
             centre = np.array([x, y, trunk_h + radii[2] * 0.8])
-            albedo = np.array([0.1, 0.35, 0.08]) * rng.uniform(0.7, 1.3) * float(detail.uniform(0.3, 0.75))  # canopies are dark
+            albedo = (
+                np.array([0.1, 0.35, 0.08]) * rng.uniform(0.7, 1.3) * float(detail.uniform(0.3, 0.75))
+            )  # canopies are dark
             _canopy(stat, solids, centre, radii, albedo, detail)
         for _ in range(int((x1 - x0) / rng.uniform(10, 20))):
             x = float(rng.uniform(x0, x1))
@@ -334,18 +419,39 @@ def build_world(cfg: SynthConfig, scene_index: int, rng: np.random.Generator) ->
             stat.append(M.ellipsoid(centre, radii, C["vegetation"], (0.12, 0.4, 0.1)))
             solids.append(Solid("ellipsoid", centre, radii * 0.95, 0.0, C["vegetation"], "object"))
 
-    agents = _place_agents(cfg, rng, flavour, placer, ego, lanes, lane_half, road_half, sw, zone, parking_lane, (x0, x1), duration)
+    agents = _place_agents(
+        cfg, rng, flavour, placer, ego, lanes, lane_half, road_half, sw, zone, parking_lane, (x0, x1), duration
+    )
     sun = _sun_direction(lighting, rng)
     _street_trees(stat, solids, placer, road_half + sw, (x0, x1), detail)
     hills = _hills(x0, x1, detail)
     sky = draw_sky_style(lighting, np.random.default_rng([cfg.seed, scene_index, 2]))
-    return World(M.merge(stat), solids, agents, ego, lighting, weather, noise_rate, flavour, sun, (x0, x1), road_half,
-                 notes={"lanes_per_direction": lanes, "parking_lane": parking_lane, "hills": len(hills)},
-                 sky=sky, backdrop=M.merge(hills))
+    return World(
+        M.merge(stat),
+        solids,
+        agents,
+        ego,
+        lighting,
+        weather,
+        noise_rate,
+        flavour,
+        sun,
+        (x0, x1),
+        road_half,
+        notes={"lanes_per_direction": lanes, "parking_lane": parking_lane, "hills": len(hills)},
+        sky=sky,
+        backdrop=M.merge(hills),
+    )
 
 
-def _canopy(stat: List[Mesh], solids: List[Solid], centre: np.ndarray, radii: np.ndarray, albedo: np.ndarray,
-            rng: np.random.Generator) -> None:
+def _canopy(
+    stat: List[Mesh],
+    solids: List[Solid],
+    centre: np.ndarray,
+    radii: np.ndarray,
+    albedo: np.ndarray,
+    rng: np.random.Generator,
+) -> None:
     """A tree crown as a core and 4 clumps bulging out of it (a lumpy silhouette, not one smooth
     blob), each a mesh and a solid; the clumps stay inside the crown's footprint."""
     core = radii * 0.8
@@ -360,8 +466,14 @@ def _canopy(stat: List[Mesh], solids: List[Solid], centre: np.ndarray, radii: np
         solids.append(Solid("ellipsoid", c, size * 0.95, 0.0, C["vegetation"], "object"))
 
 
-def _street_trees(stat: List[Mesh], solids: List[Solid], placer: "_Placer", edge: float, xr: Tuple[float, float],
-                  rng: np.random.Generator) -> None:
+def _street_trees(
+    stat: List[Mesh],
+    solids: List[Solid],
+    placer: "_Placer",
+    edge: float,
+    xr: Tuple[float, float],
+    rng: np.random.Generator,
+) -> None:
     """A row of tall, dark street trees just beyond each sidewalk, every 8 to 16 m where there is room
     (placed after the agents, so they take no agent's place): from the street their crowns fill the
     top of the side cameras' frames, as real tree-lined streets do."""
@@ -375,8 +487,16 @@ def _street_trees(stat: List[Mesh], solids: List[Solid], placer: "_Placer", edge
                 placer.add(x, y, 0.5)  # the trunk's footprint: the crown overhangs the sidewalk
                 trunk_h = float(rng.uniform(3.0, 4.0))
                 stat.append(M.box((x, y, trunk_h / 2), (0.4, 0.4, trunk_h), 0.0, C["vegetation"], (0.25, 0.18, 0.1)))
-                solids.append(Solid("box", np.array([x, y, trunk_h / 2]), np.array([0.4, 0.4, trunk_h]), 0.0,
-                                    C["vegetation"], "object"))
+                solids.append(
+                    Solid(
+                        "box",
+                        np.array([x, y, trunk_h / 2]),
+                        np.array([0.4, 0.4, trunk_h]),
+                        0.0,
+                        C["vegetation"],
+                        "object",
+                    )
+                )
                 radii = np.array([r, r, r * float(rng.uniform(1.3, 1.8))])
                 centre = np.array([x, y, trunk_h + radii[2] * 0.75])
                 albedo = np.array([0.04, 0.14, 0.035]) * float(rng.uniform(0.5, 1.1))
@@ -412,14 +532,24 @@ def _sun_direction(lighting: str, rng: np.random.Generator) -> np.ndarray:
     return np.array([np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.sin(e)])
 
 
-def _place_agents(cfg, rng, flavour, placer: _Placer, ego: EgoPath, lanes, lane_half, road_half, sw, zone, parking_lane, xr, duration) -> List[Agent]:
+def _place_agents(
+    cfg, rng, flavour, placer: _Placer, ego: EgoPath, lanes, lane_half, road_half, sw, zone, parking_lane, xr, duration
+) -> List[Agent]:
     x0, x1 = xr
     big = flavour == "large"
     # counts per class: (large-flavoured scene, small-flavoured scene), per 100 m of street
     per100 = {
-        "car_moving": (4, 1.5), "car_parked": (6, 2.5), "truck": (2, 0.7), "bus": (1.3, 0.5), "trailer": (1.2, 0.5),
-        "construction_vehicle": (0.9, 0.5), "pedestrian": (3, 16), "bicycle": (1, 5), "motorcycle": (1, 4),
-        "traffic_cone": (3, 14), "barrier": (1.5, 6),
+        "car_moving": (4, 1.5),
+        "car_parked": (6, 2.5),
+        "truck": (2, 0.7),
+        "bus": (1.3, 0.5),
+        "trailer": (1.2, 0.5),
+        "construction_vehicle": (0.9, 0.5),
+        "pedestrian": (3, 16),
+        "bicycle": (1, 5),
+        "motorcycle": (1, 4),
+        "traffic_cone": (3, 14),
+        "barrier": (1.5, 6),
     }
     length = (x1 - x0) / 100.0
     n = {k: max(1, int(round(v[0 if big else 1] * length * rng.uniform(0.8, 1.2)))) for k, v in per100.items()}
@@ -461,7 +591,12 @@ def _place_agents(cfg, rng, flavour, placer: _Placer, ego: EgoPath, lanes, lane_
         return side * (lane_half + 1.25) if parking_lane else side * (road_half + sw + 3.0)
 
     # parked vehicles: in the parking lane, or on the strip (other_flat / terrain) beside the sidewalk
-    for name, count in (("car", n["car_parked"]), ("truck", n["truck"] - n["truck"] // 2), ("trailer", n["trailer"]), ("bus", max(0, n["bus"] - 1))):
+    for name, count in (
+        ("car", n["car_parked"]),
+        ("truck", n["truck"] - n["truck"] // 2),
+        ("trailer", n["trailer"]),
+        ("bus", max(0, n["bus"] - 1)),
+    ):
         for _ in range(count):
             for _ in range(30):
                 side = int(rng.choice([-1, 1]))
@@ -476,8 +611,13 @@ def _place_agents(cfg, rng, flavour, placer: _Placer, ego: EgoPath, lanes, lane_
     for _ in range(n["construction_vehicle"]):
         for _ in range(30):
             side = int(rng.choice([-1, 1]))
-            if try_place("construction_vehicle", float(rng.uniform(x0 + 5, x1 - 5)), side * float(rng.uniform(road_half + sw + 2.5, zone - 2.0)),
-                         float(rng.uniform(0, np.pi)), 0.0):
+            if try_place(
+                "construction_vehicle",
+                float(rng.uniform(x0 + 5, x1 - 5)),
+                side * float(rng.uniform(road_half + sw + 2.5, zone - 2.0)),
+                float(rng.uniform(0, np.pi)),
+                0.0,
+            ):
                 break
     # pedestrians on the sidewalks: half walk along them
     walk_speed = {-1: float(rng.uniform(1.0, 1.5)), 1: -float(rng.uniform(1.0, 1.5))}
@@ -487,7 +627,17 @@ def _place_agents(cfg, rng, flavour, placer: _Placer, ego: EgoPath, lanes, lane_
             x = float(rng.uniform(x0 + 5, x1 - 5))
             y = side * float(rng.uniform(road_half + 1.0, road_half + sw - 0.4))
             if rng.random() < 0.5:
-                agents.append(make_agent("pedestrian", new_id(), (x, y), 0.0 if walk_speed[side] > 0 else np.pi, abs(walk_speed[side]), rng, SIDEWALK_HEIGHT))
+                agents.append(
+                    make_agent(
+                        "pedestrian",
+                        new_id(),
+                        (x, y),
+                        0.0 if walk_speed[side] > 0 else np.pi,
+                        abs(walk_speed[side]),
+                        rng,
+                        SIDEWALK_HEIGHT,
+                    )
+                )
                 break
             if try_place("pedestrian", x, y, float(rng.uniform(0, 2 * np.pi)), 0.0, SIDEWALK_HEIGHT):
                 break
@@ -500,7 +650,11 @@ def _place_agents(cfg, rng, flavour, placer: _Placer, ego: EgoPath, lanes, lane_
                 if parking_lane and rng.random() < 0.4:
                     y, z, yaw = kerb_y(side), 0.0, 0.0
                 else:
-                    y, z, yaw = side * (road_half + sw - 0.5), SIDEWALK_HEIGHT, float(rng.choice([np.pi / 2, -np.pi / 2, 0.0]))
+                    y, z, yaw = (
+                        side * (road_half + sw - 0.5),
+                        SIDEWALK_HEIGHT,
+                        float(rng.choice([np.pi / 2, -np.pi / 2, 0.0])),
+                    )
                 if try_place(name, x, y, yaw, 0.0, z):
                     break
     # roadworks: cones and barriers at the kerb of the oncoming side, and around works on the strip
@@ -515,7 +669,11 @@ def _place_agents(cfg, rng, flavour, placer: _Placer, ego: EgoPath, lanes, lane_
                     side = int(rng.choice([-1, 1]))
                     y, z = side * float(rng.uniform(road_half + sw + 1.0, zone - 1.0)), 0.0
                 # a barrier's long side (its width) runs along the street at the kerb
-                yaw = 0.0 if name == "traffic_cone" else (np.pi / 2 if z == 0.0 and abs(y) < road_half else float(rng.choice([0.0, np.pi / 2])))
+                yaw = (
+                    0.0
+                    if name == "traffic_cone"
+                    else (np.pi / 2 if z == 0.0 and abs(y) < road_half else float(rng.choice([0.0, np.pi / 2])))
+                )
                 if try_place(name, x, y, yaw, 0.0, z):
                     break
     return agents

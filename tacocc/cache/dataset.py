@@ -21,10 +21,36 @@ from .shards import open_shard
 
 # Columns a training step needs (the tags and bookkeeping ride along; they are small).
 DEFAULT_COLUMNS: Tuple[str, ...] = (
-    "sample_token", "scene_name", "split", "labelset", "timestamp", "points", "num_points", "voxel_coords", "voxel_counts",
-    "voxel_features", "num_voxels", "camera_names", "images", "sky_masks", "image_size", "intrinsics",
-    "lidar_to_camera", "lidar_to_image", "lidar_to_ego", "ego_to_global", "has_labels", "labels", "num_labels", "label_shape",
-    "label_counts", "target_scene", "small_target_objects", "large_target_objects", "mask_lidar", "mask_camera",
+    "sample_token",
+    "scene_name",
+    "split",
+    "labelset",
+    "timestamp",
+    "points",
+    "num_points",
+    "voxel_coords",
+    "voxel_counts",
+    "voxel_features",
+    "num_voxels",
+    "camera_names",
+    "images",
+    "sky_masks",
+    "image_size",
+    "intrinsics",
+    "lidar_to_camera",
+    "lidar_to_image",
+    "lidar_to_ego",
+    "ego_to_global",
+    "has_labels",
+    "labels",
+    "num_labels",
+    "label_shape",
+    "label_counts",
+    "target_scene",
+    "small_target_objects",
+    "large_target_objects",
+    "mask_lidar",
+    "mask_camera",
 )
 VISIBILITY_MASKS = ("mask_lidar", "mask_camera")  # Occ3D's, when the cache holds them
 
@@ -40,8 +66,11 @@ def decode_row(row: Dict[str, object], path: Optional[Path] = None) -> Dict[str,
     """One cache row (a dict of Python values) -> numpy arrays with their shapes restored."""
     token = str(row.get("sample_token", ""))
     try:
-        out: Dict[str, object] = {k: row[k] for k in ("sample_token", "scene_name", "split", "labelset", "timestamp", "target_scene")
-                                   if k in row}
+        out: Dict[str, object] = {
+            k: row[k]
+            for k in ("sample_token", "scene_name", "split", "labelset", "timestamp", "target_scene")
+            if k in row
+        }
         if "points" in row:
             out["points"] = decode_columns(row["points"], "<f4", (row["num_points"], 5))
         if "voxel_coords" in row:
@@ -90,7 +119,9 @@ class CacheDataset(torch.utils.data.Dataset):
     ``transform`` (e.g. `to_tensors`) runs on each decoded sample.
     """
 
-    def __init__(self, cache_dir: Path, split: Optional[str] = None, columns: Sequence[str] = DEFAULT_COLUMNS, transform=None) -> None:
+    def __init__(
+        self, cache_dir: Path, split: Optional[str] = None, columns: Sequence[str] = DEFAULT_COLUMNS, transform=None
+    ) -> None:
         self.cache_dir = Path(cache_dir)
         self.manifest = read_manifest(self.cache_dir)
         self.columns = list(columns)

@@ -31,7 +31,9 @@ def write_plan(cache_dir: Path, plan: dict) -> None:
         old = json.loads(path.read_text())
         if old != plan:
             diff = sorted(k for k in set(old) | set(plan) if old.get(k) != plan.get(k))
-            raise DataError(path, f"this cache was planned with a different {', '.join(diff)}; use a new --out or delete the cache")
+            raise DataError(
+                path, f"this cache was planned with a different {', '.join(diff)}; use a new --out or delete the cache"
+            )
         return
     write_text_atomic(path, text)
 
@@ -68,9 +70,16 @@ def merge_manifest(cache_dir: Path, verify: bool = True, written: Collection[int
         "config": plan["config"],
         "versions": plan["versions"],
         "source": plan["source"],
-        "counts": {"planned": sum(len(s) for s in plan["shards"]), "written": sum(r.samples for r in records),
-                   "skipped": len(skipped), "shards": len(records), "by_split": splits},
-        "shards": [{"file": r.file, "samples": r.samples, "bytes": r.bytes, "sha256": r.sha256} for r in records if r.samples],
+        "counts": {
+            "planned": sum(len(s) for s in plan["shards"]),
+            "written": sum(r.samples for r in records),
+            "skipped": len(skipped),
+            "shards": len(records),
+            "by_split": splits,
+        },
+        "shards": [
+            {"file": r.file, "samples": r.samples, "bytes": r.bytes, "sha256": r.sha256} for r in records if r.samples
+        ],
         "skipped": skipped,
     }
     write_text_atomic(cache_dir / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True))
@@ -81,9 +90,16 @@ def read_manifest(cache_dir: Path) -> dict:
     """The manifest of a finished cache; a clear error for an unfinished or foreign one."""
     path = Path(cache_dir) / MANIFEST
     if not path.is_file():
-        hint = " (prep has not finished: rerun it to complete the missing shards)" if (Path(cache_dir) / PLAN).is_file() else ""
+        hint = (
+            " (prep has not finished: rerun it to complete the missing shards)"
+            if (Path(cache_dir) / PLAN).is_file()
+            else ""
+        )
         raise DataError(path, f"no manifest{hint}")
     manifest = json.loads(path.read_text())
     if manifest.get("format_version") != CACHE_FORMAT_VERSION:
-        raise DataError(path, f"cache format {manifest.get('format_version')}, this tacocc reads {CACHE_FORMAT_VERSION}; rebuild the cache")
+        raise DataError(
+            path,
+            f"cache format {manifest.get('format_version')}, this tacocc reads {CACHE_FORMAT_VERSION}; rebuild the cache",
+        )
     return manifest

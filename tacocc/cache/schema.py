@@ -25,7 +25,9 @@ SCHEMA = pa.schema(
         pa.field("scene_token", pa.string(), nullable=False),
         pa.field("scene_name", pa.string(), nullable=False),
         pa.field("split", pa.string(), nullable=False),
-        pa.field("labelset", pa.string(), nullable=False),  # "nuscenes", "occ3d" or "semantickitti" (tacocc/labelsets.py)
+        pa.field(
+            "labelset", pa.string(), nullable=False
+        ),  # "nuscenes", "occ3d" or "semantickitti" (tacocc/labelsets.py)
         pa.field("timestamp", pa.int64(), nullable=False),  # microseconds (LIDAR_TOP keyframe)
         # lidar: denoised multi-sweep points (N, 5) float32 x y z intensity time_lag[s], column by column
         pa.field("points", pa.binary(), nullable=False),

@@ -76,7 +76,9 @@ def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def write_shard(cache_dir: Path, index: int, rows: Sequence[Dict[str, object]], skipped: Sequence[Skipped], row_group_size: int) -> ShardRecord:
+def write_shard(
+    cache_dir: Path, index: int, rows: Sequence[Dict[str, object]], skipped: Sequence[Skipped], row_group_size: int
+) -> ShardRecord:
     """Write rows (dicts keyed by schema column) as one zstd Parquet shard (the JPEG and PNG columns
     stored as they are) plus its sidecar, atomically."""
     cache_dir = Path(cache_dir)
@@ -86,12 +88,25 @@ def write_shard(cache_dir: Path, index: int, rows: Sequence[Dict[str, object]], 
     # Encoded in memory and hashed there (the rows are in memory already): one pass to disk, no read-back.
     sink = pa.BufferOutputStream()
     compression = {f.name: "none" if f.name in UNCOMPRESSED_COLUMNS else COMPRESSION for f in SCHEMA}
-    pq.write_table(table, sink, compression=compression, row_group_size=max(1, row_group_size), write_statistics=False,
-                   use_dictionary=list(DICTIONARY_COLUMNS))
+    pq.write_table(
+        table,
+        sink,
+        compression=compression,
+        row_group_size=max(1, row_group_size),
+        write_statistics=False,
+        use_dictionary=list(DICTIONARY_COLUMNS),
+    )
     data = sink.getvalue()
     write_bytes_atomic(final, data)
-    record = ShardRecord(index, final.name, len(rows), [str(r["sample_token"]) for r in rows], data.size,
-                         hashlib.sha256(data).hexdigest(), list(skipped))
+    record = ShardRecord(
+        index,
+        final.name,
+        len(rows),
+        [str(r["sample_token"]) for r in rows],
+        data.size,
+        hashlib.sha256(data).hexdigest(),
+        list(skipped),
+    )
     write_text_atomic(cache_dir / f"{name}.json", record.to_json())
     return record
 
@@ -135,5 +150,7 @@ def open_shard(path: Path) -> pq.ParquetFile:
     meta = pf.schema_arrow.metadata or {}
     version = meta.get(b"tacocc_cache_format")
     if version != str(CACHE_FORMAT_VERSION).encode():
-        raise DataError(path, f"cache format {version!r}, this tacocc reads format {CACHE_FORMAT_VERSION}; rebuild the cache")
+        raise DataError(
+            path, f"cache format {version!r}, this tacocc reads format {CACHE_FORMAT_VERSION}; rebuild the cache"
+        )
     return pf

@@ -23,9 +23,14 @@ class Batch:
 
     def to(self, device: torch.device) -> "Batch":
         return Batch(
-            self.images.to(device, non_blocking=True), self.lidar_to_image.to(device), [p.to(device) for p in self.points],
-            None if self.labels is None else self.labels.to(device), None if self.sky_masks is None else self.sky_masks.to(device),
-            list(self.tokens), list(self.target_scene), {k: v.to(device) for k, v in self.visibility.items()},
+            self.images.to(device, non_blocking=True),
+            self.lidar_to_image.to(device),
+            [p.to(device) for p in self.points],
+            None if self.labels is None else self.labels.to(device),
+            None if self.sky_masks is None else self.sky_masks.to(device),
+            list(self.tokens),
+            list(self.target_scene),
+            {k: v.to(device) for k, v in self.visibility.items()},
         )
 
     @property
@@ -39,10 +44,25 @@ def collate(samples: Sequence[Dict[str, object]]) -> Batch:
         raise ValueError("collate needs at least one sample")
     images = torch.from_numpy(np.stack([s["images"] for s in samples])).permute(0, 1, 4, 2, 3).float().div_(255.0)
     l2i = torch.from_numpy(np.stack([s["lidar_to_image"] for s in samples]).astype(np.float32))
-    points = [torch.from_numpy(np.array(s["points"], dtype=np.float32)) for s in samples]  # copy: cache buffers are read-only
-    labels = torch.from_numpy(np.stack([s["labels"] for s in samples]).astype(np.int64)) if "labels" in samples[0] else None
+    points = [
+        torch.from_numpy(np.array(s["points"], dtype=np.float32)) for s in samples
+    ]  # copy: cache buffers are read-only
+    labels = (
+        torch.from_numpy(np.stack([s["labels"] for s in samples]).astype(np.int64)) if "labels" in samples[0] else None
+    )
     sky = torch.from_numpy(np.stack([s["sky_masks"] for s in samples])) if "sky_masks" in samples[0] else None
-    visibility = {name: torch.from_numpy(np.stack([s[f"mask_{name}"] for s in samples]))
-                  for name in ("camera", "lidar") if all(f"mask_{name}" in s for s in samples)}
-    return Batch(images, l2i, points, labels, sky, [str(s["sample_token"]) for s in samples],
-                 [str(s.get("target_scene", "")) for s in samples], visibility)
+    visibility = {
+        name: torch.from_numpy(np.stack([s[f"mask_{name}"] for s in samples]))
+        for name in ("camera", "lidar")
+        if all(f"mask_{name}" in s for s in samples)
+    }
+    return Batch(
+        images,
+        l2i,
+        points,
+        labels,
+        sky,
+        [str(s["sample_token"]) for s in samples],
+        [str(s.get("target_scene", "")) for s in samples],
+        visibility,
+    )

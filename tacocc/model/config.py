@@ -42,7 +42,9 @@ class LossConfig:
     lovasz: bool = True
     scal: bool = False  # MonoScene's geo/sem scal terms
     coarse_weight: float = 1.0  # the head's coarse stage, supervised on its whole grid (OpenOccupancy: 1)
-    coarse_labels: str = "occupied"  # how labels reach the coarse grid: "nearest" or "occupied" (head.downsample_labels)
+    coarse_labels: str = (
+        "occupied"  # how labels reach the coarse grid: "nearest" or "occupied" (head.downsample_labels)
+    )
     depth_weight: float = 0.0  # LSS depth supervised by the lidar (0: off)
     lambda_pc: float = 0.2  # the paper's total loss: (1 - lambda) L_occ + lambda L_pc
     class_weights: bool = True  # CE weights from the training split's label frequencies
@@ -52,7 +54,9 @@ class LossConfig:
 
     def __post_init__(self) -> None:
         if self.visibility_mask not in VISIBILITY_MASKS:
-            raise ValueError(f"visibility_mask must be one of {', '.join(VISIBILITY_MASKS)}, got {self.visibility_mask!r}")
+            raise ValueError(
+                f"visibility_mask must be one of {', '.join(VISIBILITY_MASKS)}, got {self.visibility_mask!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -72,20 +76,28 @@ class TACOccConfig:
 
     def __post_init__(self) -> None:
         if self.rendering_preset not in RENDERING_PRESETS:
-            raise ValueError(f"{self.name}: rendering_preset must be one of {', '.join(RENDERING_PRESETS)}, "
-                             f"got {self.rendering_preset!r}")
+            raise ValueError(
+                f"{self.name}: rendering_preset must be one of {', '.join(RENDERING_PRESETS)}, "
+                f"got {self.rendering_preset!r}"
+            )
         vol = self.image.grid.shape
         if tuple(vol) != tuple(self.lidar.out_shape):
             raise ValueError(f"{self.name}: image volume {vol} and lidar volume {self.lidar.out_shape} must match")
         if self.image.context_channels != self.fuser.channels or self.lidar.out_channels != self.fuser.channels:
-            raise ValueError(f"{self.name}: image context ({self.image.context_channels}) and lidar output "
-                             f"({self.lidar.out_channels}) channels must equal the fuser's ({self.fuser.channels})")
+            raise ValueError(
+                f"{self.name}: image context ({self.image.context_channels}) and lidar output "
+                f"({self.lidar.out_channels}) channels must equal the fuser's ({self.fuser.channels})"
+            )
         # the grid may differ from the label set's (a custom range); the classes may not
         ls = labelset_by_name(self.labelset)
         if self.head.num_classes != ls.num_classes:
-            raise ValueError(f"{self.name}: the head predicts {self.head.num_classes} classes, {ls.name} labels have {ls.num_classes}")
+            raise ValueError(
+                f"{self.name}: the head predicts {self.head.num_classes} classes, {ls.name} labels have {ls.num_classes}"
+            )
         if self.head.in_channels != self.fuser.out_channels:
-            raise ValueError(f"{self.name}: head input {self.head.in_channels} != fuser output {self.fuser.out_channels}")
+            raise ValueError(
+                f"{self.name}: head input {self.head.in_channels} != fuser output {self.fuser.out_channels}"
+            )
 
     @property
     def volume_shape(self) -> Tuple[int, int, int]:
@@ -106,13 +118,32 @@ class TACOccConfig:
 PAPER_MAX_REFINE = 32768
 
 
-def _assemble(name: str, image: ImageBranchConfig, lidar: LidarBranchConfig, fuser: FuserConfig, head: HeadConfig, loss: LossConfig,
-              rendering: Optional[RenderingConfig] = None, labelset: LabelSet = NUSCENES,
-              rendering_preset: str = "tiny") -> TACOccConfig:
+def _assemble(
+    name: str,
+    image: ImageBranchConfig,
+    lidar: LidarBranchConfig,
+    fuser: FuserConfig,
+    head: HeadConfig,
+    loss: LossConfig,
+    rendering: Optional[RenderingConfig] = None,
+    labelset: LabelSet = NUSCENES,
+    rendering_preset: str = "tiny",
+) -> TACOccConfig:
     grid = labelset.grid
     head = replace(head, in_channels=fuser.out_channels, label_shape=grid.shape, num_classes=labelset.num_classes)
-    return TACOccConfig(name, grid.pc_range, grid.voxel_size, image, lidar, fuser, head, loss, rendering, labelset.name,
-                        rendering_preset)
+    return TACOccConfig(
+        name,
+        grid.pc_range,
+        grid.voxel_size,
+        image,
+        lidar,
+        fuser,
+        head,
+        loss,
+        rendering,
+        labelset.name,
+        rendering_preset,
+    )
 
 
 def tiny() -> TACOccConfig:
@@ -147,8 +178,12 @@ def kitti() -> TACOccConfig:
     c, grid = 32, SEMANTICKITTI.grid
     return _assemble(
         "kitti",
-        tiny_image_branch(context_channels=c, image_size=PRESETS["kitti"].image_hw, pc_range=grid.pc_range, voxel_size=(0.8, 0.8, 0.8)),
-        replace(tiny_lidar_branch(), pc_range=grid.pc_range, out_shape=(64, 64, 8), channels=(16, 32, 32), out_channels=c),
+        tiny_image_branch(
+            context_channels=c, image_size=PRESETS["kitti"].image_hw, pc_range=grid.pc_range, voxel_size=(0.8, 0.8, 0.8)
+        ),
+        replace(
+            tiny_lidar_branch(), pc_range=grid.pc_range, out_shape=(64, 64, 8), channels=(16, 32, 32), out_channels=c
+        ),
         FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4)),
         HeadConfig(channels=32, blocks=1, cascade_ratio=4, fine_hidden=64),
         # nearest sampling of 4 x 4 x 4 blocks misses most of a 0.2 m thick road; keep every occupied block
@@ -163,7 +198,12 @@ def kitti_paper() -> TACOccConfig:
     c, grid = 128, SEMANTICKITTI.grid
     return _assemble(
         "kitti-paper",
-        paper_image_branch(context_channels=c, image_size=PRESETS["kitti-paper"].image_hw, pc_range=grid.pc_range, voxel_size=(0.4, 0.4, 0.4)),
+        paper_image_branch(
+            context_channels=c,
+            image_size=PRESETS["kitti-paper"].image_hw,
+            pc_range=grid.pc_range,
+            voxel_size=(0.4, 0.4, 0.4),
+        ),
         replace(paper_lidar_branch(), pc_range=grid.pc_range, out_channels=c),
         FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4), hidden=128),
         HeadConfig(channels=128, blocks=3, cascade_ratio=2, fine_hidden=128, max_refine=PAPER_MAX_REFINE),
@@ -180,9 +220,12 @@ def occ3d() -> TACOccConfig:
     c, grid = 32, OCC3D.grid
     return _assemble(
         "occ3d",
-        tiny_image_branch(context_channels=c, image_size=PRESETS["occ3d"].image_hw, pc_range=grid.pc_range,
-                          voxel_size=(0.8, 0.8, 0.8)),
-        replace(tiny_lidar_branch(), pc_range=grid.pc_range, out_shape=(100, 100, 8), channels=(16, 32, 32), out_channels=c),
+        tiny_image_branch(
+            context_channels=c, image_size=PRESETS["occ3d"].image_hw, pc_range=grid.pc_range, voxel_size=(0.8, 0.8, 0.8)
+        ),
+        replace(
+            tiny_lidar_branch(), pc_range=grid.pc_range, out_shape=(100, 100, 8), channels=(16, 32, 32), out_channels=c
+        ),
         FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4)),
         HeadConfig(channels=32, blocks=1, cascade_ratio=2, fine_hidden=64),
         LossConfig(),
@@ -193,7 +236,9 @@ def occ3d() -> TACOccConfig:
 def _fusion(cfg: TACOccConfig, suffix: str, **fuser) -> TACOccConfig:
     """A fusion row of Tab. 3 / 4: the fuser changed, no rendering module."""
     f = replace(cfg.fuser, **fuser)
-    return replace(cfg, name=f"{cfg.name}-{suffix}", fuser=f, head=replace(cfg.head, in_channels=f.out_channels), rendering=None)
+    return replace(
+        cfg, name=f"{cfg.name}-{suffix}", fuser=f, head=replace(cfg.head, in_channels=f.out_channels), rendering=None
+    )
 
 
 def _rendering(cfg: TACOccConfig, suffix: str, rgb: bool, pc: bool) -> TACOccConfig:

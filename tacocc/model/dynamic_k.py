@@ -27,7 +27,9 @@ from torch import Tensor
 K_MODES = ("expectation", "onehot")
 
 
-def select_k(logits: Tensor, candidates: Tensor, tau: float = 1.0, mode: str = "expectation", hard_noise: bool = True) -> Tensor:
+def select_k(
+    logits: Tensor, candidates: Tensor, tau: float = 1.0, mode: str = "expectation", hard_noise: bool = True
+) -> Tensor:
     """(N, J) logits over (J,) ascending candidate values -> (N,) float k, integer-valued forward,
     straight-through backward. ``hard_noise`` False skips the Gumbel noise (eval)."""
     if logits.ndim != 2 or logits.shape[1] != candidates.numel():
@@ -57,13 +59,17 @@ def neighbour_mask(k: Tensor, k_max: int) -> Tensor:
 class KSelector(torch.nn.Module):
     """The MLP that predicts k from a query feature, plus `select_k`."""
 
-    def __init__(self, channels: int, candidates: Sequence[int], hidden: int = 64, tau: float = 1.0, mode: str = "expectation") -> None:
+    def __init__(
+        self, channels: int, candidates: Sequence[int], hidden: int = 64, tau: float = 1.0, mode: str = "expectation"
+    ) -> None:
         super().__init__()
         cands = sorted(int(c) for c in candidates)
         if not cands or cands[0] < 1 or len(set(cands)) != len(cands):
             raise ValueError(f"k candidates must be distinct positive integers, got {list(candidates)}")
         self.register_buffer("candidates", torch.tensor(cands, dtype=torch.float32), persistent=False)
-        self.mlp = torch.nn.Sequential(torch.nn.Linear(channels, hidden), torch.nn.ReLU(inplace=True), torch.nn.Linear(hidden, len(cands)))
+        self.mlp = torch.nn.Sequential(
+            torch.nn.Linear(channels, hidden), torch.nn.ReLU(inplace=True), torch.nn.Linear(hidden, len(cands))
+        )
         self.tau, self.mode = tau, mode
 
     @property

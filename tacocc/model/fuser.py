@@ -71,8 +71,10 @@ class FusedVolume:
         """(B, C_out, X, Y, Z) dense."""
         parts = [self.image, self.lidar]
         if self.weighted_image is not None:
-            parts += [_scatter(self.image_queries, self.weighted_image, self.image.shape),
-                      _scatter(self.lidar_queries, self.weighted_lidar, self.lidar.shape)]
+            parts += [
+                _scatter(self.image_queries, self.weighted_image, self.image.shape),
+                _scatter(self.lidar_queries, self.weighted_lidar, self.lidar.shape),
+            ]
         return torch.cat(parts, 1)
 
     @property
@@ -89,10 +91,10 @@ class FusedVolume:
         if w.shape[1] != self.out_channels:
             raise ValueError(f"weight takes {w.shape[1]} channels, the fused volume has {self.out_channels}")
         rows_i = self.image_rows @ w[:, :C].T
-        rows_l = self.lidar_rows @ w[:, C:2 * C].T
+        rows_l = self.lidar_rows @ w[:, C : 2 * C].T
         if self.weighted_image is not None:
-            rows_i = rows_i + self.weighted_image @ w[:, 2 * C:3 * C].T
-            rows_l = rows_l + self.weighted_lidar @ w[:, 3 * C:].T
+            rows_i = rows_i + self.weighted_image @ w[:, 2 * C : 3 * C].T
+            rows_l = rows_l + self.weighted_lidar @ w[:, 3 * C :].T
         B, _, X, Y, Z = self.image.shape
         qi, ql = self.image_queries, self.lidar_queries
         out = rows_i.new_zeros(B, X, Y, Z, O)
@@ -160,7 +162,9 @@ class AdaptiveFuser(nn.Module):
     def forward(self, image: Tensor, image_occupied: Tensor, lidar: Tensor, lidar_occupied: Tensor) -> FusedVolume:
         """Dense image and lidar volumes (B, C, X, Y, Z) with their non-empty masks (B, X, Y, Z)."""
         if image.shape != lidar.shape:
-            raise ValueError(f"image and lidar volumes must have one shape, got {tuple(image.shape)} and {tuple(lidar.shape)}")
+            raise ValueError(
+                f"image and lidar volumes must have one shape, got {tuple(image.shape)} and {tuple(lidar.shape)}"
+            )
         ci, fi = _active(image, image_occupied)
         cl, fl = _active(lidar, lidar_occupied)
         if self.cfg.mode == "none":

@@ -56,7 +56,9 @@ class HeadOutput:
     @property
     def refined(self) -> Tensor:
         """(B, *fine_shape) bool: the fine voxels the MLP refined."""
-        mask = torch.zeros((self.coarse_logits.shape[0], *self.fine_shape), dtype=torch.bool, device=self.fine_index.device)
+        mask = torch.zeros(
+            (self.coarse_logits.shape[0], *self.fine_shape), dtype=torch.bool, device=self.fine_index.device
+        )
         f = self.fine_index
         mask[f[:, 0], f[:, 1], f[:, 2], f[:, 3]] = True
         return mask
@@ -108,8 +110,9 @@ def downsample_labels(labels: Tensor, shape: Shape3, rule: str = "nearest", *, n
     return out.reshape(B, x, y, z)
 
 
-def coarse_targets(labels: Tensor, coarse_shape: Shape3, ratio: int, rule: str = "occupied", *,
-                   num_classes: int) -> Tensor:
+def coarse_targets(
+    labels: Tensor, coarse_shape: Shape3, ratio: int, rule: str = "occupied", *, num_classes: int
+) -> Tensor:
     """(B, *label_shape) labels -> (B, *coarse_shape) labels of the coarse stage by ``rule``
     (:func:`downsample_labels`). When the fine grid (``coarse_shape * ratio``) is not the label grid, the
     labels are first read at the fine voxels' centres (:func:`labels_at`), then downsampled."""
@@ -219,7 +222,9 @@ def sample_fine(volume: Tensor, batch: Tensor, fine_idx: Tensor, fine_shape: Sha
         if not bool(sel.any()):
             continue
         g = norm[sel].flip(1).view(1, 1, 1, -1, 3).to(volume.dtype)
-        part = F.grid_sample(volume[bi:bi + 1], g, mode="bilinear", align_corners=False, padding_mode="border")[0, :, 0, 0].T
+        part = F.grid_sample(volume[bi : bi + 1], g, mode="bilinear", align_corners=False, padding_mode="border")[
+            0, :, 0, 0
+        ].T
         if out is None:  # under autocast grid_sample runs in float32 whatever the volume's dtype
             out = part.new_empty(batch.shape[0], C)
         out[sel] = part
@@ -231,17 +236,22 @@ class CascadedOccupancyHead(nn.Module):
         super().__init__()
         self.cfg = cfg
         c = cfg.channels
-        self.stem = nn.Sequential(nn.Conv3d(cfg.in_channels, c, 1, bias=False), nn.GroupNorm(max(1, c // 16), c), nn.ReLU(inplace=True))
+        self.stem = nn.Sequential(
+            nn.Conv3d(cfg.in_channels, c, 1, bias=False), nn.GroupNorm(max(1, c // 16), c), nn.ReLU(inplace=True)
+        )
         self.blocks = nn.Sequential(*[_ResBlock3d(c) for _ in range(cfg.blocks)])
         self.coarse = nn.Conv3d(c, cfg.num_classes, 1)
         self.fine = nn.Sequential(
-            nn.Linear(c + cfg.num_classes, cfg.fine_hidden), nn.ReLU(inplace=True),
-            nn.Linear(cfg.fine_hidden, cfg.fine_hidden), nn.ReLU(inplace=True),
+            nn.Linear(c + cfg.num_classes, cfg.fine_hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(cfg.fine_hidden, cfg.fine_hidden),
+            nn.ReLU(inplace=True),
             nn.Linear(cfg.fine_hidden, cfg.num_classes),
         )
 
-    def forward(self, fused, labels: Optional[Tensor] = None, dense: Optional[bool] = None,
-                active: Optional[Tensor] = None) -> HeadOutput:
+    def forward(
+        self, fused, labels: Optional[Tensor] = None, dense: Optional[bool] = None, active: Optional[Tensor] = None
+    ) -> HeadOutput:
         """The fused volume, (B, C_in, X, Y, Z) or a `tacocc.model.fuser.FusedVolume`, (and, in training,
         (B, *label_shape) labels) -> `HeadOutput`.
 
@@ -269,7 +279,7 @@ class CascadedOccupancyHead(nn.Module):
         # at the children only: trilinear samples of the coarse features and logits, the same values a
         # full upsampling would give there, without materialising C x (fine grid) floats
         sampled = sample_fine(torch.cat([x, coarse], 1), fine_index[:, 0], fine_index[:, 1:], fine_shape)
-        up_at_children = sampled[:, x.shape[1]:]
+        up_at_children = sampled[:, x.shape[1] :]
         fine_logits = up_at_children + self.fine(sampled)
         logits = None
         if (not self.training) if dense is None else dense:

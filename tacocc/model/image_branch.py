@@ -70,14 +70,16 @@ class ImageBranchConfig:
             raise ValueError(f"feature_stride must be 4, 8, 16 or 32, got {self.feature_stride}")
         h, w = self.image_size
         if h <= 0 or w <= 0 or h % self.feature_stride or w % self.feature_stride:
-            raise ValueError(f"image_size {self.image_size} must be positive multiples of "
-                             f"feature_stride {self.feature_stride}")
+            raise ValueError(
+                f"image_size {self.image_size} must be positive multiples of feature_stride {self.feature_stride}"
+            )
         for name in ("neck_channels", "depth_net_channels", "context_channels", "pool_max_values"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.num_depth_bins < 2:
-            raise ValueError(f"depth bins ({self.depth_min}, {self.depth_max}, {self.depth_step}) "
-                             "give fewer than 2 bins")
+            raise ValueError(
+                f"depth bins ({self.depth_min}, {self.depth_max}, {self.depth_step}) give fewer than 2 bins"
+            )
         self.grid  # noqa: B018 - GridSpec validates the range and voxel size
 
     @property
@@ -108,10 +110,20 @@ def paper_image_branch(**overrides) -> ImageBranchConfig:
     """The published setting: ResNet-101, 896 x 1600 -> 56 x 100 features, 119 bins (1..60 m at 0.5 m),
     a 128 x 128 x 16 volume over [-50, -50, -5, 50, 50, 3] m (0.78125 x 0.78125 x 0.5 m voxels)."""
     cfg = ImageBranchConfig(
-        image_size=(896, 1600), backbone_depth=101, backbone_levels=(4, 5), frozen_stages=1, norm_eval=True,
-        neck_channels=256, feature_stride=16, depth_net_channels=256, context_channels=64,
-        depth_min=1.0, depth_max=60.0, depth_step=0.5,
-        pc_range=(-50.0, -50.0, -5.0, 50.0, 50.0, 3.0), voxel_size=(100 / 128, 100 / 128, 0.5),
+        image_size=(896, 1600),
+        backbone_depth=101,
+        backbone_levels=(4, 5),
+        frozen_stages=1,
+        norm_eval=True,
+        neck_channels=256,
+        feature_stride=16,
+        depth_net_channels=256,
+        context_channels=64,
+        depth_min=1.0,
+        depth_max=60.0,
+        depth_step=0.5,
+        pc_range=(-50.0, -50.0, -5.0, 50.0, 50.0, 3.0),
+        voxel_size=(100 / 128, 100 / 128, 0.5),
     )
     return replace(cfg, **overrides)
 
@@ -149,8 +161,12 @@ class ImageBranch(nn.Module):
         super().__init__()
         self.config = config
         self.grid = config.grid
-        self.backbone = ResNet(config.backbone_depth, out_levels=config.backbone_levels,
-                               frozen_stages=config.frozen_stages, norm_eval=config.norm_eval)
+        self.backbone = ResNet(
+            config.backbone_depth,
+            out_levels=config.backbone_levels,
+            frozen_stages=config.frozen_stages,
+            norm_eval=config.norm_eval,
+        )
         self.neck = FPN(self.backbone.out_channels, config.neck_channels)
         bins = config.depth_bins()
         self.num_bins = int(bins.numel())
@@ -176,11 +192,14 @@ class ImageBranch(nn.Module):
         if images.dim() != 5 or images.shape[2] != 3 or not images.is_floating_point():
             raise ValueError(f"images must be float (B, N, 3, H, W), got {tuple(images.shape)} {images.dtype}")
         if tuple(images.shape[-2:]) != tuple(self.config.image_size):
-            raise ValueError(f"images are {tuple(images.shape[-2:])}, the branch is configured for "
-                             f"image_size {tuple(self.config.image_size)}")
+            raise ValueError(
+                f"images are {tuple(images.shape[-2:])}, the branch is configured for "
+                f"image_size {tuple(self.config.image_size)}"
+            )
         if tuple(lidar_to_image.shape) != (images.shape[0], images.shape[1], 4, 4):
-            raise ValueError(f"lidar_to_image must be {(images.shape[0], images.shape[1], 4, 4)}, "
-                             f"got {tuple(lidar_to_image.shape)}")
+            raise ValueError(
+                f"lidar_to_image must be {(images.shape[0], images.shape[1], 4, 4)}, got {tuple(lidar_to_image.shape)}"
+            )
 
     def forward(self, images: Tensor, lidar_to_image: Tensor) -> ImageVolume:
         """images: (B, N, 3, H, W) RGB in [0, 1]; lidar_to_image: (B, N, 4, 4) -> :class:`ImageVolume`."""
@@ -194,15 +213,17 @@ class ImageBranch(nn.Module):
         logits = out[:, :D].reshape(B, N, D, hf, wf)
         context = out[:, D:].reshape(B, N, -1, hf, wf)
         points = frustum_points(lidar_to_image.to(torch.float32), (hf, wf), (H, W), self.depth_bins)
-        volume, hits = voxel_pool(points, logits.softmax(dim=2), context, self.grid,
-                                  max_values=self.config.pool_max_values)
+        volume, hits = voxel_pool(
+            points, logits.softmax(dim=2), context, self.grid, max_values=self.config.pool_max_values
+        )
         return ImageVolume(features=volume, occupied=hits > 0, depth_logits=logits)
 
     def depth_targets(self, points_list: Sequence[Tensor], lidar_to_image: Tensor) -> Tensor:
         """(B, N, Hf, Wf) long depth-bin targets (-1: none) for ``depth_logits`` from lidar-frame points;
         see :func:`tacocc.ops.lss.lidar_depth_targets`."""
-        return lidar_depth_targets(points_list, lidar_to_image, self.config.feature_hw, self.config.image_size,
-                                   self.depth_bins)
+        return lidar_depth_targets(
+            points_list, lidar_to_image, self.config.feature_hw, self.config.image_size, self.depth_bins
+        )
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
@@ -210,5 +231,14 @@ def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
     return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
 
 
-__all__ = ["ImageBranchConfig", "ImageBranch", "ImageVolume", "merge_levels", "tiny_image_branch",
-           "paper_image_branch", "count_parameters", "IMAGENET_MEAN", "IMAGENET_STD"]
+__all__ = [
+    "ImageBranchConfig",
+    "ImageBranch",
+    "ImageVolume",
+    "merge_levels",
+    "tiny_image_branch",
+    "paper_image_branch",
+    "count_parameters",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+]

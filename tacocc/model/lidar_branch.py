@@ -67,13 +67,19 @@ class LidarBranchConfig:
 
     def __post_init__(self) -> None:
         checks = (
-            (len(self.out_shape) == 3 and min(self.out_shape) >= 1,
-             f"out_shape must be 3 positive ints, got {self.out_shape}"),
+            (
+                len(self.out_shape) == 3 and min(self.out_shape) >= 1,
+                f"out_shape must be 3 positive ints, got {self.out_shape}",
+            ),
             (self.num_stages >= 0, f"num_stages must be >= 0, got {self.num_stages}"),
-            (0 <= self.z_stride_stages <= self.num_stages,
-             f"z_stride_stages must be in [0, num_stages={self.num_stages}], got {self.z_stride_stages}"),
-            (len(self.channels) == self.num_stages + 1 and min(self.channels, default=0) >= 1,
-             f"channels must be num_stages + 1 = {self.num_stages + 1} positive widths, got {self.channels}"),
+            (
+                0 <= self.z_stride_stages <= self.num_stages,
+                f"z_stride_stages must be in [0, num_stages={self.num_stages}], got {self.z_stride_stages}",
+            ),
+            (
+                len(self.channels) == self.num_stages + 1 and min(self.channels, default=0) >= 1,
+                f"channels must be num_stages + 1 = {self.num_stages + 1} positive widths, got {self.channels}",
+            ),
             (self.out_channels >= 1, f"out_channels must be >= 1, got {self.out_channels}"),
             (self.blocks_per_stage >= 0, f"blocks_per_stage must be >= 0, got {self.blocks_per_stage}"),
             (self.down_kernel_size in (2, 3), f"down_kernel_size must be 2 or 3, got {self.down_kernel_size}"),
@@ -95,7 +101,7 @@ class LidarBranchConfig:
 
     @property
     def input_shape(self) -> Shape3:
-        xy, z = 2 ** self.num_stages, 2 ** self.z_stride_stages
+        xy, z = 2**self.num_stages, 2**self.z_stride_stages
         X, Y, Z = self.out_shape
         return X * xy, Y * xy, Z * z
 
@@ -122,8 +128,14 @@ def tiny_lidar_branch() -> LidarBranchConfig:
 
 def paper_lidar_branch() -> LidarBranchConfig:
     """The paper's volume: 1024 x 1024 x 64 input voxels (0.098 x 0.098 x 0.125 m) -> 128 x 128 x 16."""
-    return LidarBranchConfig(out_shape=(128, 128, 16), num_stages=3, z_stride_stages=2,
-                             channels=(16, 32, 64, 128), out_channels=128, blocks_per_stage=2)
+    return LidarBranchConfig(
+        out_shape=(128, 128, 16),
+        num_stages=3,
+        z_stride_stages=2,
+        channels=(16, 32, 64, 128),
+        out_channels=128,
+        blocks_per_stage=2,
+    )
 
 
 @dataclass
@@ -164,15 +176,24 @@ def normalize_voxel_features(features: Tensor, grid: GridSpec, point_feature_sca
     """
     C = features.shape[1] - EXTRA_VOXEL_FEATURES
     if C != 3 + len(point_feature_scale):
-        raise ValueError(f"features must have 3 + {len(point_feature_scale)} + {EXTRA_VOXEL_FEATURES} columns, "
-                         f"got {features.shape[1]}")
+        raise ValueError(
+            f"features must have 3 + {len(point_feature_scale)} + {EXTRA_VOXEL_FEATURES} columns, "
+            f"got {features.shape[1]}"
+        )
     dev, dt = features.device, features.dtype
     centre = torch.tensor((grid.lower + grid.upper) / 2, device=dev, dtype=dt)
     half = torch.tensor((grid.upper - grid.lower) / 2, device=dev, dtype=dt)
     size = torch.tensor(grid.size, device=dev, dtype=dt)
     scale = torch.tensor(tuple(point_feature_scale), device=dev, dtype=dt)
-    return torch.cat([(features[:, :3] - centre) / half, features[:, 3:C] * scale,
-                      features[:, C:C + 3] / size, torch.log1p(features[:, C + 3:])], dim=1)
+    return torch.cat(
+        [
+            (features[:, :3] - centre) / half,
+            features[:, 3:C] * scale,
+            features[:, C : C + 3] / size,
+            torch.log1p(features[:, C + 3 :]),
+        ],
+        dim=1,
+    )
 
 
 def _column_sums(x: Tensor) -> Tensor:
@@ -282,13 +303,17 @@ class LidarBranch(nn.Module):
         """The encoder's input: normalised dynamic voxels on ``config.input_grid``."""
         cfg = self.config
         if isinstance(points, Tensor) or len(points) == 0:
-            raise ValueError("LidarBranch: points must be a non-empty sequence of (N_i, "
-                             f"{cfg.in_point_features}) tensors, one per sample")
+            raise ValueError(
+                "LidarBranch: points must be a non-empty sequence of (N_i, "
+                f"{cfg.in_point_features}) tensors, one per sample"
+            )
         for i, p in enumerate(points):
             if not isinstance(p, Tensor) or p.dim() != 2 or p.shape[1] != cfg.in_point_features:
                 shape = tuple(p.shape) if isinstance(p, Tensor) else type(p).__name__
-                raise ValueError(f"LidarBranch: points[{i}] must be (N, {cfg.in_point_features}) "
-                                 f"[x, y, z, intensity, time_lag], got {shape}")
+                raise ValueError(
+                    f"LidarBranch: points[{i}] must be (N, {cfg.in_point_features}) "
+                    f"[x, y, z, intensity, time_lag], got {shape}"
+                )
         w = self.project.weight
         coords, feats, _ = dynamic_voxelize([p.to(device=w.device, dtype=w.dtype) for p in points], cfg.input_grid)
         feats = normalize_voxel_features(feats, cfg.input_grid, cfg.point_feature_scale)

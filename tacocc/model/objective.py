@@ -24,8 +24,14 @@ from .losses.occupancy import occupancy_loss
 from .tacocc import TACOccOutput
 
 
-def training_loss(out: TACOccOutput, batch: Batch, cfg: LossConfig, class_weights: Optional[Tensor] = None,
-                  depth_bins: Optional[Tensor] = None, image_hw=None) -> Dict[str, Tensor]:
+def training_loss(
+    out: TACOccOutput,
+    batch: Batch,
+    cfg: LossConfig,
+    class_weights: Optional[Tensor] = None,
+    depth_bins: Optional[Tensor] = None,
+    image_hw=None,
+) -> Dict[str, Tensor]:
     """Named terms and ``total`` (the one to back-propagate)."""
     if batch.labels is None:
         raise ValueError("training_loss needs a batch with labels")
@@ -34,20 +40,24 @@ def training_loss(out: TACOccOutput, batch: Batch, cfg: LossConfig, class_weight
     fine_labels = labels_at(labels, head.fine_index, head.fine_shape)
     # The losses in float32 whatever autocast made the logits: Lovasz's cumulative sums count voxels,
     # which bf16 (8 bits of mantissa) cannot past 256. The refined voxels go in as one (1, K, P) "volume".
-    terms = occupancy_loss(_at_least_float32(head.fine_logits).T[None], fine_labels[None], class_weights,
-                           lovasz=cfg.lovasz, scal=cfg.scal)
+    terms = occupancy_loss(
+        _at_least_float32(head.fine_logits).T[None], fine_labels[None], class_weights, lovasz=cfg.lovasz, scal=cfg.scal
+    )
     l_occ = terms.pop("total")
     if cfg.coarse_weight > 0:
         coarse_logits = _at_least_float32(head.coarse_logits)
         ratio = head.fine_shape[0] // coarse_logits.shape[2]
-        coarse_labels = coarse_targets(labels, tuple(coarse_logits.shape[2:]), ratio, cfg.coarse_labels,
-                                       num_classes=coarse_logits.shape[1])
+        coarse_labels = coarse_targets(
+            labels, tuple(coarse_logits.shape[2:]), ratio, cfg.coarse_labels, num_classes=coarse_logits.shape[1]
+        )
         coarse = occupancy_loss(coarse_logits, coarse_labels, class_weights, lovasz=cfg.lovasz, scal=cfg.scal)
         terms.update({f"coarse_{k}": v for k, v in coarse.items() if k != "total"})
         l_occ = l_occ + cfg.coarse_weight * coarse["total"]
     if cfg.depth_weight > 0 and depth_bins is not None:
         logits = out.image.depth_logits
-        targets = lidar_depth_targets(batch.points, batch.lidar_to_image, tuple(logits.shape[-2:]), image_hw, depth_bins)
+        targets = lidar_depth_targets(
+            batch.points, batch.lidar_to_image, tuple(logits.shape[-2:]), image_hw, depth_bins
+        )
         terms["depth"] = depth_loss(logits, targets)
         l_occ = l_occ + cfg.depth_weight * terms["depth"]
     terms["occ"] = l_occ
@@ -73,8 +83,10 @@ def visible_labels(batch: Batch, mask: str, ignore_index: int = 255) -> Tensor:
     if mask == "none":
         return batch.labels
     if mask not in batch.visibility:
-        raise ValueError(f"the loss is restricted to {mask}-visible voxels, but the batch has no {mask} mask "
-                         "(only caches built with Occ3D labels carry them)")
+        raise ValueError(
+            f"the loss is restricted to {mask}-visible voxels, but the batch has no {mask} mask "
+            "(only caches built with Occ3D labels carry them)"
+        )
     return torch.where(batch.visibility[mask], batch.labels, torch.full_like(batch.labels, ignore_index))
 
 

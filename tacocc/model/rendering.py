@@ -110,11 +110,13 @@ def tiny_rendering(**overrides) -> RenderingConfig:
 
 def paper_rendering(**overrides) -> RenderingConfig:
     """GPU: 40k anchors, T = 10, rendered at 224 x 400 (1/4 of 896 x 1600); gsplat when it can serve."""
-    return RenderingConfig(**{"max_anchors": 40000, "iterations": 10, "downscale": 4, "point_filter": 0.4,
-                              "backend": "auto", **overrides})
+    return RenderingConfig(
+        **{"max_anchors": 40000, "iterations": 10, "downscale": 4, "point_filter": 0.4, "backend": "auto", **overrides}
+    )
 
 
 # --- anchors -----------------------------------------------------------------------------------------
+
 
 @dataclass
 class Anchors:
@@ -141,8 +143,14 @@ def voxel_filter(points: Tensor, size: float) -> Tensor:
     return sums / counts.unsqueeze(1)
 
 
-def select_anchors(points: Sequence[Tensor], occupied: Tensor, grid: GridSpec, point_filter: float, max_anchors: int,
-                   generator: Optional[torch.Generator] = None) -> Anchors:
+def select_anchors(
+    points: Sequence[Tensor],
+    occupied: Tensor,
+    grid: GridSpec,
+    point_filter: float,
+    max_anchors: int,
+    generator: Optional[torch.Generator] = None,
+) -> Anchors:
     """B x (Ni, >=3) lidar points and (B, X, Y, Z) bool non-empty fused voxels -> `Anchors` (see module doc)."""
     B = occupied.shape[0]
     dev = occupied.device
@@ -172,6 +180,7 @@ def select_anchors(points: Sequence[Tensor], occupied: Tensor, grid: GridSpec, p
 
 
 # --- the parameter network ---------------------------------------------------------------------------
+
 
 def conv3d_at(volume: Tensor, voxels: Tensor, weight: Tensor, bias: Optional[Tensor]) -> Tensor:
     """``nn.Conv3d`` (kernel 3, padding 1) evaluated at given voxels only: (B, C, X, Y, Z) volume,
@@ -215,8 +224,16 @@ def initial_parameters(raw: Tensor, anchors: Anchors, voxel_size: Tensor, cfg: R
 
 # --- rendering, the inner loop, the consistency loss ---------------------------------------------------
 
-def render_views(theta: Tensor, lidar_to_image: Tensor, image_hw: Tuple[int, int], tile_size: int = 16,
-                 near: float = 0.2, backend: str = "torch", checkpoint: bool = False) -> Tuple[Tensor, Tensor]:
+
+def render_views(
+    theta: Tensor,
+    lidar_to_image: Tensor,
+    image_hw: Tuple[int, int],
+    tile_size: int = 16,
+    near: float = 0.2,
+    backend: str = "torch",
+    checkpoint: bool = False,
+) -> Tuple[Tensor, Tensor]:
     """theta (A, 14), cameras (N, 4, 4) at ``image_hw`` -> (N, 3, H, W) images on black and (N, H, W) alpha."""
     means = theta[:, MEAN]
     scales = torch.exp(theta[:, LOG_SCALE].clamp(max=math.log(50.0)))
@@ -227,10 +244,13 @@ def render_views(theta: Tensor, lidar_to_image: Tensor, image_hw: Tuple[int, int
     if use_gsplat:
         from tacocc.ops.gsplat_backend import rasterize_gsplat
 
-        rgb, alpha = rasterize_gsplat(proj.means2d, proj.conics, colors, opac, proj.depths, proj.radii, image_hw, tile_size)
+        rgb, alpha = rasterize_gsplat(
+            proj.means2d, proj.conics, colors, opac, proj.depths, proj.radii, image_hw, tile_size
+        )
     else:
-        rgb, alpha = rasterize(proj.means2d, proj.conics, colors, opac, proj.depths, proj.radii, image_hw, tile_size,
-                               checkpoint=checkpoint)
+        rgb, alpha = rasterize(
+            proj.means2d, proj.conics, colors, opac, proj.depths, proj.radii, image_hw, tile_size, checkpoint=checkpoint
+        )
     return rgb.permute(0, 3, 1, 2), alpha
 
 
@@ -240,8 +260,14 @@ def _gsplat_ready() -> bool:
     return gsplat_unavailable_reason() is None
 
 
-def refine_parameters(theta0: Tensor, loss_fn: Callable[[Tensor], Tensor], iterations: int, lr: Tensor,
-                      betas: Tuple[float, float] = (0.9, 0.999), eps: float = 1e-15) -> Tuple[Tensor, List[float]]:
+def refine_parameters(
+    theta0: Tensor,
+    loss_fn: Callable[[Tensor], Tensor],
+    iterations: int,
+    lr: Tensor,
+    betas: Tuple[float, float] = (0.9, 0.999),
+    eps: float = 1e-15,
+) -> Tuple[Tensor, List[float]]:
     """The inner loop: Adam on a detached copy of theta0 (A, P) for ``iterations`` steps of ``loss_fn``,
     with a step size per column ``lr`` (P,). Returns theta_final (detached, no grad) and the losses seen."""
     theta = theta0.detach().clone()
@@ -272,8 +298,9 @@ def consistency_loss(theta_final: Tensor, theta0: Tensor, reduction: str = "sum"
     return per_gaussian.sum() if reduction == "sum" else per_gaussian.sum() / max(per_gaussian.numel(), 1)
 
 
-def prepare_targets(images: Tensor, lidar_to_image: Tensor, sky_masks: Optional[Tensor], downscale: int
-                    ) -> Tuple[Tensor, Tensor, Tensor, Tuple[int, int]]:
+def prepare_targets(
+    images: Tensor, lidar_to_image: Tensor, sky_masks: Optional[Tensor], downscale: int
+) -> Tuple[Tensor, Tensor, Tensor, Tuple[int, int]]:
     """(B, N, 3, H, W) images, (B, N, 4, 4) cameras, (B, N, H, W) sky or None -> images and valid masks
     at (H // downscale, W // downscale) (area-averaged; a pixel is valid when none of its block is sky),
     and the cameras rescaled to that size."""
@@ -321,8 +348,9 @@ class RenderingModule(nn.Module):
         self.last_result = result if keep else None
         return result.losses
 
-    def run(self, fused, batch, lidar, keep_images: bool = False, generator: Optional[torch.Generator] = None
-            ) -> RenderResult:
+    def run(
+        self, fused, batch, lidar, keep_images: bool = False, generator: Optional[torch.Generator] = None
+    ) -> RenderResult:
         """`tacocc.model.fuser.FusedVolume`, `tacocc.model.batch.Batch`, `LidarVolume` (for its grid) ->
         `RenderResult`."""
         cfg, grid = self.cfg, lidar.grid
@@ -335,31 +363,42 @@ class RenderingModule(nn.Module):
         # The Gaussians, their rendering and the inner loop in float32 (at least), with autocast off: a
         # transmittance product and an Adam loop in bf16 lose the image (NaN losses under CPU bf16).
         with autocast_off(features.device):
-            return self._render(raw.to(torch.promote_types(raw.dtype, torch.float32)), anchors, batch, grid, keep_images)
+            return self._render(
+                raw.to(torch.promote_types(raw.dtype, torch.float32)), anchors, batch, grid, keep_images
+            )
 
     def _render(self, raw: Tensor, anchors: Anchors, batch, grid: GridSpec, keep_images: bool) -> RenderResult:
         cfg = self.cfg
         device = raw.device
         voxel = torch.tensor(grid.size, dtype=raw.dtype, device=device)
         theta0 = initial_parameters(raw, anchors, voxel, cfg)
-        target, valid, cams, hw = prepare_targets(batch.images.to(device), batch.lidar_to_image.to(device),
-                                                  None if batch.sky_masks is None else batch.sky_masks.to(device),
-                                                  cfg.downscale)
+        target, valid, cams, hw = prepare_targets(
+            batch.images.to(device),
+            batch.lidar_to_image.to(device),
+            None if batch.sky_masks is None else batch.sky_masks.to(device),
+            cfg.downscale,
+        )
         target = target.to(raw.dtype)
         rows = [anchors.of_sample(b) for b in range(target.shape[0])]
 
         def render(theta: Tensor, checkpoint: bool) -> Tensor:
-            return torch.stack([render_views(theta[r], cams[b], hw, cfg.tile_size, cfg.near, cfg.backend, checkpoint)[0]
-                                for b, r in enumerate(rows)])
+            return torch.stack(
+                [
+                    render_views(theta[r], cams[b], hw, cfg.tile_size, cfg.near, cfg.backend, checkpoint)[0]
+                    for b, r in enumerate(rows)
+                ]
+            )
 
         def l_rgb(images: Tensor) -> Tensor:  # the batch mean of the per-sample photometric loss
-            return torch.stack([photometric_loss(images[b], target[b], valid[b], cfg.lambda_dssim)
-                                for b in range(len(rows))]).mean()
+            return torch.stack(
+                [photometric_loss(images[b], target[b], valid[b], cfg.lambda_dssim) for b in range(len(rows))]
+            ).mean()
 
         images = None
         if cfg.pc:
-            theta_final, inner = refine_parameters(theta0, lambda t: l_rgb(render(t, cfg.checkpoint)), cfg.iterations,
-                                                   self.lr)
+            theta_final, inner = refine_parameters(
+                theta0, lambda t: l_rgb(render(t, cfg.checkpoint)), cfg.iterations, self.lr
+            )
             with torch.no_grad():
                 images = render(theta_final, False)
                 rgb_final = l_rgb(images)
@@ -381,8 +420,9 @@ def render_grid(rendered: Tensor, real: Tensor, valid: Optional[Tensor] = None, 
     Fig. layout). rendered, real: (N, 3, H, W) in [0, 1]; valid (N, H, W) bool greys out masked (sky)
     pixels of the real row when given."""
     if rendered.shape != real.shape or rendered.dim() != 4 or rendered.shape[1] != 3:
-        raise ValueError(f"rendered and real must be (N, 3, H, W) of one shape, got {tuple(rendered.shape)}, "
-                         f"{tuple(real.shape)}")
+        raise ValueError(
+            f"rendered and real must be (N, 3, H, W) of one shape, got {tuple(rendered.shape)}, {tuple(real.shape)}"
+        )
     N, _, H, W = real.shape
     top = real.detach().float().cpu().clamp(0, 1)
     if valid is not None:
@@ -391,11 +431,13 @@ def render_grid(rendered: Tensor, real: Tensor, valid: Optional[Tensor] = None, 
     for row, views in enumerate((top, rendered.detach().float().cpu().clamp(0, 1))):
         for n in range(N):
             y, x = row * (H + gap), n * (W + gap)
-            canvas[y:y + H, x:x + W] = (views[n].permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+            canvas[y : y + H, x : x + W] = (views[n].permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
     return canvas
 
 
-def save_render_grid(path: PathLike, rendered: Tensor, real: Tensor, valid: Optional[Tensor] = None, gap: int = 2) -> None:
+def save_render_grid(
+    path: PathLike, rendered: Tensor, real: Tensor, valid: Optional[Tensor] = None, gap: int = 2
+) -> None:
     """Write :func:`render_grid` as a PNG, atomically."""
     from PIL import Image
 

@@ -89,8 +89,14 @@ class Bottleneck(nn.Module):
 class ResNet(nn.Module):
     """ResNet backbone: (B, 3, H, W) -> tuple of C_l for l in ``out_levels`` (C2 at H/4 ... C5 at H/32)."""
 
-    def __init__(self, depth: int = 50, out_levels: Sequence[int] = (2, 3, 4, 5), frozen_stages: int = -1,
-                 norm_eval: bool = False, frozen_bn: bool = False) -> None:
+    def __init__(
+        self,
+        depth: int = 50,
+        out_levels: Sequence[int] = (2, 3, 4, 5),
+        frozen_stages: int = -1,
+        norm_eval: bool = False,
+        frozen_bn: bool = False,
+    ) -> None:
         super().__init__()
         if depth not in _ARCH:
             raise ValueError(f"ResNet depth must be one of {sorted(_ARCH)}, got {depth}")
@@ -126,8 +132,9 @@ class ResNet(nn.Module):
     def _make_layer(self, block, planes: int, count: int, stride: int) -> nn.Sequential:
         downsample = None
         if stride != 1 or self.inplanes != planes * block.expansion:
-            downsample = nn.Sequential(_conv1x1(self.inplanes, planes * block.expansion, stride),
-                                       nn.BatchNorm2d(planes * block.expansion))
+            downsample = nn.Sequential(
+                _conv1x1(self.inplanes, planes * block.expansion, stride), nn.BatchNorm2d(planes * block.expansion)
+            )
         layers = [block(self.inplanes, planes, stride, downsample)]
         self.inplanes = planes * block.expansion
         layers += [block(self.inplanes, planes) for _ in range(1, count)]
@@ -211,9 +218,9 @@ def load_backbone_weights(model: ResNet, path: Union[str, "os.PathLike[str]"], p
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise DataError(path, "not a state dict of tensors")
     if state and all(k.startswith("module.") for k in state):
-        state = {k[len("module."):]: v for k, v in state.items()}
+        state = {k[len("module.") :]: v for k, v in state.items()}
     if prefix:
-        state = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+        state = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
     dropped = sorted(k for k in state if k.startswith("fc."))
     state = {k: v for k, v in state.items() if not k.startswith("fc.")}
     own = model.state_dict()
@@ -233,7 +240,9 @@ def load_backbone_weights(model: ResNet, path: Union[str, "os.PathLike[str]"], p
         raise DataError(path, f"keys do not match ResNet-{model.depth}: " + "; ".join(parts))
     for k, v in own.items():
         if tuple(state[k].shape) != tuple(v.shape):
-            raise DataError(path, f"shape mismatch for {k}: checkpoint {tuple(state[k].shape)}, "
-                                  f"ResNet-{model.depth} {tuple(v.shape)}")
+            raise DataError(
+                path,
+                f"shape mismatch for {k}: checkpoint {tuple(state[k].shape)}, ResNet-{model.depth} {tuple(v.shape)}",
+            )
     model.load_state_dict(state, strict=True)
     return dropped

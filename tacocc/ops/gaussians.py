@@ -38,9 +38,15 @@ def quaternion_to_rotation(quats: Tensor) -> Tensor:
     q = quats / quats.norm(dim=-1, keepdim=True)
     w, x, y, z = q.unbind(-1)
     rows = (
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        1 - 2 * (y * y + z * z),
+        2 * (x * y - w * z),
+        2 * (x * z + w * y),
+        2 * (x * y + w * z),
+        1 - 2 * (x * x + z * z),
+        2 * (y * z - w * x),
+        2 * (x * z - w * y),
+        2 * (y * z + w * x),
+        1 - 2 * (x * x + y * y),
     )
     return torch.stack(rows, -1).reshape(*q.shape[:-1], 3, 3)
 
@@ -48,7 +54,9 @@ def quaternion_to_rotation(quats: Tensor) -> Tensor:
 def covariance_3d(scales: Tensor, quats: Tensor) -> Tensor:
     """(N, 3) scales (standard deviations, metres) and (N, 4) quaternions -> (N, 3, 3) ``R S S^T R^T``."""
     if scales.shape[-1] != 3 or scales.shape[:-1] != quats.shape[:-1]:
-        raise ValueError(f"scales (N, 3) and quats (N, 4) must match, got {tuple(scales.shape)} and {tuple(quats.shape)}")
+        raise ValueError(
+            f"scales (N, 3) and quats (N, 4) must match, got {tuple(scales.shape)} and {tuple(quats.shape)}"
+        )
     rs = quaternion_to_rotation(quats) * scales.unsqueeze(-2)  # R @ diag(s)
     return rs @ rs.transpose(-1, -2)
 
@@ -69,17 +77,27 @@ class ProjectedGaussians:
         return (self.radii > 0).all(-1)
 
 
-def project_gaussians(means: Tensor, covars: Tensor, opacities: Tensor, lidar_to_image: Tensor,
-                      image_hw: Tuple[int, int], near: float = 0.1, eps2d: float = 0.3,
-                      alpha_min: float = ALPHA_MIN, clip: float = 1.3) -> ProjectedGaussians:
+def project_gaussians(
+    means: Tensor,
+    covars: Tensor,
+    opacities: Tensor,
+    lidar_to_image: Tensor,
+    image_hw: Tuple[int, int],
+    near: float = 0.1,
+    eps2d: float = 0.3,
+    alpha_min: float = ALPHA_MIN,
+    clip: float = 1.3,
+) -> ProjectedGaussians:
     """(N, 3) means, (N, 3, 3) covariances, (N,) opacities in (0, 1], (C, 4, 4) cameras, ``(H, W)`` ->
     `ProjectedGaussians`. Differentiable in means, covariances (and so scales and rotations) and the
     cameras; the radii are integers (no gradient). ``alpha_min <= 0`` keeps every footprint image-wide
     (for gradient checks with no cut-offs)."""
     N = means.shape[0]
     if means.shape != (N, 3) or covars.shape != (N, 3, 3) or opacities.shape != (N,):
-        raise ValueError(f"means (N, 3), covars (N, 3, 3), opacities (N,) expected, got {tuple(means.shape)}, "
-                         f"{tuple(covars.shape)}, {tuple(opacities.shape)}")
+        raise ValueError(
+            f"means (N, 3), covars (N, 3, 3), opacities (N,) expected, got {tuple(means.shape)}, "
+            f"{tuple(covars.shape)}, {tuple(opacities.shape)}"
+        )
     if lidar_to_image.dim() != 3 or lidar_to_image.shape[1:] != (4, 4):
         raise ValueError(f"lidar_to_image must be (C, 4, 4), got {tuple(lidar_to_image.shape)}")
     H, W = image_hw
@@ -94,8 +112,9 @@ def project_gaussians(means: Tensor, covars: Tensor, opacities: Tensor, lidar_to
     v_c = uv[..., 1].clamp(-(clip - 1) * H, clip * H)
     zero = torch.zeros_like(d_safe)
     inv_d = 1.0 / d_safe
-    jp = torch.stack([torch.stack([inv_d, zero, -u_c * inv_d], -1),
-                      torch.stack([zero, inv_d, -v_c * inv_d], -1)], -2)  # (C, N, 2, 3) d(u, v)/dp
+    jp = torch.stack(
+        [torch.stack([inv_d, zero, -u_c * inv_d], -1), torch.stack([zero, inv_d, -v_c * inv_d], -1)], -2
+    )  # (C, N, 2, 3) d(u, v)/dp
     J = jp @ A[:, None]  # (C, N, 2, 3)
     cov2d = J @ covars.unsqueeze(0) @ J.transpose(-1, -2)
     sxx = cov2d[..., 0, 0] + eps2d
@@ -106,14 +125,20 @@ def project_gaussians(means: Tensor, covars: Tensor, opacities: Tensor, lidar_to
     with torch.no_grad():
         radii = _footprint_radii(sxx, syy, opacities, alpha_min, image_hw)
         centre = uv.detach()
-        on_image = ((centre[..., 0] + radii[..., 0] >= 0) & (centre[..., 0] - radii[..., 0] <= W)
-                    & (centre[..., 1] + radii[..., 1] >= 0) & (centre[..., 1] - radii[..., 1] <= H))
+        on_image = (
+            (centre[..., 0] + radii[..., 0] >= 0)
+            & (centre[..., 0] - radii[..., 0] <= W)
+            & (centre[..., 1] + radii[..., 1] >= 0)
+            & (centre[..., 1] - radii[..., 1] <= H)
+        )
         keep = in_front & on_image & (radii > 0).all(-1)
         radii = torch.where(keep.unsqueeze(-1), radii, torch.zeros_like(radii))
     return ProjectedGaussians(uv, conics, d, radii)
 
 
-def _footprint_radii(sxx: Tensor, syy: Tensor, opacities: Tensor, alpha_min: float, image_hw: Tuple[int, int]) -> Tensor:
+def _footprint_radii(
+    sxx: Tensor, syy: Tensor, opacities: Tensor, alpha_min: float, image_hw: Tuple[int, int]
+) -> Tensor:
     """(C, N) 2D variances and (N,) opacities -> (C, N, 2) int64 box half-widths outside which
     ``alpha < alpha_min``; capped at the image size (enough to cover it from anywhere on it)."""
     H, W = image_hw
@@ -129,4 +154,3 @@ def _footprint_radii(sxx: Tensor, syy: Tensor, opacities: Tensor, alpha_min: flo
         r = torch.ceil(r * (1 + 1e-6) + 1e-6).clamp(max=cap)
         r = torch.where(level.unsqueeze(-1) > 0, r, torch.zeros_like(r))
     return r.to(torch.int64)
-

@@ -43,9 +43,17 @@ def _per_axis_radii() -> bool:
     return (major, minor) >= (1, 5)
 
 
-def rasterize_gsplat(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, depths: Tensor,
-                     radii: Tensor, image_hw: Tuple[int, int], tile_size: int = 16,
-                     background: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+def rasterize_gsplat(
+    means2d: Tensor,
+    conics: Tensor,
+    colors: Tensor,
+    opacities: Tensor,
+    depths: Tensor,
+    radii: Tensor,
+    image_hw: Tuple[int, int],
+    tile_size: int = 16,
+    background: Optional[Tensor] = None,
+) -> Tuple[Tensor, Tensor]:
     """Same arguments and result as :func:`tacocc.ops.rasterize.rasterize` (default thresholds), on CUDA."""
     reason = gsplat_unavailable_reason() or (None if means2d.is_cuda else "the tensors are on the CPU")
     if reason is not None:
@@ -64,11 +72,21 @@ def rasterize_gsplat(means2d: Tensor, conics: Tensor, colors: Tensor, opacities:
         r = r.amax(-1)
     tile_w, tile_h = -(-W // tile_size), -(-H // tile_size)
     m2d = means2d.float().contiguous()
-    _, isect_ids, flatten_ids = isect_tiles(m2d.detach(), r.contiguous(), depths.detach().float().contiguous(),
-                                            tile_size, tile_w, tile_h)
+    _, isect_ids, flatten_ids = isect_tiles(
+        m2d.detach(), r.contiguous(), depths.detach().float().contiguous(), tile_size, tile_w, tile_h
+    )
     offsets = isect_offset_encode(isect_ids, C, tile_w, tile_h)
     bg = None if background is None else background.float().expand(C, -1).contiguous()
-    rgb, alpha = rasterize_to_pixels(m2d, conics.float().contiguous(), colors.float().contiguous(),
-                                     opacities.float().contiguous(), W, H, tile_size, offsets, flatten_ids,
-                                     backgrounds=bg)
+    rgb, alpha = rasterize_to_pixels(
+        m2d,
+        conics.float().contiguous(),
+        colors.float().contiguous(),
+        opacities.float().contiguous(),
+        W,
+        H,
+        tile_size,
+        offsets,
+        flatten_ids,
+        backgrounds=bg,
+    )
     return rgb.to(dtype), alpha[..., 0].to(dtype)

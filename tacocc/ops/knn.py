@@ -71,7 +71,7 @@ def _min_plus_transform(f: Tensor, costs: Sequence[Tensor]) -> Tensor:
         out = torch.empty_like(lines)
         step = max(1, _CHUNK_ELEMENTS // (length * length))
         for s in range(0, lines.shape[0], step):
-            out[s:s + step] = (lines[s:s + step, None, :] + cost[None]).amin(dim=-1)
+            out[s : s + step] = (lines[s : s + step, None, :] + cost[None]).amin(dim=-1)
         f = out.reshape(moved.shape).movedim(-1, axis)
     return f
 
@@ -106,8 +106,7 @@ def _ceil_sqrt(v: Tensor) -> Tensor:
     return torch.where(r * r < v, r + 1, r)
 
 
-def _scan(query: Tensor, target: Tensor, rows: Tensor, q_sel: Tensor, k: int, scale: int,
-          best: Tensor) -> None:
+def _scan(query: Tensor, target: Tensor, rows: Tensor, q_sel: Tensor, k: int, scale: int, best: Tensor) -> None:
     """Direct scan: writes into ``best[q_sel]`` the ``k`` smallest keys over ``target[rows]``.
 
     The squared distances come from one matrix product, ``|q|^2 + |t|^2 - 2 q.t``, in float64, and the
@@ -123,15 +122,14 @@ def _scan(query: Tensor, target: Tensor, rows: Tensor, q_sel: Tensor, k: int, sc
     t_T = t.T.contiguous()
     step = max(1, _CHUNK_ELEMENTS // max(1, int(rows.numel())))
     for s in range(0, int(q_sel.numel()), step):
-        qs = q_sel[s:s + step]
+        qs = q_sel[s : s + step]
         q = query[qs, 1:].double()
         keys = torch.mm(q, t_T).mul_(-2.0).add_(t_sq).add_((q * q).sum(1, keepdim=True))
         keys.mul_(float(scale)).add_(row_f)
         best[qs, :kk] = torch.topk(keys, kk, dim=1, largest=False, sorted=True).values.long()
 
 
-def _append_hits(rows: Tensor, d2: Tensor, qa: Tensor, k: int, scale: int, best: Tensor,
-                 found: Tensor) -> None:
+def _append_hits(rows: Tensor, d2: Tensor, qa: Tensor, k: int, scale: int, best: Tensor, found: Tensor) -> None:
     """Appends each query's nearest new hits of one shell to ``best`` (all farther than what it holds).
 
     rows: (A, S) target rows or -1 for the queries ``qa`` (A,) and the shell's offsets with ``d2`` (S,).
@@ -152,8 +150,14 @@ def _append_hits(rows: Tensor, d2: Tensor, qa: Tensor, k: int, scale: int, best:
     found[qa] = torch.clamp(have + counts, max=k)
 
 
-def knn_voxels(query: Tensor, target: Tensor, k: int, grid_shape: Sequence[int],
-               batch_size: Optional[int] = None, method: str = "auto") -> Tuple[Tensor, Tensor]:
+def knn_voxels(
+    query: Tensor,
+    target: Tensor,
+    k: int,
+    grid_shape: Sequence[int],
+    batch_size: Optional[int] = None,
+    method: str = "auto",
+) -> Tuple[Tensor, Tensor]:
     """The ``k`` nearest target voxels of every query voxel, within the same sample.
 
     Args:
@@ -185,7 +189,7 @@ def knn_voxels(query: Tensor, target: Tensor, k: int, grid_shape: Sequence[int],
     b = batch_size if batch_size is not None else int(max(query[:, 0].max(), target[:, 0].max())) + 1
     max_d2 = sum((s - 1) ** 2 for s in shape)
     scale = m  # key = d2 * M + row, row < M
-    if (max_d2 + 1) * scale >= 2 ** 53:  # the direct scan forms the keys in float64
+    if (max_d2 + 1) * scale >= 2**53:  # the direct scan forms the keys in float64
         raise ValueError(f"grid {shape} with {m} targets overflows the exact (d2, row) key (2^53)")
     query = query.long()
     table = build_voxel_table(target, shape, b, method, halo=_HALO)
@@ -200,7 +204,7 @@ def knn_voxels(query: Tensor, target: Tensor, k: int, grid_shape: Sequence[int],
     scan = [all_q[q_count <= k]]
     ball = [0]  # ball[r]: offsets with d2 <= r^2 (clipped to the grid)
     radius = 0
-    grid_cost = b * shape[0] * shape[1] * shape[2] * sum(shape) // _EDT_CELL ** 4
+    grid_cost = b * shape[0] * shape[1] * shape[2] * sum(shape) // _EDT_CELL**4
     lookup_cost = 1 if table.method == "dense" else _SORTED_LOOKUP_COST  # per probe, in scanned targets
     while active.numel():
         radius += 1
@@ -222,7 +226,7 @@ def knn_voxels(query: Tensor, target: Tensor, k: int, grid_shape: Sequence[int],
         if off.shape[0] and probing.numel():
             step = max(1, _CHUNK_ELEMENTS // int(off.shape[0]))
             for s in range(0, int(probing.numel()), step):
-                qa = probing[s:s + step]
+                qa = probing[s : s + step]
                 _append_hits(lookup_neighbours(table, query[qa], off), d2, qa, k, scale, best, found)
         active = active[found[active] < k]
 

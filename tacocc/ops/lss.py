@@ -61,8 +61,9 @@ def _check_matrices(lidar_to_image: Tensor, name: str = "lidar_to_image") -> Non
         raise ValueError(f"{name}: the last row of every matrix must be (0, 0, 0, 1) ([K 0; 0 1] @ lidar_to_camera)")
 
 
-def feature_pixel_centres(feat_hw: Tuple[int, int], image_hw: Tuple[int, int], device=None,
-                          dtype=torch.float32) -> Tuple[Tensor, Tensor]:
+def feature_pixel_centres(
+    feat_hw: Tuple[int, int], image_hw: Tuple[int, int], device=None, dtype=torch.float32
+) -> Tuple[Tensor, Tensor]:
     """Image coordinates of the feature-pixel centres: ``(u (Wf,), v (Hf,))``, see the module docstring."""
     (hf, wf), (h, w) = feat_hw, image_hw
     u = (torch.arange(wf, device=device, dtype=torch.float64) + 0.5) * (w / wf)
@@ -70,8 +71,9 @@ def feature_pixel_centres(feat_hw: Tuple[int, int], image_hw: Tuple[int, int], d
     return u.to(dtype), v.to(dtype)
 
 
-def frustum_points(lidar_to_image: Tensor, feat_hw: Tuple[int, int], image_hw: Tuple[int, int],
-                   depth_bins: Tensor) -> Tensor:
+def frustum_points(
+    lidar_to_image: Tensor, feat_hw: Tuple[int, int], image_hw: Tuple[int, int], depth_bins: Tensor
+) -> Tensor:
     """Frustum points in the lidar frame.
 
     Args:
@@ -89,11 +91,14 @@ def frustum_points(lidar_to_image: Tensor, feat_hw: Tuple[int, int], image_hw: T
     u, v = feature_pixel_centres(feat_hw, image_hw, device, dtype)
     d = depth_bins.to(device=device, dtype=dtype)
     D, hf, wf = d.numel(), v.numel(), u.numel()
-    uvd = torch.stack([
-        (d[:, None, None] * u[None, None, :]).expand(D, hf, wf),
-        (d[:, None, None] * v[None, :, None]).expand(D, hf, wf),
-        d[:, None, None].expand(D, hf, wf),
-    ], dim=-1)  # (D, Hf, Wf, 3)
+    uvd = torch.stack(
+        [
+            (d[:, None, None] * u[None, None, :]).expand(D, hf, wf),
+            (d[:, None, None] * v[None, :, None]).expand(D, hf, wf),
+            d[:, None, None].expand(D, hf, wf),
+        ],
+        dim=-1,
+    )  # (D, Hf, Wf, 3)
     inv = torch.linalg.inv(lidar_to_image.double()).to(dtype)  # last row stays (0, 0, 0, 1)
     rot, trans = inv[..., :3, :3], inv[..., :3, 3]
     return torch.einsum("bnij,dhwj->bndhwi", rot, uvd) + trans[:, :, None, None, None, :]
@@ -124,8 +129,9 @@ class _SplatFn(torch.autograd.Function):
 
     @staticmethod
     @without_autocast
-    def forward(ctx, probs: Tensor, context: Tensor, kept: Tensor, pixel: Tensor, row: Tensor,
-                rows_out: int, chunk: int) -> Tensor:
+    def forward(
+        ctx, probs: Tensor, context: Tensor, kept: Tensor, pixel: Tensor, row: Tensor, rows_out: int, chunk: int
+    ) -> Tensor:
         acc = torch.promote_types(torch.promote_types(probs.dtype, context.dtype), torch.float32)
         out = torch.zeros(rows_out, context.shape[1], dtype=acc, device=context.device)
         for s in range(0, kept.numel(), chunk):
@@ -157,8 +163,9 @@ class _SplatFn(torch.autograd.Function):
         return grad_probs, grad_context, None, None, None, None, None
 
 
-def voxel_pool(points: Tensor, depth_probs: Tensor, context: Tensor, grid: GridSpec,
-               max_values: int = DEFAULT_MAX_VALUES) -> Tuple[Tensor, Tensor]:
+def voxel_pool(
+    points: Tensor, depth_probs: Tensor, context: Tensor, grid: GridSpec, max_values: int = DEFAULT_MAX_VALUES
+) -> Tuple[Tensor, Tensor]:
     """Splat depth-weighted context features into a voxel volume.
 
     Args:
@@ -216,8 +223,13 @@ def depth_to_bin(depth: Tensor, bins: Tensor) -> Tensor:
     return torch.where(valid, idx, torch.full_like(idx, -1))
 
 
-def lidar_depth_targets(points_list: Sequence[Tensor], lidar_to_image: Tensor, feat_hw: Tuple[int, int],
-                        image_hw: Tuple[int, int], depth_bins: Tensor) -> Tensor:
+def lidar_depth_targets(
+    points_list: Sequence[Tensor],
+    lidar_to_image: Tensor,
+    feat_hw: Tuple[int, int],
+    image_hw: Tuple[int, int],
+    depth_bins: Tensor,
+) -> Tensor:
     """Depth-bin targets from lidar returns (BEVDepth-style): the nearest return per feature pixel.
 
     Args:

@@ -38,27 +38,33 @@ T_MIN = 1e-4  # transmittance cut-off
 DEFAULT_CHUNK_ELEMENTS = 1 << 18  # (tile pixels x Gaussians) per chunk; smaller chunks stay in cache
 
 
-def _check(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, depths: Tensor, radii: Tensor
-           ) -> Tuple[Tensor, Tensor]:
+def _check(
+    means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, depths: Tensor, radii: Tensor
+) -> Tuple[Tensor, Tensor]:
     """Validate shapes; return colours (C, N, K) and opacities (C, N) broadcast over cameras."""
     if means2d.dim() != 3 or means2d.shape[-1] != 2:
         raise ValueError(f"means2d must be (C, N, 2), got {tuple(means2d.shape)}")
     C, N, _ = means2d.shape
     if conics.shape != (C, N, 3) or depths.shape != (C, N) or radii.shape != (C, N, 2):
-        raise ValueError(f"conics (C, N, 3), depths (C, N), radii (C, N, 2) expected for C={C}, N={N}, got "
-                         f"{tuple(conics.shape)}, {tuple(depths.shape)}, {tuple(radii.shape)}")
+        raise ValueError(
+            f"conics (C, N, 3), depths (C, N), radii (C, N, 2) expected for C={C}, N={N}, got "
+            f"{tuple(conics.shape)}, {tuple(depths.shape)}, {tuple(radii.shape)}"
+        )
     if colors.dim() == 2:
         colors = colors.unsqueeze(0).expand(C, -1, -1)
     if opacities.dim() == 1:
         opacities = opacities.unsqueeze(0).expand(C, -1)
     if colors.shape[:2] != (C, N) or opacities.shape != (C, N):
-        raise ValueError(f"colors (N, K) or (C, N, K) and opacities (N,) or (C, N) expected, got "
-                         f"{tuple(colors.shape)}, {tuple(opacities.shape)}")
+        raise ValueError(
+            f"colors (N, K) or (C, N, K) and opacities (N,) or (C, N) expected, got "
+            f"{tuple(colors.shape)}, {tuple(opacities.shape)}"
+        )
     return colors, opacities
 
 
-def _composite_forward(phi: Tensor, psi: Tensor, colors: Tensor, alpha_max: float, alpha_min: float, t_min: float
-                       ) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+def _composite_forward(
+    phi: Tensor, psi: Tensor, colors: Tensor, alpha_max: float, alpha_min: float, t_min: float
+) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """One chunk of G tiles, no autograd: pixel features phi (P, 6) = (x^2, y^2, x y, x, y, 1),
     depth-sorted Gaussians as psi (G, 6, K) (see `_quadratic_coefficients`), colours (G, K, channels) ->
     colour (G, P, channels), alpha (G, P), and for the backward pass the weights ``w = alpha T`` (G, P, K),
@@ -136,8 +142,9 @@ def _quadratic_coefficients(means: Tensor, conics: Tensor, opacities: Tensor, va
     return psi
 
 
-def _tile_lists(means2d: Tensor, depths: Tensor, radii: Tensor, image_hw: Tuple[int, int], tile_size: int
-                ) -> Tuple[Tensor, Tensor, Tensor, Tuple[int, int]]:
+def _tile_lists(
+    means2d: Tensor, depths: Tensor, radii: Tensor, image_hw: Tuple[int, int], tile_size: int
+) -> Tuple[Tensor, Tensor, Tensor, Tuple[int, int]]:
     """Which Gaussians touch which tiles, front to back. Returns ``flat_ids`` (I,) (camera * N + gaussian)
     grouped by tile and sorted by depth within each, ``offsets`` (T + 1,) into them for each of the
     ``T = C * tiles_y * tiles_x`` tiles, ``counts`` (T,), and ``(tiles_y, tiles_x)``."""
@@ -191,15 +198,27 @@ def _chunks(counts: Tensor, pixels_per_tile: int, max_elements: int) -> List[Ten
     while i < len(c):
         per_tile = c[i] * pixels_per_tile  # the first tile of a group is its largest
         n = max(1, max_elements // max(per_tile, 1))
-        groups.append(tiles[i:i + n])
+        groups.append(tiles[i : i + n])
         i += n
     return groups
 
 
-def rasterize(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, depths: Tensor, radii: Tensor,
-              image_hw: Tuple[int, int], tile_size: int = 16, background: Optional[Tensor] = None,
-              alpha_max: float = ALPHA_MAX, alpha_min: float = ALPHA_MIN, t_min: float = T_MIN,
-              max_chunk_elements: int = DEFAULT_CHUNK_ELEMENTS, checkpoint: bool = False) -> Tuple[Tensor, Tensor]:
+def rasterize(
+    means2d: Tensor,
+    conics: Tensor,
+    colors: Tensor,
+    opacities: Tensor,
+    depths: Tensor,
+    radii: Tensor,
+    image_hw: Tuple[int, int],
+    tile_size: int = 16,
+    background: Optional[Tensor] = None,
+    alpha_max: float = ALPHA_MAX,
+    alpha_min: float = ALPHA_MIN,
+    t_min: float = T_MIN,
+    max_chunk_elements: int = DEFAULT_CHUNK_ELEMENTS,
+    checkpoint: bool = False,
+) -> Tuple[Tensor, Tensor]:
     """Tile-based compositing.
 
     means2d (C, N, 2), conics (C, N, 3), colors (N, K) or (C, N, K), opacities (N,) or (C, N), depths (C, N),
@@ -251,9 +270,19 @@ def rasterize(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor
     return rgb[:, :H, :W], alpha[:, :H, :W]
 
 
-def rasterize_dense(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, depths: Tensor, radii: Tensor,
-                    image_hw: Tuple[int, int], background: Optional[Tensor] = None, alpha_max: float = ALPHA_MAX,
-                    alpha_min: float = ALPHA_MIN, t_min: float = T_MIN) -> Tuple[Tensor, Tensor]:
+def rasterize_dense(
+    means2d: Tensor,
+    conics: Tensor,
+    colors: Tensor,
+    opacities: Tensor,
+    depths: Tensor,
+    radii: Tensor,
+    image_hw: Tuple[int, int],
+    background: Optional[Tensor] = None,
+    alpha_max: float = ALPHA_MAX,
+    alpha_min: float = ALPHA_MIN,
+    t_min: float = T_MIN,
+) -> Tuple[Tensor, Tensor]:
     """The reference: same arguments and result as :func:`rasterize`, every pixel against every visible
     Gaussian of its camera, written out directly (the offsets, the quadratic form, an exclusive cumprod;
     no tiles, no expanded quadratic): memory H W x N per camera."""

@@ -71,8 +71,9 @@ class SparseVoxelTensor:
         self.spatial_shape = check_coords(self.coords, self.spatial_shape, "coords", self.batch_size)
         self.coords = self.coords.long()
         if self.features.dim() != 2 or self.features.shape[0] != self.coords.shape[0]:
-            raise ValueError(f"features must be (N, C) with N = {self.coords.shape[0]} coords, "
-                             f"got {tuple(self.features.shape)}")
+            raise ValueError(
+                f"features must be (N, C) with N = {self.coords.shape[0]} coords, got {tuple(self.features.shape)}"
+            )
         if self.features.device != self.coords.device:
             raise ValueError(f"features on {self.features.device}, coords on {self.coords.device}")
         keys = linear_keys(self.coords, self.spatial_shape)
@@ -80,8 +81,9 @@ class SparseVoxelTensor:
             raise ValueError("coords has duplicate voxels")
 
     @classmethod
-    def _trusted(cls, features: Tensor, coords: Tensor, spatial_shape: Int3, batch_size: int,
-                 cache: Optional[Dict] = None) -> "SparseVoxelTensor":
+    def _trusted(
+        cls, features: Tensor, coords: Tensor, spatial_shape: Int3, batch_size: int, cache: Optional[Dict] = None
+    ) -> "SparseVoxelTensor":
         """Builds without the coordinate checks, for sites an op produced itself."""
         out = cls.__new__(cls)
         out.features, out.coords, out.spatial_shape, out.batch_size = features, coords, spatial_shape, batch_size
@@ -130,15 +132,20 @@ def kernel_offsets(kernel_size: IntOr3, device: torch.device = torch.device("cpu
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
 
 
-def conv_output_shape(spatial_shape: Sequence[int], kernel_size: IntOr3, stride: IntOr3 = 1,
-                      padding: IntOr3 = 0, dilation: IntOr3 = 1) -> Int3:
+def conv_output_shape(
+    spatial_shape: Sequence[int], kernel_size: IntOr3, stride: IntOr3 = 1, padding: IntOr3 = 0, dilation: IntOr3 = 1
+) -> Int3:
     """``floor((n + 2p - d(k - 1) - 1) / s) + 1`` per axis, as ``torch.nn.Conv3d``."""
-    k, s, p, d = (_triple(v, name) for v, name in
-                  ((kernel_size, "kernel_size"), (stride, "stride"), (padding, "padding"), (dilation, "dilation")))
+    k, s, p, d = (
+        _triple(v, name)
+        for v, name in ((kernel_size, "kernel_size"), (stride, "stride"), (padding, "padding"), (dilation, "dilation"))
+    )
     out = tuple((n + 2 * p[a] - d[a] * (k[a] - 1) - 1) // s[a] + 1 for a, n in enumerate(spatial_shape))
     if min(out) < 1:
-        raise ValueError(f"conv of {tuple(spatial_shape)} with kernel {k}, stride {s}, padding {p}, "
-                         f"dilation {d} has an empty output {out}")
+        raise ValueError(
+            f"conv of {tuple(spatial_shape)} with kernel {k}, stride {s}, padding {p}, "
+            f"dilation {d} has an empty output {out}"
+        )
     return out  # type: ignore[return-value]
 
 
@@ -162,11 +169,14 @@ def submanifold_rulebook(x: SparseVoxelTensor, kernel_size: IntOr3 = 3, dilation
     return x.cache[key]
 
 
-def strided_rulebook(x: SparseVoxelTensor, kernel_size: IntOr3 = 3, stride: IntOr3 = 1, padding: IntOr3 = 0,
-                     dilation: IntOr3 = 1) -> Tuple[Rulebook, Tensor, Int3]:
+def strided_rulebook(
+    x: SparseVoxelTensor, kernel_size: IntOr3 = 3, stride: IntOr3 = 1, padding: IntOr3 = 0, dilation: IntOr3 = 1
+) -> Tuple[Rulebook, Tensor, Int3]:
     """Pairs, output coords (N_out, 4) and output shape of a regular sparse conv (cached on ``x.cache``)."""
-    k, s, p, d = (_triple(v, name) for v, name in
-                  ((kernel_size, "kernel_size"), (stride, "stride"), (padding, "padding"), (dilation, "dilation")))
+    k, s, p, d = (
+        _triple(v, name)
+        for v, name in ((kernel_size, "kernel_size"), (stride, "stride"), (padding, "padding"), (dilation, "dilation"))
+    )
     key = ("conv", k, s, p, d)
     if key not in x.cache:
         dev = x.coords.device
@@ -179,7 +189,7 @@ def strided_rulebook(x: SparseVoxelTensor, kernel_size: IntOr3 = 3, stride: IntO
             pos_a = torch.div(t, s[a], rounding_mode="floor")
             valid_axes.append((t - pos_a * s[a] == 0) & (pos_a >= 0) & (pos_a < out_shape[a]))
             pos_axes.append(pos_a)
-        valid = (valid_axes[0][:, None, None] & valid_axes[1][None, :, None] & valid_axes[2][None, None, :])
+        valid = valid_axes[0][:, None, None] & valid_axes[1][None, :, None] & valid_axes[2][None, None, :]
         valid = valid.reshape(-1, x.coords.shape[0])  # (K, N), offsets row-major as the weight
         j, q = torch.nonzero(valid, as_tuple=True)  # grouped by offset, inputs ascending within
         jx, jy, jz = j // (k[1] * k[2]), (j // k[2]) % k[1], j % k[2]
@@ -232,8 +242,9 @@ def _add_rows(out: Tensor, idx: Tensor, values: Tensor) -> None:
 class _RulebookConv(torch.autograd.Function):
     @staticmethod
     @without_autocast
-    def forward(ctx, features: Tensor, weight: Tensor, in_idx: Tensor, out_idx: Tensor,
-                ptr: Tuple[int, ...], num_out: int) -> Tensor:
+    def forward(
+        ctx, features: Tensor, weight: Tensor, in_idx: Tensor, out_idx: Tensor, ptr: Tuple[int, ...], num_out: int
+    ) -> Tensor:
         dtype = common_dtype(features, weight)
         ctx.input_dtypes = (features.dtype, weight.dtype)
         features, weight = features.to(dtype), weight.to(dtype)
@@ -273,8 +284,9 @@ class _RulebookConv(torch.autograd.Function):
 def rulebook_conv(features: Tensor, weight: Tensor, rulebook: Rulebook, bias: Optional[Tensor] = None) -> Tensor:
     """Gather -> matmul -> scatter. features (N_in, C_in), weight (K, C_in, C_out) -> (N_out, C_out)."""
     if weight.dim() != 3 or weight.shape[1] != features.shape[1] or weight.shape[0] != len(rulebook.ptr) - 1:
-        raise ValueError(f"weight must be (K={len(rulebook.ptr) - 1}, C_in={features.shape[1]}, C_out), "
-                         f"got {tuple(weight.shape)}")
+        raise ValueError(
+            f"weight must be (K={len(rulebook.ptr) - 1}, C_in={features.shape[1]}, C_out), got {tuple(weight.shape)}"
+        )
     out = _RulebookConv.apply(features, weight, rulebook.in_idx, rulebook.out_idx, rulebook.ptr, rulebook.num_out)
     return out if bias is None else out + bias
 
@@ -285,8 +297,9 @@ def _check_weight(x: SparseVoxelTensor, weight: Tensor) -> Int3:
     return tuple(weight.shape[:3])  # type: ignore[return-value]
 
 
-def submanifold_conv3d(x: SparseVoxelTensor, weight: Tensor, bias: Optional[Tensor] = None,
-                       dilation: IntOr3 = 1) -> SparseVoxelTensor:
+def submanifold_conv3d(
+    x: SparseVoxelTensor, weight: Tensor, bias: Optional[Tensor] = None, dilation: IntOr3 = 1
+) -> SparseVoxelTensor:
     """Submanifold conv: weight (kx, ky, kz, C_in, C_out), odd kernel; output on the sites of ``x``."""
     k = _check_weight(x, weight)
     rb = submanifold_rulebook(x, k, dilation)
@@ -294,8 +307,14 @@ def submanifold_conv3d(x: SparseVoxelTensor, weight: Tensor, bias: Optional[Tens
     return x.replace_features(feats)
 
 
-def sparse_conv3d(x: SparseVoxelTensor, weight: Tensor, bias: Optional[Tensor] = None, stride: IntOr3 = 1,
-                  padding: IntOr3 = 0, dilation: IntOr3 = 1) -> SparseVoxelTensor:
+def sparse_conv3d(
+    x: SparseVoxelTensor,
+    weight: Tensor,
+    bias: Optional[Tensor] = None,
+    stride: IntOr3 = 1,
+    padding: IntOr3 = 0,
+    dilation: IntOr3 = 1,
+) -> SparseVoxelTensor:
     """Regular sparse conv: weight (kx, ky, kz, C_in, C_out); output on every voxel an input reaches."""
     k = _check_weight(x, weight)
     rb, out_coords, out_shape = strided_rulebook(x, k, stride, padding, dilation)
@@ -307,8 +326,9 @@ _BACKENDS = ("torch", "spconv", "auto")
 
 
 class _SparseConvBase(torch.nn.Module):
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: IntOr3, bias: bool,
-                 backend: str = "torch") -> None:
+    def __init__(
+        self, in_channels: int, out_channels: int, kernel_size: IntOr3, bias: bool, backend: str = "torch"
+    ) -> None:
         super().__init__()
         if backend not in _BACKENDS:
             raise ValueError(f"backend must be one of {_BACKENDS}, got {backend!r}")
@@ -343,8 +363,15 @@ class SubMConv3d(_SparseConvBase):
     ``"auto"`` (spconv when it can serve the input, else ours).
     """
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: IntOr3 = 3, dilation: IntOr3 = 1,
-                 bias: bool = True, backend: str = "torch") -> None:
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: IntOr3 = 3,
+        dilation: IntOr3 = 1,
+        bias: bool = True,
+        backend: str = "torch",
+    ) -> None:
         super().__init__(in_channels, out_channels, kernel_size, bias, backend)
         self.dilation = _triple(dilation, "dilation")
 
@@ -362,8 +389,17 @@ class SparseConv3d(_SparseConvBase):
     ``backend`` as in :class:`SubMConv3d`.
     """
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: IntOr3 = 3, stride: IntOr3 = 1,
-                 padding: IntOr3 = 0, dilation: IntOr3 = 1, bias: bool = True, backend: str = "torch") -> None:
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: IntOr3 = 3,
+        stride: IntOr3 = 1,
+        padding: IntOr3 = 0,
+        dilation: IntOr3 = 1,
+        bias: bool = True,
+        backend: str = "torch",
+    ) -> None:
         super().__init__(in_channels, out_channels, kernel_size, bias, backend)
         self.stride = _triple(stride, "stride")
         self.padding = _triple(padding, "padding")

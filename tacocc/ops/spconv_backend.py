@@ -61,31 +61,40 @@ def _run(x: SparseVoxelTensor, module, weight: Tensor, bias: Optional[Tensor]):
     return torch.func.functional_call(module, params, (st,))
 
 
-def spconv_submanifold_conv3d(x: SparseVoxelTensor, weight: Tensor, bias: Optional[Tensor] = None,
-                              dilation: IntOr3 = 1) -> SparseVoxelTensor:
+def spconv_submanifold_conv3d(
+    x: SparseVoxelTensor, weight: Tensor, bias: Optional[Tensor] = None, dilation: IntOr3 = 1
+) -> SparseVoxelTensor:
     """:func:`tacocc.ops.sparse_conv.submanifold_conv3d` through spconv's ``SubMConv3d``."""
     _require(x)
     import spconv.pytorch as sp  # type: ignore[import-not-found]
 
     k = tuple(weight.shape[:3])
-    module = sp.SubMConv3d(weight.shape[3], weight.shape[4], k, dilation=_triple(dilation, "dilation"),
-                           bias=bias is not None)
+    module = sp.SubMConv3d(
+        weight.shape[3], weight.shape[4], k, dilation=_triple(dilation, "dilation"), bias=bias is not None
+    )
     out = _run(x, module, weight, bias)
     if not torch.equal(out.indices.long(), x.coords):
         raise RuntimeError("spconv changed the submanifold sites")
     return x.replace_features(out.features)
 
 
-def spconv_sparse_conv3d(x: SparseVoxelTensor, weight: Tensor, bias: Optional[Tensor] = None, stride: IntOr3 = 1,
-                         padding: IntOr3 = 0, dilation: IntOr3 = 1) -> SparseVoxelTensor:
+def spconv_sparse_conv3d(
+    x: SparseVoxelTensor,
+    weight: Tensor,
+    bias: Optional[Tensor] = None,
+    stride: IntOr3 = 1,
+    padding: IntOr3 = 0,
+    dilation: IntOr3 = 1,
+) -> SparseVoxelTensor:
     """:func:`tacocc.ops.sparse_conv.sparse_conv3d` through spconv's ``SparseConv3d``; rows in our order."""
     _require(x)
     import spconv.pytorch as sp  # type: ignore[import-not-found]
 
     k = tuple(weight.shape[:3])
     s, p, d = _triple(stride, "stride"), _triple(padding, "padding"), _triple(dilation, "dilation")
-    module = sp.SparseConv3d(weight.shape[3], weight.shape[4], k, stride=s, padding=p, dilation=d,
-                             bias=bias is not None)
+    module = sp.SparseConv3d(
+        weight.shape[3], weight.shape[4], k, stride=s, padding=p, dilation=d, bias=bias is not None
+    )
     out = _run(x, module, weight, bias)
     out_shape = conv_output_shape(x.spatial_shape, k, s, p, d)
     coords = out.indices.long()

@@ -17,12 +17,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-C1 = 0.01 ** 2
-C2 = 0.03 ** 2
+C1 = 0.01**2
+C2 = 0.03**2
 
 
-def gaussian_window(size: int = 11, sigma: float = 1.5, dtype: torch.dtype = torch.float32,
-                    device: Optional[torch.device] = None) -> Tensor:
+def gaussian_window(
+    size: int = 11, sigma: float = 1.5, dtype: torch.dtype = torch.float32, device: Optional[torch.device] = None
+) -> Tensor:
     """(size, size) Gaussian weights summing to 1."""
     if size < 1 or size % 2 == 0 or sigma <= 0:
         raise ValueError(f"window size must be odd and positive and sigma > 0, got {size}, {sigma}")
@@ -56,7 +57,9 @@ def _masked_mean(values: Tensor, valid: Optional[Tensor]) -> Tensor:
     if valid is None:
         return values.mean()
     if valid.shape != (values.shape[0], *values.shape[2:]):
-        raise ValueError(f"valid mask must be (B, H, W) = {(values.shape[0], *values.shape[2:])}, got {tuple(valid.shape)}")
+        raise ValueError(
+            f"valid mask must be (B, H, W) = {(values.shape[0], *values.shape[2:])}, got {tuple(valid.shape)}"
+        )
     w = valid.unsqueeze(1).to(values.dtype)
     denom = (w.sum() * values.shape[1]).clamp(min=1.0)
     return (values * w).sum() / denom
@@ -67,8 +70,14 @@ def dssim(x: Tensor, y: Tensor, valid: Optional[Tensor] = None, window: int = 11
     return 1.0 - _masked_mean(ssim_map(x, y, window, sigma), valid)
 
 
-def photometric_loss(rendered: Tensor, target: Tensor, valid: Optional[Tensor] = None, lambda_dssim: float = 0.2,
-                     window: int = 11, sigma: float = 1.5) -> Tensor:
+def photometric_loss(
+    rendered: Tensor,
+    target: Tensor,
+    valid: Optional[Tensor] = None,
+    lambda_dssim: float = 0.2,
+    window: int = 11,
+    sigma: float = 1.5,
+) -> Tensor:
     """``(1 - lambda) L1 + lambda D-SSIM`` over valid pixels: (B, 3, H, W) images, (B, H, W) bool -> scalar.
     The SSIM windows still see the invalid pixels of both images; only the averages skip them."""
     if rendered.shape != target.shape:

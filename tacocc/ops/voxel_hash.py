@@ -28,8 +28,9 @@ Shape3 = Tuple[int, int, int]
 _DENSE_MIN_BUDGET = 1 << 23
 
 
-def check_coords(coords: Tensor, spatial_shape: Sequence[int], name: str = "coords",
-                 batch_size: Optional[int] = None) -> Shape3:
+def check_coords(
+    coords: Tensor, spatial_shape: Sequence[int], name: str = "coords", batch_size: Optional[int] = None
+) -> Shape3:
     """Checks that ``coords`` is an integer ``(N, 4)`` tensor ``(batch, x, y, z)`` inside the grid.
 
     Returns the grid shape as a tuple of 3 ints. Raises ``ValueError`` naming ``name`` otherwise.
@@ -46,8 +47,9 @@ def check_coords(coords: Tensor, spatial_shape: Sequence[int], name: str = "coor
         hi = coords.amax(dim=0)
         if bool((lo < 0).any()):
             raise ValueError(f"{name} has negative entries (min per column {lo.tolist()})")
-        limit = torch.tensor((batch_size if batch_size is not None else hi[0].item() + 1,) + shape,
-                             device=coords.device)
+        limit = torch.tensor(
+            (batch_size if batch_size is not None else hi[0].item() + 1,) + shape, device=coords.device
+        )
         if bool((hi >= limit).any()):
             raise ValueError(f"{name} reaches {hi.tolist()}, outside batch_size x spatial_shape {limit.tolist()}")
     return shape  # type: ignore[return-value]
@@ -82,8 +84,9 @@ def _padded_keys(coords: Tensor, table: VoxelTable) -> Tensor:
     return ((c[:, 0] * X + c[:, 1] + h) * Y + c[:, 2] + h) * Z + c[:, 3] + h
 
 
-def build_voxel_table(coords: Tensor, spatial_shape: Sequence[int], batch_size: Optional[int] = None,
-                      method: str = "auto", halo: int = 0) -> VoxelTable:
+def build_voxel_table(
+    coords: Tensor, spatial_shape: Sequence[int], batch_size: Optional[int] = None, method: str = "auto", halo: int = 0
+) -> VoxelTable:
     """Indexes the rows of ``coords`` (M, 4) ``(b, x, y, z)`` by voxel.
 
     ``batch_size`` defaults to ``max(b) + 1``. ``method`` is ``"dense"``, ``"sorted"`` or ``"auto"``

@@ -46,8 +46,10 @@ def _check_points(points_list: Sequence[Tensor]) -> Tuple[int, torch.device, tor
         if not p.dtype.is_floating_point:
             raise ValueError(f"points_list[{i}] must be floating point, got {p.dtype}")
         if p.shape[1] != first.shape[1] or p.dtype != first.dtype or p.device != first.device:
-            raise ValueError(f"points_list[{i}] is {tuple(p.shape)} {p.dtype} on {p.device}; "
-                             f"points_list[0] is (N, {first.shape[1]}) {first.dtype} on {first.device}")
+            raise ValueError(
+                f"points_list[{i}] is {tuple(p.shape)} {p.dtype} on {p.device}; "
+                f"points_list[0] is (N, {first.shape[1]}) {first.dtype} on {first.device}"
+            )
     return int(first.shape[1]), first.device, first.dtype
 
 

@@ -19,24 +19,54 @@ def _train_parser() -> argparse.ArgumentParser:
         "torchrun --nproc-per-node N $(which tacocc-train) ... (DistributedDataParallel).",
         formatter_class=formatter(),
     )
-    add_preset_option(p, allow_ablation=True, help="the preset (tacocc.presets), optionally with an ablation: tiny/fix_k, ...")
-    p.add_argument("--train-preset", choices=tuple(PRESETS), default=None,
-                   help="training defaults of another preset (default: those of --preset)")
-    p.add_argument("--loss-mask", choices=("none", "camera", "lidar"), default=None,
-                   help="Occ3D caches: supervise only the voxels the camera (or lidar) visibility mask marks, as the Occ3D "
-                        "baselines train (default: the preset's, none: every voxel)")
+    add_preset_option(
+        p, allow_ablation=True, help="the preset (tacocc.presets), optionally with an ablation: tiny/fix_k, ..."
+    )
+    p.add_argument(
+        "--train-preset",
+        choices=tuple(PRESETS),
+        default=None,
+        help="training defaults of another preset (default: those of --preset)",
+    )
+    p.add_argument(
+        "--loss-mask",
+        choices=("none", "camera", "lidar"),
+        default=None,
+        help="Occ3D caches: supervise only the voxels the camera (or lidar) visibility mask marks, as the Occ3D "
+        "baselines train (default: the preset's, none: every voxel)",
+    )
     p.add_argument("--cache", type=Path, required=True, help="the cache directory")
-    p.add_argument("--out", type=Path, required=True, help="run directory (config.json, checkpoints/, log.csv, training_curve.png, "
-                   "timing.json, tensorboard/)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="run directory (config.json, checkpoints/, log.csv, training_curve.png, timing.json, tensorboard/)",
+    )
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     p.add_argument("--steps", type=int, default=None, help="override the number of steps")
-    p.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="KEY=VALUE", help="override config fields: training's (lr=1e-3) or the model's, dotted "
-                   "(head.max_refine=8192, loss.lambda_pc=0.1)")
-    p.add_argument("--backbone-weights", type=Path, default=None, help="a local torchvision ImageNet ResNet .pth (never downloaded)")
-    p.add_argument("--tensorboard", choices=("auto", "on", "off"), default=argparse.SUPPRESS,
-                   help="TensorBoard event files in OUT/tensorboard beside log.csv (loss terms, learning rate, samples/s, "
-                   "the chosen-k histogram, pictures every image_every steps); auto, the default: when tensorboard "
-                   "is installed")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override config fields: training's (lr=1e-3) or the model's, dotted "
+        "(head.max_refine=8192, loss.lambda_pc=0.1)",
+    )
+    p.add_argument(
+        "--backbone-weights",
+        type=Path,
+        default=None,
+        help="a local torchvision ImageNet ResNet .pth (never downloaded)",
+    )
+    p.add_argument(
+        "--tensorboard",
+        choices=("auto", "on", "off"),
+        default=argparse.SUPPRESS,
+        help="TensorBoard event files in OUT/tensorboard beside log.csv (loss terms, learning rate, samples/s, "
+        "the chosen-k histogram, pictures every image_every steps); auto, the default: when tensorboard "
+        "is installed",
+    )
     add_output_options(p)
     return p
 
@@ -64,8 +94,9 @@ def train_main(argv: Optional[List[str]] = None) -> int:
     except ValueError as exc:
         parser.error(str(exc))
     try:
-        rows = train(model_cfg, train_cfg, args.cache, args.out, resume=args.resume, show_progress=progress,
-                     report=report)
+        rows = train(
+            model_cfg, train_cfg, args.cache, args.out, resume=args.resume, show_progress=progress, report=report
+        )
     except (DataError, TrainingDiverged, TensorBoardUnavailable) as exc:
         print(f"tacocc-train: error: {exc}", file=sys.stderr)
         return 1
@@ -77,9 +108,12 @@ def train_main(argv: Optional[List[str]] = None) -> int:
 def predict_main(argv: Optional[List[str]] = None) -> int:
     from .predict import predict
 
-    p = argparse.ArgumentParser(prog="tacocc-predict", description="Write the prediction files of a trained run for one split "
-                                "(labels, chosen-k histogram, latency, peak memory), for tacocc-eval --pred.",
-                                formatter_class=formatter())
+    p = argparse.ArgumentParser(
+        prog="tacocc-predict",
+        description="Write the prediction files of a trained run for one split "
+        "(labels, chosen-k histogram, latency, peak memory), for tacocc-eval --pred.",
+        formatter_class=formatter(),
+    )
     p.add_argument("--run", type=Path, required=True, help="a tacocc-train run directory")
     p.add_argument("--cache", type=Path, required=True, help="the cache to predict on")
     p.add_argument("--split", default="val", help="split of the cache")

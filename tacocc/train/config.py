@@ -47,7 +47,9 @@ def tiny_train() -> TrainConfig:
 
 def paper_train() -> TrainConfig:
     """The paper: AdamW, lr 1e-4, weight decay 0.01 (8 GPUs x batch 1 in the anchors' setting)."""
-    return TrainConfig(steps=24 * 3517, batch_size=1, lr=1e-4, weight_decay=0.01, warmup_steps=500, checkpoint_every=2000, log_every=50)
+    return TrainConfig(
+        steps=24 * 3517, batch_size=1, lr=1e-4, weight_decay=0.01, warmup_steps=500, checkpoint_every=2000, log_every=50
+    )
 
 
 def apply_overrides(cfg: TrainConfig, overrides: List[str]) -> TrainConfig:

@@ -21,7 +21,9 @@ def save_training_curve(log_csv: Path, out_png: Path) -> Path:
     for key, style in (("loss", "-"), ("ce", "--"), ("lovasz", ":"), ("pc", "-.")):
         vals = [float(r[key]) if r.get(key) not in (None, "") else None for r in rows]
         if any(v is not None for v in vals):
-            ax.plot([s for s, v in zip(steps, vals) if v is not None], [v for v in vals if v is not None], style, label=key)
+            ax.plot(
+                [s for s, v in zip(steps, vals) if v is not None], [v for v in vals if v is not None], style, label=key
+            )
     ax.set_xlabel("step")
     ax.set_ylabel("loss")
     ax.set_title(f"training: {Path(log_csv).parent.name}")

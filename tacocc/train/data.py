@@ -27,7 +27,9 @@ def batch_indices(n: int, seed: int, step: int, batch_size: int, rank: int = 0, 
 class StepBatchSampler(torch.utils.data.Sampler):
     """Yields the batches of steps ``start .. stop - 1`` (for a DataLoader's ``batch_sampler``)."""
 
-    def __init__(self, n: int, seed: int, start: int, stop: int, batch_size: int, rank: int = 0, world_size: int = 1) -> None:
+    def __init__(
+        self, n: int, seed: int, start: int, stop: int, batch_size: int, rank: int = 0, world_size: int = 1
+    ) -> None:
         if n < 1:
             raise ValueError("the training split is empty")
         self.n, self.seed, self.start, self.stop = n, seed, start, stop

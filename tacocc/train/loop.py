@@ -73,18 +73,28 @@ def check_cache(cache_dir: Path, cfg: TACOccConfig) -> dict:
     problems = []
     have_set = manifest.get("labelset", "nuscenes")
     if have_set != cfg.labelset:
-        problems.append(f"its labels are {have_set}, the {cfg.name} model predicts {cfg.labelset} classes "
-                        f"(use a {have_set} preset, e.g. --preset {PRESET_FOR_LABELSET.get(have_set, 'tiny')})")
+        problems.append(
+            f"its labels are {have_set}, the {cfg.name} model predicts {cfg.labelset} classes "
+            f"(use a {have_set} preset, e.g. --preset {PRESET_FOR_LABELSET.get(have_set, 'tiny')})"
+        )
     if cfg.loss.visibility_mask != "none" and have_set != "occ3d":
-        problems.append(f"the loss is restricted to {cfg.loss.visibility_mask}-visible voxels, but {have_set} labels carry "
-                        "no visibility masks (build the cache with tacocc-prep nuscenes --occ3d-root, or --loss-mask none)")
+        problems.append(
+            f"the loss is restricted to {cfg.loss.visibility_mask}-visible voxels, but {have_set} labels carry "
+            "no visibility masks (build the cache with tacocc-prep nuscenes --occ3d-root, or --loss-mask none)"
+        )
     if have_hw != want_hw:
-        problems.append(f"images are {have_hw[1]}x{have_hw[0]}, the {cfg.name} model takes {want_hw[1]}x{want_hw[0]} "
-                        f"(rebuild with tacocc-prep nuscenes --image-size {want_hw[1]}x{want_hw[0]})")
+        problems.append(
+            f"images are {have_hw[1]}x{have_hw[0]}, the {cfg.name} model takes {want_hw[1]}x{want_hw[0]} "
+            f"(rebuild with tacocc-prep nuscenes --image-size {want_hw[1]}x{want_hw[0]})"
+        )
     if tuple(built["label_range"]) != tuple(cfg.pc_range) or tuple(built["label_voxel"]) != tuple(cfg.label_voxel):
-        problems.append(f"labels cover {built['label_range']} at {built['label_voxel']}, the model predicts {cfg.pc_range} at {cfg.label_voxel}")
+        problems.append(
+            f"labels cover {built['label_range']} at {built['label_voxel']}, the model predicts {cfg.pc_range} at {cfg.label_voxel}"
+        )
     if problems:
-        raise DataError(Path(cache_dir) / "manifest.json", "cache built with an incompatible config: " + "; ".join(problems))
+        raise DataError(
+            Path(cache_dir) / "manifest.json", "cache built with an incompatible config: " + "; ".join(problems)
+        )
     return manifest
 
 
@@ -97,7 +107,9 @@ def split_class_counts(dataset: CacheDataset, num_classes: int) -> torch.Tensor:
         if tok in wanted:
             counts = light[i]["label_counts"]
             if len(counts) != num_classes + 1:
-                raise DataError(dataset.cache_dir, f"sample {tok}: {len(counts) - 1} label classes, the model has {num_classes}")
+                raise DataError(
+                    dataset.cache_dir, f"sample {tok}: {len(counts) - 1} label classes, the model has {num_classes}"
+                )
             total += counts
     return torch.from_numpy(total[:num_classes])
 
@@ -108,6 +120,7 @@ def lr_lambda(cfg: TrainConfig):
             return (step + 1) / cfg.warmup_steps
         t = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
         return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, t)))
+
     return f
 
 
@@ -170,10 +183,18 @@ def unused_parameters(model: torch.nn.Module, batch, loss_fn) -> List[str]:
     return [n for n, p in model.named_parameters() if p.requires_grad and id(p) not in reached]
 
 
-def train(model_cfg: TACOccConfig, train_cfg: TrainConfig, cache_dir: Path, run_dir: Path, resume: bool = False,
-          device: Optional[torch.device] = None, show_progress: bool = True, stop_after: Optional[int] = None,
-          report: Optional[bool] = None,
-          build_model=TACOcc) -> List[Dict[str, float]]:
+def train(
+    model_cfg: TACOccConfig,
+    train_cfg: TrainConfig,
+    cache_dir: Path,
+    run_dir: Path,
+    resume: bool = False,
+    device: Optional[torch.device] = None,
+    show_progress: bool = True,
+    stop_after: Optional[int] = None,
+    report: Optional[bool] = None,
+    build_model=TACOcc,
+) -> List[Dict[str, float]]:
     """Train; returns the logged rows of this call. ``stop_after`` ends the call early at that step
     (as an interruption would), leaving a checkpoint, so tests can resume. ``report``: print where the
     time went at the end (default: when ``show_progress``)."""
@@ -181,7 +202,11 @@ def train(model_cfg: TACOccConfig, train_cfg: TrainConfig, cache_dir: Path, run_
 
     dist = init_distributed()
     if device is None:
-        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0))) if torch.cuda.is_available() else torch.device("cpu")
+        device = (
+            torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+            if torch.cuda.is_available()
+            else torch.device("cpu")
+        )
     if device.type == "cuda":
         if device.index is None:  # torch.cuda.set_device needs an index
             device = torch.device("cuda", torch.cuda.current_device())
@@ -213,12 +238,26 @@ def train(model_cfg: TACOccConfig, train_cfg: TrainConfig, cache_dir: Path, run_
         sched.load_state_dict(payload["scheduler"])
         class_weights = payload["class_weights"]
     else:
-        class_weights = class_weights_from_label_counts(split_class_counts(dataset, model_cfg.head.num_classes)) if model_cfg.loss.class_weights else None
+        class_weights = (
+            class_weights_from_label_counts(split_class_counts(dataset, model_cfg.head.num_classes))
+            if model_cfg.loss.class_weights
+            else None
+        )
         if dist.main:
             run_dir.mkdir(parents=True, exist_ok=True)
-            write_text_atomic(run_dir / "config.json", json.dumps(
-                {"model": model_cfg.to_dict(), "train": train_cfg.to_dict(), "cache": str(Path(cache_dir).resolve()),
-                 "cache_counts": manifest["counts"]}, indent=1, sort_keys=True))
+            write_text_atomic(
+                run_dir / "config.json",
+                json.dumps(
+                    {
+                        "model": model_cfg.to_dict(),
+                        "train": train_cfg.to_dict(),
+                        "cache": str(Path(cache_dir).resolve()),
+                        "cache_counts": manifest["counts"],
+                    },
+                    indent=1,
+                    sort_keys=True,
+                ),
+            )
     cw = None if class_weights is None else class_weights.to(device)
     depth_bins = model_cfg.image.depth_bins().to(device)
 
@@ -234,28 +273,54 @@ def train(model_cfg: TACOccConfig, train_cfg: TrainConfig, cache_dir: Path, run_
         with _autocast(device, train_cfg.amp):
             unused = unused_parameters(model, probe, lambda out: loss_terms(out, probe)["total"])
         if unused and dist.main:
-            print(f"tacocc-train: {len(unused)} parameters get no gradient (e.g. {unused[0]}): "
-                  "DistributedDataParallel searches for unused parameters every step")
+            print(
+                f"tacocc-train: {len(unused)} parameters get no gradient (e.g. {unused[0]}): "
+                "DistributedDataParallel searches for unused parameters every step"
+            )
         ids = [device.index] if device.type == "cuda" else None
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids, find_unused_parameters=bool(unused))
 
     stop = train_cfg.steps if stop_after is None else min(train_cfg.steps, stop_after)
-    sampler = StepBatchSampler(len(dataset), train_cfg.seed, start_step, stop, train_cfg.batch_size, dist.rank, dist.world_size)
-    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=collate, num_workers=train_cfg.workers,
-                                         persistent_workers=False)
+    sampler = StepBatchSampler(
+        len(dataset), train_cfg.seed, start_step, stop, train_cfg.batch_size, dist.rank, dist.world_size
+    )
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_sampler=sampler, collate_fn=collate, num_workers=train_cfg.workers, persistent_workers=False
+    )
     log_path = run_dir / "log.csv"
-    board = open_tensorboard(train_cfg.tensorboard, run_dir, model_cfg.labelset, purge_step=start_step + 1) if dist.main else None
+    board = (
+        open_tensorboard(train_cfg.tensorboard, run_dir, model_cfg.labelset, purge_step=start_step + 1)
+        if dist.main
+        else None
+    )
     rows: List[Dict[str, float]] = []
-    bar = tqdm(total=stop - start_step, initial=0, desc="train", unit="step", disable=not (show_progress and dist.main), dynamic_ncols=True)
+    bar = tqdm(
+        total=stop - start_step,
+        initial=0,
+        desc="train",
+        unit="step",
+        disable=not (show_progress and dist.main),
+        dynamic_ncols=True,
+    )
     model.train()
     timer = StepTimer(model, device)
     t_last, n_last = time.perf_counter(), 0
 
     def checkpoint(step: int) -> None:
         if dist.main:
-            save_checkpoint(run_dir, step, {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                                            "rng": rng_state(), "model_config": json.loads(json.dumps(model_cfg.to_dict())),
-                                            "train_config": train_cfg.to_dict(), "class_weights": class_weights})
+            save_checkpoint(
+                run_dir,
+                step,
+                {
+                    "model": model.state_dict(),
+                    "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict(),
+                    "rng": rng_state(),
+                    "model_config": json.loads(json.dumps(model_cfg.to_dict())),
+                    "train_config": train_cfg.to_dict(),
+                    "class_weights": class_weights,
+                },
+            )
 
     batches = iter(loader)  # creating the iterator draws from the torch RNG: restore the state after it
     if payload is not None:
@@ -276,8 +341,10 @@ def train(model_cfg: TACOccConfig, train_cfg: TrainConfig, cache_dir: Path, run_
         if not torch.isfinite(loss):
             bar.close()
             timer.remove()
-            raise TrainingDiverged(f"loss is {loss.item()} at step {step}; the last good checkpoint is kept "
-                                   f"({latest_checkpoint(run_dir) or 'none written yet'})")
+            raise TrainingDiverged(
+                f"loss is {loss.item()} at step {step}; the last good checkpoint is kept "
+                f"({latest_checkpoint(run_dir) or 'none written yet'})"
+            )
         with timer.phase("backward"):
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -292,7 +359,12 @@ def train(model_cfg: TACOccConfig, train_cfg: TrainConfig, cache_dir: Path, run_
         with timer.phase("logging"):
             if step % train_cfg.log_every == 0 or step == stop:
                 now = time.perf_counter()
-                row = {"step": step, "loss": float(loss.detach()), "lr": sched.get_last_lr()[0], "samples_per_s": n_last / max(now - t_last, 1e-9)}
+                row = {
+                    "step": step,
+                    "loss": float(loss.detach()),
+                    "lr": sched.get_last_lr()[0],
+                    "samples_per_s": n_last / max(now - t_last, 1e-9),
+                }
                 row.update({k: float(v.detach()) for k, v in terms.items() if k in LOG_FIELDS and k != "total"})
                 t_last, n_last = now, 0
                 rows.append(row)

@@ -29,8 +29,15 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux reports KiB
 
 
-def predict(run_dir: Path, cache_dir: Path, out_dir: Path, split: str = "val", checkpoint: Optional[Path] = None,
-            device: Optional[torch.device] = None, show_progress: bool = True) -> int:
+def predict(
+    run_dir: Path,
+    cache_dir: Path,
+    out_dir: Path,
+    split: str = "val",
+    checkpoint: Optional[Path] = None,
+    device: Optional[torch.device] = None,
+    show_progress: bool = True,
+) -> int:
     """Write one prediction file per sample of ``split``; returns the count. Latency is the model's forward
     (after a warm-up sample); memory is CUDA's peak allocation per sample, or on CPU the process's peak
     resident set size (an upper bound, documented as such in the tables)."""
@@ -52,7 +59,9 @@ def predict(run_dir: Path, cache_dir: Path, out_dir: Path, split: str = "val", c
     n = 0
     warm = False
     with torch.no_grad():
-        for i in tqdm(range(len(dataset)), desc="predict", unit="sample", disable=not show_progress, dynamic_ncols=True):
+        for i in tqdm(
+            range(len(dataset)), desc="predict", unit="sample", disable=not show_progress, dynamic_ncols=True
+        ):
             batch = collate([dataset[i]]).to(device)
             if not warm:  # the first forward pays for allocations and lazy init; keep it out of the latency
                 model(batch)
@@ -71,10 +80,26 @@ def predict(run_dir: Path, cache_dir: Path, out_dir: Path, split: str = "val", c
             if k is not None:
                 vals, counts = torch.unique(k, return_counts=True)
                 hist = {int(v): int(c) for v, c in zip(vals.tolist(), counts.tolist())}
-            write_prediction(out_dir, batch.tokens[0], out.predictions()[0].cpu().numpy(), hist, latency, mem,
-                             num_classes=cfg.head.num_classes)
+            write_prediction(
+                out_dir,
+                batch.tokens[0],
+                out.predictions()[0].cpu().numpy(),
+                hist,
+                latency,
+                mem,
+                num_classes=cfg.head.num_classes,
+            )
             n += 1
     (out_dir / ".tacocc-predict.json").write_text(  # hidden: tacocc-eval reads only <token>.npz
-        json.dumps({"run": str(run_dir), "checkpoint": str(ckpt_path), "split": split,
-                                                  "device": str(device), "memory": "cuda peak allocated" if device.type == "cuda" else "process peak RSS"}, indent=1))
+        json.dumps(
+            {
+                "run": str(run_dir),
+                "checkpoint": str(ckpt_path),
+                "split": split,
+                "device": str(device),
+                "memory": "cuda peak allocated" if device.type == "cuda" else "process peak RSS",
+            },
+            indent=1,
+        )
+    )
     return n

@@ -68,7 +68,9 @@ class TensorBoardLog:
         if k is not None and k.numel():
             values = k.detach().float().cpu()
             # one bin per integer k: edges at the half-integers
-            self.writer.add_histogram("fuser/chosen_k", values, step, bins=np.arange(0.5, float(values.max()) + 1.0, 1.0))
+            self.writer.add_histogram(
+                "fuser/chosen_k", values, step, bins=np.arange(0.5, float(values.max()) + 1.0, 1.0)
+            )
 
     def prediction(self, step: int, labels: Tensor, coarse_logits: Tensor) -> None:
         """Sample 0's labels and the coarse stage's classes, both from above, side by side."""
@@ -81,8 +83,9 @@ class TensorBoardLog:
             xs = (np.arange(left.shape[1]) * right.shape[1]) // left.shape[1]
             right = right[ys][:, xs]
         gap = np.full((left.shape[0], 4, 3), 255, np.uint8)
-        self.writer.add_image("prediction/labels_left_coarse_right", np.concatenate([left, gap, right], 1), step,
-                              dataformats="HWC")
+        self.writer.add_image(
+            "prediction/labels_left_coarse_right", np.concatenate([left, gap, right], 1), step, dataformats="HWC"
+        )
 
     def rendering(self, step: int, result) -> None:
         """A `tacocc.model.rendering.RenderResult` kept with its images: sample 0's views."""
@@ -100,8 +103,9 @@ class TensorBoardLog:
         self.writer.close()
 
 
-def open_tensorboard(mode: str, run_dir: Path, labelset: str, purge_step: Optional[int] = None,
-                     say=print) -> Optional[TensorBoardLog]:
+def open_tensorboard(
+    mode: str, run_dir: Path, labelset: str, purge_step: Optional[int] = None, say=print
+) -> Optional[TensorBoardLog]:
     """``mode`` "on" (an error when tensorboard is missing), "auto" (when it imports) or "off"."""
     if mode not in TENSORBOARD_MODES:
         raise ValueError(f"tensorboard must be one of {TENSORBOARD_MODES}, got {mode!r}")
@@ -110,10 +114,21 @@ def open_tensorboard(mode: str, run_dir: Path, labelset: str, purge_step: Option
     reason = tensorboard_unavailable_reason()
     if reason is not None:
         if mode == "on":
-            raise TensorBoardUnavailable(f"--tensorboard on: tensorboard does not import ({reason}); pip install tensorboard")
-        say("tacocc-train: tensorboard is not installed, writing log.csv only (pip install tensorboard for event files)")
+            raise TensorBoardUnavailable(
+                f"--tensorboard on: tensorboard does not import ({reason}); pip install tensorboard"
+            )
+        say(
+            "tacocc-train: tensorboard is not installed, writing log.csv only (pip install tensorboard for event files)"
+        )
         return None
     return TensorBoardLog(Path(run_dir) / "tensorboard", labelset, purge_step)
 
 
-__all__ = ["TensorBoardLog", "TensorBoardUnavailable", "open_tensorboard", "tensorboard_unavailable_reason", "top_down", "TENSORBOARD_MODES"]
+__all__ = [
+    "TensorBoardLog",
+    "TensorBoardUnavailable",
+    "open_tensorboard",
+    "tensorboard_unavailable_reason",
+    "top_down",
+    "TENSORBOARD_MODES",
+]

@@ -45,6 +45,7 @@ class StepTimer:
     def _pre(self, name: str):
         def hook(module, args):
             self._open[name] = self._now()
+
         return hook
 
     def _post(self, name: str):
@@ -52,6 +53,7 @@ class StepTimer:
             start = self._open.pop(name, None)
             if start is not None:
                 self.modules[name] += self._now() - start
+
         return hook
 
     @contextmanager
@@ -84,4 +86,4 @@ class StepTimer:
         for k, v in self.seconds.items():
             label = f"{k} {share(v)}" + (f" ({fwd})" if k == "forward" and fwd else "")
             parts.append(label)
-        return (f"{self.steps} steps in {total:.1f} s ({total / self.steps:.2f} s per step): " + ", ".join(parts))
+        return f"{self.steps} steps in {total:.1f} s ({total / self.steps:.2f} s per step): " + ", ".join(parts)

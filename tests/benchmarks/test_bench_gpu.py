@@ -11,13 +11,28 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-STAGES = ["environment", "tests", "op:knn", "op:voxelize", "op:sparse_conv", "op:lss_pool", "op:rasterize", "op:spconv",
-          "train", "infer fp32"]
+STAGES = [
+    "environment",
+    "tests",
+    "op:knn",
+    "op:voxelize",
+    "op:sparse_conv",
+    "op:lss_pool",
+    "op:rasterize",
+    "op:spconv",
+    "train",
+    "infer fp32",
+]
 
 
 def _run(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_gpu.py"), *map(str, args)], cwd=ROOT,
-                          capture_output=True, text=True, timeout=900)
+    return subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_gpu.py"), *map(str, args)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
 
 
 def test_dry_run_on_a_cache_runs_every_stage(synth_cache, tmp_path):

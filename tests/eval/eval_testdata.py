@@ -32,8 +32,12 @@ class TinyNuScenes:
     lidar_file: Dict[str, str]
 
 
-def write_tiny_nuscenes(root: Path, scenes: Dict[str, Sequence[np.ndarray]], splits: Optional[Dict[str, List[str]]] = None,
-                        shuffle_seed: int = 0) -> TinyNuScenes:
+def write_tiny_nuscenes(
+    root: Path,
+    scenes: Dict[str, Sequence[np.ndarray]],
+    splits: Optional[Dict[str, List[str]]] = None,
+    shuffle_seed: int = 0,
+) -> TinyNuScenes:
     """``scenes``: scene name -> its keyframes' dense labels in time order. Writes scene/sample/sample_data
     tables (with camera keyframes and lidar sweeps that must be ignored, records shuffled), splits.json
     and one label file per keyframe. The returned ``tokens`` are those of ``splits['val']``."""
@@ -47,20 +51,54 @@ def write_tiny_nuscenes(root: Path, scenes: Dict[str, Sequence[np.ndarray]], spl
         scene_token = token_of("scene" + name)
         tokens = [token_of(f"{name}-{f}") for f in range(len(frames))]
         order[name] = tokens
-        scene_rows.append({"token": scene_token, "name": name, "description": "", "log_token": token_of("log"),
-                           "nbr_samples": len(frames), "first_sample_token": tokens[0], "last_sample_token": tokens[-1]})
+        scene_rows.append(
+            {
+                "token": scene_token,
+                "name": name,
+                "description": "",
+                "log_token": token_of("log"),
+                "nbr_samples": len(frames),
+                "first_sample_token": tokens[0],
+                "last_sample_token": tokens[-1],
+            }
+        )
         for f, (tok, dense) in enumerate(zip(tokens, frames)):
             ts = 1_533_151_600_000_000 + 10_000_000 * s_i + 500_000 * f
-            sample_rows.append({"token": tok, "timestamp": ts, "scene_token": scene_token,
-                                "prev": tokens[f - 1] if f else "", "next": tokens[f + 1] if f + 1 < len(tokens) else ""})
+            sample_rows.append(
+                {
+                    "token": tok,
+                    "timestamp": ts,
+                    "scene_token": scene_token,
+                    "prev": tokens[f - 1] if f else "",
+                    "next": tokens[f + 1] if f + 1 < len(tokens) else "",
+                }
+            )
             lidar = f"n000-synth__LIDAR_TOP__{ts}.pcd.bin"
             sd_rows += [
-                {"token": token_of(tok + "lidar"), "sample_token": tok, "timestamp": ts, "is_key_frame": True,
-                 "filename": f"samples/LIDAR_TOP/{lidar}", "fileformat": "pcd"},
-                {"token": token_of(tok + "cam"), "sample_token": tok, "timestamp": ts, "is_key_frame": True,
-                 "filename": f"samples/CAM_FRONT/n000-synth__CAM_FRONT__{ts}.jpg", "fileformat": "jpg"},
-                {"token": token_of(tok + "sweep"), "sample_token": tok, "timestamp": ts - 50_000, "is_key_frame": False,
-                 "filename": f"sweeps/LIDAR_TOP/n000-synth__LIDAR_TOP__{ts - 50_000}.pcd.bin", "fileformat": "pcd"},
+                {
+                    "token": token_of(tok + "lidar"),
+                    "sample_token": tok,
+                    "timestamp": ts,
+                    "is_key_frame": True,
+                    "filename": f"samples/LIDAR_TOP/{lidar}",
+                    "fileformat": "pcd",
+                },
+                {
+                    "token": token_of(tok + "cam"),
+                    "sample_token": tok,
+                    "timestamp": ts,
+                    "is_key_frame": True,
+                    "filename": f"samples/CAM_FRONT/n000-synth__CAM_FRONT__{ts}.jpg",
+                    "fileformat": "jpg",
+                },
+                {
+                    "token": token_of(tok + "sweep"),
+                    "sample_token": tok,
+                    "timestamp": ts - 50_000,
+                    "is_key_frame": False,
+                    "filename": f"sweeps/LIDAR_TOP/n000-synth__LIDAR_TOP__{ts - 50_000}.pcd.bin",
+                    "fileformat": "pcd",
+                },
             ]
             save_occupancy(occ_root / "samples" / f"{lidar}.npy", dense)
             scene_of[tok], labels[tok], lidar_file[tok] = name, dense, lidar
@@ -78,8 +116,9 @@ def write_tiny_nuscenes(root: Path, scenes: Dict[str, Sequence[np.ndarray]], spl
 class MemoryLabels:
     """A label source over arrays held in memory (a test double of ``eval.labels.LabelSource``)."""
 
-    def __init__(self, labels: Dict[str, np.ndarray], scenes: Optional[Dict[str, str]] = None,
-                 order: Optional[List[str]] = None):
+    def __init__(
+        self, labels: Dict[str, np.ndarray], scenes: Optional[Dict[str, str]] = None, order: Optional[List[str]] = None
+    ):
         self._labels = labels
         self._scenes = scenes or {t: "scene-0" for t in labels}
         self._order = order or list(labels)

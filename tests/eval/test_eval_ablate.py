@@ -36,8 +36,9 @@ def test_rows_are_the_base_config_with_each_ablation():
 def test_micro_ablation_scores_match_a_reference_and_reruns_reuse_the_rows(synth_cache, tmp_path, capsys):
     out = tmp_path / "abl"
     train_cfg = replace(FAST, steps=1, checkpoint_every=1)
-    results, tables = run_ablation(micro(), ["base", "fix_k"], train_cfg, synth_cache, out, "val", ranges=[25],
-                                   show_progress=False)
+    results, tables = run_ablation(
+        micro(), ["base", "fix_k"], train_cfg, synth_cache, out, "val", ranges=[25], show_progress=False
+    )
     assert [r.name for r in results] == ["base", "fix_k"]
     printed = capsys.readouterr().out
     assert "mIoU" in printed and "base" in printed and "fix_k" in printed
@@ -48,20 +49,25 @@ def test_micro_ablation_scores_match_a_reference_and_reruns_reuse_the_rows(synth
     assert len(tokens) == 3  # the second synthetic scene's three keyframes
     for r in results:
         run = out / r.name
-        assert json.loads((run / "config.json").read_text())["model"]["fuser"]["mode"] == \
-            {"base": "none", "fix_k": "fixed"}[r.name]
+        assert (
+            json.loads((run / "config.json").read_text())["model"]["fuser"]["mode"]
+            == {"base": "none", "fix_k": "fixed"}[r.name]
+        )
         preds = [read_prediction(run / "pred" / f"{t}.npz", grid, 17).labels for t in tokens]
         want = reference_scores([labels.labels(t) for t in tokens], preds, 17)
         got = r.scores()
         assert got.geometry_iou == pytest.approx(want.geometry_iou, abs=1e-12)
         assert got.miou == pytest.approx(want.miou, abs=1e-12) or (np.isnan(got.miou) and np.isnan(want.miou))
     written = sorted(p.name for p in (out / "tables").iterdir())
-    assert {"tables.md", "results.json"} <= set(written) and (out / "tables" / "figures" / "per_class_iou.png").is_file()
+    assert {"tables.md", "results.json"} <= set(written) and (
+        out / "tables" / "figures" / "per_class_iou.png"
+    ).is_file()
 
     # a rerun finds the row trained and only predicts and scores again: the same counts
     stamp = (out / "fix_k" / "log.csv").stat().st_mtime_ns
-    again, _ = run_ablation(micro(), ["fix_k"], train_cfg, synth_cache, out, "val", ranges=[25], show_progress=False,
-                            print_results=False)
+    again, _ = run_ablation(
+        micro(), ["fix_k"], train_cfg, synth_cache, out, "val", ranges=[25], show_progress=False, print_results=False
+    )
     assert (out / "fix_k" / "log.csv").stat().st_mtime_ns == stamp
     np.testing.assert_array_equal(again[0].confusion, results[1].confusion)
     assert capsys.readouterr().out == ""

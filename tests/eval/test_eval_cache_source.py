@@ -32,9 +32,36 @@ def test_cli_gives_the_same_numbers_from_the_cache(synth_cache, synth_dir, tmp_p
         flip = rng.random(pred.shape) < 0.01  # a little damage so IoU is not trivially 100
         pred[flip] = rng.integers(0, 17, int(flip.sum()))
         write_prediction(tmp_path / "pred", t, pred, num_classes=17)
-    a = main(["--pred", str(tmp_path / "pred"), "--cache", str(synth_cache), "--out", str(tmp_path / "a"), "--format", "json", "--quiet"])
-    b = main(["--pred", str(tmp_path / "pred"), "--occ-root", str(synth_dir / "occupancy"), "--dataroot", str(synth_dir / "nuscenes"),
-              "--version", "v1.0-trainval", "--out", str(tmp_path / "b"), "--format", "json", "--quiet"])
+    a = main(
+        [
+            "--pred",
+            str(tmp_path / "pred"),
+            "--cache",
+            str(synth_cache),
+            "--out",
+            str(tmp_path / "a"),
+            "--format",
+            "json",
+            "--quiet",
+        ]
+    )
+    b = main(
+        [
+            "--pred",
+            str(tmp_path / "pred"),
+            "--occ-root",
+            str(synth_dir / "occupancy"),
+            "--dataroot",
+            str(synth_dir / "nuscenes"),
+            "--version",
+            "v1.0-trainval",
+            "--out",
+            str(tmp_path / "b"),
+            "--format",
+            "json",
+            "--quiet",
+        ]
+    )
     assert a == b == 0
     ra = json.loads((tmp_path / "a" / "results.json").read_text())
     rb = json.loads((tmp_path / "b" / "results.json").read_text())

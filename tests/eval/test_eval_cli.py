@@ -24,8 +24,15 @@ def world(tmp_path_factory):
     w = write_tiny_nuscenes(root, scenes)
     noisy = {}
     for t in w.tokens:
-        write_prediction(root / "perfect", t, np.where(w.labels[t] == 255, 0, w.labels[t]), {1: 5, 3: 2},
-                         latency_ms=600.0, peak_mem_mb=11 * 1024, num_classes=17)
+        write_prediction(
+            root / "perfect",
+            t,
+            np.where(w.labels[t] == 255, 0, w.labels[t]),
+            {1: 5, 3: 2},
+            latency_ms=600.0,
+            peak_mem_mb=11 * 1024,
+            num_classes=17,
+        )
         noisy[t] = noisy_prediction(rng, w.labels[t], 0.1)
         write_prediction(root / "noisy", t, noisy[t], num_classes=17)
     return w, root, noisy
@@ -38,17 +45,40 @@ def _args(w, *extra):
 def test_end_to_end(world, capsys):
     w, root, noisy = world
     out = root / "out"
-    rc = main(_args(w, "--pred", f"perfect={root / 'perfect'}", "--pred", str(root / "noisy"), "--compare-published",
-                    "--out", str(out), "--figures", "--bev", w.tokens[1]))
+    rc = main(
+        _args(
+            w,
+            "--pred",
+            f"perfect={root / 'perfect'}",
+            "--pred",
+            str(root / "noisy"),
+            "--compare-published",
+            "--out",
+            str(out),
+            "--figures",
+            "--bev",
+            w.tokens[1],
+        )
+    )
     assert rc == 0
     text = capsys.readouterr().out
-    for title in ("Runs side by side", "IoU per class", "square BEV windows", "Chosen k", "latency", "Tab. 3", "Tab. 4"):
+    for title in (
+        "Runs side by side",
+        "IoU per class",
+        "square BEV windows",
+        "Chosen k",
+        "latency",
+        "Tab. 3",
+        "Tab. 4",
+    ):
         assert title in text
     doc = json.loads((out / "results.json").read_text())
     perfect, noisy_run = doc["runs"]
     assert perfect["name"] == "perfect" and noisy_run["name"] == "noisy"
     assert perfect["ranges"]["all"]["IoU"] == 100.0 and perfect["ranges"]["all"]["mIoU"] == 100.0
-    assert perfect["kfreq"]["all"]["counts"] == {"1": 20, "3": 8} and perfect["efficiency"]["latency_median_ms"] == 600.0
+    assert (
+        perfect["kfreq"]["all"]["counts"] == {"1": 20, "3": 8} and perfect["efficiency"]["latency_median_ms"] == 600.0
+    )
 
     gt = np.stack([w.labels[t] for t in w.tokens]).astype(np.int64)
     pred = np.stack([noisy[t] for t in w.tokens]).astype(np.int64)
@@ -66,8 +96,16 @@ def test_end_to_end(world, capsys):
     miou = np.mean(tp / (cm.sum(1)[1:] + cm.sum(0)[1:] - tp)) * 100
     assert noisy_run["ranges"]["all"]["mIoU"] == pytest.approx(miou)
 
-    for name in ("tables.md", "tables.tex", "per_class.csv", "ranges.csv", "kfreq.csv", "efficiency.csv",
-                 "figures/per_class_iou.png", f"figures/bev_{w.tokens[1]}.png"):
+    for name in (
+        "tables.md",
+        "tables.tex",
+        "per_class.csv",
+        "ranges.csv",
+        "kfreq.csv",
+        "efficiency.csv",
+        "figures/per_class_iou.png",
+        f"figures/bev_{w.tokens[1]}.png",
+    ):
         assert (out / name).is_file(), name
     assert "TACOcc(Ours)" in (out / "per_class.csv").read_text()
 
@@ -81,8 +119,24 @@ def test_missing_predictions_fail_unless_allowed(world, capsys, tmp_path):
     assert main(_args(w, "--pred", str(partial), "--quiet")) == 1
     err = capsys.readouterr().err
     assert str(partial) in err and w.tokens[2] in err and "--missing" in err
-    assert main(_args(w, "--pred", str(partial), "--missing", "skip", "--ranges", "--quiet",
-                      "--out", str(tmp_path / "o"), "--format", "json")) == 0
+    assert (
+        main(
+            _args(
+                w,
+                "--pred",
+                str(partial),
+                "--missing",
+                "skip",
+                "--ranges",
+                "--quiet",
+                "--out",
+                str(tmp_path / "o"),
+                "--format",
+                "json",
+            )
+        )
+        == 0
+    )
     err = capsys.readouterr().err
     assert "1 of 4 samples have no prediction" in err and "config.yaml" in err
     doc = json.loads((tmp_path / "o" / "results.json").read_text())
@@ -104,10 +158,12 @@ def test_usage_errors(world, capsys, tmp_path):
     w, root, _ = world
     assert main(["--pred", str(root / "noisy"), "--cache", str(tmp_path)]) == 1  # a folder that is no cache
     assert f"{tmp_path / 'manifest.json'}: no manifest" in capsys.readouterr().err
-    for argv in (_args(w, "--pred", str(root / "noisy"), "--grid", "semantickitti"),
-                 _args(w, "--pred", str(root / "noisy"), "--format", "md"),
-                 ["--pred", str(root / "noisy"), "--occ-root", str(w.occ_root)],
-                 _args(w, "--pred", str(root / "noisy"), "--ranges", "25", "25")):
+    for argv in (
+        _args(w, "--pred", str(root / "noisy"), "--grid", "semantickitti"),
+        _args(w, "--pred", str(root / "noisy"), "--format", "md"),
+        ["--pred", str(root / "noisy"), "--occ-root", str(w.occ_root)],
+        _args(w, "--pred", str(root / "noisy"), "--ranges", "25", "25"),
+    ):
         with pytest.raises(SystemExit) as info:
             main(argv)
         assert info.value.code == 2

@@ -67,8 +67,12 @@ def test_runs_side_by_side_equal_runs_alone(tmp_path, small_grid):
     _, other = _data(small_grid, seed=5, flip=0.6)
     a, b = _write(tmp_path / "a", preds), _write(tmp_path / "b", {t: other[t] for t in gts})
     both = evaluate(MemoryLabels(gts), [a, b], EvalConfig(small_grid))
-    np.testing.assert_array_equal(both[0].confusion, evaluate(MemoryLabels(gts), [a], EvalConfig(small_grid))[0].confusion)
-    np.testing.assert_array_equal(both[1].confusion, evaluate(MemoryLabels(gts), [b], EvalConfig(small_grid))[0].confusion)
+    np.testing.assert_array_equal(
+        both[0].confusion, evaluate(MemoryLabels(gts), [a], EvalConfig(small_grid))[0].confusion
+    )
+    np.testing.assert_array_equal(
+        both[1].confusion, evaluate(MemoryLabels(gts), [b], EvalConfig(small_grid))[0].confusion
+    )
     assert both[0].scores().miou > both[1].scores().miou
 
 
@@ -110,13 +114,22 @@ def test_kfreq_efficiency_and_observer(tmp_path, small_grid):
     write_prediction(run, "a", gts["a"], {1: 30, 2: 10}, latency_ms=100.0, peak_mem_mb=1000.0, num_classes=17)
     write_prediction(run, "b", gts["b"], np.array([4, 4, 3]), latency_ms=300.0, peak_mem_mb=3000.0, num_classes=17)
     seen = []
-    [res] = evaluate(MemoryLabels(gts), [PredictionRun("r", run)], EvalConfig(small_grid),
-                     observer=lambda tok, gt, preds: seen.append((tok, preds["r"].sum())))
+    [res] = evaluate(
+        MemoryLabels(gts),
+        [PredictionRun("r", run)],
+        EvalConfig(small_grid),
+        observer=lambda tok, gt, preds: seen.append((tok, preds["r"].sum())),
+    )
     assert res.samples_with_k == 2
     assert res.kfreq["small"].counts == {1: 30, 2: 10} and res.kfreq["large"].counts == {3: 1, 4: 2}
     assert res.kfreq["all"].queries == 43
     e = res.efficiency
-    assert (e.samples_with_latency, e.latency_mean_ms, e.latency_median_ms, e.latency_max_ms) == (2, 200.0, 200.0, 300.0)
+    assert (e.samples_with_latency, e.latency_mean_ms, e.latency_median_ms, e.latency_max_ms) == (
+        2,
+        200.0,
+        200.0,
+        300.0,
+    )
     assert e.peak_memory_mb == 3000.0
     assert seen == [("a", 7), ("b", 4 * 8)]
     assert res.scores().geometry_iou == 1.0 and res.scores().num_defined == 2

@@ -8,8 +8,9 @@ import pytest
 from eval.kfreq import KFrequency, assign, target_counts
 from tacocc.classes import class_index
 
-PED, BIKE, CONE, CAR, BUS, ROAD = (class_index(c) for c in ("pedestrian", "bicycle", "traffic_cone", "car", "bus",
-                                                              "driveable_surface"))
+PED, BIKE, CONE, CAR, BUS, ROAD = (
+    class_index(c) for c in ("pedestrian", "bicycle", "traffic_cone", "car", "bus", "driveable_surface")
+)
 
 
 def _volume() -> np.ndarray:

@@ -6,9 +6,9 @@ import json
 
 import numpy as np
 import pytest
+from eval_testdata import VERSION, write_tiny_nuscenes
 
 from eval.labels import LabelSource, NuScenesOccLabels, keyframes
-from eval_testdata import VERSION, write_tiny_nuscenes
 from tacocc.errors import DataError
 from tacocc.grid import GridSpec
 
@@ -60,8 +60,11 @@ def test_unknown_split_and_unknown_scene(tmp_path):
 def test_sample_without_lidar_keyframe(tmp_path):
     w = _world(tmp_path)
     path = w.dataroot / VERSION / "sample_data.json"
-    rows = [r for r in json.loads(path.read_text()) if not r["filename"].startswith("samples/LIDAR_TOP/")
-            or r["sample_token"] != w.tokens[1]]
+    rows = [
+        r
+        for r in json.loads(path.read_text())
+        if not r["filename"].startswith("samples/LIDAR_TOP/") or r["sample_token"] != w.tokens[1]
+    ]
     path.write_text(json.dumps(rows))
     with pytest.raises(DataError, match="no LIDAR_TOP keyframe") as info:
         keyframes(w.dataroot, VERSION, "val")

@@ -38,20 +38,25 @@ def challenge_metric(samples, mask):
             g, p = gt, pred
         g, p = g.flatten(), p.flatten()
         k = (g >= 0) & (g < n)
-        hist += np.bincount(n * g[k].astype(int) + p[k].astype(int), minlength=n ** 2).reshape(n, n)
+        hist += np.bincount(n * g[k].astype(int) + p[k].astype(int), minlength=n**2).reshape(n, n)
     with np.errstate(divide="ignore", invalid="ignore"):
         iou = np.diag(hist) / (hist.sum(1) + hist.sum(0) - np.diag(hist))
-    geometry = (hist[:FREE, :FREE].sum() + hist[FREE + 1:, FREE + 1:].sum()) / (hist.sum() - hist[FREE, FREE])
-    return iou, float(np.nanmean(iou[:n - 1])), float(geometry)
+    geometry = (hist[:FREE, :FREE].sum() + hist[FREE + 1 :, FREE + 1 :].sum()) / (hist.sum() - hist[FREE, FREE])
+    return iou, float(np.nanmean(iou[: n - 1])), float(geometry)
 
 
 def _hand_case():
     """Two samples: (gt, pred) per voxel and which masks see it; every other voxel is free in both and
     seen by neither mask."""
     cells = [  # voxel, gt, pred, camera, lidar, sample
-        (A, CAR, CAR, 1, 1, 0), (B, CAR, FREE, 1, 1, 0), (C, ROAD, ROAD, 0, 1, 0), (D, FREE, CAR, 1, 0, 0),
-        (E, OTHERS, MANMADE, 0, 1, 0), (F, MANMADE, MANMADE, 1, 1, 0),
-        (G, CAR, CAR, 1, 0, 1), (H, TRUCK, CAR, 0, 1, 1),
+        (A, CAR, CAR, 1, 1, 0),
+        (B, CAR, FREE, 1, 1, 0),
+        (C, ROAD, ROAD, 0, 1, 0),
+        (D, FREE, CAR, 1, 0, 0),
+        (E, OTHERS, MANMADE, 0, 1, 0),
+        (F, MANMADE, MANMADE, 1, 1, 0),
+        (G, CAR, CAR, 1, 0, 1),
+        (H, TRUCK, CAR, 0, 1, 1),
     ]
     samples = []
     for s in range(2):
@@ -67,13 +72,18 @@ def _hand_case():
 def _release(root, samples, tokens=("t0", "t1")):
     for (pred, gt, lid, cam), tok in zip(samples, tokens):
         write_labels(labels_path(root, "scene-0001", tok), gt, lid, cam)
-    (root / "annotations.json").write_text(json.dumps({
-        "train_split": [], "val_split": ["scene-0001"], "scene_infos": {"scene-0001": {t: {} for t in tokens}}}))
+    (root / "annotations.json").write_text(
+        json.dumps(
+            {"train_split": [], "val_split": ["scene-0001"], "scene_infos": {"scene-0001": {t: {} for t in tokens}}}
+        )
+    )
 
 
 def _eval(tmp_path, root, pred_dir, *extra):
     out = tmp_path / f"eval{len(list(tmp_path.glob('eval*')))}"
-    assert eval_main(["--pred", f"ours={pred_dir}", "--occ3d-root", str(root), "--out", str(out), "--quiet", *extra]) == 0
+    assert (
+        eval_main(["--pred", f"ours={pred_dir}", "--occ3d-root", str(root), "--out", str(out), "--quiet", *extra]) == 0
+    )
     return json.loads((out / "results.json").read_text())
 
 
@@ -83,11 +93,19 @@ HAND = [
     # others included, has no voxel: skipped. Occupied: gt {A B F G}, pred {A D F G}, both {A F G}: 3/5
     ("camera", {"car": 50.0, "manmade": 100.0, "others": None, "truck": None}, 75.0, 60.0),
     # lidar sees A B C E F H: car 1/3; road 1; others 0/1; manmade 1/2 (E predicted manmade); truck 0/1
-    ("lidar", {"car": 100 / 3, "driveable_surface": 100.0, "others": 0.0, "manmade": 50.0, "truck": 0.0},
-     100 * (1 / 3 + 1 + 0 + 0.5 + 0) / 5, 100 * 5 / 6),
+    (
+        "lidar",
+        {"car": 100 / 3, "driveable_surface": 100.0, "others": 0.0, "manmade": 50.0, "truck": 0.0},
+        100 * (1 / 3 + 1 + 0 + 0.5 + 0) / 5,
+        100 * 5 / 6,
+    ),
     # every voxel: car 2/5 (pred car at A D G H); road 1; others 0; manmade 1/2; truck 0. Occupied 6/8
-    ("none", {"car": 40.0, "driveable_surface": 100.0, "others": 0.0, "manmade": 50.0, "truck": 0.0},
-     100 * (0.4 + 1 + 0 + 0.5 + 0) / 5, 75.0),
+    (
+        "none",
+        {"car": 40.0, "driveable_surface": 100.0, "others": 0.0, "manmade": 50.0, "truck": 0.0},
+        100 * (0.4 + 1 + 0 + 0.5 + 0) / 5,
+        75.0,
+    ),
 ]
 
 
@@ -153,12 +171,32 @@ def test_compare_published_and_the_bev_figure(tmp_path):
     for (pred, *_), tok in zip(samples, ("t0", "t1")):
         np.savez_compressed(preds / f"{tok}.npz", semantics=pred)
     out = tmp_path / "e"
-    assert eval_main(["--pred", f"ours={preds}", "--occ3d-root", str(root / "gts"), "--split", "all", "--compare-published",
-                      "--out", str(out), "--bev", "t0", "--figures", "--quiet"]) == 0
+    assert (
+        eval_main(
+            [
+                "--pred",
+                f"ours={preds}",
+                "--occ3d-root",
+                str(root / "gts"),
+                "--split",
+                "all",
+                "--compare-published",
+                "--out",
+                str(out),
+                "--bev",
+                "t0",
+                "--figures",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     doc = json.loads((out / "results.json").read_text())
     t = doc["tables"]["per_class"]
     rows = {r[0]: dict(zip(t["columns"], r)) for r in t["rows"]}
-    assert rows["DAOcc"]["mIoU"] == 53.82 and rows["DAOccV2"]["mIoU"] == 56.47 and rows["DAOcc"]["source"] == "published"
+    assert (
+        rows["DAOcc"]["mIoU"] == 53.82 and rows["DAOccV2"]["mIoU"] == 56.47 and rows["DAOcc"]["source"] == "published"
+    )
     assert t["columns"][4] == "others"
     assert any("github.com/AlphaPlusTT/DAOcc" in n for n in t["notes"])
     assert "kfreq" not in doc["tables"] and "paper_components" not in doc["tables"]

@@ -46,8 +46,22 @@ def test_metric_by_hand(tmp_path, capsys):
     _kitti_frame(root)
     _prediction(tmp_path / "pred")
     out = tmp_path / "eval"
-    assert eval_main(["--pred", f"ours={tmp_path / 'pred'}", "--kitti-root", str(root), "--sequences", "08",
-                      "--out", str(out), "--quiet"]) == 0
+    assert (
+        eval_main(
+            [
+                "--pred",
+                f"ours={tmp_path / 'pred'}",
+                "--kitti-root",
+                str(root),
+                "--sequences",
+                "08",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     doc = json.loads((out / "results.json").read_text())
     run = doc["runs"][0]["ranges"]
     assert list(run) == ["all"]  # no range windows for SemanticKITTI by default
@@ -65,8 +79,24 @@ def test_metric_by_hand(tmp_path, capsys):
     assert "17 classes appear in neither labels nor predictions" in notes and "evaluate_completion.py" in notes
     # --absent-classes skip: the mean over the two classes that occur
     out2 = tmp_path / "eval_skip"
-    assert eval_main(["--pred", f"ours={tmp_path / 'pred'}", "--kitti-root", str(root), "--sequences", "08",
-                      "--absent-classes", "skip", "--out", str(out2), "--quiet"]) == 0
+    assert (
+        eval_main(
+            [
+                "--pred",
+                f"ours={tmp_path / 'pred'}",
+                "--kitti-root",
+                str(root),
+                "--sequences",
+                "08",
+                "--absent-classes",
+                "skip",
+                "--out",
+                str(out2),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     skip = json.loads((out2 / "results.json").read_text())["runs"][0]["ranges"]["all"]
     assert skip["mIoU"] == pytest.approx((100 / 3 + 50.0) / 2) and skip["per_class"]["truck"] is None
     # the per-class table follows Tab. 2's column order
@@ -102,8 +132,11 @@ def test_agrees_with_the_official_script_when_classes_are_absent(tmp_path):
     used = np.array([0, 1, 2, 3, 9, 10, 11, 13, 15, 16, 17, 18, 19, 255])  # no 4..8 (truck..motorcyclist), no 12, 14
     for frame in (0, 5):
         target = rng.choice(used, kitti.GRID_SHAPE).astype(np.uint8)
-        pred = np.where(rng.random(kitti.GRID_SHAPE) < 0.6, np.where(target == 255, 0, target),
-                        rng.choice(used[:-1], kitti.GRID_SHAPE)).astype(np.uint8)
+        pred = np.where(
+            rng.random(kitti.GRID_SHAPE) < 0.6,
+            np.where(target == 255, 0, target),
+            rng.choice(used[:-1], kitti.GRID_SHAPE),
+        ).astype(np.uint8)
         invalid = rng.random(kitti.GRID_SHAPE) < 0.1
         raw = np.where(target == 255, 1, inv[np.minimum(target, 19)]).astype(np.uint16)  # raw 1 (outlier) -> 255
         vox = root / "sequences" / "08" / "voxels"
@@ -115,7 +148,12 @@ def test_agrees_with_the_official_script_when_classes_are_absent(tmp_path):
     iou, miou, completion = official_completion_scores(pairs)
     assert (iou[[4, 5, 6, 7, 8, 12, 14]] == 0).all()
     out = tmp_path / "e"
-    assert eval_main(["--pred", str(pred_dir), "--kitti-root", str(root), "--sequences", "08", "--out", str(out), "--quiet"]) == 0
+    assert (
+        eval_main(
+            ["--pred", str(pred_dir), "--kitti-root", str(root), "--sequences", "08", "--out", str(out), "--quiet"]
+        )
+        == 0
+    )
     s = json.loads((out / "results.json").read_text())["runs"][0]["ranges"]["all"]
     assert s["mIoU"] == pytest.approx(100 * miou, abs=1e-9) and s["IoU"] == pytest.approx(100 * completion, abs=1e-9)
     for c, name in enumerate(kitti.class_names()[1:], 1):
@@ -126,8 +164,24 @@ def test_compare_published_kitti(tmp_path, capsys):
     root = tmp_path / "kitti"
     _kitti_frame(root)
     _prediction(tmp_path / "pred")
-    assert eval_main(["--pred", f"ours={tmp_path / 'pred'}", "--kitti-root", str(root), "--sequences", "08",
-                      "--compare-published", "--out", str(tmp_path / "e"), "--figures", "--quiet"]) == 0
+    assert (
+        eval_main(
+            [
+                "--pred",
+                f"ours={tmp_path / 'pred'}",
+                "--kitti-root",
+                str(root),
+                "--sequences",
+                "08",
+                "--compare-published",
+                "--out",
+                str(tmp_path / "e"),
+                "--figures",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     doc = json.loads((tmp_path / "e" / "results.json").read_text())
     t = doc["tables"]["per_class"]
     rows = {r[0]: dict(zip(t["columns"], r)) for r in t["rows"]}
@@ -145,7 +199,9 @@ def test_wrong_grid_or_shape(tmp_path, capsys):
         eval_main(["--pred", str(tmp_path / "p"), "--kitti-root", str(root), "--mask", "camera"])
     assert "--mask applies to Occ3D labels" in capsys.readouterr().err
     write_prediction(tmp_path / "small", "08_000000", np.zeros((200, 200, 16), np.uint8), num_classes=17)
-    assert eval_main(["--pred", str(tmp_path / "small"), "--kitti-root", str(root), "--sequences", "08", "--quiet"]) == 1
+    assert (
+        eval_main(["--pred", str(tmp_path / "small"), "--kitti-root", str(root), "--sequences", "08", "--quiet"]) == 1
+    )
     assert "the grid is (256, 256, 32)" in capsys.readouterr().err
 
 
@@ -167,8 +223,22 @@ def test_submission_checks_coverage(tmp_path, capsys):
     _kitti_frame(root, "11", 0)
     _kitti_frame(root, "11", 5)
     _prediction(tmp_path / "pred", "11_000005")
-    assert submit_main(["--pred", str(tmp_path / "pred"), "--out", str(tmp_path / "sub"), "--kitti-root", str(root),
-                        "--sequences", "11", "--quiet"]) == 1
+    assert (
+        submit_main(
+            [
+                "--pred",
+                str(tmp_path / "pred"),
+                "--out",
+                str(tmp_path / "sub"),
+                "--kitti-root",
+                str(root),
+                "--sequences",
+                "11",
+                "--quiet",
+            ]
+        )
+        == 1
+    )
     assert "1 of 2 frames have no prediction, e.g. 11_000000" in capsys.readouterr().err
     write_prediction(tmp_path / "bad", "11_000000", np.zeros((256, 256, 32), np.uint8), num_classes=17)
     (tmp_path / "bad" / "notatoken.npz").write_bytes((tmp_path / "bad" / "11_000000.npz").read_bytes())

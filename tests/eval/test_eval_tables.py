@@ -10,12 +10,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from eval.efficiency import EfficiencySummary
 from eval.evaluate import EvalConfig, RunResult
 from eval.kfreq import KHist
-from eval.efficiency import EfficiencySummary
 from eval.published import published_tables
-from eval.render import (format_cell, latex_escape, render_csv, render_latex, render_markdown, render_terminal,
-                         results_document, write_outputs)
+from eval.render import (
+    format_cell,
+    latex_escape,
+    render_csv,
+    render_latex,
+    render_markdown,
+    render_terminal,
+    results_document,
+    write_outputs,
+)
 from eval.runs import Inventory, PredictionRun
 from eval.tables import build_tables, kfreq_table, per_class_table, ranges_table, summary_table
 from tacocc.classes import SEMANTIC_CLASSES
@@ -31,10 +39,17 @@ def _confusion(tp_car: int, fn_car: int, fp_car: int, free: int = 100) -> np.nda
 
 def _result(name: str, cm_25: np.ndarray, cm_all: np.ndarray, kfreq=None, eff=None, missing=()) -> RunResult:
     kfreq = kfreq or {b: KHist() for b in ("all", "small", "large", "tie")}
-    return RunResult(run=PredictionRun(name, Path("/preds") / name), range_names=("25m", "all"),
-                     confusion=np.stack([cm_25, cm_all]), samples_scored=3,
-                     inventory=Inventory(frozenset({"a", "b", "c"}), tuple(missing), ()), missing_policy="skip",
-                     kfreq=kfreq, samples_with_k=sum(h.groups for b, h in kfreq.items() if b == "all"), efficiency=eff)
+    return RunResult(
+        run=PredictionRun(name, Path("/preds") / name),
+        range_names=("25m", "all"),
+        confusion=np.stack([cm_25, cm_all]),
+        samples_scored=3,
+        inventory=Inventory(frozenset({"a", "b", "c"}), tuple(missing), ()),
+        missing_policy="skip",
+        kfreq=kfreq,
+        samples_with_k=sum(h.groups for b, h in kfreq.items() if b == "all"),
+        efficiency=eff,
+    )
 
 
 @pytest.fixture

@@ -18,10 +18,14 @@ from tacocc import semantickitti as kitti
 
 # Sequence 08's calibration (the KITTI odometry calib.txt), rounded.
 P2 = np.array([[718.856, 0.0, 607.1928, 45.38225], [0.0, 718.856, 185.2157, -0.1130887], [0.0, 0.0, 1.0, 0.003779761]])
-TR = np.array([[-0.001857739, -0.9999659, -0.008039975, -0.004784029],
-               [-0.006481465, 0.008051860, -0.9999466, -0.07337429],
-               [0.9999773, -0.001805528, -0.006496203, -0.3339968],
-               [0.0, 0.0, 0.0, 1.0]])
+TR = np.array(
+    [
+        [-0.001857739, -0.9999659, -0.008039975, -0.004784029],
+        [-0.006481465, 0.008051860, -0.9999466, -0.07337429],
+        [0.9999773, -0.001805528, -0.006496203, -0.3339968],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
 IMAGE_SIZE = (1241, 376)  # width, height
 ROAD_VOXEL_Z = 1  # z index of the road voxels: -2 + 0.2 * 1 = -1.8 .. -1.6 holds z = -1.73
 CAR = (slice(50, 60), slice(120, 130), slice(2, 10))  # 2 m x 2 m x 1.6 m at x = 10..12 m, y = -1.6..0.4 m
@@ -65,8 +69,14 @@ def scan_points(frame: int, rng: np.random.Generator) -> np.ndarray:
     return np.concatenate([pts, remission[:, None]], axis=1).astype(np.float32)
 
 
-def write_sequence(root: Path, sequence: str = "08", labelled: Sequence[int] = (0, 5), with_labels: bool = True,
-                   scans: int = 6, seed: int = 0) -> Path:
+def write_sequence(
+    root: Path,
+    sequence: str = "08",
+    labelled: Sequence[int] = (0, 5),
+    with_labels: bool = True,
+    scans: int = 6,
+    seed: int = 0,
+) -> Path:
     """Write one sequence under ``root/sequences/<sequence>``; returns the sequence folder."""
     rng = np.random.default_rng(seed)
     seq = Path(root) / "sequences" / sequence

@@ -15,7 +15,7 @@ def _reference(rgb: np.ndarray, size, crop: str) -> np.ndarray:
     scaled_h = int(round(rgb.shape[0] * dst_w / rgb.shape[1]))
     out = cv2.resize(np.ascontiguousarray(rgb), (dst_w, scaled_h), interpolation=cv2.INTER_AREA)
     top = {"top": scaled_h - dst_h, "center": (scaled_h - dst_h) // 2, "bottom": 0}[crop]
-    return out[top: top + dst_h]
+    return out[top : top + dst_h]
 
 
 @pytest.mark.parametrize("crop", ["top", "center", "bottom"])

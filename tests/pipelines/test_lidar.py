@@ -12,8 +12,17 @@ import numpy as np
 import pytest
 
 from pipelines import lidar_kernels
-from pipelines.lidar import (NUSCENES_EGO_BOX_MAX, NUSCENES_EGO_BOX_MIN, LidarConfig, LidarFileRef, aggregate_refs,
-                             aggregate_sweeps, denoise, read_pcd_bin, voxelize)
+from pipelines.lidar import (
+    NUSCENES_EGO_BOX_MAX,
+    NUSCENES_EGO_BOX_MIN,
+    LidarConfig,
+    LidarFileRef,
+    aggregate_refs,
+    aggregate_sweeps,
+    denoise,
+    read_pcd_bin,
+    voxelize,
+)
 from pipelines.lidar_denoise import OUTLIER_SEARCHES, REASONS, denoise_points, isolated_spherical, sorted_order
 from tacocc.errors import DataError
 from tacocc.geometry import make_transform
@@ -79,11 +88,13 @@ def test_read_pcd_bin_checks_the_sensors_columns(tmp_path):
     good = [[1.5, -2.0, 0.3, 17.0, 0.0], [10.0, 4.0, -1.2, 255.0, 31.0]]
     np.testing.assert_array_equal(read_pcd_bin(_sensor_file(tmp_path, good), sensor=hdl32e()), np.float32(good))
     four = np.array([[1.5, -2.0, 0.3, 17.0]] * 5, np.float32)  # 80 bytes: reads as 4 rows of 5
-    cases = [([[1.5, -2.0, 0.3, 17.0, 3.5]], "column 5 (ring) holds 3.5 at point 0, not a beam index 0..31"),
-             ([[1.5, -2.0, 0.3, 17.0, 3.0], [1.0, 1.0, 1.0, 1.0, 32.0]], "holds 32 at point 1"),
-             ([[1.5, -2.0, 0.3, 256.0, 3.0]], "column 4 (intensity) holds 256 at point 0, outside HDL-32E's 0..255"),
-             ([[1.5, -2.0, 0.3, -1.0, 3.0]], "holds -1 at point 0"),
-             (four.reshape(-1, 5), "or not 5 columns")]
+    cases = [
+        ([[1.5, -2.0, 0.3, 17.0, 3.5]], "column 5 (ring) holds 3.5 at point 0, not a beam index 0..31"),
+        ([[1.5, -2.0, 0.3, 17.0, 3.0], [1.0, 1.0, 1.0, 1.0, 32.0]], "holds 32 at point 1"),
+        ([[1.5, -2.0, 0.3, 256.0, 3.0]], "column 4 (intensity) holds 256 at point 0, outside HDL-32E's 0..255"),
+        ([[1.5, -2.0, 0.3, -1.0, 3.0]], "holds -1 at point 0"),
+        (four.reshape(-1, 5), "or not 5 columns"),
+    ]
     for rows, words in cases:
         path = _sensor_file(tmp_path, rows)
         with pytest.raises(DataError) as err:
@@ -99,12 +110,15 @@ def test_read_pcd_bin_checks_the_sensors_columns(tmp_path):
         read_pcd_bin(kitti, columns=4, sensor=hdl64e())
 
 
-@pytest.mark.parametrize("content, words", [
-    (None, "missing"),
-    (b"", "empty"),
-    (np.zeros(5 * 6, "<f4").tobytes()[:-3], "117 bytes, not a multiple of 20"),  # cut mid-point
-    (np.zeros((3, 4), "<f4").tobytes(), "48 bytes, not a multiple of 20"),  # 4 columns: the devkit misreads it
-])
+@pytest.mark.parametrize(
+    "content, words",
+    [
+        (None, "missing"),
+        (b"", "empty"),
+        (np.zeros(5 * 6, "<f4").tobytes()[:-3], "117 bytes, not a multiple of 20"),  # cut mid-point
+        (np.zeros((3, 4), "<f4").tobytes(), "48 bytes, not a multiple of 20"),  # 4 columns: the devkit misreads it
+    ],
+)
 def test_read_pcd_bin_rejects_bad_files_naming_file_and_token(tmp_path, content, words):
     path = tmp_path / "n015__LIDAR_TOP__1533151603547590.pcd.bin"
     if content is not None:
@@ -148,8 +162,9 @@ def test_aggregation_equals_the_devkit_multisweep(nusc, keyframe_tokens):
 
     for token in keyframe_tokens:
         ours = aggregate_sweeps(nusc, token, LidarConfig(nsweeps=10))
-        ref, times = LidarPointCloud.from_file_multisweep(nusc, nusc.get("sample", token), "LIDAR_TOP", "LIDAR_TOP",
-                                                          nsweeps=10)
+        ref, times = LidarPointCloud.from_file_multisweep(
+            nusc, nusc.get("sample", token), "LIDAR_TOP", "LIDAR_TOP", nsweeps=10
+        )
         # The devkit drops |x| < 1 and |y| < 1 in each sweep's own sensor frame; so do we, here only.
         close = np.zeros(len(ours.points), bool)
         for f, name in enumerate(ours.files):
@@ -198,8 +213,10 @@ def test_aggregate_refs_worked_by_hand(tmp_path):
     left = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     (tmp_path / "key.pcd.bin").write_bytes(np.array([[0.5, 0.0, 0.0, 7, 3]], "<f4").tobytes())
     (tmp_path / "sweep.pcd.bin").write_bytes(np.array([[1.0, 0.0, 0.0, 9, 1], [0, 0, 2, 1, 1]], "<f4").tobytes())
-    refs = [LidarFileRef(str(tmp_path / "key.pcd.bin"), 1_000_000, up, make_transform(np.eye(3), (10.0, 0.0, 0.0))),
-            LidarFileRef(str(tmp_path / "sweep.pcd.bin"), 950_000, up, make_transform(left, (8.0, 0.0, 0.0)))]
+    refs = [
+        LidarFileRef(str(tmp_path / "key.pcd.bin"), 1_000_000, up, make_transform(np.eye(3), (10.0, 0.0, 0.0))),
+        LidarFileRef(str(tmp_path / "sweep.pcd.bin"), 950_000, up, make_transform(left, (8.0, 0.0, 0.0))),
+    ]
     agg = aggregate_refs(refs, "tok", LidarConfig(nsweeps=10))
     np.testing.assert_allclose(agg.points, [[0.5, 0, 0, 7, 0], [-2, 1, 0, 9, 0.05], [-2, 0, 2, 1, 0.05]], atol=1e-6)
     np.testing.assert_array_equal(agg.source_file, [0, 1, 1])
@@ -218,8 +235,10 @@ def test_aggregation_refuses_another_sensors_sweep_naming_it(tmp_path):
     bad = good.copy()
     bad[1, 4] = 40.0  # ring 40 on a 32-beam sensor
     (tmp_path / "sweep.pcd.bin").write_bytes(bad.tobytes())
-    refs = [LidarFileRef(str(tmp_path / "key.pcd.bin"), 1_000_000, up, np.eye(4)),
-            LidarFileRef(str(tmp_path / "sweep.pcd.bin"), 950_000, up, np.eye(4))]
+    refs = [
+        LidarFileRef(str(tmp_path / "key.pcd.bin"), 1_000_000, up, np.eye(4)),
+        LidarFileRef(str(tmp_path / "sweep.pcd.bin"), 950_000, up, np.eye(4)),
+    ]
     with pytest.raises(DataError) as err:
         aggregate_refs(refs, "tok7", LidarConfig(nsweeps=10))
     assert str(err.value).startswith(f"{tmp_path / 'sweep.pcd.bin'} (sample tok7): column 5 (ring) holds 40 at point 1")
@@ -245,16 +264,28 @@ def test_ego_box_in_each_sweeps_own_ego_frame():
     ]
     res = denoise_points(_cloud(_ego_to_lidar(p_ego)), NO_OUTLIERS, lidar_to_ego=LIDAR_TO_EGO)
     np.testing.assert_array_equal(res.reason, [CODE["ego"], CODE["ego"], 0, 0, 0, CODE["ego"], 0])
-    assert res.counts == {"non_finite": 0, "too_close": 0, "ego": 3, "below_ground": 0, "out_of_range": 0, "outlier": 0,
-                          "kept": 4}
+    assert res.counts == {
+        "non_finite": 0,
+        "too_close": 0,
+        "ego": 3,
+        "below_ground": 0,
+        "out_of_range": 0,
+        "outlier": 0,
+        "kept": 4,
+    }
 
     # A roof return of a sweep taken 5 m earlier lies 5 m behind the keyframe's car (lidar y is forward):
     # it is the ego's when it comes from that sweep, and a real point when it comes from the keyframe.
     back = make_transform(np.eye(3), (0.0, -5.0, 0.0))  # that sweep's sensor frame -> the keyframe's
     roof_then = _transform(back, _ego_to_lidar((-0.5, 0.0, z_roof)))
     points = _cloud(np.concatenate([roof_then, roof_then]))
-    res = denoise_points(points, NO_OUTLIERS, lidar_to_ego=LIDAR_TO_EGO,
-                         sweep_to_keyframe=np.stack([np.eye(4), back]), source_file=np.array([1, 0]))
+    res = denoise_points(
+        points,
+        NO_OUTLIERS,
+        lidar_to_ego=LIDAR_TO_EGO,
+        sweep_to_keyframe=np.stack([np.eye(4), back]),
+        source_file=np.array([1, 0]),
+    )
     np.testing.assert_array_equal(res.reason, [CODE["ego"], 0])
 
 
@@ -262,11 +293,17 @@ def test_ego_box_in_each_sweeps_own_ego_frame():
 def test_non_finite_too_close_and_out_of_range_at_the_exact_boundary():
     below_50 = float(np.nextafter(np.float32(50.0), np.float32(0.0)))
     xyz = [
-        (np.nan, 10.05, 0.05), (10.05, np.inf, 0.05),
+        (np.nan, 10.05, 0.05),
+        (10.05, np.inf, 0.05),
         (0.0, 0.6, 0.0),  # 0.6 m from the sensor (min_range 1 m), off the ego box (0.94 m ahead of the lidar)
-        (-50.0, 10.05, 0.05), (below_50, 10.05, 0.05), (50.0, 10.05, 0.05),  # lower bound in, upper bound out
-        (10.05, -50.0, -5.0), (10.05, below_50, 0.05), (10.05, 50.0, 0.05),
-        (10.05, 10.05, float(np.nextafter(np.float32(3.0), np.float32(0.0)))), (10.05, 10.05, 3.0),
+        (-50.0, 10.05, 0.05),
+        (below_50, 10.05, 0.05),
+        (50.0, 10.05, 0.05),  # lower bound in, upper bound out
+        (10.05, -50.0, -5.0),
+        (10.05, below_50, 0.05),
+        (10.05, 50.0, 0.05),
+        (10.05, 10.05, float(np.nextafter(np.float32(3.0), np.float32(0.0)))),
+        (10.05, 10.05, 3.0),
         (10.05, 10.05, -5.01),
     ]
     # the last point, 3.2 m below the road at 14 m, is also a mirror ghost: the range's bounds are what is
@@ -278,8 +315,14 @@ def test_non_finite_too_close_and_out_of_range_at_the_exact_boundary():
     # voxelize agrees on what is inside, and where the bounds fall
     vox = voxelize(_cloud(xyz))
     assert len(vox.coords) == 6 and vox.counts.sum() == 6  # the too-close point is inside the grid
-    assert {tuple(c) for c in vox.coords} == {(500, 506, 50), (0, 600, 50), (999, 600, 50), (600, 0, 0), (600, 999, 50),
-                                             (600, 600, 79)}
+    assert {tuple(c) for c in vox.coords} == {
+        (500, 506, 50),
+        (0, 600, 50),
+        (999, 600, 50),
+        (600, 0, 0),
+        (600, 999, 50),
+        (600, 600, 79),
+    }
 
 
 @pytest.mark.usefixtures("kernels")
@@ -295,7 +338,9 @@ def test_outlier_radius_grows_with_range_and_counts_other_points(search):
     # with k = 2 the pairs go (one other each); each point of the triple has 2 others within 0.1 m
     np.testing.assert_array_equal(res2.reason, [CODE["outlier"]] * 4 + [0] * 3)
     # a lone point has no neighbour at all; no points, no decisions
-    np.testing.assert_array_equal(denoise_points(_cloud([(5, 5, 0)]), cfg, lidar_to_ego=FAR_EGO).reason, [CODE["outlier"]])
+    np.testing.assert_array_equal(
+        denoise_points(_cloud([(5, 5, 0)]), cfg, lidar_to_ego=FAR_EGO).reason, [CODE["outlier"]]
+    )
     assert denoise_points(np.zeros((0, 5), np.float32), cfg, lidar_to_ego=FAR_EGO).keep.shape == (0,)
 
 
@@ -322,8 +367,9 @@ def test_outlier_decisions_match_a_brute_force_count(search):
     far = rng.uniform(-45, 45, (500, 3)) * [1, 1, 0.05]
     clutter = rng.uniform(-20, 20, (400, 3)) * [1, 1, 0.1]
     xyz = np.concatenate([clumps, far, clutter])
-    cfg = LidarConfig(outlier_min_neighbors=2, outlier_radius=0.05, outlier_radius_per_m=0.03, min_range=0.0,
-                      outlier_search=search)
+    cfg = LidarConfig(
+        outlier_min_neighbors=2, outlier_radius=0.05, outlier_radius_per_m=0.03, min_range=0.0, outlier_search=search
+    )
     res = denoise_points(_cloud(xyz), cfg, lidar_to_ego=FAR_EGO)
     inside = res.reason != CODE["out_of_range"]
     pts = _cloud(xyz)[:, :3].astype(np.float64)
@@ -346,15 +392,17 @@ def _brute_force_isolated(xyz: np.ndarray, k: int, r0: float, per_m: float) -> n
 def _hard_geometry(rng) -> np.ndarray:
     """Clouds where the spherical search's bounds are stretched: at the poles, around the sensor, across
     the azimuth seam, far and sparse, plus surfaces the window pass settles."""
-    return np.concatenate([
-        rng.normal(0, 1, (250, 3)) * [0.05, 0.05, 1.0] + [0, 0, 4.0],  # along the axis above the sensor: most
-        rng.normal(0, 1, (250, 3)) * [0.05, 0.05, 0.5] + [0, 0, -3.0],  # neighbourhoods hold a pole; and below
-        rng.normal(0, 0.12, (250, 3)),  # around the sensor: d < r(d) and d below the first range row
-        rng.normal(0, 0.9, (250, 3)) + [-20, 0, 0],  # azimuth +-pi: the intervals wrap
-        rng.normal(0, 0.06, (150, 3)) + [15, 15, -1.5],
-        rng.uniform(-60, 60, (300, 3)) * [1, 1, 0.08],  # far and sparse: radii up to ~1.5 m
-        np.c_[rng.uniform(-10, 10, 300), rng.uniform(-10, 10, 300), np.full(300, -1.8)],  # a ground plane
-    ])
+    return np.concatenate(
+        [
+            rng.normal(0, 1, (250, 3)) * [0.05, 0.05, 1.0] + [0, 0, 4.0],  # along the axis above the sensor: most
+            rng.normal(0, 1, (250, 3)) * [0.05, 0.05, 0.5] + [0, 0, -3.0],  # neighbourhoods hold a pole; and below
+            rng.normal(0, 0.12, (250, 3)),  # around the sensor: d < r(d) and d below the first range row
+            rng.normal(0, 0.9, (250, 3)) + [-20, 0, 0],  # azimuth +-pi: the intervals wrap
+            rng.normal(0, 0.06, (150, 3)) + [15, 15, -1.5],
+            rng.uniform(-60, 60, (300, 3)) * [1, 1, 0.08],  # far and sparse: radii up to ~1.5 m
+            np.c_[rng.uniform(-10, 10, 300), rng.uniform(-10, 10, 300), np.full(300, -1.8)],  # a ground plane
+        ]
+    )
 
 
 @pytest.mark.usefixtures("kernels")
@@ -409,10 +457,16 @@ def test_window_pass_counts_each_point_of_a_pair_with_its_own_radius(flip):
     # the nearer one's (d 0.987 m). The window pass compares them; only the farther one has a neighbour.
     cfg = LidarConfig(outlier_min_neighbors=1, outlier_radius=0.01, outlier_radius_per_m=0.5)
     d_near, d_far, gap = 0.987, 1.0065, 0.4985
-    turn = np.arccos((d_near ** 2 + d_far ** 2 - gap ** 2) / (2 * d_near * d_far))
+    turn = np.arccos((d_near**2 + d_far**2 - gap**2) / (2 * d_near * d_far))
     el_near, el_far = (0.3, 0.3 - turn) if not flip else (0.3 - turn, 0.3)  # which one sorts first
-    xyz = np.array([[d_near * np.cos(el_near), 0.0, d_near * np.sin(el_near)],
-                    [d_far * np.cos(el_far), 0.0, d_far * np.sin(el_far)], [30.0, 0.0, 0.0]], np.float32)
+    xyz = np.array(
+        [
+            [d_near * np.cos(el_near), 0.0, d_near * np.sin(el_near)],
+            [d_far * np.cos(el_far), 0.0, d_far * np.sin(el_far)],
+            [30.0, 0.0, 0.0],
+        ],
+        np.float32,
+    )
     dist = np.linalg.norm(xyz.astype(np.float64), axis=1)
     apart = np.linalg.norm(xyz[0].astype(np.float64) - xyz[1])
     assert 0.5 * dist[0] < apart <= 0.5 * dist[1]
@@ -442,8 +496,13 @@ def test_searches_agree_and_ignore_point_order_on_the_synthetic_world(nusc, keyf
         assert res.counts["outlier"] > 100
         np.testing.assert_array_equal(res.reason, ref.reason)
         perm = rng.permutation(len(agg.points))
-        shuffled = denoise_points(agg.points[perm], LidarConfig(), lidar_to_ego=agg.lidar_to_ego,
-                                  sweep_to_keyframe=agg.sweep_to_keyframe, source_file=agg.source_file[perm])
+        shuffled = denoise_points(
+            agg.points[perm],
+            LidarConfig(),
+            lidar_to_ego=agg.lidar_to_ego,
+            sweep_to_keyframe=agg.sweep_to_keyframe,
+            source_file=agg.source_file[perm],
+        )
         np.testing.assert_array_equal(shuffled.reason, res.reason[perm])
 
 
@@ -456,21 +515,35 @@ def test_too_close_is_measured_from_each_sweeps_own_moved_and_turned_sensor():
     p_near_sweep = (0.5, 6.0, 0.0)
     p_near_key = (0.0, 0.7, 0.3)
     points = _cloud([p_near_sweep, p_near_sweep, p_near_key, p_near_key])
-    res = denoise_points(points, NO_OUTLIERS, lidar_to_ego=FAR_EGO,
-                         sweep_to_keyframe=np.stack([np.eye(4), sweep_to_key]), source_file=np.array([1, 0, 1, 0]))
+    res = denoise_points(
+        points,
+        NO_OUTLIERS,
+        lidar_to_ego=FAR_EGO,
+        sweep_to_keyframe=np.stack([np.eye(4), sweep_to_key]),
+        source_file=np.array([1, 0, 1, 0]),
+    )
     np.testing.assert_array_equal(res.reason, [CODE["too_close"], 0, 0, CODE["too_close"]])
     # the same points file by file (the slice-per-file path), with a file between that holds no point
-    by_file = denoise_points(points[[1, 3, 0, 2]], NO_OUTLIERS, lidar_to_ego=FAR_EGO,
-                             sweep_to_keyframe=np.stack([np.eye(4), np.eye(4), sweep_to_key]),
-                             source_file=np.array([0, 0, 2, 2]))
+    by_file = denoise_points(
+        points[[1, 3, 0, 2]],
+        NO_OUTLIERS,
+        lidar_to_ego=FAR_EGO,
+        sweep_to_keyframe=np.stack([np.eye(4), np.eye(4), sweep_to_key]),
+        source_file=np.array([0, 0, 2, 2]),
+    )
     np.testing.assert_array_equal(by_file.reason, [0, CODE["too_close"], CODE["too_close"], 0])
 
 
 @pytest.mark.usefixtures("kernels")
 def test_sorted_order_is_a_stable_argsort():
     rng = np.random.default_rng(1)
-    for keys in (rng.integers(0, 50, 1000), rng.integers(0, 2**40, 1000), rng.integers(0, 2**62, 1000),
-                 np.zeros(0, np.int64), np.array([7])):
+    for keys in (
+        rng.integers(0, 50, 1000),
+        rng.integers(0, 2**40, 1000),
+        rng.integers(0, 2**62, 1000),
+        np.zeros(0, np.int64),
+        np.array([7]),
+    ):
         order, sorted_keys = sorted_order(keys)
         np.testing.assert_array_equal(order, np.argsort(keys, kind="stable"))
         np.testing.assert_array_equal(sorted_keys, np.sort(keys))
@@ -501,29 +574,36 @@ def test_denoiser_on_the_synthetic_world(nusc, synth_dir, keyframe_tokens):
 @pytest.mark.usefixtures("kernels")
 def test_voxelize_hand_counted_with_the_cap():
     cfg = LidarConfig(pc_range=(0.0, 0.0, 0.0, 4.0, 4.0, 2.0), voxel_size=(1.0, 1.0, 1.0), max_points_per_voxel=3)
-    pts = np.array([
-        [1.5, 2.5, 1.5, 10, 0.0],  # voxel (1, 2, 1): 5 points, the first 3 count
-        [0.2, 0.2, 0.2, 1, 0.0],  # voxel (0, 0, 0): 2 points
-        [1.1, 2.1, 1.1, 20, 0.05],
-        [9.0, 0.5, 0.5, 99, 0.0],  # outside
-        [1.9, 2.9, 1.9, 30, 0.1],
-        [0.4, 0.6, 0.8, 3, 0.5],
-        [1.2, 2.2, 1.2, 500, 0.4],  # 4th and 5th of voxel (1, 2, 1): beyond the cap
-        [np.nan, 1.0, 1.0, 0, 0],
-        [1.3, 2.3, 1.3, 700, 0.45],
-        [3.99, 3.99, 1.99, 7, 0.2],  # voxel (3, 3, 1)
-    ], dtype=np.float32)
+    pts = np.array(
+        [
+            [1.5, 2.5, 1.5, 10, 0.0],  # voxel (1, 2, 1): 5 points, the first 3 count
+            [0.2, 0.2, 0.2, 1, 0.0],  # voxel (0, 0, 0): 2 points
+            [1.1, 2.1, 1.1, 20, 0.05],
+            [9.0, 0.5, 0.5, 99, 0.0],  # outside
+            [1.9, 2.9, 1.9, 30, 0.1],
+            [0.4, 0.6, 0.8, 3, 0.5],
+            [1.2, 2.2, 1.2, 500, 0.4],  # 4th and 5th of voxel (1, 2, 1): beyond the cap
+            [np.nan, 1.0, 1.0, 0, 0],
+            [1.3, 2.3, 1.3, 700, 0.45],
+            [3.99, 3.99, 1.99, 7, 0.2],  # voxel (3, 3, 1)
+        ],
+        dtype=np.float32,
+    )
     vox = voxelize(pts, cfg)
     assert vox.grid.shape == (4, 4, 2)
     np.testing.assert_array_equal(vox.coords, [[0, 0, 0], [1, 2, 1], [3, 3, 1]])  # ordered by (x, y, z)
     assert vox.coords.dtype == np.int32
     np.testing.assert_array_equal(vox.counts, [2, 3, 1])
     np.testing.assert_array_equal(vox.num_points, [2, 5, 1])
-    np.testing.assert_allclose(vox.features, [
-        [0.3, 0.4, 0.5, 2.0, 0.25],
-        [1.5, 2.5, 1.5, 20.0, 0.05],
-        [3.99, 3.99, 1.99, 7.0, 0.2],
-    ], rtol=1e-6)
+    np.testing.assert_allclose(
+        vox.features,
+        [
+            [0.3, 0.4, 0.5, 2.0, 0.25],
+            [1.5, 2.5, 1.5, 20.0, 0.05],
+            [3.99, 3.99, 1.99, 7.0, 0.2],
+        ],
+        rtol=1e-6,
+    )
     np.testing.assert_array_equal(voxelize(pts, cfg).features, vox.features)
     # Reversed, the capped voxel averages its last 3 points instead; the others do not change.
     rev = voxelize(pts[::-1], cfg)

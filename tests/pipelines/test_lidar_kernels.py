@@ -38,8 +38,9 @@ def test_kernels_compile_without_a_writable_cache(monkeypatch):
     assert lidar_kernels._jit(double)(21) == 42
 
 
-@pytest.mark.parametrize("n, top", [(1000, 50), (1000, 2 ** 36), (300_000, 2 ** 36), (1000, 2 ** 53), (1000, 2 ** 62),
-                                    (2, 1), (1, 7), (0, 1)])
+@pytest.mark.parametrize(
+    "n, top", [(1000, 50), (1000, 2**36), (300_000, 2**36), (1000, 2**53), (1000, 2**62), (2, 1), (1, 7), (0, 1)]
+)
 def test_radix_sort_is_the_stable_argsort(n, top):
     # 2**53 and 2**62 with 1000 rows leave no room for the row index in the key: the two-array path
     rng = np.random.default_rng(n + top)
@@ -61,7 +62,7 @@ def test_radix_sort_keeps_ties_in_input_order_and_skips_shared_digits():
 
 
 def test_sorted_order_gives_the_same_answer_either_way():
-    keys = np.random.default_rng(2).integers(0, 2 ** 30, 5000)
+    keys = np.random.default_rng(2).integers(0, 2**30, 5000)
     for a, b in zip(sorted_order(keys, compiled=True), sorted_order(keys, compiled=False)):
         np.testing.assert_array_equal(a, b)
 
@@ -72,8 +73,22 @@ def test_fast_atan2_is_within_2e7_rad_of_numpy_everywhere():
     radius = np.geomspace(1e-6, 1e4, 7)
     y = (np.sin(angle)[:, None] * radius).ravel()
     x = (np.cos(angle)[:, None] * radius).ravel()
-    specials = np.array([(0.0, 1.0), (0.0, -1.0), (1.0, 0.0), (-1.0, 0.0), (1.0, 1.0), (-1.0, -1.0), (1.0, -1.0),
-                         (-1.0, 1.0), (1e-30, -1.0), (-1e-30, -1.0), (0.0, 0.0), (2.0, 3.0)])
+    specials = np.array(
+        [
+            (0.0, 1.0),
+            (0.0, -1.0),
+            (1.0, 0.0),
+            (-1.0, 0.0),
+            (1.0, 1.0),
+            (-1.0, -1.0),
+            (1.0, -1.0),
+            (-1.0, 1.0),
+            (1e-30, -1.0),
+            (-1e-30, -1.0),
+            (0.0, 0.0),
+            (2.0, 3.0),
+        ]
+    )
     y, x = np.r_[y, specials[:, 0]], np.r_[x, specials[:, 1]]
     got = np.array([lidar_kernels.fast_atan2(a, b) for a, b in zip(y[::97], x[::97])])
     want = np.arctan2(y[::97], x[::97])
@@ -103,8 +118,17 @@ def test_sweep_into_equals_the_numpy_transform(scale):
 
 
 def test_voxel_keys_by_hand():
-    pts = np.array([[0.5, 0.5, 0.5], [1.5, 0.2, 1.9], [2.0, 0.0, 0.0], [-0.1, 0.0, 0.0], [np.nan, 0, 0],
-                    [1.999999, 1.999999, 1.999999]], np.float32)
+    pts = np.array(
+        [
+            [0.5, 0.5, 0.5],
+            [1.5, 0.2, 1.9],
+            [2.0, 0.0, 0.0],
+            [-0.1, 0.0, 0.0],
+            [np.nan, 0, 0],
+            [1.999999, 1.999999, 1.999999],
+        ],
+        np.float32,
+    )
     keys, rows = lidar_kernels.voxel_keys(pts, np.zeros(3), np.full(3, 2.0), np.ones(3), (2, 2, 2))
     # x-major: (0, 0, 0) -> 0, (1, 0, 1) -> 5, (1, 1, 1) -> 7; the points at 2.0, -0.1 and NaN are outside
     np.testing.assert_array_equal(keys, [0, 5, 7])
@@ -152,8 +176,9 @@ def test_both_paths_alike_on_float64_points_out_of_order_with_non_finite_ones(nu
     perm = rng.permutation(len(pts))
     wide = np.concatenate([pts[perm], np.ones((len(pts), 1))], axis=1)[:, :5]  # not C-contiguous rows
     cfg = LidarConfig()
-    kwargs = dict(lidar_to_ego=agg.lidar_to_ego, sweep_to_keyframe=agg.sweep_to_keyframe,
-                  source_file=agg.source_file[perm])
+    kwargs = dict(
+        lidar_to_ego=agg.lidar_to_ego, sweep_to_keyframe=agg.sweep_to_keyframe, source_file=agg.source_file[perm]
+    )
     fast = denoise_points(wide, cfg, compiled=True, **kwargs)
     slow = denoise_points(wide, cfg, compiled=False, **kwargs)
     assert fast.counts["non_finite"] == 50

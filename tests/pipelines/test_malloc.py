@@ -27,7 +27,9 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 
 
 def _faults(prefix: str) -> int:
-    out = subprocess.run([sys.executable, "-c", _PROBE.format(prefix=prefix)], capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", _PROBE.format(prefix=prefix)], capture_output=True, text=True, check=True
+    )
     return int(out.stdout.strip())
 
 

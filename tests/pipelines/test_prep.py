@@ -24,14 +24,22 @@ from tacocc.occupancy import label_path, load_occupancy
 GRID = nuscenes_occ_grid()
 
 
-
 def zstd_compress(data: bytes) -> bytes:
     return pa.compress(data, codec="zstd", asbytes=True)
 
 
 def prep_args(synth_dir: Path, out: Path, *extra: str):
-    return ["nuscenes", "--dataroot", str(synth_dir / "nuscenes"), "--occ-root", str(synth_dir / "occupancy"),
-            "--out", str(out), "--quiet", *extra]
+    return [
+        "nuscenes",
+        "--dataroot",
+        str(synth_dir / "nuscenes"),
+        "--occ-root",
+        str(synth_dir / "occupancy"),
+        "--out",
+        str(out),
+        "--quiet",
+        *extra,
+    ]
 
 
 def run_cli(args) -> int:
@@ -43,7 +51,11 @@ def run_cli(args) -> int:
 def digest(cache: Path) -> dict:
     import hashlib
 
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(cache.iterdir()) if p.is_file() and not p.name.startswith(".")}
+    return {
+        p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(cache.iterdir())
+        if p.is_file() and not p.name.startswith(".")
+    }
 
 
 @pytest.fixture(scope="module")
@@ -67,8 +79,10 @@ def test_shards_are_zstd_with_small_row_groups(cache):
     make them under 5% smaller (the small fixture's repeated JPEG headers; measured 3.9%)."""
     pf = pq.ParquetFile(cache / "shard-00000.parquet")
     assert pf.metadata.num_rows == 4 and pf.metadata.num_row_groups == 2
-    codecs = {pf.metadata.schema.column(i).path.split(".")[0]: pf.metadata.row_group(0).column(i).compression
-              for i in range(pf.metadata.num_columns)}
+    codecs = {
+        pf.metadata.schema.column(i).path.split(".")[0]: pf.metadata.row_group(0).column(i).compression
+        for i in range(pf.metadata.num_columns)
+    }
     assert codecs["sample_token"] == codecs["points"] == codecs["labels"] == "ZSTD"
     assert codecs["images"] == codecs["sky_masks"] == "UNCOMPRESSED"
     images = [i for i in range(pf.metadata.num_columns) if pf.metadata.schema.column(i).path.startswith("images.")][0]
@@ -164,11 +178,15 @@ def test_a_different_config_for_the_same_cache_is_refused(cache, synth_dir, tmp_
 
 def test_split_into_jobs_merges_into_the_same_cache(cache, synth_dir, tmp_path):
     out = tmp_path / "jobs"
-    assert run_cli(prep_args(synth_dir, out, "--samples-per-shard", "4", "--num-shards", "2", "--shard-index", "1")) == 0
+    assert (
+        run_cli(prep_args(synth_dir, out, "--samples-per-shard", "4", "--num-shards", "2", "--shard-index", "1")) == 0
+    )
     assert not (out / "manifest.json").exists()
     with pytest.raises(DataError, match="no manifest"):
         CacheDataset(out)
-    assert run_cli(prep_args(synth_dir, out, "--samples-per-shard", "4", "--num-shards", "2", "--shard-index", "0")) == 0
+    assert (
+        run_cli(prep_args(synth_dir, out, "--samples-per-shard", "4", "--num-shards", "2", "--shard-index", "0")) == 0
+    )
     assert digest(out) == digest(cache)
 
 
@@ -176,7 +194,9 @@ def test_kill_and_resume_gives_the_bytes_of_an_uninterrupted_run(synth_dir, tmp_
     """kill -9 in the middle of a run with 2 workers; the rerun (1 worker) finishes with the same bytes as
     an uninterrupted 1-worker run, and the killed cache is never taken for a finished one."""
     args = prep_args(synth_dir, tmp_path / "killed", "--samples-per-shard", "1", "--workers", "2")
-    proc = subprocess.Popen([sys.executable, "-m", "pipelines.cli", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipelines.cli", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     deadline = time.time() + 120
     while time.time() < deadline and not list((tmp_path / "killed").glob("shard-*.json")):
         time.sleep(0.01)
@@ -215,29 +235,48 @@ def _replace(path: Path, content: bytes) -> None:
 
 def _keyframe(files, channel):
     # the scene's last keyframe: no later sample reads its lidar file as a sweep
-    return sorted((d for d in files if d["is_key_frame"] and f"/{channel}/" in d["filename"]), key=lambda d: d["timestamp"])[-1]
+    return sorted(
+        (d for d in files if d["is_key_frame"] and f"/{channel}/" in d["filename"]), key=lambda d: d["timestamp"]
+    )[-1]
 
 
 CASES = {
     "missing pcd": lambda root, f: (root / "nuscenes" / _keyframe(f, "LIDAR_TOP")["filename"]).unlink(),
-    "truncated pcd": lambda root, f: _replace(root / "nuscenes" / _keyframe(f, "LIDAR_TOP")["filename"],
-                                              (root / "nuscenes" / _keyframe(f, "LIDAR_TOP")["filename"]).read_bytes()[:-7]),
-    "four-column pcd": lambda root, f: _replace(root / "nuscenes" / _keyframe(f, "LIDAR_TOP")["filename"], np.zeros((33, 4), "<f4").tobytes()),
+    "truncated pcd": lambda root, f: _replace(
+        root / "nuscenes" / _keyframe(f, "LIDAR_TOP")["filename"],
+        (root / "nuscenes" / _keyframe(f, "LIDAR_TOP")["filename"]).read_bytes()[:-7],
+    ),
+    "four-column pcd": lambda root, f: _replace(
+        root / "nuscenes" / _keyframe(f, "LIDAR_TOP")["filename"], np.zeros((33, 4), "<f4").tobytes()
+    ),
     # the trap the devkit falls into: the real points with 4 columns, as many that the size divides by 20
-    "four-column aligned pcd": lambda root, f: _replace(root / "nuscenes" / _keyframe(f, "LIDAR_TOP")["filename"],
-                                                        _four_columns(root / "nuscenes" / _keyframe(f, "LIDAR_TOP")["filename"])),
-    "corrupt jpeg": lambda root, f: _replace(root / "nuscenes" / _keyframe(f, "CAM_BACK")["filename"], b"\xff\xd8 not really a jpeg"),
+    "four-column aligned pcd": lambda root, f: _replace(
+        root / "nuscenes" / _keyframe(f, "LIDAR_TOP")["filename"],
+        _four_columns(root / "nuscenes" / _keyframe(f, "LIDAR_TOP")["filename"]),
+    ),
+    "corrupt jpeg": lambda root, f: _replace(
+        root / "nuscenes" / _keyframe(f, "CAM_BACK")["filename"], b"\xff\xd8 not really a jpeg"
+    ),
     "missing jpeg": lambda root, f: (root / "nuscenes" / _keyframe(f, "CAM_FRONT_LEFT")["filename"]).unlink(),
     "missing label": lambda root, f: label_path(root / "occupancy", _keyframe(f, "LIDAR_TOP")["filename"]).unlink(),
-    "malformed label": lambda root, f: _replace(label_path(root / "occupancy", _keyframe(f, "LIDAR_TOP")["filename"]), b"garbage"),
-    "label outside grid": lambda root, f: _replace_label(label_path(root / "occupancy", _keyframe(f, "LIDAR_TOP")["filename"]),
-                                                         np.array([[3, 4, 5, 4], [200, 0, 0, 4]], np.uint8)),
+    "malformed label": lambda root, f: _replace(
+        label_path(root / "occupancy", _keyframe(f, "LIDAR_TOP")["filename"]), b"garbage"
+    ),
+    "label outside grid": lambda root, f: _replace_label(
+        label_path(root / "occupancy", _keyframe(f, "LIDAR_TOP")["filename"]),
+        np.array([[3, 4, 5, 4], [200, 0, 0, 4]], np.uint8),
+    ),
 }
 EXPECTED = {
-    "missing pcd": "lidar file is missing", "truncated pcd": "not a multiple of 20", "four-column pcd": "not a multiple of 20",
+    "missing pcd": "lidar file is missing",
+    "truncated pcd": "not a multiple of 20",
+    "four-column pcd": "not a multiple of 20",
     "four-column aligned pcd": "or not 5 columns",
-    "corrupt jpeg": "corrupt or unreadable image", "missing jpeg": "image file not found", "missing label": "label file not found",
-    "malformed label": "cannot read label file", "label outside grid": "outside the grid",
+    "corrupt jpeg": "corrupt or unreadable image",
+    "missing jpeg": "image file not found",
+    "missing label": "label file not found",
+    "malformed label": "cannot read label file",
+    "label outside grid": "outside the grid",
 }
 
 
@@ -254,8 +293,16 @@ def test_truncated_table_is_named(synth_dir, tmp_path, capsys):
     root = _broken_copy(synth_dir, tmp_path)
     table = root / "nuscenes" / "v1.0-trainval" / "sample_data.json"
     _replace(table, table.read_bytes()[: table.stat().st_size // 2])
-    args = ["nuscenes", "--dataroot", str(root / "nuscenes"), "--occ-root", str(root / "occupancy"), "--quiet",
-            "--out", str(tmp_path / "out")]
+    args = [
+        "nuscenes",
+        "--dataroot",
+        str(root / "nuscenes"),
+        "--occ-root",
+        str(root / "occupancy"),
+        "--quiet",
+        "--out",
+        str(tmp_path / "out"),
+    ]
     assert run_cli(args) == 1
     err = capsys.readouterr().err.strip().splitlines()[0]
     assert err.startswith(f"tacocc-prep nuscenes: error: {table}: not valid JSON"), err
@@ -277,8 +324,18 @@ def test_bad_input_is_named_and_skippable(case, synth_dir, tmp_path, capsys):
     key = _keyframe(files, "LIDAR_TOP")
     CASES[case](root, files)
     token = key["sample_token"]
-    base = ["nuscenes", "--dataroot", str(root / "nuscenes"), "--occ-root", str(root / "occupancy"), "--split", "val", "--quiet",
-            "--samples-per-shard", "1"]
+    base = [
+        "nuscenes",
+        "--dataroot",
+        str(root / "nuscenes"),
+        "--occ-root",
+        str(root / "occupancy"),
+        "--split",
+        "val",
+        "--quiet",
+        "--samples-per-shard",
+        "1",
+    ]
     # default: stop with a non-zero exit and one line naming the file and the sample; keep what was finished
     assert run_cli([*base, "--out", str(tmp_path / "stop")]) == 1
     err = capsys.readouterr().err.strip().splitlines()[0]
@@ -298,8 +355,20 @@ def test_bad_input_with_two_workers(synth_dir, tmp_path, capsys):
     files = _val_files(root)
     token = _keyframe(files, "LIDAR_TOP")["sample_token"]
     CASES["truncated pcd"](root, files)
-    base = ["nuscenes", "--dataroot", str(root / "nuscenes"), "--occ-root", str(root / "occupancy"), "--split", "val", "--quiet",
-            "--samples-per-shard", "1", "--workers", "2"]
+    base = [
+        "nuscenes",
+        "--dataroot",
+        str(root / "nuscenes"),
+        "--occ-root",
+        str(root / "occupancy"),
+        "--split",
+        "val",
+        "--quiet",
+        "--samples-per-shard",
+        "1",
+        "--workers",
+        "2",
+    ]
     assert run_cli([*base, "--out", str(tmp_path / "stop")]) == 1
     err = capsys.readouterr().err.strip().splitlines()[0]
     assert "not a multiple of 20" in err and token in err
@@ -317,7 +386,17 @@ def test_bad_arguments(synth_dir, tmp_path, capsys):
         run_cli(prep_args(synth_dir, tmp_path / "x", "--shard-index", "2", "--num-shards", "2"))
     assert "--shard-index must be in 0..1" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        run_cli(["nuscenes", "--dataroot", str(tmp_path / "nope"), "--occ-root", str(tmp_path), "--out", str(tmp_path / "x")])
+        run_cli(
+            [
+                "nuscenes",
+                "--dataroot",
+                str(tmp_path / "nope"),
+                "--occ-root",
+                str(tmp_path),
+                "--out",
+                str(tmp_path / "x"),
+            ]
+        )
     assert "not a directory" in capsys.readouterr().err
     assert run_cli(prep_args(synth_dir, tmp_path / "x", "--split", "test")) == 1
     assert "no split 'test'" in capsys.readouterr().err

@@ -31,13 +31,17 @@ def _rows(cache: Path) -> dict:
 
 def test_manifest_and_labels(occ3d_cache, synth_dir):
     m = json.loads((occ3d_cache / "manifest.json").read_text())
-    assert m["labelset"] == "occ3d" and m["counts"]["written"] == 6 and m["counts"]["by_split"] == {"train": 3, "val": 3}
+    assert (
+        m["labelset"] == "occ3d" and m["counts"]["written"] == 6 and m["counts"]["by_split"] == {"train": 3, "val": 3}
+    )
     assert tuple(m["config"]["label_range"]) == G3.pc_range and m["source"]["occ3d_root"].endswith("occ3d")
     for token, row in _rows(occ3d_cache).items():
         frame = read_labels(labels_path(synth_dir / "occ3d", row["scene_name"], token))
         assert row["labelset"] == "occ3d" and row["labels"].shape == (200, 200, 16)
         assert np.array_equal(row["labels"], from_challenge(frame.semantics))  # free 0 .. others 17
-        assert np.array_equal(row["mask_camera"], frame.mask_camera) and np.array_equal(row["mask_lidar"], frame.mask_lidar)
+        assert np.array_equal(row["mask_camera"], frame.mask_camera) and np.array_equal(
+            row["mask_lidar"], frame.mask_lidar
+        )
         assert row["label_counts"][0] == (frame.semantics == FREE).sum() and len(row["label_counts"]) == 19
 
 
@@ -90,8 +94,14 @@ def _resave(path: Path, **change) -> None:
 
 CASES = {
     "no mask_camera": (lambda p: _resave(p, mask_camera=None), "missing array 'mask_camera'"),
-    "wrong shape": (lambda p: _resave(p, semantics=np.full((200, 200, 8), 17, np.uint8)), "semantics has shape (200, 200, 8)"),
-    "wrong dtype": (lambda p: _resave(p, semantics=np.full((200, 200, 16), 17, np.int32)), "semantics must be uint8, got int32"),
+    "wrong shape": (
+        lambda p: _resave(p, semantics=np.full((200, 200, 8), 17, np.uint8)),
+        "semantics has shape (200, 200, 8)",
+    ),
+    "wrong dtype": (
+        lambda p: _resave(p, semantics=np.full((200, 200, 16), 17, np.int32)),
+        "semantics must be uint8, got int32",
+    ),
     "no labels": (lambda p: p.unlink(), "no Occ3D labels for this sample"),
 }
 
@@ -103,8 +113,18 @@ def test_bad_labels_are_named_and_skippable(case, synth_dir, tmp_path, capsys):
     damage, message = CASES[case]
     bad = labels_path(root, scene, token)
     damage(bad)
-    base = ["nuscenes", "--dataroot", str(synth_dir / "nuscenes"), "--occ3d-root", str(root), "--split", "val",
-            "--quiet", "--samples-per-shard", "1"]
+    base = [
+        "nuscenes",
+        "--dataroot",
+        str(synth_dir / "nuscenes"),
+        "--occ3d-root",
+        str(root),
+        "--split",
+        "val",
+        "--quiet",
+        "--samples-per-shard",
+        "1",
+    ]
     assert run_cli([*base, "--out", str(tmp_path / "stop")]) == 1
     err = capsys.readouterr().err.strip().splitlines()[0]
     assert message in err and str(bad) in err and token in err
@@ -121,13 +141,39 @@ def test_annotations_give_the_splits_without_splits_json(synth_dir, tmp_path):
     for sub in ("samples", "sweeps", "maps", "lidarseg"):  # the folders the tables name
         (data / sub).symlink_to(synth_dir / "nuscenes" / sub)
     out = tmp_path / "c"
-    assert run_cli(["nuscenes", "--dataroot", str(data), "--occ3d-root", str(synth_dir / "occ3d"), "--split", "val",
-                    "--out", str(out), "--quiet"]) == 0
+    assert (
+        run_cli(
+            [
+                "nuscenes",
+                "--dataroot",
+                str(data),
+                "--occ3d-root",
+                str(synth_dir / "occ3d"),
+                "--split",
+                "val",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     assert json.loads((out / "manifest.json").read_text())["counts"]["by_split"] == {"val": 3}
 
 
 def test_one_label_source(synth_dir, tmp_path, capsys):
     with pytest.raises(SystemExit):
-        run_cli(["nuscenes", "--dataroot", str(synth_dir / "nuscenes"), "--occ-root", str(synth_dir / "occupancy"),
-                 "--occ3d-root", str(synth_dir / "occ3d"), "--out", str(tmp_path / "x")])
+        run_cli(
+            [
+                "nuscenes",
+                "--dataroot",
+                str(synth_dir / "nuscenes"),
+                "--occ-root",
+                str(synth_dir / "occupancy"),
+                "--occ3d-root",
+                str(synth_dir / "occ3d"),
+                "--out",
+                str(tmp_path / "x"),
+            ]
+        )
     assert "not allowed with argument" in capsys.readouterr().err

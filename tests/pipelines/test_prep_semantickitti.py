@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from kitti_testdata import IMAGE_SIZE, P2, SPEED, TR, expected_labels, write_root, write_sequence
+
 from pipelines.cli import main
 from pipelines.semantickitti_reader import build_kitti_tasks, read_split_file
 from tacocc.cache.dataset import CacheDataset
@@ -32,8 +32,12 @@ def _prep(root, out, *extra) -> int:
 
 def test_tasks_follow_the_benchmark_split(kitti_root):
     tasks = build_kitti_tasks(kitti_root, read_split_file(None), None, None, nsweeps=1)
-    assert [(t.token, t.split) for t in tasks] == [("08_000000", "val"), ("08_000005", "val"),
-                                                   ("11_000000", "test"), ("11_000005", "test")]
+    assert [(t.token, t.split) for t in tasks] == [
+        ("08_000000", "val"),
+        ("08_000005", "val"),
+        ("11_000000", "test"),
+        ("11_000005", "test"),
+    ]
     assert tasks[0].label_path.endswith("08/voxels/000000.label") and tasks[0].invalid_path.endswith(".invalid")
     assert tasks[2].label_path == ""  # the test set has no labels
     # two scans aggregated: the frame, then the scan before it, 0.1 s earlier, 1 m behind
@@ -90,14 +94,24 @@ def test_rerun_reuses_and_gives_the_same_bytes(kitti_root, kitti_cache, tmp_path
     assert _prep(kitti_root, out) == 0  # finished shards are verified and kept
 
 
-@pytest.mark.parametrize("damage, file, message", [
-    (lambda seq: (seq / "velodyne" / "000000.bin").write_bytes(b"\0" * 18), "000000.bin", "not a multiple of 16"),
-    (lambda seq: (seq / "voxels" / "000000.label").write_bytes(b"\0" * 10), "000000.label", "10 bytes, expected"),
-    (lambda seq: (seq / "voxels" / "000000.invalid").unlink(), "000000.invalid", "cannot read"),
-    (lambda seq: (seq / "image_2" / "000000.png").write_bytes(b"not a png"), "000000.png", "corrupt or unreadable image"),
-    (lambda seq: (seq / "voxels" / "000000.label").write_bytes(np.full(256 * 256 * 32, 7, "<u2").tobytes()),
-     "000000.label", "not SemanticKITTI raw ids"),
-])
+@pytest.mark.parametrize(
+    "damage, file, message",
+    [
+        (lambda seq: (seq / "velodyne" / "000000.bin").write_bytes(b"\0" * 18), "000000.bin", "not a multiple of 16"),
+        (lambda seq: (seq / "voxels" / "000000.label").write_bytes(b"\0" * 10), "000000.label", "10 bytes, expected"),
+        (lambda seq: (seq / "voxels" / "000000.invalid").unlink(), "000000.invalid", "cannot read"),
+        (
+            lambda seq: (seq / "image_2" / "000000.png").write_bytes(b"not a png"),
+            "000000.png",
+            "corrupt or unreadable image",
+        ),
+        (
+            lambda seq: (seq / "voxels" / "000000.label").write_bytes(np.full(256 * 256 * 32, 7, "<u2").tobytes()),
+            "000000.label",
+            "not SemanticKITTI raw ids",
+        ),
+    ],
+)
 def test_bad_input_is_named_and_can_be_skipped(tmp_path, capsys, damage, file, message):
     root = tmp_path / "root"
     seq = write_sequence(root, "08")

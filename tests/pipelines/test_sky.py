@@ -43,6 +43,7 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
 
 # --- hand-made images ------------------------------------------------------------------------------
 
+
 def test_smooth_bright_band_over_texture_is_the_band():
     rng = np.random.default_rng(0)
     h, w, band = 120, 200, 40
@@ -51,7 +52,7 @@ def test_smooth_bright_band_over_texture_is_the_band():
     mask = sky_mask(_u8(img, rng, 1.5))
     assert mask.shape == (h, w) and mask.dtype == bool
     assert mask[: band - 2].all()  # the band, but for its last two rows ...
-    assert not mask[band + 2:].any()  # ... and nothing two rows below it
+    assert not mask[band + 2 :].any()  # ... and nothing two rows below it
     assert abs(int(mask.sum()) - band * w) <= 2 * w
 
 
@@ -85,8 +86,8 @@ def _skyline(rng: np.random.Generator, h: int = 225, w: int = 400) -> tuple:
         roof = int(rng.integers(25, 110))
         facade = _texture(rng, h - roof, min(bw, w - x), base=float(rng.uniform(90, 170)), amplitude=12, block=3)
         facade[(np.arange(h - roof) % 14 < 7)[:, None] & (np.arange(facade.shape[1]) % 12 < 6)[None, :]] *= 0.55
-        img[roof:, x:x + bw] = facade
-        sky[roof:, x:x + bw] = False
+        img[roof:, x : x + bw] = facade
+        sky[roof:, x : x + bw] = False
         x += bw + int(rng.integers(0, 40))  # gaps between buildings show sky down to the horizon
     horizon = 130
     img[horizon:] = _texture(rng, h - horizon, w, base=85, amplitude=25, block=2)  # the road
@@ -103,7 +104,7 @@ def test_skyline_photo_mask_matches_the_silhouette(seed):
     img, truth = _skyline(np.random.default_rng(seed))
     mask = sky_mask(img)
     assert _iou(mask, truth) >= 0.94
-    assert not mask[2 * img.shape[0] // 3:].any()
+    assert not mask[2 * img.shape[0] // 3 :].any()
     assert (mask & ~truth).sum() <= 0.002 * truth.sum()  # errs towards "not sky"
 
 
@@ -136,7 +137,7 @@ def test_dark_noisy_night_sky_over_lit_street():
     truth = np.zeros((h, w), bool)
     truth[:band] = True
     assert _iou(mask, truth) >= 0.9
-    assert not mask[band + 3:].any()
+    assert not mask[band + 3 :].any()
 
 
 def test_image_smaller_than_the_working_width_and_odd_sizes():
@@ -162,13 +163,16 @@ def test_config_is_honoured():
     assert not sky_mask(img, SkyMaskConfig(min_seed_frac=0.5)).any()
 
 
-@pytest.mark.parametrize("bad, what", [
-    (np.zeros((40, 60, 3), np.float32), "dtype"),
-    (np.zeros((40, 60), np.uint8), "shape"),
-    (np.zeros((40, 60, 4), np.uint8), "shape"),
-    (np.zeros((4, 60, 3), np.uint8), "too small"),
-    ([[0, 0, 0]], "numpy array"),
-])
+@pytest.mark.parametrize(
+    "bad, what",
+    [
+        (np.zeros((40, 60, 3), np.float32), "dtype"),
+        (np.zeros((40, 60), np.uint8), "shape"),
+        (np.zeros((40, 60, 4), np.uint8), "shape"),
+        (np.zeros((4, 60, 3), np.uint8), "too small"),
+        ([[0, 0, 0]], "numpy array"),
+    ],
+)
 def test_bad_input_is_a_one_line_error_naming_the_argument(bad, what):
     with pytest.raises(DataError) as err:
         sky_mask(bad, source="cam/x.jpg")
@@ -177,6 +181,7 @@ def test_bad_input_is_a_one_line_error_naming_the_argument(bad, what):
 
 
 # --- the synthetic world's ground truth ------------------------------------------------------------
+
 
 def _synth_keyframes(root: Path):
     """Per keyframe of a `tacocc-prep synth` run: its scene's lighting, its camera images (RGB), their true
@@ -198,11 +203,26 @@ def _synth_keyframes(root: Path):
         images = [np.ascontiguousarray(read_image(cam.path, task.token)) for cam in task.cameras]
         H, W = images[0].shape[:2]
         mats = [camera_matrices(cam, task.keyframe, ImageGeometry(1.0, 0), (W, H)) for cam in task.cameras]
-        evidence = prep_evidence(agg.points, [m[0] for m in mats], [m[1] for m in mats],
-                                 task.keyframe.sensor_to_ego, lidar.ground_z, W, H,
-                                 surfaces=seen, from_keyframe=agg.source_file == 0, sensor=lidar.sensor)
-        truths = [cv2.imread(str(root / "ground_truth" / "cameras" / cam.channel / f"{Path(cam.path).stem}_class.png"),
-                             cv2.IMREAD_UNCHANGED) == 255 for cam in task.cameras]
+        evidence = prep_evidence(
+            agg.points,
+            [m[0] for m in mats],
+            [m[1] for m in mats],
+            task.keyframe.sensor_to_ego,
+            lidar.ground_z,
+            W,
+            H,
+            surfaces=seen,
+            from_keyframe=agg.source_file == 0,
+            sensor=lidar.sensor,
+        )
+        truths = [
+            cv2.imread(
+                str(root / "ground_truth" / "cameras" / cam.channel / f"{Path(cam.path).stem}_class.png"),
+                cv2.IMREAD_UNCHANGED,
+            )
+            == 255
+            for cam in task.cameras
+        ]
         yield lighting[task.scene_name], images, truths, evidence
 
 
@@ -220,8 +240,15 @@ def test_synthetic_world_day_and_dusk_iou(synth_dir):
         alone = sky_masks(images)
         c = counts.setdefault(lighting, np.zeros(7))
         for mask, image_only, truth in zip(masks, alone, truths):
-            c += [(mask & truth).sum(), (mask | truth).sum(), mask.sum(), truth.sum(), truth.size,
-                  (image_only & truth).sum(), (image_only | truth).sum()]
+            c += [
+                (mask & truth).sum(),
+                (mask | truth).sum(),
+                mask.sum(),
+                truth.sum(),
+                truth.size,
+                (image_only & truth).sum(),
+                (image_only | truth).sum(),
+            ]
     assert set(counts) == {"day", "dusk"}
     for lighting, bound, precision in [("day", 0.75, 0.88), ("dusk", 0.90, 0.98)]:
         inter, union, predicted, actual, pixels, _, _ = counts[lighting]
@@ -235,7 +262,8 @@ def test_synthetic_world_day_and_dusk_iou(synth_dir):
 @pytest.mark.parametrize("shape", [(90, 160, 3), (3000, 3), (7, 3)])
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_three_channel_sums_are_numpys_reductions_bit_for_bit(shape, dtype):
-    from pipelines.sky_measures import norm3 as _norm3, sum3 as _sum3
+    from pipelines.sky_measures import norm3 as _norm3
+    from pipelines.sky_measures import sum3 as _sum3
 
     x = (np.random.default_rng(3).standard_normal(shape) * 37).astype(dtype)
     assert np.array_equal(_sum3(x), x.sum(-1))
@@ -243,6 +271,7 @@ def test_three_channel_sums_are_numpys_reductions_bit_for_bit(shape, dtype):
 
 
 # --- what prep knows besides the image: the horizon and the lidar -----------------------------------
+
 
 def _level_camera(h: int, w: int, f: float, cy: float):
     """K and camera -> ego of a level forward camera (x right, y down, z forward -> x forward, y left, z up)."""
@@ -322,13 +351,16 @@ def test_every_pixel_a_return_hits_is_not_sky_and_a_lone_hit_hides_its_pixel_onl
     assert mask[rest & ~hit].mean() > 0.98
 
 
-@pytest.mark.parametrize("kw, what", [
-    ({"horizon_rows": np.zeros(100)}, "horizon_rows"),
-    ({"horizon_rows": np.zeros((320, 1))}, "horizon_rows"),
-    ({"lidar_pixels": np.zeros((5, 3))}, "lidar_pixels"),
-    ({"lidar_pixels": np.zeros(10)}, "lidar_pixels"),
-    ({"exposure_class": "noon"}, "exposure_class"),
-])
+@pytest.mark.parametrize(
+    "kw, what",
+    [
+        ({"horizon_rows": np.zeros(100)}, "horizon_rows"),
+        ({"horizon_rows": np.zeros((320, 1))}, "horizon_rows"),
+        ({"lidar_pixels": np.zeros((5, 3))}, "lidar_pixels"),
+        ({"lidar_pixels": np.zeros(10)}, "lidar_pixels"),
+        ({"exposure_class": "noon"}, "exposure_class"),
+    ],
+)
 def test_evidence_of_the_wrong_shape_is_a_one_line_error_naming_it(kw, what):
     img = _white_wall_scene(np.random.default_rng(14))
     with pytest.raises(DataError) as err:
@@ -337,8 +369,9 @@ def test_evidence_of_the_wrong_shape_is_a_one_line_error_naming_it(kw, what):
     assert "\n" not in msg and msg.startswith(f"cam/y.jpg: {what}")
 
 
-@pytest.mark.parametrize("shape, step", [((896, 1600, 3), 5), ((376, 1241, 3), 3), ((144, 256, 3), 2), ((9, 10, 3), 2),
-                                         ((3, 3, 3), 2)])
+@pytest.mark.parametrize(
+    "shape, step", [((896, 1600, 3), 5), ((376, 1241, 3), 3), ((144, 256, 3), 2), ((9, 10, 3), 2), ((3, 3, 3), 2)]
+)
 def test_image_noise_from_the_pixels_it_reads_is_the_whole_grey_images(shape, step):
     """The noise from the rows and columns around every step-th pixel only is, to the bit, the noise of
     the whole grey image; and it measures a known noise: a flat grey with Gaussian noise of sigma s
@@ -351,5 +384,5 @@ def test_image_noise_from_the_pixels_it_reads_is_the_whole_grey_images(shape, st
     assert measure.image_noise_sigma(img, step) == measure.noise_sigma(grey, step)
     if shape[0] >= 144:
         # the three channels' independent noise averages in the grey value (weights 0.299, 0.587, 0.114)
-        expected = 4.0 * np.sqrt(0.299 ** 2 + 0.587 ** 2 + 0.114 ** 2) * 100.0 / 255.0
+        expected = 4.0 * np.sqrt(0.299**2 + 0.587**2 + 0.114**2) * 100.0 / 255.0
         assert abs(measure.image_noise_sigma(img, step) - expected) <= 0.1 * expected

@@ -10,9 +10,17 @@ import pytest
 from pipelines import lidar_kernels
 from pipelines.lidar_sensor import hdl32e
 from pipelines.sky import exposure, keyframe_exposure, sky_mask, sky_masks
-from pipelines.sky_evidence import (HORIZON_MARGIN_DEG, SEEN_THROUGH_MARGIN_FRAC, SEEN_THROUGH_MARGIN_M,
-                                    direction_bins, horizon_rows, prep_evidence, seen_through, sky_pixels_numpy,
-                                    sky_usable_numpy)
+from pipelines.sky_evidence import (
+    HORIZON_MARGIN_DEG,
+    SEEN_THROUGH_MARGIN_FRAC,
+    SEEN_THROUGH_MARGIN_M,
+    direction_bins,
+    horizon_rows,
+    prep_evidence,
+    seen_through,
+    sky_pixels_numpy,
+    sky_usable_numpy,
+)
 from tacocc.errors import DataError
 from tacocc.geometry import invert_transform
 
@@ -21,8 +29,11 @@ CAM_AXES = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)  # camera (x rig
 
 def _rot(axis: str, deg: float) -> np.ndarray:
     c, s = np.cos(np.deg2rad(deg)), np.sin(np.deg2rad(deg))
-    return {"x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]), "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
-            "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis]
+    return {
+        "x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
+        "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
+        "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]),
+    }[axis]
 
 
 def _camera_to_ego(yaw=0.0, pitch=0.0, roll=0.0, height=1.5) -> np.ndarray:
@@ -40,15 +51,29 @@ def _brute_horizon(K, cam_to_ego, w, h, margin):
     R = cam_to_ego[:3, :3]
     out = np.empty(w)
     for u in range(w):
-        d = np.stack([np.full(h, (u + 0.5 - K[0, 2]) / K[0, 0]), (np.arange(h) + 0.5 - K[1, 2]) / K[1, 1],
-                      np.ones(h)], 1) @ R.T
+        d = (
+            np.stack(
+                [np.full(h, (u + 0.5 - K[0, 2]) / K[0, 0]), (np.arange(h) + 0.5 - K[1, 2]) / K[1, 1], np.ones(h)], 1
+            )
+            @ R.T
+        )
         ok = np.degrees(np.arcsin(d[:, 2] / np.linalg.norm(d, axis=1))) >= -margin
         out[u] = h if ok.all() else (np.flatnonzero(ok).max() if ok.any() else -1)
     return out
 
 
-@pytest.mark.parametrize("pose", [dict(), dict(pitch=4.0), dict(pitch=-6.0), dict(roll=8.0), dict(yaw=90.0, pitch=2.0),
-                                  dict(pitch=40.0), dict(pitch=-60.0)])
+@pytest.mark.parametrize(
+    "pose",
+    [
+        dict(),
+        dict(pitch=4.0),
+        dict(pitch=-6.0),
+        dict(roll=8.0),
+        dict(yaw=90.0, pitch=2.0),
+        dict(pitch=40.0),
+        dict(pitch=-60.0),
+    ],
+)
 def test_horizon_rows_equal_a_walk_down_every_column(pose):
     w, h = 160, 90
     K = np.array([[120.0, 0, 81.3], [0, 120.0, 44.7], [0, 0, 1]])
@@ -134,13 +159,20 @@ def test_seen_through_by_hand():
     sensor = hdl32e()
     az = np.arange(0, 360, 0.2)
     wall = _spherical(20.0, az, 0.0)
-    earlier = np.stack([_spherical(6.0, 30.0, 0.0), _spherical(20.5, 30.0, 0.0), _spherical(15.0, 60.0, 5.3),
-                        _spherical(10.0, 90.0, 14.0), _spherical(10.0, 90.0, -35.0)])
+    earlier = np.stack(
+        [
+            _spherical(6.0, 30.0, 0.0),
+            _spherical(20.5, 30.0, 0.0),
+            _spherical(15.0, 60.0, 5.3),
+            _spherical(10.0, 90.0, 14.0),
+            _spherical(10.0, 90.0, -35.0),
+        ]
+    )
     pts = np.concatenate([wall, earlier])
     from_keyframe = np.r_[np.ones(len(wall), bool), np.zeros(len(earlier), bool)]
     out = seen_through(pts, from_keyframe, sensor)
     assert not out[: len(wall)].any()
-    assert out[len(wall):].tolist() == [True, False, True, False, False]
+    assert out[len(wall) :].tolist() == [True, False, True, False, False]
     assert not seen_through(pts, np.ones(len(pts), bool), sensor).any()  # one sweep: nothing to check
 
 
@@ -179,8 +211,20 @@ def test_sky_usable_numba_and_numpy_alike():
     from_keyframe = rng.random(len(pts)) < 0.1
     surfaces = rng.random(len(pts)) < 0.95
     Ks, l2c, l2e = _rig()
-    args = (pts.astype(np.float32), surfaces, from_keyframe, l2e[:3], 0.0, 1.2, 0.07, el_bounds, az_cos, az_sin,
-            SEEN_THROUGH_MARGIN_FRAC, SEEN_THROUGH_MARGIN_M)
+    args = (
+        pts.astype(np.float32),
+        surfaces,
+        from_keyframe,
+        l2e[:3],
+        0.0,
+        1.2,
+        0.07,
+        el_bounds,
+        az_cos,
+        az_sin,
+        SEEN_THROUGH_MARGIN_FRAC,
+        SEEN_THROUGH_MARGIN_M,
+    )
     for check in (True, False):
         ref = sky_usable_numpy(*args, check)
         if lidar_kernels.AVAILABLE:
@@ -188,12 +232,26 @@ def test_sky_usable_numba_and_numpy_alike():
     ref = sky_usable_numpy(*args, True)
     relevant = sky_usable_numpy(*args, False)
     assert relevant[~surfaces].sum() == 0 and (relevant & ~ref).sum() > 100  # some are seen through ...
-    assert not (ref & ~relevant).any() and (ref[from_keyframe] == relevant[from_keyframe]).all()  # ... none of the keyframe's
-    px_np = prep_evidence(pts, Ks, l2c, l2e, 0.0, 200, 120, compiled=False, surfaces=surfaces,
-                          from_keyframe=from_keyframe, sensor=sensor)
+    assert (
+        not (ref & ~relevant).any() and (ref[from_keyframe] == relevant[from_keyframe]).all()
+    )  # ... none of the keyframe's
+    px_np = prep_evidence(
+        pts, Ks, l2c, l2e, 0.0, 200, 120, compiled=False, surfaces=surfaces, from_keyframe=from_keyframe, sensor=sensor
+    )
     if lidar_kernels.AVAILABLE:
-        px_nb = prep_evidence(pts, Ks, l2c, l2e, 0.0, 200, 120, compiled=True, surfaces=surfaces,
-                              from_keyframe=from_keyframe, sensor=sensor)
+        px_nb = prep_evidence(
+            pts,
+            Ks,
+            l2c,
+            l2e,
+            0.0,
+            200,
+            120,
+            compiled=True,
+            surfaces=surfaces,
+            from_keyframe=from_keyframe,
+            sensor=sensor,
+        )
         for (h1, p1), (h2, p2) in zip(px_np, px_nb):
             np.testing.assert_array_equal(h1, h2)
             np.testing.assert_array_equal(p1, p2)
@@ -231,7 +289,7 @@ def _scene(l_sky: float, l_ground: float, h=90, w=160, lit=None):
     img = np.zeros((h, w, 3), np.uint8)
     img[: h // 3] = l_sky
     rng = np.random.default_rng(int(l_sky))
-    img[h // 3:] = np.clip(l_ground + rng.normal(0, 25, (h - h // 3, w, 1)), 0, 255)
+    img[h // 3 :] = np.clip(l_ground + rng.normal(0, 25, (h - h // 3, w, 1)), 0, 255)
     if lit is not None:
         img[lit] = 235  # a wall in the headlights
     return img

@@ -19,7 +19,11 @@ def test_class_table():
     with pytest.raises(ValueError, match="unknown class 'cat'"):
         class_index("cat")
     rgb = colorize(np.array([[0, 4, 255, 300]]))
-    assert rgb[0, 1].tolist() == [0, 150, 245] and rgb[0, 2].tolist() == [0, 0, 0] and rgb[0, 0].tolist() == [255, 255, 255]
+    assert (
+        rgb[0, 1].tolist() == [0, 150, 245]
+        and rgb[0, 2].tolist() == [0, 0, 0]
+        and rgb[0, 0].tolist() == [255, 255, 255]
+    )
 
 
 def test_noise_becomes_ignore_and_the_rest_is_free():
@@ -59,4 +63,7 @@ def test_bad_label_files_name_the_file(tmp_path):
 
 
 def test_label_path_layout():
-    assert str(label_path("/o", "samples/LIDAR_TOP/n015__LIDAR_TOP__1.pcd.bin")) == "/o/samples/n015__LIDAR_TOP__1.pcd.bin.npy"
+    assert (
+        str(label_path("/o", "samples/LIDAR_TOP/n015__LIDAR_TOP__1.pcd.bin"))
+        == "/o/samples/n015__LIDAR_TOP__1.pcd.bin.npy"
+    )

@@ -32,8 +32,11 @@ def test_preset_option_takes_the_presets_and_the_older_name(capsys):
     p = _parser(choices=("kitti", "kitti-paper"), default="kitti")
     assert p.parse_args([]).preset == "kitti"
     assert p.parse_args(["--config", "kitti-paper"]).preset == "kitti-paper"
-    for bad, says in (("tiny", "this command takes kitti, kitti-paper"), ("kitti/fix_k", "without an ablation"),
-                      ("huge", "unknown preset 'huge'")):
+    for bad, says in (
+        ("tiny", "this command takes kitti, kitti-paper"),
+        ("kitti/fix_k", "without an ablation"),
+        ("huge", "unknown preset 'huge'"),
+    ):
         with pytest.raises(SystemExit):
             p.parse_args(["--preset", bad])
         assert says in capsys.readouterr().err

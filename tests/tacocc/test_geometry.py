@@ -5,8 +5,16 @@ from __future__ import annotations
 import numpy as np
 
 from tacocc.geometry import (
-    invert_transform, lidar_to_image_matrix, make_transform, matrix_to_quaternion, project_to_image,
-    quaternion_to_matrix, quaternion_yaw, scale_intrinsics, transform_points, yaw_to_quaternion,
+    invert_transform,
+    lidar_to_image_matrix,
+    make_transform,
+    matrix_to_quaternion,
+    project_to_image,
+    quaternion_to_matrix,
+    quaternion_yaw,
+    scale_intrinsics,
+    transform_points,
+    yaw_to_quaternion,
 )
 
 

@@ -10,8 +10,20 @@ import pytest
 from tacocc.errors import DataError
 from tacocc.grid import occ3d_grid
 from tacocc.labelsets import OCC3D
-from tacocc.occ3d import (CHALLENGE_CLASS_NAMES, FREE, GRID_SHAPE, from_challenge, labels_path, read_annotations,
-                          read_labels, read_occ3d_prediction, resolve_root, scan_gts, to_challenge, write_labels)
+from tacocc.occ3d import (
+    CHALLENGE_CLASS_NAMES,
+    FREE,
+    GRID_SHAPE,
+    from_challenge,
+    labels_path,
+    read_annotations,
+    read_labels,
+    read_occ3d_prediction,
+    resolve_root,
+    scan_gts,
+    to_challenge,
+    write_labels,
+)
 from tacocc.predictions import write_prediction
 
 
@@ -62,17 +74,29 @@ def test_labels_round_trip_and_reproducible_bytes(tmp_path):
     assert frame.mask("camera") is frame.mask_camera and frame.mask("none") is None
 
 
-@pytest.mark.parametrize("arrays, message", [
-    ({"semantics": _volume(), "mask_lidar": _volume(1)}, "missing array 'mask_camera'"),
-    ({"semantics": np.full((200, 200, 15), 17, np.uint8), "mask_lidar": _volume(1), "mask_camera": _volume(1)},
-     "semantics has shape (200, 200, 15), Occ3D-nuScenes voxels are (200, 200, 16)"),
-    ({"semantics": _volume(dtype=np.int64), "mask_lidar": _volume(1), "mask_camera": _volume(1)},
-     "semantics must be uint8, got int64"),
-    ({"semantics": _volume(18), "mask_lidar": _volume(1), "mask_camera": _volume(1)}, "semantics must be 0..17"),
-    ({"semantics": _volume(), "mask_lidar": _volume(1), "mask_camera": _volume(2)}, "mask_camera must hold only 0 and 1"),
-    ({"semantics": _volume(), "mask_lidar": np.ones((200, 200), np.uint8), "mask_camera": _volume(1)},
-     "mask_lidar has shape (200, 200)"),
-])
+@pytest.mark.parametrize(
+    "arrays, message",
+    [
+        ({"semantics": _volume(), "mask_lidar": _volume(1)}, "missing array 'mask_camera'"),
+        (
+            {"semantics": np.full((200, 200, 15), 17, np.uint8), "mask_lidar": _volume(1), "mask_camera": _volume(1)},
+            "semantics has shape (200, 200, 15), Occ3D-nuScenes voxels are (200, 200, 16)",
+        ),
+        (
+            {"semantics": _volume(dtype=np.int64), "mask_lidar": _volume(1), "mask_camera": _volume(1)},
+            "semantics must be uint8, got int64",
+        ),
+        ({"semantics": _volume(18), "mask_lidar": _volume(1), "mask_camera": _volume(1)}, "semantics must be 0..17"),
+        (
+            {"semantics": _volume(), "mask_lidar": _volume(1), "mask_camera": _volume(2)},
+            "mask_camera must hold only 0 and 1",
+        ),
+        (
+            {"semantics": _volume(), "mask_lidar": np.ones((200, 200), np.uint8), "mask_camera": _volume(1)},
+            "mask_lidar has shape (200, 200)",
+        ),
+    ],
+)
 def test_bad_labels_are_one_line_naming_the_file(tmp_path, arrays, message):
     path = _write_npz(tmp_path / "gts" / "scene-0001" / "tok" / "labels.npz", **arrays)
     with pytest.raises(DataError) as err:
@@ -100,9 +124,15 @@ def test_annotations_and_folders(tmp_path):
     with pytest.raises(DataError, match="no gts/ folder"):
         resolve_root(tmp_path)
     assert read_annotations(root) is None
-    (root / "annotations.json").write_text(json.dumps({
-        "train_split": ["scene-0001"], "val_split": ["scene-0002"],
-        "scene_infos": {"scene-0001": {"b": {}, "a": {}}, "scene-0002": {"c": {}}}}))
+    (root / "annotations.json").write_text(
+        json.dumps(
+            {
+                "train_split": ["scene-0001"],
+                "val_split": ["scene-0002"],
+                "scene_infos": {"scene-0001": {"b": {}, "a": {}}, "scene-0002": {"c": {}}},
+            }
+        )
+    )
     ann = read_annotations(root)
     assert ann["splits"] == {"train": ["scene-0001"], "val": ["scene-0002"]}
     assert ann["scenes"]["scene-0001"] == ["b", "a"]  # the file's (time) order, not the folders' names
@@ -120,16 +150,24 @@ def test_predictions_in_the_challenges_format_and_ours(tmp_path):
     ours = write_prediction(tmp_path / "p", "t3", from_challenge(sem), num_classes=18)
     for path in (tmp_path / "t1.npz", tmp_path / "t2.npz", ours):
         p = read_occ3d_prediction(path)
-        assert p.labels.dtype == np.uint8 and p.labels[0, 0, 0] == 17 and p.labels[0, 0, 1] == 4 and p.labels[5, 5, 5] == 0
+        assert (
+            p.labels.dtype == np.uint8 and p.labels[0, 0, 0] == 17 and p.labels[0, 0, 1] == 4 and p.labels[5, 5, 5] == 0
+        )
     assert read_occ3d_prediction(tmp_path / "t1.npz").token == "t1"
 
 
-@pytest.mark.parametrize("arrays, message", [
-    ({"semantics": np.zeros((200, 200, 8), np.uint8)}, "semantics have shape (200, 200, 8), the grid is (200, 200, 16)"),
-    ({"semantics": _volume(18)}, "semantics must be 0..17"),
-    ({"semantics": np.zeros(GRID_SHAPE, np.float32)}, "semantics must be integers"),
-    ({"occupancy": _volume()}, "neither an Occ3D prediction"),
-])
+@pytest.mark.parametrize(
+    "arrays, message",
+    [
+        (
+            {"semantics": np.zeros((200, 200, 8), np.uint8)},
+            "semantics have shape (200, 200, 8), the grid is (200, 200, 16)",
+        ),
+        ({"semantics": _volume(18)}, "semantics must be 0..17"),
+        ({"semantics": np.zeros(GRID_SHAPE, np.float32)}, "semantics must be integers"),
+        ({"occupancy": _volume()}, "neither an Occ3D prediction"),
+    ],
+)
 def test_bad_predictions(tmp_path, arrays, message):
     path = _write_npz(tmp_path / "tok.npz", **arrays)
     with pytest.raises(DataError) as err:

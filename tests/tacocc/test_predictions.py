@@ -25,7 +25,9 @@ def _raw(path, **arrays):
 
 
 def test_round_trip_with_everything(tmp_path):
-    path = write_prediction(tmp_path / "run", "tok-1", _labels(), {4: 7, 1: 3, 2: 0}, latency_ms=12.5, peak_mem_mb=2048, num_classes=17)
+    path = write_prediction(
+        tmp_path / "run", "tok-1", _labels(), {4: 7, 1: 3, 2: 0}, latency_ms=12.5, peak_mem_mb=2048, num_classes=17
+    )
     assert path == tmp_path / "run" / "tok-1.npz"
     assert sorted(p.name for p in path.parent.iterdir()) == ["tok-1.npz"]  # no temporary left behind
     pred = read_prediction(path, GRID, 17)
@@ -53,12 +55,15 @@ def test_writer_accepts_int64_labels_and_stores_uint8(tmp_path):
     assert pred.labels.dtype == np.uint8
 
 
-@pytest.mark.parametrize("labels, message", [
-    (np.full((4, 3, 2), 17, dtype=np.uint8), "0..16"),
-    (np.full((4, 3, 2), 255, dtype=np.uint8), "0..16"),
-    (np.zeros((4, 3, 2), dtype=np.float32), "integers"),
-    (np.zeros((4, 6), dtype=np.uint8), "3-D"),
-])
+@pytest.mark.parametrize(
+    "labels, message",
+    [
+        (np.full((4, 3, 2), 17, dtype=np.uint8), "0..16"),
+        (np.full((4, 3, 2), 255, dtype=np.uint8), "0..16"),
+        (np.zeros((4, 3, 2), dtype=np.float32), "integers"),
+        (np.zeros((4, 6), dtype=np.uint8), "3-D"),
+    ],
+)
 def test_writer_rejects_bad_labels(tmp_path, labels, message):
     with pytest.raises(DataError, match=message) as info:
         write_prediction(tmp_path, "tok", labels, num_classes=17)
@@ -85,20 +90,26 @@ def test_reader_on_the_real_grid(tmp_path):
     assert pred.labels.shape == (200, 200, 16) and pred.labels[100, 100, 3] == 4 and pred.labels.sum() == 4
 
 
-@pytest.mark.parametrize("arrays, message", [
-    ({"labels": np.zeros((4, 3, 2), dtype=np.int64)}, "uint8"),
-    ({"labels": np.zeros((3, 4, 2), dtype=np.uint8)}, "shape"),
-    ({"labels": np.full((4, 3, 2), 17, dtype=np.uint8)}, r"0\.\.16.*\[17\]"),
-    ({"labels": np.full((4, 3, 2), 255, dtype=np.uint8)}, r"\[255\]"),
-    ({"k_values": np.array([1])}, "missing array 'labels'"),
-    ({"labels": np.zeros((4, 3, 2), np.uint8), "latency": np.float64(3)}, "unknown arrays"),
-    ({"labels": np.zeros((4, 3, 2), np.uint8), "k_values": np.array([1, 2])}, "together"),
-    ({"labels": np.zeros((4, 3, 2), np.uint8), "k_values": np.array([1, 1]), "k_counts": np.array([2, 3])}, "unique"),
-    ({"labels": np.zeros((4, 3, 2), np.uint8), "k_values": np.array([1.0]), "k_counts": np.array([2])}, "integers"),
-    ({"labels": np.zeros((4, 3, 2), np.uint8), "latency_ms": np.array([1.0, 2.0])}, "latency_ms"),
-    ({"labels": np.zeros((4, 3, 2), np.uint8), "peak_memory_mb": np.float64(np.nan)}, "peak_memory_mb"),
-    ({"labels": np.zeros((4, 3, 2), np.uint8), "format_version": np.int64(2)}, "format_version"),
-])
+@pytest.mark.parametrize(
+    "arrays, message",
+    [
+        ({"labels": np.zeros((4, 3, 2), dtype=np.int64)}, "uint8"),
+        ({"labels": np.zeros((3, 4, 2), dtype=np.uint8)}, "shape"),
+        ({"labels": np.full((4, 3, 2), 17, dtype=np.uint8)}, r"0\.\.16.*\[17\]"),
+        ({"labels": np.full((4, 3, 2), 255, dtype=np.uint8)}, r"\[255\]"),
+        ({"k_values": np.array([1])}, "missing array 'labels'"),
+        ({"labels": np.zeros((4, 3, 2), np.uint8), "latency": np.float64(3)}, "unknown arrays"),
+        ({"labels": np.zeros((4, 3, 2), np.uint8), "k_values": np.array([1, 2])}, "together"),
+        (
+            {"labels": np.zeros((4, 3, 2), np.uint8), "k_values": np.array([1, 1]), "k_counts": np.array([2, 3])},
+            "unique",
+        ),
+        ({"labels": np.zeros((4, 3, 2), np.uint8), "k_values": np.array([1.0]), "k_counts": np.array([2])}, "integers"),
+        ({"labels": np.zeros((4, 3, 2), np.uint8), "latency_ms": np.array([1.0, 2.0])}, "latency_ms"),
+        ({"labels": np.zeros((4, 3, 2), np.uint8), "peak_memory_mb": np.float64(np.nan)}, "peak_memory_mb"),
+        ({"labels": np.zeros((4, 3, 2), np.uint8), "format_version": np.int64(2)}, "format_version"),
+    ],
+)
 def test_reader_rejects_bad_files(tmp_path, arrays, message):
     path = _raw(tmp_path / "bad.npz", **arrays)
     with pytest.raises(DataError, match=message) as info:

@@ -79,9 +79,18 @@ def test_rendering_rows_take_the_size_from_a_field_not_the_name():
 
 
 def test_set_reaches_model_and_training_fields():
-    model, train = apply_run_overrides(model_config("tiny"), train_config("tiny"),
-                                       ["lr=1e-3", "head.max_refine=8192", "fuser.k_candidates=1,2", "loss.scal=true",
-                                        "image.backbone_weights=w.pth", "steps=7"])
+    model, train = apply_run_overrides(
+        model_config("tiny"),
+        train_config("tiny"),
+        [
+            "lr=1e-3",
+            "head.max_refine=8192",
+            "fuser.k_candidates=1,2",
+            "loss.scal=true",
+            "image.backbone_weights=w.pth",
+            "steps=7",
+        ],
+    )
     assert train.lr == 1e-3 and train.steps == 7
     assert model.head.max_refine == 8192 and model.fuser.k_candidates == (1, 2) and model.loss.scal is True
     assert model.image.backbone_weights == "w.pth"

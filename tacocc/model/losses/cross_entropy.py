@@ -20,8 +20,10 @@ def class_histogram(labels: Tensor, num_classes: int, ignore_index: int = 255) -
     lab = labels.reshape(-1).long()
     lab = lab[lab != ignore_index]
     if lab.numel() and (int(lab.min()) < 0 or int(lab.max()) >= num_classes):
-        raise ValueError(f"labels outside [0, {num_classes}) other than ignore {ignore_index}: "
-                         f"min {int(lab.min())}, max {int(lab.max())}")
+        raise ValueError(
+            f"labels outside [0, {num_classes}) other than ignore {ignore_index}: "
+            f"min {int(lab.min())}, max {int(lab.max())}"
+        )
     return torch.bincount(lab, minlength=num_classes)
 
 
@@ -39,8 +41,9 @@ def class_weights_from_counts(counts: Tensor, eps: float = 0.001, min_count: flo
     return (1.0 / torch.log(counts.clamp(min=min_count) + eps)).to(torch.float32)
 
 
-def occupancy_ce_loss(logits: Tensor, labels: Tensor, class_weights: Optional[Tensor] = None,
-                      ignore_index: int = 255) -> Tensor:
+def occupancy_ce_loss(
+    logits: Tensor, labels: Tensor, class_weights: Optional[Tensor] = None, ignore_index: int = 255
+) -> Tensor:
     """Cross-entropy of logits (B, C, ...) against labels (B, ...), mean over non-ignored voxels.
 
     With weights this is ``sum_i w_{y_i} nll_i / sum_i w_{y_i}`` (torch's weighted mean, as

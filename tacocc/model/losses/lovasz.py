@@ -32,8 +32,12 @@ def lovasz_grad(gt_sorted: Tensor) -> Tensor:
     return jaccard
 
 
-_SAME_SIZE_INT = {torch.float64: torch.int64, torch.float32: torch.int32, torch.float16: torch.int16,
-                  torch.bfloat16: torch.int16}
+_SAME_SIZE_INT = {
+    torch.float64: torch.int64,
+    torch.float32: torch.int32,
+    torch.float16: torch.int16,
+    torch.bfloat16: torch.int16,
+}
 
 
 def sort_errors_descending(errors: Tensor) -> Tuple[Tensor, Tensor]:
@@ -87,19 +91,25 @@ def lovasz_softmax_flat(probs: Tensor, labels: Tensor, classes: Classes = "prese
     return torch.stack(losses).mean()
 
 
-def lovasz_softmax(probs: Tensor, labels: Tensor, classes: Classes = "present", per_sample: bool = False,
-                   ignore_index: int = 255) -> Tensor:
+def lovasz_softmax(
+    probs: Tensor, labels: Tensor, classes: Classes = "present", per_sample: bool = False, ignore_index: int = 255
+) -> Tensor:
     """Lovász-softmax on probabilities (B, C, ...) (softmax already applied) and labels (B, ...).
 
     ``per_sample``: the mean over samples of each sample's loss, instead of one loss over the batch.
     """
     if per_sample:
-        return torch.stack([lovasz_softmax_flat(*flatten_probs(p[None], l[None], ignore_index), classes)
-                            for p, l in zip(probs, labels)]).mean()
+        return torch.stack(
+            [
+                lovasz_softmax_flat(*flatten_probs(p[None], l[None], ignore_index), classes)
+                for p, l in zip(probs, labels)
+            ]
+        ).mean()
     return lovasz_softmax_flat(*flatten_probs(probs, labels, ignore_index), classes)
 
 
-def lovasz_softmax_loss(logits: Tensor, labels: Tensor, classes: Classes = "present", per_sample: bool = False,
-                        ignore_index: int = 255) -> Tensor:
+def lovasz_softmax_loss(
+    logits: Tensor, labels: Tensor, classes: Classes = "present", per_sample: bool = False, ignore_index: int = 255
+) -> Tensor:
     """Lovász-softmax on logits (B, C, ...): softmax over dim 1, then :func:`lovasz_softmax`."""
     return lovasz_softmax(torch.softmax(logits, dim=1), labels, classes, per_sample, ignore_index)

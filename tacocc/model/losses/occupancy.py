@@ -12,9 +12,15 @@ from tacocc.model.losses.lovasz import lovasz_softmax_loss
 from tacocc.model.losses.scal import geo_scal_loss, sem_scal_loss
 
 
-def occupancy_loss(logits: Tensor, labels: Tensor, class_weights: Optional[Tensor] = None,
-                   lovasz: bool = True, scal: bool = False, empty_index: int = 0,
-                   ignore_index: int = 255) -> Dict[str, Tensor]:
+def occupancy_loss(
+    logits: Tensor,
+    labels: Tensor,
+    class_weights: Optional[Tensor] = None,
+    lovasz: bool = True,
+    scal: bool = False,
+    empty_index: int = 0,
+    ignore_index: int = 255,
+) -> Dict[str, Tensor]:
     """The terms for logits (B, C, X, Y, Z) and labels (B, X, Y, Z); ``"total"`` is their sum.
 
     Keys: ``ce``, ``lovasz`` (if ``lovasz``), ``geo_scal`` and ``sem_scal`` (if ``scal``), ``total``.

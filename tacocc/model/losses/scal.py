@@ -17,8 +17,9 @@ from torch import Tensor
 def _bce_to_one(x: Tensor, valid: Tensor) -> Tensor:
     """``BCE(x, 1)`` where ``valid`` (torch's -100 clamp of the log included), 0 elsewhere."""
     safe = torch.where(valid, x, torch.ones_like(x)).clamp(0.0, 1.0)
-    return torch.where(valid, F.binary_cross_entropy(safe, torch.ones_like(safe), reduction="none"),
-                       torch.zeros_like(safe))
+    return torch.where(
+        valid, F.binary_cross_entropy(safe, torch.ones_like(safe), reduction="none"), torch.zeros_like(safe)
+    )
 
 
 def geo_scal_loss(logits: Tensor, labels: Tensor, empty_index: int = 0, ignore_index: int = 255) -> Tensor:

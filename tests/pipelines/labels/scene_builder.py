@@ -56,8 +56,12 @@ def write_lidar(path: Path, points: np.ndarray) -> None:
     data.tofile(path)
 
 
-def build_task(root: Path, files: List[Tuple[float, bool, np.ndarray, Optional[np.ndarray]]],
-               boxes: List[List[Tuple[Sequence[float], Sequence[float], str]]], out: Path) -> SceneTask:
+def build_task(
+    root: Path,
+    files: List[Tuple[float, bool, np.ndarray, Optional[np.ndarray]]],
+    boxes: List[List[Tuple[Sequence[float], Sequence[float], str]]],
+    out: Path,
+) -> SceneTask:
     """``files``: (time s, is keyframe, points (N, 3) lidar frame, lidarseg indices (N,) or None) in time
     order, starting and ending with a keyframe; ``boxes``: per keyframe, (centre, (w, l, h), category) in
     the lidar frame (all boxes unrotated; one instance per position in the list)."""
@@ -73,14 +77,22 @@ def build_task(root: Path, files: List[Tuple[float, bool, np.ndarray, Optional[n
             seg_path = str(root / "lidarseg" / f"sd{i}_lidarseg.bin")
             Path(seg_path).parent.mkdir(parents=True, exist_ok=True)
             np.asarray(seg, np.uint8).tofile(seg_path)
-        frames.append(LidarFrame(str(root / name), f"sd{i}", ts, sample, f"sample{sample}", key, SENSOR_TO_EGO,
-                                 EGO_TO_GLOBAL, seg_path))
+        frames.append(
+            LidarFrame(
+                str(root / name), f"sd{i}", ts, sample, f"sample{sample}", key, SENSOR_TO_EGO, EGO_TO_GLOBAL, seg_path
+            )
+        )
         if key:
             label = out / "samples" / (Path(name).name + ".npy")
-            keyframes.append(KeyframeOutput(f"sample{sample}", i, str(label), str(label).replace(".npy", ".visibility.npz")))
+            keyframes.append(
+                KeyframeOutput(f"sample{sample}", i, str(label), str(label).replace(".npy", ".visibility.npz"))
+            )
             sample += 1
-    rows = [(k, j, np.asarray(c, float) + LIDAR_TO_GLOBAL[:3, 3], wlh, cat)
-            for k, per in enumerate(boxes) for j, (c, wlh, cat) in enumerate(per)]
+    rows = [
+        (k, j, np.asarray(c, float) + LIDAR_TO_GLOBAL[:3, 3], wlh, cat)
+        for k, per in enumerate(boxes)
+        for j, (c, wlh, cat) in enumerate(per)
+    ]
     cats = {}
     for _, j, _, _, cat in rows:
         cats.setdefault(j, cat)
@@ -88,12 +100,23 @@ def build_task(root: Path, files: List[Tuple[float, bool, np.ndarray, Optional[n
 
     ann = SceneAnnotations(
         np.array([1_000_000 + int(round(t * 1e6)) for t in key_times], np.int64),
-        np.array([r[0] for r in rows], np.int64), np.array([r[1] for r in rows], np.int64),
-        np.array([r[2] for r in rows]).reshape(-1, 3), np.array([r[3] for r in rows], float).reshape(-1, 3),
-        np.tile([1.0, 0, 0, 0], (len(rows), 1)), np.array([category_class(cats[j]) for j in sorted(cats)], np.uint8),
-        tuple(f"inst{j}" for j in sorted(cats)))
-    return SceneTask("hand", "scene-token", "train", tuple(frames), tuple(keyframes), ann,
-                     lidarseg_lut({i: n for i, n, _ in CATEGORIES}))
+        np.array([r[0] for r in rows], np.int64),
+        np.array([r[1] for r in rows], np.int64),
+        np.array([r[2] for r in rows]).reshape(-1, 3),
+        np.array([r[3] for r in rows], float).reshape(-1, 3),
+        np.tile([1.0, 0, 0, 0], (len(rows), 1)),
+        np.array([category_class(cats[j]) for j in sorted(cats)], np.uint8),
+        tuple(f"inst{j}" for j in sorted(cats)),
+    )
+    return SceneTask(
+        "hand",
+        "scene-token",
+        "train",
+        tuple(frames),
+        tuple(keyframes),
+        ann,
+        lidarseg_lut({i: n for i, n, _ in CATEGORIES}),
+    )
 
 
 DRIVEABLE = CATEGORY_INDEX["flat.driveable_surface"]

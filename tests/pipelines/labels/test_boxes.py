@@ -96,8 +96,12 @@ def test_points_in_boxes_is_the_devkits_points_in_box_and_grows_like_surroundocc
     wlh = rng.uniform(0.5, 5.0, (6, 3))
     yaws = rng.uniform(-np.pi, np.pi, 6)
     pts = centers[rng.integers(0, 6, 20000)] + rng.uniform(-3, 3, (20000, 3))  # around the boxes, some in two
-    boxes = Boxes(np.arange(6), centers, wlh,
-                  quaternions_to_matrices(np.stack([np.cos(yaws / 2), 0 * yaws, 0 * yaws, np.sin(yaws / 2)], 1)))
+    boxes = Boxes(
+        np.arange(6),
+        centers,
+        wlh,
+        quaternions_to_matrices(np.stack([np.cos(yaws / 2), 0 * yaws, 0 * yaws, np.sin(yaws / 2)], 1)),
+    )
     owner = points_in_boxes(pts, boxes)
     expected = np.full(len(pts), -1)
     for k in range(5, -1, -1):  # the first box wins where boxes overlap
@@ -110,16 +114,24 @@ def test_points_in_boxes_is_the_devkits_points_in_box_and_grows_like_surroundocc
     lo, hi = grown_extent(np.array([2.0, 4.0, 1.5]), 1.1, 0.1)
     np.testing.assert_allclose(lo, [-2.2, -1.1, -0.85])
     np.testing.assert_allclose(hi, [2.2, 1.1, -0.85 + 1.65])
-    probe = np.array([[2.19, 0, 0], [2.21, 0, 0], [0, 1.09, 0], [0, 0, -0.84], [0, 0, -0.86], [0, 0, 0.79], [0, 0, 0.81]])
+    probe = np.array(
+        [[2.19, 0, 0], [2.21, 0, 0], [0, 1.09, 0], [0, 0, -0.84], [0, 0, -0.86], [0, 0, 0.79], [0, 0, 0.81]]
+    )
     owner = points_in_boxes(probe, _one_box([0, 0, 0], [2.0, 4.0, 1.5], 0.0), 1.1, 0.1)
     np.testing.assert_array_equal(owner, [0, -1, 0, 0, -1, 0, -1])
     # turned 90 degrees, the length runs along y
-    owner = points_in_boxes(np.array([[0, 2.1, 0], [2.1, 0, 0]]), _one_box([0, 0, 0], [2.0, 4.0, 1.5], np.pi / 2), 1.1, 0.1)
+    owner = points_in_boxes(
+        np.array([[0, 2.1, 0], [2.1, 0, 0]]), _one_box([0, 0, 0], [2.0, 4.0, 1.5], np.pi / 2), 1.1, 0.1
+    )
     np.testing.assert_array_equal(owner, [0, -1])
 
 
 @pytest.mark.parametrize("n", [0, 1])
 def test_points_in_boxes_with_nothing(n):
-    boxes = _one_box([0, 0, 0], [1, 1, 1], 0.0) if n else Boxes(np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+    boxes = (
+        _one_box([0, 0, 0], [1, 1, 1], 0.0)
+        if n
+        else Boxes(np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+    )
     assert points_in_boxes(np.zeros((0, 3)), boxes).shape == (0,)
     assert (points_in_boxes(np.full((3, 3), 5.0), boxes) == -1).all()

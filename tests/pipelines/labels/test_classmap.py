@@ -22,15 +22,31 @@ def test_the_merge_by_hand():
     index = {name: i for i, name, _ in CATEGORIES}
     lut = lidarseg_lut({i: name for i, name, _ in CATEGORIES})
     by_hand = {
-        "vehicle.bus.bendy": "bus", "vehicle.bus.rigid": "bus", "human.pedestrian.child": "pedestrian",
-        "human.pedestrian.police_officer": "pedestrian", "human.pedestrian.construction_worker": "pedestrian",
-        "movable_object.trafficcone": "traffic_cone", "flat.other": "other_flat", "static.manmade": "manmade",
+        "vehicle.bus.bendy": "bus",
+        "vehicle.bus.rigid": "bus",
+        "human.pedestrian.child": "pedestrian",
+        "human.pedestrian.police_officer": "pedestrian",
+        "human.pedestrian.construction_worker": "pedestrian",
+        "movable_object.trafficcone": "traffic_cone",
+        "flat.other": "other_flat",
+        "static.manmade": "manmade",
         "vehicle.construction": "construction_vehicle",
     }
     for name, cls in by_hand.items():
         assert lut[index[name]] == CLASS_INDEX[cls] == category_class(name)
-    dropped = ["noise", "animal", "human.pedestrian.stroller", "human.pedestrian.wheelchair", "human.pedestrian.personal_mobility",
-               "movable_object.debris", "movable_object.pushable_pullable", "static_object.bicycle_rack",
-               "vehicle.emergency.ambulance", "vehicle.emergency.police", "static.other", "vehicle.ego"]
+    dropped = [
+        "noise",
+        "animal",
+        "human.pedestrian.stroller",
+        "human.pedestrian.wheelchair",
+        "human.pedestrian.personal_mobility",
+        "movable_object.debris",
+        "movable_object.pushable_pullable",
+        "static_object.bicycle_rack",
+        "vehicle.emergency.ambulance",
+        "vehicle.emergency.police",
+        "static.other",
+        "vehicle.ego",
+    ]
     assert all(lut[index[n]] == 0 == category_class(n) for n in dropped)
     assert sorted(set(lut[:32].tolist())) == list(range(17))  # every class 1..16 is reached

@@ -54,7 +54,7 @@ def test_ground_fill_completes_the_whole_grid_at_the_planes_height(tmp_path):
     label_scene(task, replace(PLAIN, ground_fill=True, ground_radius=10.0))
     cols = (_labels(task, 0)[:, :, 6] > 0).sum()
     # the plane (40 x 40) grown by 10 m: between the square 80 x 80 with its corners rounded and the full square
-    assert 40 * 40 + 4 * 40 * 20 + np.pi * 20 ** 2 * 0.9 < cols <= 80 * 80
+    assert 40 * 40 + 4 * 40 * 20 + np.pi * 20**2 * 0.9 < cols <= 80 * 80
 
 
 def test_a_reconstructed_plane_stays_a_plane(tmp_path):
@@ -81,7 +81,10 @@ def _moving_box_files():
         pts = np.concatenate([ground[~under], car])
         seg = np.r_[np.full((~under).sum(), DRIVEABLE), np.full(len(car), CAR)]
         files.append((t, key, pts, seg if key else None))
-    boxes = [[((-4.0, 0.0, -1.22), (1.8, 3.8, 1.24), "vehicle.car")], [((0.0, 0.0, -1.22), (1.8, 3.8, 1.24), "vehicle.car")]]
+    boxes = [
+        [((-4.0, 0.0, -1.22), (1.8, 3.8, 1.24), "vehicle.car")],
+        [((0.0, 0.0, -1.22), (1.8, 3.8, 1.24), "vehicle.car")],
+    ]
     return files, boxes
 
 
@@ -95,10 +98,10 @@ def test_a_moving_car_is_placed_at_each_keyframe_without_a_trail(tmp_path):
         car = lab == CLASS_INDEX["car"]
         # y -0.9..0.9 m: voxels 98..101; z -1.84..-0.6 m: layers 6 (the ground under it is the car's), 7, 8 (the top)
         expected = np.zeros(GRID.shape, bool)
-        expected[x0:x0 + 8, 98:102, 6] = True
-        expected[x0:x0 + 8, 98:102, 7] = True
-        expected[x0 + 1:x0 + 7, 99:101, 7] = False  # hollow: the sides only
-        expected[x0:x0 + 8, 98:102, 8] = True
+        expected[x0 : x0 + 8, 98:102, 6] = True
+        expected[x0 : x0 + 8, 98:102, 7] = True
+        expected[x0 + 1 : x0 + 7, 99:101, 7] = False  # hollow: the sides only
+        expected[x0 : x0 + 8, 98:102, 8] = True
         assert car.sum() == 32 + 20 + 32
         np.testing.assert_array_equal(car, expected)
         # the rest is the ground: no trace of the car where it was or will be

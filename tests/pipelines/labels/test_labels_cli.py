@@ -67,13 +67,17 @@ def test_the_lidar_mask_is_the_worlds_ray_casting(labels_dir, synth_dir, nusc):
 
     sample = nusc.sample[2]
     sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
-    lidar_to_global = pose_matrix(nusc.get("ego_pose", sd["ego_pose_token"])) @ pose_matrix(nusc.get("calibrated_sensor", sd["calibrated_sensor_token"]))
+    lidar_to_global = pose_matrix(nusc.get("ego_pose", sd["ego_pose_token"])) @ pose_matrix(
+        nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    )
     sweeps, rec = [], sd
     for _ in range(4):  # the keyframe and the 3 sweeps before it
         name = rec["filename"].split("/")[-1]
         pts = np.fromfile(synth_dir / "nuscenes" / rec["filename"], np.float32).reshape(-1, 5)[:, :3]
         flags = np.load(synth_dir / "ground_truth" / "lidar" / f"{name}.npy")[:, 0]
-        T = pose_matrix(nusc.get("ego_pose", rec["ego_pose_token"])) @ pose_matrix(nusc.get("calibrated_sensor", rec["calibrated_sensor_token"]))
+        T = pose_matrix(nusc.get("ego_pose", rec["ego_pose_token"])) @ pose_matrix(
+            nusc.get("calibrated_sensor", rec["calibrated_sensor_token"])
+        )
         sweeps.append((T, pts[flags == 0].astype(np.float64)))
         if not rec["prev"]:
             break
@@ -94,8 +98,18 @@ def test_the_lidar_mask_is_the_worlds_ray_casting(labels_dir, synth_dir, nusc):
 
 def test_a_killed_run_resumes_to_the_same_bytes(labels_dir, synth_dir, tmp_path):
     out = tmp_path / "occ"
-    cmd = [sys.executable, "-m", "pipelines.cli", "labels", "--dataroot", str(synth_dir / "nuscenes"), "--out", str(out),
-           "--visibility", *FAST]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipelines.cli",
+        "labels",
+        "--dataroot",
+        str(synth_dir / "nuscenes"),
+        "--out",
+        str(out),
+        "--visibility",
+        *FAST,
+    ]
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
     proc = subprocess.Popen(cmd, env=env, cwd=Path(__file__).resolve().parents[3])
     first = out / "samples"
@@ -105,7 +119,22 @@ def test_a_killed_run_resumes_to_the_same_bytes(labels_dir, synth_dir, tmp_path)
     os.kill(proc.pid, signal.SIGKILL)  # in the first scene: some of its files written, no record of it yet
     proc.wait()
     assert any(first.glob("*.npy")) and not (out / "labels_manifest.json").exists()
-    assert main(["labels", "--dataroot", str(synth_dir / "nuscenes"), "--out", str(out), "--visibility", "--workers", "2", *FAST]) == 0
+    assert (
+        main(
+            [
+                "labels",
+                "--dataroot",
+                str(synth_dir / "nuscenes"),
+                "--out",
+                str(out),
+                "--visibility",
+                "--workers",
+                "2",
+                *FAST,
+            ]
+        )
+        == 0
+    )
     assert _files(out) == _files(labels_dir)
     again = json.loads((out / "labels_manifest.json").read_text())
     assert again["scenes"] == json.loads((labels_dir / "labels_manifest.json").read_text())["scenes"]
@@ -166,8 +195,11 @@ def test_arguments(synth_dir, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["labels", "--help"])
     assert exc.value.code == 0 and "--visibility" in capsys.readouterr().out
-    for bad, says in ((["--sweeps", "x"], "--sweeps"), (["--shard-index", "2", "--num-shards", "2"], "--shard-index"),
-                      (["--box-scale", "0"], "box_scale")):
+    for bad, says in (
+        (["--sweeps", "x"], "--sweeps"),
+        (["--shard-index", "2", "--num-shards", "2"], "--shard-index"),
+        (["--box-scale", "0"], "box_scale"),
+    ):
         with pytest.raises(SystemExit) as exc:
             main(["labels", "--dataroot", str(synth_dir / "nuscenes"), "--out", str(tmp_path), *bad])
         assert exc.value.code == 2 and says in capsys.readouterr().err

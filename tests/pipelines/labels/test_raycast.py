@@ -55,7 +55,9 @@ def test_a_camera_sees_a_wall_and_not_behind_it():
     occupied[30, 16:24, :] = True  # a wall at x 5..5.5 m, y -2..2 m
     occupied[35, :, :] = True  # another at x 7.5..8 m, across the grid
     K = np.array([[100.0, 0, 100], [0, 100, 50], [0, 0, 1]])
-    cam_to_global = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1.0]])  # at the origin, looking along +x
+    cam_to_global = np.array(
+        [[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1.0]]
+    )  # at the origin, looking along +x
     seen = cameras_visible([(cam_to_global, K, 200, 100)], np.eye(4), occupied, grid)
     assert seen[30, 16:24].all()  # the near wall's face
     assert seen[20:30, 20, 4].all()  # the free voxels in front of it, along the optical axis

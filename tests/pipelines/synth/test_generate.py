@@ -80,7 +80,9 @@ def test_boxes_contain_their_lidar_points(nusc):
     sample = nusc.sample[0]
     path, boxes, _ = nusc.get_sample_data(sample["data"]["LIDAR_TOP"])
     pts = LidarPointCloud.from_file(path).points[:3]
-    anns = {nusc.get("sample_annotation", t)["instance_token"]: nusc.get("sample_annotation", t) for t in sample["anns"]}
+    anns = {
+        nusc.get("sample_annotation", t)["instance_token"]: nusc.get("sample_annotation", t) for t in sample["anns"]
+    }
     checked = 0
     for box in boxes:
         ann = nusc.get("sample_annotation", box.token)
@@ -132,8 +134,13 @@ def test_label_voxels_project_onto_pixels_of_their_class(synth_dir, nusc):
             u, v = (uv[:, 0] / uv[:, 2]).astype(int), (uv[:, 1] / uv[:, 2]).astype(int)
             ok = (u >= 0) & (u < cam["width"]) & (v >= 0) & (v < cam["height"])
             stem = Path(cam["filename"]).stem
-            cls_map = cv2.imread(str(synth_dir / "ground_truth" / "cameras" / ch / f"{stem}_class.png"), cv2.IMREAD_UNCHANGED)
-            depth = cv2.imread(str(synth_dir / "ground_truth" / "cameras" / ch / f"{stem}_depth.png"), cv2.IMREAD_UNCHANGED) / 100.0
+            cls_map = cv2.imread(
+                str(synth_dir / "ground_truth" / "cameras" / ch / f"{stem}_class.png"), cv2.IMREAD_UNCHANGED
+            )
+            depth = (
+                cv2.imread(str(synth_dir / "ground_truth" / "cameras" / ch / f"{stem}_depth.png"), cv2.IMREAD_UNCHANGED)
+                / 100.0
+            )
             z = p[front][ok, 2]
             visible = np.abs(depth[v[ok], u[ok]] - z) < 0.2
             lab = labels[tuple(idx[front][ok][visible].T)]
@@ -183,13 +190,30 @@ def test_injected_noise_is_flagged_and_isolated(synth_dir, nusc):
 
 
 def _digest(root: Path) -> dict:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def test_same_seed_same_bytes_whatever_the_workers(tmp_path):
     from pipelines.cli import main
 
-    args = ["--occ3d", "--scenes", "2", "--frames", "1", "--sweeps", "1", "--image-size", "64x36", "--seed", "3", "--quiet"]
+    args = [
+        "--occ3d",
+        "--scenes",
+        "2",
+        "--frames",
+        "1",
+        "--sweeps",
+        "1",
+        "--image-size",
+        "64x36",
+        "--seed",
+        "3",
+        "--quiet",
+    ]
     assert main(["synth", "--out", str(tmp_path / "a"), *args]) == 0
     assert main(["synth", "--out", str(tmp_path / "b"), *args, "--workers", "2"]) == 0
     a, b = _digest(tmp_path / "a"), _digest(tmp_path / "b")

@@ -11,14 +11,38 @@ import numpy as np
 import pytest
 
 from tacocc.grid import semantickitti_grid
-from tacocc.semantickitti import (class_names, read_calib, read_packed, read_poses, read_raw_label, remap_labels,
-                                  velodyne_to_camera2)
+from tacocc.semantickitti import (
+    class_names,
+    read_calib,
+    read_packed,
+    read_poses,
+    read_raw_label,
+    remap_labels,
+    velodyne_to_camera2,
+)
 
 GRID = semantickitti_grid()
 W, H = 320, 96
 # 2 sequences x 2 labelled frames (scans 000000..000005): 00 train, 01 test; a coarse lidar keeps it fast
-ARGS = ["--layout", "semantickitti", "--scenes", "2", "--frames", "2", "--val-scenes", "0", "--test-scenes", "1",
-        "--image-size", f"{W}x{H}", "--azimuth-step", "0.7", "--seed", "5", "--quiet"]
+ARGS = [
+    "--layout",
+    "semantickitti",
+    "--scenes",
+    "2",
+    "--frames",
+    "2",
+    "--val-scenes",
+    "0",
+    "--test-scenes",
+    "1",
+    "--image-size",
+    f"{W}x{H}",
+    "--azimuth-step",
+    "0.7",
+    "--seed",
+    "5",
+    "--quiet",
+]
 LABEL_BYTES = 256 * 256 * 32 * 2  # one uint16 per voxel
 PACKED_BYTES = 256 * 256 * 32 // 8  # one bit per voxel
 SSC = {name: i for i, name in enumerate(class_names())}
@@ -57,7 +81,9 @@ def test_train_sequence_layout_and_file_sizes(kitti_dir):
     assert _names(seq) == ["calib.txt", "image_2", "poses.txt", "times.txt", "velodyne", "voxels"]
     assert _names(seq / "velodyne") == [f"{i:06d}.bin" for i in range(6)]
     assert _names(seq / "image_2") == [f"{i:06d}.png" for i in range(6)]
-    assert _names(seq / "voxels") == [f"{i:06d}.{ext}" for i in (0, 5) for ext in ("bin", "invalid", "label", "occluded")]
+    assert _names(seq / "voxels") == [
+        f"{i:06d}.{ext}" for i in (0, 5) for ext in ("bin", "invalid", "label", "occluded")
+    ]
     for i in (0, 5):
         assert (seq / "voxels" / f"{i:06d}.label").stat().st_size == LABEL_BYTES
         for ext in ("bin", "invalid", "occluded"):
@@ -87,7 +113,11 @@ def test_splits_json_and_config(kitti_dir):
 
     splits = json.loads((kitti_dir / "semantickitti" / "splits.json").read_text())
     assert splits == {"train": ["00"], "val": [], "test": ["01"]}
-    assert KittiSynthConfig(scenes=5, val_scenes=1, test_scenes=2).splits() == {"train": ["00", "01"], "val": ["02"], "test": ["03", "04"]}
+    assert KittiSynthConfig(scenes=5, val_scenes=1, test_scenes=2).splits() == {
+        "train": ["00", "01"],
+        "val": ["02"],
+        "test": ["03", "04"],
+    }
     summary = json.loads((kitti_dir / "semantickitti_synth.json").read_text())
     assert summary["config"]["scenes"] == 2 and summary["scans_per_sequence"] == 6
     assert "workers" not in summary["config"]
@@ -199,10 +229,23 @@ def test_labels_have_kitti_only_parts_and_the_mapped_classes(kitti_dir):
     raw = read_raw_label(_seq(kitti_dir) / "voxels" / "000000.label")
     present = set(np.unique(raw).tolist())
     assert {71, 80, 81, 40, 48, 50, 70, 72} <= present
-    expected = {"car": "car", "bus": "other-vehicle", "truck": "truck", "trailer": "other-vehicle",
-                "construction_vehicle": "other-vehicle", "bicycle": "bicycle", "motorcycle": "motorcycle",
-                "pedestrian": "person", "barrier": "fence", "driveable_surface": "road", "other_flat": "parking",
-                "sidewalk": "sidewalk", "terrain": "terrain", "manmade": "building", "vegetation": "vegetation"}
+    expected = {
+        "car": "car",
+        "bus": "other-vehicle",
+        "truck": "truck",
+        "trailer": "other-vehicle",
+        "construction_vehicle": "other-vehicle",
+        "bicycle": "bicycle",
+        "motorcycle": "motorcycle",
+        "pedestrian": "person",
+        "barrier": "fence",
+        "driveable_surface": "road",
+        "other_flat": "parking",
+        "sidewalk": "sidewalk",
+        "terrain": "terrain",
+        "manmade": "building",
+        "vegetation": "vegetation",
+    }
     for world_class, ssc_name in expected.items():
         assert remap_labels(np.array([NUSCENES_TO_RAW[world_class]], np.uint16))[0] == SSC[ssc_name], world_class
     assert remap_labels(np.array([NUSCENES_TO_RAW["traffic_cone"]], np.uint16))[0] == 255  # other-object: ignored
@@ -258,9 +301,8 @@ def test_noise_and_ego_returns_are_flagged(kitti_dir):
 
 def test_ray_traversal_finds_exactly_the_voxels_a_dense_walk_finds():
     """The plane-crossing traversal against brute force: 20,001 points along each segment."""
-    from tacocc.grid import GridSpec
-
     from pipelines.synth.kitti_visibility import observed_voxels
+    from tacocc.grid import GridSpec
 
     grid = GridSpec((0.0, -1.0, -0.6, 2.0, 1.0, 0.6), (0.2, 0.2, 0.2))
     rng = np.random.default_rng(1)
@@ -292,14 +334,35 @@ def test_observation_grid_fast_path_matches_the_general_one():
 
 # --- determinism and arguments -------------------------------------------------------------------
 def _digest(root: Path) -> dict:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def test_same_seed_same_bytes_whatever_the_workers(tmp_path):
     from pipelines.cli import main
 
-    args = ["--layout", "semantickitti", "--scenes", "2", "--frames", "1", "--val-scenes", "0", "--test-scenes", "1",
-            "--image-size", "64x32", "--azimuth-step", "2", "--seed", "3", "--quiet"]
+    args = [
+        "--layout",
+        "semantickitti",
+        "--scenes",
+        "2",
+        "--frames",
+        "1",
+        "--val-scenes",
+        "0",
+        "--test-scenes",
+        "1",
+        "--image-size",
+        "64x32",
+        "--azimuth-step",
+        "2",
+        "--seed",
+        "3",
+        "--quiet",
+    ]
     assert main(["synth", "--out", str(tmp_path / "a"), *args]) == 0
     assert main(["synth", "--out", str(tmp_path / "b"), *args, "--workers", "2"]) == 0
     a, b = _digest(tmp_path / "a"), _digest(tmp_path / "b")
@@ -312,9 +375,48 @@ def test_both_layouts_can_share_an_output_directory(tmp_path):
     from pipelines.cli import main
 
     out = tmp_path / "both"
-    assert main(["synth", "--out", str(out), "--scenes", "1", "--frames", "1", "--sweeps", "0", "--image-size", "32x18", "--quiet"]) == 0
-    assert main(["synth", "--out", str(out), "--layout", "semantickitti", "--scenes", "1", "--frames", "1",
-                 "--val-scenes", "0", "--image-size", "32x16", "--azimuth-step", "3", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "synth",
+                "--out",
+                str(out),
+                "--scenes",
+                "1",
+                "--frames",
+                "1",
+                "--sweeps",
+                "0",
+                "--image-size",
+                "32x18",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "synth",
+                "--out",
+                str(out),
+                "--layout",
+                "semantickitti",
+                "--scenes",
+                "1",
+                "--frames",
+                "1",
+                "--val-scenes",
+                "0",
+                "--image-size",
+                "32x16",
+                "--azimuth-step",
+                "3",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     assert (out / "synth_config.json").is_file() and (out / "semantickitti_synth.json").is_file()
     assert (out / "nuscenes").is_dir() and (out / "semantickitti" / "sequences" / "00" / "calib.txt").is_file()
 
@@ -329,15 +431,40 @@ def test_the_nuscenes_path_builds_the_config_it_always_built(tmp_path, monkeypat
     seen = []
     monkeypatch.setattr(gen, "generate", lambda cfg, out, overwrite, show_progress: seen.append(cfg))
     assert main(["synth", "--out", str(tmp_path), "--quiet"]) == 0
-    assert main(["synth", "--out", str(tmp_path), "--layout", "nuscenes", "--sweeps", "3", "--image-size", "320x180",
-                 "--version", "v1.0-mini", "--frames", "2", "--quiet"]) == 0
-    assert seen == [SynthConfig(), SynthConfig(sweeps=3, image_width=320, image_height=180, version="v1.0-mini", frames=2)]
+    assert (
+        main(
+            [
+                "synth",
+                "--out",
+                str(tmp_path),
+                "--layout",
+                "nuscenes",
+                "--sweeps",
+                "3",
+                "--image-size",
+                "320x180",
+                "--version",
+                "v1.0-mini",
+                "--frames",
+                "2",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert seen == [
+        SynthConfig(),
+        SynthConfig(sweeps=3, image_width=320, image_height=180, version="v1.0-mini", frames=2),
+    ]
 
 
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["--layout", "semantickitti", "--scenes", "2", "--val-scenes", "1", "--test-scenes", "1"], "must leave a train scene"),
+        (
+            ["--layout", "semantickitti", "--scenes", "2", "--val-scenes", "1", "--test-scenes", "1"],
+            "must leave a train scene",
+        ),
         (["--layout", "semantickitti", "--sweeps", "3"], "--sweeps applies to --layout nuscenes only"),
         (["--layout", "semantickitti", "--azimuth-step", "0"], "--azimuth-step must be"),
         (["--test-scenes", "1"], "--test-scenes applies to --layout semantickitti only"),

@@ -19,8 +19,16 @@ def _rate(n=40000, seed=0, **kw) -> float:
     args.update(kw)
     t = np.full(n, args["t"], float)
     albedo = np.tile(np.asarray(args["albedo"], float), (n, 1))
-    return float(fx.detected(t, albedo, np.full(n, args["cos_inc"]), np.full(n, args["specular"]),
-                             np.full(n, args["foliage"]), np.random.default_rng(seed)).mean())
+    return float(
+        fx.detected(
+            t,
+            albedo,
+            np.full(n, args["cos_inc"]),
+            np.full(n, args["specular"]),
+            np.full(n, args["foliage"]),
+            np.random.default_rng(seed),
+        ).mean()
+    )
 
 
 def test_returns_thin_out_with_range_darkness_grazing_and_on_paint():
@@ -41,10 +49,18 @@ def test_returns_thin_out_with_range_darkness_grazing_and_on_paint():
     assert _rate(t=60.0, cos_inc=0.5, specular=True) < _rate(t=60.0, cos_inc=0.5) - 0.1
     assert _rate(t=60.0, cos_inc=0.99, specular=True) > 0.99
     # leaves return well at the lidar's wavelength whatever their visible colour
-    assert _rate(t=60.0, albedo=(0.05, 0.15, 0.05), cos_inc=0.3, foliage=True) > \
-        _rate(t=60.0, albedo=(0.05, 0.15, 0.05), cos_inc=0.3) + 0.2
-    no_hit = fx.detected(np.full(5, np.inf), np.full((5, 3), 0.9), np.ones(5), np.zeros(5, bool), np.zeros(5, bool),
-                         np.random.default_rng(1))
+    assert (
+        _rate(t=60.0, albedo=(0.05, 0.15, 0.05), cos_inc=0.3, foliage=True)
+        > _rate(t=60.0, albedo=(0.05, 0.15, 0.05), cos_inc=0.3) + 0.2
+    )
+    no_hit = fx.detected(
+        np.full(5, np.inf),
+        np.full((5, 3), 0.9),
+        np.ones(5),
+        np.zeros(5, bool),
+        np.zeros(5, bool),
+        np.random.default_rng(1),
+    )
     assert not no_hit.any()
 
 
@@ -65,13 +81,15 @@ def test_mirror_ghost_lands_below_the_road_by_hand():
     below the road. A beam whose bounce meets nothing is lost; a beam that hit no mirror never bounces."""
     origin = np.array([0.0, 0.0, 1.8])
     down = np.deg2rad(5.0)
-    d = np.array([[np.cos(down), 0.0, -np.sin(down)], [np.cos(down), 0.0, -np.sin(down)],
-                  [-np.cos(down), 0.0, -np.sin(down)]])
+    d = np.array(
+        [[np.cos(down), 0.0, -np.sin(down)], [np.cos(down), 0.0, -np.sin(down)], [-np.cos(down), 0.0, -np.sin(down)]]
+    )
     t = np.full(3, 1.8 / np.sin(down))
     normal = np.tile([0.0, 0.0, 1.0], (3, 1))
     mirror = np.array([True, False, True])
-    rays, total = fx.mirror_ghosts(_Wall(), origin, d, t, normal, mirror, rate=1.0, dynamic=None, max_range=100.0,
-                                   rng=np.random.default_rng(0))
+    rays, total = fx.mirror_ghosts(
+        _Wall(), origin, d, t, normal, mirror, rate=1.0, dynamic=None, max_range=100.0, rng=np.random.default_rng(0)
+    )
     assert rays.tolist() == [0, 2]
     assert abs(total[0] - 30.115) < 0.005
     assert (origin + d[0] * total[0])[2] < -0.8

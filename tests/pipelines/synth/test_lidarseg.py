@@ -27,7 +27,9 @@ def test_the_devkit_loads_lidarseg_for_every_keyframe(nusc, synth_dir, keyframe_
         truth = np.load(synth_dir / "ground_truth" / "lidar" / (sd["filename"].split("/")[-1] + ".npy"))
         flag, cls = truth[:, 0], truth[:, 1]  # the third column says which lidar effect injected a return
         # noise and the ego's returns are the two categories for them; every real return maps back to its class
-        assert (labels[flag == 1] == CATEGORY_INDEX["noise"]).all() and (labels[flag == 2] == CATEGORY_INDEX["vehicle.ego"]).all()
+        assert (labels[flag == 1] == CATEGORY_INDEX["noise"]).all() and (
+            labels[flag == 2] == CATEGORY_INDEX["vehicle.ego"]
+        ).all()
         real = flag == 0
         np.testing.assert_array_equal(lut[labels[real]], cls[real])
         assert len(np.unique(labels)) >= 8

@@ -25,8 +25,14 @@ from tacocc.geometry import invert_transform, make_transform, matrix_to_quaterni
 
 VERSION = "v1.0-synth"
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
-CAM_YAW = {"CAM_FRONT": 0, "CAM_FRONT_RIGHT": -55, "CAM_FRONT_LEFT": 55, "CAM_BACK": 180,
-           "CAM_BACK_LEFT": 110, "CAM_BACK_RIGHT": -110}
+CAM_YAW = {
+    "CAM_FRONT": 0,
+    "CAM_FRONT_RIGHT": -55,
+    "CAM_FRONT_LEFT": 55,
+    "CAM_BACK": 180,
+    "CAM_BACK_LEFT": 110,
+    "CAM_BACK_RIGHT": -110,
+}
 W, H = 160, 90
 KEY_DT = 500_000
 LIDAR_SWEEPS = (166_000, 333_000)  # offsets within each keyframe interval
@@ -97,12 +103,30 @@ def make_scenes():
             # The car drives 10 m ahead of the ego, facing the same way (global yaw 90 deg in scene-0001).
             yaw = math.pi / 2 if name == "scene-0001" else 0.0
             ahead = (ego_t[0], ego_t[1] + 10, 1.0) if name == "scene-0001" else (ego_t[0] + 10, ego_t[1], 1.0)
-            boxes = [BoxRecord("car-1", "vehicle.car", ahead, (1.9, 4.5, 1.6), tuple(yaw_to_quaternion(yaw)),
-                               num_lidar_pts=30, attribute="vehicle.moving")]
+            boxes = [
+                BoxRecord(
+                    "car-1",
+                    "vehicle.car",
+                    ahead,
+                    (1.9, 4.5, 1.6),
+                    tuple(yaw_to_quaternion(yaw)),
+                    num_lidar_pts=30,
+                    attribute="vehicle.moving",
+                )
+            ]
             if name == "scene-0001" and k > 0:
-                boxes.append(BoxRecord("ped-1", "human.pedestrian.adult", (95.0, 205.0 + k, 0.9), (0.6, 0.7, 1.8),
-                                       (1.0, 0.0, 0.0, 0.0), num_lidar_pts=5, attribute="pedestrian.moving",
-                                       visibility="3"))
+                boxes.append(
+                    BoxRecord(
+                        "ped-1",
+                        "human.pedestrian.adult",
+                        (95.0, 205.0 + k, 0.9),
+                        (0.6, 0.7, 1.8),
+                        (1.0, 0.0, 0.0, 0.0),
+                        num_lidar_pts=5,
+                        attribute="pedestrian.moving",
+                        visibility="3",
+                    )
+                )
             samples.append(SampleRecord(lk[k], key_data, boxes))
         sweeps = {"LIDAR_TOP": [file_record(name, "LIDAR_TOP", t, False) for t in ls]}
         sweeps.update({ch: [file_record(name, ch, t, False) for t in cs] for ch in CAMERAS})
@@ -113,11 +137,19 @@ def make_scenes():
 def lidar_points(scene, j, t, rng, sensors):
     """File j (time order) of a scene: 2 + j filler points behind the sensor, STATIC_POINT, and in the
     first keyframe of scene-0001 TARGET_LIDAR. Columns x, y, z, intensity, ring."""
-    filler = np.column_stack([rng.uniform(-10, 10, 2 + j), rng.uniform(-30, -5, 2 + j), rng.uniform(-1, 1, 2 + j),
-                              rng.uniform(0, 100, 2 + j), np.zeros(2 + j)])
+    filler = np.column_stack(
+        [
+            rng.uniform(-10, 10, 2 + j),
+            rng.uniform(-30, -5, 2 + j),
+            rng.uniform(-1, 1, 2 + j),
+            rng.uniform(0, 100, 2 + j),
+            np.zeros(2 + j),
+        ]
+    )
     trans, rot = ego_pose(scene, t)
-    sensor_from_global = invert_transform(make_transform(rot, trans) @ make_transform(sensors[0].rotation,
-                                                                                      sensors[0].translation))
+    sensor_from_global = invert_transform(
+        make_transform(rot, trans) @ make_transform(sensors[0].rotation, sensors[0].translation)
+    )
     static = transform_points(sensor_from_global, STATIC_POINT[None])[0]
     pts = [filler, [[*static, MARK, 0.0]]]
     if scene == "scene-0001" and t == T0[scene]:
@@ -128,8 +160,9 @@ def lidar_points(scene, j, t, rng, sensors):
 def write_files(root: Path, scenes, sensors):
     rng = np.random.default_rng(0)
     for scene in scenes:
-        lidar = sorted([s.key_data["LIDAR_TOP"] for s in scene.samples] + scene.sweeps["LIDAR_TOP"],
-                       key=lambda r: r.timestamp)
+        lidar = sorted(
+            [s.key_data["LIDAR_TOP"] for s in scene.samples] + scene.sweeps["LIDAR_TOP"], key=lambda r: r.timestamp
+        )
         for j, rec in enumerate(lidar):
             path = root / rec.filename
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -160,9 +193,21 @@ def test_devkit_loads_with_hand_counted_tables(world):
     root, _, _, counts, nusc = world
     # 2 scenes x 3 samples; sample_data: scene-0001 lidar 3 keys + 4 sweeps + 2 outside = 9, scene-0002 7,
     # cameras 6 x (3 + 4) per scene; annotations: car 3 + pedestrian 2 in scene-0001, car 3 in scene-0002.
-    expected = {"scene": 2, "sample": 6, "sample_data": 9 + 7 + 2 * 6 * 7, "ego_pose": 100, "sensor": 7,
-                "calibrated_sensor": 7, "log": 2, "map": 1, "instance": 3, "sample_annotation": 8,
-                "category": 32, "attribute": 8, "visibility": 4}
+    expected = {
+        "scene": 2,
+        "sample": 6,
+        "sample_data": 9 + 7 + 2 * 6 * 7,
+        "ego_pose": 100,
+        "sensor": 7,
+        "calibrated_sensor": 7,
+        "log": 2,
+        "map": 1,
+        "instance": 3,
+        "sample_annotation": 8,
+        "category": 32,
+        "attribute": 8,
+        "visibility": 4,
+    }
     assert counts == expected
     assert {t: len(getattr(nusc, t)) for t in TABLES} == expected
     assert sorted(p.stem for p in (root / VERSION).glob("*.json")) == sorted(TABLES + ("splits",))
@@ -171,15 +216,20 @@ def test_devkit_loads_with_hand_counted_tables(world):
     assert sum(len(s["anns"]) for s in nusc.sample) == 8
     car = [i for i in nusc.instance if nusc.get("category", i["category_token"])["name"] == "vehicle.car"]
     assert [i["nbr_annotations"] for i in car] == [3, 3]
-    ped = nusc.get("sample_annotation", [a for a in nusc.sample_annotation
-                                         if a["category_name"] == "human.pedestrian.adult"][0]["token"])
-    assert ped["visibility_token"] == "3" and nusc.get("attribute", ped["attribute_tokens"][0])["name"] == \
-        "pedestrian.moving"
+    ped = nusc.get(
+        "sample_annotation",
+        [a for a in nusc.sample_annotation if a["category_name"] == "human.pedestrian.adult"][0]["token"],
+    )
+    assert (
+        ped["visibility_token"] == "3"
+        and nusc.get("attribute", ped["attribute_tokens"][0])["name"] == "pedestrian.moving"
+    )
     assert nusc.get("map", nusc.log[0]["map_token"])["mask"].mask().shape == (64, 48)  # the PNG loads
     names = {c["name"]: c["index"] for c in nusc.category}
     assert set(NUSCENES_CATEGORY_TO_CLASS) <= set(names) and names["noise"] == 0 and names["vehicle.ego"] == 31
     assert nusc.get("sample_data", nusc.sample[0]["data"]["LIDAR_TOP"])["filename"].startswith(
-        "samples/LIDAR_TOP/synth-scene-0001__LIDAR_TOP__")
+        "samples/LIDAR_TOP/synth-scene-0001__LIDAR_TOP__"
+    )
 
 
 def _scene_samples(nusc, name):
@@ -262,8 +312,7 @@ def test_every_channel_is_one_chain_in_time_order(world):
             assert [s["timestamp"] for s in seen] == sorted(keys + sweeps)
             assert [s["timestamp"] for s in seen if s["is_key_frame"]] == keys
             assert len({s["token"] for s in seen}) == len(seen)
-            assert all(s["channel"] == channel and Path(nusc.get_sample_data_path(s["token"])).is_file()
-                       for s in seen)
+            assert all(s["channel"] == channel and Path(nusc.get_sample_data_path(s["token"])).is_file() for s in seen)
 
 
 def test_point_projects_to_the_hand_computed_pixel(world):
@@ -369,22 +418,25 @@ def _category_changes(s, _):
     s[0].samples[2].boxes[0].category = "vehicle.truck"
 
 
-@pytest.mark.parametrize("mutate, message", [
-    (_drop_samples, r"scenes\[0\] \(scene-0001\): scene has no samples"),
-    (_drop_key, r"sample 1 \(timestamp \d+\) has no key file for channel CAM_BACK"),
-    (_unknown_category, r"box 0 \(car-1\): category 'vehicle.spaceship' is not a nuScenes category"),
-    (_flat_box, r"category 'flat.sidewalk' has no boxes in nuScenes"),
-    (_sample_order, r"sample timestamps not increasing: sample 2"),
-    (_duplicate_sweep, r"two LIDAR_TOP files at timestamp"),
-    (_camera_key_order, r"CAM_FRONT key file timestamps are not in sample order"),
-    (_sweep_in_samples, r"LIDAR_TOP sweep: filename 'samples/LIDAR_TOP/.*' is not like 'sweeps/LIDAR_TOP/"),
-    (_wrong_attribute, r"attribute 'pedestrian.moving' does not apply to vehicle.car; use one of vehicle.moving"),
-    (_bad_quaternion, r"ego_rotation must be a unit quaternion"),
-    (_no_map, r"no map for location 'elsewhere'"),
-    (_two_logs, r"files name more than one log: other-log, synth-scene-0001"),
-    (_conflicting_maps, r"maps\[1\] \(synth-town\): two different maps for one location"),
-    (_category_changes, r"category 'vehicle.truck' differs from the instance's 'vehicle.car'"),
-])
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (_drop_samples, r"scenes\[0\] \(scene-0001\): scene has no samples"),
+        (_drop_key, r"sample 1 \(timestamp \d+\) has no key file for channel CAM_BACK"),
+        (_unknown_category, r"box 0 \(car-1\): category 'vehicle.spaceship' is not a nuScenes category"),
+        (_flat_box, r"category 'flat.sidewalk' has no boxes in nuScenes"),
+        (_sample_order, r"sample timestamps not increasing: sample 2"),
+        (_duplicate_sweep, r"two LIDAR_TOP files at timestamp"),
+        (_camera_key_order, r"CAM_FRONT key file timestamps are not in sample order"),
+        (_sweep_in_samples, r"LIDAR_TOP sweep: filename 'samples/LIDAR_TOP/.*' is not like 'sweeps/LIDAR_TOP/"),
+        (_wrong_attribute, r"attribute 'pedestrian.moving' does not apply to vehicle.car; use one of vehicle.moving"),
+        (_bad_quaternion, r"ego_rotation must be a unit quaternion"),
+        (_no_map, r"no map for location 'elsewhere'"),
+        (_two_logs, r"files name more than one log: other-log, synth-scene-0001"),
+        (_conflicting_maps, r"maps\[1\] \(synth-town\): two different maps for one location"),
+        (_category_changes, r"category 'vehicle.truck' differs from the instance's 'vehicle.car'"),
+    ],
+)
 def test_bad_records_fail_clearly(tmp_path, mutate, message):
     scenes, maps = make_scenes(), copy.deepcopy(MAPS)
     mutate(scenes, maps)
@@ -396,8 +448,7 @@ def test_bad_records_fail_clearly(tmp_path, mutate, message):
 
 def test_bad_splits_and_files_fail_clearly(world, tmp_path):
     with pytest.raises(DataError, match=r"splits: split 'val' names unknown scene 'scene-9999'"):
-        write_tables(tmp_path, VERSION, make_scenes(), make_sensors(), MAPS, {"val": ["scene-9999"]},
-                     check_files=False)
+        write_tables(tmp_path, VERSION, make_scenes(), make_sensors(), MAPS, {"val": ["scene-9999"]}, check_files=False)
     with pytest.raises(DataError, match=r"LIDAR_TOP__\d+\.pcd\.bin: sensor file does not exist"):
         write_tables(tmp_path, VERSION, make_scenes(), make_sensors(), MAPS, SPLITS)
     # A 4-column lidar file (x, y, z, intensity) of 3 points is 48 bytes: not a multiple of 5 x 4.

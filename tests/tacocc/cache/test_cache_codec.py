@@ -5,8 +5,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tacocc.cache.codec import (decode_array, decode_columns, decode_jpeg, decode_mask, decode_voxel_mask, encode_array,
-                                encode_columns, encode_jpeg, encode_mask, encode_voxel_mask)
+from tacocc.cache.codec import (
+    decode_array,
+    decode_columns,
+    decode_jpeg,
+    decode_mask,
+    decode_voxel_mask,
+    encode_array,
+    encode_columns,
+    encode_jpeg,
+    encode_mask,
+    encode_voxel_mask,
+)
 
 
 def test_array_round_trip_and_wrong_length():

@@ -19,23 +19,51 @@ def _row(token: str, split: str = "train", n_points: int = 5):
     img = np.full((8, 16, 3), 100, np.uint8)
     labels = np.array([[1, 2, 3, 4], [0, 0, 0, 255]], np.uint16)
     return {
-        "sample_token": token, "scene_token": "s", "scene_name": "scene-0001", "split": split, "labelset": "nuscenes", "timestamp": 1,
-        "points": encode_columns(pts, "<f4"), "num_points": n_points,
-        "voxel_coords": encode_columns(np.zeros((1, 3)), "<i4"), "voxel_counts": encode_array(np.ones(1), "<i4"),
-        "voxel_features": encode_columns(np.zeros((1, 5)), "<f4"), "num_voxels": 1,
-        "camera_names": ["CAM_FRONT"], "images": [encode_jpeg(img)], "sky_masks": [encode_mask(np.zeros((8, 16), bool))],
-        "image_size": [8, 16], "intrinsics": encode_array(np.eye(3)[None], "<f4"),
-        "lidar_to_camera": encode_array(np.eye(4)[None], "<f4"), "lidar_to_image": encode_array(np.eye(4)[None], "<f4"),
-        "lidar_to_ego": encode_array(np.eye(4), "<f4"), "ego_to_global": encode_array(np.eye(4), "<f8"),
-        "has_labels": True, "labels": encode_array(labels, "<u2"), "num_labels": 2, "label_shape": [4, 4, 4],
-        "label_counts": [62, 0, 0, 0, 1] + [0] * 12 + [1], "small_target_objects": 0, "large_target_objects": 1,
-        "target_scene": "large", "mask_lidar": b"", "mask_camera": b"",
+        "sample_token": token,
+        "scene_token": "s",
+        "scene_name": "scene-0001",
+        "split": split,
+        "labelset": "nuscenes",
+        "timestamp": 1,
+        "points": encode_columns(pts, "<f4"),
+        "num_points": n_points,
+        "voxel_coords": encode_columns(np.zeros((1, 3)), "<i4"),
+        "voxel_counts": encode_array(np.ones(1), "<i4"),
+        "voxel_features": encode_columns(np.zeros((1, 5)), "<f4"),
+        "num_voxels": 1,
+        "camera_names": ["CAM_FRONT"],
+        "images": [encode_jpeg(img)],
+        "sky_masks": [encode_mask(np.zeros((8, 16), bool))],
+        "image_size": [8, 16],
+        "intrinsics": encode_array(np.eye(3)[None], "<f4"),
+        "lidar_to_camera": encode_array(np.eye(4)[None], "<f4"),
+        "lidar_to_image": encode_array(np.eye(4)[None], "<f4"),
+        "lidar_to_ego": encode_array(np.eye(4), "<f4"),
+        "ego_to_global": encode_array(np.eye(4), "<f8"),
+        "has_labels": True,
+        "labels": encode_array(labels, "<u2"),
+        "num_labels": 2,
+        "label_shape": [4, 4, 4],
+        "label_counts": [62, 0, 0, 0, 1] + [0] * 12 + [1],
+        "small_target_objects": 0,
+        "large_target_objects": 1,
+        "target_scene": "large",
+        "mask_lidar": b"",
+        "mask_camera": b"",
     }
 
 
 def _plan(cache, shards):
-    write_plan(cache, {"config": {"a": 1}, "versions": {}, "source": {}, "shards": shards,
-                       "token_split": {t: "train" for s in shards for t in s}})
+    write_plan(
+        cache,
+        {
+            "config": {"a": 1},
+            "versions": {},
+            "source": {},
+            "shards": shards,
+            "token_split": {t: "train" for s in shards for t in s},
+        },
+    )
 
 
 def test_write_verify_and_read_back(tmp_path):
@@ -46,7 +74,9 @@ def test_write_verify_and_read_back(tmp_path):
     assert merge_manifest(tmp_path) is None  # shard 1 missing
     write_shard(tmp_path, 1, [_row("d")], [Skipped("e", "x.bin", "bad")], row_group_size=2)
     m = merge_manifest(tmp_path)
-    assert m["counts"]["written"] == 4 and m["skipped"] == [{"token": "e", "file": "x.bin", "reason": "bad", "shard": 1}]
+    assert m["counts"]["written"] == 4 and m["skipped"] == [
+        {"token": "e", "file": "x.bin", "reason": "bad", "shard": 1}
+    ]
     ds = CacheDataset(tmp_path)
     assert ds.tokens == ["a", "b", "c", "d"]
     s = ds[1]

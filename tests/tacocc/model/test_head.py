@@ -22,7 +22,9 @@ from tacocc.model.head import (
 
 def _head(label_shape=(8, 8, 4), ratio=2):
     torch.manual_seed(0)
-    return CascadedOccupancyHead(HeadConfig(in_channels=6, channels=16, blocks=1, cascade_ratio=ratio, label_shape=label_shape))
+    return CascadedOccupancyHead(
+        HeadConfig(in_channels=6, channels=16, blocks=1, cascade_ratio=ratio, label_shape=label_shape)
+    )
 
 
 def test_logits_on_the_label_grid_and_gradients():
@@ -118,7 +120,16 @@ def test_labels_at_reads_the_label_voxel_holding_each_fine_centre():
     ref = F.interpolate(labels[:, None].float(), size=fine_shape, mode="nearest-exact")[0, 0].long()
     assert torch.equal(got, ref[idx[:, 0], idx[:, 1], idx[:, 2]])
     # by hand, x only: fine centre (i + 0.5) * 5 / 8 -> label voxel 0, 0, 1, 2, 2, 3, 4, 4
-    assert [int(nearest_index(torch.tensor([[i, 0, 0]]), fine_shape, (5, 3, 2))[0, 0]) for i in range(8)] == [0, 0, 1, 2, 2, 3, 4, 4]
+    assert [int(nearest_index(torch.tensor([[i, 0, 0]]), fine_shape, (5, 3, 2))[0, 0]) for i in range(8)] == [
+        0,
+        0,
+        1,
+        2,
+        2,
+        3,
+        4,
+        4,
+    ]
 
 
 def test_coarse_targets_of_a_label_grid_that_is_not_the_fine_grid():
@@ -147,7 +158,9 @@ def test_pointwise_at_active_equals_the_dense_1x1_convolution():
 
 def test_downsample_labels_nearest():
     labels = torch.arange(16).reshape(1, 4, 4, 1)
-    assert torch.equal(downsample_labels(labels, (2, 2, 1), num_classes=17)[0, :, :, 0], torch.tensor([[0, 2], [8, 10]]))
+    assert torch.equal(
+        downsample_labels(labels, (2, 2, 1), num_classes=17)[0, :, :, 0], torch.tensor([[0, 2], [8, 10]])
+    )
 
 
 def test_sample_fine_equals_full_trilinear_upsampling():

@@ -9,8 +9,16 @@ import pytest
 import torch
 
 from tacocc.errors import DataError
-from tacocc.model.image_branch import (IMAGENET_MEAN, IMAGENET_STD, ImageBranch, ImageBranchConfig,
-                                       count_parameters, merge_levels, paper_image_branch, tiny_image_branch)
+from tacocc.model.image_branch import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    ImageBranch,
+    ImageBranchConfig,
+    count_parameters,
+    merge_levels,
+    paper_image_branch,
+    tiny_image_branch,
+)
 from tacocc.model.resnet import ResNet
 
 torch.set_num_threads(2)
@@ -20,9 +28,18 @@ LIDAR_TO_CAM_AXES = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]
 
 
 def small_config(**kw) -> ImageBranchConfig:
-    base = dict(image_size=(H, W), backbone_depth=18, neck_channels=16, depth_net_channels=16,
-                context_channels=8, depth_min=1.0, depth_max=12.0, depth_step=1.0,
-                pc_range=(-10.0, -10.0, -2.0, 10.0, 10.0, 2.0), voxel_size=(1.0, 1.0, 1.0))
+    base = dict(
+        image_size=(H, W),
+        backbone_depth=18,
+        neck_channels=16,
+        depth_net_channels=16,
+        context_channels=8,
+        depth_min=1.0,
+        depth_max=12.0,
+        depth_step=1.0,
+        pc_range=(-10.0, -10.0, -2.0, 10.0, 10.0, 2.0),
+        voxel_size=(1.0, 1.0, 1.0),
+    )
     base.update(kw)
     return ImageBranchConfig(**base)
 

@@ -7,12 +7,26 @@ import pytest
 import torch
 
 from tacocc.grid import GridSpec
-from tacocc.model.lidar_branch import (LidarBranch, LidarBranchConfig, LidarVolume, SparseBatchNorm,
-                                       normalize_voxel_features, paper_lidar_branch, tiny_lidar_branch)
+from tacocc.model.lidar_branch import (
+    LidarBranch,
+    LidarBranchConfig,
+    LidarVolume,
+    SparseBatchNorm,
+    normalize_voxel_features,
+    paper_lidar_branch,
+    tiny_lidar_branch,
+)
 
 # 16 m x 16 m x 4 m; output 8 x 8 x 2 (2 m voxels), input 32 x 32 x 4 (0.5 x 0.5 x 1 m)
-SMALL = LidarBranchConfig(pc_range=(-8.0, -8.0, -2.0, 8.0, 8.0, 2.0), out_shape=(8, 8, 2), num_stages=2,
-                          z_stride_stages=1, channels=(4, 8, 8), out_channels=6, blocks_per_stage=1)
+SMALL = LidarBranchConfig(
+    pc_range=(-8.0, -8.0, -2.0, 8.0, 8.0, 2.0),
+    out_shape=(8, 8, 2),
+    num_stages=2,
+    z_stride_stages=1,
+    channels=(4, 8, 8),
+    out_channels=6,
+    blocks_per_stage=1,
+)
 
 
 def cloud(n: int, seed: int, lo=(-8.0, -8.0, -2.0), hi=(8.0, 8.0, 2.0), outside: float = 0.0) -> torch.Tensor:
@@ -94,8 +108,15 @@ def test_output_sites_are_the_occupied_output_voxels():
 
 
 def test_kernel_3_sites_contain_the_occupied_voxels():
-    cfg = LidarBranchConfig(pc_range=SMALL.pc_range, out_shape=(8, 8, 2), num_stages=2, z_stride_stages=1,
-                            channels=(4, 8, 8), out_channels=6, down_kernel_size=3)
+    cfg = LidarBranchConfig(
+        pc_range=SMALL.pc_range,
+        out_shape=(8, 8, 2),
+        num_stages=2,
+        z_stride_stages=1,
+        channels=(4, 8, 8),
+        out_channels=6,
+        down_kernel_size=3,
+    )
     pts = [cloud(200, 4)]
     occupied = set(map(tuple, model(SMALL)(pts).coords.tolist()))
     sites = set(map(tuple, model(cfg)(pts).coords.tolist()))
@@ -109,15 +130,22 @@ def test_forward_backward_reaches_the_first_conv():
     g = m.stem.conv.weight.grad
     assert g is not None and bool(torch.isfinite(g).all()) and float(g.abs().sum()) > 0
     assert all(p.grad is not None for p in m.parameters())
-    assert all(float(m.running_var.sum()) != m.num_features
-               for m in m.modules() if isinstance(m, SparseBatchNorm))  # running stats were updated
+    assert all(
+        float(m.running_var.sum()) != m.num_features for m in m.modules() if isinstance(m, SparseBatchNorm)
+    )  # running stats were updated
 
 
 def test_output_depends_only_on_points_in_the_receptive_field():
     # one stage, so the reach is small next to the grid: stem (1 SubM) + a block (2 SubM) at 0.5 m,
     # a block (2 SubM) at 1 m; the stride-2 kernel-2 conv adds no reach beyond the output cell
-    cfg = LidarBranchConfig(pc_range=(-8.0, -8.0, -2.0, 8.0, 8.0, 2.0), out_shape=(16, 16, 2), num_stages=1,
-                            z_stride_stages=1, channels=(4, 8), out_channels=6)
+    cfg = LidarBranchConfig(
+        pc_range=(-8.0, -8.0, -2.0, 8.0, 8.0, 2.0),
+        out_shape=(16, 16, 2),
+        num_stages=1,
+        z_stride_stages=1,
+        channels=(4, 8),
+        out_channels=6,
+    )
     reach = 3 * torch.tensor(cfg.input_grid.size) + 2 * torch.tensor(cfg.output_grid.size)  # (3.5, 3.5, 7) m
     m = model(cfg).eval()
     near = cloud(300, 7, lo=(-8.0, -8.0, -2.0), hi=(-3.0, -3.0, 2.0))
@@ -158,8 +186,14 @@ def test_batch_of_two_equals_two_batches_of_one():
 
 
 def test_thread_count_does_not_change_the_output():
-    cfg = LidarBranchConfig(pc_range=(-16.0, -16.0, -2.0, 16.0, 16.0, 2.0), out_shape=(16, 16, 4), num_stages=2,
-                            z_stride_stages=1, channels=(16, 16, 32), out_channels=32)
+    cfg = LidarBranchConfig(
+        pc_range=(-16.0, -16.0, -2.0, 16.0, 16.0, 2.0),
+        out_shape=(16, 16, 4),
+        num_stages=2,
+        z_stride_stages=1,
+        channels=(16, 16, 32),
+        out_channels=32,
+    )
     pts = [cloud(20000, 11, lo=(-16.0, -16.0, -2.0), hi=(16.0, 16.0, 2.0)), cloud(5000, 12)]
     before = torch.get_num_threads()
     outs = []

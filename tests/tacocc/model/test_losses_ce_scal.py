@@ -84,8 +84,9 @@ def test_occupancy_loss_terms_sum():
     w = class_weights_from_counts(class_histogram(labels, 4))
     terms = occupancy_loss(logits, labels, w, scal=True)
     assert set(terms) == {"ce", "lovasz", "geo_scal", "sem_scal", "total"}
-    assert math.isclose(terms["total"].item(), sum(terms[k].item() for k in ("ce", "lovasz", "geo_scal", "sem_scal")),
-                        rel_tol=1e-6)
+    assert math.isclose(
+        terms["total"].item(), sum(terms[k].item() for k in ("ce", "lovasz", "geo_scal", "sem_scal")), rel_tol=1e-6
+    )
     terms["total"].backward()
     assert logits.grad.abs().sum() > 0
     assert set(occupancy_loss(logits, labels)) == {"ce", "lovasz", "total"}

@@ -50,7 +50,7 @@ def test_matches_reference_nd(seed):
     ours_all = lovasz_softmax(probs, labels, classes="all")
     assert math.isclose(ours_all.item(), reference_lovasz(probs, labels, 255, "all"), rel_tol=1e-12)
     per = lovasz_softmax(probs, labels, per_sample=True)
-    ref_per = sum(reference_lovasz(probs[b:b + 1], labels[b:b + 1], 255) for b in range(2)) / 2
+    ref_per = sum(reference_lovasz(probs[b : b + 1], labels[b : b + 1], 255) for b in range(2)) / 2
     assert math.isclose(per.item(), ref_per, rel_tol=1e-12)
 
 

@@ -33,11 +33,20 @@ def small_tiny():
     c = 16
     fuser = FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2, 3, 4))
     return replace(
-        t, name="small-tiny-l_pc",
-        image=replace(t.image, image_size=HW, voxel_size=(4.0, 4.0, 2.0), context_channels=c, neck_channels=16,
-                      depth_net_channels=16, depth_step=2.0),
+        t,
+        name="small-tiny-l_pc",
+        image=replace(
+            t.image,
+            image_size=HW,
+            voxel_size=(4.0, 4.0, 2.0),
+            context_channels=c,
+            neck_channels=16,
+            depth_net_channels=16,
+            depth_step=2.0,
+        ),
         lidar=replace(t.lidar, out_shape=(25, 25, 4), channels=(8, 16, 16), out_channels=c),
-        fuser=fuser, head=replace(t.head, in_channels=fuser.out_channels, channels=16, fine_hidden=16, max_refine=256),
+        fuser=fuser,
+        head=replace(t.head, in_channels=fuser.out_channels, channels=16, fine_hidden=16, max_refine=256),
         rendering=replace(t.rendering, max_anchors=256, iterations=2, downscale=2),
     )
 
@@ -83,7 +92,9 @@ def test_float64_in_float64_out(synth_cache):
     cfg = small_tiny()
     model = TACOcc(cfg).double().train()
     b = small_batch(synth_cache)
-    batch = replace(b, images=b.images.double(), lidar_to_image=b.lidar_to_image.double(), points=[p.double() for p in b.points])
+    batch = replace(
+        b, images=b.images.double(), lidar_to_image=b.lidar_to_image.double(), points=[p.double() for p in b.points]
+    )
     out = model(batch)
     terms = training_loss(out, batch, cfg.loss)
     assert out.head.fine_logits.dtype == torch.float64 and out.image.features.dtype == torch.float64
@@ -95,8 +106,21 @@ def test_float64_in_float64_out(synth_cache):
         assert model.eval()(batch).logits.dtype == torch.float64
 
 
-FACTORIES = {torch.zeros, torch.ones, torch.empty, torch.full, torch.arange, torch.tensor, torch.as_tensor,
-             torch.rand, torch.randn, torch.randint, torch.randperm, torch.linspace, torch.eye}
+FACTORIES = {
+    torch.zeros,
+    torch.ones,
+    torch.empty,
+    torch.full,
+    torch.arange,
+    torch.tensor,
+    torch.as_tensor,
+    torch.rand,
+    torch.randn,
+    torch.randint,
+    torch.randperm,
+    torch.linspace,
+    torch.eye,
+}
 PACKAGE = str(Path(tacocc.__file__).parent)
 
 

@@ -20,8 +20,18 @@ from tacocc.model.head import HeadConfig
 from tacocc.model.image_branch import tiny_image_branch
 from tacocc.model.lidar_branch import LidarBranchConfig
 from tacocc.model.rendering import (
-    NUM_PARAMS, RenderingConfig, RenderingModule, conv3d_at, consistency_loss, paper_rendering, refine_parameters,
-    render_views, save_render_grid, select_anchors, tiny_rendering, voxel_filter,
+    NUM_PARAMS,
+    RenderingConfig,
+    RenderingModule,
+    consistency_loss,
+    conv3d_at,
+    paper_rendering,
+    refine_parameters,
+    render_views,
+    save_render_grid,
+    select_anchors,
+    tiny_rendering,
+    voxel_filter,
 )
 from tacocc.model.tacocc import TACOcc
 
@@ -107,7 +117,9 @@ def test_anchors_are_lidar_points_then_the_other_occupied_voxel_centres():
     assert torch.allclose(a.positions[0], torch.tensor([0.55, 0.5, 0.5]))
     assert a.voxels.tolist() == [[0, 8, 8, 2], [0, 0, 0, 0], [0, 3, 4, 1]]  # (8, 8, 2) is not repeated as a centre
     assert torch.allclose(a.positions[1:], torch.tensor([[-15.0, -15.0, -3.0], [-9.0, -7.0, -1.0]]))
-    capped = select_anchors([pts], occupied, GRID, point_filter=0.5, max_anchors=2, generator=torch.Generator().manual_seed(0))
+    capped = select_anchors(
+        [pts], occupied, GRID, point_filter=0.5, max_anchors=2, generator=torch.Generator().manual_seed(0)
+    )
     assert capped.from_points.tolist() == [True, False] and capped.voxels.shape == (2, 4)
 
 
@@ -146,7 +158,9 @@ def test_the_inner_loop_lowers_l_rgb_on_a_synthetic_frame():
     fused, lidar = _fused(batch)
     cfg = RenderingConfig(iterations=6, downscale=1, max_anchors=400, tile_size=8, init_scale=0.25)
     res = RenderingModule(cfg, 8).run(fused, batch, lidar, keep_images=True)
-    assert 200 < res.anchors.from_points.sum() <= 250 and res.anchors.voxels.shape[0] == 400  # points first, then centres
+    assert (
+        200 < res.anchors.from_points.sum() <= 250 and res.anchors.voxels.shape[0] == 400
+    )  # points first, then centres
     assert len(res.inner_losses) == 6
     assert res.rgb_final < 0.8 * res.rgb_initial and res.inner_losses[-1] < res.inner_losses[0]
     assert math.isclose(float(res.losses["rgb"]), res.rgb_final, rel_tol=1e-6)
@@ -169,7 +183,7 @@ def test_l_pc_reaches_the_fused_features_and_not_the_inner_loop_copies():
 
     def loss_fn(t):
         seen.append(t)
-        return (t ** 2).sum()
+        return (t**2).sum()
 
     final, _ = refine_parameters(theta0, loss_fn, 3, torch.full((NUM_PARAMS,), 0.1))
     assert final.grad_fn is None and not final.requires_grad
@@ -196,8 +210,9 @@ def test_a_frame_without_anchors_gives_a_zero_l_pc_that_still_backpropagates():
     batch = replace(_frame(n=20), points=[torch.zeros(0, 5)])
     feats = torch.zeros(1, 8, *GRID.shape, requires_grad=True)  # nothing non-empty either
     for pc in (True, False):
-        losses = RenderingModule(RenderingConfig(pc=pc, iterations=2), 8)(SimpleNamespace(features=feats), batch,
-                                                                          SimpleNamespace(grid=GRID))
+        losses = RenderingModule(RenderingConfig(pc=pc, iterations=2), 8)(
+            SimpleNamespace(features=feats), batch, SimpleNamespace(grid=GRID)
+        )
         flows = losses["pc" if pc else "rgb_init"]
         assert torch.isfinite(losses["rgb"]) and flows.requires_grad
         flows.backward()
@@ -206,10 +221,18 @@ def test_a_frame_without_anchors_gives_a_zero_l_pc_that_still_backpropagates():
 
 def _small_model_config() -> TACOccConfig:
     c = 8
-    image = tiny_image_branch(image_size=(64, 96), context_channels=c, pc_range=RANGE, voxel_size=(2.0, 2.0, 2.0),
-                              depth_max=20.0, neck_channels=16, depth_net_channels=16)
-    lidar = LidarBranchConfig(pc_range=RANGE, out_shape=GRID.shape, num_stages=1, z_stride_stages=1, channels=(8, 8),
-                              out_channels=c)
+    image = tiny_image_branch(
+        image_size=(64, 96),
+        context_channels=c,
+        pc_range=RANGE,
+        voxel_size=(2.0, 2.0, 2.0),
+        depth_max=20.0,
+        neck_channels=16,
+        depth_net_channels=16,
+    )
+    lidar = LidarBranchConfig(
+        pc_range=RANGE, out_shape=GRID.shape, num_stages=1, z_stride_stages=1, channels=(8, 8), out_channels=c
+    )
     fuser = FuserConfig(channels=c)
     head = HeadConfig(in_channels=fuser.out_channels, channels=16, blocks=1, label_shape=(32, 32, 8), fine_hidden=16)
     return TACOccConfig("small", RANGE, (1.0, 1.0, 1.0), image, lidar, fuser, head, LossConfig())

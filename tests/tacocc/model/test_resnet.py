@@ -33,11 +33,17 @@ def test_parameter_counts_without_classifier(r18, r50):
 def test_key_names_follow_torchvision(r18, r50):
     keys50 = r50.state_dict()
     shapes = {
-        "conv1.weight": (64, 3, 7, 7), "bn1.running_var": (64,), "layer1.0.conv1.weight": (64, 64, 1, 1),
-        "layer1.0.conv2.weight": (64, 64, 3, 3), "layer1.0.downsample.0.weight": (256, 64, 1, 1),
-        "layer1.0.downsample.1.running_mean": (256,), "layer1.2.conv3.weight": (256, 64, 1, 1),
-        "layer2.3.bn2.bias": (128,), "layer3.5.conv2.weight": (256, 256, 3, 3),
-        "layer4.2.conv3.weight": (2048, 512, 1, 1), "layer4.0.downsample.1.num_batches_tracked": (),
+        "conv1.weight": (64, 3, 7, 7),
+        "bn1.running_var": (64,),
+        "layer1.0.conv1.weight": (64, 64, 1, 1),
+        "layer1.0.conv2.weight": (64, 64, 3, 3),
+        "layer1.0.downsample.0.weight": (256, 64, 1, 1),
+        "layer1.0.downsample.1.running_mean": (256,),
+        "layer1.2.conv3.weight": (256, 64, 1, 1),
+        "layer2.3.bn2.bias": (128,),
+        "layer3.5.conv2.weight": (256, 256, 3, 3),
+        "layer4.2.conv3.weight": (2048, 512, 1, 1),
+        "layer4.0.downsample.1.num_batches_tracked": (),
     }
     for k, shape in shapes.items():
         assert tuple(keys50[k].shape) == shape, k
@@ -51,8 +57,10 @@ def test_key_names_follow_torchvision(r18, r50):
 
 
 def test_loads_torchvision_style_checkpoint(tmp_path, r18):
-    state = {k: torch.randn_like(v.float()).to(v.dtype) if v.dtype.is_floating_point else v
-             for k, v in r18.state_dict().items()}
+    state = {
+        k: torch.randn_like(v.float()).to(v.dtype) if v.dtype.is_floating_point else v
+        for k, v in r18.state_dict().items()
+    }
     state["fc.weight"] = torch.zeros(1000, 512)
     state["fc.bias"] = torch.zeros(1000)
     path = tmp_path / "resnet18-imagenet.pth"

@@ -25,13 +25,27 @@ def test_tiny_forward_backward_on_a_synthetic_cache_batch(synth_cache):
     assert ks.numel() == out.fused.image_queries.shape[0] + out.fused.lidar_queries.shape[0] > 1000
     assert set(ks.unique().tolist()) <= {1, 2, 3, 4}
     terms = training_loss(out, batch, cfg.loss)
-    assert torch.isfinite(terms["total"]) and set(terms) >= {"ce", "lovasz", "coarse_ce", "coarse_lovasz", "occ", "total"}
+    assert torch.isfinite(terms["total"]) and set(terms) >= {
+        "ce",
+        "lovasz",
+        "coarse_ce",
+        "coarse_lovasz",
+        "occ",
+        "total",
+    }
     terms["total"].backward()
     params = dict(model.named_parameters())
     # the first layer of each branch, the fuser's k and weight networks, the head's first and last stages:
     # the loss reaches the start of every path
-    for name in ("image.backbone.conv1.weight", "lidar.stem.conv.weight", "fuser.k_image.mlp.0.weight",
-                 "fuser.weight_image.weight", "fuser.weight_lidar.weight", "head.stem.0.weight", "head.fine.0.weight"):
+    for name in (
+        "image.backbone.conv1.weight",
+        "lidar.stem.conv.weight",
+        "fuser.k_image.mlp.0.weight",
+        "fuser.weight_image.weight",
+        "fuser.weight_lidar.weight",
+        "head.stem.0.weight",
+        "head.fine.0.weight",
+    ):
         assert name in params, f"{name} is not a parameter of the model"
         assert params[name].grad is not None and params[name].grad.abs().sum() > 0, name
 
@@ -58,11 +72,17 @@ PAPER_PARAMETERS = 51_108_223  # 44,558 of them in the training-only rendering n
 
 # paper Tab. 3 and 4, row by row: (fuser mode, k candidates or fixed k, L_rgb, L_pc)
 ABLATION_ROWS = {
-    "base": ("none", None, None, None), "fix_k": ("fixed", 4, None, None), "dynamic_k": ("dynamic", (1, 2, 3, 4), None, None),
-    "k1": ("fixed", 1, None, None), "k2": ("fixed", 2, None, None), "k3": ("fixed", 3, None, None),
-    "k1-2": ("dynamic", (1, 2), None, None), "k1-3": ("dynamic", (1, 2, 3), None, None),
+    "base": ("none", None, None, None),
+    "fix_k": ("fixed", 4, None, None),
+    "dynamic_k": ("dynamic", (1, 2, 3, 4), None, None),
+    "k1": ("fixed", 1, None, None),
+    "k2": ("fixed", 2, None, None),
+    "k3": ("fixed", 3, None, None),
+    "k1-2": ("dynamic", (1, 2), None, None),
+    "k1-3": ("dynamic", (1, 2, 3), None, None),
     "k1-4": ("dynamic", (1, 2, 3, 4), None, None),
-    "l_rgb": ("dynamic", (1, 2, 3, 4), True, False), "l_pc": ("dynamic", (1, 2, 3, 4), True, True),
+    "l_rgb": ("dynamic", (1, 2, 3, 4), True, False),
+    "l_pc": ("dynamic", (1, 2, 3, 4), True, True),
 }
 
 

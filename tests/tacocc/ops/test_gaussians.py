@@ -51,8 +51,13 @@ def test_covariance_is_r_s2_rt():
 
 def test_isotropic_gaussian_on_the_axis_projects_in_closed_form():
     f, d, s, op = 100.0, 10.0, 0.2, 0.8
-    proj = project_gaussians(torch.tensor([[0.0, 0.0, d]], dtype=F64), (s * s * torch.eye(3, dtype=F64))[None],
-                             torch.tensor([op], dtype=F64), _camera(f)[None], (60, 80))
+    proj = project_gaussians(
+        torch.tensor([[0.0, 0.0, d]], dtype=F64),
+        (s * s * torch.eye(3, dtype=F64))[None],
+        torch.tensor([op], dtype=F64),
+        _camera(f)[None],
+        (60, 80),
+    )
     var = (f * s / d) ** 2 + 0.3  # EWA footprint plus gsplat's eps2d low-pass
     assert torch.allclose(proj.means2d[0, 0], torch.tensor([40.0, 30.0], dtype=F64))
     assert torch.allclose(proj.depths, torch.tensor([[d]], dtype=F64))
@@ -67,7 +72,9 @@ def test_ewa_covariance_matches_the_autograd_jacobian_of_the_projection():
     A = A * torch.sign(torch.linalg.det(A))
     M = _camera(f=120.0, cx=64.0, cy=36.0, R=A, t=(0.3, -0.2, 8.0))
     means = torch.randn(6, 3, dtype=F64, generator=g)
-    cov = covariance_3d(torch.rand(6, 3, dtype=F64, generator=g) * 0.3 + 0.05, torch.randn(6, 4, dtype=F64, generator=g))
+    cov = covariance_3d(
+        torch.rand(6, 3, dtype=F64, generator=g) * 0.3 + 0.05, torch.randn(6, 4, dtype=F64, generator=g)
+    )
     proj = project_gaussians(means, cov, torch.full((6,), 0.9, dtype=F64), M[None], (72, 128), eps2d=0.0)
 
     def uv(x):

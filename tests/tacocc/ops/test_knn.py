@@ -72,8 +72,7 @@ def test_sparse_targets_in_large_grid():
 def test_ties_ordered_by_target_row():
     # six face neighbours at distance 1, listed in a scrambled order, plus a far one at row 0
     q = torch.tensor([[0, 5, 5, 5]])
-    t = torch.tensor([[0, 9, 9, 9], [0, 5, 5, 6], [0, 4, 5, 5], [0, 5, 6, 5], [0, 6, 5, 5], [0, 5, 4, 5],
-                      [0, 5, 5, 4]])
+    t = torch.tensor([[0, 9, 9, 9], [0, 5, 5, 6], [0, 4, 5, 5], [0, 5, 6, 5], [0, 6, 5, 5], [0, 5, 4, 5], [0, 5, 5, 4]])
     idx, d2 = knn_voxels(q, t, 4, (10, 10, 10))
     assert idx.tolist() == [[1, 2, 3, 4]]
     assert d2.tolist() == [[1.0, 1.0, 1.0, 1.0]]
@@ -142,9 +141,14 @@ def test_distance_transform_start_keeps_results_exact(monkeypatch):
     shape = (40, 36, 6)
     query = random_voxels(gen, 600, 2, shape)
     # targets in two small clusters per sample, so most queries are far from all of them
-    blob = torch.stack(torch.meshgrid(torch.arange(8), torch.arange(8), torch.arange(5), indexing="ij"), -1).reshape(-1, 3)
-    parts = [torch.cat([torch.full((blob.shape[0], 1), b), blob + torch.tensor(c)], 1)
-             for b in (0, 1) for c in ((2, 3, 0), (28, 24, 1))]
+    blob = torch.stack(torch.meshgrid(torch.arange(8), torch.arange(8), torch.arange(5), indexing="ij"), -1).reshape(
+        -1, 3
+    )
+    parts = [
+        torch.cat([torch.full((blob.shape[0], 1), b), blob + torch.tensor(c)], 1)
+        for b in (0, 1)
+        for c in ((2, 3, 0), (28, 24, 1))
+    ]
     target = torch.cat(parts)
     calls = []
     real_bound = knn._distance_lower_bound
@@ -165,8 +169,9 @@ def test_distance_transforms_and_ceil_sqrt():
     occ[1] = False
     occ[1, 12, 6, 5] = True
     cells = torch.stack(torch.meshgrid(*[torch.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
-    exact = torch.stack([((cells[:, None] - torch.nonzero(occ[b])[None]) ** 2).sum(-1).amin(1).reshape(shape)
-                         for b in range(2)])
+    exact = torch.stack(
+        [((cells[:, None] - torch.nonzero(occ[b])[None]) ** 2).sum(-1).amin(1).reshape(shape) for b in range(2)]
+    )
     sq = [(torch.arange(n)[:, None] - torch.arange(n)[None]) ** 2 for n in shape]
     assert torch.equal(_min_plus_transform(torch.where(occ, 0, 10**6).long(), sq), exact)
     bound = _distance_lower_bound(occ)
@@ -187,9 +192,12 @@ def test_direct_scan_and_shell_search_each_exact_on_the_fuser_s_case(monkeypatch
     gen = torch.Generator().manual_seed(3)
     shape = (100, 100, 8)
     query = random_voxels(gen, 1500, 2, shape)
-    ground = torch.stack(torch.meshgrid(torch.arange(0, 100, 7), torch.arange(0, 100, 5), indexing="ij"), -1).reshape(-1, 2)
-    target = torch.cat([torch.cat([torch.full((len(ground), 1), b), ground, torch.full((len(ground), 1), 1)], 1)
-                        for b in (0, 1)])
+    ground = torch.stack(torch.meshgrid(torch.arange(0, 100, 7), torch.arange(0, 100, 5), indexing="ij"), -1).reshape(
+        -1, 2
+    )
+    target = torch.cat(
+        [torch.cat([torch.full((len(ground), 1), b), ground, torch.full((len(ground), 1), 1)], 1) for b in (0, 1)]
+    )
     target = torch.cat([target, random_voxels(gen, 40, 2, shape)]).unique(dim=0)
     target = target[torch.randperm(len(target), generator=gen)]  # rows not in key order
     idx, d2 = knn_voxels(query, target, 4, shape, batch_size=2)

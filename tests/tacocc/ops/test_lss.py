@@ -9,8 +9,7 @@ import pytest
 import torch
 
 from tacocc.grid import GridSpec
-from tacocc.ops.lss import (depth_bins, depth_loss, depth_to_bin, frustum_points, lidar_depth_targets,
-                            voxel_pool)
+from tacocc.ops.lss import depth_bins, depth_loss, depth_to_bin, frustum_points, lidar_depth_targets, voxel_pool
 
 torch.set_num_threads(2)
 
@@ -50,17 +49,24 @@ def test_frustum_points_hand_camera():
     M = forward_camera()[None, None].float()
     pts = frustum_points(M, (2, 2), (4, 4), torch.tensor([4.5, 6.5]))
     assert pts.shape == (1, 1, 2, 2, 2, 3) and pts.dtype == torch.float32
-    expected = torch.tensor([
-        [[cam_to_lidar(-d / 2, -d / 2, d), cam_to_lidar(d / 2, -d / 2, d)],
-         [cam_to_lidar(-d / 2, d / 2, d), cam_to_lidar(d / 2, d / 2, d)]] for d in (4.5, 6.5)])
+    expected = torch.tensor(
+        [
+            [
+                [cam_to_lidar(-d / 2, -d / 2, d), cam_to_lidar(d / 2, -d / 2, d)],
+                [cam_to_lidar(-d / 2, d / 2, d), cam_to_lidar(d / 2, d / 2, d)],
+            ]
+            for d in (4.5, 6.5)
+        ]
+    )
     torch.testing.assert_close(pts[0, 0], expected.float(), atol=1e-5, rtol=0)
     # (row 0, column 0) at 4.5 m: lidar (-1.75, 4.5, 3.25)
     torch.testing.assert_close(pts[0, 0, 0, 0, 0], torch.tensor([-1.75, 4.5, 3.25]), atol=1e-5, rtol=0)
     # and the points project back onto their pixel centres
     hom = torch.cat([pts, torch.ones_like(pts[..., :1])], -1).double()
     proj = torch.einsum("ij,dhwj->dhwi", forward_camera(), hom[0, 0])
-    torch.testing.assert_close(proj[..., 0] / proj[..., 2], torch.tensor([1.0, 3.0]).expand(2, 2, 2).double(),
-                               atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        proj[..., 0] / proj[..., 2], torch.tensor([1.0, 3.0]).expand(2, 2, 2).double(), atol=1e-5, rtol=0
+    )
 
 
 def test_voxel_pool_hand_camera_lands_in_counted_voxels():
@@ -99,8 +105,9 @@ def reference_pool(points, probs, context, grid):
                         p = points[b, n, d, i, j].tolist()
                         idx = [math.floor((p[a] - lo[a]) / size[a]) for a in range(3)]
                         if all(0 <= idx[a] < (X, Y, Z)[a] for a in range(3)):
-                            vol[b, :, idx[0], idx[1], idx[2]] = vol[b, :, idx[0], idx[1], idx[2]] + \
-                                probs[b, n, d, i, j] * context[b, n, :, i, j]
+                            vol[b, :, idx[0], idx[1], idx[2]] = (
+                                vol[b, :, idx[0], idx[1], idx[2]] + probs[b, n, d, i, j] * context[b, n, :, i, j]
+                            )
                             hits[b, idx[0], idx[1], idx[2]] += 1
     return vol, hits
 
@@ -109,8 +116,9 @@ def random_case(dtype=torch.float32, seed=0, shape=(2, 2, 3, 2, 3), channels=4):
     gen = torch.Generator().manual_seed(seed)
     B, N, D, hf, wf = shape
     grid = GridSpec((-2.0, -2.0, -1.0, 2.0, 2.0, 1.0), (1.0, 1.0, 1.0))  # 4 x 4 x 2: many collisions
-    points = (torch.rand(*shape, 3, generator=gen, dtype=torch.float64) * 2 - 1) * torch.tensor([3.0, 3.0, 1.5],
-                                                                                                  dtype=torch.float64)
+    points = (torch.rand(*shape, 3, generator=gen, dtype=torch.float64) * 2 - 1) * torch.tensor(
+        [3.0, 3.0, 1.5], dtype=torch.float64
+    )
     probs = torch.rand(*shape, generator=gen, dtype=torch.float64).softmax(dim=2)
     context = torch.randn(B, N, channels, hf, wf, generator=gen, dtype=torch.float64)
     return points.to(dtype), probs.to(dtype), context.to(dtype), grid
@@ -136,15 +144,17 @@ def test_voxel_pool_matches_reference_loop_forward_and_backward(max_values):
 
 def test_points_outside_the_grid_are_dropped():
     grid = GridSpec((0.0, 0.0, 0.0, 2.0, 2.0, 2.0), (1.0, 1.0, 1.0))
-    pts = torch.tensor([
-        [0.0, 0.0, 0.0],  # lower corner: inside, voxel (0, 0, 0)
-        [2.0, 0.5, 0.5],  # upper face: outside (half-open)
-        [-1e-4, 0.5, 0.5],  # just below
-        [0.5, 0.5, 7.0],  # above
-        [float("nan"), 0.5, 0.5],
-        [float("inf"), 0.5, 0.5],
-        [1.5, 1.999, 1.5],  # inside, voxel (1, 1, 1)
-    ]).view(1, 1, 7, 1, 1, 3)
+    pts = torch.tensor(
+        [
+            [0.0, 0.0, 0.0],  # lower corner: inside, voxel (0, 0, 0)
+            [2.0, 0.5, 0.5],  # upper face: outside (half-open)
+            [-1e-4, 0.5, 0.5],  # just below
+            [0.5, 0.5, 7.0],  # above
+            [float("nan"), 0.5, 0.5],
+            [float("inf"), 0.5, 0.5],
+            [1.5, 1.999, 1.5],  # inside, voxel (1, 1, 1)
+        ]
+    ).view(1, 1, 7, 1, 1, 3)
     probs = torch.ones(1, 1, 7, 1, 1)
     context = torch.full((1, 1, 2, 1, 1), 3.0)
     vol, hits = voxel_pool(pts, probs, context, grid)
@@ -194,15 +204,17 @@ def test_lidar_depth_targets_pick_the_nearest_return():
     M = forward_camera()[None, None].float().expand(2, 1, 4, 4)
     bins = depth_bins(1.0, 10.0, 1.0)
     # a camera point (x, y, z) lands on u = 2 x / z + 2, v = 2 y / z + 2
-    pts = torch.tensor([
-        cam_to_lidar(-0.5 * 5, -0.5 * 5, 5.0),  # feature (0, 0) at 5 m
-        cam_to_lidar(-0.5 * 3, -0.5 * 3, 3.0),  # feature (0, 0) at 3 m: the nearest -> bin 2
-        cam_to_lidar(-0.5 * 8, -0.6 * 8, 8.0),  # feature (0, 0) at 8 m
-        cam_to_lidar(0.5 * 7.4, 0.5 * 7.4, 7.4),  # feature (1, 1) at 7.4 m -> bin 6
-        cam_to_lidar(-1.0, 1.0, -2.0),  # behind the camera (would map to feature (0, 1)): ignored
-        cam_to_lidar(-0.5 * 20, 0.5 * 20, 20.0),  # feature (1, 0) at 20 m: beyond the bins -> -1
-        cam_to_lidar(1.5 * 4, 0.0, 4.0),  # u = 5: outside the image
-    ])
+    pts = torch.tensor(
+        [
+            cam_to_lidar(-0.5 * 5, -0.5 * 5, 5.0),  # feature (0, 0) at 5 m
+            cam_to_lidar(-0.5 * 3, -0.5 * 3, 3.0),  # feature (0, 0) at 3 m: the nearest -> bin 2
+            cam_to_lidar(-0.5 * 8, -0.6 * 8, 8.0),  # feature (0, 0) at 8 m
+            cam_to_lidar(0.5 * 7.4, 0.5 * 7.4, 7.4),  # feature (1, 1) at 7.4 m -> bin 6
+            cam_to_lidar(-1.0, 1.0, -2.0),  # behind the camera (would map to feature (0, 1)): ignored
+            cam_to_lidar(-0.5 * 20, 0.5 * 20, 20.0),  # feature (1, 0) at 20 m: beyond the bins -> -1
+            cam_to_lidar(1.5 * 4, 0.0, 4.0),  # u = 5: outside the image
+        ]
+    )
     extra = torch.zeros(pts.shape[0], 2)  # intensity, time lag columns are ignored
     targets = lidar_depth_targets([torch.cat([pts, extra], 1), torch.zeros(0, 5)], M, (2, 2), (4, 4), bins)
     assert targets.shape == (2, 1, 2, 2) and targets.dtype == torch.long

@@ -80,7 +80,11 @@ def test_tiled_and_dense_equal_the_per_pixel_loop():
         ref_rgb, ref_acc = _loop_reference(proj, colors, op, hw, bg)
         assert ref_acc.max() > 0.5  # the case is not empty
         args = (proj.means2d, proj.conics, colors, op, proj.depths, proj.radii, hw)
-        for tile, chunk in ((16, 1 << 18), (5, 1 << 18), (4, 10)):  # tiles that do not divide the image; one tile per chunk
+        for tile, chunk in (
+            (16, 1 << 18),
+            (5, 1 << 18),
+            (4, 10),
+        ):  # tiles that do not divide the image; one tile per chunk
             rgb, acc = rasterize(*args, tile_size=tile, background=bg, max_chunk_elements=chunk)
             assert torch.allclose(rgb, ref_rgb, atol=1e-12) and torch.allclose(acc, ref_acc, atol=1e-12)
         rgb, acc = rasterize_dense(*args, background=bg)
@@ -90,11 +94,17 @@ def test_tiled_and_dense_equal_the_per_pixel_loop():
 def test_a_single_gaussian_renders_its_analytic_footprint():
     f, d, s, op, H, W = 40.0, 8.0, 0.5, 0.7, 33, 47
     cam = _camera(f, 20.3, 15.6)[None]
-    proj = project_gaussians(torch.tensor([[0.0, 0.0, d]], dtype=F64), (s * s * torch.eye(3, dtype=F64))[None],
-                             torch.tensor([op], dtype=F64), cam, (H, W))
+    proj = project_gaussians(
+        torch.tensor([[0.0, 0.0, d]], dtype=F64),
+        (s * s * torch.eye(3, dtype=F64))[None],
+        torch.tensor([op], dtype=F64),
+        cam,
+        (H, W),
+    )
     color = torch.tensor([[0.9, 0.5, 0.1]], dtype=F64)
-    rgb, acc = rasterize(proj.means2d, proj.conics, color, torch.tensor([op], dtype=F64), proj.depths, proj.radii,
-                         (H, W), tile_size=8)
+    rgb, acc = rasterize(
+        proj.means2d, proj.conics, color, torch.tensor([op], dtype=F64), proj.depths, proj.radii, (H, W), tile_size=8
+    )
     var = (f * s / d) ** 2 + 0.3
     ys, xs = torch.meshgrid(torch.arange(H, dtype=F64) + 0.5, torch.arange(W, dtype=F64) + 0.5, indexing="ij")
     expected = op * torch.exp(-((xs - 20.3) ** 2 + (ys - 15.6) ** 2) / (2 * var))
@@ -123,8 +133,16 @@ def test_depth_order_decides_who_is_in_front():
     assert torch.allclose(blue_front, torch.tensor([0.09, 0.0, 0.9], dtype=F64))
     # the order of the inputs does not matter, only the depths
     perm = [1, 0]
-    rgb, _ = rasterize(means2d[:, perm], conics[:, perm], colors[perm], op[perm], torch.tensor([[2.0, 1.0]], dtype=F64),
-                       radii[:, perm], (H, W), tile_size=4)
+    rgb, _ = rasterize(
+        means2d[:, perm],
+        conics[:, perm],
+        colors[perm],
+        op[perm],
+        torch.tensor([[2.0, 1.0]], dtype=F64),
+        radii[:, perm],
+        (H, W),
+        tile_size=4,
+    )
     assert torch.allclose(rgb[0, 4, 4], red_front)
 
 
@@ -152,8 +170,9 @@ def test_gradients_match_finite_differences_in_float64():
 
     def render(means, log_s, quats, logit_o, colors):  # a random projection of both outputs: one backward pass
         proj, op, colors = _project((means, log_s, quats, logit_o, colors), cams, hw, alpha_min=0.0)
-        rgb, acc = rasterize(proj.means2d, proj.conics, colors, op, proj.depths, proj.radii, hw, tile_size=4,
-                             alpha_min=0.0, t_min=0.0)
+        rgb, acc = rasterize(
+            proj.means2d, proj.conics, colors, op, proj.depths, proj.radii, hw, tile_size=4, alpha_min=0.0, t_min=0.0
+        )
         return (rgb * w_rgb).sum() + (acc * w_acc).sum()
 
     # means, scales, rotations, opacities and colours, each element by central differences
@@ -169,7 +188,10 @@ def test_gradients_with_the_cut_offs_equal_autograd_through_the_dense_reference(
     args = (proj.means2d, proj.conics, colors, op, proj.depths, proj.radii, hw)
     w = torch.randn(2, *hw, 3, dtype=F64, generator=torch.Generator().manual_seed(5))
     grads = []
-    for rgb, acc in (rasterize(*args, tile_size=8, max_chunk_elements=2000, checkpoint=checkpoint), rasterize_dense(*args)):
+    for rgb, acc in (
+        rasterize(*args, tile_size=8, max_chunk_elements=2000, checkpoint=checkpoint),
+        rasterize_dense(*args),
+    ):
         grads.append(torch.autograd.grad((rgb * w).sum() + acc.sum(), params, retain_graph=True))
     for ours, ref in zip(*grads):
         assert torch.allclose(ours, ref, atol=1e-10), (ours - ref).abs().max()
@@ -178,28 +200,58 @@ def test_gradients_with_the_cut_offs_equal_autograd_through_the_dense_reference(
 
 def test_an_empty_image_is_the_background():
     bg = torch.tensor([0.1, 0.2, 0.3])
-    rgb, acc = rasterize(torch.zeros(2, 0, 2), torch.zeros(2, 0, 3), torch.zeros(0, 3), torch.zeros(0), torch.zeros(2, 0),
-                         torch.zeros(2, 0, 2, dtype=torch.long), (5, 7), background=bg)
+    rgb, acc = rasterize(
+        torch.zeros(2, 0, 2),
+        torch.zeros(2, 0, 3),
+        torch.zeros(0, 3),
+        torch.zeros(0),
+        torch.zeros(2, 0),
+        torch.zeros(2, 0, 2, dtype=torch.long),
+        (5, 7),
+        background=bg,
+    )
     assert rgb.shape == (2, 5, 7, 3) and torch.equal(rgb, bg.expand(2, 5, 7, 3)) and not acc.any()
 
 
 def test_bad_shapes_are_errors():
     with pytest.raises(ValueError, match="means2d"):
-        rasterize(torch.zeros(3, 2), torch.zeros(3, 3), torch.zeros(3, 3), torch.zeros(3), torch.zeros(3),
-                  torch.zeros(3, 2), (4, 4))
+        rasterize(
+            torch.zeros(3, 2),
+            torch.zeros(3, 3),
+            torch.zeros(3, 3),
+            torch.zeros(3),
+            torch.zeros(3),
+            torch.zeros(3, 2),
+            (4, 4),
+        )
     with pytest.raises(ValueError, match="colors"):
-        rasterize(torch.zeros(1, 3, 2), torch.zeros(1, 3, 3), torch.zeros(2, 3), torch.zeros(3), torch.zeros(1, 3),
-                  torch.zeros(1, 3, 2), (4, 4))
+        rasterize(
+            torch.zeros(1, 3, 2),
+            torch.zeros(1, 3, 3),
+            torch.zeros(2, 3),
+            torch.zeros(3),
+            torch.zeros(1, 3),
+            torch.zeros(1, 3, 2),
+            (4, 4),
+        )
 
 
 def test_gsplat_backend_refuses_cpu_tensors():
     with pytest.raises(RuntimeError, match="gsplat backend needs"):
-        rasterize_gsplat(torch.zeros(1, 0, 2), torch.zeros(1, 0, 3), torch.zeros(0, 3), torch.zeros(0), torch.zeros(1, 0),
-                         torch.zeros(1, 0, 2, dtype=torch.long), (4, 4))
+        rasterize_gsplat(
+            torch.zeros(1, 0, 2),
+            torch.zeros(1, 0, 3),
+            torch.zeros(0, 3),
+            torch.zeros(0),
+            torch.zeros(1, 0),
+            torch.zeros(1, 0, 2, dtype=torch.long),
+            (4, 4),
+        )
 
 
-@pytest.mark.skipif(gsplat_unavailable_reason() is not None,
-                    reason=f"needs gsplat and a CUDA device: {gsplat_unavailable_reason()}")
+@pytest.mark.skipif(
+    gsplat_unavailable_reason() is not None, reason=f"needs gsplat and a CUDA device: {gsplat_unavailable_reason()}"
+)
 def test_gsplat_equals_ours_on_cuda():
     hw = (40, 56)
     params, cams = _scene(n=200, seed=6, dtype=torch.float32, hw=hw)

@@ -6,8 +6,14 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from tacocc.ops.sparse_conv import (SparseConv3d, SparseVoxelTensor, SubMConv3d, conv_output_shape,
-                                    sparse_conv3d, submanifold_conv3d)
+from tacocc.ops.sparse_conv import (
+    SparseConv3d,
+    SparseVoxelTensor,
+    SubMConv3d,
+    conv_output_shape,
+    sparse_conv3d,
+    submanifold_conv3d,
+)
 
 
 def random_sparse(seed: int, shape=(7, 6, 5), batch=2, channels=3, density=0.3, dtype=torch.float64):
@@ -69,22 +75,42 @@ def test_submanifold_equals_masked_dense_conv(seed, kernel, dilation):
     weight = torch.randn(*kernel, 3, 4, generator=gen, dtype=torch.float64)
     bias = torch.randn(4, generator=gen, dtype=torch.float64)
     pad = tuple((k - 1) // 2 * d for k, d in zip(kernel, dilation))
-    compare(x, weight, bias, lambda t, w, b: submanifold_conv3d(t, w, b, dilation),
-            dict(padding=pad, dilation=dilation), out_sites_from_dense=False)
+    compare(
+        x,
+        weight,
+        bias,
+        lambda t, w, b: submanifold_conv3d(t, w, b, dilation),
+        dict(padding=pad, dilation=dilation),
+        out_sites_from_dense=False,
+    )
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-@pytest.mark.parametrize("kernel,stride,padding,dilation", [
-    (3, 2, 1, 1), (2, 2, 0, 1), (3, 1, 0, 1), ((3, 3, 1), (2, 2, 1), (1, 1, 0), 1), (3, 1, 2, 2), ((1, 3, 3), (1, 2, 3), (0, 1, 1), 1),
-])
+@pytest.mark.parametrize(
+    "kernel,stride,padding,dilation",
+    [
+        (3, 2, 1, 1),
+        (2, 2, 0, 1),
+        (3, 1, 0, 1),
+        ((3, 3, 1), (2, 2, 1), (1, 1, 0), 1),
+        (3, 1, 2, 2),
+        ((1, 3, 3), (1, 2, 3), (0, 1, 1), 1),
+    ],
+)
 def test_strided_equals_dense_conv_on_output_sites(seed, kernel, stride, padding, dilation):
     x = random_sparse(seed, density=0.15)
     k = (kernel,) * 3 if isinstance(kernel, int) else kernel
     gen = torch.Generator().manual_seed(seed + 20)
     weight = torch.randn(*k, 3, 2, generator=gen, dtype=torch.float64)
     bias = torch.randn(2, generator=gen, dtype=torch.float64)
-    compare(x, weight, bias, lambda t, w, b: sparse_conv3d(t, w, b, stride, padding, dilation),
-            dict(stride=stride, padding=padding, dilation=dilation), out_sites_from_dense=True)
+    compare(
+        x,
+        weight,
+        bias,
+        lambda t, w, b: sparse_conv3d(t, w, b, stride, padding, dilation),
+        dict(stride=stride, padding=padding, dilation=dilation),
+        out_sites_from_dense=True,
+    )
 
 
 def _run(x, conv, threads):

@@ -27,10 +27,12 @@ def test_cpu_tensors_are_refused_with_a_reason():
         SubMConv3d(8, 4, backend="mink")
 
 
-@pytest.mark.skipif(spconv_unavailable_reason() is not None,
-                    reason=f"needs spconv and a CUDA device: {spconv_unavailable_reason()}")
-@pytest.mark.parametrize("make", [lambda b: SubMConv3d(8, 4, 3, backend=b),
-                                  lambda b: SparseConv3d(8, 4, 3, stride=2, padding=1, backend=b)])
+@pytest.mark.skipif(
+    spconv_unavailable_reason() is not None, reason=f"needs spconv and a CUDA device: {spconv_unavailable_reason()}"
+)
+@pytest.mark.parametrize(
+    "make", [lambda b: SubMConv3d(8, 4, 3, backend=b), lambda b: SparseConv3d(8, 4, 3, stride=2, padding=1, backend=b)]
+)
 def test_spconv_equals_ours_on_cuda(make):
     torch.manual_seed(0)
     ours, theirs = make("torch").cuda(), make("spconv").cuda()
@@ -40,7 +42,7 @@ def test_spconv_equals_ours_on_cuda(make):
     for conv in (ours, theirs):
         conv.zero_grad()
         y = conv(x)
-        (y.features ** 2).sum().backward()
+        (y.features**2).sum().backward()
         outs.append((y.coords, y.features.detach(), conv.weight.grad.clone()))
     assert torch.equal(outs[0][0], outs[1][0])
     torch.testing.assert_close(outs[0][1], outs[1][1], rtol=1e-4, atol=1e-4)

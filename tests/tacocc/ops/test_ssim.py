@@ -17,7 +17,7 @@ def test_window_is_a_normalised_gaussian():
     assert w.shape == (11, 11) and math.isclose(float(w.sum()), 1.0, rel_tol=1e-12)
     assert torch.allclose(w, w.T) and torch.allclose(w, w.flip(0))
     # ratio of centre to a neighbour along one axis: exp(1 / (2 sigma^2))
-    assert math.isclose(float(w[5, 5] / w[5, 6]), math.exp(1 / (2 * 1.5 ** 2)), rel_tol=1e-12)
+    assert math.isclose(float(w[5, 5] / w[5, 6]), math.exp(1 / (2 * 1.5**2)), rel_tol=1e-12)
     with pytest.raises(ValueError, match="odd"):
         gaussian_window(10)
 
@@ -45,7 +45,9 @@ def _loop_ssim(x, y, size=11, sigma=1.5):
                                 syy += k * bb * bb
                                 sxy += k * a * bb
                     vx, vy, cxy = sxx - mx * mx, syy - my * my, sxy - mx * my
-                    out[b, c, i, j] = ((2 * mx * my + C1) * (2 * cxy + C2)) / ((mx * mx + my * my + C1) * (vx + vy + C2))
+                    out[b, c, i, j] = ((2 * mx * my + C1) * (2 * cxy + C2)) / (
+                        (mx * mx + my * my + C1) * (vx + vy + C2)
+                    )
     return out
 
 

@@ -17,8 +17,11 @@ def test_lookups_match_a_dict(method, halo):
     where = {tuple(c): i for i, c in enumerate(coords.tolist())}
     table = build_voxel_table(coords, shape, batch_size=2, method=method, halo=halo)
     assert table.method == method
-    probe = torch.stack([torch.randint(-1, 3, (300,), generator=gen)] +
-                        [torch.randint(-2, n + 2, (300,), generator=gen) for n in shape], 1)
+    probe = torch.stack(
+        [torch.randint(-1, 3, (300,), generator=gen)]
+        + [torch.randint(-2, n + 2, (300,), generator=gen) for n in shape],
+        1,
+    )
     expect = [where.get(tuple(p), -1) for p in probe.tolist()]
     assert lookup_voxels(table, probe).tolist() == expect
     inside = coords[:25]
@@ -26,8 +29,10 @@ def test_lookups_match_a_dict(method, halo):
         axes = [torch.arange(-reach, reach + 1)] * 3
         offsets = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
         got = lookup_neighbours(table, inside, offsets)
-        want = [[where.get((c[0], c[1] + o[0], c[2] + o[1], c[3] + o[2]), -1) for o in offsets.tolist()]
-                for c in inside.tolist()]
+        want = [
+            [where.get((c[0], c[1] + o[0], c[2] + o[1], c[3] + o[2]), -1) for o in offsets.tolist()]
+            for c in inside.tolist()
+        ]
         assert got.tolist() == want
 
 

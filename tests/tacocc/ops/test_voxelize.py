@@ -43,17 +43,19 @@ def slow_voxelize(points_list, grid: GridSpec):
 
 
 def test_hand_counted_cloud_and_range_edges():
-    pts = torch.tensor([
-        [0.0, -1.0, 0.0, 10.0],   # the lower corner: inside, voxel (0, 0, 0)
-        [0.5, -0.5, 0.5, 20.0],   # voxel (0, 0, 0) too
-        [3.99, 0.99, 0.99, 1.0],  # voxel (3, 1, 0)
-        [4.0, 0.0, 0.5, 1.0],     # x == x_max: outside
-        [1.0, 1.0, 0.5, 1.0],     # y == y_max: outside
-        [2.5, 0.5, 1.0, 1.0],     # z == z_max: outside
-        [-0.01, 0.0, 0.5, 1.0],   # just below x_min: outside
-        [2.0, 0.0, 0.0, 6.0],     # voxel (2, 1, 0): on a voxel boundary, goes up
-        [float("nan"), 0.0, 0.5, 1.0],  # not finite: outside
-    ])
+    pts = torch.tensor(
+        [
+            [0.0, -1.0, 0.0, 10.0],  # the lower corner: inside, voxel (0, 0, 0)
+            [0.5, -0.5, 0.5, 20.0],  # voxel (0, 0, 0) too
+            [3.99, 0.99, 0.99, 1.0],  # voxel (3, 1, 0)
+            [4.0, 0.0, 0.5, 1.0],  # x == x_max: outside
+            [1.0, 1.0, 0.5, 1.0],  # y == y_max: outside
+            [2.5, 0.5, 1.0, 1.0],  # z == z_max: outside
+            [-0.01, 0.0, 0.5, 1.0],  # just below x_min: outside
+            [2.0, 0.0, 0.0, 6.0],  # voxel (2, 1, 0): on a voxel boundary, goes up
+            [float("nan"), 0.0, 0.5, 1.0],  # not finite: outside
+        ]
+    )
     coords, feats, p2v = dynamic_voxelize([pts], SMALL)
     assert coords.tolist() == [[0, 0, 0, 0], [0, 2, 1, 0], [0, 3, 1, 0]]
     assert p2v.tolist() == [0, 0, 2, -1, -1, -1, -1, 1, -1]

@@ -15,10 +15,19 @@ def micro(mode: str = "dynamic") -> TACOccConfig:
     c = 16
     fuser = FuserConfig(channels=c, mode=mode, fixed_k=2)
     return replace(
-        t, name="micro",
-        image=replace(t.image, voxel_size=(2.0, 2.0, 2.0), context_channels=c, neck_channels=32, depth_net_channels=32, depth_step=2.0),
+        t,
+        name="micro",
+        image=replace(
+            t.image,
+            voxel_size=(2.0, 2.0, 2.0),
+            context_channels=c,
+            neck_channels=32,
+            depth_net_channels=32,
+            depth_step=2.0,
+        ),
         lidar=replace(t.lidar, out_shape=(50, 50, 4), channels=(8, 16, 16), out_channels=c),
-        fuser=fuser, head=replace(t.head, in_channels=fuser.out_channels, channels=16),
+        fuser=fuser,
+        head=replace(t.head, in_channels=fuser.out_channels, channels=16),
     )
 
 
@@ -33,10 +42,19 @@ def micro_kitti() -> TACOccConfig:
     c = 16
     fuser = FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2))
     return replace(
-        k, name="micro-kitti",
-        image=replace(k.image, voxel_size=(1.6, 1.6, 1.6), context_channels=c, neck_channels=32, depth_net_channels=32, depth_step=2.0),
+        k,
+        name="micro-kitti",
+        image=replace(
+            k.image,
+            voxel_size=(1.6, 1.6, 1.6),
+            context_channels=c,
+            neck_channels=32,
+            depth_net_channels=32,
+            depth_step=2.0,
+        ),
         lidar=replace(k.lidar, out_shape=(32, 32, 4), channels=(8, 16, 16), out_channels=c),
-        fuser=fuser, head=replace(k.head, in_channels=fuser.out_channels, channels=16, cascade_ratio=8),
+        fuser=fuser,
+        head=replace(k.head, in_channels=fuser.out_channels, channels=16, cascade_ratio=8),
     )
 
 
@@ -48,8 +66,17 @@ def micro_occ3d() -> TACOccConfig:
     c = 16
     fuser = FuserConfig(channels=c, mode="dynamic", k_candidates=(1, 2))
     return replace(
-        o, name="micro-occ3d",
-        image=replace(o.image, voxel_size=(1.6, 1.6, 1.6), context_channels=c, neck_channels=32, depth_net_channels=32, depth_step=2.0),
+        o,
+        name="micro-occ3d",
+        image=replace(
+            o.image,
+            voxel_size=(1.6, 1.6, 1.6),
+            context_channels=c,
+            neck_channels=32,
+            depth_net_channels=32,
+            depth_step=2.0,
+        ),
         lidar=replace(o.lidar, out_shape=(50, 50, 4), channels=(8, 16, 16), out_channels=c),
-        fuser=fuser, head=replace(o.head, in_channels=fuser.out_channels, channels=16, cascade_ratio=4),
+        fuser=fuser,
+        head=replace(o.head, in_channels=fuser.out_channels, channels=16, cascade_ratio=4),
     )

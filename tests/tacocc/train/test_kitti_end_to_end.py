@@ -24,16 +24,52 @@ from tacocc.train.predict import predict
 @pytest.fixture(scope="module")
 def kitti_world(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("ksynth") / "data"
-    assert prep_main(["synth", "--layout", "semantickitti", "--out", str(out), "--scenes", "3", "--frames", "2",
-                      "--val-scenes", "1", "--test-scenes", "1", "--image-size", "320x96", "--seed", "3", "--quiet"]) == 0
+    assert (
+        prep_main(
+            [
+                "synth",
+                "--layout",
+                "semantickitti",
+                "--out",
+                str(out),
+                "--scenes",
+                "3",
+                "--frames",
+                "2",
+                "--val-scenes",
+                "1",
+                "--test-scenes",
+                "1",
+                "--image-size",
+                "320x96",
+                "--seed",
+                "3",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     return out / "semantickitti"
 
 
 @pytest.fixture(scope="module")
 def kitti_cache(kitti_world, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("kcache") / "c"
-    assert prep_main(["semantickitti", "--root", str(kitti_world), "--split-file", str(kitti_world / "splits.json"),
-                      "--out", str(out), "--quiet"]) == 0
+    assert (
+        prep_main(
+            [
+                "semantickitti",
+                "--root",
+                str(kitti_world),
+                "--split-file",
+                str(kitti_world / "splits.json"),
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     return out
 
 
@@ -55,8 +91,10 @@ def test_end_to_end(kitti_world, kitti_cache, tmp_path):
 
     # the same scores from the cache and straight from the dataset's voxel files
     docs = []
-    for source in (["--cache", str(kitti_cache), "--split", "val"],
-                   ["--kitti-root", str(kitti_world), "--split-file", str(kitti_world / "splits.json"), "--split", "val"]):
+    for source in (
+        ["--cache", str(kitti_cache), "--split", "val"],
+        ["--kitti-root", str(kitti_world), "--split-file", str(kitti_world / "splits.json"), "--split", "val"],
+    ):
         out = tmp_path / f"eval{len(docs)}"
         assert eval_main(["--pred", f"kitti={tmp_path / 'val'}", *source, "--out", str(out), "--quiet"]) == 0
         docs.append(json.loads((out / "results.json").read_text()))
@@ -65,11 +103,26 @@ def test_end_to_end(kitti_world, kitti_cache, tmp_path):
     assert len(a["confusion"]) == 20
 
     sub = tmp_path / "submission"
-    assert submit_main(["--pred", str(tmp_path / "test"), "--out", str(sub), "--kitti-root", str(kitti_world),
-                        "--sequences", *splits["test"], "--quiet"]) == 0
+    assert (
+        submit_main(
+            [
+                "--pred",
+                str(tmp_path / "test"),
+                "--out",
+                str(sub),
+                "--kitti-root",
+                str(kitti_world),
+                "--sequences",
+                *splits["test"],
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     files = sorted(sub.rglob("*.label"))
     assert [f.relative_to(sub).as_posix() for f in files] == [
-        f"sequences/{splits['test'][0]}/predictions/{f:06d}.label" for f in (0, 5)]
+        f"sequences/{splits['test'][0]}/predictions/{f:06d}.label" for f in (0, 5)
+    ]
     raw = np.fromfile(files[0], dtype="<u2")
     assert raw.size == 256 * 256 * 32
     assert set(np.unique(raw)) <= set(kitti.learning_map_inv().values())

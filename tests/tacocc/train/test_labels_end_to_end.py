@@ -25,8 +25,23 @@ def test_labels_to_cache_to_training_to_eval(synth_dir, tmp_path):
     occ = tmp_path / "occ"
     assert prep_main(["labels", "--dataroot", str(dataroot), "--out", str(occ), "--no-mesh", "--quiet"]) == 0
     cache = tmp_path / "cache"
-    assert prep_main(["nuscenes", "--dataroot", str(dataroot), "--occ-root", str(occ), "--out", str(cache), "--quiet",
-                      "--samples-per-shard", "4"]) == 0
+    assert (
+        prep_main(
+            [
+                "nuscenes",
+                "--dataroot",
+                str(dataroot),
+                "--occ-root",
+                str(occ),
+                "--out",
+                str(cache),
+                "--quiet",
+                "--samples-per-shard",
+                "4",
+            ]
+        )
+        == 0
+    )
     manifest = json.loads((cache / "manifest.json").read_text())
     assert manifest["counts"]["written"] == 6 and manifest["source"]["occ_root"] == str(occ.resolve())
     # the cache holds our labels (noise 0 -> 255), not the world's
@@ -43,8 +58,26 @@ def test_labels_to_cache_to_training_to_eval(synth_dir, tmp_path):
     pred = tmp_path / "pred"
     assert predict(run, cache, pred, "val", show_progress=False) == 3
     out = tmp_path / "eval"
-    assert eval_main(["--pred", f"micro={pred}", "--occ-root", str(occ), "--dataroot", str(dataroot), "--version", "v1.0-trainval", "--split", "val",
-                      "--out", str(out), "--quiet"]) == 0
+    assert (
+        eval_main(
+            [
+                "--pred",
+                f"micro={pred}",
+                "--occ-root",
+                str(occ),
+                "--dataroot",
+                str(dataroot),
+                "--version",
+                "v1.0-trainval",
+                "--split",
+                "val",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     doc = json.loads((out / "results.json").read_text())
     confusion = np.asarray(doc["runs"][0]["ranges"]["all"]["confusion"])
     assert confusion.shape == (17, 17) and confusion.sum() > 0.99 * 3 * 200 * 200 * 16  # only noise voxels left out

@@ -43,8 +43,25 @@ def test_end_to_end(synth_dir, occ3d_cache, tmp_path):
     docs = []
     for source in (["--occ3d-root", str(synth_dir / "occ3d")], ["--cache", str(occ3d_cache)]):
         out = tmp_path / f"eval{len(docs)}"
-        assert eval_main(["--pred", f"micro={pred}", *source, "--split", "val", "--mask", "camera", "--out", str(out),
-                          "--bev", tokens[0], "--quiet"]) == 0
+        assert (
+            eval_main(
+                [
+                    "--pred",
+                    f"micro={pred}",
+                    *source,
+                    "--split",
+                    "val",
+                    "--mask",
+                    "camera",
+                    "--out",
+                    str(out),
+                    "--bev",
+                    tokens[0],
+                    "--quiet",
+                ]
+            )
+            == 0
+        )
         docs.append(json.loads((out / "results.json").read_text()))
         assert (out / "figures" / f"bev_{tokens[0]}.png").stat().st_size > 1000
     a, b = (d["runs"][0]["ranges"]["all"] for d in docs)

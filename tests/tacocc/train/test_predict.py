@@ -45,8 +45,25 @@ def test_eval_reads_the_predictions(trained, synth_cache, tmp_path, capsys):
     from eval.cli import main as eval_main
 
     predict(trained, synth_cache, tmp_path / "pred", "val", show_progress=False)
-    assert eval_main(["--pred", f"micro={tmp_path / 'pred'}", "--cache", str(synth_cache), "--ranges", "25", "50", "100",
-                      "--out", str(tmp_path / "t"), "--format", "json"]) == 0
+    assert (
+        eval_main(
+            [
+                "--pred",
+                f"micro={tmp_path / 'pred'}",
+                "--cache",
+                str(synth_cache),
+                "--ranges",
+                "25",
+                "50",
+                "100",
+                "--out",
+                str(tmp_path / "t"),
+                "--format",
+                "json",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "mIoU" in out and "micro" in out
     doc = json.loads((tmp_path / "t" / "results.json").read_text())
@@ -54,7 +71,9 @@ def test_eval_reads_the_predictions(trained, synth_cache, tmp_path, capsys):
 
 
 def test_cli_errors(synth_cache, tmp_path, capsys):
-    assert predict_main(["--run", str(tmp_path / "none"), "--cache", str(synth_cache), "--out", str(tmp_path / "p")]) == 1
+    assert (
+        predict_main(["--run", str(tmp_path / "none"), "--cache", str(synth_cache), "--out", str(tmp_path / "p")]) == 1
+    )
     assert "no checkpoint" in capsys.readouterr().err
     for flag in ("--preset", "--config"):  # --config: the older name
         with pytest.raises(SystemExit):

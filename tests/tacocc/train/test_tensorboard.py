@@ -8,8 +8,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
 from micro_config import FAST, micro
+
 from tacocc.model.config import ABLATIONS
 from tacocc.train.loop import train
 from tacocc.train.tensorboard import TensorBoardUnavailable
@@ -33,8 +33,17 @@ def test_event_files_hold_the_logged_rows_the_k_histogram_and_pictures(synth_cac
     rows = train(_micro_l_pc(), cfg, synth_cache, tmp_path / "run", show_progress=False)
     acc = _events(tmp_path / "run")
     tags = acc.Tags()
-    for tag in ("loss/total", "loss/ce", "loss/lovasz", "loss/coarse_ce", "loss/coarse_lovasz", "loss/pc", "loss/rgb",
-                "train/lr", "train/samples_per_s"):
+    for tag in (
+        "loss/total",
+        "loss/ce",
+        "loss/lovasz",
+        "loss/coarse_ce",
+        "loss/coarse_lovasz",
+        "loss/pc",
+        "loss/rgb",
+        "train/lr",
+        "train/samples_per_s",
+    ):
         assert tag in tags["scalars"], tag
     with open(tmp_path / "run" / "log.csv") as f:
         logged = list(csv.DictReader(f))
@@ -59,7 +68,9 @@ def test_tensorboard_off_and_auto_without_the_package(synth_cache, tmp_path, mon
 
     import tacocc.train.tensorboard as tb
 
-    monkeypatch.setattr(tb, "tensorboard_unavailable_reason", lambda: "ModuleNotFoundError: No module named 'tensorboard'")
+    monkeypatch.setattr(
+        tb, "tensorboard_unavailable_reason", lambda: "ModuleNotFoundError: No module named 'tensorboard'"
+    )
     train(micro(), replace(cfg, tensorboard="auto"), synth_cache, tmp_path / "auto", show_progress=False)
     assert not (tmp_path / "auto" / "tensorboard").exists()
     assert "tensorboard is not installed" in capsys.readouterr().out

@@ -181,5 +181,6 @@ def test_the_unused_parameter_probe_finds_them_and_changes_nothing(synth_cache):
     model = TACOcc(short).train()
     unused = unused_parameters(model, batch, lambda out: training_loss(out, batch, short.loss)["total"])
     assert unused and all(n.startswith(("image.backbone.layer3.", "image.backbone.layer4.")) for n in unused)
-    assert len(unused) == sum(1 for n, _ in model.named_parameters() if n.startswith(("image.backbone.layer3.",
-                                                                                       "image.backbone.layer4.")))
+    assert len(unused) == sum(
+        1 for n, _ in model.named_parameters() if n.startswith(("image.backbone.layer3.", "image.backbone.layer4."))
+    )
