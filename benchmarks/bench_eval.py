@@ -6,7 +6,7 @@ label/prediction pairs, against the floor of just loading the same files.
 Rows (each the median of ``--repeats`` passes over warm files):
   load files (floor)   np.load of every label .npy and of every array in every prediction .npz
   load + validate      tacocc.occupancy.load_occupancy (sparse -> dense) + tacocc.predictions.read_prediction
-  eval, no ranges      eval.evaluate.evaluate through the nuScenes label source, whole grid only
+  eval, no ranges      tacocc_eval.evaluate.evaluate through the nuScenes label source, whole grid only
   eval, 3 ranges       the same with --ranges 25 50 100 (square): the default
   eval, 3 ranges + k   the same with a k histogram in every file (k-frequency, 'objects' rule)
 The last column is tracemalloc's peak during one pass: it should not grow with --samples.
@@ -28,12 +28,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from eval.evaluate import EvalConfig, evaluate  # noqa: E402
-from eval.labels import NuScenesOccLabels  # noqa: E402
-from eval.runs import PredictionRun  # noqa: E402
 from tacocc.grid import nuscenes_occ_grid  # noqa: E402
 from tacocc.occupancy import label_path, load_occupancy, save_occupancy  # noqa: E402
 from tacocc.predictions import prediction_path, read_prediction, write_prediction  # noqa: E402
+from tacocc_eval.evaluate import EvalConfig, evaluate  # noqa: E402
+from tacocc_eval.labels import NuScenesOccLabels  # noqa: E402
+from tacocc_eval.runs import PredictionRun  # noqa: E402
 
 VERSION = "v1.0-bench"
 

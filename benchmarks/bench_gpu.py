@@ -35,6 +35,7 @@ import platform
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Callable, Dict, List, Optional
@@ -42,6 +43,17 @@ from typing import Callable, Dict, List, Optional
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # as PYTHONPATH=. does
     sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from checkouts import tree_import_path  # noqa: E402
+
+try:  # installed (pip install --no-deps -e .): the folders import under their installed names already
+    import tacocc_eval  # noqa: F401
+    import tacocc_prep  # noqa: F401
+
+    IMPORT_PATH = str(ROOT)
+except ImportError:  # used through PYTHONPATH=.: links named as the installed packages
+    IMPORT_PATH = tree_import_path(ROOT, Path(tempfile.mkdtemp(prefix="tacocc-links-")))
+    sys.path[:0] = IMPORT_PATH.split(os.pathsep)
 
 import torch  # noqa: E402
 
@@ -127,7 +139,7 @@ def world_free_test_files() -> List[Path]:
 def stage_tests(rep: Report, dry_run: bool, timeout: float) -> None:
     files = [ROOT / "tests" / "tacocc" / "ops" / "test_ssim.py"] if dry_run else world_free_test_files()
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rs", *map(str, files)]
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(os.environ, PYTHONPATH=IMPORT_PATH + os.pathsep + os.environ.get("PYTHONPATH", ""))
     t = time.perf_counter()
     try:
         res = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)

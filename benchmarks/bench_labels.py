@@ -35,11 +35,11 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from eval.metrics import ConfusionAccumulator, ConfusionCoder, scores  # noqa: E402
-from pipelines.labels.config import LabelConfig  # noqa: E402
 from tacocc.classes import SEMANTIC_CLASSES  # noqa: E402
 from tacocc.grid import nuscenes_occ_grid  # noqa: E402
 from tacocc.occupancy import load_occupancy  # noqa: E402
+from tacocc_eval.metrics import ConfusionAccumulator, ConfusionCoder, scores  # noqa: E402
+from tacocc_prep.labels.config import LabelConfig  # noqa: E402
 
 GRID = nuscenes_occ_grid()
 VARIANTS = [  # (name, LabelConfig changes)
@@ -54,7 +54,7 @@ VARIANTS = [  # (name, LabelConfig changes)
 
 
 def _synth(out: Path, scenes: int, frames: int, seed: int, image: str, val: int) -> Path:
-    from pipelines.cli import main
+    from tacocc_prep.cli import main
 
     args = [
         "synth",
@@ -79,8 +79,8 @@ def _synth(out: Path, scenes: int, frames: int, seed: int, image: str, val: int)
 
 
 def _tasks(dataroot: Path, out: Path, cameras: bool):
-    from pipelines.labels.scene_reader import build_scene_tasks, open_tables, read_lidarseg_table
-    from pipelines.nuscenes_reader import read_splits
+    from tacocc_prep.labels.scene_reader import build_scene_tasks, open_tables, read_lidarseg_table
+    from tacocc_prep.nuscenes_reader import read_splits
 
     nusc = open_tables(dataroot, "v1.0-trainval")
     return nusc, build_scene_tasks(
@@ -97,11 +97,11 @@ def _tasks(dataroot: Path, out: Path, cameras: bool):
 
 def world_labels(world_dir: Path, fill: str) -> dict:
     """{label file name: (200, 200, 16) labels} of the world rebuilt with another ``--fill``."""
-    from pipelines.synth.config import SynthConfig
-    from pipelines.synth.generate import log_name
-    from pipelines.synth.labels import LabelVoxelizer
-    from pipelines.synth.rig import lidar_to_ego
-    from pipelines.synth.world import KEYFRAME_INTERVAL, SWEEP_INTERVAL, build_world
+    from tacocc_prep.synth.config import SynthConfig
+    from tacocc_prep.synth.generate import log_name
+    from tacocc_prep.synth.labels import LabelVoxelizer
+    from tacocc_prep.synth.rig import lidar_to_ego
+    from tacocc_prep.synth.world import KEYFRAME_INTERVAL, SWEEP_INTERVAL, build_world
 
     doc = json.loads((world_dir / "synth_config.json").read_text())["config"]
     cfg = SynthConfig(**{k: v for k, v in doc.items() if k in SynthConfig.__dataclass_fields__})
@@ -133,9 +133,9 @@ def score(pred_dir: Path, truth: dict):
 def single_scan(tasks, out: Path, cfg: LabelConfig) -> None:
     """The single-scan baseline: each keyframe's own points (ego and near returns dropped) voxelized with
     the class of their lidarseg label (the most frequent in a voxel)."""
-    from pipelines.labels.aggregate import ego_filter, read_lidarseg
-    from pipelines.lidar import read_pcd_bin
     from tacocc.occupancy import save_occupancy
+    from tacocc_prep.labels.aggregate import ego_filter, read_lidarseg
+    from tacocc_prep.lidar import read_pcd_bin
 
     for task in tasks:
         for k in task.keyframes:
@@ -179,8 +179,8 @@ def visibility(world_dir: Path, nusc, tasks, labels_dir: Path, truth_objects: di
     """Pooled (IoU, precision, recall) of each mask against the world's ray casting."""
     import cv2
 
-    from pipelines.labels.visibility import cameras_visible, read_visibility
-    from pipelines.synth.occ3d_labels import Occ3DLabeller
+    from tacocc_prep.labels.visibility import cameras_visible, read_visibility
+    from tacocc_prep.synth.occ3d_labels import Occ3DLabeller
 
     world = Occ3DLabeller.__new__(Occ3DLabeller)
     world.grid = GRID
@@ -230,7 +230,7 @@ def visibility(world_dir: Path, nusc, tasks, labels_dir: Path, truth_objects: di
 def _speed_worker(dataroot: str, out: str, visibility: bool, queue) -> None:
     from memory import peak_rss_mib  # benchmarks/memory.py
 
-    from pipelines.labels.run import run_labels
+    from tacocc_prep.labels.run import run_labels
 
     def job():
         t0 = time.perf_counter()
@@ -252,11 +252,11 @@ def surroundocc_per_keyframe(tasks, keyframes: int) -> float:
     on every core, its vertices voxelized and labelled by the nearest labelled point."""
     from scipy.spatial import cKDTree
 
-    from pipelines.labels.aggregate import aggregate_scene
-    from pipelines.labels.boxes import boxes_at
-    from pipelines.labels.keyframe import occupied, place_objects
-    from pipelines.open3d_import import import_open3d
     from tacocc.geometry import invert_transform
+    from tacocc_prep.labels.aggregate import aggregate_scene
+    from tacocc_prep.labels.boxes import boxes_at
+    from tacocc_prep.labels.keyframe import occupied, place_objects
+    from tacocc_prep.open3d_import import import_open3d
 
     o3d = import_open3d()
     task = tasks[0]
@@ -307,7 +307,7 @@ def main() -> None:
     )
     ap.add_argument("--keep", type=Path, default=None, help="work here and keep it (default: a temporary folder)")
     args = ap.parse_args()
-    from pipelines.labels.run import run_labels
+    from tacocc_prep.labels.run import run_labels
 
     tmp = args.keep or Path(tempfile.mkdtemp(prefix="bench_labels_"))
     tmp.mkdir(parents=True, exist_ok=True)
@@ -343,7 +343,7 @@ def main() -> None:
         )
         vis = visibility(world, nusc, tasks, tmp / "labels_0", truth["objects"])
         if args.figure:
-            from eval.figures import save_bev
+            from tacocc_eval.figures import save_bev
 
             name = sorted(truth["objects"])[len(truth["objects"]) // 4]
             save_bev(

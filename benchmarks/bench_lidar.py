@@ -35,8 +35,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from pipelines.lidar import LidarConfig, aggregate_refs, denoise  # noqa: E402
-from pipelines.lidar_denoise import REASONS, denoise_points  # noqa: E402
+from tacocc_prep.lidar import LidarConfig, aggregate_refs, denoise  # noqa: E402
+from tacocc_prep.lidar_denoise import REASONS, denoise_points  # noqa: E402
 
 WHOLE_SCAN = (-100.0, -100.0, -40.0, 100.0, 100.0, 40.0)
 
@@ -57,7 +57,7 @@ def _truth(root: Path, agg) -> np.ndarray:
 
 
 def synthetic(root: Path, timing: bool) -> None:
-    from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
+    from tacocc_prep.nuscenes_reader import build_tasks, open_nuscenes, read_splits
 
     nusc = open_nuscenes(root / "nuscenes", "v1.0-trainval")
     tasks = build_tasks(nusc, read_splits(root / "nuscenes", "v1.0-trainval"), None, root / "occupancy", 10)
@@ -133,7 +133,7 @@ def synthetic(root: Path, timing: bool) -> None:
 
 # --- real --------------------------------------------------------------------------------------------
 def real(root: Path) -> None:
-    from pipelines.prep_config import kitti
+    from tacocc_prep.prep_config import kitti
 
     now = replace(kitti().lidar, pc_range=WHOLE_SCAN)
     rules = (("before", before_rule(now)), ("now", now))
@@ -197,8 +197,8 @@ def main() -> None:
         if not args.skip_synthetic:
             data = args.data
             if data is None:
-                from pipelines.synth.config import SynthConfig
-                from pipelines.synth.generate import generate
+                from tacocc_prep.synth.config import SynthConfig
+                from tacocc_prep.synth.generate import generate
 
                 tmp = Path(tempfile.mkdtemp(prefix="bench_lidar_"))
                 data = tmp / "data"

@@ -10,7 +10,7 @@ in the keyframe frame with a time-lag column; returns beyond 70 m are dropped an
 kept at random. Dense near the car, sparse far away: of the 293k returns, 150k fill 49k voxels of
 0.1 m and 20k of the tiny input grid's 0.25 x 0.25 x 0.5 m (all 293k: 71k and 25k).
 
-Rows: ``dynamic_voxelize`` (ours, torch) beside ``pipelines.lidar.voxelize`` (numpy hard voxelization
+Rows: ``dynamic_voxelize`` (ours, torch) beside ``tacocc_prep.lidar.voxelize`` (numpy hard voxelization
 of the cache, at most 10 points per voxel) on the same input grid as the baseline; the branch's forward
 (train mode) and forward + backward, median of ``--repeat`` runs after a warm-up. The encoder's
 rulebooks are rebuilt on every run (a new cloud has new sites), so they are part of the timings.
@@ -131,13 +131,13 @@ def main() -> None:
         f"{out.features.shape[1]} channels"
     )
 
-    from pipelines.lidar import LidarConfig, voxelize  # the baseline; pipelines is not a tacocc dependency
+    from tacocc_prep.lidar import LidarConfig, voxelize  # the baseline; pipelines is not a tacocc dependency
 
     grid = cfg.input_grid
     lcfg = LidarConfig(pc_range=grid.pc_range, voxel_size=grid.voxel_size, max_points_per_voxel=10)
     pts_np = points_cpu.numpy()
     rows = [
-        ("voxelize: numpy hard (pipelines.lidar, baseline)", timed(lambda: voxelize(pts_np, lcfg), args.repeat)),
+        ("voxelize: numpy hard (tacocc_prep.lidar, baseline)", timed(lambda: voxelize(pts_np, lcfg), args.repeat)),
         ("voxelize: dynamic_voxelize (ours)", timed(lambda: dynamic_voxelize([points], grid), args.repeat)),
         ("branch forward (train mode)", timed(lambda: model([points]), args.repeat)),
     ]

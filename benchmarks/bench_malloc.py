@@ -1,4 +1,4 @@
-"""Benchmark: what ``pipelines.malloc.reuse_freed_memory`` saves on prep's lidar stages.
+"""Benchmark: what ``tacocc_prep.malloc.reuse_freed_memory`` saves on prep's lidar stages.
 
 Denoising and voxelizing aggregated sweeps (about 300,000 points per keyframe) allocate and free
 megabyte-sized numpy temporaries thousands of times per keyframe. With glibc's default settings each
@@ -27,12 +27,12 @@ import json, os, resource, sys, time
 os.environ["OPENBLAS_NUM_THREADS"] = "1"
 tuned = sys.argv[1] == "1"
 if tuned:
-    from pipelines.malloc import reuse_freed_memory
+    from tacocc_prep.malloc import reuse_freed_memory
     assert reuse_freed_memory()
 from pathlib import Path
-from pipelines.lidar import aggregate_refs, denoise, voxelize
-from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
-from pipelines.prep_config import tiny
+from tacocc_prep.lidar import aggregate_refs, denoise, voxelize
+from tacocc_prep.nuscenes_reader import build_tasks, open_nuscenes, read_splits
+from tacocc_prep.prep_config import tiny
 
 data, count = Path(sys.argv[2]), int(sys.argv[3])
 cfg = tiny().lidar
@@ -80,8 +80,8 @@ def main() -> None:
     args = ap.parse_args()
     data = args.data
     if data is None:
-        from pipelines.synth.config import SynthConfig
-        from pipelines.synth.generate import generate
+        from tacocc_prep.synth.config import SynthConfig
+        from tacocc_prep.synth.generate import generate
 
         data = Path(tempfile.mkdtemp(prefix="bench_malloc_")) / "synth"
         generate(SynthConfig(scenes=1, frames=args.keyframes, sweeps=9, workers=2), data, show_progress=False)

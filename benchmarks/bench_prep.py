@@ -35,6 +35,10 @@ from collections import defaultdict
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from checkouts import tree_import_path  # noqa: E402
+
+_LINKS: dict = {}  # tree -> its PYTHONPATH (a folder of links, made once)
 
 
 # --- the measurement, run in a child process against whichever `pipelines` is first on the path ----
@@ -42,17 +46,17 @@ def _stage_pass(tasks, cfg) -> dict:
     """Seconds per stage over ``tasks``, stage by stage on one core."""
     import numpy as np
 
-    from pipelines.cameras import ImageGeometry, camera_matrices, decode_factor, read_image, resize_image
-    from pipelines.lidar import aggregate_refs, denoise, voxelize
-    from pipelines.sky import sky_mask
     from tacocc.cache.codec import encode_jpeg, encode_mask
     from tacocc.grid import GridSpec
     from tacocc.occupancy import load_occupancy
     from tacocc.targets import target_counts
+    from tacocc_prep.cameras import ImageGeometry, camera_matrices, decode_factor, read_image, resize_image
+    from tacocc_prep.lidar import aggregate_refs, denoise, voxelize
+    from tacocc_prep.sky import sky_mask
 
     try:  # the evidence the sky mask takes, where this code has it
-        from pipelines.sky import sky_masks
-        from pipelines.sky_evidence import prep_evidence
+        from tacocc_prep.sky import sky_masks
+        from tacocc_prep.sky_evidence import prep_evidence
     except ImportError:
         sky_masks = None
     sec = defaultdict(float)
@@ -137,14 +141,14 @@ def child(args) -> None:
     cv2.setNumThreads(1)
     from dataclasses import replace
 
-    from pipelines.malloc import reuse_freed_memory
-    from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
-    from pipelines.prep import process_sample, run_prep
+    from tacocc_prep.malloc import reuse_freed_memory
+    from tacocc_prep.nuscenes_reader import build_tasks, open_nuscenes, read_splits
+    from tacocc_prep.prep import process_sample, run_prep
 
     try:
-        from pipelines.prep_config import for_preset
+        from tacocc_prep.prep_config import for_preset
     except ImportError:  # a baseline checkout from before tacocc.presets
-        from pipelines.prep_config import PRESETS
+        from tacocc_prep.prep_config import PRESETS
 
         def for_preset(name):
             return PRESETS[name]()
@@ -178,7 +182,9 @@ def _export(ref: str, into: Path) -> Path:
 
 
 def _measure(path_first: Path, data: Path, preset: str) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(path_first), OPENBLAS_NUM_THREADS="1")
+    if path_first not in _LINKS:
+        _LINKS[path_first] = tree_import_path(path_first, Path(tempfile.mkdtemp(prefix="tacocc-links-")))
+    env = dict(os.environ, PYTHONPATH=_LINKS[path_first], OPENBLAS_NUM_THREADS="1")
     res = subprocess.run(
         [sys.executable, __file__, "--child", "--data", str(data), "--presets", preset],
         env=env,
@@ -213,8 +219,8 @@ def main() -> None:
         data = args.data
         if data is None:
             sys.path.insert(0, str(REPO))
-            from pipelines.synth.config import SynthConfig
-            from pipelines.synth.generate import generate
+            from tacocc_prep.synth.config import SynthConfig
+            from tacocc_prep.synth.generate import generate
 
             data = tmp / "synth"
             w, h = (int(v) for v in args.image_size.lower().split("x"))

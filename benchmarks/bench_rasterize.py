@@ -209,7 +209,7 @@ def make_figure(path: str, cache: str, iterations: int, threads: int) -> None:
 
     torch.set_num_threads(threads)
     if cache is None:
-        from pipelines.cli import main as prep
+        from tacocc_prep.cli import main as prep
 
         root = Path(tempfile.mkdtemp(prefix="bench_rasterize_"))
         assert (

@@ -66,12 +66,12 @@ class Item:
 # --- synthetic ---------------------------------------------------------------------------------------
 def synthetic_items(root: Path) -> List[Item]:
     """Every keyframe camera image of a `tacocc-prep synth` output with its truth and prep's evidence."""
-    from pipelines.cameras import ImageGeometry, camera_matrices, read_image
-    from pipelines.lidar import aggregate_refs, denoise
-    from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
-    from pipelines.prep_config import tiny
-    from pipelines.sky import keyframe_exposure
-    from pipelines.sky_evidence import prep_evidence
+    from tacocc_prep.cameras import ImageGeometry, camera_matrices, read_image
+    from tacocc_prep.lidar import aggregate_refs, denoise
+    from tacocc_prep.nuscenes_reader import build_tasks, open_nuscenes, read_splits
+    from tacocc_prep.prep_config import tiny
+    from tacocc_prep.sky import keyframe_exposure
+    from tacocc_prep.sky_evidence import prep_evidence
 
     dataroot = root / "nuscenes"
     nusc = open_nuscenes(dataroot, "v1.0-trainval")
@@ -148,10 +148,10 @@ def kitti_rings(points: np.ndarray) -> np.ndarray:
 
 
 def real_items(real: Path) -> List[Item]:
-    from pipelines.prep_config import kitti as kitti_preset
-    from pipelines.sky_evidence import prep_evidence
     from tacocc import semantickitti as kitti
     from tacocc.geometry import invert_transform
+    from tacocc_prep.prep_config import kitti as kitti_preset
+    from tacocc_prep.sky_evidence import prep_evidence
 
     labels = json.loads(LABELS.read_text())
     items = []
@@ -316,7 +316,7 @@ def main() -> None:
 
     import sky_before
 
-    from pipelines.sky import sky_mask
+    from tacocc_prep.sky import sky_mask
 
     def before(image, **_):
         return sky_before.sky_mask(image)
@@ -332,7 +332,7 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             root = args.data
             if root is None:
-                from pipelines.cli import main as prep
+                from tacocc_prep.cli import main as prep
 
                 root = Path(tmp) / "synth"
                 prep(

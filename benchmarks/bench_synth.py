@@ -15,8 +15,8 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from pipelines.synth.config import SynthConfig  # noqa: E402
-from pipelines.synth.generate import generate  # noqa: E402
+from tacocc_prep.synth.config import SynthConfig  # noqa: E402
+from tacocc_prep.synth.generate import generate  # noqa: E402
 
 
 def main() -> None:

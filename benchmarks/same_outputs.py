@@ -39,6 +39,9 @@ from typing import Dict, List, Tuple
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from checkouts import tree_import_path  # noqa: E402
+
 # Keys a manifest may gain without the cache changing: the preset it was built with.
 NEW_MANIFEST_KEYS = {"config.preset"}
 # Columns of log.csv that are timings, not results.
@@ -47,7 +50,8 @@ TIMING_COLUMNS = {"samples_per_s"}
 
 def _run(src: Path, module: str, function: str, argv: List[str], log: Path) -> str:
     """``module.function(argv)`` in a fresh process with ``src`` first on the path; its stdout."""
-    env = dict(os.environ, PYTHONPATH=str(src), OPENBLAS_NUM_THREADS="1")
+    path = tree_import_path(src, log.parent / f"links-{hashlib.sha1(str(src).encode()).hexdigest()[:8]}")
+    env = dict(os.environ, PYTHONPATH=path, OPENBLAS_NUM_THREADS="1")
     code = f"import sys; from {module} import {function}; sys.exit({function}(sys.argv[1:]))"
     r = subprocess.run([sys.executable, "-c", code, *argv], cwd=src, env=env, capture_output=True, text=True)
     log.write_text(f"$ {module}.{function} {' '.join(argv)}\n--- stdout\n{r.stdout}\n--- stderr\n{r.stderr}")
@@ -109,7 +113,7 @@ def check(checkouts: List[Tuple[str, Path]], work: Path, steps: int) -> List[Tup
         world = work / f"world{i}"
         _run(
             src,
-            "pipelines.cli",
+            "tacocc_prep.cli",
             "main",
             [
                 "synth",
@@ -135,7 +139,7 @@ def check(checkouts: List[Tuple[str, Path]], work: Path, steps: int) -> List[Tup
         cache = work / f"cache{i}"
         _run(
             src,
-            "pipelines.cli",
+            "tacocc_prep.cli",
             "main",
             [
                 "nuscenes",
@@ -158,7 +162,7 @@ def check(checkouts: List[Tuple[str, Path]], work: Path, steps: int) -> List[Tup
     again = work / "cache0-again"
     _run(
         checkouts[0][1],
-        "pipelines.cli",
+        "tacocc_prep.cli",
         "main",
         [
             "nuscenes",
@@ -214,7 +218,7 @@ def check(checkouts: List[Tuple[str, Path]], work: Path, steps: int) -> List[Tup
     for i, (name, src) in enumerate(checkouts):
         tables[name] = _run(
             src,
-            "eval.cli",
+            "tacocc_eval.cli",
             "main",
             ["--pred", f"tiny={pred}", "--cache", str(base_cache), "--split", "val", "--ranges", "25", "50", "100"],
             logs / f"eval{i}.log",

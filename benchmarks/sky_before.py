@@ -326,7 +326,7 @@ def sky_mask(
     _check_image(image_rgb, source)
     bgr = image_rgb[:, :, ::-1]
     if not image_rgb.flags.c_contiguous and bgr.flags.c_contiguous:
-        # a channel-reversed view of a BGR buffer (what pipelines.cameras hands on) is welcome: OpenCV
+        # a channel-reversed view of a BGR buffer (what tacocc_prep.cameras hands on) is welcome: OpenCV
         # swaps the channels several times faster than numpy copies the strided view
         image_rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     image_rgb = np.ascontiguousarray(image_rgb)

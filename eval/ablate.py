@@ -43,7 +43,7 @@ def run_ablation(
     show_progress: bool = True,
     print_results: bool = True,
 ):
-    """Train, predict and score every row of ``base``; returns (results, tables) as `eval.report.score_runs`.
+    """Train, predict and score every row of ``base``; returns (results, tables) as `tacocc_eval.report.score_runs`.
 
     ``ranges``: per-range windows in metres (None: the label set's defaults). The tables and the per-class
     chart are written under ``out/tables``."""

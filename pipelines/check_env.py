@@ -1,4 +1,4 @@
-"""`python -m pipelines.check_env`: fail early, with the fix, when the prep environment is broken."""
+"""`python -m tacocc_prep.check_env`: fail early, with the fix, when the prep environment is broken."""
 
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ def main() -> int:
         except Exception as exc:  # pyarrow 26 raises at import with numpy 1.x
             problems.append(f"import {mod} failed ({hint}): {exc}")
     try:
-        from pipelines.open3d_import import import_open3d
+        from .open3d_import import import_open3d
 
         import_open3d()
     except ImportError as exc:

@@ -15,9 +15,9 @@ from tacocc.cli_options import formatter
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tacocc-prep", description=__doc__, formatter_class=formatter())
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    from pipelines import prep_cli
-    from pipelines.labels import cli as labels_cli
-    from pipelines.synth import cli as synth_cli
+    from . import prep_cli
+    from .labels import cli as labels_cli
+    from .synth import cli as synth_cli
 
     synth_cli.add_parser(sub)
     prep_cli.add_parsers(sub)

@@ -25,12 +25,13 @@ from typing import Any, Optional, Protocol, Sequence, Tuple
 
 import numpy as np
 
-from pipelines import lidar_kernels
-from pipelines.lidar_denoise import OUTLIER_SEARCHES, REASONS, DenoiseResult, denoise_points, sorted_order
-from pipelines.lidar_sensor import LidarSensor, check_columns, hdl32e
 from tacocc.errors import DataError, PathLike
 from tacocc.geometry import invert_transform, pose_matrix
 from tacocc.grid import GridSpec, Range6, Vec3, nuscenes_occ_grid
+
+from . import lidar_kernels
+from .lidar_denoise import OUTLIER_SEARCHES, REASONS, DenoiseResult, denoise_points, sorted_order
+from .lidar_sensor import LidarSensor, check_columns, hdl32e
 
 __all__ = [
     "LidarConfig",
@@ -192,7 +193,7 @@ def read_pcd_bin(
     Raises ``DataError(path, ..., token)`` when the file is missing, empty, or its size is not a multiple
     of ``columns`` float32 (20 bytes for nuScenes): a truncated file or one with another column count,
     which the devkit's ``reshape((-1, 5))`` would misread without a word. With ``sensor``, also when the
-    columns are not that sensor's (``pipelines.lidar_sensor.check_columns``): a 4-column file of a size
+    columns are not that sensor's (``tacocc_prep.lidar_sensor.check_columns``): a 4-column file of a size
     that divides by 20 bytes reads as shifted columns, whose "ring" is no beam index.
     """
     p = Path(path)
@@ -229,7 +230,7 @@ def read_pcd_bin(
 # --- aggregation ------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class LidarFileRef:
-    """One lidar file and where its sensor was (pipelines.nuscenes_reader.SweepRef has the same fields)."""
+    """One lidar file and where its sensor was (tacocc_prep.nuscenes_reader.SweepRef has the same fields)."""
 
     path: str
     timestamp: int  # microseconds
@@ -350,7 +351,7 @@ def aggregate_sweeps(nusc: Any, sample_token: str, cfg: LidarConfig = LidarConfi
 def denoise(
     sweeps: AggregatedSweeps, cfg: LidarConfig = LidarConfig(), compiled: Optional[bool] = None
 ) -> DenoiseResult:
-    """Which aggregated points to keep, and why the others go (``pipelines.lidar_denoise``): not finite,
+    """Which aggregated points to keep, and why the others go (``tacocc_prep.lidar_denoise``): not finite,
     too close to their sweep's sensor, on the vehicle (in their own sweep's ego frame), outside the grid's
     range, or isolated. ``compiled``: numba loops or numpy (default: numba when it imports); the same result."""
     return denoise_points(

@@ -49,7 +49,7 @@ How step 5 counts (``cfg.outlier_search``; the same criterion, found at differen
   point within ``r(d)`` are found by binary search in the sorted keys, and every point there is tested
   by its float64 distance. The decisions equal a brute-force count (tests check it, at the poles, around
   the sensor and across the azimuth seam). With numba (``compiled``, the default where it imports) the
-  same search runs as the loops of ``pipelines.lidar_kernels``, as do steps 1-4: the same decisions.
+  same search runs as the loops of ``tacocc_prep.lidar_kernels``, as do steps 1-4: the same decisions.
 - ``"open3d"``: the previous implementation, kept as an independent reference and as the benchmarks'
   baseline: points that share a small cell (side ``r / sqrt(3)`` in range bands) with ``k`` others are
   kept, every other point asks open3d's exact kNN (``open3d.core.nns``, float32 distances) for its k-th
@@ -67,12 +67,13 @@ from typing import TYPE_CHECKING, Dict, Optional, Tuple
 
 import numpy as np
 
-from pipelines import lidar_kernels
-from pipelines.open3d_import import import_open3d
 from tacocc.geometry import invert_transform
 
-if TYPE_CHECKING:  # pipelines.lidar imports this module (its denoise wraps denoise_points)
-    from pipelines.lidar import LidarConfig
+from . import lidar_kernels
+from .open3d_import import import_open3d
+
+if TYPE_CHECKING:  # tacocc_prep.lidar imports this module (its denoise wraps denoise_points)
+    from .lidar import LidarConfig
 
 REASONS = ("non_finite", "too_close", "ego", "below_ground", "out_of_range", "outlier")
 KEPT = 0  # reason code of a kept point; reason i + 1 is REASONS[i]
@@ -177,9 +178,9 @@ def denoise_points(
 
     ``lidar_to_ego`` (4, 4) or (F, 4, 4): each sweep's calibration (sensor -> ego). ``sweep_to_keyframe``
     (F, 4, 4): each sweep's sensor frame -> the keyframe's (None: the points are one sweep in its own
-    frame). ``source_file`` (N,): the sweep of each point (None: all sweep 0). ``pipelines.lidar.denoise``
+    frame). ``source_file`` (N,): the sweep of each point (None: all sweep 0). ``tacocc_prep.lidar.denoise``
     passes all three from an ``AggregatedSweeps``. Both transforms must be rigid. ``compiled``: the
-    "spherical" search's loops in numba (``pipelines.lidar_kernels``; default: when it imports) or in
+    "spherical" search's loops in numba (``tacocc_prep.lidar_kernels``; default: when it imports) or in
     numpy; the same decisions.
     """
     pts = np.asarray(points)

@@ -1,6 +1,6 @@
 """Compiled loops (numba) for the lidar stages of prep, each the twin of a numpy reference.
 
-The numpy code in ``pipelines.lidar_denoise`` and ``pipelines.lidar`` works in whole-array steps, which
+The numpy code in ``tacocc_prep.lidar_denoise`` and ``tacocc_prep.lidar`` works in whole-array steps, which
 leaves costs it cannot avoid: a comparison sort (``np.sort`` of 300,000 keys: 12-17 ms, twice per
 keyframe), a temporary array per arithmetic step, libm's scalar ``arctan2`` (12 ms per 300,000 float32
 angles) and, in the outlier search, arrays of every candidate pair where a loop could stop at the
@@ -421,7 +421,7 @@ def sweep_into(T: np.ndarray, raw: np.ndarray, out: np.ndarray, intensity_scale:
     """One sweep's rows of ``lidar.aggregate_refs``: ``out`` (N, 5) float32 gets x, y, z moved by the
     (4, 4) ``T`` (float64 arithmetic, as ``lidar._transform_into``), the intensity ``raw[:, 3]`` (times
     ``intensity_scale`` in float32 unless it is 1) and the time lag. With a ``sensor``
-    (``pipelines.lidar_sensor.LidarSensor``), the same pass looks for the first row whose columns are not
+    (``tacocc_prep.lidar_sensor.LidarSensor``), the same pass looks for the first row whose columns are not
     that sensor's (``lidar_sensor.check_columns``' test) and returns it, -1 when there is none."""
     check = sensor is not None
     return int(

@@ -1,7 +1,7 @@
 """The spinning lidars prep reads, as numbers: beams, elevations, azimuth step, what a file holds.
 
 Prep derives from them what depends on the sensor: how far apart real neighbouring returns lie (the
-denoiser's neighbourhood, ``pipelines.lidar.LidarConfig.outlier_slope``) and what a file of that sensor
+denoiser's neighbourhood, ``tacocc_prep.lidar.LidarConfig.outlier_slope``) and what a file of that sensor
 may contain (``check_columns``: the ring index below the beam count, the intensity within its range).
 
 - ``hdl32e()``: nuScenes LIDAR_TOP. 32 beams from +10.67 to -30.67 degrees (1.33 degrees apart), 20 Hz,

@@ -57,9 +57,10 @@ from typing import List, Optional, Sequence
 import cv2
 import numpy as np
 
-from pipelines import sky_measures as measure
-from pipelines import sky_regions as region
 from tacocc.errors import DataError
+
+from . import sky_measures as measure
+from . import sky_regions as region
 
 
 @dataclass(frozen=True)
@@ -510,10 +511,10 @@ def sky_mask(
         image_rgb: (H, W, 3) uint8, RGB channel order, at least 8 x 8.
         cfg: thresholds and the working resolution.
         horizon_rows: optional (W,) float, per image column the row below which nothing is sky (the
-            horizon with a margin; ``pipelines.sky_evidence.horizon_rows`` computes it from the
+            horizon with a margin; ``tacocc_prep.sky_evidence.horizon_rows`` computes it from the
             calibration). Rows may lie outside the image.
         lidar_pixels: optional (N, 2) float pixel coordinates (u, v) of lidar returns projected into
-            this image (``pipelines.sky_evidence.lidar_pixels``); those outside the image are ignored.
+            this image (``tacocc_prep.sky_evidence.lidar_pixels``); those outside the image are ignored.
         exposure_class: optional "day", "night" or "dim" (``keyframe_exposure`` of all the cameras of
             the moment); by default this image's own ``exposure``.
         source: the image's file name, for error messages only.
@@ -536,7 +537,7 @@ def _checked(image_rgb, horizon_rows, lidar_pixels, source) -> np.ndarray:
     _check_evidence(horizon_rows, lidar_pixels, image_rgb.shape[1], source)
     bgr = image_rgb[:, :, ::-1]
     if not image_rgb.flags.c_contiguous and bgr.flags.c_contiguous:
-        # a channel-reversed view of a BGR buffer (what pipelines.cameras hands on) is welcome: OpenCV
+        # a channel-reversed view of a BGR buffer (what tacocc_prep.cameras hands on) is welcome: OpenCV
         # swaps the channels several times faster than numpy copies the strided view
         image_rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     return np.ascontiguousarray(image_rgb)

@@ -1,4 +1,4 @@
-"""What prep knows about a camera image besides its colours, in the form `pipelines.sky.sky_mask` takes.
+"""What prep knows about a camera image besides its colours, in the form `tacocc_prep.sky.sky_mask` takes.
 
 - ``horizon_rows``: per image column, the row below which every ray points more than ``margin_deg``
   below the horizontal plane of the vehicle. On a road nothing down there is sky; the margin leaves
@@ -15,9 +15,10 @@ from typing import Optional
 
 import numpy as np
 
-from pipelines.lidar_sensor import LidarSensor
 from tacocc.errors import DataError
 from tacocc.geometry import invert_transform
+
+from .lidar_sensor import LidarSensor
 
 HORIZON_MARGIN_DEG = 3.0  # rays at most this far below the vehicle's horizontal plane may still be sky
 MIN_DEPTH = 0.5  # metres in front of the camera: nearer returns say nothing about the sky
@@ -267,15 +268,15 @@ def prep_evidence(
     from_keyframe: Optional[np.ndarray] = None,
     sensor: Optional[LidarSensor] = None,
 ):
-    """What prep passes to ``pipelines.sky.sky_masks`` for the cameras of one keyframe (each ``width`` x
+    """What prep passes to ``tacocc_prep.sky.sky_masks`` for the cameras of one keyframe (each ``width`` x
     ``height``): [(horizon_rows, lidar_pixels)], from the aggregated ``points`` (N, >=3) (keyframe lidar
     frame) that the lowest camera can see above its horizon (``sky_relevant_points``' test) projected
     into every camera. ``surfaces`` ((N,) bool, default all): the returns to use
     (``DenoiseResult.surface_returns``). With ``from_keyframe`` ((N,) bool, the keyframe sweep's own
     returns) and the ``sensor``, the earlier sweeps' returns the keyframe sees through
-    (``seen_through``) are left out. ``compiled``: one numba loop (``pipelines.lidar_kernels.sky_pixels``;
+    (``seen_through``) are left out. ``compiled``: one numba loop (``tacocc_prep.lidar_kernels.sky_pixels``;
     default where numba imports) or its numpy twin ``sky_pixels_numpy``; the same pixels."""
-    from pipelines import lidar_kernels
+    from . import lidar_kernels
 
     T = np.asarray(lidar_to_ego, dtype=np.float64)
     horizons, mats = [], []
@@ -316,7 +317,7 @@ def _usable(
     """(M,) indices of the ``surfaces`` the sky mask can use (the relevance test ``sky_pixels`` makes:
     most returns are the road around the vehicle) less the earlier ones the keyframe sees through,
     looked up for those only (the keyframe's own surfaces all make its range image)."""
-    from pipelines import lidar_kernels
+    from . import lidar_kernels
 
     n = len(points)
     surfaces = np.ones(n, bool) if surfaces is None else np.asarray(surfaces, bool)

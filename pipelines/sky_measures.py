@@ -1,4 +1,4 @@
-"""Measurements of an image at the sky mask's working resolution (``pipelines.sky``): Lab colour, the
+"""Measurements of an image at the sky mask's working resolution (``tacocc_prep.sky``): Lab colour, the
 sensor's noise, colour gradients, fine-scale texture, Otsu's brightness split, luminance histograms, and
 the smooth colour fields and local reference colours the mask grows by. Plain functions on arrays;
 shapes are (h, w) working pixels unless a docstring says otherwise."""
@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 if TYPE_CHECKING:
-    from pipelines.sky import SkyMaskConfig
+    from .sky import SkyMaskConfig
 
 
 def sum3(x: np.ndarray) -> np.ndarray:

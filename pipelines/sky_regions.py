@@ -1,6 +1,6 @@
-"""The regions of a sky mask (``pipelines.sky``): where the lidar shows a surface, the seed regions that
+"""The regions of a sky mask (``tacocc_prep.sky``): where the lidar shows a surface, the seed regions that
 must be one smooth sky, and the holes the sky surrounds. Plain functions on (h, w) working-resolution
-arrays; the thresholds come from ``pipelines.sky.SkyMaskConfig``."""
+arrays; the thresholds come from ``tacocc_prep.sky.SkyMaskConfig``."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ from typing import TYPE_CHECKING, Optional
 import cv2
 import numpy as np
 
-from pipelines import sky_measures as measure
+from . import sky_measures as measure
 
 if TYPE_CHECKING:
-    from pipelines.sky import SkyMaskConfig
+    from .sky import SkyMaskConfig
 
 
 def hit_grid(lidar_pixels: Optional[np.ndarray], H: int, W: int, h: int, w: int) -> Optional[np.ndarray]:

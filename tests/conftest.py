@@ -30,7 +30,7 @@ SYNTH_ARGS = [
 def synth_dir(tmp_path_factory) -> Path:
     """A finished `tacocc-prep synth` output: 2 scenes (large- and small-target) x 3 keyframes, with
     Occ3D-nuScenes labels under occ3d/."""
-    from pipelines.cli import main
+    from tacocc_prep.cli import main
 
     out = tmp_path_factory.mktemp("synth") / "data"
     assert main(["synth", "--out", str(out), *SYNTH_ARGS]) == 0
@@ -59,7 +59,7 @@ def keyframe_tokens(nusc) -> list:
 @pytest.fixture(scope="session")
 def synth_cache(synth_dir, tmp_path_factory) -> Path:
     """`tacocc-prep nuscenes` over `synth_dir` (tiny preset, 4 samples per shard): 6 samples, 2 shards."""
-    from pipelines.cli import main
+    from tacocc_prep.cli import main
 
     out = tmp_path_factory.mktemp("cache") / "c"
     args = [
@@ -81,7 +81,7 @@ def synth_cache(synth_dir, tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def occ3d_cache(synth_dir, tmp_path_factory) -> Path:
     """`tacocc-prep nuscenes --occ3d-root` over `synth_dir` (tiny preset, 4 samples per shard): 6 samples."""
-    from pipelines.cli import main
+    from tacocc_prep.cli import main
 
     out = tmp_path_factory.mktemp("occ3d_cache") / "c"
     args = [

@@ -20,7 +20,7 @@ class LabelConfig:
     box_scale: float = 1.1  # SurroundOcc grows each box by 10 % to catch its object's points ...
     box_drop: float = 0.1  # ... and lowers its bottom by 0.1 m
     min_range: float = 1.0  # metres from the sensor: closer returns are dropped (the devkit's remove_close)
-    ego_margin: float = 0.1  # the ego body box (pipelines.lidar) grown by this; its returns are dropped
+    ego_margin: float = 0.1  # the ego body box (tacocc_prep.lidar) grown by this; its returns are dropped
     noise_cell: float = 0.2  # static points: a cell of this size ...
     noise_min_frames: int = (
         2  # ... must hold returns of at least this many lidar files (spurious returns do not repeat)

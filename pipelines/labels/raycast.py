@@ -4,7 +4,7 @@ Two walks, both Amanatides and Woo's voxel traversal (from the cell a ray enters
 the neighbour across whichever cell face the ray meets first):
 
 - `segment_cells`: the cells that the segments from one origin to each end point pass through or end
-  in (a lidar file's rays to its returns); its numpy twin is `pipelines.synth.kitti_visibility.
+  in (a lidar file's rays to its returns); its numpy twin is `tacocc_prep.synth.kitti_visibility.
   observed_voxels`, which finds the same cells by enumerating every plane crossing;
 - `first_hit_cells`: the cells that rays from one origin cross up to and including their first occupied
   cell (a camera's pixels against the labels); its numpy twin `first_hit_cells_numpy` moves every live
@@ -12,7 +12,7 @@ the neighbour across whichever cell face the ray meets first):
 
 The twins mark the same cells except where a ray passes exactly through a cell edge or corner (a
 measure-zero set: the tests compare them on random rays). The loops are numba-compiled when numba
-imports and ``TACOCC_NUMBA`` is not ``0`` (the switch of the lidar stages, `pipelines.lidar_kernels`).
+imports and ``TACOCC_NUMBA`` is not ``0`` (the switch of the lidar stages, `tacocc_prep.lidar_kernels`).
 """
 
 from __future__ import annotations

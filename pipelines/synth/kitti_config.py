@@ -29,7 +29,7 @@ class KittiSynthConfig:
     fill: str = "objects"  # solid interiors in the labels: all (also buildings), objects, none
     lighting: str = "cycle"
     noise_rate: float = -1.0  # fraction of lidar rays replaced by spurious returns; < 0: per-scene weather
-    ego_returns: bool = True  # a few returns from the ego's own body (pipelines.lidar.KITTI_EGO_BOX_*)
+    ego_returns: bool = True  # a few returns from the ego's own body (tacocc_prep.lidar.KITTI_EGO_BOX_*)
     azimuth_step_deg: float = 0.35  # HDL-64E column spacing; the real sensor's 0.08 deg costs 4x more CPU
     workers: int = 1
 

@@ -3,7 +3,7 @@
 The sensor's effects are render.py's (`cast_lidar`, pipelines/synth/lidar_effects.py): returns lost with
 range, on dark and specular surfaces and at grazing angles; mirror ghosts below the road; clutter
 from rain and dust (a fraction ``noise_rate`` of the rays), mostly near the sensor; a few returns from
-the ego's own body, here inside ``pipelines.lidar.KITTI_EGO_BOX_MIN/MAX`` (the velodyne frame's car box). A scan is cast at one instant: no rolling shutter (a real spinning scan skews by up
+the ego's own body, here inside ``tacocc_prep.lidar.KITTI_EGO_BOX_MIN/MAX`` (the velodyne frame's car box). A scan is cast at one instant: no rolling shutter (a real spinning scan skews by up
 to speed x 0.1 s, a few decimetres here), so poses and points agree exactly.
 
 Remission (KITTI's 4th column, 0..1) comes from the surface class: a typical near-infrared reflectance
@@ -17,8 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipelines.lidar import KITTI_EGO_BOX_MAX, KITTI_EGO_BOX_MIN
-
+from ..lidar import KITTI_EGO_BOX_MAX, KITTI_EGO_BOX_MIN
 from . import lidar_effects as fx
 from .kitti_rig import LIDAR_MAX_RANGE, LIDAR_MIN_RANGE
 from .kitti_world import UNLABELED
@@ -80,7 +79,7 @@ def cast_hdl64(
     ghost_rate: float = 0.0,
 ) -> VelodyneScan:
     """Cast (N, 3) unit velodyne-frame rays from the sensor pose ``velo_to_world`` (4, 4), with the real
-    sensor's effects (pipelines.synth.lidar_effects): lost returns, mirror ghosts (``ghost_rate`` of the
+    sensor's effects (tacocc_prep.synth.lidar_effects): lost returns, mirror ghosts (``ghost_rate`` of the
     road's returns), clutter (``noise_rate`` of the rays)."""
     R, o = velo_to_world[:3, :3], velo_to_world[:3, 3]
     world_dirs = dirs @ R.T

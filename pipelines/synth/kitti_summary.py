@@ -1,4 +1,4 @@
-"""A short summary of a synthetic SemanticKITTI dataset (`python -m pipelines.synth.summary DIR` prints it)."""
+"""A short summary of a synthetic SemanticKITTI dataset (`python -m tacocc_prep.synth.summary DIR` prints it)."""
 
 from __future__ import annotations
 

@@ -36,10 +36,11 @@ from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from pipelines.synth import nuscenes_vocab as vocab
-from pipelines.synth.records import BoxRecord, MapRecord, SampleDataRecord, SceneRecord, SensorCalibration
 from tacocc.errors import DataError
 from tacocc.io import write_bytes_atomic, write_text_atomic
+
+from . import nuscenes_vocab as vocab
+from .records import BoxRecord, MapRecord, SampleDataRecord, SceneRecord, SensorCalibration
 
 TABLES: Tuple[str, ...] = (
     "attribute",

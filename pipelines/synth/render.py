@@ -12,8 +12,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from pipelines.open3d_import import import_open3d
-
+from ..open3d_import import import_open3d
 from . import lidar_effects as fx
 from .meshes import Mesh
 from .rig import EGO_BOX_MAX, EGO_BOX_MIN, LIDAR_MAX_RANGE, Camera
@@ -118,7 +117,7 @@ def cast_lidar(
     rng: np.random.Generator,
     ghost_rate: float = 0.0,
 ) -> LidarSweep:
-    """One sweep of the HDL-32E: the cast rays with the real sensor's effects (pipelines.synth.lidar_effects):
+    """One sweep of the HDL-32E: the cast rays with the real sensor's effects (tacocc_prep.synth.lidar_effects):
     returns lost with range, on dark and specular surfaces and at grazing angles; mirror ghosts below
     the road (a share ``ghost_rate`` of the road's returns); clutter from rain and dust (a share
     ``noise_rate`` of the rays), mostly near the sensor; and returns from the ego's own body."""
@@ -240,7 +239,7 @@ def render_camera(
     sky: Optional[SkyStyle] = None,
 ) -> CameraImage:
     """One camera image: shaded surfaces (leaves with a coarse and a fine texture, everything else with
-    a faint one), the scene's sky (`pipelines.synth.sky`), haze with distance, the sun's glare, the
+    a faint one), the scene's sky (`tacocc_prep.synth.sky`), haze with distance, the sun's glare, the
     exposure, sensor noise and the sensor's clipping."""
     sky = sky or SkyStyle("clear", 0.0, 1.0, 3000.0, 0.0, (0.0, 0.0, 0.0))
     R, o = cam_to_global[:3, :3], cam_to_global[:3, 3]

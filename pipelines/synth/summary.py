@@ -1,4 +1,4 @@
-"""`python -m pipelines.synth.summary DIR`: a short summary of a generated synthetic dataset."""
+"""`python -m tacocc_prep.synth.summary DIR`: a short summary of a generated synthetic dataset."""
 
 from __future__ import annotations
 
@@ -49,7 +49,7 @@ def format_summary(out: Path) -> str:
 
 def main() -> int:
     if len(sys.argv) != 2:
-        print("usage: python -m pipelines.synth.summary DIR   (either layout)", file=sys.stderr)
+        print("usage: python -m tacocc_prep.synth.summary DIR   (either layout)", file=sys.stderr)
         return 2
     try:
         out = Path(sys.argv[1])

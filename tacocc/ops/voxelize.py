@@ -1,6 +1,6 @@
 """Dynamic voxelization: every point inside the grid lands in its voxel, no cap on points per voxel.
 
-Hard voxelization (mmdet3d's, and ``pipelines.lidar.voxelize`` for the cache) keeps at most ``T`` points
+Hard voxelization (mmdet3d's, and ``tacocc_prep.lidar.voxelize`` for the cache) keeps at most ``T`` points
 per voxel, so a dense voxel near the car loses points and the kept ones depend on the point order.
 Dynamic voxelization (Zhou et al., "End-to-End Multi-View Fusion for 3D Object Detection in LiDAR Point
 Clouds", CoRL 2019) averages all of them: the result depends only on the set of points.

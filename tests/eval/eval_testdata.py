@@ -114,7 +114,7 @@ def write_tiny_nuscenes(
 
 
 class MemoryLabels:
-    """A label source over arrays held in memory (a test double of ``eval.labels.LabelSource``)."""
+    """A label source over arrays held in memory (a test double of ``tacocc_eval.labels.LabelSource``)."""
 
     def __init__(
         self, labels: Dict[str, np.ndarray], scenes: Optional[Dict[str, str]] = None, order: Optional[List[str]] = None

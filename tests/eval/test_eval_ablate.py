@@ -14,11 +14,11 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tacocc" / "train"))
 from micro_config import FAST, micro  # noqa: E402
 
-from eval.ablate import ablation_configs, main, run_ablation  # noqa: E402
-from eval.labels import CacheLabels  # noqa: E402
-from eval.metrics import reference_scores  # noqa: E402
 from tacocc.grid import nuscenes_occ_grid  # noqa: E402
 from tacocc.predictions import read_prediction  # noqa: E402
+from tacocc_eval.ablate import ablation_configs, main, run_ablation  # noqa: E402
+from tacocc_eval.labels import CacheLabels  # noqa: E402
+from tacocc_eval.metrics import reference_scores  # noqa: E402
 
 pytestmark = pytest.mark.slow
 

@@ -6,10 +6,10 @@ import json
 
 import numpy as np
 
-from eval.cli import main
-from eval.labels import CacheLabels, NuScenesOccLabels
 from tacocc.grid import nuscenes_occ_grid
 from tacocc.predictions import write_prediction
+from tacocc_eval.cli import main
+from tacocc_eval.labels import CacheLabels, NuScenesOccLabels
 
 
 def test_cache_labels_equal_the_label_files(synth_cache, synth_dir):

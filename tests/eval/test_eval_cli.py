@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from eval_testdata import noisy_prediction, random_labels, write_tiny_nuscenes
 
-from eval.cli import main
 from tacocc.grid import nuscenes_occ_grid
 from tacocc.predictions import write_prediction
+from tacocc_eval.cli import main
 
 GRID = nuscenes_occ_grid()
 

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from eval_testdata import MemoryLabels, noisy_prediction, random_labels
 
-from eval.evaluate import EvalConfig, evaluate
-from eval.metrics import reference_scores
-from eval.runs import PredictionRun
 from tacocc.errors import DataError
 from tacocc.predictions import write_prediction
+from tacocc_eval.evaluate import EvalConfig, evaluate
+from tacocc_eval.metrics import reference_scores
+from tacocc_eval.runs import PredictionRun
 
 
 def direct_confusion(gts, preds, grid, ranges, mode):

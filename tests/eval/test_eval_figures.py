@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from eval.evaluate import RunResult
-from eval.figures import bev_image, bev_labels, save_bev, save_class_iou_bars
-from eval.runs import Inventory, PredictionRun
 from tacocc.classes import PALETTE, SEMANTIC_CLASSES, class_index
+from tacocc_eval.evaluate import RunResult
+from tacocc_eval.figures import bev_image, bev_labels, save_bev, save_class_iou_bars
+from tacocc_eval.runs import Inventory, PredictionRun
 
 CAR, ROAD, VEG = class_index("car"), class_index("driveable_surface"), class_index("vegetation")
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eval.kfreq import KFrequency, assign
 from tacocc.classes import class_index
 from tacocc.targets import target_counts
+from tacocc_eval.kfreq import KFrequency, assign
 
 PED, BIKE, CONE, CAR, BUS, ROAD = (
     class_index(c) for c in ("pedestrian", "bicycle", "traffic_cone", "car", "bus", "driveable_surface")

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from eval_testdata import VERSION, write_tiny_nuscenes
 
-from eval.labels import LabelSource, NuScenesOccLabels, keyframes
 from tacocc.errors import DataError
 from tacocc.grid import GridSpec
+from tacocc_eval.labels import LabelSource, NuScenesOccLabels, keyframes
 
 GRID = GridSpec((0.0, 0.0, 0.0, 4.0, 4.0, 2.0), (1.0, 1.0, 1.0))  # 4 x 4 x 2
 

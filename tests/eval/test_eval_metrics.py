@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from eval_testdata import noisy_prediction, random_labels
 
-from eval.metrics import ConfusionAccumulator, ConfusionCoder, confusion_matrix, reference_scores, scores
+from tacocc_eval.metrics import ConfusionAccumulator, ConfusionCoder, confusion_matrix, reference_scores, scores
 
 
 def _scores_of(gts, preds):

@@ -13,13 +13,13 @@ import json
 import numpy as np
 import pytest
 
-from eval.cli import main as eval_main
-from eval.evaluate import EvalConfig, evaluate
-from eval.occ3d import Occ3DLabels
-from eval.runs import PredictionRun
 from tacocc.labelsets import OCC3D
 from tacocc.occ3d import FREE, GRID_SHAPE, from_challenge, labels_path, read_occ3d_prediction, write_labels
 from tacocc.predictions import write_prediction
+from tacocc_eval.cli import main as eval_main
+from tacocc_eval.evaluate import EvalConfig, evaluate
+from tacocc_eval.occ3d import Occ3DLabels
+from tacocc_eval.runs import PredictionRun
 
 OTHERS, CAR, TRUCK, ROAD, MANMADE = 0, 4, 10, 11, 15
 A, B, C, D, E, F, G, H = ((i, 0, 0) for i in range(8))

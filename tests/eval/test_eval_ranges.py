@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from eval.ranges import check_ranges, cumulative, range_label, range_rings
 from tacocc.grid import nuscenes_occ_grid
+from tacocc_eval.ranges import check_ranges, cumulative, range_label, range_rings
 
 GRID = nuscenes_occ_grid()
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from eval.runs import PredictionRun, check_names, inventory, parse_run
 from tacocc.errors import DataError
+from tacocc_eval.runs import PredictionRun, check_names, inventory, parse_run
 
 
 def test_parse_run_forms(tmp_path):

@@ -8,10 +8,10 @@ import zipfile
 import numpy as np
 import pytest
 
-from eval.cli import main as eval_main
-from eval.submission import main as submit_main
 from tacocc import semantickitti as kitti
 from tacocc.predictions import write_prediction
+from tacocc_eval.cli import main as eval_main
+from tacocc_eval.submission import main as submit_main
 
 CAR, ROAD = 1, 9
 A, B, C, D, E = (0, 0, 0), (0, 0, 1), (1, 0, 0), (2, 0, 0), (3, 0, 0)

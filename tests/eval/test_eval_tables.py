@@ -10,11 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval.efficiency import EfficiencySummary
-from eval.evaluate import EvalConfig, RunResult
-from eval.kfreq import KHist
-from eval.published import published_tables
-from eval.render import (
+from tacocc.classes import SEMANTIC_CLASSES
+from tacocc.grid import nuscenes_occ_grid
+from tacocc_eval.efficiency import EfficiencySummary
+from tacocc_eval.evaluate import EvalConfig, RunResult
+from tacocc_eval.kfreq import KHist
+from tacocc_eval.published import published_tables
+from tacocc_eval.render import (
     format_cell,
     latex_escape,
     render_csv,
@@ -24,10 +26,8 @@ from eval.render import (
     results_document,
     write_outputs,
 )
-from eval.runs import Inventory, PredictionRun
-from eval.tables import build_tables, kfreq_table, per_class_table, ranges_table, summary_table
-from tacocc.classes import SEMANTIC_CLASSES
-from tacocc.grid import nuscenes_occ_grid
+from tacocc_eval.runs import Inventory, PredictionRun
+from tacocc_eval.tables import build_tables, kfreq_table, per_class_table, ranges_table, summary_table
 
 
 def _confusion(tp_car: int, fn_car: int, fp_car: int, free: int = 100) -> np.ndarray:

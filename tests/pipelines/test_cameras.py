@@ -1,4 +1,4 @@
-"""pipelines.cameras.resize_image: the same pixels whichever layout the image comes in."""
+"""tacocc_prep.cameras.resize_image: the same pixels whichever layout the image comes in."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipelines.cameras import resize_image
+from tacocc_prep.cameras import resize_image
 
 
 def _reference(rgb: np.ndarray, size, crop: str) -> np.ndarray:

@@ -11,8 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipelines import lidar_kernels
-from pipelines.lidar import (
+from tacocc.errors import DataError
+from tacocc.geometry import make_transform
+from tacocc_prep import lidar_kernels
+from tacocc_prep.lidar import (
     NUSCENES_EGO_BOX_MAX,
     NUSCENES_EGO_BOX_MIN,
     LidarConfig,
@@ -23,9 +25,7 @@ from pipelines.lidar import (
     read_pcd_bin,
     voxelize,
 )
-from pipelines.lidar_denoise import OUTLIER_SEARCHES, REASONS, denoise_points, isolated_spherical, sorted_order
-from tacocc.errors import DataError
-from tacocc.geometry import make_transform
+from tacocc_prep.lidar_denoise import OUTLIER_SEARCHES, REASONS, denoise_points, isolated_spherical, sorted_order
 
 # nuScenes LIDAR_TOP calibration: sensor x -> ego -y, sensor y -> ego x, at (0.94, 0, 1.84) m.
 LIDAR_TO_EGO = make_transform(np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), (0.943713, 0.0, 1.84023))
@@ -36,7 +36,7 @@ CODE = {name: i + 1 for i, name in enumerate(REASONS)}
 
 @pytest.fixture(params=[False, True], ids=["numpy", "numba"])
 def kernels(request, monkeypatch):
-    """Runs a test on both implementations of the lidar loops: numpy and ``pipelines.lidar_kernels``
+    """Runs a test on both implementations of the lidar loops: numpy and ``tacocc_prep.lidar_kernels``
     (numba, a dependency of the prep extra: its absence fails the numba run, it does not skip it)."""
     if request.param:
         assert lidar_kernels.AVAILABLE, "numba does not import"
@@ -83,7 +83,7 @@ def test_read_pcd_bin_checks_the_sensors_columns(tmp_path):
     """With the sensor named, a file is refused, naming it and the sample, when its ring column is no
     beam index or its intensity is out of range: a 4-column file of a size that divides by 20 bytes
     reads as 5 shifted columns and fails so, where the devkit reads it without a word."""
-    from pipelines.lidar_sensor import hdl32e, hdl64e
+    from tacocc_prep.lidar_sensor import hdl32e, hdl64e
 
     good = [[1.5, -2.0, 0.3, 17.0, 0.0], [10.0, 4.0, -1.2, 255.0, 31.0]]
     np.testing.assert_array_equal(read_pcd_bin(_sensor_file(tmp_path, good), sensor=hdl32e()), np.float32(good))
@@ -652,7 +652,7 @@ def test_neighbourhood_from_the_sensor_and_the_sweeps():
     1.5 x 0.02328 = 0.0349, so 0.035; the HDL-64E's 26.8 / 63 = 0.425 degrees give 0.0111, so 0.035
     too (rough ground and leaves spread returns more than its beams are apart); a coarser 16-beam sensor
     (2 degrees apart) gives 0.0524. The neighbour count: 1 for one sweep, one more per 3 sweeps added."""
-    from pipelines.lidar_sensor import LidarSensor, hdl32e, hdl64e
+    from tacocc_prep.lidar_sensor import LidarSensor, hdl32e, hdl64e
 
     assert abs(hdl32e().beam_step_rad - np.deg2rad(41.34 / 31)) < 1e-12
     assert LidarConfig(sensor=hdl32e()).outlier_slope == 0.035

@@ -1,4 +1,4 @@
-"""pipelines.lidar_kernels: each compiled loop against its numpy twin or a plain reference.
+"""tacocc_prep.lidar_kernels: each compiled loop against its numpy twin or a plain reference.
 
 tests/pipelines/test_lidar.py runs the denoise and voxelize tests on both implementations (its
 ``kernels`` fixture); here the kernels themselves, and both paths on the synthetic world's clouds.
@@ -9,9 +9,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipelines import lidar_kernels
-from pipelines.lidar import LidarConfig, aggregate_sweeps, denoise, voxelize
-from pipelines.lidar_denoise import denoise_points, sorted_order
+from tacocc_prep import lidar_kernels
+from tacocc_prep.lidar import LidarConfig, aggregate_sweeps, denoise, voxelize
+from tacocc_prep.lidar_denoise import denoise_points, sorted_order
 
 
 def test_numba_imports():
@@ -101,8 +101,8 @@ def test_fast_atan2_is_within_2e7_rad_of_numpy_everywhere():
 
 @pytest.mark.parametrize("scale", [1.0, 255.0])
 def test_sweep_into_equals_the_numpy_transform(scale):
-    from pipelines.lidar import _transform_into
     from tacocc.geometry import make_transform
+    from tacocc_prep.lidar import _transform_into
 
     rng = np.random.default_rng(7)
     raw = (rng.normal(0, 30, (5000, 5)) * [1, 1, 0.1, 0.01, 1]).astype(np.float32)

@@ -1,4 +1,4 @@
-"""pipelines.malloc: freed megabyte-sized blocks are reused instead of faulting in fresh pages."""
+"""tacocc_prep.malloc: freed megabyte-sized blocks are reused instead of faulting in fresh pages."""
 
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ GLIBC = platform.libc_ver()[0] == "glibc"
 
 @pytest.mark.skipif(not GLIBC, reason="mallopt is glibc's; elsewhere reuse_freed_memory does nothing")
 def test_freed_blocks_are_reused_without_page_faults():
-    tuned = _faults("from pipelines.malloc import reuse_freed_memory\nassert reuse_freed_memory()")
+    tuned = _faults("from tacocc_prep.malloc import reuse_freed_memory\nassert reuse_freed_memory()")
     default = _faults("")
     # glibc's defaults mmap each array afresh: 40 arrays x ~680 pages; reused heap blocks fault none
     assert default > 10_000
@@ -46,7 +46,7 @@ def test_freed_blocks_are_reused_without_page_faults():
 
 
 def test_it_is_idempotent_and_answers_whether_it_applied():
-    from pipelines.malloc import reuse_freed_memory
+    from tacocc_prep.malloc import reuse_freed_memory
 
     first, second = reuse_freed_memory(), reuse_freed_memory()
     assert first == second

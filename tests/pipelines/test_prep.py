@@ -43,7 +43,7 @@ def prep_args(synth_dir: Path, out: Path, *extra: str):
 
 
 def run_cli(args) -> int:
-    from pipelines.cli import main
+    from tacocc_prep.cli import main
 
     return main(args)
 
@@ -195,7 +195,7 @@ def test_kill_and_resume_gives_the_bytes_of_an_uninterrupted_run(synth_dir, tmp_
     an uninterrupted 1-worker run, and the killed cache is never taken for a finished one."""
     args = prep_args(synth_dir, tmp_path / "killed", "--samples-per-shard", "1", "--workers", "2")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "pipelines.cli", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        [sys.executable, "-m", "tacocc_prep.cli", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
     deadline = time.time() + 120
     while time.time() < deadline and not list((tmp_path / "killed").glob("shard-*.json")):
@@ -407,10 +407,10 @@ def test_reduced_jpeg_decoding_keeps_the_geometry(synth_dir, nusc, monkeypatch):
     intrinsics and matrices as a full decode and area resize, and nearly the same pixels."""
     from dataclasses import replace
 
-    import pipelines.prep as prep
-    from pipelines.cameras import decode_factor
-    from pipelines.nuscenes_reader import build_tasks, read_splits
-    from pipelines.prep_config import tiny
+    import tacocc_prep.prep as prep
+    from tacocc_prep.cameras import decode_factor
+    from tacocc_prep.nuscenes_reader import build_tasks, read_splits
+    from tacocc_prep.prep_config import tiny
 
     assert decode_factor(1600, 900, 256, 144) == 4 and decode_factor(1600, 900, 400, 225) == 4
     assert decode_factor(1600, 900, 800, 450) == 2 and decode_factor(1241, 376, 384, 112) == 1

@@ -19,7 +19,7 @@ G3 = occ3d_grid()
 
 
 def run_cli(args) -> int:
-    from pipelines.cli import main
+    from tacocc_prep.cli import main
 
     return main(args)
 

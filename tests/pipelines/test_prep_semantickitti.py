@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from kitti_testdata import IMAGE_SIZE, P2, SPEED, TR, expected_labels, write_root, write_sequence
 
-from pipelines.cli import main
-from pipelines.semantickitti_reader import build_kitti_tasks, read_split_file
 from tacocc.cache.dataset import CacheDataset
+from tacocc_prep.cli import main
+from tacocc_prep.semantickitti_reader import build_kitti_tasks, read_split_file
 
 
 @pytest.fixture(scope="module")

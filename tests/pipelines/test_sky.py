@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipelines.sky import SkyMaskConfig, sky_mask
 from tacocc.errors import DataError
+from tacocc_prep.sky import SkyMaskConfig, sky_mask
 
 
 def _sky_gradient(h: int, w: int, top: tuple, bottom: tuple) -> np.ndarray:
@@ -187,11 +187,11 @@ def _synth_keyframes(root: Path):
     """Per keyframe of a `tacocc-prep synth` run: its scene's lighting, its camera images (RGB), their true
     sky masks and what prep passes to ``sky_masks`` (the horizon, the returns of its sweeps as prep
     keeps them), computed by prep's own functions."""
-    from pipelines.cameras import ImageGeometry, camera_matrices, read_image
-    from pipelines.lidar import aggregate_refs, denoise
-    from pipelines.nuscenes_reader import build_tasks, open_nuscenes, read_splits
-    from pipelines.prep_config import tiny
-    from pipelines.sky_evidence import prep_evidence
+    from tacocc_prep.cameras import ImageGeometry, camera_matrices, read_image
+    from tacocc_prep.lidar import aggregate_refs, denoise
+    from tacocc_prep.nuscenes_reader import build_tasks, open_nuscenes, read_splits
+    from tacocc_prep.prep_config import tiny
+    from tacocc_prep.sky_evidence import prep_evidence
 
     dataroot = root / "nuscenes"
     nusc = open_nuscenes(dataroot, "v1.0-trainval")
@@ -232,7 +232,7 @@ def test_synthetic_world_day_and_dusk_iou(synth_dir):
     trees that the lidar does not reach look like the sky), 0.95 dusk (precision 0.997); from the image
     alone 0.64 and 0.79, so the evidence is what holds the day. The bounds leave room for renderer
     changes, not for a method that stops working."""
-    from pipelines.sky import sky_masks
+    from tacocc_prep.sky import sky_masks
 
     counts = {}
     for lighting, images, truths, evidence in _synth_keyframes(synth_dir):
@@ -262,8 +262,8 @@ def test_synthetic_world_day_and_dusk_iou(synth_dir):
 @pytest.mark.parametrize("shape", [(90, 160, 3), (3000, 3), (7, 3)])
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_three_channel_sums_are_numpys_reductions_bit_for_bit(shape, dtype):
-    from pipelines.sky_measures import norm3 as _norm3
-    from pipelines.sky_measures import sum3 as _sum3
+    from tacocc_prep.sky_measures import norm3 as _norm3
+    from tacocc_prep.sky_measures import sum3 as _sum3
 
     x = (np.random.default_rng(3).standard_normal(shape) * 37).astype(dtype)
     assert np.array_equal(_sum3(x), x.sum(-1))
@@ -285,7 +285,7 @@ def test_nothing_below_the_horizon_is_sky():
     """A sky whose colour runs on without an edge into a pale haze bank down to row 120: from the image
     alone the haze is sky; the horizon of a level camera (rays 3 degrees below the horizontal: row
     floor(60 + 200 tan 3 deg - 0.5) = 69 in the middle column) cuts the mask there."""
-    from pipelines.sky_evidence import horizon_rows
+    from tacocc_prep.sky_evidence import horizon_rows
 
     rng = np.random.default_rng(11)
     h, w = 180, 320
@@ -376,7 +376,7 @@ def test_image_noise_from_the_pixels_it_reads_is_the_whole_grey_images(shape, st
     """The noise from the rows and columns around every step-th pixel only is, to the bit, the noise of
     the whole grey image; and it measures a known noise: a flat grey with Gaussian noise of sigma s
     reads as s (in L units, 100 / 255 per grey level) to within 10%."""
-    from pipelines import sky_measures as measure
+    from tacocc_prep import sky_measures as measure
 
     rng = np.random.default_rng(shape[0])
     img = np.clip(128 + rng.normal(0, 4.0, shape), 0, 255).astype(np.uint8)

@@ -7,10 +7,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipelines import lidar_kernels
-from pipelines.lidar_sensor import hdl32e
-from pipelines.sky import exposure, keyframe_exposure, sky_mask, sky_masks
-from pipelines.sky_evidence import (
+from tacocc.errors import DataError
+from tacocc.geometry import invert_transform
+from tacocc_prep import lidar_kernels
+from tacocc_prep.lidar_sensor import hdl32e
+from tacocc_prep.sky import exposure, keyframe_exposure, sky_mask, sky_masks
+from tacocc_prep.sky_evidence import (
     HORIZON_MARGIN_DEG,
     SEEN_THROUGH_MARGIN_FRAC,
     SEEN_THROUGH_MARGIN_M,
@@ -21,8 +23,6 @@ from pipelines.sky_evidence import (
     sky_pixels_numpy,
     sky_usable_numpy,
 )
-from tacocc.errors import DataError
-from tacocc.geometry import invert_transform
 
 CAM_AXES = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)  # camera (x right, y down, z fwd) -> ego
 
@@ -180,7 +180,7 @@ def test_direction_bins_by_hand_and_on_their_bounds():
     """A beam's elevation falls in its own bin (bins centred on the beams), azimuth bins are two firings
     wide from -180 degrees; a direction on an azimuth bound is decided by the bound's side (the same
     way by the kernel and its twin whatever atan2's last bit says: the next test)."""
-    from pipelines.sky_evidence import _bins_numpy
+    from tacocc_prep.sky_evidence import _bins_numpy
 
     sensor = hdl32e()
     el_bounds, az_cos, az_sin = direction_bins(sensor)

@@ -29,7 +29,7 @@ def test_image_sizes_are_height_by_width():
 
 
 def test_prep_derives_its_config_from_the_preset():
-    from pipelines.prep_config import for_preset
+    from tacocc_prep.prep_config import for_preset
 
     for name, p in PRESETS.items():
         cfg = for_preset(name)

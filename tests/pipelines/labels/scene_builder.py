@@ -12,11 +12,11 @@ from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from pipelines.labels.boxes import SceneAnnotations
-from pipelines.labels.classmap import lidarseg_lut
-from pipelines.labels.scene_reader import KeyframeOutput, LidarFrame, SceneTask
-from pipelines.synth.nuscenes_vocab import CATEGORIES, CATEGORY_INDEX
 from tacocc.geometry import make_transform
+from tacocc_prep.labels.boxes import SceneAnnotations
+from tacocc_prep.labels.classmap import lidarseg_lut
+from tacocc_prep.labels.scene_reader import KeyframeOutput, LidarFrame, SceneTask
+from tacocc_prep.synth.nuscenes_vocab import CATEGORIES, CATEGORY_INDEX
 
 SENSOR_TO_EGO = make_transform(np.eye(3), (0.0, 0.0, 1.84))
 EGO_TO_GLOBAL = make_transform(np.eye(3), (100.0, 200.0, 0.0))
@@ -96,7 +96,7 @@ def build_task(
     cats = {}
     for _, j, _, _, cat in rows:
         cats.setdefault(j, cat)
-    from pipelines.labels.classmap import category_class
+    from tacocc_prep.labels.classmap import category_class
 
     ann = SceneAnnotations(
         np.array([1_000_000 + int(round(t * 1e6)) for t in key_times], np.int64),

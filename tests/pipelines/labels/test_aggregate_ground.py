@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipelines.labels.aggregate import repeated_cells, select_frames, thin
-from pipelines.labels.ground import below_ground, ground_fill, ground_heights
-from pipelines.labels.scene_reader import LidarFrame
+from tacocc_prep.labels.aggregate import repeated_cells, select_frames, thin
+from tacocc_prep.labels.ground import below_ground, ground_fill, ground_heights
+from tacocc_prep.labels.scene_reader import LidarFrame
 
 
 def _frames(pattern: str):

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from pyquaternion import Quaternion
 
-from pipelines.labels.boxes import Boxes, boxes_at, grown_extent, points_in_boxes, quaternions_to_matrices, slerp
-from pipelines.labels.scene_reader import _annotations
+from tacocc_prep.labels.boxes import Boxes, boxes_at, grown_extent, points_in_boxes, quaternions_to_matrices, slerp
+from tacocc_prep.labels.scene_reader import _annotations
 
 
 def _perturbed_nuscenes(synth_dir, seed: int):

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from pipelines.labels.classmap import category_class, lidarseg_lut
-from pipelines.synth.nuscenes_vocab import CATEGORIES
 from tacocc.classes import CLASS_INDEX
+from tacocc_prep.labels.classmap import category_class, lidarseg_lut
+from tacocc_prep.synth.nuscenes_vocab import CATEGORIES
 
 
 def test_lidarseg_lut_is_the_devkits_challenge_mapping(nusc):

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from scene_builder import CAR, DRIVEABLE, box_surface, build_task, plane
 
-from pipelines.labels.config import LabelConfig
-from pipelines.labels.scene import label_scene
 from tacocc.classes import CLASS_INDEX
 from tacocc.errors import DataError
 from tacocc.grid import nuscenes_occ_grid
 from tacocc.occupancy import load_occupancy
+from tacocc_prep.labels.config import LabelConfig
+from tacocc_prep.labels.scene import label_scene
 
 GRID = nuscenes_occ_grid()
 PLAIN = LabelConfig(mesh=False, ground_fill=False)

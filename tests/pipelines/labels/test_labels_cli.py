@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval.metrics import ConfusionAccumulator, ConfusionCoder, scores
-from pipelines.cli import main
-from pipelines.labels.visibility import read_visibility
 from tacocc.grid import nuscenes_occ_grid
 from tacocc.occupancy import load_occupancy
+from tacocc_eval.metrics import ConfusionAccumulator, ConfusionCoder, scores
+from tacocc_prep.cli import main
+from tacocc_prep.labels.visibility import read_visibility
 
 GRID = nuscenes_occ_grid()
 FAST = ["--poisson-depth", "8", "--quiet"]  # a coarser octree: the same steps, quicker
@@ -62,8 +62,8 @@ def test_labels_agree_with_the_worlds_labels(labels_dir, synth_dir):
 def test_the_lidar_mask_is_the_worlds_ray_casting(labels_dir, synth_dir, nusc):
     """Against the synthetic world's own lidar mask (pipelines/synth/occ3d_labels.py's tracing of the real
     returns, not the injected noise) on the label grid: the same voxels but for the noise's rays."""
-    from pipelines.synth.occ3d_labels import Occ3DLabeller
     from tacocc.geometry import pose_matrix
+    from tacocc_prep.synth.occ3d_labels import Occ3DLabeller
 
     sample = nusc.sample[2]
     sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
@@ -101,7 +101,7 @@ def test_a_killed_run_resumes_to_the_same_bytes(labels_dir, synth_dir, tmp_path)
     cmd = [
         sys.executable,
         "-m",
-        "pipelines.cli",
+        "tacocc_prep.cli",
         "labels",
         "--dataroot",
         str(synth_dir / "nuscenes"),

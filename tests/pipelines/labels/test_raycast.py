@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipelines.labels.raycast import first_hit_cells, segment_cells
-from pipelines.labels.visibility import cameras_visible
 from tacocc.grid import GridSpec, nuscenes_occ_grid
+from tacocc_prep.labels.raycast import first_hit_cells, segment_cells
+from tacocc_prep.labels.visibility import cameras_visible
 
 GRID = nuscenes_occ_grid()
 PATHS = [False, True]  # numba is in the prep extra: the compiled loops run even with TACOCC_NUMBA=0 when asked

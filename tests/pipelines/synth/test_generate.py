@@ -198,7 +198,7 @@ def _digest(root: Path) -> dict:
 
 
 def test_same_seed_same_bytes_whatever_the_workers(tmp_path):
-    from pipelines.cli import main
+    from tacocc_prep.cli import main
 
     args = [
         "--occ3d",
@@ -235,7 +235,7 @@ def test_same_seed_same_bytes_whatever_the_workers(tmp_path):
     ],
 )
 def test_bad_arguments_give_a_clear_error(tmp_path, capsys, args, message):
-    from pipelines.cli import main
+    from tacocc_prep.cli import main
 
     with pytest.raises(SystemExit) as exc:
         main(["synth", "--out", str(tmp_path / "x"), *args])
@@ -244,7 +244,7 @@ def test_bad_arguments_give_a_clear_error(tmp_path, capsys, args, message):
 
 
 def test_refuses_a_foreign_non_empty_directory(tmp_path, capsys):
-    from pipelines.cli import main
+    from tacocc_prep.cli import main
 
     (tmp_path / "precious.txt").write_text("keep me")
     with pytest.raises(SystemExit) as exc:

@@ -50,7 +50,7 @@ SSC = {name: i for i, name in enumerate(class_names())}
 
 @pytest.fixture(scope="module")
 def kitti_dir(tmp_path_factory) -> Path:
-    from pipelines.cli import main
+    from tacocc_prep.cli import main
 
     out = tmp_path_factory.mktemp("kitti") / "data"
     assert main(["synth", "--out", str(out), *ARGS]) == 0
@@ -109,7 +109,7 @@ def test_test_sequence_has_no_labels_but_the_truth_has(kitti_dir):
 
 
 def test_splits_json_and_config(kitti_dir):
-    from pipelines.synth.kitti_config import KittiSynthConfig
+    from tacocc_prep.synth.kitti_config import KittiSynthConfig
 
     splits = json.loads((kitti_dir / "semantickitti" / "splits.json").read_text())
     assert splits == {"train": ["00"], "val": [], "test": ["01"]}
@@ -140,7 +140,7 @@ def test_calib_round_trip(kitti_dir):
     cam2_in_cam0 = -np.linalg.solve(K, P2[:, 3])
     assert cam2_in_cam0 == pytest.approx((-0.06, 0.0, 0.0), abs=0.005)
     # at KITTI's own size the numbers are KITTI's
-    from pipelines.synth.kitti_rig import projections
+    from tacocc_prep.synth.kitti_rig import projections
 
     P = projections(1241, 376)["P2"]
     assert P[0, 0] == pytest.approx(718.856) and P[0, 2] == pytest.approx(620.5)
@@ -224,7 +224,7 @@ def test_label_voxels_project_onto_pixels_of_their_class(kitti_dir):
 def test_labels_have_kitti_only_parts_and_the_mapped_classes(kitti_dir):
     """Trunks, poles and signs (parts the nuScenes classes merge away) are labelled, and the mapping sends
     each world class to the SSC class one expects by name."""
-    from pipelines.synth.kitti_world import NUSCENES_TO_RAW
+    from tacocc_prep.synth.kitti_world import NUSCENES_TO_RAW
 
     raw = read_raw_label(_seq(kitti_dir) / "voxels" / "000000.label")
     present = set(np.unique(raw).tolist())
@@ -282,7 +282,7 @@ def test_invalid_and_occluded_are_plausible(kitti_dir):
 
 
 def test_noise_and_ego_returns_are_flagged(kitti_dir):
-    from pipelines.lidar import KITTI_EGO_BOX_MAX, KITTI_EGO_BOX_MIN
+    from tacocc_prep.lidar import KITTI_EGO_BOX_MAX, KITTI_EGO_BOX_MIN
 
     pts, truth = _scan(kitti_dir, 0)
     assert 0.0 <= pts[:, 3].min() and pts[:, 3].max() <= 1.0
@@ -301,8 +301,8 @@ def test_noise_and_ego_returns_are_flagged(kitti_dir):
 
 def test_ray_traversal_finds_exactly_the_voxels_a_dense_walk_finds():
     """The plane-crossing traversal against brute force: 20,001 points along each segment."""
-    from pipelines.synth.kitti_visibility import observed_voxels
     from tacocc.grid import GridSpec
+    from tacocc_prep.synth.kitti_visibility import observed_voxels
 
     grid = GridSpec((0.0, -1.0, -0.6, 2.0, 1.0, 0.6), (0.2, 0.2, 0.2))
     rng = np.random.default_rng(1)
@@ -318,7 +318,7 @@ def test_ray_traversal_finds_exactly_the_voxels_a_dense_walk_finds():
 
 
 def test_observation_grid_fast_path_matches_the_general_one():
-    from pipelines.synth.kitti_visibility import ObservationGrid
+    from tacocc_prep.synth.kitti_visibility import ObservationGrid
 
     rng = np.random.default_rng(0)
     og = ObservationGrid(np.array([-5.0, -30.0, -1.0]), np.array([60.0, 30.0, 6.0]))
@@ -342,7 +342,7 @@ def _digest(root: Path) -> dict:
 
 
 def test_same_seed_same_bytes_whatever_the_workers(tmp_path):
-    from pipelines.cli import main
+    from tacocc_prep.cli import main
 
     args = [
         "--layout",
@@ -372,7 +372,7 @@ def test_same_seed_same_bytes_whatever_the_workers(tmp_path):
 
 
 def test_both_layouts_can_share_an_output_directory(tmp_path):
-    from pipelines.cli import main
+    from tacocc_prep.cli import main
 
     out = tmp_path / "both"
     assert (
@@ -424,9 +424,9 @@ def test_both_layouts_can_share_an_output_directory(tmp_path):
 def test_the_nuscenes_path_builds_the_config_it_always_built(tmp_path, monkeypatch):
     """--layout is new; without it (and with every nuScenes option) the CLI hands `generate` the same
     SynthConfig as before, so the nuScenes layout's bytes cannot change."""
-    import pipelines.synth.generate as gen
-    from pipelines.cli import main
-    from pipelines.synth.config import SynthConfig
+    import tacocc_prep.synth.generate as gen
+    from tacocc_prep.cli import main
+    from tacocc_prep.synth.config import SynthConfig
 
     seen = []
     monkeypatch.setattr(gen, "generate", lambda cfg, out, overwrite, show_progress: seen.append(cfg))
@@ -473,7 +473,7 @@ def test_the_nuscenes_path_builds_the_config_it_always_built(tmp_path, monkeypat
     ],
 )
 def test_bad_arguments_give_a_clear_error(tmp_path, capsys, args, message):
-    from pipelines.cli import main
+    from tacocc_prep.cli import main
 
     with pytest.raises(SystemExit) as exc:
         main(["synth", "--out", str(tmp_path / "x"), *args])

@@ -9,8 +9,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from pipelines.synth import lidar_effects as fx
 from tacocc.geometry import pose_matrix
+from tacocc_prep.synth import lidar_effects as fx
 
 
 def _rate(n=40000, seed=0, **kw) -> float:

@@ -13,12 +13,12 @@ import pytest
 import torch
 from micro_config import FAST, micro_kitti
 
-from eval.cli import main as eval_main
-from eval.submission import main as submit_main
-from pipelines.cli import main as prep_main
 from tacocc import semantickitti as kitti
 from tacocc.train.loop import check_cache, train
 from tacocc.train.predict import predict
+from tacocc_eval.cli import main as eval_main
+from tacocc_eval.submission import main as submit_main
+from tacocc_prep.cli import main as prep_main
 
 
 @pytest.fixture(scope="module")

@@ -11,13 +11,13 @@ import numpy as np
 import torch
 from micro_config import FAST, micro
 
-from eval.cli import main as eval_main
-from pipelines.cli import main as prep_main
 from tacocc.cache.dataset import CacheDataset
 from tacocc.grid import nuscenes_occ_grid
 from tacocc.occupancy import load_occupancy
 from tacocc.train.loop import train
 from tacocc.train.predict import predict
+from tacocc_eval.cli import main as eval_main
+from tacocc_prep.cli import main as prep_main
 
 
 def test_labels_to_cache_to_training_to_eval(synth_dir, tmp_path):

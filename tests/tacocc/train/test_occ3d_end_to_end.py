@@ -13,7 +13,6 @@ import pytest
 import torch
 from micro_config import FAST, micro_occ3d
 
-from eval.cli import main as eval_main
 from tacocc.cache.dataset import CacheDataset
 from tacocc.errors import DataError
 from tacocc.grid import occ3d_grid
@@ -23,6 +22,7 @@ from tacocc.model.objective import visible_labels
 from tacocc.predictions import read_prediction
 from tacocc.train.loop import check_cache, train
 from tacocc.train.predict import predict
+from tacocc_eval.cli import main as eval_main
 
 
 def test_end_to_end(synth_dir, occ3d_cache, tmp_path):

@@ -42,7 +42,7 @@ def test_predictions_carry_labels_k_latency_and_memory(trained, synth_cache, tmp
 
 
 def test_eval_reads_the_predictions(trained, synth_cache, tmp_path, capsys):
-    from eval.cli import main as eval_main
+    from tacocc_eval.cli import main as eval_main
 
     predict(trained, synth_cache, tmp_path / "pred", "val", show_progress=False)
     assert (
