@@ -29,6 +29,7 @@ from typing import Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
+from .classes import CLASS_NAMES
 from .errors import DataError
 from .io import atomic_path
 
@@ -39,26 +40,7 @@ NUM_CLASSES = 18
 OTHERS = 0  # the challenge's index of "others"
 FREE = 17  # the challenge's index of "free"
 # The challenge's class names by its index (nuScenes-lidarseg's 16 classes between others and free).
-CHALLENGE_CLASS_NAMES: Tuple[str, ...] = (
-    "others",
-    "barrier",
-    "bicycle",
-    "bus",
-    "car",
-    "construction_vehicle",
-    "motorcycle",
-    "pedestrian",
-    "traffic_cone",
-    "trailer",
-    "truck",
-    "driveable_surface",
-    "other_flat",
-    "sidewalk",
-    "terrain",
-    "manmade",
-    "vegetation",
-    "free",
-)
+CHALLENGE_CLASS_NAMES: Tuple[str, ...] = ("others", *CLASS_NAMES[1:], "free")
 MASKS = ("camera", "lidar", "none")
 LABEL_ARRAYS = ("semantics", "mask_lidar", "mask_camera")
 LABELS_FILE = "labels.npz"
