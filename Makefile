@@ -42,8 +42,8 @@ DEMO_THREADS ?= 1
 demo: setup
 	$(VENV)/bin/tacocc-prep synth --out $(DEMO_DIR)/synth --scenes 10 --frames 12 --sweeps 4 --val-scenes 2 --seed 11 \
 		--workers 2 --quiet
-	$(PY) -m tacocc_prep.synth.summary $(DEMO_DIR)/synth
-	$(PY) -m tacocc_prep.synth.figures $(DEMO_DIR)/synth --sample 8
+	$(PY) -m tacocc_prep.synth.nuscenes.summary $(DEMO_DIR)/synth
+	$(PY) -m tacocc_prep.synth.nuscenes.figures $(DEMO_DIR)/synth --sample 8
 	$(VENV)/bin/tacocc-prep nuscenes --dataroot $(DEMO_DIR)/synth/nuscenes --occ-root $(DEMO_DIR)/synth/occupancy \
 		--out $(DEMO_DIR)/cache --workers 2
 	rm -rf $(DEMO_DIR)/run $(DEMO_DIR)/pred

@@ -7,7 +7,7 @@
   surface reconstruction can give; rebuilt from the same world). Beside the default: the baselines (the
   aggregated points voxelized without a mesh; the keyframes only, no sweeps; a single scan, each
   keyframe's own points with their lidarseg classes) and each switch off on its own;
-- visibility: the ``--visibility`` masks against the world's ray casting (pipelines/synth/occ3d_labels.py
+- visibility: the ``--visibility`` masks against the world's ray casting (pipelines/synth/nuscenes/occ3d.py
   on the label grid: the real returns of the keyframe and its 9 sweeps for the lidar mask; the rendered
   depth of the six cameras for the camera mask, a test of each voxel centre against the surface each
   pixel shows), beside the keyframe's rays alone, the camera frusta without occlusion, and our camera
@@ -98,9 +98,9 @@ def _tasks(dataroot: Path, out: Path, cameras: bool):
 def world_labels(world_dir: Path, fill: str) -> dict:
     """{label file name: (200, 200, 16) labels} of the world rebuilt with another ``--fill``."""
     from tacocc_prep.synth.config import SynthConfig
-    from tacocc_prep.synth.generate import log_name
-    from tacocc_prep.synth.labels import LabelVoxelizer
-    from tacocc_prep.synth.rig import lidar_to_ego
+    from tacocc_prep.synth.nuscenes.labels import LabelVoxelizer
+    from tacocc_prep.synth.nuscenes.rig import lidar_to_ego
+    from tacocc_prep.synth.nuscenes.write import log_name
     from tacocc_prep.synth.world import KEYFRAME_INTERVAL, SWEEP_INTERVAL, build_world
 
     doc = json.loads((world_dir / "synth_config.json").read_text())["config"]
@@ -180,7 +180,7 @@ def visibility(world_dir: Path, nusc, tasks, labels_dir: Path, truth_objects: di
     import cv2
 
     from tacocc_prep.labels.visibility import cameras_visible, read_visibility
-    from tacocc_prep.synth.occ3d_labels import Occ3DLabeller
+    from tacocc_prep.synth.nuscenes.occ3d import Occ3DLabeller
 
     world = Occ3DLabeller.__new__(Occ3DLabeller)
     world.grid = GRID

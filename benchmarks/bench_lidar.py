@@ -198,7 +198,7 @@ def main() -> None:
             data = args.data
             if data is None:
                 from tacocc_prep.synth.config import SynthConfig
-                from tacocc_prep.synth.generate import generate
+                from tacocc_prep.synth.nuscenes.write import generate
 
                 tmp = Path(tempfile.mkdtemp(prefix="bench_lidar_"))
                 data = tmp / "data"

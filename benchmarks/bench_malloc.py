@@ -81,7 +81,7 @@ def main() -> None:
     data = args.data
     if data is None:
         from tacocc_prep.synth.config import SynthConfig
-        from tacocc_prep.synth.generate import generate
+        from tacocc_prep.synth.nuscenes.write import generate
 
         data = Path(tempfile.mkdtemp(prefix="bench_malloc_")) / "synth"
         generate(SynthConfig(scenes=1, frames=args.keyframes, sweeps=9, workers=2), data, show_progress=False)

@@ -22,7 +22,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from tacocc_prep.cli import main as prep_main  # noqa: E402
 from tacocc_prep.synth.config import SynthConfig  # noqa: E402
-from tacocc_prep.synth.generate import generate  # noqa: E402
+from tacocc_prep.synth.nuscenes.write import generate  # noqa: E402
 
 
 def main() -> None:

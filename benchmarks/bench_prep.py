@@ -220,7 +220,7 @@ def main() -> None:
         if data is None:
             sys.path.insert(0, str(REPO))
             from tacocc_prep.synth.config import SynthConfig
-            from tacocc_prep.synth.generate import generate
+            from tacocc_prep.synth.nuscenes.write import generate
 
             data = tmp / "synth"
             w, h = (int(v) for v in args.image_size.lower().split("x"))

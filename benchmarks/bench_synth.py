@@ -16,7 +16,7 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from tacocc_prep.synth.config import SynthConfig  # noqa: E402
-from tacocc_prep.synth.generate import generate  # noqa: E402
+from tacocc_prep.synth.nuscenes.write import generate  # noqa: E402
 
 
 def main() -> None:

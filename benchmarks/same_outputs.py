@@ -9,6 +9,7 @@ own tree first on ``PYTHONPATH``, on the same machine in the same run:
 
 1. ``tacocc-prep synth`` (nuScenes layout, seed 3, 2 scenes x 3 keyframes, 3 sweeps between keyframes,
    320x180): the sha256 of every file of the world.
+   The same for the SemanticKITTI layout (seed 3, 2 sequences x 2 labelled frames, image_2 at 310x94).
 2. ``tacocc-prep nuscenes`` (tiny preset, 4 samples per shard) over the baseline's world, so that a
    difference is prep's own: the sha256 of every shard file. A shard holds no timestamp (its bytes are a
    function of the input and the config; the script checks this by building the baseline's cache twice),
@@ -44,6 +45,8 @@ from checkouts import tree_import_path  # noqa: E402
 
 # Keys a manifest may gain without the cache changing: the preset it was built with.
 NEW_MANIFEST_KEYS = {"config.preset"}
+# The SemanticKITTI layout's world: small, as its scans are traced for visibility.
+KITTI_SYNTH = ["--layout", "semantickitti", "--scenes", "2", "--frames", "2", "--seed", "3", "--image-size", "310x94"]
 # Columns of log.csv that are timings, not results.
 TIMING_COLUMNS = {"samples_per_s"}
 
@@ -134,6 +137,17 @@ def check(checkouts: List[Tuple[str, Path]], work: Path, steps: int) -> List[Tup
             logs / f"synth{i}.log",
         )
         worlds[name] = tree_digests(world)
+    kitti_worlds = {}
+    for i, (name, src) in enumerate(checkouts):
+        world = work / f"kitti-world{i}"
+        _run(
+            src,
+            "tacocc_prep.cli",
+            "main",
+            ["synth", "--out", str(world), *KITTI_SYNTH, "--quiet"],
+            logs / f"ksynth{i}.log",
+        )
+        kitti_worlds[name] = tree_digests(world)
     base_world = work / "world0"
     for i, (name, src) in enumerate(checkouts):
         cache = work / f"cache{i}"
@@ -233,6 +247,15 @@ def check(checkouts: List[Tuple[str, Path]], work: Path, steps: int) -> List[Tup
             f"{len(worlds[a])} files",
             f"{len(worlds[b])} files, {len(d)} differ" + (f" ({', '.join(d[:3])}...)" if d else ""),
             not d,
+        )
+    )
+    d = _digest_diff(kitti_worlds[a], kitti_worlds[b])
+    rows.append(
+        (
+            "synthetic SemanticKITTI world: sha256 of every file",
+            f"{len(kitti_worlds[a])} files",
+            f"{len(kitti_worlds[b])} files, {len(d)} differ" + (f" ({', '.join(d[:3])}...)" if d else ""),
+            bool(kitti_worlds[a]) and not d,
         )
     )
     sa, sb = (tree_digests(caches[n], "*.parquet") for n in names)

@@ -55,7 +55,7 @@ PCD_COLUMNS = 5  # x, y, z, intensity, ring index
 POINT_FEATURES = ("x", "y", "z", "intensity", "time_lag")
 
 # The body of the nuScenes vehicle as a box in its ego frame (x forward, y left, z up from the ground the
-# ego poses sit on), in metres: the numbers of pipelines/synth/rig.py (EGO_BOX_MIN/MAX), copied because
+# ego poses sit on), in metres: the numbers of pipelines/synth/nuscenes/rig.py (EGO_BOX_MIN/MAX), copied because
 # production code does not import the synthetic world.
 NUSCENES_EGO_BOX_MIN: Vec3 = (-1.0, -0.95, 0.0)
 NUSCENES_EGO_BOX_MAX: Vec3 = (3.8, 0.95, 1.75)

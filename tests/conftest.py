@@ -105,11 +105,11 @@ def occ3d_cache(synth_dir, tmp_path_factory) -> Path:
 _DATA_FIXTURES = {"synth_dir", "nusc", "keyframe_tokens", "synth_cache", "occ3d_cache"}
 # modules whose own fixtures build a synthetic world (nuScenes or SemanticKITTI layout) or a cache
 _DATA_MODULES = {
-    "test_kitti_layout.py",
+    "test_semantickitti_write.py",
     "test_nuscenes_tables.py",
     "test_prep_semantickitti.py",
     "test_kitti_end_to_end.py",
-    "test_generate.py",
+    "test_nuscenes_write.py",
 }
 
 

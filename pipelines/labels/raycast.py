@@ -4,7 +4,7 @@ Two walks, both Amanatides and Woo's voxel traversal (from the cell a ray enters
 the neighbour across whichever cell face the ray meets first):
 
 - `segment_cells`: the cells that the segments from one origin to each end point pass through or end
-  in (a lidar file's rays to its returns); its numpy twin is `tacocc_prep.synth.kitti_visibility.
+  in (a lidar file's rays to its returns); its numpy twin is `tacocc_prep.synth.visibility.
   observed_voxels`, which finds the same cells by enumerating every plane crossing;
 - `first_hit_cells`: the cells that rays from one origin cross up to and including their first occupied
   cell (a camera's pixels against the labels); its numpy twin `first_hit_cells_numpy` moves every live
@@ -125,7 +125,7 @@ def segment_cells(origin: np.ndarray, ends: np.ndarray, grid: GridSpec, compiled
     """(X, Y, Z) bool: the cells the segments ``origin`` (3,) -> ``ends`` (N, 3) (grid frame) pass through
     or end in."""
     if not (AVAILABLE if compiled is None else compiled):
-        from ..synth.kitti_visibility import observed_voxels
+        from ..synth.visibility import observed_voxels
 
         return observed_voxels(origin, ends, grid)
     seen = np.zeros(grid.num_voxels, np.bool_)

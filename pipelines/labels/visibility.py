@@ -3,7 +3,7 @@
 - ``mask_lidar``: the voxels a lidar ray passes through or ends in, for the rays of the keyframe and of
   the sweeps since the previous keyframe (the files a 10-sweep input aggregates), each traced from its
   own sensor position to each of its returns (`raycast.segment_cells`; the synthetic world's Occ3D
-  masks trace the same cells with `tacocc_prep.synth.kitti_visibility`);
+  masks trace the same cells with `tacocc_prep.synth.visibility`);
 - ``mask_camera``: Occ3D's rule: for each camera, a ray from its centre to the centre of every occupied
   voxel of the labels that projects into its image marks the voxels it crosses up to and including the
   first occupied one (`raycast.first_hit_cells`); voxels no such ray reaches are not observed, so free

@@ -9,7 +9,7 @@ from pathlib import Path
 from tacocc.cli_options import add_output_options, formatter, image_size, output_mode
 
 from .config import FILL_MODES, LIGHTINGS, SynthConfig
-from .kitti_config import KittiSynthConfig
+from .semantickitti.config import KittiSynthConfig
 
 LAYOUTS = ("nuscenes", "semantickitti")
 # Options of one layout only; their defaults are SUPPRESSed so that giving one to the other layout is an error.
@@ -118,8 +118,8 @@ def _option(name: str) -> str:
 def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if args.layout == "semantickitti":
         return _run_semantickitti(args, parser)
-    from .generate import generate
-    from .summary import format_summary
+    from .nuscenes.summary import format_summary
+    from .nuscenes.write import generate
 
     d = SynthConfig()
     for name in _KITTI_ONLY:
@@ -151,8 +151,8 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def _run_semantickitti(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from .kitti_layout import generate_semantickitti
-    from .kitti_summary import format_kitti_summary
+    from .semantickitti.summary import format_summary
+    from .semantickitti.write import generate
 
     k = KittiSynthConfig()
     for name in _NUSCENES_ONLY:
@@ -177,7 +177,7 @@ def _run_semantickitti(args: argparse.Namespace, parser: argparse.ArgumentParser
         )
     except ValueError as exc:
         parser.error(str(exc))
-    return _generate_and_report(generate_semantickitti, format_kitti_summary, cfg, args, parser)
+    return _generate_and_report(generate, format_summary, cfg, args, parser)
 
 
 def _generate_and_report(generate, summary, cfg, args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:

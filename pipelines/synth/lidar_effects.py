@@ -1,6 +1,6 @@
 """Where a real spinning lidar's sweep differs from a ray cast: lost returns, mirror ghosts, clutter.
 
-Both layouts' sensors (render.py's HDL-32E, kitti_lidar.py's HDL-64E) pass their cast rays through here.
+Both layouts' sensors (nuscenes/lidar.py's HDL-32E, semantickitti/lidar.py's HDL-64E) pass their cast rays through here.
 
 - **Lost returns** (``detected``): a return comes back when the received power clears the detector's
   threshold. The power falls with the square of the range and with the cosine of the incidence (a

@@ -16,7 +16,7 @@ from tacocc.geometry import make_transform
 from tacocc_prep.labels.boxes import SceneAnnotations
 from tacocc_prep.labels.classmap import lidarseg_lut
 from tacocc_prep.labels.scene_reader import KeyframeOutput, LidarFrame, SceneTask
-from tacocc_prep.synth.nuscenes_vocab import CATEGORIES, CATEGORY_INDEX
+from tacocc_prep.synth.nuscenes.vocab import CATEGORIES, CATEGORY_INDEX
 
 SENSOR_TO_EGO = make_transform(np.eye(3), (0.0, 0.0, 1.84))
 EGO_TO_GLOBAL = make_transform(np.eye(3), (100.0, 200.0, 0.0))

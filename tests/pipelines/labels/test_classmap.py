@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from tacocc.classes import CLASS_INDEX
 from tacocc_prep.labels.classmap import category_class, lidarseg_lut
-from tacocc_prep.synth.nuscenes_vocab import CATEGORIES
+from tacocc_prep.synth.nuscenes.vocab import CATEGORIES
 
 
 def test_lidarseg_lut_is_the_devkits_challenge_mapping(nusc):

@@ -60,10 +60,10 @@ def test_labels_agree_with_the_worlds_labels(labels_dir, synth_dir):
 
 
 def test_the_lidar_mask_is_the_worlds_ray_casting(labels_dir, synth_dir, nusc):
-    """Against the synthetic world's own lidar mask (pipelines/synth/occ3d_labels.py's tracing of the real
+    """Against the synthetic world's own lidar mask (pipelines/synth/nuscenes/occ3d.py's tracing of the real
     returns, not the injected noise) on the label grid: the same voxels but for the noise's rays."""
     from tacocc.geometry import pose_matrix
-    from tacocc_prep.synth.occ3d_labels import Occ3DLabeller
+    from tacocc_prep.synth.nuscenes.occ3d import Occ3DLabeller
 
     sample = nusc.sample[2]
     sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])

@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from tacocc_prep.synth.lidarseg import point_labels
-from tacocc_prep.synth.nuscenes_vocab import CATEGORY_INDEX
+from tacocc_prep.synth.nuscenes.lidarseg import point_labels
+from tacocc_prep.synth.nuscenes.vocab import CATEGORY_INDEX
 
 
 def test_the_devkit_loads_lidarseg_for_every_keyframe(nusc, synth_dir, keyframe_tokens):

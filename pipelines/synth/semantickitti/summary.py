@@ -1,18 +1,19 @@
-"""A short summary of a synthetic SemanticKITTI dataset (`python -m tacocc_prep.synth.summary DIR` prints it)."""
+"""`python -m tacocc_prep.synth.semantickitti.summary DIR`: a short summary of a synthetic SemanticKITTI dataset."""
 
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from tacocc.semantickitti import class_names, remap_lut
 
-from .kitti_layout import CONFIG_FILE
+from .write import CONFIG_FILE
 
 
-def format_kitti_summary(out: Path) -> str:
+def format_summary(out: Path) -> str:
     out = Path(out)
     cfg_path = out / CONFIG_FILE
     if not cfg_path.is_file():
@@ -56,3 +57,19 @@ def format_kitti_summary(out: Path) -> str:
     size = sum(p.stat().st_size for d in (root, truth_root) for p in d.rglob("*") if p.is_file())
     lines.append(f"  {size / 1e6:.1f} MB on disk")
     return "\n".join(lines)
+
+
+def main() -> int:
+    if len(sys.argv) != 2:
+        print("usage: python -m tacocc_prep.synth.semantickitti.summary DIR", file=sys.stderr)
+        return 2
+    try:
+        print(format_summary(Path(sys.argv[1])))
+    except FileNotFoundError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -66,13 +66,13 @@ def sample_pictures(
 
 
 def main(argv=None) -> int:
-    """`python -m tacocc_prep.synth.figures DIR [--sample N] [--out DIR]`: the README's two pictures."""
+    """`python -m tacocc_prep.synth.nuscenes.figures DIR [--sample N] [--out DIR]`: the README's two pictures."""
     import argparse
     import json
 
     from tacocc.grid import nuscenes_occ_grid
 
-    ap = argparse.ArgumentParser(prog="python -m tacocc_prep.synth.figures", description=main.__doc__)
+    ap = argparse.ArgumentParser(prog="python -m tacocc_prep.synth.nuscenes.figures", description=main.__doc__)
     ap.add_argument("data", type=Path, help="a `tacocc-prep synth` output directory")
     ap.add_argument("--sample", type=int, default=0, help="index of the keyframe in sample.json")
     ap.add_argument("--out", type=Path, default=None, help="where to write the PNGs (default: DATA/figures)")

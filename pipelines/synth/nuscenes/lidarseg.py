@@ -25,8 +25,8 @@ import numpy as np
 from tacocc.classes import CLASS_INDEX
 from tacocc.io import write_bytes_atomic, write_text_atomic
 
-from .nuscenes_vocab import CATEGORY_INDEX
 from .records import SceneRecord
+from .vocab import CATEGORY_INDEX
 
 LIDARSEG_DIR = "lidarseg"
 TABLE = "lidarseg.json"
@@ -40,7 +40,7 @@ STATIC_CATEGORY = {
     "manmade": "static.manmade",
     "vegetation": "static.vegetation",
 }
-FLAG_NOISE, FLAG_EGO = 1, 2  # ground_truth/lidar flags (render.LidarSweep.flags)
+FLAG_NOISE, FLAG_EGO = 1, 2  # ground_truth/lidar flags (lidar.LidarSweep.flags)
 
 
 def _static_lut() -> np.ndarray:
@@ -85,7 +85,7 @@ def write_table(
 ) -> int:
     """``<version>/lidarseg.json`` for every keyframe of ``scenes`` (token = sample_data token, as in
     nuScenes-lidarseg); every file must exist. Returns the number of records."""
-    from .nuscenes_tables import make_token
+    from .tables import make_token
 
     rows = []
     for scene in scenes:

@@ -33,9 +33,9 @@ import numpy as np
 from tacocc.classes import CLASS_INDEX as C
 from tacocc.classes import CLASS_NAMES
 
-from . import meshes as M
-from .meshes import Mesh
-from .world import SIDEWALK_HEIGHT, Agent, Solid, World
+from .. import meshes as M
+from ..meshes import Mesh
+from ..world import SIDEWALK_HEIGHT, Agent, Solid, World
 
 UNLABELED = 0
 NUSCENES_TO_RAW: Dict[str, int] = {

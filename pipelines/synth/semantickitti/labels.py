@@ -1,8 +1,8 @@
 """SemanticKITTI SSC labels from the world: the 256 x 256 x 32 grid at 0.2 m, raw ids per voxel.
 
-As labels.py does for the nuScenes grid: surfaces are sampled densely, a voxel takes the raw id of the
+As the nuScenes layout's labels.py does for its grid: surfaces are sampled densely, a voxel takes the raw id of the
 highest-priority sample in it (small things over large, things over stuff), and the solids that
-``fill`` selects are filled from analytic inside tests (labels.py's `fill_solid`).
+``fill`` selects are filled from analytic inside tests (solids.py's `fill_solid`).
 
 The 0.2 m voxels need denser samples than nuScenes' 0.5 m ones (every 0.1 m here, half a voxel, so
 that no voxel a surface crosses goes without one). Sampling a whole street that densely would cost
@@ -19,10 +19,10 @@ import numpy as np
 from tacocc.geometry import invert_transform
 from tacocc.grid import GridSpec
 
-from .kitti_world import KittiWorld
-from .labels import fill_solid
-from .meshes import Mesh, sample_surface
-from .world import Solid
+from ..meshes import Mesh, sample_surface
+from ..solids import fill_solid
+from ..world import Solid
+from .world import KittiWorld
 
 # Low to high: the later a raw id, the more it wins a shared voxel (as labels.PRIORITY_ORDER).
 PRIORITY_ORDER: Tuple[int, ...] = (

@@ -1,6 +1,6 @@
 """One HDL-64E velodyne scan of the world: points with a remission, spurious returns and ego returns.
 
-The sensor's effects are render.py's (`cast_lidar`, pipelines/synth/lidar_effects.py): returns lost with
+The sensor's effects are those of the nuScenes rig's sweep (pipelines/synth/lidar_effects.py): returns lost with
 range, on dark and specular surfaces and at grazing angles; mirror ghosts below the road; clutter
 from rain and dust (a fraction ``noise_rate`` of the rays), mostly near the sensor; a few returns from
 the ego's own body, here inside ``tacocc_prep.lidar.KITTI_EGO_BOX_MIN/MAX`` (the velodyne frame's car box). A scan is cast at one instant: no rolling shutter (a real spinning scan skews by up
@@ -17,12 +17,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..lidar import KITTI_EGO_BOX_MAX, KITTI_EGO_BOX_MIN
-from . import lidar_effects as fx
-from .kitti_rig import LIDAR_MAX_RANGE, LIDAR_MIN_RANGE
-from .kitti_world import UNLABELED
-from .meshes import Mesh
-from .render import RayCaster, _is_foliage
+from ...lidar import KITTI_EGO_BOX_MAX, KITTI_EGO_BOX_MIN
+from .. import lidar_effects as fx
+from ..meshes import Mesh
+from ..render import RayCaster, is_foliage
+from .rig import LIDAR_MAX_RANGE, LIDAR_MIN_RANGE
+from .world import UNLABELED
 
 FLAG_REAL, FLAG_NOISE, FLAG_EGO = 0, 1, 2
 EGO_RETURNS = 30  # per scan
@@ -86,7 +86,7 @@ def cast_hdl64(
     hits = caster.cast(o[None, :], world_dirs, dynamic)
     t = hits.t.copy()
     cos_inc = np.abs(np.einsum("ij,ij->i", hits.normal, world_dirs))
-    foliage = _is_foliage(hits.albedo)
+    foliage = is_foliage(hits.albedo)
     valid = (t > LIDAR_MIN_RANGE) & (t < LIDAR_MAX_RANGE)
     valid &= fx.detected(t, hits.albedo, cos_inc, _SPECULAR[hits.cls], foliage, rng)
     lum = hits.albedo @ np.array([0.3, 0.59, 0.11])

@@ -1,6 +1,6 @@
 """What the generator recorded, in nuScenes terms, before it becomes the 13 JSON tables.
 
-The generator (``generate.py``) fills these; ``nuscenes_tables.py`` turns them into tables with
+The writer (``write.py``) fills these; ``tables.py`` turns them into tables with
 consistent tokens. Everything is in nuScenes conventions: metres, microsecond timestamps, quaternions
 (w, x, y, z), global frame for ego poses and boxes, ego frame for sensor calibrations.
 """

@@ -34,10 +34,10 @@ from tacocc.grid import occ3d_grid
 from tacocc.io import write_text_atomic
 from tacocc.occ3d import ANNOTATIONS_FILE, FREE, labels_path, write_labels
 
-from .kitti_visibility import observed_voxels
+from ..visibility import observed_voxels
+from ..world import World
 from .labels import LabelVoxelizer
 from .records import SceneRecord, SensorCalibration
-from .world import World
 
 OCC3D_DIR = "occ3d"
 MIN_DEPTH = 0.1  # metres in front of a camera for a voxel centre to project at all
@@ -99,7 +99,7 @@ class Occ3DLabeller:
 
 def sample_token(seed: int, scene: str, timestamp: int) -> str:
     """The token the nuScenes tables give the keyframe (`nuscenes_tables.make_token`)."""
-    from .nuscenes_tables import make_token
+    from .tables import make_token
 
     return make_token(seed, "sample", scene, timestamp)
 
@@ -112,7 +112,7 @@ def write_annotations(
     seed: int,
 ) -> Path:
     """``<out>/occ3d/annotations.json`` in the release's layout, from the scenes' records."""
-    from .nuscenes_tables import make_token
+    from .tables import make_token
 
     calib = {s.channel: s for s in sensors}
     infos: Dict[str, Dict[str, dict]] = {}

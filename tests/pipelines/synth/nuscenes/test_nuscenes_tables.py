@@ -19,9 +19,7 @@ from nuscenes.utils.splits import get_scenes_of_custom_split
 from tacocc.classes import NUSCENES_CATEGORY_TO_CLASS
 from tacocc.errors import DataError
 from tacocc.geometry import invert_transform, make_transform, matrix_to_quaternion, transform_points, yaw_to_quaternion
-from tacocc_prep.synth.nuscenes_tables import TABLES, make_token, sample_data_filename, write_tables
-from tacocc_prep.synth.nuscenes_vocab import CATEGORIES
-from tacocc_prep.synth.records import (
+from tacocc_prep.synth.nuscenes.records import (
     BoxRecord,
     MapRecord,
     SampleDataRecord,
@@ -29,6 +27,8 @@ from tacocc_prep.synth.records import (
     SceneRecord,
     SensorCalibration,
 )
+from tacocc_prep.synth.nuscenes.tables import TABLES, make_token, sample_data_filename, write_tables
+from tacocc_prep.synth.nuscenes.vocab import CATEGORIES
 
 VERSION = "v1.0-synth"
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")

@@ -7,13 +7,13 @@ y down; the six yaws and positions follow the nuScenes vehicles, CAM_BACK has th
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Dict, List, Tuple
 
 import numpy as np
 
 from tacocc.geometry import make_transform, matrix_to_quaternion
 
+from ..render import Camera
 from .records import SensorCalibration
 
 LIDAR_CHANNEL = "LIDAR_TOP"
@@ -46,15 +46,6 @@ LIDAR_POSITION = (0.943713, 0.0, 1.84023)
 # The ego body (for the lidar's own returns and their removal): a box in the ego frame.
 EGO_BOX_MIN = (-1.0, -0.95, 0.0)
 EGO_BOX_MAX = (3.8, 0.95, 1.75)
-
-
-@dataclass(frozen=True)
-class Camera:
-    channel: str
-    sensor_to_ego: np.ndarray  # (4, 4)
-    intrinsic: np.ndarray  # (3, 3) at (width, height)
-    width: int
-    height: int
 
 
 def lidar_to_ego() -> np.ndarray:

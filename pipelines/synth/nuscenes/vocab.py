@@ -1,7 +1,7 @@
 """The fixed nuScenes v1.0 vocabulary: categories (with their nuScenes-lidarseg ``index``), attributes
 and visibility levels, with the real names and descriptions.
 
-The generator picks box categories and attributes from these names; ``nuscenes_tables.py`` writes them
+The generator picks box categories and attributes from these names; ``tables.py`` writes them
 as the ``category``, ``attribute`` and ``visibility`` tables.
 """
 

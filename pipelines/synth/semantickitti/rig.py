@@ -22,8 +22,8 @@ import numpy as np
 
 from tacocc.geometry import invert_transform, make_transform
 
-from .kitti_config import KITTI_IMAGE_SIZE
-from .rig import Camera
+from ..render import Camera
+from .config import KITTI_IMAGE_SIZE
 
 VELODYNE_HEIGHT = 1.73  # metres above the road
 LIDAR_MAX_RANGE = 120.0  # HDL-64E

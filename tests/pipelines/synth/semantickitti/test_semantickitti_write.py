@@ -109,7 +109,7 @@ def test_test_sequence_has_no_labels_but_the_truth_has(kitti_dir):
 
 
 def test_splits_json_and_config(kitti_dir):
-    from tacocc_prep.synth.kitti_config import KittiSynthConfig
+    from tacocc_prep.synth.semantickitti.config import KittiSynthConfig
 
     splits = json.loads((kitti_dir / "semantickitti" / "splits.json").read_text())
     assert splits == {"train": ["00"], "val": [], "test": ["01"]}
@@ -140,7 +140,7 @@ def test_calib_round_trip(kitti_dir):
     cam2_in_cam0 = -np.linalg.solve(K, P2[:, 3])
     assert cam2_in_cam0 == pytest.approx((-0.06, 0.0, 0.0), abs=0.005)
     # at KITTI's own size the numbers are KITTI's
-    from tacocc_prep.synth.kitti_rig import projections
+    from tacocc_prep.synth.semantickitti.rig import projections
 
     P = projections(1241, 376)["P2"]
     assert P[0, 0] == pytest.approx(718.856) and P[0, 2] == pytest.approx(620.5)
@@ -224,7 +224,7 @@ def test_label_voxels_project_onto_pixels_of_their_class(kitti_dir):
 def test_labels_have_kitti_only_parts_and_the_mapped_classes(kitti_dir):
     """Trunks, poles and signs (parts the nuScenes classes merge away) are labelled, and the mapping sends
     each world class to the SSC class one expects by name."""
-    from tacocc_prep.synth.kitti_world import NUSCENES_TO_RAW
+    from tacocc_prep.synth.semantickitti.world import NUSCENES_TO_RAW
 
     raw = read_raw_label(_seq(kitti_dir) / "voxels" / "000000.label")
     present = set(np.unique(raw).tolist())
@@ -302,7 +302,7 @@ def test_noise_and_ego_returns_are_flagged(kitti_dir):
 def test_ray_traversal_finds_exactly_the_voxels_a_dense_walk_finds():
     """The plane-crossing traversal against brute force: 20,001 points along each segment."""
     from tacocc.grid import GridSpec
-    from tacocc_prep.synth.kitti_visibility import observed_voxels
+    from tacocc_prep.synth.visibility import observed_voxels
 
     grid = GridSpec((0.0, -1.0, -0.6, 2.0, 1.0, 0.6), (0.2, 0.2, 0.2))
     rng = np.random.default_rng(1)
@@ -318,7 +318,7 @@ def test_ray_traversal_finds_exactly_the_voxels_a_dense_walk_finds():
 
 
 def test_observation_grid_fast_path_matches_the_general_one():
-    from tacocc_prep.synth.kitti_visibility import ObservationGrid
+    from tacocc_prep.synth.visibility import ObservationGrid
 
     rng = np.random.default_rng(0)
     og = ObservationGrid(np.array([-5.0, -30.0, -1.0]), np.array([60.0, 30.0, 6.0]))
@@ -424,7 +424,7 @@ def test_both_layouts_can_share_an_output_directory(tmp_path):
 def test_the_nuscenes_path_builds_the_config_it_always_built(tmp_path, monkeypatch):
     """--layout is new; without it (and with every nuScenes option) the CLI hands `generate` the same
     SynthConfig as before, so the nuScenes layout's bytes cannot change."""
-    import tacocc_prep.synth.generate as gen
+    import tacocc_prep.synth.nuscenes.write as gen
     from tacocc_prep.cli import main
     from tacocc_prep.synth.config import SynthConfig
 

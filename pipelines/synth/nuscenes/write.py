@@ -7,11 +7,11 @@ Output, under ``out``:
       samples/<CHANNEL>/...    keyframes: LIDAR_TOP .pcd.bin (5 float32 columns), CAM_* .jpg
       sweeps/LIDAR_TOP/...     the lidar sweeps between keyframes (20 Hz)
       lidarseg/<version>/<token>_lidarseg.bin   nuScenes-lidarseg of the keyframes (uint8 per point, 32 classes;
-                               <version>/lidarseg.json lists them; pipelines/synth/lidarseg.py)
+                               <version>/lidarseg.json lists them; pipelines/synth/nuscenes/lidarseg.py)
       maps/<location>.png      a semantic prior mask per map location
     occupancy/samples/<lidar file name>.npy   labels: (N, 4) uint8 rows x, y, z, class (lidar frame)
     occ3d/                     with --occ3d: Occ3D-nuScenes labels (gts/<scene>/<token>/labels.npz, annotations.json;
-                               pipelines/synth/occ3d_labels.py)
+                               pipelines/synth/nuscenes/occ3d.py)
     ground_truth/              what no real dataset has, for checking prep:
       cameras/<CHANNEL>/<image stem>_class.png  per-pixel class (255 = sky)
       cameras/<CHANNEL>/<image stem>_depth.png  uint16 z-depth in centimetres (0 = sky)
@@ -40,16 +40,17 @@ import numpy as np
 
 from tacocc.geometry import matrix_to_quaternion, yaw_to_quaternion
 from tacocc.grid import nuscenes_occ_grid
-from tacocc.io import atomic_path, write_bytes_atomic, write_text_atomic
+from tacocc.io import write_bytes_atomic, write_text_atomic
 from tacocc.occupancy import save_occupancy
 
-from .config import SynthConfig
-from .lidar_effects import GHOST_RATE
-from .meshes import merge
+from ..config import SynthConfig
+from ..files import imwrite_atomic, npy_atomic
+from ..lidar_effects import GHOST_RATE
+from ..meshes import merge
+from ..scene_pool import LAYOUT_OUTPUTS, StageTimer, prepare_output, run_scenes
+from ..world import KEYFRAME_INTERVAL, SWEEP_INTERVAL, World, build_world
 from .records import BoxRecord, MapRecord, SampleDataRecord, SampleRecord, SceneRecord
 from .rig import CAMERA_CHANNELS, LIDAR_CHANNEL, calibrations, lidar_ray_directions, lidar_to_ego, make_cameras
-from .scene_pool import LAYOUT_OUTPUTS, StageTimer, prepare_output, run_scenes
-from .world import KEYFRAME_INTERVAL, SWEEP_INTERVAL, World, build_world
 
 BASE_TIMESTAMP = 1_600_000_000_000_000  # microseconds
 ANNOTATION_RANGE = 60.0  # boxes are annotated when within this BEV distance of the ego
@@ -75,22 +76,6 @@ def log_name(cfg: SynthConfig, i: int) -> str:
     return f"s{cfg.seed:03d}-2026-01-{(i % 28) + 1:02d}-10-00-00+0000"
 
 
-def imwrite_atomic(path: Path, image: np.ndarray, params: Optional[list] = None) -> None:
-    import cv2
-
-    ok, buf = cv2.imencode(path.suffix, image, params or [])
-    if not ok:
-        raise RuntimeError(f"{path}: could not encode image")
-    write_bytes_atomic(path, buf.tobytes())
-
-
-def npy_atomic(path: Path, arr: np.ndarray) -> None:
-    # .npy, not .npz: a zip member carries the time of writing, and the same seed must give the same bytes
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            np.save(f, arr)
-
-
 MAP_RESOLUTION = 0.1  # metres per pixel, as the devkit's MapMask assumes
 MAP_MARGIN = 50.0  # metres between the world's edge and the map's origin
 
@@ -98,14 +83,14 @@ MAP_MARGIN = 50.0  # metres between the world's edge and the map's origin
 def global_offset(world: World) -> np.ndarray:
     """Where the world's origin sits in the written global frame. The devkit's map mask puts global
     (0, 0) at its bottom-left pixel, so the whole world must have positive coordinates, as in nuScenes."""
-    from .world import WORLD_HALF_WIDTH
+    from ..world import WORLD_HALF_WIDTH
 
     return np.array([MAP_MARGIN - world.x_range[0], MAP_MARGIN + WORLD_HALF_WIDTH, 0.0])
 
 
 def _map_mask(world: World, path: Path) -> None:
     """The drivable area (255) on 0 at 0.1 m per pixel, global (0, 0) at the bottom-left pixel."""
-    from .world import WORLD_HALF_WIDTH
+    from ..world import WORLD_HALF_WIDTH
 
     x0, x1 = world.x_range
     off = global_offset(world)
@@ -123,12 +108,13 @@ def generate_scene(
     cfg: SynthConfig, index: int, out: Path, threads: int = 0, progress: Optional[Callable[[], None]] = None
 ) -> Tuple[SceneRecord, dict, Dict[str, float]]:
     """Generate one scene's files; returns its records, its hidden-truth summary and seconds per stage."""
+    from ..render import RayCaster, pixel_rays, render_camera
     from .labels import LabelVoxelizer
+    from .lidar import cast_lidar
     from .lidarseg import point_labels as lidarseg_labels
     from .lidarseg import write_labels as write_lidarseg
-    from .nuscenes_tables import make_token
-    from .occ3d_labels import Occ3DLabeller, sample_token
-    from .render import RayCaster, cast_lidar, pixel_rays, render_camera
+    from .occ3d import Occ3DLabeller, sample_token
+    from .tables import make_token
 
     timer = StageTimer()
     seconds, stage = timer.seconds, timer
@@ -309,7 +295,7 @@ def generate(cfg: SynthConfig, out: Path, overwrite: bool = False, show_progress
     from tqdm import tqdm
 
     from .lidarseg import write_table as write_lidarseg_table
-    from .nuscenes_tables import write_tables
+    from .tables import write_tables
 
     out = Path(out)
     prepare_output(out, overwrite, "nuscenes")
@@ -338,7 +324,7 @@ def generate(cfg: SynthConfig, out: Path, overwrite: bool = False, show_progress
     counts["lidarseg"] = write_lidarseg_table(paths.dataroot, cfg.version, scenes, cfg.seed)
     write_text_atomic(paths.truth / "scenes.json", json.dumps(truths, indent=1, sort_keys=True))
     if cfg.occ3d:
-        from .occ3d_labels import OCC3D_DIR, write_annotations
+        from .occ3d import OCC3D_DIR, write_annotations
 
         write_annotations(out, scenes, calibrations(cams), splits, cfg.seed)
     seconds["tables"] += time.perf_counter() - t0

@@ -26,7 +26,7 @@ Output, under ``out``:
 
 Sequence XX is scene XX of the world generator, from the same random stream (seed, scene index) as
 the nuScenes layout's scene, so the bytes do not depend on the number of workers. Classes: the table
-in kitti_world.py. Voxel semantics and the observation approximation: kitti_visibility.py.
+in world.py. Voxel semantics and the observation approximation: pipelines/synth/visibility.py.
 """
 
 from __future__ import annotations
@@ -42,14 +42,14 @@ from tacocc.grid import semantickitti_grid
 from tacocc.io import write_bytes_atomic, write_text_atomic
 from tacocc.semantickitti import format_calib, write_packed, write_raw_label
 
-from . import meshes as M
-from .generate import imwrite_atomic, npy_atomic
-from .kitti_config import SCAN_INTERVAL, SCANS_PER_FRAME, KittiSynthConfig, scan_name, sequence_name
-from .kitti_rig import KittiPoses, calib_matrices, camera2, hdl64_ray_directions
-from .kitti_world import NUSCENES_TO_RAW, POLE, TRAFFIC_SIGN, TRUNK, kitti_world
-from .lidar_effects import GHOST_RATE
-from .scene_pool import LAYOUT_OUTPUTS, StageTimer, prepare_output, run_scenes
-from .world import build_world
+from .. import meshes as M
+from ..files import imwrite_atomic, npy_atomic
+from ..lidar_effects import GHOST_RATE
+from ..scene_pool import LAYOUT_OUTPUTS, StageTimer, prepare_output, run_scenes
+from ..world import build_world
+from .config import SCAN_INTERVAL, SCANS_PER_FRAME, KittiSynthConfig, scan_name, sequence_name
+from .rig import KittiPoses, calib_matrices, camera2, hdl64_ray_directions
+from .world import NUSCENES_TO_RAW, POLE, TRAFFIC_SIGN, TRUNK, kitti_world
 
 (KITTI_DIR, TRUTH_DIR), CONFIG_FILE = LAYOUT_OUTPUTS["semantickitti"]
 
@@ -62,10 +62,10 @@ def generate_sequence(
     cfg: KittiSynthConfig, index: int, out: Path, threads: int = 0, progress: Optional[Callable[[], None]] = None
 ) -> Tuple[dict, Dict[str, float]]:
     """Write one sequence; returns its hidden-truth summary and seconds per stage."""
-    from .kitti_labels import KittiLabeler, region_of
-    from .kitti_lidar import cast_hdl64
-    from .kitti_visibility import ObservationGrid, observed_voxels, occupied_voxels
-    from .render import RayCaster, pixel_rays, render_camera
+    from ..render import RayCaster, pixel_rays, render_camera
+    from ..visibility import ObservationGrid, observed_voxels, occupied_voxels
+    from .labels import KittiLabeler, region_of
+    from .lidar import cast_hdl64
 
     timer = StageTimer()
     seconds, stage = timer.seconds, timer
@@ -186,9 +186,7 @@ def class_table() -> dict:
     }
 
 
-def generate_semantickitti(
-    cfg: KittiSynthConfig, out: Path, overwrite: bool = False, show_progress: bool = True
-) -> dict:
+def generate(cfg: KittiSynthConfig, out: Path, overwrite: bool = False, show_progress: bool = True) -> dict:
     """Generate the whole dataset; returns a summary dict (also the content of ``semantickitti_synth.json``)."""
     from tqdm import tqdm
 

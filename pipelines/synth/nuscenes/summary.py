@@ -1,4 +1,4 @@
-"""`python -m tacocc_prep.synth.summary DIR`: a short summary of a generated synthetic dataset."""
+"""`python -m tacocc_prep.synth.nuscenes.summary DIR`: a short summary of a synthetic nuScenes dataset."""
 
 from __future__ import annotations
 
@@ -49,16 +49,17 @@ def format_summary(out: Path) -> str:
 
 def main() -> int:
     if len(sys.argv) != 2:
-        print("usage: python -m tacocc_prep.synth.summary DIR   (either layout)", file=sys.stderr)
+        print("usage: python -m tacocc_prep.synth.nuscenes.summary DIR", file=sys.stderr)
         return 2
+    out = Path(sys.argv[1])
+    if (out / "semantickitti_synth.json").is_file() and not (out / "synth_config.json").is_file():
+        print(
+            f"error: {out} is the SemanticKITTI layout: python -m tacocc_prep.synth.semantickitti.summary {out}",
+            file=sys.stderr,
+        )
+        return 1
     try:
-        out = Path(sys.argv[1])
-        if (out / "semantickitti_synth.json").is_file() and not (out / "synth_config.json").is_file():
-            from .kitti_summary import format_kitti_summary
-
-            print(format_kitti_summary(out))
-        else:
-            print(format_summary(out))
+        print(format_summary(out))
     except FileNotFoundError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

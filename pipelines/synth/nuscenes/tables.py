@@ -39,7 +39,7 @@ import numpy as np
 from tacocc.errors import DataError
 from tacocc.io import write_bytes_atomic, write_text_atomic
 
-from . import nuscenes_vocab as vocab
+from . import vocab
 from .records import BoxRecord, MapRecord, SampleDataRecord, SceneRecord, SensorCalibration
 
 TABLES: Tuple[str, ...] = (

@@ -1,6 +1,6 @@
 """Pictures of a synthetic SemanticKITTI frame: image_2 with its label voxels, and a BEV of the labels.
 
-`python -m tacocc_prep.synth.kitti_figures DIR [--sequence 00] [--frame 0] [--out DIR/figures]` reads the
+`python -m tacocc_prep.synth.semantickitti.figures DIR [--sequence 00] [--frame 0] [--out DIR/figures]` reads the
 files exactly as a user's SemanticKITTI copy lays them out (calib.txt, image_2, voxels/*.label and
 *.invalid; a test sequence's labels from the hidden truth) and writes two PNGs.
 """
@@ -99,7 +99,9 @@ def frame_pictures(data: Path, sequence: str, frame: int, out_dir: Path) -> Tupl
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tacocc_prep.synth.kitti_figures", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m tacocc_prep.synth.semantickitti.figures", description=__doc__.splitlines()[0]
+    )
     ap.add_argument("data", type=Path, help="a `tacocc-prep synth --layout semantickitti` output directory")
     ap.add_argument("--sequence", default="00", help="sequence folder name")
     ap.add_argument("--frame", type=int, default=0, help="labelled scan id (a multiple of 5)")

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Dict, List, Tuple
 
-from .config import FILL_MODES, LIGHTINGS, SynthConfig
+from ..config import FILL_MODES, LIGHTINGS, SynthConfig
 
 KITTI_IMAGE_SIZE: Tuple[int, int] = (1241, 376)  # width, height of KITTI's image_2 (sequences 00-02)
 SCANS_PER_FRAME = 5  # SemanticKITTI labels every 5th scan: 10 Hz velodyne, labelled frames at 2 Hz
