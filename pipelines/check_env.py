@@ -18,7 +18,7 @@ def main() -> int:
         ("pyarrow", "pyarrow < 26 beside numpy 1.x"),
         ("nuscenes", "nuscenes-devkit"),
         ("torch", "torch"),
-        ("numba", "numba: prep's lidar loops (pipelines/lidar_kernels.py)"),
+        ("numba", "numba: prep's lidar loops (pipelines/lidar/)"),
     ]:
         try:
             __import__(mod)

@@ -15,7 +15,7 @@ from tacocc.presets import PRESETS, preset_by_name
 
 from .cameras import CROP_MODES
 from .lidar import KITTI_EGO_BOX_MAX, KITTI_EGO_BOX_MIN, LidarConfig
-from .lidar_sensor import hdl64e
+from .lidar.sensor import hdl64e
 from .sky import SkyMaskConfig
 
 

@@ -18,7 +18,7 @@ import numpy as np
 from tacocc.errors import DataError
 from tacocc.geometry import invert_transform
 
-from .lidar_sensor import LidarSensor
+from .lidar.sensor import LidarSensor
 
 HORIZON_MARGIN_DEG = 3.0  # rays at most this far below the vehicle's horizontal plane may still be sky
 MIN_DEPTH = 0.5  # metres in front of the camera: nearer returns say nothing about the sky
@@ -165,8 +165,8 @@ def direction_bins(sensor: LidarSensor):
 def _bins_numpy(
     x: np.ndarray, y: np.ndarray, z: np.ndarray, el_bounds: np.ndarray, az_cos: np.ndarray, az_sin: np.ndarray
 ):
-    """``lidar_kernels._direction_bin`` of float64 directions, whole arrays: (elevation bin, -1 outside;
-    azimuth bin). Only elementary arithmetic decides (a direction on a bound goes the same way in both)."""
+    """The direction bins of ``sky_kernels.sky_usable`` for float64 directions, whole arrays: (elevation
+    bin, -1 outside; azimuth bin). Only elementary arithmetic decides (a direction on a bound goes the same way in both)."""
     r = np.sqrt(x * x + y * y + z * z)
     s = np.divide(z, r, out=np.zeros_like(r), where=r > 0)
     n_el = len(el_bounds) - 1
@@ -274,9 +274,10 @@ def prep_evidence(
     into every camera. ``surfaces`` ((N,) bool, default all): the returns to use
     (``DenoiseResult.surface_returns``). With ``from_keyframe`` ((N,) bool, the keyframe sweep's own
     returns) and the ``sensor``, the earlier sweeps' returns the keyframe sees through
-    (``seen_through``) are left out. ``compiled``: one numba loop (``tacocc_prep.lidar_kernels.sky_pixels``;
+    (``seen_through``) are left out. ``compiled``: one numba loop (``tacocc_prep.sky_kernels.sky_pixels``;
     default where numba imports) or its numpy twin ``sky_pixels_numpy``; the same pixels."""
-    from . import lidar_kernels
+    from . import sky_kernels
+    from .lidar import compiled as numba_switch
 
     T = np.asarray(lidar_to_ego, dtype=np.float64)
     horizons, mats = [], []
@@ -288,7 +289,7 @@ def prep_evidence(
     if not mats:
         return []
     height_above = camera_height(T, lidars_to_camera, ground_z)
-    compiled = lidar_kernels.AVAILABLE if compiled is None else compiled
+    compiled = numba_switch.AVAILABLE if compiled is None else compiled
     if from_keyframe is not None and sensor is not None:
         use = _usable(
             points, surfaces, np.asarray(from_keyframe, bool), T, ground_z, height_above, margin_deg, sensor, compiled
@@ -298,7 +299,7 @@ def prep_evidence(
         points = np.take(points, np.flatnonzero(surfaces), axis=0)
     clear = height_above - 0.3
     slope = float(np.tan(np.deg2rad(margin_deg + 1.0)))
-    run = lidar_kernels.sky_pixels if compiled else sky_pixels_numpy
+    run = sky_kernels.sky_pixels if compiled else sky_pixels_numpy
     pixels = run(np.asarray(points), T[:3], ground_z, clear, slope, np.stack(mats), MIN_DEPTH, width, height)
     return list(zip(horizons, pixels))
 
@@ -317,7 +318,7 @@ def _usable(
     """(M,) indices of the ``surfaces`` the sky mask can use (the relevance test ``sky_pixels`` makes:
     most returns are the road around the vehicle) less the earlier ones the keyframe sees through,
     looked up for those only (the keyframe's own surfaces all make its range image)."""
-    from . import lidar_kernels
+    from . import sky_kernels
 
     n = len(points)
     surfaces = np.ones(n, bool) if surfaces is None else np.asarray(surfaces, bool)
@@ -332,7 +333,7 @@ def _usable(
         height - 0.3,
         float(np.tan(np.deg2rad(margin_deg + 1.0))),
     ) + direction_bins(sensor)
-    run = lidar_kernels.sky_usable if compiled else sky_usable_numpy
+    run = sky_kernels.sky_usable if compiled else sky_usable_numpy
     return np.flatnonzero(run(*args, SEEN_THROUGH_MARGIN_FRAC, SEEN_THROUGH_MARGIN_M, check))
 
 
@@ -351,7 +352,7 @@ def sky_usable_numpy(
     margin_m: float,
     check: bool,
 ) -> np.ndarray:
-    """The numpy twin of ``lidar_kernels.sky_usable``: (N,) bool, the relevant ``surfaces`` less, where
+    """The numpy twin of ``sky_kernels.sky_usable``: (N,) bool, the relevant ``surfaces`` less, where
     ``check``, the earlier returns the keyframe sees through (``seen_through``'s rule)."""
     use = sky_relevant_numpy(points, to_ego, ground, clear, slope) & surfaces
     if check:
@@ -364,8 +365,8 @@ def sky_usable_numpy(
 
 
 def sky_relevant_numpy(points: np.ndarray, to_ego: np.ndarray, ground: float, clear: float, slope: float) -> np.ndarray:
-    """The numpy twin of ``lidar_kernels.sky_relevant`` (float64 arithmetic in the same order): (N,) bool,
-    the points above the horizon line, ``sky_pixels_numpy``'s test."""
+    """The numpy twin of the relevance test in ``sky_kernels.sky_usable`` and ``sky_pixels`` (float64
+    arithmetic in the same order): (N,) bool, the points above the horizon line, ``sky_pixels_numpy``'s test."""
     T = np.asarray(to_ego, dtype=np.float64)
     x, y, z = (np.asarray(points[:, a], dtype=np.float64) for a in range(3))
     e = [T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3] for r in range(3)]
@@ -383,7 +384,7 @@ def sky_pixels_numpy(
     width: int,
     height: int,
 ):
-    """The numpy twin of ``lidar_kernels.sky_pixels`` (float64 arithmetic in the same order)."""
+    """The numpy twin of ``sky_kernels.sky_pixels`` (float64 arithmetic in the same order)."""
     T = np.asarray(to_ego, dtype=np.float64)
     x, y, z = (np.asarray(points[:, a], dtype=np.float64) for a in range(3))
     e = [T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3] for r in range(3)]

@@ -21,7 +21,7 @@ import numpy as np
 from tacocc.errors import DataError
 
 from ..lidar import LidarConfig, read_pcd_bin
-from ..lidar_denoise import ego_box
+from ..lidar.screen import ego_box
 from .boxes import SceneAnnotations, boxes_at, points_in_boxes, to_box_frame
 from .config import LabelConfig
 from .scene_reader import LidarFrame

@@ -12,7 +12,7 @@ the neighbour across whichever cell face the ray meets first):
 
 The twins mark the same cells except where a ray passes exactly through a cell edge or corner (a
 measure-zero set: the tests compare them on random rays). The loops are numba-compiled when numba
-imports and ``TACOCC_NUMBA`` is not ``0`` (the switch of the lidar stages, `tacocc_prep.lidar_kernels`).
+imports and ``TACOCC_NUMBA`` is not ``0`` (the switch of the lidar stages, `tacocc_prep.lidar.compiled`).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy as np
 
 from tacocc.grid import GridSpec
 
-from ..lidar_kernels import AVAILABLE, _jit
+from ..lidar.compiled import AVAILABLE, _jit
 
 
 @_jit

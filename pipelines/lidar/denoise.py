@@ -27,11 +27,9 @@ sensor. A fixed radius either keeps the near-range noise or drops the sparse far
 mean and std, the same problem, and its ``remove_radius_outlier`` takes one radius and collects every
 neighbour (dozens per point in the dense near field, where 10 sweeps overlap).
 
-Steps 1-5 are cheap and come first; step 6 judges only their survivors, and its neighbours are the
-survivors of steps 1-4 inside the range grown by the largest radius (so points at the grid's border keep
-their outside neighbours). Steps 2-3 use that the transforms are rigid: the distance to a sweep's sensor
-is the distance to its origin in the keyframe frame, and only points within reach of the ego box (the
-farthest box corner from that sensor) are carried into the sweep's ego frame.
+Steps 1-5 are cheap and come first, in one pass (``screen.py``); step 6, here, judges only their
+survivors, and its neighbours are the survivors of steps 1-4 inside the range grown by the largest
+radius (so points at the grid's border keep their outside neighbours).
 
 How step 5 counts (``cfg.outlier_search``; the same criterion, found at different speeds):
 
@@ -49,35 +47,32 @@ How step 5 counts (``cfg.outlier_search``; the same criterion, found at differen
   point within ``r(d)`` are found by binary search in the sorted keys, and every point there is tested
   by its float64 distance. The decisions equal a brute-force count (tests check it, at the poles, around
   the sensor and across the azimuth seam). With numba (``compiled``, the default where it imports) the
-  same search runs as the loops of ``tacocc_prep.lidar_kernels``, as do steps 1-4: the same decisions.
+  same search runs as the loops below (``isolated_sorted``, ``spherical_keys``), as do steps 1-5
+  (``screen.screen_points``): the same decisions.
 - ``"open3d"``: the previous implementation, kept as an independent reference and as the benchmarks'
   baseline: points that share a small cell (side ``r / sqrt(3)`` in range bands) with ``k`` others are
   kept, every other point asks open3d's exact kNN (``open3d.core.nns``, float32 distances) for its k-th
   nearest other point. It decides like the brute-force count but for float32 rounding at a tie.
 
-Threads: the ``"spherical"`` search (numpy or numba), the transforms (see ``apply_transform``) and the
+Threads: the ``"spherical"`` search (numpy or numba), the transforms (see ``screen.apply_transform``) and the
 range tests make no BLAS call and start no thread pool, so their results cannot depend on thread counts.
 Only the ``"open3d"`` search runs in parallel (keep ``OPENBLAS_NUM_THREADS=1`` in workers: two BLAS threads fight open3d's pool on 2 cores).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Dict, Optional, Tuple
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 
-from tacocc.geometry import invert_transform
-
-from . import lidar_kernels
-from .open3d_import import import_open3d
-
-if TYPE_CHECKING:  # tacocc_prep.lidar imports this module (its denoise wraps denoise_points)
-    from .lidar import LidarConfig
-
-REASONS = ("non_finite", "too_close", "ego", "below_ground", "out_of_range", "outlier")
-KEPT = 0  # reason code of a kept point; reason i + 1 is REASONS[i]
-OUTLIER_SEARCHES = ("spherical", "open3d")
+from ..open3d_import import import_open3d
+from . import compiled as numba_switch
+from .aggregate import AggregatedSweeps
+from .compiled import _jit, fast_atan2, sorted_order
+from .config import LidarConfig
+from .screen import KEPT, REASONS, screen
 
 # Speed knobs of the "spherical" search; the decisions do not depend on them (tests vary them).
 _ROW_STEP = 0.035  # rows: ln(d) and elevation steps (r(d) / d = 0.035 by default: a row is about r wide)
@@ -111,51 +106,6 @@ class DenoiseResult:
         return out
 
 
-def apply_transform(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
-    """(4, 4) transform on (N, >=3) points -> (N, 3) float64.
-
-    Written as three scaled columns rather than ``xyz @ R.T``: the matrix product goes through BLAS,
-    whose threads fight open3d's on 2 cores (measured), and for 3 columns it is about as fast (measured).
-    """
-    T = np.asarray(T, dtype=np.float64)
-    x, y, z = (np.asarray(xyz[:, a], dtype=np.float64) for a in range(3))
-    return np.stack([T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3] for r in range(3)], axis=1)
-
-
-def ego_box(cfg: LidarConfig) -> Tuple[np.ndarray, np.ndarray]:
-    """The box (lo, hi) in the ego frame whose points are the vehicle's own returns: the body box grown by
-    ``ego_box_margin`` sideways, forwards, backwards and upwards, but with its bottom *raised* by it, so
-    that returns from the ground beside the vehicle (z = 0 in the nuScenes ego frame) stay."""
-    m = cfg.ego_box_margin
-    lo = np.asarray(cfg.ego_box_min, dtype=np.float64) - np.array([m, m, -m])
-    hi = np.asarray(cfg.ego_box_max, dtype=np.float64) + m
-    return lo, hi
-
-
-def sorted_order(keys: np.ndarray, compiled: Optional[bool] = None) -> Tuple[np.ndarray, np.ndarray]:
-    """(N,) non-negative int64 keys -> (order, keys[order]): a stable argsort.
-
-    ``compiled`` (default: when numba imports) runs ``lidar_kernels.radix_sorted_order``, a radix sort
-    with the same answer, about 2x faster on 300,000 keys (5.5 against 12 ms). Otherwise the row index is
-    packed into the low bits of each key so that one ``np.sort`` (several times faster than ``argsort``,
-    and stable by construction since packed keys are distinct) does the work; keys too wide for that
-    fall back to a stable ``argsort``.
-    """
-    keys = np.asarray(keys, dtype=np.int64)
-    if lidar_kernels.AVAILABLE if compiled is None else compiled:
-        return lidar_kernels.radix_sorted_order(keys)
-    n = len(keys)
-    bits = max(1, (n - 1).bit_length())
-    top = int(keys.max()) if n else 0
-    if top.bit_length() + bits > 63:
-        order = np.argsort(keys, kind="stable")
-        return order, keys[order]
-    packed = keys << bits
-    packed |= np.arange(n, dtype=np.int64)
-    packed.sort()
-    return packed & ((1 << bits) - 1), packed >> bits
-
-
 def _per_file(transforms: np.ndarray, num_files: int, name: str) -> np.ndarray:
     T = np.asarray(transforms, dtype=np.float64)
     if T.shape == (4, 4):
@@ -178,10 +128,9 @@ def denoise_points(
 
     ``lidar_to_ego`` (4, 4) or (F, 4, 4): each sweep's calibration (sensor -> ego). ``sweep_to_keyframe``
     (F, 4, 4): each sweep's sensor frame -> the keyframe's (None: the points are one sweep in its own
-    frame). ``source_file`` (N,): the sweep of each point (None: all sweep 0). ``tacocc_prep.lidar.denoise``
-    passes all three from an ``AggregatedSweeps``. Both transforms must be rigid. ``compiled``: the
-    "spherical" search's loops in numba (``tacocc_prep.lidar_kernels``; default: when it imports) or in
-    numpy; the same decisions.
+    frame). ``source_file`` (N,): the sweep of each point (None: all sweep 0). ``denoise`` passes all
+    three from an ``AggregatedSweeps``. Both transforms must be rigid. ``compiled``: the screen's and
+    the "spherical" search's loops in numba (default: when it imports) or in numpy; the same decisions.
     """
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
@@ -194,136 +143,45 @@ def denoise_points(
     to_key = _per_file(np.eye(4) if sweep_to_keyframe is None else sweep_to_keyframe, num_files, "sweep_to_keyframe")
     calib = _per_file(lidar_to_ego, num_files, "lidar_to_ego")
 
-    lo, hi = ego_box(cfg)
-    corners = np.stack(np.meshgrid(*zip(lo, hi), indexing="ij"), axis=-1).reshape(-1, 3)
-    reach2 = (((corners[None] - calib[:, None, :3, 3]) ** 2).sum(axis=-1).max(axis=1)) * (1 + 1e-9) + 1e-9
     lower, upper = np.asarray(cfg.pc_range[:3], dtype=np.float64), np.asarray(cfg.pc_range[3:], dtype=np.float64)
     far_corners = np.stack(np.meshgrid(*zip(lower, upper), indexing="ij"), axis=-1).reshape(-1, 3)
     r_max = float(_radius(cfg, np.linalg.norm(far_corners, axis=1).max()))
-    compiled = lidar_kernels.AVAILABLE if compiled is None else compiled
-    if compiled and cfg.outlier_search == "spherical":
-        to_ego = np.stack([(calib[f] @ invert_transform(to_key[f]))[:3] for f in range(num_files)])
-        codes = tuple(
-            1 + REASONS.index(why) for why in ("non_finite", "too_close", "ego", "below_ground", "out_of_range")
-        )
-        reason, is_candidate = lidar_kernels.screen_points(
-            pts,
-            files,
-            to_key[:, :3, 3],
-            reach2,
-            to_ego,
-            lo,
-            hi,
-            cfg.min_range,
-            lower,
-            upper,
-            lower - r_max,
-            upper + r_max,
-            codes,
-            (cfg.ground_z, cfg.ghost_margin, cfg.ghost_slope),
-        )
-        if cfg.outlier_neighbors > 0:
-            candidates = np.flatnonzero(is_candidate)
-            decide = reason[candidates] == KEPT
-            cx, cy, cz, dist = lidar_kernels.gather_candidates(pts, candidates)
-            iso = isolated_spherical(cx, cy, cz, dist, decide, cfg, compiled=True)
-            reason[candidates[iso]] = 1 + REASONS.index("outlier")
-        return DenoiseResult(reason == KEPT, reason)
-
-    reason = np.zeros(n, np.uint8)
-
-    def drop(mask: np.ndarray, why: str) -> None:
-        reason[(reason == KEPT) & mask] = 1 + REASONS.index(why)
-
-    x, y, z = (np.array(pts[:, a], dtype=np.float64) for a in range(3))  # contiguous float64 columns
-    finite = np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
-    if not finite.all():
-        drop(~finite, "non_finite")
-        for c in (x, y, z):  # dropped already; keeps the arithmetic below quiet
-            c[~np.isfinite(c)] = 0.0
-
-    # Each sweep's returns are tested in that sweep's own sensor and ego frames. Rigid transforms: the
-    # distance to the sweep's sensor is the distance to its origin in the keyframe frame, and a point in
-    # the ego box is no farther from that sensor than the box's farthest corner.
-    origin = to_key[:, :3, 3]
-    own2, reach = _per_point_origin_tests(x, y, z, files, origin, reach2)
-    drop(own2 < cfg.min_range**2, "too_close")
-    near = np.flatnonzero(reach & (reason == KEPT))
-    for f in np.unique(files[near]):
-        rows = near[files[near] == f]
-        ego = apply_transform(calib[f] @ invert_transform(to_key[f]), np.stack([x[rows], y[rows], z[rows]], axis=1))
-        reason[rows[np.all((ego >= lo) & (ego <= hi), axis=1)]] = 1 + REASONS.index("ego")
-
-    # Mirror ghosts: below the road in the point's own sweep's ego frame (the same float64 arithmetic as
-    # the numba kernel, row by row of that frame)
-    left = np.flatnonzero(reason == KEPT)
-    for f in np.unique(files[left]):
-        rows = left[files[left] == f]
-        T = (calib[f] @ invert_transform(to_key[f]))[:3]
-        e = [T[r, 0] * x[rows] + T[r, 1] * y[rows] + T[r, 2] * z[rows] + T[r, 3] for r in range(3)]
-        rho = np.sqrt(e[0] * e[0] + e[1] * e[1])
-        low = e[2] < cfg.ground_z - (cfg.ghost_margin + cfg.ghost_slope * rho)
-        reason[rows[low]] = 1 + REASONS.index("below_ground")
-
-    drop(~_in_box(x, y, z, lower, upper), "out_of_range")
-
+    compiled = numba_switch.AVAILABLE if compiled is None else compiled
+    fast = bool(compiled and cfg.outlier_search == "spherical")
+    reason, is_candidate = screen(pts, cfg, files, to_key, calib, r_max, compiled=fast)
     if cfg.outlier_neighbors > 0:
-        # Neighbour candidates: survivors of steps 1-3 inside the range grown by the largest radius.
-        decide_all = reason == KEPT
-        beyond = np.flatnonzero(reason == 1 + REASONS.index("out_of_range"))
-        beyond = beyond[_in_box(x[beyond], y[beyond], z[beyond], lower - r_max, upper + r_max)]
-        is_candidate = decide_all.copy()
-        is_candidate[beyond] = True
         candidates = np.flatnonzero(is_candidate)
-        decide = decide_all[candidates]
-        cx, cy, cz = x[candidates], y[candidates], z[candidates]
-        dist = np.sqrt(cx * cx + cy * cy + cz * cz)
-        if cfg.outlier_search == "open3d":
-            iso = _isolated_open3d(np.stack([cx, cy, cz], axis=1), dist, decide, cfg)
+        decide = reason[candidates] == KEPT
+        if fast:
+            cx, cy, cz, dist = gather_candidates(pts, candidates)
+            iso = isolated_spherical(cx, cy, cz, dist, decide, cfg, compiled=True)
         else:
-            if pts.dtype == np.float32:  # exact in float32, so the window pass may run in float32
-                cx, cy, cz = (c.astype(np.float32) for c in (cx, cy, cz))
-            iso = isolated_spherical(cx, cy, cz, dist, decide, cfg, compiled=False)
+            cx, cy, cz = (pts[candidates, a].astype(np.float64) for a in range(3))
+            dist = np.sqrt(cx * cx + cy * cy + cz * cz)
+            if cfg.outlier_search == "open3d":
+                iso = _isolated_open3d(np.stack([cx, cy, cz], axis=1), dist, decide, cfg)
+            else:
+                if pts.dtype == np.float32:  # exact in float32, so the window pass may run in float32
+                    cx, cy, cz = (c.astype(np.float32) for c in (cx, cy, cz))
+                iso = isolated_spherical(cx, cy, cz, dist, decide, cfg, compiled=False)
         reason[candidates[iso]] = 1 + REASONS.index("outlier")  # only points to decide can be isolated
     return DenoiseResult(reason == KEPT, reason)
 
 
-def _per_point_origin_tests(
-    x: np.ndarray, y: np.ndarray, z: np.ndarray, files: np.ndarray, origin: np.ndarray, reach2: np.ndarray
-) -> Tuple[np.ndarray, np.ndarray]:
-    """(N,) squared distance of each point to its sweep's sensor (``origin[files]``, (F, 3)) and whether it
-    is within ``reach2[files]`` of it. Aggregated sweeps come file by file, so the usual case works on
-    one slice per file with scalar origins; any other order gathers the origins per point (the same
-    float64 arithmetic, so the same values)."""
-    n = len(files)
-    if n and np.all(files[1:] >= files[:-1]):
-        bounds = np.searchsorted(files, np.arange(int(files[-1]) + 2))
-        own2, reach = np.empty(n), np.empty(n, bool)
-        for f in range(int(files[-1]) + 1):
-            s, e = bounds[f], bounds[f + 1]
-            if s == e:
-                continue
-            d = own2[s:e]
-            np.subtract(x[s:e], origin[f, 0], out=d)
-            d *= d
-            for c, o in ((y, origin[f, 1]), (z, origin[f, 2])):
-                t = c[s:e] - o
-                t *= t
-                d += t
-            np.less_equal(d, reach2[f], out=reach[s:e])
-        return own2, reach
-    own2 = (x - np.take(origin[:, 0], files)) ** 2
-    own2 += (y - np.take(origin[:, 1], files)) ** 2
-    own2 += (z - np.take(origin[:, 2], files)) ** 2
-    return own2, own2 <= np.take(reach2, files)
-
-
-def _in_box(x: np.ndarray, y: np.ndarray, z: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
-    """The half-open box test ``lower <= p < upper`` on coordinate columns (NaN is outside)."""
-    inside = (x >= lower[0]) & (x < upper[0])
-    inside &= (y >= lower[1]) & (y < upper[1])
-    inside &= (z >= lower[2]) & (z < upper[2])
-    return inside
+def denoise(
+    sweeps: AggregatedSweeps, cfg: LidarConfig = LidarConfig(), compiled: Optional[bool] = None
+) -> DenoiseResult:
+    """Which aggregated points to keep, and why the others go (``denoise_points``): not finite,
+    too close to their sweep's sensor, on the vehicle (in their own sweep's ego frame), outside the grid's
+    range, or isolated. ``compiled``: numba loops or numpy (default: numba when it imports); the same result."""
+    return denoise_points(
+        sweeps.points,
+        cfg,
+        lidar_to_ego=sweeps.lidar_to_ego,
+        sweep_to_keyframe=sweeps.sweep_to_keyframe,
+        source_file=sweeps.source_file,
+        compiled=compiled,
+    )
 
 
 def _radius(cfg: LidarConfig, d: np.ndarray) -> np.ndarray:
@@ -360,12 +218,12 @@ def isolated_spherical(
         out[decide] = True
         return out
     r = _radius(cfg, dist)
-    compiled = lidar_kernels.AVAILABLE if compiled is None else compiled
+    compiled = numba_switch.AVAILABLE if compiled is None else compiled
     num_elev = int(np.pi / row_step) + 2
     if compiled:
-        keys, elevation, azimuth = lidar_kernels.spherical_keys(x, y, z, dist, row_step, _NEAR, num_elev, _AZIMUTH_BITS)
+        keys, elevation, azimuth = spherical_keys(x, y, z, dist, row_step, _NEAR, num_elev, _AZIMUTH_BITS)
         order, keys = sorted_order(keys, True)
-        return lidar_kernels.isolated_sorted(
+        return isolated_sorted(
             x,
             y,
             z,
@@ -540,3 +398,289 @@ def _isolated_open3d(xyz: np.ndarray, dist: np.ndarray, decide: np.ndarray, cfg:
     kth = d2.numpy()[:, k].astype(np.float64)
     out[query] = kth > _radius(cfg, dist[query]) ** 2
     return out
+
+
+# --- the compiled loops of the "spherical" search -------------------------------------------------
+@_jit
+def _lower_bound(keys: np.ndarray, value: int, lo: int, hi: int) -> int:
+    """The first position in keys[lo:hi] (sorted) whose key is >= value, or hi."""
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if keys[mid] < value:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@_jit
+def _within(xs, ys, zs, s, qx, qy, qz, r2q) -> bool:
+    """Whether point s lies within r2q (squared) of the query: the float64 squared distance summed x, y,
+    z in that order, as the numpy search sums it."""
+    dx = xs[s] - qx
+    d2 = dx * dx
+    dy = ys[s] - qy
+    d2 += dy * dy
+    dz = zs[s] - qz
+    d2 += dz * dz
+    return d2 <= r2q
+
+
+@_jit
+def _count_segment(keys, start, end, xs, ys, zs, qx, qy, qz, r2q, p, lo_key, hi_key, found, k):
+    """Adds to ``found`` the points with keys in [lo_key, hi_key], looked for in positions [start, end),
+    within r2q of the query (sort position p, itself not counted); stops at k. ``xs, ys, zs``: float64
+    coordinates in sort order."""
+    s = _lower_bound(keys, lo_key, start, end)
+    while s < end and keys[s] <= hi_key and found < k:
+        if s != p and _within(xs, ys, zs, s, qx, qy, qz, r2q):
+            found += 1
+        s += 1
+    return found
+
+
+@_jit
+def _isolated_sorted(
+    x,
+    y,
+    z,
+    r,
+    r2,
+    dist,
+    elevation,
+    azimuth,
+    decide,
+    order,
+    keys,
+    k,
+    window,
+    row_step,
+    ln_near,
+    near,
+    num_elev,
+    az_bits,
+    pad,
+):
+    m = order.shape[0]
+    num_azim = 1 << az_bits
+    scale = num_azim / (2 * math.pi)
+    out = np.zeros(m, np.bool_)
+    # the coordinates in sort order: every scan below then reads memory in sequence
+    xs, ys, zs, r2s = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    open_ = np.empty(m, np.bool_)
+    for p in range(m):
+        o = order[p]
+        xs[p], ys[p], zs[p], r2s[p], open_[p] = np.float64(x[o]), np.float64(y[o]), np.float64(z[o]), r2[o], decide[o]
+    # where each (range row, elevation row) starts in sort order: most rows are empty, and a lookup
+    # finds that without a binary search
+    num_rows = (keys[m - 1] >> az_bits) + 1 if m else 0
+    row_start = np.zeros(num_rows + 1, np.int64)
+    for p in range(m):
+        row_start[(keys[p] >> az_bits) + 1] += 1
+    for t in range(num_rows):
+        row_start[t + 1] += row_start[t]
+    for p in range(m):
+        if not open_[p]:
+            continue
+        qx, qy, qz = xs[p], ys[p], zs[p]
+        r2q = r2s[p]
+        found = 0
+        # the sort-order neighbours first: on a surface they settle most points at once
+        for s in range(max(0, p - window), min(m - 1, p + window) + 1):
+            if s != p and _within(xs, ys, zs, s, qx, qy, qz, r2q):
+                found += 1
+                if found >= k:
+                    break
+        if found >= k:
+            continue
+        # the full search, with the bounds of isolated_spherical (b); counted afresh
+        found = 0
+        q = order[p]
+        dq, rq = dist[q], r[q]
+        row_lo = int((math.log(max((dq - rq) * (1 - pad) - pad, near)) - ln_near) / row_step)
+        row_hi = int((math.log(max((dq + rq) * (1 + pad) + pad, near)) - ln_near) / row_step)
+        sep = math.pi
+        if rq * (1 + pad) < dq:
+            sep = math.asin(rq * (1 + pad) / dq) + pad
+        el = elevation[q]
+        el_lo = int(max((el - sep + math.pi / 2) / row_step, 0.0))
+        el_hi = int(min((el + sep + math.pi / 2) / row_step, num_elev - 1.0))
+        span = math.pi
+        worst = abs(el) + pad
+        if worst + sep < math.pi / 2:
+            span = math.asin(min(math.sin(sep) / math.cos(worst), 1.0)) + pad
+        az = azimuth[q]
+        a = int(math.floor((az - span + math.pi) * scale))
+        b = int(math.floor((az + span + math.pi) * scale))
+        if b - a >= num_azim - 1 or span >= math.pi:
+            a, b = 0, num_azim - 1
+        for row in range(row_lo, row_hi + 1):
+            for e in range(el_lo, el_hi + 1):
+                cell_row = row * num_elev + e
+                if cell_row >= num_rows:
+                    break
+                start, end = row_start[cell_row], row_start[cell_row + 1]
+                if start == end:
+                    continue
+                base = cell_row << az_bits
+                found = _count_segment(
+                    keys,
+                    start,
+                    end,
+                    xs,
+                    ys,
+                    zs,
+                    qx,
+                    qy,
+                    qz,
+                    r2q,
+                    p,
+                    base + max(a, 0),
+                    base + min(b, num_azim - 1),
+                    found,
+                    k,
+                )
+                if a < 0:
+                    found = _count_segment(
+                        keys,
+                        start,
+                        end,
+                        xs,
+                        ys,
+                        zs,
+                        qx,
+                        qy,
+                        qz,
+                        r2q,
+                        p,
+                        base + a + num_azim,
+                        base + num_azim - 1,
+                        found,
+                        k,
+                    )
+                if b >= num_azim:
+                    found = _count_segment(
+                        keys, start, end, xs, ys, zs, qx, qy, qz, r2q, p, base, base + b - num_azim, found, k
+                    )
+                if found >= k:
+                    break
+            if found >= k:
+                break
+        out[q] = found < k
+    return out
+
+
+def isolated_sorted(
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray,
+    r: np.ndarray,
+    dist: np.ndarray,
+    elevation: np.ndarray,
+    azimuth: np.ndarray,
+    decide: np.ndarray,
+    order: np.ndarray,
+    keys: np.ndarray,
+    k: int,
+    window: int,
+    row_step: float,
+    near: float,
+    num_elev: int,
+    az_bits: int,
+    pad: float,
+) -> np.ndarray:
+    """The outlier decision of ``isolated_spherical`` once its points are sorted: (M,) bool,
+    True where a point to ``decide`` has fewer than ``k`` others within its ``r`` (float64 distances).
+
+    ``x, y, z`` (M,) float32 or float64; ``r, dist, elevation, azimuth`` (M,) float64 as that function
+    computes them; ``order, keys`` its sort of the (row, azimuth cell) keys. Each point stops at its
+    ``k``-th neighbour: first among its ``window`` sort-order neighbours, then in the full search.
+    """
+    r = np.ascontiguousarray(r, dtype=np.float64)
+    return _isolated_sorted(
+        x,
+        y,
+        z,
+        r,
+        r * r,
+        np.ascontiguousarray(dist, dtype=np.float64),
+        np.ascontiguousarray(elevation, dtype=np.float64),
+        np.ascontiguousarray(azimuth, dtype=np.float64),
+        np.ascontiguousarray(decide, dtype=np.bool_),
+        np.ascontiguousarray(order, dtype=np.int64),
+        np.ascontiguousarray(keys, dtype=np.int64),
+        int(k),
+        int(window),
+        float(row_step),
+        math.log(near),
+        float(near),
+        int(num_elev),
+        int(az_bits),
+        float(pad),
+    )
+
+
+@_jit
+def _gather_candidates(points, rows):
+    m = rows.shape[0]
+    x = np.empty(m, points.dtype)
+    y = np.empty(m, points.dtype)
+    z = np.empty(m, points.dtype)
+    dist = np.empty(m, np.float64)
+    for j in range(m):
+        i = rows[j]
+        x[j], y[j], z[j] = points[i, 0], points[i, 1], points[i, 2]
+        a, b, c = np.float64(x[j]), np.float64(y[j]), np.float64(z[j])
+        dist[j] = math.sqrt(a * a + b * b + c * c)
+    return x, y, z, dist
+
+
+def gather_candidates(points: np.ndarray, rows: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The x, y, z columns (M,) of ``points[rows]`` in the points' dtype, and their float64 range from the
+    origin (M,), computed as ``sqrt(x * x + y * y + z * z)``."""
+    return _gather_candidates(points, np.ascontiguousarray(rows, dtype=np.int64))
+
+
+@_jit
+def _spherical_keys(x, y, z, dist, row_step, ln_near, near, num_elev, az_bits):
+    m = x.shape[0]
+    keys = np.empty(m, np.int64)
+    elevation = np.empty(m, np.float64)
+    azimuth = np.empty(m, np.float64)
+    num_azim = 1 << az_bits
+    scale = num_azim / (2 * math.pi)
+    for i in range(m):
+        xi, yi, zi = np.float64(x[i]), np.float64(y[i]), np.float64(z[i])
+        el = fast_atan2(zi, math.sqrt(xi * xi + yi * yi))
+        az = fast_atan2(yi, xi)
+        elevation[i] = el
+        azimuth[i] = az
+        row = int((math.log(max(dist[i], near)) - ln_near) / row_step) * num_elev + int((el + math.pi / 2) / row_step)
+        keys[i] = (row << az_bits) | min(max(int((az + math.pi) * scale), 0), num_azim - 1)
+    return keys, elevation, azimuth
+
+
+def spherical_keys(
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray,
+    dist: np.ndarray,
+    row_step: float,
+    near: float,
+    num_elev: int,
+    az_bits: int,
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The sort keys of ``isolated_spherical`` ((ln d row, elevation row) << az_bits | azimuth
+    cell), with ``fast_atan2`` angles: (M,) int64 keys, (M,) float64 elevation and azimuth. The search
+    bounds carry 1e-5 rad of slack, so angles within 2e-7 of the true ones keep them sound."""
+    return _spherical_keys(
+        x,
+        y,
+        z,
+        np.ascontiguousarray(dist, dtype=np.float64),
+        float(row_step),
+        math.log(near),
+        float(near),
+        int(num_elev),
+        int(az_bits),
+    )

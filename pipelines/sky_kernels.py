@@ -1,0 +1,181 @@
+"""The compiled loops of the sky mask's evidence (``sky_evidence.py`` holds their numpy twins): the returns
+a camera sees above its horizon, in pixels, less those the keyframe sees through.
+
+They run where numba imports and ``TACOCC_NUMBA`` is not ``0`` (``tacocc_prep.lidar.compiled.AVAILABLE``,
+the switch of the lidar stages) and return what the twins return: float64 arithmetic in the same order.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .lidar.compiled import _jit, fast_atan2
+
+
+@_jit
+def _sky_usable(
+    points,
+    surfaces,
+    from_keyframe,
+    to_ego,
+    ground,
+    clear,
+    slope,
+    el_bounds,
+    az_cos,
+    az_sin,
+    margin_frac,
+    margin_m,
+    check,
+):
+    n = points.shape[0]
+    n_el = el_bounds.shape[0] - 1
+    n_az = az_cos.shape[0]
+    use = np.zeros(n, np.bool_)
+    nearest = np.full((n_el, n_az), np.inf)
+    cell = np.full(n, -1, np.int64)  # an earlier return's direction bin, -1 where none is looked up
+    dist = np.empty(n, np.float64)
+    # the elevation of the first bin's centre and the bins' spacing: fast_atan2 guesses each bin to within
+    # one, and the bounds' own sides (elementary arithmetic, as the twin's) decide
+    el_lo = 0.5 * (math.asin(el_bounds[0]) + math.asin(el_bounds[1]))
+    el_step = (math.asin(el_bounds[n_el]) - math.asin(el_bounds[0])) / n_el
+    for i in range(n):
+        if not surfaces[i]:
+            continue
+        x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
+        e0 = to_ego[0, 0] * x + to_ego[0, 1] * y + to_ego[0, 2] * z + to_ego[0, 3]
+        e1 = to_ego[1, 0] * x + to_ego[1, 1] * y + to_ego[1, 2] * z + to_ego[1, 3]
+        e2 = to_ego[2, 0] * x + to_ego[2, 1] * y + to_ego[2, 2] * z + to_ego[2, 3]
+        use[i] = e2 - ground >= clear - slope * math.sqrt(e0 * e0 + e1 * e1)
+        if not check or not (from_keyframe[i] or use[i]):
+            continue
+        r = math.sqrt(x * x + y * y + z * z)
+        s = z / r if r > 0 else 0.0
+        if not (s >= el_bounds[0] and s < el_bounds[n_el]):
+            continue
+        e = min(max(int(math.floor((fast_atan2(z, math.sqrt(x * x + y * y)) - el_lo) / el_step + 0.5)), 0), n_el - 1)
+        if s < el_bounds[e]:
+            e -= 1
+        elif s >= el_bounds[e + 1]:
+            e += 1
+        k = int(math.floor((fast_atan2(y, x) + math.pi) * (n_az / (2 * math.pi))))
+        k = k - n_az if k >= n_az else (k + n_az if k < 0 else k)
+        k1 = k + 1 if k + 1 < n_az else 0
+        if az_cos[k] * y - az_sin[k] * x < 0:
+            k = k - 1 if k > 0 else n_az - 1
+        elif az_cos[k1] * y - az_sin[k1] * x >= 0:
+            k = k1
+        if from_keyframe[i]:
+            if r < nearest[e, k]:
+                nearest[e, k] = r
+        else:
+            cell[i] = e * n_az + k
+            dist[i] = r
+    if not check:
+        return use
+    for i in range(n):
+        c = cell[i]
+        if c < 0:
+            continue
+        e, k = c // n_az, c % n_az
+        near = min(nearest[e, k], nearest[e, k - 1 if k > 0 else n_az - 1], nearest[e, k + 1 if k + 1 < n_az else 0])
+        if near > dist[i] * (1.0 + margin_frac) + margin_m:
+            use[i] = False
+    return use
+
+
+def sky_usable(
+    points: np.ndarray,
+    surfaces: np.ndarray,
+    from_keyframe: np.ndarray,
+    to_ego: np.ndarray,
+    ground: float,
+    clear: float,
+    slope: float,
+    el_bounds: np.ndarray,
+    az_cos: np.ndarray,
+    az_sin: np.ndarray,
+    margin_frac: float,
+    margin_m: float,
+    check: bool,
+) -> np.ndarray:
+    """``sky_evidence.sky_usable_numpy`` as two loops: (N,) bool, the ``surfaces`` among the (N, >=3)
+    points above the horizon line (``sky_pixels``' test) less, where ``check``, the earlier sweeps'
+    returns the keyframe's (``from_keyframe``) see through (``sky_evidence.seen_through``'s rule on the
+    direction bins ``el_bounds`` (n_el + 1) sines, ``az_cos``/``az_sin`` (n_az) the azimuth boundaries);
+    float64 arithmetic in the twin's order, so the same decisions."""
+    f64 = lambda v: np.ascontiguousarray(v, dtype=np.float64)  # noqa: E731
+    return _sky_usable(
+        points,
+        np.ascontiguousarray(surfaces, dtype=np.bool_),
+        np.ascontiguousarray(from_keyframe, dtype=np.bool_),
+        f64(to_ego),
+        float(ground),
+        float(clear),
+        float(slope),
+        f64(el_bounds),
+        f64(az_cos),
+        f64(az_sin),
+        float(margin_frac),
+        float(margin_m),
+        bool(check),
+    )
+
+
+@_jit
+def _sky_pixels(points, to_ego, ground, clear, slope, mats, min_depth, width, height):
+    n = points.shape[0]
+    C = mats.shape[0]
+    us = np.empty((C, n), np.float32)
+    vs = np.empty((C, n), np.float32)
+    counts = np.zeros(C, np.int64)
+    for i in range(n):
+        x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
+        e0 = to_ego[0, 0] * x + to_ego[0, 1] * y + to_ego[0, 2] * z + to_ego[0, 3]
+        e1 = to_ego[1, 0] * x + to_ego[1, 1] * y + to_ego[1, 2] * z + to_ego[1, 3]
+        e2 = to_ego[2, 0] * x + to_ego[2, 1] * y + to_ego[2, 2] * z + to_ego[2, 3]
+        if not (e2 - ground >= clear - slope * math.sqrt(e0 * e0 + e1 * e1)):
+            continue
+        for c in range(C):
+            d = mats[c, 2, 0] * x + mats[c, 2, 1] * y + mats[c, 2, 2] * z + mats[c, 2, 3]
+            if not (d >= min_depth):
+                continue
+            u = (mats[c, 0, 0] * x + mats[c, 0, 1] * y + mats[c, 0, 2] * z + mats[c, 0, 3]) / d
+            v = (mats[c, 1, 0] * x + mats[c, 1, 1] * y + mats[c, 1, 2] * z + mats[c, 1, 3]) / d
+            if u >= 0 and u < width and v >= 0 and v < height:
+                k = counts[c]
+                us[c, k] = u
+                vs[c, k] = v
+                counts[c] = k + 1
+    return us, vs, counts
+
+
+def sky_pixels(
+    points: np.ndarray,
+    to_ego: np.ndarray,
+    ground: float,
+    clear: float,
+    slope: float,
+    mats: np.ndarray,
+    min_depth: float,
+    width: int,
+    height: int,
+):
+    """``sky_evidence.sky_pixels_numpy`` as one loop: [(M_c, 2) float32 pixel (u, v)] per camera of the
+    (N, >=3) points above the horizon line (``ego z - ground >= clear - slope * rho``, ``to_ego`` (3, 4)),
+    projected by ``mats`` (C, 3, 4) (pixel u, v times depth; depth) when at least ``min_depth`` in front
+    and inside ``width`` x ``height``; float64 arithmetic in the twin's order, so the same values."""
+    us, vs, counts = _sky_pixels(
+        points,
+        np.ascontiguousarray(to_ego, dtype=np.float64),
+        float(ground),
+        float(clear),
+        float(slope),
+        np.ascontiguousarray(mats, dtype=np.float64),
+        float(min_depth),
+        float(width),
+        float(height),
+    )
+    return [np.stack([us[c, :k], vs[c, :k]], axis=1) for c, k in enumerate(counts)]
