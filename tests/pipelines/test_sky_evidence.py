@@ -9,8 +9,9 @@ import pytest
 
 from tacocc.errors import DataError
 from tacocc.geometry import invert_transform
-from tacocc_prep import lidar_kernels
-from tacocc_prep.lidar_sensor import hdl32e
+from tacocc_prep import sky_kernels
+from tacocc_prep.lidar import compiled as numba_switch
+from tacocc_prep.lidar.sensor import hdl32e
 from tacocc_prep.sky import exposure, keyframe_exposure, sky_mask, sky_masks
 from tacocc_prep.sky_evidence import (
     HORIZON_MARGIN_DEG,
@@ -115,7 +116,7 @@ def test_lidar_pixels_numba_and_numpy_alike_and_equal_to_projecting_each_point()
     Ks, l2c, l2e = _rig()
     w, h = 200, 120
     ev_np = prep_evidence(pts, Ks, l2c, l2e, 0.0, w, h, compiled=False)
-    if lidar_kernels.AVAILABLE:
+    if numba_switch.AVAILABLE:
         ev_nb = prep_evidence(pts, Ks, l2c, l2e, 0.0, w, h, compiled=True)
         for (h1, p1), (h2, p2) in zip(ev_np, ev_nb):
             np.testing.assert_array_equal(h1, h2)
@@ -138,8 +139,8 @@ def test_sky_pixels_twin_on_float64_points_and_no_camera():
     Ks, l2c, l2e = _rig(2)
     mats = np.stack([K @ T[:3, :4] for K, T in zip(Ks, l2c)])
     out_np = sky_pixels_numpy(pts, l2e[:3], 0.0, 1.2, 0.07, mats, 0.5, 200, 120)
-    if lidar_kernels.AVAILABLE:
-        out_nb = lidar_kernels.sky_pixels(pts, l2e[:3], 0.0, 1.2, 0.07, mats, 0.5, 200, 120)
+    if numba_switch.AVAILABLE:
+        out_nb = sky_kernels.sky_pixels(pts, l2e[:3], 0.0, 1.2, 0.07, mats, 0.5, 200, 120)
         for a, b in zip(out_np, out_nb):
             np.testing.assert_array_equal(a, b)
     assert prep_evidence(pts, [], [], l2e, 0.0, 200, 120) == []
@@ -227,8 +228,8 @@ def test_sky_usable_numba_and_numpy_alike():
     )
     for check in (True, False):
         ref = sky_usable_numpy(*args, check)
-        if lidar_kernels.AVAILABLE:
-            np.testing.assert_array_equal(lidar_kernels.sky_usable(*args, check), ref)
+        if numba_switch.AVAILABLE:
+            np.testing.assert_array_equal(sky_kernels.sky_usable(*args, check), ref)
     ref = sky_usable_numpy(*args, True)
     relevant = sky_usable_numpy(*args, False)
     assert relevant[~surfaces].sum() == 0 and (relevant & ~ref).sum() > 100  # some are seen through ...
@@ -238,7 +239,7 @@ def test_sky_usable_numba_and_numpy_alike():
     px_np = prep_evidence(
         pts, Ks, l2c, l2e, 0.0, 200, 120, compiled=False, surfaces=surfaces, from_keyframe=from_keyframe, sensor=sensor
     )
-    if lidar_kernels.AVAILABLE:
+    if numba_switch.AVAILABLE:
         px_nb = prep_evidence(
             pts,
             Ks,
