@@ -38,6 +38,7 @@ def test_the_wheel_carries_the_modules_and_data_files(wheel):
         "tacocc_prep/cli.py",
         "tacocc_prep/synth/generate.py",
         "tacocc_prep/labels/run.py",
+        "tacocc_prep/lidar/denoise.py",
         "tacocc_eval/cli.py",
         "tacocc_eval/published_tables.json",
         "tacocc_eval/published_occ3d.json",

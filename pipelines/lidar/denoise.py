@@ -2,18 +2,8 @@
 
 A point is dropped for the first of these reasons that holds (``REASONS``, in order):
 
-1. ``non_finite``: a NaN or inf coordinate.
-2. ``too_close``: within ``cfg.min_range`` of the sensor of its own sweep.
-3. ``ego``: inside the vehicle's body box (``ego_box``) in the ego frame *of its own sweep*. With
-   ego-motion compensation a sweep's returns from the vehicle's roof are carried to where the vehicle
-   was then, behind the keyframe's box, so testing the keyframe's box would miss them.
-4. ``below_ground``: a mirror ghost, lower than the road (``cfg.ground_z``) in its own sweep's ego frame by
-   more than ``ghost_margin + ghost_slope * rho`` (``rho`` its horizontal distance there). A beam that
-   bounces off wet asphalt or a window returns from whatever the reflection meets, and the sensor puts
-   that point along the original beam, beyond the reflector: below the road, in a coherent mirror
-   image that no isolation test can see (what SemanticKITTI labels ``outlier``).
-5. ``out_of_range``: outside the grid's half-open range ``[lower, upper)`` in the keyframe lidar frame
-   (the same test as ``GridSpec.contains_points`` and ``voxelize``).
+1-5. ``non_finite``, ``too_close``, ``ego``, ``below_ground``, ``out_of_range``: the screen
+   (``screen.py`` says what each means), one pass before the search.
 6. ``outlier``: an isolated return (rain, dust, a multipath echo): fewer than
    ``cfg.outlier_neighbors`` other points within ``r(d) = max(outlier_radius, outlier_slope * d)``,
    ``d`` the distance from the keyframe sensor.
@@ -27,13 +17,13 @@ sensor. A fixed radius either keeps the near-range noise or drops the sparse far
 mean and std, the same problem, and its ``remove_radius_outlier`` takes one radius and collects every
 neighbour (dozens per point in the dense near field, where 10 sweeps overlap).
 
-Steps 1-5 are cheap and come first, in one pass (``screen.py``); step 6, here, judges only their
-survivors, and its neighbours are the survivors of steps 1-4 inside the range grown by the largest
-radius (so points at the grid's border keep their outside neighbours).
+Step 6, here, judges only the survivors of the screen, and its neighbours are the survivors of steps 1-4
+inside the range grown by the largest radius (so points at the grid's border keep their outside
+neighbours).
 
-How step 5 counts (``cfg.outlier_search``; the same criterion, found at different speeds):
+How step 6 counts (``cfg.outlier_search``; the same criterion, found at different speeds):
 
-- ``"spherical"`` (the default; numpy only, single-threaded). The points are sorted by a spherical row
+- ``"spherical"`` (the default; single-threaded). The points are sorted by a spherical row
   (``ln d`` and the elevation, in steps of ``_ROW_STEP``: a row is a thin sector of a shell whose width
   grows with range as ``r(d)`` does) and within a row by azimuth. (a) Each point is compared with the
   ``_WINDOW`` points before and after it in that order by their distance (float32 with a margin that
