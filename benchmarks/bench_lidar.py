@@ -35,8 +35,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from tacocc_prep.lidar import LidarConfig, aggregate_refs, denoise  # noqa: E402
-from tacocc_prep.lidar import REASONS, denoise_points  # noqa: E402
+from tacocc_prep.lidar import REASONS, LidarConfig, aggregate_refs, denoise, denoise_points  # noqa: E402
 
 WHOLE_SCAN = (-100.0, -100.0, -40.0, 100.0, 100.0, 40.0)
 
