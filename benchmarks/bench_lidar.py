@@ -132,9 +132,9 @@ def synthetic(root: Path, timing: bool) -> None:
 
 # --- real --------------------------------------------------------------------------------------------
 def real(root: Path) -> None:
-    from tacocc_prep.prep_config import kitti
+    from tacocc_prep.prep_config import for_preset
 
-    now = replace(kitti().lidar, pc_range=WHOLE_SCAN)
+    now = replace(for_preset("kitti").lidar, pc_range=WHOLE_SCAN)
     rules = (("before", before_rule(now)), ("now", now))
     seqs = sorted((root / "semantickitti" / "sequences").iterdir())
     print(f"\nreal SemanticKITTI scans (HDL-64E, one sweep, the whole scan), {len(seqs)} scans\n")

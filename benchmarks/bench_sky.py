@@ -150,7 +150,7 @@ def kitti_rings(points: np.ndarray) -> np.ndarray:
 def real_items(real: Path) -> List[Item]:
     from tacocc import semantickitti as kitti
     from tacocc.geometry import invert_transform
-    from tacocc_prep.prep_config import kitti as kitti_preset
+    from tacocc_prep.prep_config import for_preset
     from tacocc_prep.sky_evidence import prep_evidence
 
     labels = json.loads(LABELS.read_text())
@@ -178,7 +178,7 @@ def real_items(real: Path) -> List[Item]:
                 T = invert_transform(velo[frame]) @ velo[0]
                 xyz = xyz @ T[:3, :3].T + T[:3, 3]
             H, W = rgb.shape[:2]
-            ground = kitti_preset().lidar.ground_z  # the points prep passes to the sky mask
+            ground = for_preset("kitti").lidar.ground_z  # the points prep passes to the sky mask
             horizon, pixels = prep_evidence(xyz, [K], [l2c], np.eye(4), ground, W, H)[0]
             rings = kitti_rings(scan)
             halves = [prep_evidence(xyz[rings % 2 == r], [K], [l2c], np.eye(4), ground, W, H)[0][1] for r in (0, 1)]
