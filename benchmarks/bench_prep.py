@@ -104,7 +104,10 @@ def _stage_pass(tasks, cfg) -> dict:
                 from_keyframe=agg.source_file == 0,
                 sensor=cfg.lidar.sensor,
             )
-            for m in sky_masks(smalls, cfg.sky, horizon_rows=[e[0] for e in ev], lidar_pixels=[e[1] for e in ev]):
+            misses = {"lidar_misses": [e[2] for e in ev]} if len(ev[0]) > 2 else {}  # where the code has them
+            for m in sky_masks(
+                smalls, cfg.sky, horizon_rows=[e[0] for e in ev], lidar_pixels=[e[1] for e in ev], **misses
+            ):
                 encode_mask(m)
         elif sky_masks is not None:
             ev = prep_evidence(

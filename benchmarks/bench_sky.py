@@ -10,7 +10,7 @@ directory). Every keyframe camera image is read at its full size; the truth of
 lighting and sky come from its scene (``ground_truth/scenes.json``). The evidence prep passes (the
 horizon from the calibration; the returns of the keyframe and its 9 sweeps that denoising keeps or drops
 only for lying outside the grid, less the earlier ones the keyframe sees through, projected into the
-image) is computed by prep's own functions.
+image; the directions the keyframe's beams missed) is computed by prep's own functions.
 
 Real (``--real``, the real-data folder): the hand-drawn polygons of ``benchmarks/data/real_sky_labels.json``
 (pixels in its ignore regions and within its boundary band of an edge are not scored). SemanticKITTI
@@ -18,7 +18,8 @@ frames have calibration and the scan of frame 0: image 000000 gets that scan, im
 carried to frame 5 by the poses (right for the static world, the scan of frame 5 not being there). The
 three single images have neither. "lidar-hit pixels marked sky" counts the pixels that a return projects
 to: with the lidar given to the method, only the returns of the rings held out (the odd rings given, the
-even ones scored, then the other way round), so that the figure says something.
+even ones scored, then the other way round), so that the figure says something. The misses come from the
+whole scan, as prep has them (a held-out ring's return lies in a bin that is not missed).
 
 Methods: "before" (the previous `pipelines/sky.py`, image only: ``benchmarks/sky_before.py``); "image
 only" (`sky_mask` without evidence); "prep" (`sky_mask` with the horizon and the lidar, as prep calls
@@ -99,7 +100,7 @@ def synthetic_items(root: Path) -> List[Item]:
             from_keyframe=agg.source_file == 0,
             sensor=lidar.sensor,
         )
-        for cam, rgb, (horizon, pixels) in zip(task.cameras, images, evidence):
+        for cam, rgb, ev in zip(task.cameras, images, evidence):
             stem = Path(cam.path).stem
             cls = cv2.imread(
                 str(root / "ground_truth" / "cameras" / cam.channel / f"{stem}_class.png"), cv2.IMREAD_UNCHANGED
@@ -111,10 +112,18 @@ def synthetic_items(root: Path) -> List[Item]:
                     rgb,
                     cls == 255,
                     np.zeros((H, W), bool),
-                    {"horizon_rows": horizon, "lidar_pixels": pixels, "exposure_class": kind},
+                    {"exposure_class": kind, **_evidence(ev)},
                 )
             )
     return items
+
+
+def _evidence(ev) -> dict:
+    """``sky_mask``'s keyword arguments from one camera's ``prep_evidence`` (the misses where this code has them)."""
+    out = {"horizon_rows": ev[0], "lidar_pixels": ev[1]}
+    if len(ev) > 2 and ev[2] is not None:
+        out["lidar_misses"] = ev[2]
+    return out
 
 
 # --- real ----------------------------------------------------------------------------------------------
@@ -179,7 +188,10 @@ def real_items(real: Path) -> List[Item]:
                 xyz = xyz @ T[:3, :3].T + T[:3, 3]
             H, W = rgb.shape[:2]
             ground = for_preset("kitti").lidar.ground_z  # the points prep passes to the sky mask
-            horizon, pixels = prep_evidence(xyz, [K], [l2c], np.eye(4), ground, W, H)[0]
+            sensor = for_preset("kitti").lidar.sensor
+            whole = prep_evidence(
+                xyz, [K], [l2c], np.eye(4), ground, W, H, from_keyframe=np.ones(len(xyz), bool), sensor=sensor
+            )
             rings = kitti_rings(scan)
             halves = [prep_evidence(xyz[rings % 2 == r], [K], [l2c], np.eye(4), ground, W, H)[0][1] for r in (0, 1)]
             item = Item(
@@ -188,7 +200,7 @@ def real_items(real: Path) -> List[Item]:
                 rgb,
                 truth,
                 ignore,
-                {"horizon_rows": horizon, "lidar_pixels": pixels},
+                _evidence(whole[0]),
                 [(halves[1], halves[0]), (halves[0], halves[1])],
             )
         items.append(item)

@@ -78,7 +78,8 @@ def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
         l2c.append(lidar_to_cam)
         l2i.append(lidar_to_img)
     # Sky masks with what prep knows: the horizon from each camera's calibration, every kept return of
-    # the aggregated sweeps, and day or night from all the cameras of the moment together
+    # the aggregated sweeps, the directions the keyframe's beams passed without a return, and day or
+    # night from all the cameras of the moment together
     evidence = prep_evidence(
         agg.points,
         Ks,
@@ -94,8 +95,9 @@ def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
     skies = sky_masks(
         smalls,
         cfg.sky,
-        horizon_rows=[e[0] for e in evidence],
-        lidar_pixels=[e[1] for e in evidence],
+        horizon_rows=[e.horizon_rows for e in evidence],
+        lidar_pixels=[e.lidar_pixels for e in evidence],
+        lidar_misses=[e.miss_pixels for e in evidence],
         sources=[c.path for c in task.cameras],
     )
     images = [encode_jpeg(small, cfg.jpeg_quality) for small in smalls]

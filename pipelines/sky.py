@@ -10,7 +10,11 @@ explain). The mask is computed offline; prep adds two pieces of geometry when it
 - the **lidar returns** projected into the image (the aggregated sweeps): a pixel a return hits is a
   surface, and so are the rows between the rings that cross one surface, the pixels above them that
   continue its colour without an edge (a wall rises above the lidar's top ring), and a smooth region at
-  least half of which they cover (a white wall in the sun looks like an overexposed sky).
+  least half of which they cover (a white wall in the sun looks like an overexposed sky);
+- the **lidar's misses**: the directions in which the keyframe's beams met nothing. A surface does not
+  continue upwards through them, and a smooth region the lidar's surface runs into is not that
+  surface where its colour is nearer the colour at the misses than at the hits (a dark sky beside a
+  dark wall at night: one smooth region, two colours).
 
 Without them (a single photo), the mask comes from the image alone. The method, at a reduced working
 resolution (``sky_measures`` measures, ``sky_regions`` decides the regions):
@@ -18,7 +22,9 @@ resolution (``sky_measures`` measures, ``sky_regions`` decides the regions):
 1. **Day or night** is a property of the whole image (or of a keyframe's cameras together): its median
    and bright-end luminance, never the darkness of one region. By day the sky is among the bright parts
    of the image, so a dark canopy or a forested hill reaching the top of the frame is not a candidate
-   however smooth it is; by night it is on the unlit side. A dim image is tried by day first.
+   however smooth it is; by night it is on the unlit side. A dim image is tried by day first, a night
+   image by night first and then by day (an overcast sky lit by the city is a night image's brightest
+   part); a night image's boundary band is decided on a filtered copy, whichever pass found its sky.
 2. **Candidates**: pixels above the horizon, not a lidar surface, smooth (the fine-scale detail below a
    threshold that rises with the image's noise, no colour edge), on the sky's side of the brightness
    split (Otsu on the whole image by day, above the horizon by night, with an absolute floor) and, by
@@ -129,7 +135,11 @@ def _check_image(image_rgb: np.ndarray, source: Optional[str]) -> None:
 
 
 def _check_evidence(
-    horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray], width: int, source: Optional[str]
+    horizon_rows: Optional[np.ndarray],
+    lidar_pixels: Optional[np.ndarray],
+    width: int,
+    source: Optional[str],
+    lidar_misses: Optional[np.ndarray] = None,
 ) -> None:
     if horizon_rows is not None:
         h = np.asarray(horizon_rows)
@@ -137,10 +147,11 @@ def _check_evidence(
             raise DataError(
                 source, f"horizon_rows: expected ({width},) numbers (one row per image column), got shape {h.shape}"
             )
-    if lidar_pixels is not None:
-        p = np.asarray(lidar_pixels)
-        if p.ndim != 2 or p.shape[1] != 2 or not np.issubdtype(p.dtype, np.number):
-            raise DataError(source, f"lidar_pixels: expected (N, 2) pixel coordinates (u, v), got shape {p.shape}")
+    for name, pixels in (("lidar_pixels", lidar_pixels), ("lidar_misses", lidar_misses)):
+        if pixels is not None:
+            p = np.asarray(pixels)
+            if p.ndim != 2 or p.shape[1] != 2 or not np.issubdtype(p.dtype, np.number):
+                raise DataError(source, f"{name}: expected (N, 2) pixel coordinates (u, v), got shape {p.shape}")
 
 
 def working_luminance(image_rgb: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig()) -> np.ndarray:
@@ -197,13 +208,18 @@ class _Frame:
     textured: np.ndarray  # (h, w) bool
     below: np.ndarray  # (h, w) bool: below the horizon
     hit: np.ndarray  # (h, w) bool: a surface by the lidar
+    miss: np.ndarray  # (h, w) bool: the lidar's beams passed and met nothing, and no surface is there
     has_horizon: bool
     full_h: int  # the working image's rows; h is fewer where the horizon crops the rows below it off
     luminance: np.ndarray  # (full_h, w) L of the whole working image (for the exposure)
 
 
 def _frame(
-    image_rgb: np.ndarray, horizon_rows: Optional[np.ndarray], lidar_pixels: Optional[np.ndarray], cfg: SkyMaskConfig
+    image_rgb: np.ndarray,
+    horizon_rows: Optional[np.ndarray],
+    lidar_pixels: Optional[np.ndarray],
+    cfg: SkyMaskConfig,
+    lidar_misses: Optional[np.ndarray] = None,
 ) -> _Frame:
     H, W = image_rgb.shape[:2]
     w = min(cfg.work_width, W)
@@ -224,20 +240,22 @@ def _frame(
         below = np.zeros((h, w), bool)
     hits = region.hit_grid(lidar_pixels, H, W, h, w)
     hit = region.lidar_surface(hits, cfg) if hits is not None else np.zeros((h, w), bool)
+    misses = region.hit_grid(lidar_misses, H, W, h, w)
+    miss = region.miss_lines(misses, hit) if misses is not None else np.zeros((h, w), bool)
     luminance = raw[..., 0]
     # below the horizon nothing is sky: the passes look at the rows above it only (a few more, in steps
     # of 4 rows, so that the images of a rig share few working sizes)
     open_rows = np.flatnonzero(~below.all(axis=1))
     keep = min(h, max(8, -(-(int(open_rows[-1]) + 4 if len(open_rows) else 0) // 4) * 4))
     if keep < h:
-        raw, texture, textured, below, hit = (a[:keep] for a in (raw, texture, textured, below, hit))
-    return _Frame(raw, noise, texture, textured, below, hit, horizon_rows is not None, h, luminance)
+        raw, texture, textured, below, hit, miss = (a[:keep] for a in (raw, texture, textured, below, hit, miss))
+    return _Frame(raw, noise, texture, textured, below, hit, miss, horizon_rows is not None, h, luminance)
 
 
 def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
     """One pass at the working resolution, for a bright sky by day or a dark one by night: the stages
     by name; ``sky`` is all False when no region qualifies."""
-    raw, texture, textured, below, hit, noise = f.raw, f.texture, f.textured, f.below, f.hit, f.noise
+    raw, texture, textured, below, hit, miss, noise = f.raw, f.texture, f.textured, f.below, f.hit, f.miss, f.noise
     h, w = raw.shape[:2]
     image_area = f.full_h * w  # shares of the image are of the whole working image
     L = raw[..., 0]
@@ -273,15 +291,21 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         n, lbl, stats, _ = cv2.connectedComponentsWithStats(hit.astype(np.uint8), connectivity=8)
         solid = (stats[:, cv2.CC_STAT_AREA] >= cfg.min_surface_px)[lbl] & hit
         lone = hit & ~solid
-        hit = hit | region.surface_above(lab, solid, edge, cfg)
+        # (where the lidar's beams passed and met nothing, the surface has ended)
+        hit = hit | region.surface_above(lab, solid, edge | miss, cfg)
         # a smooth region that runs into the lidar's surface without an edge is that surface, also
-        # above the lidar's top ring (a wall seen higher than the lidar reaches)
+        # above the lidar's top ring (a wall seen higher than the lidar reaches), unless the beams
+        # that crossed it missed as often as they hit
         _, n, lbl, _ = region.components(candidate, edge.astype(np.uint8))
         area = np.bincount(lbl.ravel(), minlength=n)
         seen = np.bincount(lbl[solid], minlength=n)
-        surface = seen >= cfg.lidar_region_frac * np.maximum(area, 1)
+        missed = np.bincount(lbl[miss], minlength=n)
+        surface = (seen >= cfg.lidar_region_frac * np.maximum(area, 1)) & (missed < seen)
         surface[0] = False
-        hit = hit | (surface[lbl] & candidate)
+        joins = surface[lbl] & candidate & ~hit
+        if joins.any() and miss.any():
+            joins &= ~region.like_misses(lab, solid, miss, cfg.reference_sigma)
+        hit = hit | joins
     candidate &= ~hit
     # the main seed is smoother still: a surface's texture, faint at this resolution, shows in a window
     strict = candidate & (cv2.medianBlur(texture, 5) < cfg.seed_texture + cfg.texture_noise_gain * noise)
@@ -354,14 +378,23 @@ def _working_mask(
     cfg: SkyMaskConfig,
     kind: Optional[str] = None,
     f: Optional[_Frame] = None,
+    lidar_misses: Optional[np.ndarray] = None,
 ) -> dict:
     """The stages of the pass the exposure calls for (a dim image: by day if that finds a sky)."""
-    f = f or _frame(image_rgb, horizon_rows, lidar_pixels, cfg)
+    f = f or _frame(image_rgb, horizon_rows, lidar_pixels, cfg, lidar_misses)
     kind = kind or exposure(f.luminance, cfg)
-    if kind != "dim":
-        return _pass(f, kind == "night", cfg)
-    out = _pass(f, False, cfg)
-    return out if out["sky"].any() else _pass(f, True, cfg)
+    if kind == "day":
+        return {**_pass(f, False, cfg), "noisy": False}
+    # a dim image is tried by day first; a night one by night first, then by day: an overcast sky lit
+    # by the city can be the brightest thing in a night image, not on its unlit side
+    first = kind == "night"
+    out = _pass(f, first, cfg)
+    if not out["sky"].any():
+        out = _pass(f, not first, cfg)
+    # a night image is noisy at the pixel level whichever pass found its sky: the band at full
+    # resolution is decided on a filtered copy
+    out["noisy"] = first
+    return out
 
 
 def _keep_labels(lbl: np.ndarray, n: int, core: np.ndarray) -> np.ndarray:
@@ -387,7 +420,7 @@ def _redecide(
         return up
     rows, cols = np.divmod(flat, W)
     source = image_rgb
-    if stages["night"]:
+    if stages["night"] or stages["noisy"]:
         size = 2 * int(round(1.5 * cfg.blur_sigma * W / w)) + 1
         # the box filter of the rows looked at and enough below them is that of the whole image
         source = cv2.blur(image_rgb[: R + size] if R + size < H else image_rgb, (size, size))
@@ -404,7 +437,22 @@ def _redecide(
     up = up.copy()
     up.reshape(R * W)[flat] = test
     n, lbl = cv2.connectedComponents(up.view(np.uint8), connectivity=8)
-    return _keep_labels(lbl, n, core)
+    kept = _keep_labels(lbl, n, core)
+    if stages["night"] or stages["noisy"]:  # one noisy pixel's test says little: specks the sky surrounds are sky
+        kept = _fill_specks(kept, max(1, int((W / w) * (H / h))))
+    return kept
+
+
+def _fill_specks(mask: np.ndarray, max_px: int) -> np.ndarray:
+    """``mask`` (R, W) bool with its holes of at most ``max_px`` pixels (4-connected, not touching the
+    border) filled."""
+    n, lbl, stats, _ = cv2.connectedComponentsWithStats((~mask).view(np.uint8), connectivity=4)
+    R, W = mask.shape
+    x, y = stats[:, cv2.CC_STAT_LEFT], stats[:, cv2.CC_STAT_TOP]
+    inner = (x > 0) & (y > 0) & (x + stats[:, cv2.CC_STAT_WIDTH] < W) & (y + stats[:, cv2.CC_STAT_HEIGHT] < R)
+    fill = inner & (stats[:, cv2.CC_STAT_AREA] <= max_px)
+    fill[0] = False
+    return mask | fill[lbl]
 
 
 def _band(mask: np.ndarray, radius: int) -> np.ndarray:
@@ -502,6 +550,7 @@ def sky_mask(
     *,
     horizon_rows: Optional[np.ndarray] = None,
     lidar_pixels: Optional[np.ndarray] = None,
+    lidar_misses: Optional[np.ndarray] = None,
     exposure_class: Optional[str] = None,
     source: Optional[str] = None,
 ) -> np.ndarray:
@@ -515,6 +564,9 @@ def sky_mask(
             calibration). Rows may lie outside the image.
         lidar_pixels: optional (N, 2) float pixel coordinates (u, v) of lidar returns projected into
             this image (``tacocc_prep.sky_evidence.lidar_pixels``); those outside the image are ignored.
+        lidar_misses: optional (K, 2) float pixel coordinates of the directions in which the lidar's
+            beams met nothing (``tacocc_prep.sky_evidence.CameraEvidence.miss_pixels``): a surface the
+            lidar shows does not continue through them.
         exposure_class: optional "day", "night" or "dim" (``keyframe_exposure`` of all the cameras of
             the moment); by default this image's own ``exposure``.
         source: the image's file name, for error messages only.
@@ -523,18 +575,18 @@ def sky_mask(
     Raises:
         DataError: on an input that is not an (H, W, 3) uint8 array, or evidence of the wrong shape.
     """
-    image_rgb = _checked(image_rgb, horizon_rows, lidar_pixels, source)
+    image_rgb = _checked(image_rgb, horizon_rows, lidar_pixels, source, lidar_misses)
     if exposure_class not in (None, "day", "night", "dim"):
         raise DataError(source, f"exposure_class: expected day, night or dim, got {exposure_class!r}")
-    stages = _working_mask(image_rgb, horizon_rows, lidar_pixels, cfg, exposure_class)
+    stages = _working_mask(image_rgb, horizon_rows, lidar_pixels, cfg, exposure_class, lidar_misses=lidar_misses)
     if not stages["sky"].any():
         return np.zeros(image_rgb.shape[:2], bool)
     return _upsample(stages, image_rgb, horizon_rows, lidar_pixels, cfg)
 
 
-def _checked(image_rgb, horizon_rows, lidar_pixels, source) -> np.ndarray:
+def _checked(image_rgb, horizon_rows, lidar_pixels, source, lidar_misses=None) -> np.ndarray:
     _check_image(image_rgb, source)
-    _check_evidence(horizon_rows, lidar_pixels, image_rgb.shape[1], source)
+    _check_evidence(horizon_rows, lidar_pixels, image_rgb.shape[1], source, lidar_misses)
     bgr = image_rgb[:, :, ::-1]
     if not image_rgb.flags.c_contiguous and bgr.flags.c_contiguous:
         # a channel-reversed view of a BGR buffer (what tacocc_prep.cameras hands on) is welcome: OpenCV
@@ -550,22 +602,28 @@ def sky_masks(
     horizon_rows: Optional[Sequence[Optional[np.ndarray]]] = None,
     lidar_pixels: Optional[Sequence[Optional[np.ndarray]]] = None,
     sources: Optional[Sequence[Optional[str]]] = None,
+    lidar_misses: Optional[Sequence[Optional[np.ndarray]]] = None,
 ) -> List[np.ndarray]:
     """``sky_mask`` of the cameras of one moment (a keyframe's six), with the exposure class taken
     from all of them together (``keyframe_exposure``) and each image's working copy made once.
-    ``horizon_rows``, ``lidar_pixels`` and ``sources``: per image, as ``sky_mask`` takes them."""
+    ``horizon_rows``, ``lidar_pixels``, ``lidar_misses`` and ``sources``: per image, as ``sky_mask``
+    takes them."""
     n = len(images_rgb)
     horizon_rows = list(horizon_rows) if horizon_rows is not None else [None] * n
     lidar_pixels = list(lidar_pixels) if lidar_pixels is not None else [None] * n
+    lidar_misses = list(lidar_misses) if lidar_misses is not None else [None] * n
     sources = list(sources) if sources is not None else [None] * n
-    if not (len(horizon_rows) == len(lidar_pixels) == len(sources) == n):
+    if not (len(horizon_rows) == len(lidar_pixels) == len(lidar_misses) == len(sources) == n):
         raise DataError(
             None,
             f"sky_masks: {n} images but {len(horizon_rows)} horizons, {len(lidar_pixels)} "
-            f"lidar pixel sets and {len(sources)} sources",
+            f"lidar pixel sets, {len(lidar_misses)} miss sets and {len(sources)} sources",
         )
-    images = [_checked(im, hr, lp, src) for im, hr, lp, src in zip(images_rgb, horizon_rows, lidar_pixels, sources)]
-    frames = [_frame(im, hr, lp, cfg) for im, hr, lp in zip(images, horizon_rows, lidar_pixels)]
+    images = [
+        _checked(im, hr, lp, src, lm)
+        for im, hr, lp, src, lm in zip(images_rgb, horizon_rows, lidar_pixels, sources, lidar_misses)
+    ]
+    frames = [_frame(im, hr, lp, cfg, lm) for im, hr, lp, lm in zip(images, horizon_rows, lidar_pixels, lidar_misses)]
     if not frames:
         return []
     kind = exposure(np.concatenate([f.luminance.ravel() for f in frames]), cfg)

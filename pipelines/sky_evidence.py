@@ -7,11 +7,15 @@
   return hits is a surface, whichever of the aggregated sweeps it came from, except a return of an
   earlier sweep where the keyframe's own sweep sees through (``seen_through``): a vehicle that has
   moved on since, whose old returns would otherwise fall on the sky behind where it was.
+- ``miss_pixels``: the directions in which the keyframe's own sweep got no return at all, as pixels: its
+  beams passed there and found nothing within range. Only beams at or above the horizontal count (a
+  beam pointing down meets the road well within range, so its misses are dropouts on dark or specular
+  surfaces); above the top beam the lidar says nothing.
 """
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import List, NamedTuple, Optional, Tuple
 
 import numpy as np
 
@@ -22,6 +26,19 @@ from .lidar.sensor import LidarSensor
 
 HORIZON_MARGIN_DEG = 3.0  # rays at most this far below the vehicle's horizontal plane may still be sky
 MIN_DEPTH = 0.5  # metres in front of the camera: nearer returns say nothing about the sky
+MISS_MIN_ELEVATION_DEG = -0.5  # a miss of a beam pointing lower than this (lidar frame) is a dropout
+MISS_RUN_BINS = 2  # a missed bin counts when this many bins on either side along its beam are missed too
+MISS_ABOVE_GROUND_M = 1.0  # the return below a missed bin stands this high above the road ...
+MISS_RANGE_BEHIND_M = 10.0  # ... this much nearer than the sensor's range (so the beam passed on that far)
+MISS_RANGE_M = 100.0  # a missed direction is projected this far out (beyond the range of the lidars read)
+
+
+class CameraEvidence(NamedTuple):
+    """What ``prep_evidence`` gives one camera image (``tacocc_prep.sky.sky_masks`` takes each field)."""
+
+    horizon_rows: np.ndarray  # (W,) float64, ``horizon_rows``
+    lidar_pixels: np.ndarray  # (M, 2) float32 pixel (u, v) of the returns
+    miss_pixels: Optional[np.ndarray]  # (K, 2) float32 pixel (u, v) of the missed directions; None: unknown
 
 
 def horizon_rows(
@@ -181,6 +198,15 @@ def _bins_numpy(
     return e, k, r
 
 
+def _range_image(e: np.ndarray, a: np.ndarray, r: np.ndarray, keyframe: np.ndarray, n_el: int, n_az: int) -> np.ndarray:
+    """(n_el, n_az) float64: per direction bin the range of the nearest ``keyframe`` point (its bins ``e``,
+    -1 outside, and ``a``, its range ``r``), inf where none lies."""
+    nearest = np.full(n_el * n_az, np.inf)
+    k = keyframe & (e >= 0)
+    np.minimum.at(nearest, e[k] * n_az + a[k], r[k])
+    return nearest.reshape(n_el, n_az)
+
+
 def _seen_through_numpy(
     pts64: np.ndarray,
     keyframe: np.ndarray,
@@ -188,22 +214,19 @@ def _seen_through_numpy(
     bins,
     margin_frac: float = SEEN_THROUGH_MARGIN_FRAC,
     margin_m: float = SEEN_THROUGH_MARGIN_M,
-) -> np.ndarray:
+) -> Tuple[np.ndarray, np.ndarray]:
     """(N,) bool: the ``query`` points whose direction bin and the two beside it hold no ``keyframe``
     return nearer than the point's range plus ``margin_m`` and ``margin_frac`` of it (float64
-    arithmetic, as the kernel's)."""
+    arithmetic, as the kernel's); and the keyframe's range image (``_range_image``)."""
     el_bounds, az_cos, az_sin = bins
     n_el, n_az = len(el_bounds) - 1, len(az_cos)
     e, a, r = _bins_numpy(pts64[:, 0], pts64[:, 1], pts64[:, 2], el_bounds, az_cos, az_sin)
-    nearest = np.full(n_el * n_az, np.inf)
-    k = keyframe & (e >= 0)
-    np.minimum.at(nearest, e[k] * n_az + a[k], r[k])
-    nearest = nearest.reshape(n_el, n_az)
+    nearest = _range_image(e, a, r, keyframe, n_el, n_az)
     near3 = np.minimum(np.minimum(nearest, np.roll(nearest, 1, axis=1)), np.roll(nearest, -1, axis=1))
     out = np.zeros(len(pts64), bool)
     q = np.flatnonzero(query & (e >= 0))
     out[q] = near3[e[q], a[q]] > r[q] * (1.0 + margin_frac) + margin_m
-    return out
+    return out, nearest
 
 
 def seen_through(points: np.ndarray, from_keyframe: np.ndarray, sensor: LidarSensor) -> np.ndarray:
@@ -220,7 +243,7 @@ def seen_through(points: np.ndarray, from_keyframe: np.ndarray, sensor: LidarSen
     kf = np.asarray(from_keyframe, bool)
     if kf.all() or not kf.any():
         return np.zeros(len(pts), bool)
-    return _seen_through_numpy(pts, kf, ~kf, direction_bins(sensor))
+    return _seen_through_numpy(pts, kf, ~kf, direction_bins(sensor))[0]
 
 
 def sky_relevant_points(
@@ -254,6 +277,65 @@ def camera_height(lidar_to_ego: np.ndarray, lidars_to_camera, ground_z: float = 
     return float(min(heights)) if heights else 1.5
 
 
+def miss_directions(
+    nearest: np.ndarray,
+    sensor: LidarSensor,
+    to_ego: Optional[np.ndarray] = None,
+    ground_z: float = 0.0,
+    min_elevation_deg: float = MISS_MIN_ELEVATION_DEG,
+) -> np.ndarray:
+    """(K, 3) float64 unit vectors (lidar frame) through the centres of the direction bins
+    (``direction_bins``) that the keyframe's range image ``nearest`` (n_el, n_az; inf: no return) leaves
+    empty, of the beams at or above ``min_elevation_deg``, in runs of ``MISS_RUN_BINS`` on either side
+    along the beam (a dropout on a wall is a bin or two, the sky a run).
+
+    With the lidar's pose ``to_ego`` (4, 4) and the road's height ``ground_z`` (ego frame), a bin also
+    needs the highest return below it in its azimuth column to stand ``MISS_ABOVE_GROUND_M`` above the
+    road and ``MISS_RANGE_BEHIND_M`` within the sensor's range: the beams then passed over a roofline
+    or a treetop, and nothing rises behind it within range. Above a facade at the limit of the range
+    (its returns higher up are lost) or the road (a black wall standing on it returns nothing) a miss
+    says nothing."""
+    n_el, n_az = nearest.shape
+    el = np.deg2rad(sensor.elevation_min_deg) + np.arange(n_el) * sensor.beam_step_rad
+    theta = -np.pi + (np.arange(n_az) + 0.5) * (2 * np.pi / n_az)
+    empty = np.isinf(nearest)
+    run = empty.copy()
+    for shift in range(1, MISS_RUN_BINS + 1):
+        run &= np.roll(empty, shift, axis=1) & np.roll(empty, -shift, axis=1)
+    run &= (el >= np.deg2rad(min_elevation_deg))[:, None]
+    if to_ego is not None:
+        # the highest return at or below each bin in its column (bins are ordered by elevation, lowest first)
+        below = np.maximum.accumulate(np.where(empty, -1, np.arange(n_el)[:, None]), axis=0)
+        below = np.vstack([np.full((1, n_az), -1), below[:-1]])
+        cols = np.broadcast_to(np.arange(n_az), (n_el, n_az))
+        j = np.maximum(below, 0)
+        r = nearest[j, cols]
+        r = np.where(np.isfinite(r), r, 0.0)
+        T = np.asarray(to_ego, dtype=np.float64)
+        c = np.cos(el[j])
+        z = T[2, 0] * r * c * np.cos(theta)[None, :] + T[2, 1] * r * c * np.sin(theta)[None, :]
+        z = z + T[2, 2] * r * np.sin(el[j]) + T[2, 3] - ground_z
+        run &= (below >= 0) & (z >= MISS_ABOVE_GROUND_M) & (r <= sensor.max_range_m - MISS_RANGE_BEHIND_M)
+    e, k = np.nonzero(run)
+    c = np.cos(el[e])
+    return np.stack([c * np.cos(theta[k]), c * np.sin(theta[k]), np.sin(el[e])], axis=1)
+
+
+def project(
+    points: np.ndarray, mats: np.ndarray, width: int, height: int, min_depth: float = MIN_DEPTH
+) -> List[np.ndarray]:
+    """[(M_c, 2) float32 pixel (u, v)] per camera of the (N, 3) ``points`` projected by ``mats`` (C, 3, 4)
+    (pixel u, v times depth; depth) that lie ``min_depth`` in front and inside ``width`` x ``height``."""
+    out = []
+    for M in np.asarray(mats, dtype=np.float64):
+        uvw = points @ M[:, :3].T + M[:, 3]
+        uvw = uvw[uvw[:, 2] >= min_depth]
+        u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+        inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        out.append(np.stack([u[inside], v[inside]], axis=1).astype(np.float32))
+    return out
+
+
 def prep_evidence(
     points: np.ndarray,
     Ks,
@@ -275,7 +357,10 @@ def prep_evidence(
     (``DenoiseResult.surface_returns``). With ``from_keyframe`` ((N,) bool, the keyframe sweep's own
     returns) and the ``sensor``, the earlier sweeps' returns the keyframe sees through
     (``seen_through``) are left out. ``compiled``: one numba loop (``tacocc_prep.sky_kernels.sky_pixels``;
-    default where numba imports) or its numpy twin ``sky_pixels_numpy``; the same pixels."""
+    default where numba imports) or its numpy twin ``sky_pixels_numpy``; the same pixels.
+
+    Returns one ``CameraEvidence`` per camera; its ``miss_pixels`` (the keyframe's missed directions,
+    ``miss_directions``, ``MISS_RANGE_M`` out) only with ``from_keyframe`` and the ``sensor``, else None."""
     from . import sky_kernels
     from .lidar import compiled as numba_switch
 
@@ -290,18 +375,20 @@ def prep_evidence(
         return []
     height_above = camera_height(T, lidars_to_camera, ground_z)
     compiled = numba_switch.AVAILABLE if compiled is None else compiled
+    misses = [None] * len(mats)
     if from_keyframe is not None and sensor is not None:
-        use = _usable(
+        use, nearest = _usable(
             points, surfaces, np.asarray(from_keyframe, bool), T, ground_z, height_above, margin_deg, sensor, compiled
         )
         points = np.take(points, use, axis=0)
+        misses = project(MISS_RANGE_M * miss_directions(nearest, sensor, T, ground_z), np.stack(mats), width, height)
     elif surfaces is not None:
         points = np.take(points, np.flatnonzero(surfaces), axis=0)
     clear = height_above - 0.3
     slope = float(np.tan(np.deg2rad(margin_deg + 1.0)))
     run = sky_kernels.sky_pixels if compiled else sky_pixels_numpy
     pixels = run(np.asarray(points), T[:3], ground_z, clear, slope, np.stack(mats), MIN_DEPTH, width, height)
-    return list(zip(horizons, pixels))
+    return [CameraEvidence(*e) for e in zip(horizons, pixels, misses)]
 
 
 def _usable(
@@ -314,10 +401,11 @@ def _usable(
     margin_deg: float,
     sensor: LidarSensor,
     compiled: bool,
-) -> np.ndarray:
+) -> Tuple[np.ndarray, np.ndarray]:
     """(M,) indices of the ``surfaces`` the sky mask can use (the relevance test ``sky_pixels`` makes:
     most returns are the road around the vehicle) less the earlier ones the keyframe sees through,
-    looked up for those only (the keyframe's own surfaces all make its range image)."""
+    looked up for those only (the keyframe's own surfaces all make its range image); and that range
+    image (n_el, n_az)."""
     from . import sky_kernels
 
     n = len(points)
@@ -334,7 +422,8 @@ def _usable(
         float(np.tan(np.deg2rad(margin_deg + 1.0))),
     ) + direction_bins(sensor)
     run = sky_kernels.sky_usable if compiled else sky_usable_numpy
-    return np.flatnonzero(run(*args, SEEN_THROUGH_MARGIN_FRAC, SEEN_THROUGH_MARGIN_M, check))
+    use, nearest = run(*args, SEEN_THROUGH_MARGIN_FRAC, SEEN_THROUGH_MARGIN_M, check)
+    return np.flatnonzero(use), nearest
 
 
 def sky_usable_numpy(
@@ -351,17 +440,22 @@ def sky_usable_numpy(
     margin_frac: float,
     margin_m: float,
     check: bool,
-) -> np.ndarray:
+) -> Tuple[np.ndarray, np.ndarray]:
     """The numpy twin of ``sky_kernels.sky_usable``: (N,) bool, the relevant ``surfaces`` less, where
-    ``check``, the earlier returns the keyframe sees through (``seen_through``'s rule)."""
+    ``check``, the earlier returns the keyframe sees through (``seen_through``'s rule); and the
+    keyframe's range image (n_el, n_az), inf where its surface returns leave a direction bin empty."""
     use = sky_relevant_numpy(points, to_ego, ground, clear, slope) & surfaces
-    if check:
-        kf = from_keyframe & surfaces
-        look = np.flatnonzero(kf | (use & ~from_keyframe))
-        pts = np.asarray(points)[look, :3].astype(np.float64)
-        bins = (el_bounds, az_cos, az_sin)
-        use[look[_seen_through_numpy(pts, kf[look], ~kf[look], bins, margin_frac, margin_m)]] = False
-    return use
+    kf = from_keyframe & surfaces
+    bins = (el_bounds, az_cos, az_sin)
+    if not check:
+        pts = np.asarray(points)[kf, :3].astype(np.float64)
+        e, a, r = _bins_numpy(pts[:, 0], pts[:, 1], pts[:, 2], *bins)
+        return use, _range_image(e, a, r, np.ones(len(pts), bool), len(el_bounds) - 1, len(az_cos))
+    look = np.flatnonzero(kf | (use & ~from_keyframe))
+    pts = np.asarray(points)[look, :3].astype(np.float64)
+    through, nearest = _seen_through_numpy(pts, kf[look], ~kf[look], bins, margin_frac, margin_m)
+    use[look[through]] = False
+    return use, nearest
 
 
 def sky_relevant_numpy(points: np.ndarray, to_ego: np.ndarray, ground: float, clear: float, slope: float) -> np.ndarray:

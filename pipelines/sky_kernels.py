@@ -8,6 +8,7 @@ the switch of the lidar stages) and return what the twins return: float64 arithm
 from __future__ import annotations
 
 import math
+from typing import Tuple
 
 import numpy as np
 
@@ -49,7 +50,7 @@ def _sky_usable(
         e1 = to_ego[1, 0] * x + to_ego[1, 1] * y + to_ego[1, 2] * z + to_ego[1, 3]
         e2 = to_ego[2, 0] * x + to_ego[2, 1] * y + to_ego[2, 2] * z + to_ego[2, 3]
         use[i] = e2 - ground >= clear - slope * math.sqrt(e0 * e0 + e1 * e1)
-        if not check or not (from_keyframe[i] or use[i]):
+        if not (from_keyframe[i] or (check and use[i])):
             continue
         r = math.sqrt(x * x + y * y + z * z)
         s = z / r if r > 0 else 0.0
@@ -74,7 +75,7 @@ def _sky_usable(
             cell[i] = e * n_az + k
             dist[i] = r
     if not check:
-        return use
+        return use, nearest
     for i in range(n):
         c = cell[i]
         if c < 0:
@@ -83,7 +84,7 @@ def _sky_usable(
         near = min(nearest[e, k], nearest[e, k - 1 if k > 0 else n_az - 1], nearest[e, k + 1 if k + 1 < n_az else 0])
         if near > dist[i] * (1.0 + margin_frac) + margin_m:
             use[i] = False
-    return use
+    return use, nearest
 
 
 def sky_usable(
@@ -100,12 +101,13 @@ def sky_usable(
     margin_frac: float,
     margin_m: float,
     check: bool,
-) -> np.ndarray:
+) -> Tuple[np.ndarray, np.ndarray]:
     """``sky_evidence.sky_usable_numpy`` as two loops: (N,) bool, the ``surfaces`` among the (N, >=3)
     points above the horizon line (``sky_pixels``' test) less, where ``check``, the earlier sweeps'
     returns the keyframe's (``from_keyframe``) see through (``sky_evidence.seen_through``'s rule on the
     direction bins ``el_bounds`` (n_el + 1) sines, ``az_cos``/``az_sin`` (n_az) the azimuth boundaries);
-    float64 arithmetic in the twin's order, so the same decisions."""
+    and (n_el, n_az) float64, the keyframe's range image: the range of its nearest surface return per
+    direction bin, inf where it has none. Float64 arithmetic in the twin's order, so the same decisions."""
     f64 = lambda v: np.ascontiguousarray(v, dtype=np.float64)  # noqa: E731
     return _sky_usable(
         points,

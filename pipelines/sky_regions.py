@@ -37,12 +37,41 @@ def lidar_surface(hits: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
     return (cv2.morphologyEx(hit, cv2.MORPH_CLOSE, k, borderType=cv2.BORDER_CONSTANT, borderValue=0) | hit) > 0
 
 
+def miss_lines(misses: np.ndarray, surface: np.ndarray) -> np.ndarray:
+    """(h, w) bool: where the lidar's beams met nothing, from ``misses`` (h, w) counts of missed directions
+    per pixel, less the lidar's ``surface``. The directions are a beam's firings, a little further apart
+    than the pixels at a working resolution: gaps of up to two columns along a row are closed, so that
+    a missed beam is an unbroken line across the sky."""
+    m = (misses > 0).astype(np.uint8)
+    k = np.ones((1, 3), np.uint8)
+    closed = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k, borderType=cv2.BORDER_CONSTANT, borderValue=0) | m
+    return (closed > 0) & ~surface
+
+
+def like_misses(lab: np.ndarray, surface: np.ndarray, miss: np.ndarray, sigma: float) -> np.ndarray:
+    """(h, w) bool: the pixels whose colour is nearer to the local colour where the lidar's beams met
+    nothing (``miss``) than to the local colour of the surface it hit (``surface``), both Gaussian-weighted
+    means of ``lab`` (h, w, 3) with ``sigma``; False where no miss is near. The lidar labels the pixels it
+    samples, and the colours carry the labels to those it does not (a dark sky beside a dark wall at
+    night: one smooth region, two colours)."""
+    if not miss.any():
+        return np.zeros(miss.shape, bool)
+    miss_ref, w_miss = measure.normalised_blur(lab, miss, sigma)
+    surface_ref, w_surface = measure.normalised_blur(lab, surface, sigma)
+    near = w_miss >= 1e-3
+    closer = measure.norm3(lab - miss_ref) < measure.norm3(lab - surface_ref)
+    return near & (closer | (w_surface < 1e-3))
+
+
 def surface_above(lab: np.ndarray, surface: np.ndarray, edge: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
     """(h, w) bool: the pixels above the lidar's top-most surface pixel of each column that continue
     that surface: an unbroken run upwards with no edge and a colour within ``surface_tolerance`` of
     the surface's top (a wall rises above the lidar's top ring; its roofline or a change of colour
     ends it)."""
     h, w = surface.shape
+    # only a surface at least three columns wide continues: at the working resolution a pole is a
+    # column of the sky's own colour, which would run up to the top of the frame
+    surface = cv2.erode(surface.astype(np.uint8), np.ones((1, 3), np.uint8), borderType=cv2.BORDER_REPLICATE) > 0
     has = surface.any(axis=0)
     top = np.where(has, surface.argmax(axis=0), h)
     cols = np.arange(w)

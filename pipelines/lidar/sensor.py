@@ -5,11 +5,11 @@ denoiser's neighbourhood, ``tacocc_prep.lidar.LidarConfig.outlier_slope``) and w
 may contain (``check_columns``: the ring index below the beam count, the intensity within its range).
 
 - ``hdl32e()``: nuScenes LIDAR_TOP. 32 beams from +10.67 to -30.67 degrees (1.33 degrees apart), 20 Hz,
-  about 1,085 firings per revolution (0.33 degrees); files hold x, y, z, intensity (0..255) and the
-  ring index (0..31).
+  about 1,085 firings per revolution (0.33 degrees), up to 70 m; files hold x, y, z, intensity (0..255)
+  and the ring index (0..31).
 - ``hdl64e()``: KITTI's velodyne. 64 beams from +2.0 to -24.8 degrees (two blocks, about 0.42 degrees
   apart on average), 10 Hz, about 2,160 firings per revolution per beam (0.17 degrees, counted on the
-  SemanticKITTI scans); files hold x, y, z and the remission (0..1), no ring index.
+  SemanticKITTI scans), up to 120 m; files hold x, y, z and the remission (0..1), no ring index.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ class LidarSensor:
     azimuth_step_deg: float  # between firings of one beam, at the recorded spin rate
     intensity_max: float  # the 4th column's range is [0, intensity_max]
     ring_column: bool  # a 5th column holds the beam (ring) index
+    max_range_m: float = 100.0  # the datasheet's range: beyond it a return is lost, not absent
 
     def __post_init__(self) -> None:
         if self.beams < 1 or self.elevation_max_deg <= self.elevation_min_deg or self.azimuth_step_deg <= 0:
@@ -55,12 +56,12 @@ class LidarSensor:
 
 def hdl32e() -> LidarSensor:
     """nuScenes' LIDAR_TOP (Velodyne HDL-32E at 20 Hz)."""
-    return LidarSensor("HDL-32E", 32, 10.67, -30.67, 0.33, 255.0, True)
+    return LidarSensor("HDL-32E", 32, 10.67, -30.67, 0.33, 255.0, True, max_range_m=70.0)
 
 
 def hdl64e() -> LidarSensor:
     """KITTI's velodyne (Velodyne HDL-64E S2 at 10 Hz)."""
-    return LidarSensor("HDL-64E", 64, 2.0, -24.8, 0.17, 1.0, False)
+    return LidarSensor("HDL-64E", 64, 2.0, -24.8, 0.17, 1.0, False, max_range_m=120.0)
 
 
 def check_columns(

@@ -236,7 +236,12 @@ def test_synthetic_world_day_and_dusk_iou(synth_dir):
 
     counts = {}
     for lighting, images, truths, evidence in _synth_keyframes(synth_dir):
-        masks = sky_masks(images, horizon_rows=[e[0] for e in evidence], lidar_pixels=[e[1] for e in evidence])
+        masks = sky_masks(
+            images,
+            horizon_rows=[e.horizon_rows for e in evidence],
+            lidar_pixels=[e.lidar_pixels for e in evidence],
+            lidar_misses=[e.miss_pixels for e in evidence],
+        )
         alone = sky_masks(images)
         c = counts.setdefault(lighting, np.zeros(7))
         for mask, image_only, truth in zip(masks, alone, truths):
@@ -386,3 +391,44 @@ def test_image_noise_from_the_pixels_it_reads_is_the_whole_grey_images(shape, st
         # the three channels' independent noise averages in the grey value (weights 0.299, 0.587, 0.114)
         expected = 4.0 * np.sqrt(0.299**2 + 0.587**2 + 0.114**2) * 100.0 / 255.0
         assert abs(measure.image_noise_sigma(img, step) - expected) <= 0.1 * expected
+
+
+def test_a_night_sky_lit_by_the_city_brighter_than_the_street_is_found():
+    """An overcast night sky lit from below by the city (L about 47) over an unlit street (L about 10):
+    the keyframe is a night one, and the night pass (the sky on the unlit side) finds nothing; the day
+    pass it falls back to finds the sky, and nothing of the street."""
+    from tacocc_prep import sky
+
+    rng = np.random.default_rng(5)
+    img = _texture(rng, 180, 320, base=25, amplitude=20, block=2)
+    img[:55] = (112, 112, 118)
+    img = _u8(img, rng, 4.0)
+    assert sky.exposure(sky.working_luminance(img)) == "night"
+    cfg = sky.SkyMaskConfig()
+    assert not sky._pass(sky._frame(img, None, None, cfg), True, cfg)["sky"].any()
+    mask = sky_mask(img, exposure_class="night")
+    assert mask[:52].mean() > 0.99 and not mask[58:].any()
+
+
+def test_misses_of_the_wrong_shape_are_a_one_line_error_naming_them():
+    img = _white_wall_scene(np.random.default_rng(15))
+    with pytest.raises(DataError) as err:
+        sky_mask(img, lidar_misses=np.zeros((4, 3)), source="cam/z.jpg")
+    assert "lidar_misses" in str(err.value) and "cam/z.jpg" in str(err.value) and "\n" not in str(err.value)
+    from tacocc_prep.sky import sky_masks
+
+    with pytest.raises(DataError, match="miss sets"):
+        sky_masks([img, img], lidar_misses=[None])
+
+
+def test_specks_the_mask_surrounds_are_filled_and_nothing_else():
+    from tacocc_prep.sky import _fill_specks
+
+    mask = np.ones((20, 30), bool)
+    mask[5, 5:7] = False  # a speck of 2 pixels: filled
+    mask[10:16, 10:20] = False  # a hole of 60 pixels: kept
+    mask[0, 25] = False  # a speck on the border: kept (it may be the edge of something)
+    out = _fill_specks(mask, 4)
+    expected = mask.copy()
+    expected[5, 5:7] = True
+    np.testing.assert_array_equal(out, expected)

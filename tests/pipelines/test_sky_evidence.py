@@ -17,6 +17,7 @@ from tacocc_prep.sky_evidence import (
     HORIZON_MARGIN_DEG,
     SEEN_THROUGH_MARGIN_FRAC,
     SEEN_THROUGH_MARGIN_M,
+    _bins_numpy,
     direction_bins,
     horizon_rows,
     prep_evidence,
@@ -118,13 +119,14 @@ def test_lidar_pixels_numba_and_numpy_alike_and_equal_to_projecting_each_point()
     ev_np = prep_evidence(pts, Ks, l2c, l2e, 0.0, w, h, compiled=False)
     if numba_switch.AVAILABLE:
         ev_nb = prep_evidence(pts, Ks, l2c, l2e, 0.0, w, h, compiled=True)
-        for (h1, p1), (h2, p2) in zip(ev_np, ev_nb):
+        for (h1, p1, m1), (h2, p2, m2) in zip(ev_np, ev_nb):
             np.testing.assert_array_equal(h1, h2)
             np.testing.assert_array_equal(p1, p2)
+            assert m1 is None and m2 is None  # no misses without the keyframe's sweep and its sensor
     e = pts.astype(np.float64) @ l2e[:3, :3].T + l2e[:3, 3]
     slope = np.tan(np.deg2rad(HORIZON_MARGIN_DEG + 1.0))
     relevant = e[:, 2] >= (1.5 - 0.3) - slope * np.hypot(e[:, 0], e[:, 1])
-    for (_, pixels), K, T in zip(ev_np, Ks, l2c):
+    for (_, pixels, _), K, T in zip(ev_np, Ks, l2c):
         cam = pts[relevant].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
         uvw = cam @ K.T
         u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
@@ -227,11 +229,21 @@ def test_sky_usable_numba_and_numpy_alike():
         SEEN_THROUGH_MARGIN_M,
     )
     for check in (True, False):
-        ref = sky_usable_numpy(*args, check)
+        ref, ref_range = sky_usable_numpy(*args, check)
         if numba_switch.AVAILABLE:
-            np.testing.assert_array_equal(sky_kernels.sky_usable(*args, check), ref)
-    ref = sky_usable_numpy(*args, True)
-    relevant = sky_usable_numpy(*args, False)
+            use, nearest = sky_kernels.sky_usable(*args, check)
+            np.testing.assert_array_equal(use, ref)
+            np.testing.assert_array_equal(nearest, ref_range)
+    ref, nearest = sky_usable_numpy(*args, True)
+    relevant, nearest_unchecked = sky_usable_numpy(*args, False)
+    # the range image holds the keyframe's surface returns whichever way: a slow count bin by bin
+    e, a, r = _bins_numpy(*args[0][from_keyframe & surfaces].astype(np.float64).T, el_bounds, az_cos, az_sin)
+    slow = np.full(nearest.shape, np.inf)
+    for ei, ai, ri in zip(e, a, r):
+        if ei >= 0:
+            slow[ei, ai] = min(slow[ei, ai], ri)
+    np.testing.assert_array_equal(nearest, slow)
+    np.testing.assert_array_equal(nearest_unchecked, slow)
     assert relevant[~surfaces].sum() == 0 and (relevant & ~ref).sum() > 100  # some are seen through ...
     assert (
         not (ref & ~relevant).any() and (ref[from_keyframe] == relevant[from_keyframe]).all()
@@ -253,9 +265,10 @@ def test_sky_usable_numba_and_numpy_alike():
             from_keyframe=from_keyframe,
             sensor=sensor,
         )
-        for (h1, p1), (h2, p2) in zip(px_np, px_nb):
+        for (h1, p1, m1), (h2, p2, m2) in zip(px_np, px_nb):
             np.testing.assert_array_equal(h1, h2)
             np.testing.assert_array_equal(p1, p2)
+            np.testing.assert_array_equal(m1, m2)
 
 
 def test_prep_evidence_leaves_out_what_the_keyframe_sees_through():
@@ -312,3 +325,60 @@ def test_keyframe_exposure_takes_the_cameras_together():
     assert sky_masks([]) == []
     with pytest.raises(DataError, match="2 images but 1 horizons"):
         sky_masks(images[:2], horizon_rows=[None])
+
+
+def test_missed_directions_by_hand():
+    """An HDL-32E range image (lidar 1.8 m above the road) with four kinds of azimuth column:
+    a roof 20 m away whose top return is beam 23 (0 degrees, 1.8 m up) under 8 empty beams, nine
+    columns wide; the road, whose top return is beam 20 (-4 degrees at 25 m: 0.06 m up); a facade
+    65 m away, beyond the 70 m range less 10 m; and a lone empty bin among returns. Only the roof's
+    beams 24..31 count, in the columns whose two neighbours on either side are empty too (the middle 5)."""
+    from tacocc_prep.sky_evidence import miss_directions
+
+    sensor = hdl32e()
+    n_el = sensor.beams
+    el_bounds, az_cos, _ = direction_bins(sensor)
+    n_az = len(az_cos)
+    nearest = np.full((n_el, n_az), 10.0)  # every bin a return 10 m away (a wall all round) ...
+    roof, road, far, lone = range(100, 109), range(200, 209), range(300, 309), 400
+    for cols, top, r in ((roof, 23, 20.0), (road, 20, 25.0), (far, 26, 65.0)):
+        nearest[:, cols] = np.inf
+        nearest[: top + 1, cols] = r
+    nearest[28, lone] = np.inf
+    to_ego = np.eye(4)
+    to_ego[2, 3] = 1.8
+    dirs = miss_directions(nearest, sensor, to_ego, ground_z=0.0)
+    el = np.deg2rad(sensor.elevation_min_deg) + np.arange(n_el) * sensor.beam_step_rad
+    theta = -np.pi + (np.arange(n_az) + 0.5) * (2 * np.pi / n_az)
+    expected = [
+        (np.cos(el[e]) * np.cos(theta[k]), np.cos(el[e]) * np.sin(theta[k]), np.sin(el[e]))
+        for e in range(24, 32)
+        for k in range(102, 107)
+    ]
+    np.testing.assert_allclose(dirs, np.array(expected), atol=1e-12)
+    # without the lidar's pose nothing says where the road is: the road's misses at or above -0.5 degrees
+    # (beams 23..31) and the facade's (27..31) count too
+    assert len(miss_directions(nearest, sensor)) == 5 * (8 + 9 + 5)
+
+
+def test_prep_evidence_gives_the_missed_directions_above_a_roofline():
+    """The keyframe's beams hit a 4 m wall 20 m ahead up to beam 5.34 degrees and miss above it: the
+    misses project into the front camera above the wall's top returns, column by column; without the
+    keyframe's flags there are none."""
+    sensor = hdl32e()
+    Ks, l2c, l2e = _rig(1)
+    el_bounds, az_cos, _ = direction_bins(sensor)
+    step = 360.0 / len(az_cos)
+    az = np.arange(-60, 60, step) + step / 2
+    beams = sensor.elevation_min_deg + np.arange(sensor.beams) * np.rad2deg(sensor.beam_step_rad)
+    wall = np.concatenate([_spherical(20.0 / np.cos(np.deg2rad(e)), az, e) for e in beams if -1 < e < 5.4])
+    road = np.concatenate([_spherical(1.8 / np.sin(np.deg2rad(-e)), az, e) for e in beams if e < -5])
+    pts = np.concatenate([wall, road]).astype(np.float32)
+    ev = prep_evidence(pts, Ks, l2c, l2e, 0.0, 200, 120, from_keyframe=np.ones(len(pts), bool), sensor=sensor)[0]
+    assert ev.miss_pixels is not None and len(ev.miss_pixels) > 100
+    top = {}
+    for u, v in ev.lidar_pixels:
+        top[int(u)] = min(top.get(int(u), 1e9), v)
+    under = [v < top[int(u)] - 1.0 for u, v in ev.miss_pixels if int(u) in top]
+    assert len(under) > 100 and all(under)
+    assert prep_evidence(pts, Ks, l2c, l2e, 0.0, 200, 120)[0].miss_pixels is None

@@ -1,0 +1,54 @@
+"""The regions of a sky mask on hand-built working-resolution arrays: where the lidar's beams met
+nothing, how a surface it hits continues upwards, and which pixels look like its misses."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tacocc_prep.sky import SkyMaskConfig
+from tacocc_prep.sky_regions import like_misses, miss_lines, surface_above
+
+
+def test_miss_lines_close_one_column_gaps_along_a_row_and_leave_the_surface_out():
+    misses = np.zeros((6, 12), np.int32)
+    misses[2, 1:11:2] = 1  # a missed beam, one direction every other column
+    misses[4, 3] = misses[4, 6] = 1  # two directions with a gap of two columns: one line
+    misses[5, 2] = misses[5, 6] = 1  # a gap of three: two directions
+    surface = np.zeros((6, 12), bool)
+    surface[2, 5] = True  # a return in the missed row: no miss there
+    out = miss_lines(misses, surface)
+    expected = np.zeros((6, 12), bool)
+    expected[2, 1:10] = True
+    expected[2, 5] = False
+    expected[4, 3:7] = True
+    expected[5, [2, 6]] = True
+    np.testing.assert_array_equal(out, expected)
+
+
+def test_a_pole_does_not_continue_upwards_a_wall_does():
+    """A wall five columns wide and a pole one column wide, both hit from row 10 down, both of the colour
+    of what is above them and without an edge: the wall continues to the top border, the pole not."""
+    h, w = 16, 20
+    lab = np.zeros((h, w, 3), np.float32)
+    lab[..., 0] = 50.0
+    surface = np.zeros((h, w), bool)
+    surface[10:, 2:7] = True  # the wall
+    surface[10:, 14] = True  # the pole
+    out = surface_above(lab, surface, np.zeros((h, w), bool), SkyMaskConfig())
+    assert out[:10, 3:6].all()  # above the wall's inner columns, up to the top
+    assert not out[:, 14].any() and not out[:, 10:].any()
+
+
+def test_pixels_take_the_label_of_the_nearer_colour_the_lidar_sampled():
+    """Rows 0..9 a bluish dark sky whose row 3 the beams missed; rows 10..19 a neutral dark wall they hit
+    (rows 14..19). Every sky pixel looks like the misses, no wall pixel does; without misses none does."""
+    lab = np.zeros((20, 24, 3), np.float32)
+    lab[:10] = (15.0, 3.0, -10.0)
+    lab[10:] = (18.0, 0.0, 3.0)
+    miss = np.zeros((20, 24), bool)
+    miss[3] = True
+    surface = np.zeros((20, 24), bool)
+    surface[14:] = True
+    out = like_misses(lab, surface, miss, 6.0)
+    assert out[:10].all() and not out[10:].any()
+    assert not like_misses(lab, surface, np.zeros_like(miss), 6.0).any()
