@@ -12,7 +12,7 @@ import multiprocessing as mp
 import os
 import platform
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -51,11 +51,11 @@ def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
     # Labels in the ego frame (Occ3D): denoising needs the sensor at the origin, so points move afterwards,
     # and the row's matrices start from the ego frame (keyframe lidar -> ego is the calibration)
     to_label = task.keyframe.sensor_to_ego if labelset.frame == "ego" else None
-    lidar_cfg = cfg.lidar
     if to_label is not None:
         points = points_in_frame(points, to_label, grid)
-        lidar_cfg = replace(cfg.lidar, pc_range=grid.pc_range)
-    vox = voxelize(points, lidar_cfg)
+    # the float32 points the row stores: the voxels are then the lidar branch's voxels of those points
+    points = np.ascontiguousarray(points, dtype=np.float32)
+    vox = voxelize(points, cfg.voxel_grid, cfg.max_points_per_voxel)
 
     smalls, Ks, l2c, l2i, sky_l2c = [], [], [], [], []
     for cam in task.cameras:
@@ -120,9 +120,9 @@ def process_sample(task: SampleTask, cfg: PrepConfig) -> Dict[str, object]:
         "timestamp": task.timestamp,
         "points": encode_columns(points, "<f4"),
         "num_points": len(points),
-        "voxel_coords": encode_columns(vox.coords, "<i4"),
+        "voxel_coords": encode_columns(vox.coords, "<u2"),
         "voxel_counts": encode_array(vox.counts, "<i4"),
-        "voxel_features": encode_columns(vox.features, "<f4"),
+        "voxel_features": encode_columns(vox.features[:, :-1], "<f4"),  # the last column is the count
         "num_voxels": len(vox.coords),
         "camera_names": [c.channel for c in task.cameras],
         "images": images,

@@ -5,13 +5,13 @@ the camera images the cache holds (height x width, the model's input size: prep 
 label set, the prep shard size and the optimisation defaults (`tacocc.train.config`). Every command takes
 ``--preset NAME`` from `PRESETS`; training and prediction also accept ``NAME/ABLATION`` (``tiny/fix_k``).
 
-| preset        | labels        | images (H x W) | model                                  | training      |
-|---------------|---------------|----------------|----------------------------------------|---------------|
-| `tiny`        | nuscenes      | 144 x 256      | ResNet-18, 100 x 100 x 8 volume, CPU   | `tiny_train`  |
-| `paper`       | nuscenes      | 896 x 1600     | ResNet-101, 128 x 128 x 16, rendering  | `paper_train` |
-| `kitti`       | semantickitti | 112 x 384      | ResNet-18, 64 x 64 x 8, CPU            | `tiny_train`  |
-| `kitti-paper` | semantickitti | 352 x 1216     | ResNet-101, 128 x 128 x 16, rendering  | `paper_train` |
-| `occ3d`       | occ3d         | 144 x 256      | the tiny model on Occ3D's ego grid     | `tiny_train`  |
+| preset        | labels        | images (H x W) | lidar voxels (m)        | model                                  | training      |
+|---------------|---------------|----------------|-------------------------|----------------------------------------|---------------|
+| `tiny`        | nuscenes      | 144 x 256      | 0.25 x 0.25 x 0.5       | ResNet-18, 100 x 100 x 8 volume, CPU   | `tiny_train`  |
+| `paper`       | nuscenes      | 896 x 1600     | 0.098 x 0.098 x 0.125   | ResNet-101, 128 x 128 x 16, rendering  | `paper_train` |
+| `kitti`       | semantickitti | 112 x 384      | 0.2 x 0.2 x 0.4         | ResNet-18, 64 x 64 x 8, CPU            | `tiny_train`  |
+| `kitti-paper` | semantickitti | 352 x 1216     | 0.05 x 0.05 x 0.1       | ResNet-101, 128 x 128 x 16, rendering  | `paper_train` |
+| `occ3d`       | occ3d         | 144 x 256      | 0.2 x 0.2 x 0.4 (ego)   | the tiny model on Occ3D's ego grid     | `tiny_train`  |
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, Callable, Dict, Sequence, Tuple
 
+from .grid import GridSpec
 from .overrides import apply_overrides, split_override
 from .train.config import TrainConfig, paper_train, tiny_train
 
@@ -34,6 +35,9 @@ class Preset:
     labelset: str  # the label set (`tacocc.labelsets`) the cache holds and the model predicts
     image_hw: Tuple[int, int]  # (height, width) of the camera images prep writes and the model reads
     samples_per_shard: int  # keyframes per Parquet shard prep writes (a reader's unit of work)
+    # the lidar branch's input grid (`LidarBranchConfig.input_grid`, tested equal), written here because prep
+    # voxelizes on it and does not import torch
+    lidar_grid: GridSpec
     model: Callable[[], "TACOccConfig"]
     train: Callable[[], TrainConfig]
 
@@ -68,12 +72,34 @@ def _occ3d() -> "TACOccConfig":
     return occ3d()
 
 
+_NUSCENES_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)  # SurroundOcc's grid, the keyframe lidar frame
+_KITTI_RANGE = (0.0, -25.6, -2.0, 51.2, 25.6, 4.4)  # the SSC benchmark's, the velodyne frame
+_OCC3D_RANGE = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)  # Occ3D-nuScenes', the ego frame
+
 PRESETS: Dict[str, Preset] = {
-    "tiny": Preset("tiny", "nuscenes", (144, 256), 16, _tiny, tiny_train),
-    "paper": Preset("paper", "nuscenes", (896, 1600), 64, _paper, paper_train),
-    "kitti": Preset("kitti", "semantickitti", (112, 384), 16, _kitti, tiny_train),
-    "kitti-paper": Preset("kitti-paper", "semantickitti", (352, 1216), 64, _kitti_paper, paper_train),
-    "occ3d": Preset("occ3d", "occ3d", (144, 256), 16, _occ3d, tiny_train),
+    "tiny": Preset("tiny", "nuscenes", (144, 256), 16, GridSpec(_NUSCENES_RANGE, (0.25, 0.25, 0.5)), _tiny, tiny_train),
+    "paper": Preset(
+        "paper",
+        "nuscenes",
+        (896, 1600),
+        64,
+        GridSpec(_NUSCENES_RANGE, (100 / 1024, 100 / 1024, 0.125)),
+        _paper,
+        paper_train,
+    ),
+    "kitti": Preset(
+        "kitti", "semantickitti", (112, 384), 16, GridSpec(_KITTI_RANGE, (0.2, 0.2, 0.4)), _kitti, tiny_train
+    ),
+    "kitti-paper": Preset(
+        "kitti-paper",
+        "semantickitti",
+        (352, 1216),
+        64,
+        GridSpec(_KITTI_RANGE, (0.05, 0.05, 0.1)),
+        _kitti_paper,
+        paper_train,
+    ),
+    "occ3d": Preset("occ3d", "occ3d", (144, 256), 16, GridSpec(_OCC3D_RANGE, (0.2, 0.2, 0.4)), _occ3d, tiny_train),
 }
 
 # the preset to suggest for a cache of each label set

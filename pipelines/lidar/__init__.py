@@ -1,8 +1,8 @@
-"""Lidar prep for `tacocc-prep`: one keyframe's points from its files to the voxels of the lidar grid.
+"""Lidar prep for `tacocc-prep`: one keyframe's points from its files to the voxels the lidar branch reads.
 
 The model's lidar branch takes the keyframe plus the 9 sweeps before it (``nsweeps=10``), aggregated
 into the keyframe's lidar frame with ego-motion compensation and a time-lag feature, then cleaned and
-voxelized into a lidar grid finer than the 0.5 m label grid. The files follow the stages in order:
+voxelized on the grid the preset's lidar branch takes (its input grid, finer than the label grid). The files follow the stages in order:
 
 - ``sensor.py``: the spinning lidars as numbers (beams, elevations, what a file holds);
 - ``config.py``: ``LidarConfig``, how every stage below is set, and the vehicles' body boxes;
@@ -13,7 +13,8 @@ voxelized into a lidar grid finer than the 0.5 m label grid. The files follow th
 - ``screen.py``: the cheap tests of the denoiser (non-finite, too close, the vehicle, mirror ghosts,
   out of range) in one pass;
 - ``denoise.py``: ``denoise``, the screen and then the isolated returns, with the reason for each drop;
-- ``voxelize.py``: ``voxelize``, the occupied voxels with the mean of their first points;
+- ``voxelize.py``: ``voxelize``, the occupied voxels with the features the lidar branch computes from
+  the points (``tacocc.ops.voxelize.dynamic_voxelize``'s, bit for bit);
 - ``compiled.py``: the numba switch (``AVAILABLE``, ``TACOCC_NUMBA=0``) and the loops stages share.
 
 Each stage file holds its numba loops beside their numpy twins; both give the same bytes.

@@ -1,11 +1,12 @@
-"""``LidarConfig``: how sweeps are aggregated, screened, denoised and voxelized, and the vehicles' boxes."""
+"""``LidarConfig``: how sweeps are aggregated, screened and denoised, and the vehicles' boxes. (The grid
+the points are voxelized on is the model's: ``PrepConfig.voxel_grid``.)"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from typing import Optional
 
-from tacocc.grid import GridSpec, Range6, Vec3, nuscenes_occ_grid
+from tacocc.grid import Range6, Vec3, nuscenes_occ_grid
 
 from .sensor import LidarSensor, hdl32e
 
@@ -25,7 +26,7 @@ KITTI_EGO_BOX_MAX: Vec3 = (1.9, 0.95, -0.15)
 
 @dataclass(frozen=True)
 class LidarConfig:
-    """How sweeps are aggregated, cleaned and voxelized. All lengths in metres.
+    """How sweeps are aggregated and cleaned. All lengths in metres.
 
     Outlier removal drops a point when fewer than ``outlier_neighbors`` other points lie within
     ``r(d) = max(outlier_radius, outlier_slope * d)`` of it, ``d`` its distance from the keyframe
@@ -64,8 +65,6 @@ class LidarConfig:
     outlier_beam_factor: float = 1.5  # the slope in beam steps (see outlier_slope)
     outlier_spread: float = 0.035  # the slope's floor: range spread of returns from rough ground and leaves
     outlier_search: str = "spherical"  # or "open3d"; the same decisions, found faster or slower
-    voxel_size: Vec3 = (0.1, 0.1, 0.1)  # the lidar grid (OpenOccupancy / Co-Occ use 0.1 m, 10 points)
-    max_points_per_voxel: int = 10
 
     def __post_init__(self) -> None:
         checks = [
@@ -102,12 +101,10 @@ class LidarConfig:
                 self.outlier_search in OUTLIER_SEARCHES,
                 f"outlier_search must be one of {', '.join(OUTLIER_SEARCHES)}, got {self.outlier_search!r}",
             ),
-            (self.max_points_per_voxel >= 1, f"max_points_per_voxel must be >= 1, got {self.max_points_per_voxel}"),
         ]
         for ok, message in checks:
             if not ok:
                 raise ValueError(f"LidarConfig: {message}")
-        self.lidar_grid  # raises when the range is not a whole number of voxels
 
     @property
     def outlier_neighbors(self) -> int:
@@ -133,8 +130,3 @@ class LidarConfig:
         if self.outlier_radius_per_m is not None:
             return float(self.outlier_radius_per_m)
         return max(self.outlier_beam_factor * self.sensor.beam_step_rad, self.outlier_spread)
-
-    @property
-    def lidar_grid(self) -> GridSpec:
-        """The voxel grid ``voxelize`` writes into (1000 x 1000 x 80 by default)."""
-        return GridSpec(self.pc_range, self.voxel_size)

@@ -1,8 +1,14 @@
-"""Voxelize: points -> the occupied voxels of the lidar grid with the mean of at most
-``max_points_per_voxel`` points each.
+"""Voxelize: points -> the occupied voxels of a grid with the features the lidar branch computes from them.
+
+The features are those of ``tacocc.ops.voxelize.dynamic_voxelize``, bit for bit (tested): for C point
+columns, the mean of each column, the offset of the mean x, y, z from the voxel centre, the point count;
+the mean is a float64 sum in input order divided by the count, the offset a float64 difference, both
+rounded to float32 once, as the torch function does. So the cache can hold the lidar branch's input
+and the branch need not voxelize again. ``max_points`` caps the points a voxel averages (its first
+ones in input order, as mmdet3d's hard voxelization); the lidar branch takes every point (no cap).
 
 One sort of the linear voxel key (``compiled.sorted_order``) groups the voxels and keeps input order
-inside each. The keys and the per-voxel means run as numba loops (``voxel_keys``, ``voxel_means``) or
+inside each. The keys and the per-voxel sums run as numba loops (``voxel_keys``, ``voxel_means``) or
 in numpy (``_voxel_means_numpy``): the same float64 sums in the same order, so the same features.
 """
 
@@ -17,7 +23,9 @@ from tacocc.grid import GridSpec
 
 from . import compiled as numba_switch
 from .compiled import _jit, sorted_order
-from .config import LidarConfig
+
+#: Feature columns after the C point means: the offset of the mean x, y, z from the voxel centre, the count.
+EXTRA_VOXEL_FEATURES = 4
 
 
 @dataclass(frozen=True)
@@ -25,8 +33,9 @@ class LidarVoxels:
     """The occupied voxels of ``grid``, ordered by (x, y, z) index.
 
     ``coords`` (V, 3) int32 voxel indices; ``counts`` (V,) int32 points averaged into the voxel (at most
-    ``max_points_per_voxel``); ``num_points`` (V,) int32 points that fell in it before the cap;
-    ``features`` (V, C) float32 the mean of the ``counts`` points' columns (x, y, z, intensity, time_lag).
+    ``max_points`` when capped); ``num_points`` (V,) int32 points that fell in it before the cap;
+    ``features`` (V, C + 4) float32: the mean of the ``counts`` points' C columns (x, y, z, intensity,
+    time_lag), the mean x, y, z minus the voxel centre, and ``counts`` (``dynamic_voxelize``'s columns).
     """
 
     coords: np.ndarray
@@ -36,20 +45,23 @@ class LidarVoxels:
     grid: GridSpec
 
 
-def voxelize(points: np.ndarray, cfg: LidarConfig = LidarConfig(), compiled: Optional[bool] = None) -> LidarVoxels:
-    """(N, C >= 3) points in the keyframe lidar frame -> ``LidarVoxels`` on ``cfg.lidar_grid``.
+def voxelize(
+    points: np.ndarray, grid: GridSpec, max_points: Optional[int] = None, compiled: Optional[bool] = None
+) -> LidarVoxels:
+    """(N, C >= 3) points in the grid's frame -> ``LidarVoxels`` on ``grid``.
 
-    Points outside the grid (or not finite) are ignored. A voxel averages its first
-    ``cfg.max_points_per_voxel`` points in input order (the keyframe's points come first after
-    ``aggregate_sweeps``, so the freshest returns win), as mmdet3d's hard voxelization keeps the first
-    ones; the result does not depend on anything but the input. One sort of the linear voxel key with the
-    row index packed into its low bits (``compiled.sorted_order``) groups the voxels and keeps input
-    order inside each; sums are float64 ``bincount``s.
+    Points outside the grid (or not finite) are ignored; the range test and the indices are
+    ``GridSpec.contains_points`` / ``world_to_index`` in float64. Without ``max_points`` every point
+    counts, and the features equal ``dynamic_voxelize``'s on the same float32 points. With it, a voxel
+    averages its first ``max_points`` points in input order (the keyframe's points come first after
+    ``aggregate_sweeps``, so the freshest returns win); the result depends on nothing but the input.
     """
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise ValueError(f"voxelize: points must have shape (N, >=3), got {pts.shape}")
-    grid = cfg.lidar_grid
+    if max_points is not None and max_points < 1:
+        raise ValueError(f"voxelize: max_points must be >= 1 or None, got {max_points}")
+    cap = np.iinfo(np.int64).max if max_points is None else int(max_points)
     lower, upper, size, shape = grid.lower, grid.upper, grid.size, grid.shape
     C = pts.shape[1]
     if numba_switch.AVAILABLE if compiled is None else compiled:
@@ -57,8 +69,8 @@ def voxelize(points: np.ndarray, cfg: LidarConfig = LidarConfig(), compiled: Opt
         if len(keys) == 0:
             return _no_voxels(C, grid)
         order, keys = sorted_order(keys, True)
-        uk, counts, num_points, features = voxel_means(keys, rows[order], pts, cfg.max_points_per_voxel)
-        return _voxels(uk, counts, num_points, features, grid)
+        uk, counts, num_points, means = voxel_means(keys, rows[order], pts, cap)
+        return _voxels(uk, counts, num_points, means, grid)
     cols = [pts[:, a].astype(np.float64) for a in range(3)]
     # GridSpec.contains_points' half-open test; NaN compares False, so non-finite points drop out too.
     inside = (cols[0] >= lower[0]) & (cols[0] < upper[0])
@@ -76,50 +88,59 @@ def voxelize(points: np.ndarray, cfg: LidarConfig = LidarConfig(), compiled: Opt
         keys *= shape[a]
         keys += np.minimum(index.astype(np.int64), shape[a] - 1)
     order, keys = sorted_order(keys, False)  # stable: within a voxel, input order is kept
-    uk, counts, num_points, features = _voxel_means_numpy(keys, rows_in[order], cols, pts, cfg.max_points_per_voxel)
-    return _voxels(uk, counts, num_points, features, grid)
+    uk, counts, num_points, means = _voxel_means_numpy(keys, rows_in[order], cols, pts, cap)
+    return _voxels(uk, counts, num_points, means, grid)
 
 
 def _no_voxels(num_columns: int, grid: GridSpec) -> LidarVoxels:
     empty = np.zeros(0, np.int32)
-    return LidarVoxels(np.zeros((0, 3), np.int32), empty, empty.copy(), np.zeros((0, num_columns), np.float32), grid)
+    features = np.zeros((0, num_columns + EXTRA_VOXEL_FEATURES), np.float32)
+    return LidarVoxels(np.zeros((0, 3), np.int32), empty, empty.copy(), features, grid)
 
 
 def _voxels(
-    keys: np.ndarray, counts: np.ndarray, num_points: np.ndarray, features: np.ndarray, grid: GridSpec
+    keys: np.ndarray, counts: np.ndarray, num_points: np.ndarray, means: np.ndarray, grid: GridSpec
 ) -> LidarVoxels:
+    """Sorted unique keys and float64 means -> ``LidarVoxels`` with ``dynamic_voxelize``'s columns: the
+    centre is ``lower + (index + 0.5) * size`` and the offset ``mean - centre``, in float64, then float32."""
     _, Y, Z = grid.shape
-    coords = np.stack([keys // (Y * Z), (keys // Z) % Y, keys % Z], axis=1).astype(np.int32)
-    return LidarVoxels(coords, counts.astype(np.int32), num_points.astype(np.int32), features, grid)
+    coords = np.stack([keys // (Y * Z), (keys // Z) % Y, keys % Z], axis=1)
+    centre = grid.lower + (coords.astype(np.float64) + 0.5) * grid.size
+    V, C = means.shape
+    features = np.empty((V, C + EXTRA_VOXEL_FEATURES), np.float32)
+    features[:, :C] = means
+    features[:, C : C + 3] = means[:, :3] - centre
+    features[:, C + 3] = counts
+    return LidarVoxels(coords.astype(np.int32), counts.astype(np.int32), num_points.astype(np.int32), features, grid)
 
 
 def _voxel_means_numpy(keys: np.ndarray, rows: np.ndarray, cols: list, pts: np.ndarray, max_points: int):
     """numpy twin of ``voxel_means``: sorted keys (N,), their input rows (N,), the float64
-    x, y, z columns and the points -> (unique keys, counts, num_points, features)."""
+    x, y, z columns and the points -> (unique keys, counts, num_points, float64 means)."""
     C = pts.shape[1]
     starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
     num_points = np.diff(np.r_[starts, len(keys)])
     counts = np.minimum(num_points, max_points)
     voxel_of = np.repeat(np.arange(len(starts)), counts)
-    if len(voxel_of) < len(rows):  # drop the points beyond each full voxel's first max_points_per_voxel
+    if len(voxel_of) < len(rows):  # drop the points beyond each full voxel's first max_points
         full = np.flatnonzero(num_points > max_points)
         extra = num_points[full] - max_points
         first_extra = np.repeat(starts[full] + max_points - np.cumsum(extra) + extra, extra)
         used = np.ones(len(rows), bool)
         used[first_extra + np.arange(len(first_extra))] = False
         rows = rows[used]
-    features = np.empty((len(starts), C), dtype=np.float32)
+    means = np.empty((len(starts), C), dtype=np.float64)
     for c in range(C):  # bincount sums in float64, in input order, several times faster than np.add.at
         # gathered column by column from contiguous float64 columns: no (N, C) row gather, no strided copy
         column = cols[c] if c < 3 else pts[:, c].astype(np.float64)
-        features[:, c] = np.bincount(voxel_of, weights=np.take(column, rows), minlength=len(starts)) / counts
-    return keys[starts], counts, num_points, features
+        means[:, c] = np.bincount(voxel_of, weights=np.take(column, rows), minlength=len(starts)) / counts
+    return keys[starts], counts, num_points, means
 
 
 @_jit
 def _voxel_means_loop(keys, rows, points, max_points):
     """Sorted voxel keys (N,) and the input rows in that order -> per voxel: its key, counts (capped),
-    num_points and the float64 sums of its first ``max_points`` rows of ``points`` divided by the count."""
+    num_points and the float64 sum of its first ``max_points`` rows of ``points`` divided by the count."""
     n = keys.shape[0]
     C = points.shape[1]
     v = 0
@@ -129,7 +150,7 @@ def _voxel_means_loop(keys, rows, points, max_points):
     uk = np.empty(v, np.int64)
     counts = np.empty(v, np.int64)
     num_points = np.empty(v, np.int64)
-    features = np.empty((v, C), np.float32)
+    means = np.empty((v, C), np.float64)
     acc = np.empty(C, np.float64)
     j = -1
     i = 0
@@ -146,19 +167,19 @@ def _voxel_means_loop(keys, rows, points, max_points):
             for c in range(C):
                 acc[c] += np.float64(points[row, c])
         for c in range(C):
-            features[j, c] = acc[c] / used
+            means[j, c] = acc[c] / used
         uk[j] = key
         counts[j] = used
         num_points[j] = e - i
         i = e
-    return uk, counts, num_points, features
+    return uk, counts, num_points, means
 
 
 def voxel_means(keys: np.ndarray, rows: np.ndarray, points: np.ndarray, max_points: int):
     """The grouping step of ``voxelize`` from sorted keys: ``keys`` (N,) int64 sorted, ``rows`` (N,)
     the row of each in ``points`` (N_in, C) -> (unique keys (V,), counts (V,), num_points
-    (V,), features (V, C) float32): each voxel's mean of its first ``max_points`` rows, summed in float64
-    in input order as the numpy path's ``bincount`` sums them."""
+    (V,), means (V, C) float64): each voxel's mean of its first ``max_points`` rows, summed in float64
+    in input order as the numpy path's ``bincount`` and ``dynamic_voxelize``'s ``index_add_`` sum them."""
     return _voxel_means_loop(
         np.ascontiguousarray(keys, dtype=np.int64),
         np.ascontiguousarray(rows, dtype=np.int64),

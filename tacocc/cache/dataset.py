@@ -15,11 +15,13 @@ import numpy as np
 import torch
 
 from ..errors import DataError
+from ..grid import GridSpec
 from .codec import decode_array, decode_columns, decode_jpeg, decode_mask, decode_voxel_mask
 from .manifest import read_manifest
+from .schema import POINT_COLUMNS, VOXEL_FEATURE_COLUMNS
 from .shards import open_shard
 
-# Columns a training step needs (the tags and bookkeeping ride along; they are small).
+# Every column a model or a user might want; training and prediction read fewer (tacocc/train/columns.py).
 DEFAULT_COLUMNS: Tuple[str, ...] = (
     "sample_token",
     "scene_name",
@@ -72,12 +74,12 @@ def decode_row(row: Dict[str, object], path: Optional[Path] = None) -> Dict[str,
             if k in row
         }
         if "points" in row:
-            out["points"] = decode_columns(row["points"], "<f4", (row["num_points"], 5))
+            out["points"] = decode_columns(row["points"], "<f4", (row["num_points"], len(POINT_COLUMNS)))
         if "voxel_coords" in row:
             v = row["num_voxels"]
-            out["voxel_coords"] = decode_columns(row["voxel_coords"], "<i4", (v, 3))
+            out["voxel_coords"] = decode_columns(row["voxel_coords"], "<u2", (v, 3))
             out["voxel_counts"] = decode_array(row["voxel_counts"], "<i4", (v,))
-            out["voxel_features"] = decode_columns(row["voxel_features"], "<f4", (v, 5))
+            out["voxel_features"] = decode_columns(row["voxel_features"], "<f4", (v, len(VOXEL_FEATURE_COLUMNS)))
         if "images" in row:
             out["images"] = np.stack([decode_jpeg(b) for b in row["images"]])
             out["camera_names"] = list(row["camera_names"])
@@ -116,7 +118,9 @@ def decode_row(row: Dict[str, object], path: Optional[Path] = None) -> Dict[str,
 class CacheDataset(torch.utils.data.Dataset):
     """Samples of a cache, optionally one split, as dicts of numpy arrays (see `decode_row`).
 
-    ``transform`` (e.g. `to_tensors`) runs on each decoded sample.
+    Only ``columns`` are read and decoded. A sample with the voxel columns also carries ``voxel_grid``,
+    the `GridSpec` prep voxelized on (from the manifest; None when prep capped the points per voxel, so
+    the voxels are not the lidar branch's). ``transform`` (e.g. `to_tensors`) runs on each decoded sample.
     """
 
     def __init__(
@@ -128,6 +132,7 @@ class CacheDataset(torch.utils.data.Dataset):
         if "split" not in self.columns:
             self.columns.append("split")
         self.transform = transform
+        self.voxel_grid = cached_voxel_grid(self.manifest)
         self.files: List[Path] = [self.cache_dir / s["file"] for s in self.manifest["shards"]]
         self.index: List[_Location] = []
         self.tokens: List[str] = []
@@ -171,12 +176,23 @@ class CacheDataset(torch.utils.data.Dataset):
             raise IndexError(i)
         loc = self.index[i]
         sample = decode_row(self._row_group(loc.shard, loc.row_group)[loc.row], self.files[loc.shard])
+        if "voxel_coords" in sample:
+            sample["voxel_grid"] = self.voxel_grid
         return self.transform(sample) if self.transform else sample
 
     def __getstate__(self):  # DataLoader workers: do not pickle open files or cached rows
         state = dict(self.__dict__)
         state["_cached"], state["_open"] = None, {}
         return state
+
+
+def cached_voxel_grid(manifest: dict) -> Optional[GridSpec]:
+    """The grid a cache's voxels lie on, from its manifest; None when prep capped the points per voxel
+    (then the voxels are not what the lidar branch computes from the points)."""
+    built = manifest.get("config", {})
+    if "voxel_range" not in built or built.get("max_points_per_voxel") is not None:
+        return None
+    return GridSpec(tuple(built["voxel_range"]), tuple(built["voxel_size"]))
 
 
 def to_tensors(sample: Dict[str, object]) -> Dict[str, object]:

@@ -100,6 +100,30 @@ def read_manifest(cache_dir: Path) -> dict:
     if manifest.get("format_version") != CACHE_FORMAT_VERSION:
         raise DataError(
             path,
-            f"cache format {manifest.get('format_version')}, this tacocc reads {CACHE_FORMAT_VERSION}; rebuild the cache",
+            f"cache format {manifest.get('format_version')}, this tacocc reads {CACHE_FORMAT_VERSION}; "
+            f"rebuild it: {rebuild_command(manifest, Path(cache_dir))}",
         )
     return manifest
+
+
+def rebuild_command(manifest: dict, cache_dir: Path, preset: Optional[str] = None) -> str:
+    """The ``tacocc-prep`` command that builds this cache again from its sources (as its manifest records
+    them), for ``preset`` (default: the one it was built for), into a new folder beside it."""
+    config, source = manifest.get("config", {}), manifest.get("source", {})
+    labelset = manifest.get("labelset", config.get("labelset", "nuscenes"))
+    preset = preset or config.get("preset") or {"semantickitti": "kitti", "occ3d": "occ3d"}.get(labelset, "tiny")
+    out = (
+        f"{Path(cache_dir).name}-{preset}"
+        if preset != config.get("preset")
+        else f"{Path(cache_dir).name}-v{CACHE_FORMAT_VERSION}"
+    )
+    out = str(Path(cache_dir).parent / out)
+    if labelset == "semantickitti":
+        args = ["semantickitti", "--kitti-root", source.get("root", "KITTI_ROOT")]
+    else:
+        args = ["nuscenes", "--dataroot", source.get("dataroot", "DATAROOT")]
+        if "occ3d_root" in source or labelset == "occ3d":
+            args += ["--occ3d-root", source.get("occ3d_root", "OCC3D_ROOT")]
+        else:
+            args += ["--occ-root", source.get("occ_root", "OCC_ROOT")]
+    return " ".join(["tacocc-prep", *args, "--preset", preset, "--out", out])

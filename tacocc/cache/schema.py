@@ -14,10 +14,13 @@ import pyarrow as pa
 
 # Bumped whenever a column changes meaning; readers refuse other versions.
 # 2: label sets (nuScenes, SemanticKITTI), unlabelled rows; 3: point and voxel arrays column by column;
-# 4: Occ3D visibility masks
-CACHE_FORMAT_VERSION = 4
+# 4: Occ3D visibility masks; 5: the voxels on the preset's lidar input grid with the lidar branch's features
+CACHE_FORMAT_VERSION = 5
 
 POINT_COLUMNS = ("x", "y", "z", "intensity", "time_lag")  # lidar point features, float32
+# the voxel features stored: the mean of each point column, then the mean x, y, z minus the voxel centre
+# (the count, the lidar branch's last feature column, is ``voxel_counts``)
+VOXEL_FEATURE_COLUMNS = tuple(f"mean_{c}" for c in POINT_COLUMNS) + ("offset_x", "offset_y", "offset_z")
 
 SCHEMA = pa.schema(
     [
@@ -32,8 +35,11 @@ SCHEMA = pa.schema(
         # lidar: denoised multi-sweep points (N, 5) float32 x y z intensity time_lag[s], column by column
         pa.field("points", pa.binary(), nullable=False),
         pa.field("num_points", pa.int32(), nullable=False),
-        # lidar voxels on the lidar grid: (V, 3) int32 x y z indices, (V,) int32 point counts,
-        # (V, 5) float32 mean of at most max_points_per_voxel points; coords and features column by column
+        # lidar voxels on the grid the preset's lidar branch takes (the manifest's config: voxel_range,
+        # voxel_size, max_points_per_voxel; null: every point), sorted by (x, y, z): (V, 3) uint16 x y z
+        # indices, (V,) int32 point counts, (V, 8) float32 VOXEL_FEATURE_COLUMNS; coords and features column
+        # by column. With the counts as a ninth column they are tacocc.ops.voxelize.dynamic_voxelize's
+        # features of the points, bit for bit.
         pa.field("voxel_coords", pa.binary(), nullable=False),
         pa.field("voxel_counts", pa.binary(), nullable=False),
         pa.field("voxel_features", pa.binary(), nullable=False),

@@ -13,15 +13,10 @@ from tacocc_prep.lidar import (
 
 
 def test_config_rejects_bad_values():
-    with pytest.raises(ValueError, match="max_points_per_voxel"):
-        LidarConfig(max_points_per_voxel=0)
     with pytest.raises(ValueError, match="outlier_search must be one of spherical, open3d"):
         LidarConfig(outlier_search="kdtree")
-    with pytest.raises(ValueError, match="whole number"):
-        LidarConfig(voxel_size=(0.3, 0.3, 0.3))
     with pytest.raises(ValueError, match="ego_box_min"):
         LidarConfig(ego_box_min=NUSCENES_EGO_BOX_MAX, ego_box_max=NUSCENES_EGO_BOX_MIN)
-    assert LidarConfig().lidar_grid.shape == (1000, 1000, 80)
 
 
 # --- the sensor's neighbourhood and mirror ghosts ----------------------------------------------------

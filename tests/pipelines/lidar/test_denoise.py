@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 from lidar_testdata import CODE, FAR_EGO, LIDAR_TO_EGO, NO_OUTLIERS, cloud, truth_flags
 
+from tacocc.grid import GridSpec
+from tacocc.presets import PRESETS
 from tacocc_prep.lidar import (
     OUTLIER_SEARCHES,
     LidarConfig,
@@ -256,7 +258,8 @@ def test_both_paths_decide_alike_on_the_synthetic_world(nusc, keyframe_tokens):
         assert fast.counts["outlier"] > 100 and fast.counts["out_of_range"] > 0
         np.testing.assert_array_equal(fast.reason, slow.reason)
         pts = agg.points[fast.keep]
-        a, b = voxelize(pts, compiled=True), voxelize(pts, compiled=False)
+        grid = PRESETS["tiny"].lidar_grid
+        a, b = voxelize(pts, grid, compiled=True), voxelize(pts, grid, compiled=False)
         for name in ("coords", "counts", "num_points", "features"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
 
@@ -277,6 +280,7 @@ def test_both_paths_alike_on_float64_points_out_of_order_with_non_finite_ones(nu
     slow = denoise_points(wide, cfg, compiled=False, **kwargs)
     assert fast.counts["non_finite"] == 50
     np.testing.assert_array_equal(fast.reason, slow.reason)
-    a, b = voxelize(wide, cfg, compiled=True), voxelize(wide, cfg, compiled=False)
+    grid = GridSpec(cfg.pc_range, (0.1, 0.1, 0.1))
+    a, b = voxelize(wide, grid, 10, compiled=True), voxelize(wide, grid, 10, compiled=False)
     for name in ("coords", "counts", "num_points", "features"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)

@@ -10,8 +10,10 @@ import pytest
 from lidar_testdata import CODE, FAR_EGO, LIDAR_TO_EGO, NO_OUTLIERS, cloud, ego_to_lidar, transform
 
 from tacocc.geometry import make_transform
+from tacocc.grid import GridSpec
 from tacocc_prep.lidar import (
     NUSCENES_EGO_BOX_MAX,
+    LidarConfig,
     denoise_points,
     voxelize,
 )
@@ -81,7 +83,7 @@ def test_non_finite_too_close_and_out_of_range_at_the_exact_boundary():
     np.testing.assert_array_equal(res.reason, [nf, nf, tc, 0, 0, oor, 0, 0, oor, 0, oor, oor])
     np.testing.assert_array_equal(res.keep, res.reason == 0)
     # voxelize agrees on what is inside, and where the bounds fall
-    vox = voxelize(cloud(xyz))
+    vox = voxelize(cloud(xyz), GridSpec(LidarConfig().pc_range, (0.1, 0.1, 0.1)))
     assert len(vox.coords) == 6 and vox.counts.sum() == 6  # the too-close point is inside the grid
     assert {tuple(c) for c in vox.coords} == {
         (500, 506, 50),

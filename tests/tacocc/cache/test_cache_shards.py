@@ -27,9 +27,9 @@ def _row(token: str, split: str = "train", n_points: int = 5):
         "timestamp": 1,
         "points": encode_columns(pts, "<f4"),
         "num_points": n_points,
-        "voxel_coords": encode_columns(np.zeros((1, 3)), "<i4"),
-        "voxel_counts": encode_array(np.ones(1), "<i4"),
-        "voxel_features": encode_columns(np.zeros((1, 5)), "<f4"),
+        "voxel_coords": encode_columns(np.array([[3, 1, 2]]), "<u2"),
+        "voxel_counts": encode_array(np.array([7]), "<i4"),
+        "voxel_features": encode_columns(np.arange(8, dtype=np.float32)[None], "<f4"),
         "num_voxels": 1,
         "camera_names": ["CAM_FRONT"],
         "images": [encode_jpeg(img)],
@@ -83,6 +83,10 @@ def test_write_verify_and_read_back(tmp_path):
     assert s["points"].shape == (5, 5) and s["labels"].shape == (4, 4, 4)
     assert np.array_equal(s["points"], np.arange(25, dtype=np.float32).reshape(5, 5)) and s["points"].flags.c_contiguous
     assert s["labels"][1, 2, 3] == 4 and s["labels"][0, 0, 0] == 255 and s["labels"].sum() == 259
+    np.testing.assert_array_equal(s["voxel_coords"], [[3, 1, 2]])
+    np.testing.assert_array_equal(s["voxel_counts"], [7])
+    np.testing.assert_array_equal(s["voxel_features"], [np.arange(8)])
+    assert s["voxel_grid"] is None  # this hand-made plan's config records no voxel grid
 
 
 def test_a_damaged_or_uncertified_shard_is_not_finished(tmp_path):
@@ -119,6 +123,38 @@ def test_unfinished_or_foreign_caches_are_clear_errors(tmp_path):
     (tmp_path / "manifest.json").write_text(json.dumps({"format_version": 99}))
     with pytest.raises(DataError, match="format 99"):
         CacheDataset(tmp_path)
+
+
+def test_a_format_4_cache_is_refused_with_the_command_that_rebuilds_it(tmp_path):
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    old = {
+        "format_version": 4,
+        "labelset": "nuscenes",
+        "config": {"preset": "paper", "labelset": "nuscenes"},
+        "source": {"dataroot": "/data/nuscenes", "occ_root": "/data/surroundocc", "version": "v1.0-trainval"},
+    }
+    (cache / "manifest.json").write_text(json.dumps(old))
+    with pytest.raises(DataError) as err:
+        CacheDataset(cache)
+    message = str(err.value)
+    assert "cache format 4, this tacocc reads 5" in message and "manifest.json" in message
+    assert message.endswith(
+        f"rebuild it: tacocc-prep nuscenes --dataroot /data/nuscenes --occ-root /data/surroundocc "
+        f"--preset paper --out {tmp_path / 'cache-v5'}"
+    )
+    assert "\n" not in message
+    # an Occ3D cache and a SemanticKITTI one name their own sources
+    (cache / "manifest.json").write_text(
+        json.dumps(dict(old, labelset="occ3d", config={}, source={"dataroot": "/d", "occ3d_root": "/o"}))
+    )
+    with pytest.raises(DataError, match="tacocc-prep nuscenes --dataroot /d --occ3d-root /o --preset occ3d"):
+        read_manifest(cache)
+    (cache / "manifest.json").write_text(
+        json.dumps(dict(old, labelset="semantickitti", config={"preset": "kitti"}, source={"root": "/k"}))
+    )
+    with pytest.raises(DataError, match="tacocc-prep semantickitti --kitti-root /k --preset kitti --out"):
+        read_manifest(cache)
 
 
 def test_split_filter(tmp_path):
