@@ -3,8 +3,9 @@
 Pipeline (paper section 3: "the denoised point cloud data is voxelized, and a sparse convolutional
 neural network extracts voxel features"):
 
-1. :func:`tacocc.ops.voxelize.dynamic_voxelize` on the *input grid*, every point kept;
-   :func:`normalize_voxel_features` scales the ``5 + 4`` voxel columns to O(1).
+1. The voxels of the *input grid*, every point kept: the cache's, when the batch holds them on this
+   grid (prep computes them as below, bit for bit), else :func:`tacocc.ops.voxelize.dynamic_voxelize`
+   of the points; :func:`normalize_voxel_features` scales the ``5 + 4`` voxel columns to O(1).
 2. A stem ``SubMConv3d`` and ``blocks_per_stage`` residual blocks (two 3x3x3 ``SubMConv3d``) at the
    input grid.
 3. ``num_stages`` downsampling stages: a ``SparseConv3d`` of stride 2 in x, y (and in z for the first
@@ -43,6 +44,8 @@ from torch import Tensor, nn
 from tacocc.grid import GridSpec, Range6
 from tacocc.ops.sparse_conv import SparseConv3d, SparseVoxelTensor, SubMConv3d
 from tacocc.ops.voxelize import EXTRA_VOXEL_FEATURES, dynamic_voxelize
+
+from .voxels import Voxels
 
 Shape3 = Tuple[int, int, int]
 
@@ -281,7 +284,8 @@ def _down_conv(c_in: int, c_out: int, stride: Shape3, kernel_size: int) -> Spars
 
 
 class LidarBranch(nn.Module):
-    """Points of B samples -> :class:`LidarVolume` on ``config.output_grid`` with ``config.out_channels``."""
+    """Points (or cached voxels) of B samples -> :class:`LidarVolume` on ``config.output_grid`` with
+    ``config.out_channels``."""
 
     def __init__(self, config: Optional[LidarBranchConfig] = None) -> None:
         super().__init__()
@@ -299,8 +303,31 @@ class LidarBranch(nn.Module):
         self.project = nn.Linear(ch[-1], cfg.out_channels, bias=False)
         self.project_norm = SparseBatchNorm(cfg.out_channels, eps=cfg.norm_eps, momentum=cfg.norm_momentum)
 
-    def voxelize(self, points: Sequence[Tensor]) -> SparseVoxelTensor:
-        """The encoder's input: normalised dynamic voxels on ``config.input_grid``."""
+    def voxelize(self, points: Optional[Sequence[Tensor]] = None, voxels: Optional[Voxels] = None) -> SparseVoxelTensor:
+        """The encoder's input: normalised voxels on ``config.input_grid``: ``voxels`` (the cache's) when
+        they lie on that grid, else the dynamic voxels of ``points`` (the same features from the same points)."""
+        cfg = self.config
+        w = self.project.weight
+        if voxels is not None and voxels.grid == cfg.input_grid:
+            if voxels.features.shape[1] != cfg.voxel_features:
+                raise ValueError(
+                    f"LidarBranch: cached voxels have {voxels.features.shape[1]} feature columns, "
+                    f"the branch takes {cfg.voxel_features}"
+                )
+            coords, feats, batch_size = (
+                voxels.coords.to(w.device),
+                voxels.features.to(w.device, w.dtype),
+                voxels.batch_size,
+            )
+        elif points is None:
+            where = "no voxels" if voxels is None else f"voxels on {voxels.grid}, not its input grid {cfg.input_grid}"
+            raise ValueError(f"LidarBranch: the batch has {where}, and no points to voxelize")
+        else:
+            coords, feats, batch_size = self._dynamic_voxels(points)
+        feats = normalize_voxel_features(feats, cfg.input_grid, cfg.point_feature_scale)
+        return SparseVoxelTensor(feats, coords, cfg.input_shape, batch_size)
+
+    def _dynamic_voxels(self, points: Sequence[Tensor]) -> Tuple[Tensor, Tensor, int]:
         cfg = self.config
         if isinstance(points, Tensor) or len(points) == 0:
             raise ValueError(
@@ -316,12 +343,12 @@ class LidarBranch(nn.Module):
                 )
         w = self.project.weight
         coords, feats, _ = dynamic_voxelize([p.to(device=w.device, dtype=w.dtype) for p in points], cfg.input_grid)
-        feats = normalize_voxel_features(feats, cfg.input_grid, cfg.point_feature_scale)
-        return SparseVoxelTensor(feats, coords, cfg.input_shape, len(points))
+        return coords, feats, len(points)
 
-    def forward(self, points: Sequence[Tensor]) -> LidarVolume:
+    def forward(self, points: Optional[Sequence[Tensor]] = None, voxels: Optional[Voxels] = None) -> LidarVolume:
+        """``points`` B x (N_i, 5), or the batch's cached ``voxels`` (taken when on the input grid)."""
         cfg = self.config
-        x = self.voxelize(points)
+        x = self.voxelize(points, voxels)
         if x.coords.shape[0] == 0:  # no point in range in the whole batch
             feats = x.features.new_zeros(0, cfg.out_channels)
             return LidarVolume(x.coords, feats, cfg.out_shape, x.batch_size, cfg.output_grid)

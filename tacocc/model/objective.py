@@ -54,6 +54,8 @@ def training_loss(
         terms.update({f"coarse_{k}": v for k, v in coarse.items() if k != "total"})
         l_occ = l_occ + cfg.coarse_weight * coarse["total"]
     if cfg.depth_weight > 0 and depth_bins is not None:
+        if batch.points is None:
+            raise ValueError("depth supervision (loss.depth_weight > 0) needs the batch's points")
         logits = out.image.depth_logits
         targets = lidar_depth_targets(
             batch.points, batch.lidar_to_image, tuple(logits.shape[-2:]), image_hw, depth_bins

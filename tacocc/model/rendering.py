@@ -358,6 +358,8 @@ class RenderingModule(nn.Module):
         if tuple(features.shape[2:]) != tuple(grid.shape):
             raise ValueError(f"fused features {tuple(features.shape)} do not match the fusion grid {grid.shape}")
         occupied = features.detach().abs().amax(1) > 0
+        if batch.points is None:
+            raise ValueError("the rendering module places its Gaussians at the batch's points: the batch has none")
         anchors = select_anchors(batch.points, occupied, grid, cfg.point_filter, cfg.max_anchors, generator)
         raw = self.net(features, anchors.voxels)
         # The Gaussians, their rendering and the inner loop in float32 (at least), with autocast off: a

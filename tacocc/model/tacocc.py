@@ -70,7 +70,7 @@ class TACOcc(nn.Module):
 
     def forward(self, batch: Batch) -> TACOccOutput:
         image = self.image(batch.images, batch.lidar_to_image)
-        lidar = self.lidar(batch.points)
+        lidar = self.lidar(batch.points, batch.voxels)
         fused = self.fuser(image.features, image.occupied, lidar.to_dense(), lidar_occupancy(lidar))
         extra: Dict[str, Tensor] = {}
         if self.training and self.rendering is not None:

@@ -26,6 +26,9 @@ class TrainConfig:
     split: str = "train"
     tensorboard: str = "auto"  # event files in <run>/tensorboard: "auto" (when tensorboard imports), "on", "off"
     image_every: int = 100  # steps between the TensorBoard pictures
+    # the lidar branch takes the voxels prep cached on its grid; false: it voxelizes the cached points (the
+    # same input bit for bit, read and computed every step; for a cache whose voxels are on another grid)
+    cached_voxels: bool = True
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "checkpoint_every", "log_every", "image_every"):

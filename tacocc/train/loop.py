@@ -20,16 +20,17 @@ from typing import Dict, List, Optional, Set
 import numpy as np
 import torch
 
-from ..cache.dataset import CacheDataset
-from ..cache.manifest import read_manifest
+from ..cache.dataset import CacheDataset, cached_voxel_grid
+from ..cache.manifest import read_manifest, rebuild_command
 from ..errors import DataError
 from ..io import write_text_atomic
 from ..model.batch import collate
 from ..model.config import TACOccConfig
 from ..model.objective import class_weights_from_label_counts, training_loss
 from ..model.tacocc import TACOcc
-from ..presets import PRESET_FOR_LABELSET
+from ..presets import PRESET_FOR_LABELSET, PRESETS
 from .checkpoint import latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from .columns import training_columns
 from .config import TrainConfig
 from .data import StepBatchSampler
 from .tensorboard import open_tensorboard
@@ -64,8 +65,9 @@ def init_distributed() -> Dist:
     return Dist(dist.get_rank(), dist.get_world_size())
 
 
-def check_cache(cache_dir: Path, cfg: TACOccConfig) -> dict:
-    """The manifest, after checking the cache was built for this model (image size, label grid)."""
+def check_cache(cache_dir: Path, cfg: TACOccConfig, cached_voxels: bool = True) -> dict:
+    """The manifest, after checking the cache was built for this model (image size, label grid and, when the
+    lidar branch is to take the cached voxels, their grid)."""
     manifest = read_manifest(cache_dir)
     built = manifest["config"]
     want_hw = tuple(cfg.image.image_size)
@@ -91,11 +93,41 @@ def check_cache(cache_dir: Path, cfg: TACOccConfig) -> dict:
         problems.append(
             f"labels cover {built['label_range']} at {built['label_voxel']}, the model predicts {cfg.pc_range} at {cfg.label_voxel}"
         )
+    if cached_voxels:
+        problem = _voxel_grid_problem(manifest, cfg, Path(cache_dir))
+        if problem:
+            problems.append(problem)
     if problems:
         raise DataError(
             Path(cache_dir) / "manifest.json", "cache built with an incompatible config: " + "; ".join(problems)
         )
     return manifest
+
+
+def _voxel_grid_problem(manifest: dict, cfg: TACOccConfig, cache_dir: Path) -> Optional[str]:
+    """Why the cached voxels are not the lidar branch's input (None when they are), and what to rebuild."""
+    want = cfg.lidar.input_grid
+    have = cached_voxel_grid(manifest)
+    if have == want:
+        return None
+    built = manifest["config"]
+    cap = built.get("max_points_per_voxel")
+    what = (
+        f"lidar voxels average at most {cap} points each"
+        if cap is not None
+        else f"lidar voxels are {tuple(built['voxel_size'])} m over {tuple(built['voxel_range'])}"
+    )
+    wanted = f"the {cfg.name} model's lidar branch takes {want.voxel_size} m over {want.pc_range}, every point"
+    preset = next(
+        (
+            p.name
+            for p in PRESETS.values()
+            if p.lidar_grid == want and p.labelset == manifest.get("labelset", cfg.labelset)
+        ),
+        None,
+    )
+    fix = f"rebuild with {rebuild_command(manifest, cache_dir, preset)}, or " if preset else ""
+    return f"{what}, {wanted} ({fix}train from the points with --set cached_voxels=false)"
 
 
 def split_class_counts(dataset: CacheDataset, num_classes: int) -> torch.Tensor:
@@ -212,8 +244,10 @@ def train(
             device = torch.device("cuda", torch.cuda.current_device())
         torch.cuda.set_device(device)
     run_dir = Path(run_dir)
-    manifest = check_cache(cache_dir, model_cfg)
-    dataset = CacheDataset(cache_dir, split=train_cfg.split)
+    manifest = check_cache(cache_dir, model_cfg, train_cfg.cached_voxels)
+    dataset = CacheDataset(
+        cache_dir, split=train_cfg.split, columns=training_columns(model_cfg, train_cfg.cached_voxels)
+    )
     start_step = 0
     payload = None
     if resume:

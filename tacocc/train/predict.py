@@ -18,6 +18,7 @@ from ..model.config import TACOccConfig
 from ..model.tacocc import TACOcc
 from ..predictions import write_prediction
 from .checkpoint import latest_checkpoint, load_checkpoint
+from .columns import prediction_columns
 
 
 def config_from_dict(d: dict) -> TACOccConfig:
@@ -54,7 +55,9 @@ def predict(
     model = TACOcc(cfg).to(device)
     model.load_state_dict(payload["model"])
     model.eval()
-    dataset = CacheDataset(cache_dir, split=split)
+    from ..cache.manifest import read_manifest
+
+    dataset = CacheDataset(cache_dir, split=split, columns=prediction_columns(cfg, read_manifest(cache_dir)))
     out_dir = Path(out_dir)
     n = 0
     warm = False

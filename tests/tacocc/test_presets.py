@@ -103,3 +103,26 @@ def test_set_reaches_model_and_training_fields():
         apply_run_overrides(model_config("tiny"), train_config("tiny"), ["head.max_refine=many"])
     with pytest.raises(ValueError, match="must match"):  # the config's own checks still run
         apply_run_overrides(model_config("tiny"), train_config("tiny"), ["lidar.out_shape=10,10,2"])
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_the_lidar_grid_prep_voxelizes_on_is_the_lidar_branchs_input_grid(name):
+    from tacocc_prep.prep_config import for_preset
+
+    assert PRESETS[name].lidar_grid == model_config(name).lidar.input_grid
+    prep = for_preset(name)
+    assert prep.voxel_grid == PRESETS[name].lidar_grid and prep.max_points_per_voxel is None
+
+
+def test_lidar_grids_worked_out_by_hand():
+    # tiny: 100 x 100 x 8 out, 2 stages (z halved once): 400 x 400 x 16 over 100 x 100 x 8 m
+    assert PRESETS["tiny"].lidar_grid.shape == (400, 400, 16)
+    # paper: 128 x 128 x 16 out, 3 stages (z halved twice): 1024 x 1024 x 64 -> 0.09765625 m, 0.125 m
+    assert PRESETS["paper"].lidar_grid.voxel_size == (0.09765625, 0.09765625, 0.125)
+    # Occ3D: the ego frame's 80 x 80 x 6.4 m at 400 x 400 x 16
+    assert PRESETS["occ3d"].lidar_grid.pc_range == (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)
+    assert PRESETS["occ3d"].lidar_grid.shape == (400, 400, 16)
+    # a tiny prep with Occ3D labels voxelizes on the occ3d preset's grid, the model that reads them
+    from tacocc_prep.prep_config import for_preset, occ3d
+
+    assert occ3d(for_preset("tiny")).voxel_grid == PRESETS["occ3d"].lidar_grid

@@ -16,6 +16,8 @@ from tacocc.model.lidar_branch import (
     paper_lidar_branch,
     tiny_lidar_branch,
 )
+from tacocc.model.voxels import Voxels, collate_voxels
+from tacocc_prep.lidar import voxelize
 
 # 16 m x 16 m x 4 m; output 8 x 8 x 2 (2 m voxels), input 32 x 32 x 4 (0.5 x 0.5 x 1 m)
 SMALL = LidarBranchConfig(
@@ -243,3 +245,53 @@ def test_empty_input_and_bad_input():
         m([cloud(10, 15), torch.zeros(4, 4)])
     with pytest.raises(ValueError, match="non-empty sequence"):
         m([])
+
+
+# --- the cache's voxels --------------------------------------------------------------------------------
+def _cached(points, grid: GridSpec) -> Voxels:
+    """What the loader builds from a cache: prep's voxels of each sample, through the cache's columns."""
+    samples = []
+    for p in points:
+        vox = voxelize(p.numpy(), grid)
+        samples.append(
+            {
+                "voxel_coords": vox.coords.astype(np.uint16),
+                "voxel_counts": vox.counts,
+                "voxel_features": vox.features[:, :-1],
+                "voxel_grid": grid,
+            }
+        )
+    voxels = collate_voxels(samples)
+    assert voxels is not None
+    return voxels
+
+
+def test_cached_voxels_give_the_output_of_the_points_bit_for_bit():
+    """Prep's voxels on the branch's input grid are its dynamic voxels of the same float32 points: the
+    encoder's input, its output and the gradients are the same, in training (batch statistics) too."""
+    pts = [cloud(3000, 1, outside=0.1), cloud(40, 2), cloud(2500, 3)]
+    pts[1][:20, :3] = torch.tensor([0.1, 0.2, 0.3])  # 20 points in one voxel
+    voxels = _cached(pts, SMALL.input_grid)
+    for train in (True, False):
+        a, b = model(dtype=torch.float32), model(dtype=torch.float32)
+        a.train(train), b.train(train)
+        x_points, x_voxels = a.voxelize(pts), b.voxelize(None, voxels)
+        assert torch.equal(x_points.coords, x_voxels.coords) and torch.equal(x_points.features, x_voxels.features)
+        out_p, out_v = a(pts), b(voxels=voxels)
+        assert torch.equal(out_p.coords, out_v.coords) and torch.equal(out_p.features, out_v.features)
+        out_p.features.square().sum().backward()
+        out_v.features.square().sum().backward()
+        for (name, pa), pb in zip(a.named_parameters(), b.parameters()):
+            assert torch.equal(pa.grad, pb.grad), name
+
+
+def test_voxels_on_another_grid_give_way_to_the_points_or_an_error():
+    pts = [cloud(500, 4)]
+    coarse = GridSpec(SMALL.pc_range, (1.0, 1.0, 1.0))
+    m = model(dtype=torch.float32)
+    other = _cached(pts, coarse)
+    assert torch.equal(m.voxelize(pts, other).features, m.voxelize(pts).features)  # the points' voxels
+    with pytest.raises(ValueError, match=r"voxels on GridSpec.*not its input grid.*no points"):
+        m.voxelize(None, other)
+    with pytest.raises(ValueError, match="no voxels, and no points"):
+        m.voxelize(None, None)

@@ -9,6 +9,11 @@ from tacocc.model.fuser import FuserConfig
 from tacocc.train.config import TrainConfig
 
 
+# Three stages (z halved in two) keep the preset's lidar input grid under a smaller volume, so the lidar
+# branch reads the cache's voxels as the preset's does.
+ON_THE_PRESETS_GRID = dict(num_stages=3, z_stride_stages=2, channels=(8, 8, 16, 16), out_channels=16)
+
+
 def micro(mode: str = "dynamic") -> TACOccConfig:
     """The tiny preset shrunk for tests: a 50 x 50 x 4 volume, 16 channels."""
     t = tiny()
@@ -25,7 +30,7 @@ def micro(mode: str = "dynamic") -> TACOccConfig:
             depth_net_channels=32,
             depth_step=2.0,
         ),
-        lidar=replace(t.lidar, out_shape=(50, 50, 4), channels=(8, 16, 16), out_channels=c),
+        lidar=replace(t.lidar, out_shape=(50, 50, 4), **ON_THE_PRESETS_GRID),
         fuser=fuser,
         head=replace(t.head, in_channels=fuser.out_channels, channels=16),
     )
@@ -52,7 +57,7 @@ def micro_kitti() -> TACOccConfig:
             depth_net_channels=32,
             depth_step=2.0,
         ),
-        lidar=replace(k.lidar, out_shape=(32, 32, 4), channels=(8, 16, 16), out_channels=c),
+        lidar=replace(k.lidar, out_shape=(32, 32, 4), **ON_THE_PRESETS_GRID),
         fuser=fuser,
         head=replace(k.head, in_channels=fuser.out_channels, channels=16, cascade_ratio=8),
     )
@@ -76,7 +81,7 @@ def micro_occ3d() -> TACOccConfig:
             depth_net_channels=32,
             depth_step=2.0,
         ),
-        lidar=replace(o.lidar, out_shape=(50, 50, 4), channels=(8, 16, 16), out_channels=c),
+        lidar=replace(o.lidar, out_shape=(50, 50, 4), **ON_THE_PRESETS_GRID),
         fuser=fuser,
         head=replace(o.head, in_channels=fuser.out_channels, channels=16, cascade_ratio=4),
     )
