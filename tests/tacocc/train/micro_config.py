@@ -8,7 +8,6 @@ from tacocc.model.config import TACOccConfig, tiny
 from tacocc.model.fuser import FuserConfig
 from tacocc.train.config import TrainConfig
 
-
 # Three stages (z halved in two) keep the preset's lidar input grid under a smaller volume, so the lidar
 # branch reads the cache's voxels as the preset's does.
 ON_THE_PRESETS_GRID = dict(num_stages=3, z_stride_stages=2, channels=(8, 8, 16, 16), out_channels=16)
