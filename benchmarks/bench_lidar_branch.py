@@ -131,13 +131,13 @@ def main() -> None:
         f"{out.features.shape[1]} channels"
     )
 
-    from tacocc_prep.lidar import LidarConfig, voxelize  # the baseline; pipelines is not a tacocc dependency
+    from tacocc_prep.lidar import voxelize  # the baseline; pipelines is not a tacocc dependency
 
     grid = cfg.input_grid
-    lcfg = LidarConfig(pc_range=grid.pc_range, voxel_size=grid.voxel_size, max_points_per_voxel=10)
     pts_np = points_cpu.numpy()
     rows = [
-        ("voxelize: numpy hard (tacocc_prep.lidar, baseline)", timed(lambda: voxelize(pts_np, lcfg), args.repeat)),
+        ("voxelize: numpy hard (tacocc_prep.lidar, baseline)", timed(lambda: voxelize(pts_np, grid, 10), args.repeat)),
+        ("voxelize: prep's, every point (tacocc_prep.lidar)", timed(lambda: voxelize(pts_np, grid), args.repeat)),
         ("voxelize: dynamic_voxelize (ours)", timed(lambda: dynamic_voxelize([points], grid), args.repeat)),
         ("branch forward (train mode)", timed(lambda: model([points]), args.repeat)),
     ]

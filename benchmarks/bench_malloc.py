@@ -35,15 +35,15 @@ from tacocc_prep.nuscenes_reader import build_tasks, open_nuscenes, read_splits
 from tacocc_prep.prep_config import tiny
 
 data, count = Path(sys.argv[2]), int(sys.argv[3])
-cfg = tiny().lidar
+cfg, grid = tiny().lidar, tiny().voxel_grid
 nusc = open_nuscenes(data / "nuscenes", "v1.0-trainval")
 tasks = build_tasks(nusc, read_splits(data / "nuscenes", "v1.0-trainval"), None, data / "occupancy", cfg.nsweeps)[:count]
 clouds = [aggregate_refs(t.sweeps, t.token, cfg) for t in tasks]
-voxelize(clouds[0].points[denoise(clouds[0], cfg).keep], cfg)  # warm-up
+voxelize(clouds[0].points[denoise(clouds[0], cfg).keep], grid)  # warm-up
 r0 = resource.getrusage(resource.RUSAGE_SELF)
 t0 = time.perf_counter()
 for cloud in clouds:
-    voxelize(cloud.points[denoise(cloud, cfg).keep], cfg)
+    voxelize(cloud.points[denoise(cloud, cfg).keep], grid)
 seconds = time.perf_counter() - t0
 r1 = resource.getrusage(resource.RUSAGE_SELF)
 print(json.dumps({"ms": 1000 * seconds / len(clouds), "sys_ms": 1000 * (r1.ru_stime - r0.ru_stime) / len(clouds),

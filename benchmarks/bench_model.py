@@ -3,6 +3,7 @@ baseline checkout of the library measured in the same run.
 
     python benchmarks/bench_model.py --cache CACHE [--config tiny] [--baseline main] [--threads 1 2]
                                      [--repeats 5] [--rounds 1] [--sample 0] [--checkpoint CKPT]
+                                     [--baseline-cache CACHE]
 
 Each (checkout, thread count) runs in a fresh process on the same cache sample: the model is built from
 seed 0, two warm-up steps, then ``--repeats`` staged steps (`step_profile.staged_step`: the graph cut at
@@ -13,6 +14,13 @@ out into a temporary worktree (removed afterwards) and runs the same measuring c
 (``PYTHONPATH``), so "before" and "after" share the machine, the load and the sample; ``--baseline-dir``
 takes an existing checkout instead. Without ``--cache`` a synthetic batch of the same shapes is used
 (random labels: every voxel occupied, the worst case for the head).
+
+With a cache, each checkout reads it as its training does (only the columns its training reads, where
+the checkout says which: `tacocc.train.columns`), and the data loader's cost is measured too: every
+training sample read, decoded and collated once, in a fixed shuffled order from a fresh dataset (no
+row group held over), ms per sample, best of ``--repeats`` passes. A baseline that reads another cache
+format takes ``--baseline-cache`` (a cache its own prep built from the same data; `bench_prep.py
+--keep-caches DIR` builds both).
 
 The untrained model is the expensive case for a cascade head that refines wherever it predicts
 "occupied"; ``--checkpoint`` measures the same step from a trained run's weights instead.
@@ -57,6 +65,27 @@ def synthetic_batch(cfg):
     return Batch(torch.rand(1, 6, 3, H, W, generator=g), torch.stack(mats)[None], [pts], labels)
 
 
+def loader_ms(cache: str, columns, repeats: int) -> float:
+    """ms per sample to read, decode and collate every training sample of ``cache`` (best of ``repeats``)."""
+    import time
+
+    import torch
+
+    from tacocc.cache.dataset import CacheDataset
+    from tacocc.model.batch import collate
+
+    n = len(CacheDataset(cache, split="train", columns=columns))
+    order = torch.randperm(n, generator=torch.Generator().manual_seed(0)).tolist()
+    best = float("inf")
+    for _ in range(repeats):
+        ds = CacheDataset(cache, split="train", columns=columns)  # fresh: no row group held over
+        t0 = time.perf_counter()
+        for i in order:
+            collate([ds[i]])
+        best = min(best, (time.perf_counter() - t0) / n)
+    return 1e3 * best
+
+
 def worker(args) -> dict:
     """Runs in the measured checkout's process: prints one JSON line of medians."""
     import torch
@@ -76,10 +105,18 @@ def worker(args) -> dict:
         model.load_state_dict(torch.load(args.checkpoint, map_location="cpu", weights_only=False)["model"])
     device = torch.device(args.device)
     model.to(device).train()
+    loader = None
     if args.cache:
-        from tacocc.cache.dataset import CacheDataset
+        from tacocc.cache.dataset import DEFAULT_COLUMNS, CacheDataset
 
-        batch = collate([CacheDataset(args.cache, split="train")[args.sample]])
+        try:  # the columns this checkout's training reads
+            from tacocc.train.columns import training_columns
+
+            columns = training_columns(cfg)
+        except ImportError:  # a checkout from before tacocc.train.columns: training read every column
+            columns = DEFAULT_COLUMNS
+        batch = collate([CacheDataset(args.cache, split="train", columns=columns)[args.sample]])
+        loader = loader_ms(args.cache, columns, args.repeats)
     else:
         batch = synthetic_batch(cfg)
     batch = batch.to(device)
@@ -103,10 +140,11 @@ def worker(args) -> dict:
         "staged_total": min(sum(f + b for f, b in s.values()) for s in staged),
         "step": min(whole),
         "step_median": statistics.median(whole),
+        "loader_ms": loader,
     }
 
 
-def run_checkout(src: Path, args, threads: int) -> dict:
+def run_checkout(src: Path, args, threads: int, cache=None) -> dict:
     cmd = [
         sys.executable,
         str(HERE / "bench_model.py"),
@@ -122,8 +160,8 @@ def run_checkout(src: Path, args, threads: int) -> dict:
         "--device",
         args.device,
     ]
-    if args.cache:
-        cmd += ["--cache", str(args.cache)]
+    if cache or args.cache:
+        cmd += ["--cache", str(cache or args.cache)]
     if args.checkpoint:
         cmd += ["--checkpoint", str(args.checkpoint)]
     env = dict(os.environ, PYTHONPATH=str(src) + os.pathsep + str(HERE))
@@ -147,6 +185,7 @@ def _best(a: dict, b: dict) -> dict:
         staged_total=min(a["staged_total"], b["staged_total"]),
         step=min(a["step"], b["step"]),
         step_median=min(a["step_median"], b["step_median"]),
+        loader_ms=None if a.get("loader_ms") is None else min(a["loader_ms"], b["loader_ms"]),
     )
 
 
@@ -172,6 +211,9 @@ def main() -> None:
         "--baseline", default=None, metavar="REF", help="a git ref to measure beside this checkout (e.g. main)"
     )
     ap.add_argument("--baseline-dir", type=Path, default=None, help="an existing checkout to measure beside this one")
+    ap.add_argument(
+        "--baseline-cache", default=None, help="the cache the baseline reads (its own prep's; default: --cache)"
+    )
     ap.add_argument("--checkpoint", default=None, help="start from a trained run's checkpoint instead of seed 0")
     ap.add_argument("--repeats", type=int, default=5, help="steps timed per process")
     ap.add_argument("--rounds", type=int, default=1, help="processes per checkout and thread count, alternating")
@@ -185,6 +227,7 @@ def main() -> None:
         return
 
     checkouts = []
+    caches = {}
     tmp = None
     if args.baseline_dir is not None:
         checkouts.append((f"baseline ({args.baseline_dir})", args.baseline_dir))
@@ -197,6 +240,8 @@ def main() -> None:
             ["git", "-C", str(tmp), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
         ).stdout.strip()
         checkouts.append((f"{args.baseline} ({rev})", tmp))
+    if checkouts and args.baseline_cache:
+        caches[checkouts[0][0]] = args.baseline_cache
     rev = subprocess.run(
         ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
@@ -211,7 +256,7 @@ def main() -> None:
             # other jobs on a shared machine then spoils a round of one checkout, not the comparison
             for round_ in range(args.rounds):
                 for name, src in checkouts:
-                    r = run_checkout(src, args, threads)
+                    r = run_checkout(src, args, threads, caches.get(name))
                     print(
                         f"measured {name}, {threads} thread(s), round {round_ + 1}: step {r['step']:.2f} s", flush=True
                     )
@@ -220,6 +265,8 @@ def main() -> None:
         if tmp is not None:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tmp)], check=False)
     source = f"cache {args.cache}, sample {args.sample}" if args.cache else "synthetic batch"
+    if args.baseline_cache:
+        source += f" (the baseline: {args.baseline_cache})"
     weights = f"weights of {args.checkpoint}" if args.checkpoint else "untrained (seed 0)"
     print(
         f"\n{args.config}, {source}, batch 1, {weights}, {args.device}, {os.cpu_count()} cpus; "
@@ -230,6 +277,14 @@ def main() -> None:
     for threads in args.threads:
         for name, _ in checkouts:
             print(_row(name, threads, results[(name, threads)]))
+    if args.cache:
+        print(f"\nper training sample: the data loader (ms, best of {args.repeats} passes) and the training step (s)")
+        print("| checkout | threads | loader ms per sample | training step s (median) |")
+        print("|---|---|---|---|")
+        for threads in args.threads:
+            for name, _ in checkouts:
+                r = results[(name, threads)]
+                print(f"| {name} | {threads} | {r['loader_ms']:.1f} | {r['step']:.3f} ({r['step_median']:.3f}) |")
     if len(checkouts) == 2:
         for threads in args.threads:
             base, new = (results[(name, threads)] for name, _ in checkouts)

@@ -3,7 +3,7 @@ code of a git ref ("before", default ``main``) and the working tree ("after"), i
 ``tiny`` and ``paper`` presets.
 
     python benchmarks/bench_prep.py [--data DIR] [--image-size 1600x900] [--presets tiny paper]
-                                    [--before main] [--repeat 3]
+                                    [--before main] [--repeat 3] [--keep-caches DIR]
     # DIR: a `tacocc-prep synth` output; default: generate one with nuScenes-sized cameras (1600x900),
     # 2 scenes x 8 keyframes, 9 sweeps each
 
@@ -19,6 +19,10 @@ the six JPEGs, resizing, the sky masks (with their evidence, where the code has 
 lidar returns projected, the exposure of the six cameras), the JPEG encodes, the labels. "prep, one
 worker" is the whole `run_prep` of all keyframes in one process, shard writing included, as keyframes/s.
 Prep is compute-bound: it is judged per stage, not against a read-and-decode floor.
+
+The cache that run writes is measured too: its bytes per keyframe, column by column (the Parquet column
+chunks as stored, zstd included). ``--keep-caches DIR`` keeps each side's cache as
+``DIR/<before|after>-<preset>`` (for ``bench_model.py --cache ... --baseline-cache ...``).
 """
 
 from __future__ import annotations
@@ -69,7 +73,10 @@ def _stage_pass(tasks, cfg) -> dict:
         keep = kept.keep
         t2 = time.perf_counter()
         points = np.take(agg.points, np.flatnonzero(keep), axis=0)
-        voxelize(points, cfg.lidar)
+        if hasattr(cfg, "voxel_grid"):  # on the preset's lidar input grid, every point
+            voxelize(np.ascontiguousarray(points, np.float32), cfg.voxel_grid, cfg.max_points_per_voxel)
+        else:  # before: the fixed 0.1 m grid, 10 points per voxel
+            voxelize(points, cfg.lidar)
         t3 = time.perf_counter()
         sec["lidar: read + aggregate"] += t1 - t0
         sec["lidar: denoise"] += t2 - t1
@@ -165,9 +172,32 @@ def child(args) -> None:
     t0 = time.perf_counter()
     run_prep(tasks, cfg, out / "cache", {"bench": True}, workers=1, show_progress=False)
     seconds = time.perf_counter() - t0
-    shutil.rmtree(out, ignore_errors=True)
     n = len(tasks)
-    print(json.dumps({"stages": {k: 1e3 * v / n for k, v in sec.items()}, "prep": n / seconds, "keyframes": n}))
+    columns = column_bytes(out / "cache", n)
+    if args.keep:
+        shutil.rmtree(args.keep, ignore_errors=True)
+        shutil.move(str(out / "cache"), args.keep)
+    shutil.rmtree(out, ignore_errors=True)
+    print(
+        json.dumps(
+            {"stages": {k: 1e3 * v / n for k, v in sec.items()}, "prep": n / seconds, "keyframes": n, "bytes": columns}
+        )
+    )
+
+
+def column_bytes(cache: Path, keyframes: int) -> dict:
+    """{column: stored bytes per keyframe} over the cache's shards (a list column's chunks under its name)."""
+    import pyarrow.parquet as pq
+
+    total = defaultdict(int)
+    for shard in sorted(cache.glob("*.parquet")):
+        meta = pq.ParquetFile(shard).metadata
+        for rg in range(meta.num_row_groups):
+            group = meta.row_group(rg)
+            for c in range(group.num_columns):
+                chunk = group.column(c)
+                total[chunk.path_in_schema.split(".")[0]] += chunk.total_compressed_size
+    return {k: v / keyframes for k, v in total.items()}
 
 
 # --- the driver ------------------------------------------------------------------------------------
@@ -181,12 +211,13 @@ def _export(ref: str, into: Path) -> Path:
     return into
 
 
-def _measure(path_first: Path, data: Path, preset: str) -> dict:
+def _measure(path_first: Path, data: Path, preset: str, keep=None) -> dict:
     if path_first not in _LINKS:
         _LINKS[path_first] = tree_import_path(path_first, Path(tempfile.mkdtemp(prefix="tacocc-links-")))
     env = dict(os.environ, PYTHONPATH=_LINKS[path_first], OPENBLAS_NUM_THREADS="1")
     res = subprocess.run(
-        [sys.executable, __file__, "--child", "--data", str(data), "--presets", preset],
+        [sys.executable, __file__, "--child", "--data", str(data), "--presets", preset]
+        + ([] if keep is None else ["--keep", str(keep)]),
         env=env,
         capture_output=True,
         text=True,
@@ -208,7 +239,9 @@ def main() -> None:
     ap.add_argument("--presets", nargs="+", choices=["tiny", "paper"], default=["tiny", "paper"])
     ap.add_argument("--before", default="main", help="git ref of the code to compare with")
     ap.add_argument("--repeat", type=int, default=3, help="runs of each measurement; the fastest counts")
+    ap.add_argument("--keep-caches", type=Path, default=None, help="keep each side's cache as DIR/<side>-<preset>")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--keep", type=Path, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         args.preset = args.presets[0]
@@ -231,14 +264,19 @@ def main() -> None:
             )
         before = _export(args.before, tmp / "before")
         sides = [(f"before ({args.before})", before), ("after (this tree)", REPO)]
+        side_dirs = {sides[0][0]: "before", sides[1][0]: "after"}
         for f in data.rglob("*"):  # the page cache warm for both
             if f.is_file():
                 f.read_bytes()
         best = {}
-        for _ in range(args.repeat):
+        for r in range(args.repeat):
             for preset in args.presets:
                 for name, root in sides:
-                    m = _measure(root, data, preset)
+                    keep = None
+                    if args.keep_caches is not None and r == 0:
+                        keep = args.keep_caches.resolve() / f"{side_dirs[name]}-{preset}"
+                        keep.parent.mkdir(parents=True, exist_ok=True)
+                    m = _measure(root, data, preset, keep)
                     key = (preset, name)
                     if key not in best:
                         best[key] = m
@@ -267,6 +305,21 @@ def main() -> None:
                 f"| **prep, one worker (keyframes/s, shards written)** | {b['prep']:.2f} | {a['prep']:.2f} | "
                 f"{a['prep'] / b['prep']:.2f} |"
             )
+            print(f"\ncache bytes per keyframe, preset {preset} (as stored: zstd, JPEG, PNG):\n")
+            print(f"| column | {sides[0][0]} | {sides[1][0]} | after / before |")
+            print("|---|---|---|---|")
+            names = list(b["bytes"]) + [k for k in a["bytes"] if k not in b["bytes"]]
+            for k in sorted(names, key=lambda k: -max(b["bytes"].get(k, 0), a["bytes"].get(k, 0))):
+                vb, va = b["bytes"].get(k, 0.0), a["bytes"].get(k, 0.0)
+                if max(vb, va) >= 1000:  # the small columns are summed below
+                    print(f"| {k} | {vb:,.0f} | {va:,.0f} | {va / vb if vb else float('nan'):.3f} |")
+            small = [k for k in names if max(b["bytes"].get(k, 0), a["bytes"].get(k, 0)) < 1000]
+            small_b, small_a = (sum(side["bytes"].get(k, 0.0) for k in small) for side in (b, a))
+            print(
+                f"| the other columns (under 1 kB each) | {small_b:,.0f} | {small_a:,.0f} | {small_a / small_b:.3f} |"
+            )
+            tb, ta = sum(b["bytes"].values()), sum(a["bytes"].values())
+            print(f"| **all columns** | **{tb:,.0f}** | **{ta:,.0f}** | {ta / tb:.3f} |")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

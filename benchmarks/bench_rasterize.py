@@ -255,7 +255,7 @@ def make_figure(path: str, cache: str, iterations: int, threads: int) -> None:
     model = TACOcc(tiny()).eval()
     with torch.no_grad():
         image = model.image(batch.images, batch.lidar_to_image)
-        lidar = model.lidar(batch.points)
+        lidar = model.lidar(batch.points, batch.voxels)
         fused = model.fuser(image.features, image.occupied, lidar.to_dense(), lidar_occupancy(lidar))
     cfg = replace(tiny_rendering(), iterations=iterations, max_anchors=16384)
     module = RenderingModule(cfg, model.cfg.fuser.out_channels)

@@ -15,10 +15,14 @@ own tree first on ``PYTHONPATH``, on the same machine in the same run:
    function of the input and the config; the script checks this by building the baseline's cache twice),
    so the files themselves are compared. The manifests are compared as JSON; a key only one side has is
    listed, and counts as a difference unless it is ``config.preset`` (the preset a cache records).
-3. A ``tiny`` training run of ``--steps`` steps on the baseline's cache, logging every step with one torch
-   thread: the loss and every loss term of every step, compared exactly (as logged, 17 significant digits).
+   When the shards differ, the columns are compared one by one and the differing ones named. A cache
+   format change (``CACHE_FORMAT_CHANGES``) may change the columns it lists, and those only.
+3. A ``tiny`` training run of ``--steps`` steps on the baseline's cache (on each checkout's own cache when
+   the two read different cache formats), logging every step with one torch thread: the loss and every
+   loss term of every step, compared exactly (as logged, 17 significant digits).
 4. ``tacocc-predict`` with the baseline's run writes one set of predictions; ``tacocc-eval`` of each
-   checkout scores that set against the baseline's cache: the printed tables, compared as text.
+   checkout scores that set against the baseline's cache (or its own, as for training): the printed
+   tables, compared as text.
 
 Prints a table and exits 1 on any difference.
 """
@@ -45,6 +49,21 @@ from checkouts import tree_import_path  # noqa: E402
 
 # Keys a manifest may gain without the cache changing: the preset it was built with.
 NEW_MANIFEST_KEYS = {"config.preset"}
+# What a cache format changed on purpose: {format: (the columns, the manifest keys)} that may differ from
+# the format before it. 5: the voxels on the preset's lidar input grid, with the lidar branch's features.
+CACHE_FORMAT_CHANGES = {
+    5: (
+        {"voxel_coords", "voxel_counts", "voxel_features", "num_voxels"},
+        {
+            "format_version",
+            "config.voxel_range",
+            "config.voxel_size",
+            "config.max_points_per_voxel",
+            "config.lidar.voxel_size",
+            "config.lidar.max_points_per_voxel",
+        },
+    )
+}
 # The SemanticKITTI layout's world: small, as its scans are traced for visibility.
 KITTI_SYNTH = ["--layout", "semantickitti", "--scenes", "2", "--frames", "2", "--seed", "3", "--image-size", "310x94"]
 # Columns of log.csv that are timings, not results.
@@ -85,16 +104,41 @@ def _flatten(d, prefix: str = "") -> Dict[str, object]:
     return out
 
 
+def format_changes(a: int, b: int) -> Tuple[set, set]:
+    """The columns and manifest keys the cache formats after ``a`` up to ``b`` changed on purpose."""
+    columns, keys = set(), set()
+    for version in range(min(a, b) + 1, max(a, b) + 1):
+        c, k = CACHE_FORMAT_CHANGES.get(version, (set(), set()))
+        columns |= c
+        keys |= k
+    return columns, keys
+
+
 def compare_manifests(a: dict, b: dict) -> Tuple[List[str], List[str]]:
     """(differences, allowed differences) between two manifests, as dotted keys."""
     fa, fb = _flatten(a), _flatten(b)
+    _, changed = format_changes(a.get("format_version", 0), b.get("format_version", 0))
     diffs, allowed = [], []
     for key in sorted(set(fa) | set(fb)):
         if fa.get(key, "<absent>") == fb.get(key, "<absent>"):
             continue
         only_one = (key in fa) != (key in fb)
-        (allowed if only_one and key in NEW_MANIFEST_KEYS else diffs).append(key)
+        (allowed if (only_one and key in NEW_MANIFEST_KEYS) or key in changed else diffs).append(key)
     return diffs, allowed
+
+
+def column_differences(a: Path, b: Path) -> Tuple[List[str], List[str]]:
+    """(columns that differ, columns alike) between the shards of two caches, every row compared."""
+    import pyarrow.parquet as pq
+
+    ta, tb = (pq.ParquetDataset(sorted(str(p) for p in c.glob("*.parquet"))).read() for c in (a, b))
+    names = sorted(set(ta.column_names) | set(tb.column_names))
+    differ = [
+        n
+        for n in names
+        if n not in ta.column_names or n not in tb.column_names or ta.column(n).to_pylist() != tb.column(n).to_pylist()
+    ]
+    return differ, [n for n in names if n not in differ]
 
 
 def read_losses(log_csv: Path) -> List[Dict[str, str]]:
@@ -195,6 +239,9 @@ def check(checkouts: List[Tuple[str, Path]], work: Path, steps: int) -> List[Tup
         logs / "prep0-again.log",
     )
     base_cache = caches[names[0]]
+    formats = [json.loads((caches[n] / "manifest.json").read_text())["format_version"] for n in names]
+    # a checkout reads its own cache format only: then each trains and evaluates on the cache it built
+    own = formats[0] != formats[1]
     for i, (name, src) in enumerate(checkouts):
         run = work / f"run{i}"
         _run(
@@ -205,7 +252,7 @@ def check(checkouts: List[Tuple[str, Path]], work: Path, steps: int) -> List[Tup
                 "--config",
                 "tiny",
                 "--cache",
-                str(base_cache),
+                str(caches[name] if own else base_cache),
                 "--out",
                 str(run),
                 "--steps",
@@ -234,7 +281,18 @@ def check(checkouts: List[Tuple[str, Path]], work: Path, steps: int) -> List[Tup
             src,
             "tacocc_eval.cli",
             "main",
-            ["--pred", f"tiny={pred}", "--cache", str(base_cache), "--split", "val", "--ranges", "25", "50", "100"],
+            [
+                "--pred",
+                f"tiny={pred}",
+                "--cache",
+                str(caches[name] if own else base_cache),
+                "--split",
+                "val",
+                "--ranges",
+                "25",
+                "50",
+                "100",
+            ],
             logs / f"eval{i}.log",
         )
 
@@ -274,9 +332,21 @@ def check(checkouts: List[Tuple[str, Path]], work: Path, steps: int) -> List[Tup
             "prep shards: sha256 of each shard file",
             ", ".join(f"{k} {v[:12]}" for k, v in sa.items()),
             ", ".join(f"{k} {v[:12]}" for k, v in sb.items()),
-            bool(sa) and not d,
+            bool(sa) and (not d or own),
         )
     )
+    if d:  # what differs, column by column (every row)
+        differ, alike = column_differences(caches[a], caches[b])
+        expected, _ = format_changes(*formats)
+        rows.append(
+            (
+                f"prep shards, column by column (cache format {formats[0]} -> {formats[1]})",
+                f"{len(differ) + len(alike)} columns",
+                f"differ: {', '.join(differ) or 'none'} (the format change: {', '.join(sorted(expected)) or 'none'}); "
+                f"{len(alike)} alike",
+                set(differ) <= expected,
+            )
+        )
     ma, mb = (json.loads((caches[n] / "manifest.json").read_text()) for n in names)
     diffs, allowed = compare_manifests(ma, mb)
     rows.append(
@@ -292,7 +362,7 @@ def check(checkouts: List[Tuple[str, Path]], work: Path, steps: int) -> List[Tup
     first = next((r1["step"] for r1, r2 in zip(la, lb) if r1 != r2), None)
     rows.append(
         (
-            f"training: {steps}-step tiny losses (every term, every step)",
+            f"training: {steps}-step tiny losses (every term, every step)" + (", each on its own cache" if own else ""),
             f"{len(la)} steps, last loss {la[-1]['loss'] if la else '-'}",
             f"{len(lb)} steps, last loss {lb[-1]['loss'] if lb else '-'}"
             + (f"; first difference at step {first}" if first else ""),

@@ -69,7 +69,8 @@ def staged_step(model, batch, loss_fn: Callable, optimizer) -> Dict[str, Tuple[f
     image = model.image(batch.images, batch.lidar_to_image)
     times["image"][0] = clock() - t
     t = clock()
-    lidar = model.lidar(batch.points)
+    voxels = getattr(batch, "voxels", None)  # a baseline checkout's Batch may have no cached voxels
+    lidar = model.lidar(batch.points) if voxels is None else model.lidar(batch.points, voxels)
     times["lidar"][0] = clock() - t
     image_in, image_pairs = _leafify(image)
     lidar_in, lidar_pairs = _leafify(lidar)
