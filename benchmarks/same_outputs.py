@@ -277,6 +277,7 @@ def check(checkouts: List[Tuple[str, Path]], work: Path, steps: int) -> List[Tup
     )
     tables = {}
     for i, (name, src) in enumerate(checkouts):
+        cache = caches[name] if own else base_cache
         tables[name] = _run(
             src,
             "tacocc_eval.cli",
@@ -285,7 +286,7 @@ def check(checkouts: List[Tuple[str, Path]], work: Path, steps: int) -> List[Tup
                 "--pred",
                 f"tiny={pred}",
                 "--cache",
-                str(caches[name] if own else base_cache),
+                str(cache),
                 "--split",
                 "val",
                 "--ranges",
@@ -294,7 +295,7 @@ def check(checkouts: List[Tuple[str, Path]], work: Path, steps: int) -> List[Tup
                 "100",
             ],
             logs / f"eval{i}.log",
-        )
+        ).replace(str(cache), "CACHE")  # the tables name the cache they read
 
     a, b = names
     rows = []
@@ -349,6 +350,9 @@ def check(checkouts: List[Tuple[str, Path]], work: Path, steps: int) -> List[Tup
         )
     ma, mb = (json.loads((caches[n] / "manifest.json").read_text()) for n in names)
     diffs, allowed = compare_manifests(ma, mb)
+    if own and "shards" in diffs:  # the shard list holds each shard's size and sha256, compared above
+        diffs.remove("shards")
+        allowed.append("shards")
     rows.append(
         (
             "prep manifest (JSON keys)",
