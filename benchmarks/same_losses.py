@@ -73,8 +73,8 @@ def main(argv=None) -> int:
     for i, (x, y) in enumerate(zip(a, b)):
         print(f"| {i + 1} | {x!r} | {y!r} | {'yes' if x == y else 'NO'} |")
     print(
-        f"\nrun time: {seconds[True]:.0f} s on cached voxels, {seconds[False]:.0f} s on the points "
-        f"({seconds[True] / args.steps:.2f} and {seconds[False] / args.steps:.2f} s per step, loader included)"
+        f"\nrun time: {seconds[True]:.0f} s on cached voxels, {seconds[False]:.0f} s on the points, one after the "
+        "other (not a speed comparison: bench_model.py measures that, side by side)"
     )
     same = first is None and len(a) == len(b) == args.steps
     print(f"all {args.steps} losses identical, bit for bit" if same else f"DIFFERENT: first at step {first or len(a)}")
