@@ -430,7 +430,9 @@ def main(argv=None) -> int:
     for stage, a, b, same in rows:
         print(f"| {stage} | {a} | {b} | {'yes' if same else 'NO'} |")
     bad = [r[0] for r in rows if not r[3]]
-    print("\nall identical" if not bad else f"\nDIFFERENT: {'; '.join(bad)}")
+    changed = any(r[0].startswith("prep shards, column by column") for r in rows)
+    same = "all identical" + (", but for what the cache format changed on purpose (above)" if changed else "")
+    print(f"\n{same}" if not bad else f"\nDIFFERENT: {'; '.join(bad)}")
     return 1 if bad else 0
 
 
