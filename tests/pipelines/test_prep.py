@@ -20,6 +20,7 @@ from tacocc.cache.dataset import CacheDataset
 from tacocc.errors import DataError
 from tacocc.grid import nuscenes_occ_grid
 from tacocc.occupancy import label_path, load_occupancy
+from tacocc.presets import PRESETS
 
 GRID = nuscenes_occ_grid()
 
@@ -110,7 +111,10 @@ def test_dataset_rows_match_the_sources(cache, synth_dir, nusc):
     assert pts.shape[1] == 5 and GRID.contains_points(pts).all()
     lags_cs = set(np.round(np.unique(pts[:, 4]) * 100).astype(int).tolist())  # centiseconds
     assert lags_cs <= {0, 5, 10, 15, 50, 55, 60, 65, 100, 105} and 0 in lags_cs and len(lags_cs) > 4
-    assert s["voxel_counts"].sum() <= len(pts) and len(s["voxel_coords"]) == s["voxel_counts"].shape[0]
+    # voxels: every point on the tiny preset's lidar grid (the same range) counts, no cap
+    assert s["voxel_grid"] == PRESETS["tiny"].lidar_grid
+    assert s["voxel_counts"].sum() == len(pts) and len(s["voxel_coords"]) == s["voxel_counts"].shape[0]
+    assert s["voxel_features"].shape == (len(s["voxel_coords"]), 8)
 
 
 def test_lidar_to_image_agrees_with_the_devkit(cache, nusc):
