@@ -55,7 +55,7 @@ demo: setup
 
 # The CUDA check (benchmarks/bench_gpu.py) on a GPU machine that has torch and the scientific stack but none
 # of this project's set-up: no .venv, no prep extra, no network. It reads data/gpu_cache when it is there:
-# build that here with `make gpu-cache` (27 MB, git-ignored) and carry it along.
+# build that here with `make gpu-cache` (31 MB, git-ignored) and carry it along.
 GPU_PYTHON ?= python3
 gpu-check:
 	PYTHONPATH=. $(GPU_PYTHON) benchmarks/bench_gpu.py --out data/gpu_check
