@@ -15,7 +15,7 @@
 
 from __future__ import annotations
 
-from typing import List, NamedTuple, Optional, Tuple
+from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 
@@ -321,21 +321,6 @@ def miss_directions(
     return np.stack([c * np.cos(theta[k]), c * np.sin(theta[k]), np.sin(el[e])], axis=1)
 
 
-def project(
-    points: np.ndarray, mats: np.ndarray, width: int, height: int, min_depth: float = MIN_DEPTH
-) -> List[np.ndarray]:
-    """[(M_c, 2) float32 pixel (u, v)] per camera of the (N, 3) ``points`` projected by ``mats`` (C, 3, 4)
-    (pixel u, v times depth; depth) that lie ``min_depth`` in front and inside ``width`` x ``height``."""
-    out = []
-    for M in np.asarray(mats, dtype=np.float64):
-        uvw = points @ M[:, :3].T + M[:, 3]
-        uvw = uvw[uvw[:, 2] >= min_depth]
-        u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
-        inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
-        out.append(np.stack([u[inside], v[inside]], axis=1).astype(np.float32))
-    return out
-
-
 def prep_evidence(
     points: np.ndarray,
     Ks,
@@ -381,7 +366,8 @@ def prep_evidence(
             points, surfaces, np.asarray(from_keyframe, bool), T, ground_z, height_above, margin_deg, sensor, compiled
         )
         points = np.take(points, use, axis=0)
-        misses = project(MISS_RANGE_M * miss_directions(nearest, sensor, T, ground_z), np.stack(mats), width, height)
+        far = MISS_RANGE_M * miss_directions(nearest, sensor, T, ground_z)
+        misses = [lidar_pixels(far, np.vstack([M, (0.0, 0.0, 0.0, 1.0)]), width, height) for M in mats]
     elif surfaces is not None:
         points = np.take(points, np.flatnonzero(surfaces), axis=0)
     clear = height_above - 0.3
