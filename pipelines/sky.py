@@ -380,7 +380,8 @@ def _working_mask(
     f: Optional[_Frame] = None,
     lidar_misses: Optional[np.ndarray] = None,
 ) -> dict:
-    """The stages of the pass the exposure calls for (a dim image: by day if that finds a sky)."""
+    """The stages of the pass the exposure calls for (a dim image: by day if that finds a sky, else by
+    night; a night image: by night if that finds one, else by day), with ``noisy`` set for a night image."""
     f = f or _frame(image_rgb, horizon_rows, lidar_pixels, cfg, lidar_misses)
     kind = kind or exposure(f.luminance, cfg)
     if kind == "day":
