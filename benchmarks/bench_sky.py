@@ -119,11 +119,8 @@ def synthetic_items(root: Path) -> List[Item]:
 
 
 def _evidence(ev) -> dict:
-    """``sky_mask``'s keyword arguments from one camera's ``prep_evidence`` (the misses where this code has them)."""
-    out = {"horizon_rows": ev[0], "lidar_pixels": ev[1]}
-    if len(ev) > 2 and ev[2] is not None:
-        out["lidar_misses"] = ev[2]
-    return out
+    """``sky_mask``'s keyword arguments from one camera's ``CameraEvidence``."""
+    return {"horizon_rows": ev.horizon_rows, "lidar_pixels": ev.lidar_pixels, "lidar_misses": ev.miss_pixels}
 
 
 # --- real ----------------------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, Callable, Dict, Sequence, Tuple
 
 from .grid import GridSpec
+from .labelsets import NUSCENES, OCC3D, SEMANTICKITTI
 from .overrides import apply_overrides, split_override
 from .train.config import TrainConfig, paper_train, tiny_train
 
@@ -72,9 +73,11 @@ def _occ3d() -> "TACOccConfig":
     return occ3d()
 
 
-_NUSCENES_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)  # SurroundOcc's grid, the keyframe lidar frame
-_KITTI_RANGE = (0.0, -25.6, -2.0, 51.2, 25.6, 4.4)  # the SSC benchmark's, the velodyne frame
-_OCC3D_RANGE = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)  # Occ3D-nuScenes', the ego frame
+# the lidar grids span the label set's grid (SurroundOcc's in the keyframe lidar frame, the SSC benchmark's in
+# the velodyne frame, Occ3D-nuScenes' in the ego frame)
+_NUSCENES_RANGE = NUSCENES.grid.pc_range
+_KITTI_RANGE = SEMANTICKITTI.grid.pc_range
+_OCC3D_RANGE = OCC3D.grid.pc_range
 
 PRESETS: Dict[str, Preset] = {
     "tiny": Preset("tiny", "nuscenes", (144, 256), 16, GridSpec(_NUSCENES_RANGE, (0.25, 0.25, 0.5)), _tiny, tiny_train),

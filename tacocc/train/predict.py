@@ -13,6 +13,7 @@ from typing import Optional
 import torch
 
 from ..cache.dataset import CacheDataset
+from ..cache.manifest import read_manifest
 from ..model.batch import collate
 from ..model.config import TACOccConfig
 from ..model.tacocc import TACOcc
@@ -55,8 +56,6 @@ def predict(
     model = TACOcc(cfg).to(device)
     model.load_state_dict(payload["model"])
     model.eval()
-    from ..cache.manifest import read_manifest
-
     dataset = CacheDataset(cache_dir, split=split, columns=prediction_columns(cfg, read_manifest(cache_dir)))
     out_dir = Path(out_dir)
     n = 0
