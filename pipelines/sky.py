@@ -364,10 +364,19 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         sky_ref = measure.sky_reference(lab, sky, cfg)
         if h < f.full_h:  # back to the whole working image: nothing below the rows looked at is sky
             rest = f.full_h - h
-            sky = np.pad(sky, ((0, rest), (0, 0)))
-            out["surface"] = np.pad(surface, ((0, rest), (0, 0)))
-            sky_ref, other_ref = (np.pad(r, ((0, rest), (0, 0), (0, 0)), mode="edge") for r in (sky_ref, other_ref))
+            sky, out["surface"] = (_pad_rows(m, rest) for m in (sky, surface))
+            # the references' last row repeated (np.pad's "edge", several times faster)
+            sky_ref, other_ref = (
+                cv2.copyMakeBorder(r, 0, rest, 0, 0, cv2.BORDER_REPLICATE) for r in (sky_ref, other_ref)
+            )
         out.update(sky=sky, sky_ref=sky_ref, other_ref=other_ref)
+    return out
+
+
+def _pad_rows(mask: np.ndarray, rest: int) -> np.ndarray:
+    """``mask`` (h, w) bool with ``rest`` False rows below it."""
+    out = np.zeros((mask.shape[0] + rest, mask.shape[1]), bool)
+    out[: mask.shape[0]] = mask
     return out
 
 

@@ -26,6 +26,27 @@ def norm3(x: np.ndarray) -> np.ndarray:
     return np.sqrt(sum3(x * x))
 
 
+def median(values: np.ndarray) -> np.floating:
+    """``np.median`` of an array (flattened), to the bit (tested), without its overhead: a mask's many
+    small regions each take a few medians, and np.median's own checks cost more than the partition."""
+    a = np.asarray(values).ravel()
+    n = a.size
+    if n == 0:
+        return np.median(a)  # nan, with numpy's warning
+    k = n // 2
+    if n % 2:
+        return np.partition(a, k)[k]
+    part = np.partition(a, [k - 1, k])
+    # np.median takes the mean of the middle two in the array's own float type
+    return (part[k - 1] + part[k]) / (a.dtype.type(2) if a.dtype.kind == "f" else 2)
+
+
+def pixels_of(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(N, C) the pixels of ``image`` (h, w, C) where ``mask`` (h, w) is True, row-major: ``image[mask]``,
+    which numpy gathers element by element, several times slower than taking whole rows of a flat view."""
+    return np.take(image.reshape(-1, image.shape[-1]), np.flatnonzero(mask), axis=0)
+
+
 def to_lab(rgb_u8: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(rgb_u8.astype(np.float32) * np.float32(1.0 / 255.0), cv2.COLOR_RGB2Lab)
 
@@ -46,7 +67,7 @@ def noise_sigma(L: np.ndarray, step: int = 2) -> float:
     response = (
         4 * c - 2 * (at(-1, 0) + at(1, 0) + at(0, -1) + at(0, 1)) + (at(-1, -1) + at(-1, 1) + at(1, -1) + at(1, 1))
     )
-    return float(np.median(np.abs(response))) / (6.0 * 0.6745)
+    return float(median(np.abs(response))) / (6.0 * 0.6745)
 
 
 def image_noise_sigma(image_rgb: np.ndarray, step: int = 2) -> float:
@@ -76,7 +97,7 @@ def image_noise_sigma(image_rgb: np.ndarray, step: int = 2) -> float:
         - 2 * (at(above, 0) + at(below, 0) + at(centre, -1) + at(centre, 1))
         + (at(above, -1) + at(above, 1) + at(below, -1) + at(below, 1))
     )
-    return float(np.median(np.abs(response))) / (6.0 * 0.6745)
+    return float(median(np.abs(response))) / (6.0 * 0.6745)
 
 
 def gradient(lab: np.ndarray) -> np.ndarray:
@@ -130,9 +151,12 @@ def normalised_blur(lab: np.ndarray, weight: np.ndarray, sigma: float) -> Tuple[
     """Gaussian-weighted mean colour of the pixels in ``weight`` around every pixel, and the weight
     there (0 where no such pixel is near)."""
     wf = weight.astype(np.float32)
-    both = smooth(np.concatenate([lab * wf[..., None], wf[..., None]], axis=2), sigma)
-    w = both[..., 3]
-    return both[..., :3] / np.maximum(w, 1e-6)[..., None], w
+    # channel by channel: numpy broadcasts a (h, w, 1) factor over three channels one pixel at a time,
+    # some twenty times slower than three whole-plane products (the same values)
+    both = smooth(cv2.merge([c * wf for c in cv2.split(lab)] + [wf]), sigma)
+    *means, w = cv2.split(both)
+    d = np.maximum(w, 1e-6)
+    return cv2.merge([m / d for m in means]), w
 
 
 def quadratic_design(h: int, w: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -149,9 +173,9 @@ def sky_field(lab: np.ndarray, region: np.ndarray, cfg: SkyMaskConfig) -> np.nda
     h, w = region.shape
     pixels = np.flatnonzero(region)
     pixels = pixels[:: max(1, pixels.size // cfg.max_fit_pixels)]
-    rows, cols = np.divmod(pixels, w)
-    A = quadratic_design(h, w, rows.astype(np.float32), cols.astype(np.float32)).astype(np.float64)
-    b = lab.reshape(h * w, 3)[pixels].astype(np.float64)
+    design = grid_design(h, w)
+    A = np.take(design, pixels, axis=0).astype(np.float64)  # quadratic_design of their rows and columns
+    b = np.take(lab.reshape(h * w, 3), pixels, axis=0).astype(np.float64)
 
     def solve(A_, b_):  # normal equations with a tiny ridge: a one-row region stays solvable
         AtA = A_.T @ A_
@@ -163,8 +187,9 @@ def sky_field(lab: np.ndarray, region: np.ndarray, cfg: SkyMaskConfig) -> np.nda
         keep = norm3(A @ coef - b) < cfg.sky_tolerance
         if keep.sum() < 4 * A.shape[1]:
             break
-        coef = solve(A[keep], b[keep])
-    return (grid_design(h, w) @ coef.astype(np.float32)).reshape(h, w, 3)
+        inliers = np.flatnonzero(keep)  # whole rows taken: a boolean index gathers element by element
+        coef = solve(np.take(A, inliers, axis=0), np.take(b, inliers, axis=0))
+    return (design @ coef.astype(np.float32)).reshape(h, w, 3)
 
 
 @functools.lru_cache(maxsize=8)
@@ -182,8 +207,11 @@ def sky_reference(lab: np.ndarray, sky: np.ndarray, cfg: SkyMaskConfig) -> np.nd
     departures from it (clouds, haze), fading away from them."""
     field = sky_field(lab, sky, cfg)
     weight = sky.astype(np.float32)
-    both = smooth(np.concatenate([(lab - field) * weight[..., None], weight[..., None]], axis=2), cfg.reference_sigma)
-    return field + both[..., :3] / (both[..., 3] + np.float32(cfg.reference_fade))[..., None]
+    planes, fields = cv2.split(lab), cv2.split(field)  # channel by channel, as in normalised_blur
+    both = smooth(cv2.merge([(c - f) * weight for c, f in zip(planes, fields)] + [weight]), cfg.reference_sigma)
+    *departures, w = cv2.split(both)
+    d = w + np.float32(cfg.reference_fade)
+    return cv2.merge([f + m / d for f, m in zip(fields, departures)])
 
 
 def references(lab: np.ndarray, sky: np.ndarray, other: np.ndarray, cfg: SkyMaskConfig):
@@ -193,7 +221,7 @@ def references(lab: np.ndarray, sky: np.ndarray, other: np.ndarray, cfg: SkyMask
     other_ref, w = normalised_blur(lab, other, cfg.reference_sigma)
     far = w < 1e-3
     if far.any():
-        other_ref[far] = lab[other].mean(axis=0) if other.any() else np.float32(1e6)
+        other_ref[far] = pixels_of(lab, other).mean(axis=0) if other.any() else np.float32(1e6)
     return sky_ref, other_ref
 
 

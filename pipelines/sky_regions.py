@@ -129,13 +129,13 @@ def seeds(
         region_box = lbl[box] == t
         flat_box = region_box & candidate[box]
         crack = 1.0 - (flat_box.sum() + (region_box & hit[box]).sum()) / area  # a lidar hit is no crack of a texture
-        detail = float(np.median(texture[box][flat_box]))
+        detail = float(measure.median(texture[box][flat_box]))
         limit = cfg.seed_texture + cfg.texture_noise_gain * noise
         # a main seed must be smooth throughout; a part that joins it (a pocket of sky between trees,
         # crossed by twigs) may be less so, for it must also have the main one's colour
         # it touches the top border, or, where the lidar says what is a surface, it is blue (the sky
         # seen below a canopy that fills the top of the frame)
-        high = t in top or (hit.any() and not night and float(np.median(lab[box][..., 2][flat_box])) < cfg.blue_b)
+        high = t in top or (hit.any() and not night and float(measure.median(lab[box][..., 2][flat_box])) < cfg.blue_b)
         main_ok = high and crack <= cfg.max_crack_frac and detail < limit
         if not main_ok and (crack > cfg.max_part_crack_frac or detail >= cfg.part_texture_scale * limit):
             continue
@@ -157,8 +157,8 @@ def seeds(
     # region of its own, far off that field; the parts of a sky split by a tree lie on it.
     score = [
         f.sum()
-        * (2.0 if lab[f][:, 2].mean() < cfg.blue_b else 1.0)
-        / (float(np.median(texture[f])) + cfg.texture_noise_gain * noise + 0.05)
+        * (2.0 if lab[..., 2][f].mean() < cfg.blue_b else 1.0)
+        / (float(measure.median(texture[f])) + cfg.texture_noise_gain * noise + 0.05)
         * (1.0 if up else 0.0)
         for f, up in zip(passed, at_top)
     ]
@@ -169,17 +169,19 @@ def seeds(
     seed |= main
     if len(passed) > 1:
         field = measure.sky_field(lab, main, cfg)
-        palette = lab[main][:: max(1, int(main.sum()) // 256)]  # the main seed's colours
-        main_l = float(np.median(lab[main][:, 0]))
-        main_blue = float(np.median(lab[main][:, 2])) < cfg.blue_b
+        main_colours = measure.pixels_of(lab, main)
+        palette = main_colours[:: max(1, int(main.sum()) // 256)]  # the main seed's colours
+        main_l = float(measure.median(main_colours[:, 0]))
+        main_blue = float(measure.median(main_colours[:, 2])) < cfg.blue_b
         reach = np.ones((2 * cfg.cloud_reach + 1,) * 2, np.uint8)
         left = [f for f in passed if f is not main]
         for _ in range(3):  # a cloud may touch a part that joined before it
             near = cv2.dilate(seed.astype(np.uint8), reach) > 0
             rest = []
             for f in left:
-                on_field = np.median(measure.norm3(lab[f] - field[f])) < cfg.seed_consistency
-                colour = np.median(lab[f], axis=0)
+                colours = measure.pixels_of(lab, f)
+                on_field = measure.median(measure.norm3(colours - measure.pixels_of(field, f))) < cfg.seed_consistency
+                colour = np.median(colours, axis=0)
                 in_palette = measure.norm3(palette - colour).min() < cfg.seed_consistency
                 blue = not night and colour[2] < cfg.blue_b  # blue between white clouds: sky all the same
                 # a white or grey cloud beside a blue sky (across the edge between them), brighter than it
