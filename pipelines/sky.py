@@ -329,8 +329,9 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         # lie on the sky's field (fitted robustly, so on the sky, the larger part)
         pure = (measure.norm3(lab - measure.sky_field(lab, seed, cfg)) < cfg.sky_tolerance) & seed
         n, lbl = cv2.connectedComponents(pure.astype(np.uint8), connectivity=4)
-        top = np.unique(lbl[0][pure[0]])
-        seed = np.isin(lbl, top[top > 0])
+        on_top = np.zeros_like(pure)
+        on_top[0] = pure[0]
+        seed = _keep_labels(lbl, n, on_top)
     out["seed"] = seed
     if not seed.any():
         return out
@@ -352,9 +353,8 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         if not night:  # smooth blue on the sky's side of the split is sky too, however white the sky grown so far
             inside |= tone & smooth & above & ~hit & (lab[..., 2] < cfg.blue_b)
         inside = inside.astype(np.uint8)
-        _, lbl = cv2.connectedComponents(inside, connectivity=4)
-        keep = np.unique(lbl[seed & (inside > 0)])
-        sky = np.isin(lbl, keep[keep > 0]) | seed
+        n, lbl = cv2.connectedComponents(inside, connectivity=4)
+        sky = _keep_labels(lbl, n, seed & (inside > 0)) | seed
     fillable = above & ~hit & ~textured
     if not night:  # by day a hole must be on the sky's side of the brightness split (blue between clouds is)
         fillable &= L >= min(float(np.percentile(L[sky], 10)), max(cfg.day_min_l, cfg.day_split_scale * split))
