@@ -289,7 +289,7 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         # a surface continues upwards and through its smooth region from hits of a few pixels at least:
         # a lone return (a speck of dust, a stray far echo) hides its own pixel only
         n, lbl, stats, _ = cv2.connectedComponentsWithStats(hit.astype(np.uint8), connectivity=8)
-        solid = (stats[:, cv2.CC_STAT_AREA] >= cfg.min_surface_px)[lbl] & hit
+        solid = np.take(stats[:, cv2.CC_STAT_AREA] >= cfg.min_surface_px, lbl) & hit
         lone = hit & ~solid
         # (where the lidar's beams passed and met nothing, the surface has ended)
         hit = hit | region.surface_above(lab, solid, edge | miss, cfg)
@@ -302,7 +302,7 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         missed = np.bincount(lbl[miss], minlength=n)
         surface = (seen >= cfg.lidar_region_frac * np.maximum(area, 1)) & (missed < seen)
         surface[0] = False
-        joins = surface[lbl] & candidate & ~hit
+        joins = np.take(surface, lbl) & candidate & ~hit
         if joins.any() and miss.any():
             joins &= ~region.like_misses(lab, solid, miss, cfg.reference_sigma)
         hit = hit | joins
@@ -413,7 +413,7 @@ def _keep_labels(lbl: np.ndarray, n: int, core: np.ndarray) -> np.ndarray:
     table = np.zeros(n, bool)
     table[lbl[core]] = True
     table[0] = False
-    return table[lbl]
+    return np.take(table, lbl)  # twice as fast as table[lbl], the same pixels
 
 
 def _redecide(
@@ -425,7 +425,7 @@ def _redecide(
     H, W = image_rgb.shape[:2]
     R = up.shape[0]
     w, h = stages["size"]
-    flat = np.flatnonzero(band)
+    flat = np.flatnonzero(band > 0)  # (a bool array's nonzeros are found several times faster)
     if not flat.size:
         return up
     rows, cols = np.divmod(flat, W)
@@ -462,7 +462,7 @@ def _fill_specks(mask: np.ndarray, max_px: int) -> np.ndarray:
     inner = (x > 0) & (y > 0) & (x + stats[:, cv2.CC_STAT_WIDTH] < W) & (y + stats[:, cv2.CC_STAT_HEIGHT] < R)
     fill = inner & (stats[:, cv2.CC_STAT_AREA] <= max_px)
     fill[0] = False
-    return mask | fill[lbl]
+    return mask | np.take(fill, lbl)
 
 
 def _band(mask: np.ndarray, radius: int) -> np.ndarray:

@@ -228,4 +228,4 @@ def fill_holes(sky: np.ndarray, fillable: np.ndarray, cfg: SkyMaskConfig, area_a
     ok = (touching >= cfg.surround_frac * np.maximum(total, 1)) & (total > 0)
     ok &= stats[:, cv2.CC_STAT_AREA] < cfg.hole_area_frac * area_all
     ok[0] = False
-    return sky | ok[lbl]
+    return sky | np.take(ok, lbl)
