@@ -179,7 +179,7 @@ def sky_field(lab: np.ndarray, region: np.ndarray, cfg: SkyMaskConfig) -> np.nda
 
     def solve(A_, b_):  # normal equations with a tiny ridge: a one-row region stays solvable
         AtA = A_.T @ A_
-        AtA[np.diag_indices_from(AtA)] += 1e-6 * max(len(A_), 1)
+        AtA.flat[:: AtA.shape[0] + 1] += 1e-6 * max(len(A_), 1)  # the diagonal (np.diag_indices_from costs more)
         return np.linalg.solve(AtA, A_.T @ b_)
 
     coef = solve(A, b)
