@@ -19,12 +19,19 @@ def hit_grid(lidar_pixels: Optional[np.ndarray], H: int, W: int, h: int, w: int)
     """(h, w) int32 count of lidar hits per working pixel, or None."""
     if lidar_pixels is None:
         return None
-    p = np.asarray(lidar_pixels, dtype=np.float64)
-    u, v = p[:, 0], p[:, 1]
+    p = np.asarray(lidar_pixels)
+    # each column to float64 on its own (not the whole (N, 2) array first), the products in place
+    u, v = p[:, 0].astype(np.float64), p[:, 1].astype(np.float64)
     ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    cu = np.minimum((u[ok] * (w / W)).astype(np.int64), w - 1)
-    cv = np.minimum((v[ok] * (h / H)).astype(np.int64), h - 1)
-    return np.bincount(cv * w + cu, minlength=h * w).reshape(h, w).astype(np.int32)
+    if not ok.all():
+        u, v = u[ok], v[ok]
+    cu = (u * (w / W)).astype(np.int64)
+    np.minimum(cu, w - 1, out=cu)
+    cell = (v * (h / H)).astype(np.int64)
+    np.minimum(cell, h - 1, out=cell)
+    cell *= w
+    cell += cu
+    return np.bincount(cell, minlength=h * w).reshape(h, w).astype(np.int32)
 
 
 def lidar_surface(hits: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from tacocc_prep.sky import SkyMaskConfig
-from tacocc_prep.sky_regions import like_misses, miss_lines, surface_above
+from tacocc_prep.sky_regions import hit_grid, like_misses, miss_lines, surface_above
 
 
 def test_miss_lines_close_one_column_gaps_along_a_row_and_leave_the_surface_out():
@@ -52,3 +52,26 @@ def test_pixels_take_the_label_of_the_nearer_colour_the_lidar_sampled():
     out = like_misses(lab, surface, miss, 6.0)
     assert out[:10].all() and not out[10:].any()
     assert not like_misses(lab, surface, np.zeros_like(miss), 6.0).any()
+
+
+def test_hit_grid_counts_returns_per_working_pixel_by_hand():
+    # a 40 x 20 image at a 10 x 5 working size: working pixel (col, row) = (floor(u / 4), floor(v / 4))
+    pixels = np.array(
+        [
+            [0.0, 0.0],  # (0, 0)
+            [3.9, 3.9],  # (0, 0) again
+            [4.0, 0.0],  # (1, 0)
+            [39.99, 19.99],  # (9, 4), the last pixel
+            [40.0, 5.0],  # outside: u == W
+            [-0.01, 5.0],  # outside
+            [12.5, 20.0],  # outside: v == H
+        ],
+        np.float32,
+    )
+    grid = hit_grid(pixels, 20, 40, 5, 10)
+    want = np.zeros((5, 10), np.int32)
+    want[0, 0], want[0, 1], want[4, 9] = 2, 1, 1
+    np.testing.assert_array_equal(grid, want)
+    assert grid.dtype == np.int32
+    assert hit_grid(None, 20, 40, 5, 10) is None
+    np.testing.assert_array_equal(hit_grid(np.zeros((0, 2)), 20, 40, 5, 10), np.zeros((5, 10), np.int32))
