@@ -183,12 +183,14 @@ def sky_field(lab: np.ndarray, region: np.ndarray, cfg: SkyMaskConfig) -> np.nda
         return np.linalg.solve(AtA, A_.T @ b_)
 
     coef = solve(A, b)
+    used = np.ones(len(A), bool)
     for _ in range(2):
         keep = norm3(A @ coef - b) < cfg.sky_tolerance
-        if keep.sum() < 4 * A.shape[1]:
-            break
+        if keep.sum() < 4 * A.shape[1] or np.array_equal(keep, used):
+            break  # too few inliers, or the rows of the last fit again: the same coefficients
         inliers = np.flatnonzero(keep)  # whole rows taken: a boolean index gathers element by element
         coef = solve(np.take(A, inliers, axis=0), np.take(b, inliers, axis=0))
+        used = keep
     return (design @ coef.astype(np.float32)).reshape(h, w, 3)
 
 
