@@ -38,10 +38,18 @@ def _sky_usable(
     nearest = np.full((n_el, n_az), np.inf)
     cell = np.full(n, -1, np.int64)  # an earlier return's direction bin, -1 where none is looked up
     dist = np.empty(n, np.float64)
-    # the elevation of the first bin's centre and the bins' spacing: fast_atan2 guesses each bin to within
-    # one, and the bounds' own sides (elementary arithmetic, as the twin's) decide
+    # a lookup table on the elevation's sine guesses each bin to within one (its cells are a 64th of a
+    # bin or finer: sines of elevations below 60 degrees), and the bounds' own sides (elementary
+    # arithmetic, as the twin's) decide; the table replaces an atan2 per return
     el_lo = 0.5 * (math.asin(el_bounds[0]) + math.asin(el_bounds[1]))
     el_step = (math.asin(el_bounds[n_el]) - math.asin(el_bounds[0])) / n_el
+    n_lut = 128 * n_el
+    s_lo = el_bounds[0]
+    lut_scale = n_lut / (el_bounds[n_el] - el_bounds[0])
+    guess = np.empty(n_lut, np.int64)
+    for j in range(n_lut):
+        sj = s_lo + (j + 0.5) / lut_scale
+        guess[j] = min(max(int(math.floor((math.asin(sj) - el_lo) / el_step + 0.5)), 0), n_el - 1)
     for i in range(n):
         if not surfaces[i]:
             continue
@@ -56,7 +64,7 @@ def _sky_usable(
         s = z / r if r > 0 else 0.0
         if not (s >= el_bounds[0] and s < el_bounds[n_el]):
             continue
-        e = min(max(int(math.floor((fast_atan2(z, math.sqrt(x * x + y * y)) - el_lo) / el_step + 0.5)), 0), n_el - 1)
+        e = guess[min(max(int((s - s_lo) * lut_scale), 0), n_lut - 1)]
         if s < el_bounds[e]:
             e -= 1
         elif s >= el_bounds[e + 1]:

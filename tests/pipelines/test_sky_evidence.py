@@ -211,6 +211,10 @@ def test_sky_usable_numba_and_numpy_alike():
     el_bounds, az_cos, az_sin = direction_bins(sensor)
     on = rng.integers(0, len(az_cos), 2000)
     pts[:2000, 0], pts[:2000, 1] = az_cos[on] * 25.0, az_sin[on] * 25.0  # on the azimuth bounds
+    up = rng.integers(0, len(el_bounds), 2000)  # and on the elevation bounds (sin(elevation) = the bound)
+    rho = 30.0 * np.sqrt(1.0 - el_bounds[up] ** 2)
+    theta = rng.uniform(-np.pi, np.pi, 2000)
+    pts[2000:4000, :3] = np.stack([rho * np.cos(theta), rho * np.sin(theta), 30.0 * el_bounds[up]], 1)
     from_keyframe = rng.random(len(pts)) < 0.1
     surfaces = rng.random(len(pts)) < 0.95
     Ks, l2c, l2e = _rig()
