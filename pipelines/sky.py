@@ -36,7 +36,9 @@ resolution (``sky_measures`` measures, ``sky_regions`` decides the regions):
    that touches the top border (with the lidar given, a blue one below a canopy may do); another region
    joins it when its colour lies on the main seed's colour field or among its colours, when it is blue
    (the sky between clouds), or when it is a white or grey cloud brighter than a blue main seed and
-   beside it.
+   beside it. By night the seed keeps only its pixels within ``sky_tolerance`` of its own colour field
+   and no nearer the local colour of what is surely not sky than that field (the test growth applies:
+   an unlit wall or canopy in one smooth region with a dark sky), connected to the top border.
 4. **Growth**: every pixel gets two reference colours, the local sky colour (a quadratic field fitted
    to the sky plus its local departures: clouds, haze, the gradient from horizon to zenith) and the
    local colour of what is surely not sky. A smooth pixel within ``sky_tolerance`` of its sky reference,
@@ -324,16 +326,6 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         size=(w, f.full_h),
     )
     seed = region.seeds(lab, candidate, strict, edge, texture, noise, night, cfg, f.luminance, hit)
-    if night and seed.any():
-        # a dark wall in the dark merges with the sky where no edge parts them; its colour does not
-        # lie on the sky's field (fitted robustly, so on the sky, the larger part)
-        pure = (measure.norm3(lab - measure.sky_field(lab, seed, cfg)) < cfg.sky_tolerance) & seed
-        n, lbl = cv2.connectedComponents(pure.astype(np.uint8), connectivity=4)
-        top = np.unique(lbl[0][pure[0]])
-        seed = np.isin(lbl, top[top > 0])
-    out["seed"] = seed
-    if not seed.any():
-        return out
     # surely not sky: textured (by day), below the horizon, a lidar surface (a lone hit's colour says
     # nothing: it may be the sky's), or well on the far side of the split
     if night:
@@ -341,11 +333,28 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
     else:
         far_side = (L < 0.7 * max(cfg.day_min_l, cfg.day_split_scale * split)) | textured | foliage
     other = below | surface | far_side
+    other_ref = None
+    if night and seed.any():
+        # a dark wall in the dark merges with the sky where no edge parts them; its colour does not
+        # lie on the sky's field (fitted robustly, so on the sky, the larger part), or lies nearer the
+        # local colour of what is surely not sky than that field (the test growth applies)
+        other_ref = _other_reference(lab, other, cfg)
+        d_field = measure.norm3(lab - measure.sky_field(lab, seed, cfg))
+        pure = seed & (d_field < cfg.sky_tolerance) & (d_field <= cfg.reference_ratio * measure.norm3(lab - other_ref))
+        n, lbl = cv2.connectedComponents(pure.astype(np.uint8), connectivity=4)
+        top = np.unique(lbl[0][pure[0]])
+        seed = np.isin(lbl, top[top > 0])
+    out["seed"] = seed
+    if not seed.any():
+        return out
     sky = seed
     loose = ~textured
     tolerance = _tolerance(h, w, f.has_horizon, cfg)
-    for _ in range(cfg.grow_rounds):
-        sky_ref, other_ref = measure.references(lab, sky, other & ~sky, cfg)
+    for round_ in range(cfg.grow_rounds):
+        if round_ == 0 and other_ref is not None:  # the seed holds no pixel of ``other``: the same reference
+            sky_ref = measure.sky_reference(lab, sky, cfg)
+        else:
+            sky_ref, other_ref = measure.references(lab, sky, other & ~sky, cfg)
         d_sky = measure.norm3(lab - sky_ref)
         d_other = measure.norm3(lab - other_ref)
         inside = loose & ~edge & above & ~hit & (d_sky < tolerance) & (d_sky <= cfg.reference_ratio * d_other)
@@ -369,6 +378,16 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
             sky_ref, other_ref = (np.pad(r, ((0, rest), (0, 0), (0, 0)), mode="edge") for r in (sky_ref, other_ref))
         out.update(sky=sky, sky_ref=sky_ref, other_ref=other_ref)
     return out
+
+
+def _other_reference(lab: np.ndarray, other: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
+    """(h, w, 3) the local colour of what is surely not sky, as ``sky_measures.references`` has it (the
+    Gaussian-weighted mean of the ``other`` pixels, their global mean where none is near)."""
+    ref, weight = measure.normalised_blur(lab, other, cfg.reference_sigma)
+    far = weight < 1e-3
+    if far.any():
+        ref[far] = lab[other].mean(axis=0) if other.any() else np.float32(1e6)
+    return ref
 
 
 def _working_mask(

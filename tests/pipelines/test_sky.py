@@ -432,3 +432,56 @@ def test_specks_the_mask_surrounds_are_filled_and_nothing_else():
     expected = mask.copy()
     expected[5, 5:7] = True
     np.testing.assert_array_equal(out, expected)
+
+
+def _night_canopy_scene(seed: int):
+    """A night scene 320x180: a dark blue sky across the top (Lab about 15, 3, -11), a dark grey canopy
+    (about 12, 0, 1) in its lower left corner, touching it without an edge, and a lit wall (about 17.5,
+    0, 3.5) below both, crossed by lidar rings every 4 rows. The canopy is within ``sky_tolerance`` of the
+    sky (12 Lab units) but nearer the wall (6), and further from the wall than ``surface_tolerance``
+    (so the wall does not continue up into it)."""
+    rng = np.random.default_rng(seed)
+    h, w = 180, 320
+    img = np.zeros((h, w, 3))
+    img[:60] = (34, 37, 53)
+    img[30:60, :100] = (33, 32, 31)
+    img[60:130] = (45, 43, 38)
+    img[130:] = 30 + rng.uniform(-10, 10, (50, w, 1))  # the road, textured
+    img = np.clip(img + rng.normal(0, 3.0, img.shape), 0, 255).astype(np.uint8)
+    rings = np.array([(u, v) for v in range(62, 128, 4) for u in np.arange(0, w, 0.5)], float)
+    return img, rings
+
+
+@pytest.mark.parametrize("seed", [0, 5])
+def test_a_night_seed_keeps_no_part_nearer_the_surely_not_sky_than_the_sky(seed):
+    """At night the seed's pixels pass the test growth applies: a part whose colour is nearer the local
+    colour of what is surely not sky (the lidar's wall) than the sky's field is no sky, though it is
+    within the tolerance of that field and one smooth region with the sky."""
+    img, rings = _night_canopy_scene(seed)
+    from tacocc_prep import sky
+
+    assert sky.exposure(sky.working_luminance(img)) == "night"
+    mask = sky_mask(img, lidar_pixels=rings, exposure_class="night")
+    assert mask[:28].all()  # the sky above the canopy ...
+    assert mask[:58, 104:].all()  # ... and beside it
+    assert not mask[32:60, :96].any()  # the canopy, less a 2-pixel margin
+    assert not mask[61:].any()  # the wall, but for its top row
+
+
+def test_the_night_seeds_not_sky_reference_is_the_growths():
+    """The night seed's test and the first round of growth share one not-sky reference: it must be
+    what ``sky_measures.references`` computes (near the not-sky pixels their local mean, far from them
+    their global mean), bit for bit."""
+    from tacocc_prep import sky
+    from tacocc_prep import sky_measures as measure
+
+    rng = np.random.default_rng(3)
+    lab = rng.uniform(0, 60, (40, 64, 3)).astype(np.float32)
+    other = np.zeros((40, 64), bool)
+    other[30:, :20] = True  # the top right corner lies far from every not-sky pixel
+    sky_px = np.zeros((40, 64), bool)
+    sky_px[:10] = True
+    cfg = SkyMaskConfig()
+    ours = sky._other_reference(lab, other, cfg)
+    np.testing.assert_array_equal(ours, measure.references(lab, sky_px, other, cfg)[1])
+    assert np.array_equal(ours[0, -1], lab[other].mean(axis=0))  # far: the global mean
