@@ -24,7 +24,8 @@ resolution (``sky_measures`` measures, ``sky_regions`` decides the regions):
    of the image, so a dark canopy or a forested hill reaching the top of the frame is not a candidate
    however smooth it is; by night it is on the unlit side. A dim image is tried by day first, a night
    image by night first and then by day (an overcast sky lit by the city is a night image's brightest
-   part); a night image's boundary band is decided on a filtered copy, whichever pass found its sky.
+   part); a night image's boundary band is decided on a box-filtered copy (a box half as wide as the
+   night pass's blur), whichever pass found its sky.
 2. **Candidates**: pixels above the horizon, not a lidar surface, smooth (the fine-scale detail below a
    threshold that rises with the image's noise, no colour edge), on the sky's side of the brightness
    split (Otsu on the whole image by day, above the horizon by night, with an absolute floor) and, by
@@ -123,6 +124,8 @@ class SkyMaskConfig:
     refine_steps: int = 4  # an image at least twice this many working widths wide is refined at 1/f of its
     # size first, f the whole number of these it holds, ...
     refine_fine_band: int = 2  # ... and then within this many of that level's pixels of its boundary
+    band_box_scale: float = 0.75  # a noisy image's band is decided on a box filter of half-width this
+    # times blur_sigma working pixels (half the night pass's blur: a wider box smears the boundary)
 
 
 def _check_image(image_rgb: np.ndarray, source: Optional[str]) -> None:
@@ -441,7 +444,7 @@ def _redecide(
     rows, cols = np.divmod(flat, W)
     source = image_rgb
     if stages["night"] or stages["noisy"]:
-        size = 2 * int(round(1.5 * cfg.blur_sigma * W / w)) + 1
+        size = 2 * int(round(cfg.band_box_scale * cfg.blur_sigma * W / w)) + 1
         # the box filter of the rows looked at and enough below them is that of the whole image
         source = cv2.blur(image_rgb[: R + size] if R + size < H else image_rgb, (size, size))
     lab = measure.to_lab(np.take(source[:R].reshape(R * W, 3), flat, axis=0)[:, None, :])[:, 0, :]

@@ -468,6 +468,37 @@ def test_a_night_seed_keeps_no_part_nearer_the_surely_not_sky_than_the_sky(seed)
     assert not mask[61:].any()  # the wall, but for its top row
 
 
+def test_a_noisy_images_band_is_decided_on_a_box_of_half_the_night_blur():
+    """The band of a night image is re-decided on a box-filtered copy (``band_box_scale`` times
+    ``blur_sigma`` working pixels each side: 2 * round(0.75 * 2) + 1 = 5 pixels here, the image being
+    twice the working width). A 3-pixel stripe of the not-sky colour (grey 80) across a sky of grey 40:
+    on a 5-pixel box its columns average 3/5 stripe (grey 64), nearer the stripe in L; the columns beside
+    it 2/5 (grey 56), nearer the sky. A 7-pixel box (the night pass's own blur) averages 3/7 and loses the
+    stripe."""
+    from dataclasses import replace
+
+    from tacocc_prep import sky
+    from tacocc_prep import sky_measures as measure
+
+    H, W, h, w = 40, 80, 20, 40
+    image = np.full((H, W, 3), 40, np.uint8)
+    image[:, 38:41] = 80
+    stages = {
+        "size": (w, h),
+        "night": True,
+        "noisy": True,
+        "sky_ref": np.broadcast_to(measure.to_lab(np.full((1, 1, 3), 40, np.uint8)), (h, w, 3)).copy(),
+        "other_ref": np.broadcast_to(measure.to_lab(np.full((1, 1, 3), 80, np.uint8)), (h, w, 3)).copy(),
+    }
+    up, band = np.ones((H, W), bool), np.ones((H, W), np.uint8)
+    cfg = SkyMaskConfig()
+    expected = np.ones((H, W), bool)
+    expected[:, 38:41] = False
+    np.testing.assert_array_equal(sky._redecide(up, band, image, stages, True, cfg), expected)
+    wide = sky._redecide(up, band, image, stages, True, replace(cfg, band_box_scale=1.5))
+    assert wide.all()
+
+
 def test_the_night_seeds_not_sky_reference_is_the_growths():
     """The night seed's test and the first round of growth share one not-sky reference: it must be
     what ``sky_measures.references`` computes (near the not-sky pixels their local mean, far from them
