@@ -24,7 +24,8 @@ resolution (``sky_measures`` measures, ``sky_regions`` decides the regions):
    of the image, so a dark canopy or a forested hill reaching the top of the frame is not a candidate
    however smooth it is; by night it is on the unlit side. A dim image is tried by day first, a night
    image by night first and then by day (an overcast sky lit by the city is a night image's brightest
-   part); a night image's boundary band is decided on a filtered copy, whichever pass found its sky.
+   part); a night image's boundary band is decided on a box-filtered copy (a box half as wide as the
+   night pass's blur), whichever pass found its sky.
 2. **Candidates**: pixels above the horizon, not a lidar surface, smooth (the fine-scale detail below a
    threshold that rises with the image's noise, no colour edge), on the sky's side of the brightness
    split (Otsu on the whole image by day, above the horizon by night, with an absolute floor) and, by
@@ -36,7 +37,9 @@ resolution (``sky_measures`` measures, ``sky_regions`` decides the regions):
    that touches the top border (with the lidar given, a blue one below a canopy may do); another region
    joins it when its colour lies on the main seed's colour field or among its colours, when it is blue
    (the sky between clouds), or when it is a white or grey cloud brighter than a blue main seed and
-   beside it.
+   beside it. By night the seed keeps only its pixels within ``sky_tolerance`` of its own colour field
+   and no nearer the local colour of what is surely not sky than that field (the test growth applies:
+   an unlit wall or canopy in one smooth region with a dark sky), connected to the top border.
 4. **Growth**: every pixel gets two reference colours, the local sky colour (a quadratic field fitted
    to the sky plus its local departures: clouds, haze, the gradient from horizon to zenith) and the
    local colour of what is surely not sky. A smooth pixel within ``sky_tolerance`` of its sky reference,
@@ -121,6 +124,8 @@ class SkyMaskConfig:
     refine_steps: int = 4  # an image at least twice this many working widths wide is refined at 1/f of its
     # size first, f the whole number of these it holds, ...
     refine_fine_band: int = 2  # ... and then within this many of that level's pixels of its boundary
+    band_box_scale: float = 0.75  # a noisy image's band is decided on a box filter of half-width this
+    # times blur_sigma working pixels (half the night pass's blur: a wider box smears the boundary)
 
 
 def _check_image(image_rgb: np.ndarray, source: Optional[str]) -> None:
@@ -324,17 +329,6 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         size=(w, f.full_h),
     )
     seed = region.seeds(lab, candidate, strict, edge, texture, noise, night, cfg, f.luminance, hit)
-    if night and seed.any():
-        # a dark wall in the dark merges with the sky where no edge parts them; its colour does not
-        # lie on the sky's field (fitted robustly, so on the sky, the larger part)
-        pure = (measure.norm3(lab - measure.sky_field(lab, seed, cfg)) < cfg.sky_tolerance) & seed
-        n, lbl = cv2.connectedComponents(pure.astype(np.uint8), connectivity=4)
-        on_top = np.zeros_like(pure)
-        on_top[0] = pure[0]
-        seed = _keep_labels(lbl, n, on_top)
-    out["seed"] = seed
-    if not seed.any():
-        return out
     # surely not sky: textured (by day), below the horizon, a lidar surface (a lone hit's colour says
     # nothing: it may be the sky's), or well on the far side of the split
     if night:
@@ -342,11 +336,29 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
     else:
         far_side = (L < 0.7 * max(cfg.day_min_l, cfg.day_split_scale * split)) | textured | foliage
     other = below | surface | far_side
+    other_ref = None
+    if night and seed.any():
+        # a dark wall in the dark merges with the sky where no edge parts them; its colour does not
+        # lie on the sky's field (fitted robustly, so on the sky, the larger part), or lies nearer the
+        # local colour of what is surely not sky than that field (the test growth applies)
+        other_ref = measure.other_reference(lab, other, cfg)
+        d_field = measure.norm3(lab - measure.sky_field(lab, seed, cfg))
+        pure = seed & (d_field < cfg.sky_tolerance) & (d_field <= cfg.reference_ratio * measure.norm3(lab - other_ref))
+        n, lbl = cv2.connectedComponents(pure.astype(np.uint8), connectivity=4)
+        on_top = np.zeros_like(pure)
+        on_top[0] = pure[0]
+        seed = _keep_labels(lbl, n, on_top)
+    out["seed"] = seed
+    if not seed.any():
+        return out
     sky = seed
     loose = ~textured
     tolerance = _tolerance(h, w, f.has_horizon, cfg)
-    for _ in range(cfg.grow_rounds):
-        sky_ref, other_ref = measure.references(lab, sky, other & ~sky, cfg)
+    for round_ in range(cfg.grow_rounds):
+        if round_ == 0 and other_ref is not None:  # the seed holds no pixel of ``other``: the same reference
+            sky_ref = measure.sky_reference(lab, sky, cfg)
+        else:
+            sky_ref, other_ref = measure.references(lab, sky, other & ~sky, cfg)
         d_sky = measure.norm3(lab - sky_ref)
         d_other = measure.norm3(lab - other_ref)
         inside = loose & ~edge & above & ~hit & (d_sky < tolerance) & (d_sky <= cfg.reference_ratio * d_other)
@@ -431,7 +443,7 @@ def _redecide(
     rows, cols = np.divmod(flat, W)
     source = image_rgb
     if stages["night"] or stages["noisy"]:
-        size = 2 * int(round(1.5 * cfg.blur_sigma * W / w)) + 1
+        size = 2 * int(round(cfg.band_box_scale * cfg.blur_sigma * W / w)) + 1
         # the box filter of the rows looked at and enough below them is that of the whole image
         source = cv2.blur(image_rgb[: R + size] if R + size < H else image_rgb, (size, size))
     lab = measure.to_lab(np.take(source[:R].reshape(R * W, 3), flat, axis=0)[:, None, :])[:, 0, :]

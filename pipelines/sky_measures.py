@@ -219,12 +219,17 @@ def sky_reference(lab: np.ndarray, sky: np.ndarray, cfg: SkyMaskConfig) -> np.nd
 def references(lab: np.ndarray, sky: np.ndarray, other: np.ndarray, cfg: SkyMaskConfig):
     """(h, w, 3) local sky and not-sky reference colours (``sky_reference``; the local mean colour of
     the not-sky pixels, their global mean where none is near)."""
-    sky_ref = sky_reference(lab, sky, cfg)
-    other_ref, w = normalised_blur(lab, other, cfg.reference_sigma)
+    return sky_reference(lab, sky, cfg), other_reference(lab, other, cfg)
+
+
+def other_reference(lab: np.ndarray, other: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
+    """(h, w, 3) the local colour of what is surely not sky: the Gaussian-weighted mean colour of the
+    ``other`` pixels, their global mean where none is near (1e6 where there are none)."""
+    ref, w = normalised_blur(lab, other, cfg.reference_sigma)
     far = w < 1e-3
     if far.any():
-        other_ref[far] = pixels_of(lab, other).mean(axis=0) if other.any() else np.float32(1e6)
-    return sky_ref, other_ref
+        ref[far] = pixels_of(lab, other).mean(axis=0) if other.any() else np.float32(1e6)
+    return ref
 
 
 def histogram(L: np.ndarray) -> np.ndarray:

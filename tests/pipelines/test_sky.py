@@ -432,3 +432,68 @@ def test_specks_the_mask_surrounds_are_filled_and_nothing_else():
     expected = mask.copy()
     expected[5, 5:7] = True
     np.testing.assert_array_equal(out, expected)
+
+
+def _night_canopy_scene(seed: int):
+    """A night scene 320x180: a dark blue sky across the top (Lab about 15, 3, -11), a dark grey canopy
+    (about 12, 0, 1) in its lower left corner, touching it without an edge, and a lit wall (about 17.5,
+    0, 3.5) below both, crossed by lidar rings every 4 rows. The canopy is within ``sky_tolerance`` of the
+    sky (12 Lab units) but nearer the wall (6), and further from the wall than ``surface_tolerance``
+    (so the wall does not continue up into it)."""
+    rng = np.random.default_rng(seed)
+    h, w = 180, 320
+    img = np.zeros((h, w, 3))
+    img[:60] = (34, 37, 53)
+    img[30:60, :100] = (33, 32, 31)
+    img[60:130] = (45, 43, 38)
+    img[130:] = 30 + rng.uniform(-10, 10, (50, w, 1))  # the road, textured
+    img = np.clip(img + rng.normal(0, 3.0, img.shape), 0, 255).astype(np.uint8)
+    rings = np.array([(u, v) for v in range(62, 128, 4) for u in np.arange(0, w, 0.5)], float)
+    return img, rings
+
+
+@pytest.mark.parametrize("seed", [0, 5])
+def test_a_night_seed_keeps_no_part_nearer_the_surely_not_sky_than_the_sky(seed):
+    """At night the seed's pixels pass the test growth applies: a part whose colour is nearer the local
+    colour of what is surely not sky (the lidar's wall) than the sky's field is no sky, though it is
+    within the tolerance of that field and one smooth region with the sky."""
+    img, rings = _night_canopy_scene(seed)
+    from tacocc_prep import sky
+
+    assert sky.exposure(sky.working_luminance(img)) == "night"
+    mask = sky_mask(img, lidar_pixels=rings, exposure_class="night")
+    assert mask[:28].all()  # the sky above the canopy ...
+    assert mask[:58, 104:].all()  # ... and beside it
+    assert not mask[32:60, :96].any()  # the canopy, less a 2-pixel margin
+    assert not mask[61:].any()  # the wall, but for its top row
+
+
+def test_a_noisy_images_band_is_decided_on_a_box_of_half_the_night_blur():
+    """The band of a night image is re-decided on a box-filtered copy (``band_box_scale`` times
+    ``blur_sigma`` working pixels each side: 2 * round(0.75 * 2) + 1 = 5 pixels here, the image being
+    twice the working width). A 3-pixel stripe of the not-sky colour (grey 80) across a sky of grey 40:
+    on a 5-pixel box its columns average 3/5 stripe (grey 64), nearer the stripe in L; the columns beside
+    it 2/5 (grey 56), nearer the sky. A 7-pixel box (the night pass's own blur) averages 3/7 and loses the
+    stripe."""
+    from dataclasses import replace
+
+    from tacocc_prep import sky
+    from tacocc_prep import sky_measures as measure
+
+    H, W, h, w = 40, 80, 20, 40
+    image = np.full((H, W, 3), 40, np.uint8)
+    image[:, 38:41] = 80
+    stages = {
+        "size": (w, h),
+        "night": True,
+        "noisy": True,
+        "sky_ref": np.broadcast_to(measure.to_lab(np.full((1, 1, 3), 40, np.uint8)), (h, w, 3)).copy(),
+        "other_ref": np.broadcast_to(measure.to_lab(np.full((1, 1, 3), 80, np.uint8)), (h, w, 3)).copy(),
+    }
+    up, band = np.ones((H, W), bool), np.ones((H, W), np.uint8)
+    cfg = SkyMaskConfig()
+    expected = np.ones((H, W), bool)
+    expected[:, 38:41] = False
+    np.testing.assert_array_equal(sky._redecide(up, band, image, stages, True, cfg), expected)
+    wide = sky._redecide(up, band, image, stages, True, replace(cfg, band_box_scale=1.5))
+    assert wide.all()

@@ -109,3 +109,18 @@ def test_sky_field_recovers_a_quadratic_sky_and_ignores_a_wall_in_it():
     np.testing.assert_array_equal(
         measure.grid_design(h, w)[pixels], measure.quadratic_design(h, w, r.astype(np.float32), c.astype(np.float32))
     )
+
+
+def test_other_reference_is_the_local_mean_near_the_not_sky_pixels_and_their_global_mean_far():
+    lab = _lab(40, 64, seed=3)
+    other = np.zeros((40, 64), bool)
+    other[30:, :20] = True  # the top right corner lies far from every not-sky pixel
+    ref = measure.other_reference(lab, other, CFG)
+    local, weight = measure.normalised_blur(lab, other, CFG.reference_sigma)
+    near = weight >= 1e-3
+    assert near[35, 10] and not near[0, -1]
+    np.testing.assert_array_equal(ref[near], local[near])
+    np.testing.assert_array_equal(ref[~near], np.broadcast_to(lab[other].mean(axis=0), ref[~near].shape))
+    # the growth's pair of references carries the same one
+    np.testing.assert_array_equal(measure.references(lab, ~other, other, CFG)[1], ref)
+    assert (measure.other_reference(lab, np.zeros((40, 64), bool), CFG) == np.float32(1e6)).all()
