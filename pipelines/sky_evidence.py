@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
@@ -83,6 +84,25 @@ def horizon_rows(
     rows[all_low] = -1.0
     rows[np.isnan(rows)] = height  # a camera on its side: no constraint rather than a wrong one
     return np.clip(np.floor(rows), -1.0, float(height))
+
+
+@functools.lru_cache(maxsize=64)
+def _horizon_of(K: bytes, camera_to_ego: bytes, width: int, height: int, margin_deg: float) -> np.ndarray:
+    rows = horizon_rows(
+        np.frombuffer(K).reshape(3, 3), np.frombuffer(camera_to_ego).reshape(4, 4), width, height, margin_deg
+    )
+    rows.flags.writeable = False
+    return rows
+
+
+def _rig_horizon(K: np.ndarray, camera_to_ego: np.ndarray, width: int, height: int, margin_deg: float) -> np.ndarray:
+    """``horizon_rows``, worked out once per calibration: a rig's cameras keep theirs from keyframe to
+    keyframe (the same bytes in, the same rows out)."""
+    K = np.ascontiguousarray(K, dtype=np.float64)
+    T = np.ascontiguousarray(camera_to_ego, dtype=np.float64)
+    if K.shape != (3, 3) or T.shape != (4, 4):
+        return horizon_rows(K, T, width, height, margin_deg)
+    return _horizon_of(K.tobytes(), T.tobytes(), int(width), int(height), float(margin_deg)).copy()
 
 
 def _elevation(R: np.ndarray, p: np.ndarray, q: float) -> np.ndarray:
@@ -354,7 +374,7 @@ def prep_evidence(
     for K, l2c in zip(Ks, lidars_to_camera):
         K = np.asarray(K, dtype=np.float64)
         l2c = np.asarray(l2c, dtype=np.float64)
-        horizons.append(horizon_rows(K, T @ invert_transform(l2c), width, height, margin_deg))
+        horizons.append(_rig_horizon(K, T @ invert_transform(l2c), width, height, margin_deg))
         mats.append(K @ l2c[:3, :4])
     if not mats:
         return []

@@ -386,3 +386,17 @@ def test_prep_evidence_gives_the_missed_directions_above_a_roofline():
     under = [v < top[int(u)] - 1.0 for u, v in ev.miss_pixels if int(u) in top]
     assert len(under) > 100 and all(under)
     assert prep_evidence(pts, Ks, l2c, l2e, 0.0, 200, 120)[0].miss_pixels is None
+
+
+def test_a_rigs_horizon_is_worked_out_once_and_handed_out_as_a_copy():
+    from tacocc_prep import sky_evidence
+
+    Ks, l2c, l2e = _rig()
+    T = np.asarray(l2e, np.float64) @ np.linalg.inv(np.asarray(l2c[0], np.float64))
+    sky_evidence._horizon_of.cache_clear()
+    first = sky_evidence._rig_horizon(Ks[0], T, 200, 120, 3.0)
+    np.testing.assert_array_equal(first, horizon_rows(Ks[0], T, 200, 120, 3.0))
+    first[:] = -7.0  # the caller's copy: the cached rows stay as they were
+    again = sky_evidence._rig_horizon(Ks[0], T, 200, 120, 3.0)
+    np.testing.assert_array_equal(again, horizon_rows(Ks[0], T, 200, 120, 3.0))
+    assert sky_evidence._horizon_of.cache_info().hits == 1
