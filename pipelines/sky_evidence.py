@@ -385,15 +385,17 @@ def prep_evidence(
         use, nearest = _usable(
             points, surfaces, np.asarray(from_keyframe, bool), T, ground_z, height_above, margin_deg, sensor, compiled
         )
-        points = np.take(points, use, axis=0)
         far = MISS_RANGE_M * miss_directions(nearest, sensor, T, ground_z)
         misses = [lidar_pixels(far, np.vstack([M, (0.0, 0.0, 0.0, 1.0)]), width, height) for M in mats]
-    elif surfaces is not None:
-        points = np.take(points, np.flatnonzero(surfaces), axis=0)
+    else:
+        use = None if surfaces is None else np.flatnonzero(surfaces)
     clear = height_above - 0.3
     slope = float(np.tan(np.deg2rad(margin_deg + 1.0)))
-    run = sky_kernels.sky_pixels if compiled else sky_pixels_numpy
-    pixels = run(np.asarray(points), T[:3], ground_z, clear, slope, np.stack(mats), MIN_DEPTH, width, height)
+    args = (T[:3], ground_z, clear, slope, np.stack(mats), MIN_DEPTH, width, height)
+    if compiled:  # the loop reads the rows it is given in place
+        pixels = sky_kernels.sky_pixels(np.asarray(points), *args, rows=use)
+    else:
+        pixels = sky_pixels_numpy(np.asarray(points) if use is None else np.take(points, use, axis=0), *args)
     return [CameraEvidence(*e) for e in zip(horizons, pixels, misses)]
 
 

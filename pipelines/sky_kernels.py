@@ -8,7 +8,7 @@ the switch of the lidar stages) and return what the twins return: float64 arithm
 from __future__ import annotations
 
 import math
-from typing import Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -135,13 +135,14 @@ def sky_usable(
 
 
 @_jit
-def _sky_pixels(points, to_ego, ground, clear, slope, mats, min_depth, width, height):
-    n = points.shape[0]
+def _sky_pixels(points, rows, to_ego, ground, clear, slope, mats, min_depth, width, height):
+    n = rows.shape[0]
     C = mats.shape[0]
     us = np.empty((C, n), np.float32)
     vs = np.empty((C, n), np.float32)
     counts = np.zeros(C, np.int64)
-    for i in range(n):
+    for j in range(n):
+        i = rows[j]
         x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
         e0 = to_ego[0, 0] * x + to_ego[0, 1] * y + to_ego[0, 2] * z + to_ego[0, 3]
         e1 = to_ego[1, 0] * x + to_ego[1, 1] * y + to_ego[1, 2] * z + to_ego[1, 3]
@@ -172,13 +173,16 @@ def sky_pixels(
     min_depth: float,
     width: int,
     height: int,
+    rows: Optional[np.ndarray] = None,
 ):
     """``sky_evidence.sky_pixels_numpy`` as one loop: [(M_c, 2) float32 pixel (u, v)] per camera of the
     (N, >=3) points above the horizon line (``ego z - ground >= clear - slope * rho``, ``to_ego`` (3, 4)),
     projected by ``mats`` (C, 3, 4) (pixel u, v times depth; depth) when at least ``min_depth`` in front
-    and inside ``width`` x ``height``; float64 arithmetic in the twin's order, so the same values."""
+    and inside ``width`` x ``height``; float64 arithmetic in the twin's order, so the same values.
+    ``rows`` (M,) int: of ``points[rows]`` only, in that order, without copying them out first."""
     us, vs, counts = _sky_pixels(
         points,
+        np.arange(len(points)) if rows is None else np.ascontiguousarray(rows, dtype=np.int64),
         np.ascontiguousarray(to_ego, dtype=np.float64),
         float(ground),
         float(clear),

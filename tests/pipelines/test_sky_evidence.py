@@ -145,6 +145,12 @@ def test_sky_pixels_twin_on_float64_points_and_no_camera():
         out_nb = sky_kernels.sky_pixels(pts, l2e[:3], 0.0, 1.2, 0.07, mats, 0.5, 200, 120)
         for a, b in zip(out_np, out_nb):
             np.testing.assert_array_equal(a, b)
+        rows = rng.permutation(len(pts))[:1000]  # some rows, read in place and in their order
+        in_place = sky_kernels.sky_pixels(pts, l2e[:3], 0.0, 1.2, 0.07, mats, 0.5, 200, 120, rows=rows)
+        taken = sky_pixels_numpy(pts[rows], l2e[:3], 0.0, 1.2, 0.07, mats, 0.5, 200, 120)
+        assert sum(len(a) for a in taken) > 50
+        for a, b in zip(taken, in_place):
+            np.testing.assert_array_equal(a, b)
     assert prep_evidence(pts, [], [], l2e, 0.0, 200, 120) == []
 
 
