@@ -65,7 +65,13 @@ def read_image(path: str, token: str, reduce: int = 1) -> np.ndarray:
     p = Path(path)
     if not p.is_file():
         raise DataError(p, "image file not found", token)
-    img = cv2.imread(str(p), getattr(cv2, _REDUCED_FLAGS[reduce]))
+    try:
+        data = p.read_bytes()
+    except OSError as e:
+        raise DataError(p, f"could not read the image file: {e.strerror or e}", token) from None
+    # the bytes read here and decoded from memory: cv2.imread's own file reading costs about 10% more
+    # of a reduced decode (0.4-0.5 ms of a 1600 x 900 JPEG; benchmarks/bench_prep.py, "cameras: decode")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), getattr(cv2, _REDUCED_FLAGS[reduce])) if data else None
     if img is None:
         raise DataError(p, "corrupt or unreadable image", token)
     return img[:, :, ::-1]

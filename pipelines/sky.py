@@ -182,7 +182,7 @@ def exposure(L: np.ndarray, cfg: SkyMaskConfig = SkyMaskConfig()) -> str:
     """ "day", "night" or "dim", from an image's L channel (any size): a property of the whole image
     (its median and its bright end), never of one dark region such as a canopy. A dim image (dusk,
     overcast, an unlit side street) is looked at by day first."""
-    median, bright = np.percentile(L, [50.0, 95.0])
+    median, bright = measure.percentile(L, [50.0, 95.0])
     if (
         median >= cfg.night_median_l
         or (median >= cfg.dark_median_l and bright >= cfg.night_bright_l)
@@ -369,7 +369,7 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         sky = _keep_labels(lbl, n, seed & (inside > 0)) | seed
     fillable = above & ~hit & ~textured
     if not night:  # by day a hole must be on the sky's side of the brightness split (blue between clouds is)
-        fillable &= L >= min(float(np.percentile(L[sky], 10)), max(cfg.day_min_l, cfg.day_split_scale * split))
+        fillable &= L >= min(float(measure.percentile(L[sky], 10)), max(cfg.day_min_l, cfg.day_split_scale * split))
     sky = region.fill_holes(sky, fillable, cfg, image_area)
     if sky.any() and sky.sum() <= cfg.max_sky_frac * image_area:
         # the grown sky's own colours for the band at full resolution; the other side has hardly changed

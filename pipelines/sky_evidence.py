@@ -76,10 +76,10 @@ def horizon_rows(
             root = ok & (np.sign(A + B * q) == np.sign(s)) & np.isnan(rows)
             rows[root] = (q * fy + cy - 0.5)[root]
     # the elevation of a column's rays falls with v when B < 0 (a camera the right way up)
-    top = _elevation(R, p, (0.5 - cy) / fy)
-    bottom = _elevation(R, p, (height - 0.5 - cy) / fy)
-    limit = -np.deg2rad(margin_deg)
-    all_low, none_low = np.maximum(top, bottom) < limit, np.minimum(top, bottom) >= limit
+    # the sines of the top and bottom rows' elevations against the limit's (the arcsine is monotone)
+    top = _elevation_sine(A, B, p, (0.5 - cy) / fy)
+    bottom = _elevation_sine(A, B, p, (height - 0.5 - cy) / fy)
+    all_low, none_low = np.maximum(top, bottom) < s, np.minimum(top, bottom) >= s
     rows[none_low] = height
     rows[all_low] = -1.0
     rows[np.isnan(rows)] = height  # a camera on its side: no constraint rather than a wrong one
@@ -105,9 +105,9 @@ def _rig_horizon(K: np.ndarray, camera_to_ego: np.ndarray, width: int, height: i
     return _horizon_of(K.tobytes(), T.tobytes(), int(width), int(height), float(margin_deg)).copy()
 
 
-def _elevation(R: np.ndarray, p: np.ndarray, q: float) -> np.ndarray:
-    d = np.stack([p, np.full_like(p, q), np.ones_like(p)], axis=1) @ R.T
-    return np.arcsin(np.clip(d[:, 2] / np.linalg.norm(d, axis=1), -1.0, 1.0))
+def _elevation_sine(A: np.ndarray, B: float, p: np.ndarray, q: float) -> np.ndarray:
+    """(W,) the sine of the elevation of the rays (p, q, 1): their ego z ``A + B q`` over their length."""
+    return (A + B * q) / np.sqrt(p * p + (q * q + 1.0))
 
 
 def lidar_pixels(

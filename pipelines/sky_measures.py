@@ -41,6 +41,60 @@ def median(values: np.ndarray) -> np.floating:
     return (part[k - 1] + part[k]) / (a.dtype.type(2) if a.dtype.kind == "f" else 2)
 
 
+def percentile(values: np.ndarray, q):
+    """``np.percentile(values, q)`` (its default linear method) of a float array (flattened), to the bit
+    (tested), for a number or a sequence of numbers ``q`` in 0..100. np.percentile partitions the whole
+    array around its minimum and maximum too, which costs more than a millisecond on the 86,400 working
+    pixels of a keyframe's six cameras; here a large array's order statistics come from a histogram of
+    its values and a sort of the one or two bins that hold them."""
+    a = np.asarray(values).ravel()
+    qs = np.atleast_1d(np.asarray(q, dtype=np.float64))
+    n = a.size
+    if n == 0 or a.dtype.kind != "f" or qs.ndim != 1 or not ((qs >= 0) & (qs <= 100)).all():
+        return np.percentile(a, q)  # numpy's own answer (and errors) where this shortcut does not apply
+    virtual = (n - 1) * (qs / 100)  # numpy's linear method: the virtual index and its neighbours
+    prev = np.floor(virtual)
+    nxt = prev + 1
+    top = virtual >= n - 1
+    prev[top], nxt[top] = n - 1, n - 1
+    gamma = virtual - prev
+    ranks = np.concatenate([prev, nxt]).astype(np.int64)
+    stats = _order_statistics(a, ranks)
+    if stats is None:  # NaN or inf: numpy's rules for them
+        return np.percentile(a, q)
+    below, above = stats[: len(qs)], stats[len(qs) :]
+    diff = (above - below).astype(np.float64)  # in the array's type, as numpy's _lerp subtracts
+    out = below.astype(np.float64) + diff * gamma
+    high = gamma >= 0.5
+    out[high] = above[high].astype(np.float64) - diff[high] * (1 - gamma[high])
+    return out if np.ndim(q) else out[0]
+
+
+def _order_statistics(a: np.ndarray, ranks: np.ndarray):
+    """The values of rank ``ranks`` (0-based) in the sorted (N,) float array ``a`` (its dtype), or None
+    when ``a`` holds a NaN or an infinity. Up to 20,000 values one partition; above, the bins of a
+    2048-bin histogram of the values (monotone in the value, so a rank's value lies in the bin where the
+    running count passes it) and a sort of the values in the bins wanted."""
+    lo, hi = a.min(), a.max()
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return None
+    if a.size <= 20000 or lo == hi:
+        return np.partition(a, np.unique(ranks))[ranks]
+    bins = 2048
+    b = ((a - lo) * (bins / (float(hi) - float(lo)))).astype(np.int64)
+    np.minimum(b, bins - 1, out=b)
+    ends = np.cumsum(np.bincount(b, minlength=bins))
+    of = np.searchsorted(ends, ranks, "right")  # the bin of each rank
+    wanted = np.unique(of)
+    take = np.zeros(bins, bool)
+    take[wanted] = True
+    chosen = np.sort(a[np.take(take, b)])  # the wanted bins' values, in bin order (and so in value order)
+    starts = np.concatenate([[0], ends[:-1]])  # values in the bins before each bin
+    kept = np.where(take, ends - starts, 0)
+    kept_before = np.cumsum(kept) - kept  # of those, the ones in ``chosen``
+    return chosen[ranks - starts[of] + kept_before[of]]
+
+
 def pixels_of(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """(N, C) the pixels of ``image`` (h, w, C) where ``mask`` (h, w) is True, row-major: ``image[mask]``,
     which numpy gathers element by element, several times slower than taking whole rows of a flat view."""

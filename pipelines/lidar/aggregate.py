@@ -154,23 +154,42 @@ def aggregate_sweeps(nusc: Any, sample_token: str, cfg: LidarConfig = LidarConfi
 
 @_jit
 def _sweep_into(T, raw, out, scale, scaled, lag, check, intensity_max, beams):
-    bad = -1
-    ring_col = raw.shape[1] > 4
-    for i in range(raw.shape[0]):
+    # the transform's entries in locals, and the columns' test apart from the copy: folded into one
+    # flag without a branch per row, it costs a fifth of the early-exit loop, which then runs only to
+    # find the first bad row of a file that has one
+    t00, t01, t02, t03 = T[0, 0], T[0, 1], T[0, 2], T[0, 3]
+    t10, t11, t12, t13 = T[1, 0], T[1, 1], T[1, 2], T[1, 3]
+    t20, t21, t22, t23 = T[2, 0], T[2, 1], T[2, 2], T[2, 3]
+    n = raw.shape[0]
+    for i in range(n):
         x, y, z = np.float64(raw[i, 0]), np.float64(raw[i, 1]), np.float64(raw[i, 2])
-        for r in range(3):
-            out[i, r] = T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3]
+        out[i, 0] = t00 * x + t01 * y + t02 * z + t03
+        out[i, 1] = t10 * x + t11 * y + t12 * z + t13
+        out[i, 2] = t20 * x + t21 * y + t22 * z + t23
         out[i, 3] = raw[i, 3] * scale if scaled else raw[i, 3]
         out[i, 4] = lag
-        if check and bad < 0:
-            v = raw[i, 3]
-            if not (v >= 0 and v <= intensity_max):
-                bad = i
-            elif ring_col:
-                g = raw[i, 4]
-                if not (g >= 0 and g < beams and g == math.floor(g)):
-                    bad = i
-    return bad
+    if not check:
+        return -1
+    ring_col = raw.shape[1] > 4
+    ok = True
+    for i in range(n):
+        v = raw[i, 3]
+        ok &= (v >= 0) & (v <= intensity_max)
+    if ring_col:
+        for i in range(n):
+            g = raw[i, 4]
+            ok &= (g >= 0) & (g < beams) & (g == math.floor(g))
+    if ok:
+        return -1
+    for i in range(n):
+        v = raw[i, 3]
+        if not (v >= 0 and v <= intensity_max):
+            return i
+        if ring_col:
+            g = raw[i, 4]
+            if not (g >= 0 and g < beams and g == math.floor(g)):
+                return i
+    return -1
 
 
 def sweep_into(T: np.ndarray, raw: np.ndarray, out: np.ndarray, intensity_scale: float, lag: float, sensor=None) -> int:

@@ -84,51 +84,52 @@ def _screen(
     reason = np.zeros(n, np.uint8)
     candidate = np.zeros(n, np.bool_)
     non_finite, too_close, ego, below_ground, out_of_range = codes[0], codes[1], codes[2], codes[3], codes[4]
+    lx, ly, lz, ux, uy, uz = lower[0], lower[1], lower[2], upper[0], upper[1], upper[2]
+    gx0, gy0, gz0 = grown_lower[0], grown_lower[1], grown_lower[2]
+    gx1, gy1, gz1 = grown_upper[0], grown_upper[1], grown_upper[2]
+    cur = -1
+    ox = oy = oz = r2 = 0.0
+    t00 = t01 = t02 = t03 = t10 = t11 = t12 = t13 = t20 = t21 = t22 = t23 = 0.0
     for i in range(n):
         x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
         if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
             reason[i] = non_finite
             continue
         f = files[i]
-        d = x - origin[f, 0]
+        if f != cur:  # the sweep's origin, reach and transform in locals: a sweep's points come as one run
+            cur = f
+            ox, oy, oz, r2 = origin[f, 0], origin[f, 1], origin[f, 2], reach2[f]
+            t00, t01, t02, t03 = to_ego[f, 0, 0], to_ego[f, 0, 1], to_ego[f, 0, 2], to_ego[f, 0, 3]
+            t10, t11, t12, t13 = to_ego[f, 1, 0], to_ego[f, 1, 1], to_ego[f, 1, 2], to_ego[f, 1, 3]
+            t20, t21, t22, t23 = to_ego[f, 2, 0], to_ego[f, 2, 1], to_ego[f, 2, 2], to_ego[f, 2, 3]
+        d = x - ox
         own2 = d * d
-        t = y - origin[f, 1]
+        t = y - oy
         own2 += t * t
-        t = z - origin[f, 2]
+        t = z - oz
         own2 += t * t
         if own2 < min_range2:
             reason[i] = too_close
             continue
-        if own2 <= reach2[f]:
-            inside = True
-            for r in range(3):
-                T = to_ego[f, r]
-                e = T[0] * x + T[1] * y + T[2] * z + T[3]
-                if not (e >= box_lo[r] and e <= box_hi[r]):
-                    inside = False
-                    break
-            if inside:
-                reason[i] = ego
-                continue
-        T = to_ego[f]
-        e0 = T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3]
-        e1 = T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3]
-        e2 = T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3]
+        e0 = t00 * x + t01 * y + t02 * z + t03
+        e1 = t10 * x + t11 * y + t12 * z + t13
+        e2 = t20 * x + t21 * y + t22 * z + t23
+        if (
+            own2 <= r2
+            and box_lo[0] <= e0 <= box_hi[0]
+            and box_lo[1] <= e1 <= box_hi[1]
+            and box_lo[2] <= e2 <= box_hi[2]
+        ):
+            reason[i] = ego
+            continue
         if e2 < ground_z - (ghost_margin + ghost_slope * math.sqrt(e0 * e0 + e1 * e1)):
             reason[i] = below_ground
             continue
-        if x >= lower[0] and x < upper[0] and y >= lower[1] and y < upper[1] and z >= lower[2] and z < upper[2]:
+        if lx <= x < ux and ly <= y < uy and lz <= z < uz:
             candidate[i] = True
             continue
         reason[i] = out_of_range
-        candidate[i] = (
-            x >= grown_lower[0]
-            and x < grown_upper[0]
-            and y >= grown_lower[1]
-            and y < grown_upper[1]
-            and z >= grown_lower[2]
-            and z < grown_upper[2]
-        )
+        candidate[i] = gx0 <= x < gx1 and gy0 <= y < gy1 and gz0 <= z < gz1
     return reason, candidate
 
 

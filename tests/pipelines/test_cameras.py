@@ -1,4 +1,5 @@
-"""tacocc_prep.cameras.resize_image: the same pixels whichever layout the image comes in."""
+"""tacocc_prep.cameras: read_image decodes what cv2.imread decodes (or names the file it cannot read);
+resize_image gives the same pixels whichever layout the image comes in."""
 
 from __future__ import annotations
 
@@ -6,7 +7,41 @@ import cv2
 import numpy as np
 import pytest
 
-from tacocc_prep.cameras import resize_image
+from tacocc.errors import DataError
+from tacocc_prep.cameras import read_image, resize_image
+
+
+@pytest.mark.parametrize("reduce", [1, 2, 4, 8])
+@pytest.mark.parametrize("ext", [".jpg", ".png"])
+def test_read_image_gives_the_pixels_cv2_imread_gives(tmp_path, reduce, ext):
+    # a smooth picture with detail, 160 x 96 (divisible by 8), written as JPEG and as PNG
+    yy, xx = np.mgrid[0:96, 0:160]
+    bgr = np.stack([xx * 1.5, yy * 2.5, (xx * yy) % 251], axis=-1).astype(np.uint8)
+    path = tmp_path / f"cam{ext}"
+    assert cv2.imwrite(str(path), bgr)
+    flag = {
+        1: cv2.IMREAD_COLOR,
+        2: cv2.IMREAD_REDUCED_COLOR_2,
+        4: cv2.IMREAD_REDUCED_COLOR_4,
+        8: cv2.IMREAD_REDUCED_COLOR_8,
+    }
+    expected = cv2.imread(str(path), flag[reduce])[:, :, ::-1]
+    out = read_image(str(path), "tok", reduce)
+    assert out.shape == (96 // reduce, 160 // reduce, 3) and np.array_equal(out, expected)
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [(b"", "corrupt or unreadable image"), (b"\xff\xd8\xff\xe0 not a jpeg", "corrupt or unreadable image")],
+)
+def test_read_image_names_the_file_it_cannot_decode(tmp_path, content, message):
+    path = tmp_path / "bad.jpg"
+    path.write_bytes(content)
+    with pytest.raises(DataError, match=message) as err:
+        read_image(str(path), "sample-7")
+    assert "bad.jpg" in str(err.value) and "sample-7" in str(err.value)
+    with pytest.raises(DataError, match="image file not found"):
+        read_image(str(tmp_path / "absent.jpg"), "sample-7")
 
 
 def _reference(rgb: np.ndarray, size, crop: str) -> np.ndarray:

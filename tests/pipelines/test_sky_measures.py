@@ -33,6 +33,36 @@ def test_median_is_numpys_to_the_bit(dtype):
         assert got == want and np.asarray(got).dtype == np.asarray(want).dtype, n
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("n", [1, 2, 7, 1000, 20000, 20001, 86400])
+def test_percentile_is_numpys_to_the_bit(dtype, n):
+    # both paths: one partition up to 20,000 values, the histogram's bins above; spread values, ties,
+    # a long tail (most values in a few bins) and a constant array
+    rng = np.random.default_rng(n)
+    for values in (
+        rng.uniform(0, 100, n),
+        rng.integers(0, 5, n).astype(float),
+        rng.uniform(0, 1, n) ** 6 * 100,
+        np.full(n, 3.3),
+    ):
+        values = values.astype(dtype)
+        for q in (0, 10, 50, 95, 100, 33.3, 99.99, [50.0, 95.0], [10, 90, 0.5]):
+            got, want = measure.percentile(values, q), np.percentile(values, q)
+            assert np.shape(got) == np.shape(want) and np.asarray(got).dtype == np.asarray(want).dtype
+            np.testing.assert_array_equal(got, want)
+
+
+def test_percentile_of_a_hand_counted_case_and_numpys_rules_for_the_rest():
+    # 10th percentile of 0..10 (11 values): virtual index 1.0 -> 1; 95th: 9.5 -> between 9 and 10
+    values = np.arange(11, dtype=np.float32)[::-1].copy()
+    assert measure.percentile(values, 10) == 1.0
+    np.testing.assert_array_equal(measure.percentile(values, [95.0, 50.0]), [9.5, 5.0])
+    with_nan = np.array([1.0, np.nan, 3.0])
+    assert np.isnan(measure.percentile(with_nan, 50)) and np.isnan(np.percentile(with_nan, 50))
+    with pytest.raises(ValueError):
+        measure.percentile(values, 101)  # numpy's own error
+
+
 def test_median_of_a_hand_counted_case_and_of_nothing():
     assert measure.median(np.array([5.0, 1.0, 4.0, 2.0], np.float32)) == np.float32(3.0)  # (2 + 4) / 2
     assert measure.median(np.array([[7, 3], [9, 1], [5, 5]])) == 5.0  # flattened: 1 3 5 5 7 9

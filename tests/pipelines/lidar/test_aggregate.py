@@ -152,3 +152,32 @@ def test_sweep_into_equals_the_numpy_transform(scale):
     want[:, 3] = raw[:, 3] if scale == 1.0 else raw[:, 3] * np.float32(scale)
     want[:, 4] = 0.35
     np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize(
+    "row, column, value",
+    [
+        (None, 3, 0.0),
+        (3, 3, -1.0),
+        (7, 3, 256.0),
+        (0, 3, np.nan),
+        (5, 4, 2.5),
+        (9, 4, np.nan),
+        (2, 4, 32.0),
+        (4, 4, -1.0),
+    ],
+)
+def test_sweep_into_finds_the_first_row_that_is_not_the_sensors(row, column, value):
+    from tacocc_prep.lidar.sensor import hdl32e
+
+    rng = np.random.default_rng(11)
+    raw = np.zeros((12, 5), np.float32)
+    raw[:, :3] = rng.normal(0, 10, (12, 3))
+    raw[:, 3] = rng.integers(0, 256, 12)  # intensity 0..255, ring 0..31: the HDL-32E's
+    raw[:, 4] = rng.integers(0, 32, 12)
+    if row is not None:
+        raw[row, column] = value
+        raw[row + 1, column] = value  # a later bad row too: the first one is named
+    out = np.empty_like(raw)
+    assert sweep_into(np.eye(4), raw, out, 1.0, 0.0, hdl32e()) == (-1 if row is None else row)
+    np.testing.assert_array_equal(out[:, :4], raw[:, :4])  # the rows moved all the same

@@ -16,7 +16,7 @@ from tacocc_prep.lidar import (
     voxelize,
 )
 from tacocc_prep.lidar import compiled as numba_switch
-from tacocc_prep.lidar.voxelize import voxel_keys, voxel_means
+from tacocc_prep.lidar.voxelize import _voxels, voxel_features, voxel_keys, voxel_means
 
 
 @pytest.mark.usefixtures("kernels")
@@ -155,3 +155,25 @@ def test_voxel_means_sum_the_first_points_in_input_order():
     np.testing.assert_array_equal(num, [4, 1])
     np.testing.assert_array_equal(feats, [[2.0, 0.0], [10.0, 1.0]])
     assert feats.dtype == np.float64  # rounded to float32 once, after the offsets (as dynamic_voxelize)
+
+
+def test_voxel_features_by_hand_and_as_the_whole_array_steps():
+    # grid 4 x 3 x 2 voxels of (0.5, 1, 2) m from (-1, 0, -2): key 17 is index (2, 2, 1), centre
+    # (-1 + 2.5 * 0.5, 0 + 2.5 * 1, -2 + 1.5 * 2) = (0.25, 2.5, 1.0)
+    grid = GridSpec((-1.0, 0.0, -2.0, 1.0, 3.0, 2.0), (0.5, 1.0, 2.0))
+    keys, counts = np.array([1, 17]), np.array([2, 5])
+    means = np.array([[-0.9, 0.4, -1.0, 7.0], [0.3, 2.0, 1.5, 0.25]])
+    coords, feats = voxel_features(keys, counts, means, grid.lower, grid.size, grid.shape)
+    np.testing.assert_array_equal(coords, [[0, 0, 1], [2, 2, 1]])
+    np.testing.assert_allclose(feats[1], [0.3, 2.0, 1.5, 0.25, 0.05, -0.5, 0.5, 5.0], rtol=0, atol=1e-6)
+    assert coords.dtype == np.int32 and feats.dtype == np.float32
+    # and bit for bit what the whole-array steps give, on many voxels of a realistic grid
+    rng = np.random.default_rng(3)
+    grid = PRESETS["tiny"].lidar_grid
+    keys = np.unique(rng.integers(0, int(np.prod(grid.shape)), 5000))
+    counts = rng.integers(1, 40, len(keys))
+    means = rng.normal(0, 20, (len(keys), 5))
+    ref = _voxels(keys, counts, counts, means, grid)
+    coords, feats = voxel_features(keys, counts, means, grid.lower, grid.size, grid.shape)
+    np.testing.assert_array_equal(coords, ref.coords)
+    np.testing.assert_array_equal(feats, ref.features)
