@@ -315,14 +315,46 @@ def miss_directions(
     or a treetop, and nothing rises behind it within range. Above a facade at the limit of the range
     (its returns higher up are lost) or the road (a black wall standing on it returns nothing) a miss
     says nothing."""
+    from . import sky_kernels
+    from .lidar import compiled as numba_switch
+
     n_el, n_az = nearest.shape
     el = np.deg2rad(sensor.elevation_min_deg) + np.arange(n_el) * sensor.beam_step_rad
     theta = -np.pi + (np.arange(n_az) + 0.5) * (2 * np.pi / n_az)
+    args = (
+        np.ascontiguousarray(nearest, dtype=np.float64),
+        el,
+        theta,
+        None if to_ego is None else np.asarray(to_ego, dtype=np.float64),
+        float(ground_z),
+        float(np.deg2rad(min_elevation_deg)),
+        float(sensor.max_range_m - MISS_RANGE_BEHIND_M),
+    )
+    run = sky_kernels.missed_runs(*args) if numba_switch.AVAILABLE else missed_runs_numpy(*args)
+    e, k = np.nonzero(run)
+    c = np.cos(el[e])
+    return np.stack([c * np.cos(theta[k]), c * np.sin(theta[k]), np.sin(el[e])], axis=1)
+
+
+def missed_runs_numpy(
+    nearest: np.ndarray,
+    el: np.ndarray,
+    theta: np.ndarray,
+    to_ego: Optional[np.ndarray],
+    ground_z: float,
+    min_elevation: float,
+    max_range: float,
+) -> np.ndarray:
+    """(n_el, n_az) bool, the bins ``miss_directions`` keeps, in whole-array steps (the numpy twin of
+    ``sky_kernels.missed_runs``): ``el`` (n_el,) and ``theta`` (n_az,) the bins' centre elevations and
+    azimuths (radians), ``min_elevation`` in radians, ``max_range`` the sensor's range less
+    ``MISS_RANGE_BEHIND_M``."""
+    n_el, n_az = nearest.shape
     empty = np.isinf(nearest)
     run = empty.copy()
     for shift in range(1, MISS_RUN_BINS + 1):
         run &= np.roll(empty, shift, axis=1) & np.roll(empty, -shift, axis=1)
-    run &= (el >= np.deg2rad(min_elevation_deg))[:, None]
+    run &= (el >= min_elevation)[:, None]
     if to_ego is not None:
         # the highest return at or below each bin in its column (bins are ordered by elevation, lowest first)
         below = np.maximum.accumulate(np.where(empty, -1, np.arange(n_el)[:, None]), axis=0)
@@ -331,14 +363,12 @@ def miss_directions(
         j = np.maximum(below, 0)
         r = nearest[j, cols]
         r = np.where(np.isfinite(r), r, 0.0)
-        T = np.asarray(to_ego, dtype=np.float64)
-        c = np.cos(el[j])
+        T = to_ego
+        c = np.cos(el)[j]
         z = T[2, 0] * r * c * np.cos(theta)[None, :] + T[2, 1] * r * c * np.sin(theta)[None, :]
-        z = z + T[2, 2] * r * np.sin(el[j]) + T[2, 3] - ground_z
-        run &= (below >= 0) & (z >= MISS_ABOVE_GROUND_M) & (r <= sensor.max_range_m - MISS_RANGE_BEHIND_M)
-    e, k = np.nonzero(run)
-    c = np.cos(el[e])
-    return np.stack([c * np.cos(theta[k]), c * np.sin(theta[k]), np.sin(el[e])], axis=1)
+        z = z + T[2, 2] * r * np.sin(el)[j] + T[2, 3] - ground_z
+        run &= (below >= 0) & (z >= MISS_ABOVE_GROUND_M) & (r <= max_range)
+    return run
 
 
 def prep_evidence(

@@ -69,7 +69,7 @@ def voxelize(
         if len(keys) == 0:
             return _no_voxels(C, grid)
         order, keys = sorted_order(keys, True)
-        uk, counts, num_points, means = voxel_means(keys, rows[order], pts, cap)
+        uk, counts, num_points, means = voxel_means(keys, order, rows, pts, cap)
         coords, features = voxel_features(uk, counts, means, lower, size, shape)
         return LidarVoxels(coords, counts.astype(np.int32), num_points.astype(np.int32), features, grid)
     cols = [pts[:, a].astype(np.float64) for a in range(3)]
@@ -139,9 +139,7 @@ def _voxel_means_numpy(keys: np.ndarray, rows: np.ndarray, cols: list, pts: np.n
 
 
 @_jit
-def _voxel_means_loop(keys, rows, points, max_points):
-    """Sorted voxel keys (N,) and the input rows in that order -> per voxel: its key, counts (capped),
-    num_points and the float64 sum of its first ``max_points`` rows of ``points`` divided by the count."""
+def _voxel_means_loop(keys, order, rows, points, max_points):
     n = keys.shape[0]
     C = points.shape[1]
     v = 0
@@ -149,40 +147,41 @@ def _voxel_means_loop(keys, rows, points, max_points):
         if i == 0 or keys[i] != keys[i - 1]:
             v += 1
     uk = np.empty(v, np.int64)
-    counts = np.empty(v, np.int64)
-    num_points = np.empty(v, np.int64)
-    means = np.empty((v, C), np.float64)
-    acc = np.empty(C, np.float64)
+    voxel_of = np.empty(n, np.int64)  # the voxel of each point, in input order
     j = -1
-    i = 0
-    while i < n:
-        j += 1
-        key = keys[i]
-        e = i
-        while e < n and keys[e] == key:
-            e += 1
-        used = min(e - i, max_points)
-        acc[:] = 0.0
-        for t in range(i, i + used):
+    for i in range(n):
+        if i == 0 or keys[i] != keys[i - 1]:
+            j += 1
+            uk[j] = keys[i]
+        voxel_of[order[i]] = j
+    # summed in input order, which the stable sort keeps inside each voxel: the points are read in
+    # their own order (not gathered row by row in the sorted one, twice as slow), the same sums
+    sums = np.zeros((v, C), np.float64)
+    counts = np.zeros(v, np.int64)
+    num_points = np.zeros(v, np.int64)
+    for t in range(n):
+        j = voxel_of[t]
+        num_points[j] += 1
+        if counts[j] < max_points:
+            counts[j] += 1
             row = rows[t]
             for c in range(C):
-                acc[c] += np.float64(points[row, c])
+                sums[j, c] += np.float64(points[row, c])
+    for j in range(v):
         for c in range(C):
-            means[j, c] = acc[c] / used
-        uk[j] = key
-        counts[j] = used
-        num_points[j] = e - i
-        i = e
-    return uk, counts, num_points, means
+            sums[j, c] /= counts[j]
+    return uk, counts, num_points, sums
 
 
-def voxel_means(keys: np.ndarray, rows: np.ndarray, points: np.ndarray, max_points: int):
-    """The grouping step of ``voxelize`` from sorted keys: ``keys`` (N,) int64 sorted, ``rows`` (N,)
-    the row of each in ``points`` (N_in, C) -> (unique keys (V,), counts (V,), num_points
-    (V,), means (V, C) float64): each voxel's mean of its first ``max_points`` rows, summed in float64
-    in input order as the numpy path's ``bincount`` and ``dynamic_voxelize``'s ``index_add_`` sum them."""
+def voxel_means(keys: np.ndarray, order: np.ndarray, rows: np.ndarray, points: np.ndarray, max_points: int):
+    """The grouping step of ``voxelize``: ``keys`` (N,) int64 sorted, ``order`` (N,) the stable sort's
+    order (sorted position -> input index), ``rows`` (N,) the row in ``points`` (N_in, C) of each input
+    index -> (unique keys (V,), counts (V,), num_points (V,), means (V, C) float64): each voxel's mean
+    of its first ``max_points`` points in input order, summed in float64 in input order as the numpy
+    path's ``bincount`` and ``dynamic_voxelize``'s ``index_add_`` sum them."""
     return _voxel_means_loop(
         np.ascontiguousarray(keys, dtype=np.int64),
+        np.ascontiguousarray(order, dtype=np.int64),
         np.ascontiguousarray(rows, dtype=np.int64),
         np.ascontiguousarray(points),
         int(max_points),

@@ -406,3 +406,32 @@ def test_a_rigs_horizon_is_worked_out_once_and_handed_out_as_a_copy():
     again = sky_evidence._rig_horizon(Ks[0], T, 200, 120, 3.0)
     np.testing.assert_array_equal(again, horizon_rows(Ks[0], T, 200, 120, 3.0))
     assert sky_evidence._horizon_of.cache_info().hits == 1
+
+
+@pytest.mark.parametrize("with_pose", [True, False])
+def test_missed_runs_numba_and_numpy_alike(with_pose):
+    """The compiled loop against its numpy twin on range images with every kind of column: empty runs
+    across the azimuth wrap, returns near and at the range limit, NaN bins, a tilted lidar."""
+    from tacocc.geometry import make_transform
+    from tacocc_prep.sky_evidence import MISS_RANGE_BEHIND_M, missed_runs_numpy
+
+    sensor = hdl32e()
+    n_el = sensor.beams
+    _, az_cos, _ = direction_bins(sensor)
+    n_az = len(az_cos)
+    el = np.deg2rad(sensor.elevation_min_deg) + np.arange(n_el) * sensor.beam_step_rad
+    theta = -np.pi + (np.arange(n_az) + 0.5) * (2 * np.pi / n_az)
+    rng = np.random.default_rng(4)
+    tilt = np.linalg.qr(np.eye(3) + 0.05 * rng.normal(size=(3, 3)))[0]
+    to_ego = make_transform(tilt * np.sign(np.linalg.det(tilt)), (0.9, 0.0, 1.8)) if with_pose else None
+    for trial in range(6):
+        nearest = rng.uniform(1.0, 75.0, (n_el, n_az))
+        nearest[rng.random((n_el, n_az)) < 0.3 + 0.1 * trial] = np.inf
+        nearest[:, :4] = np.inf  # a run across the wrap (the last bins are its neighbours)
+        nearest[:, -3:] = np.inf
+        nearest[rng.random((n_el, n_az)) < 0.01] = np.nan
+        args = (nearest, el, theta, to_ego, 0.0, np.deg2rad(-0.5), sensor.max_range_m - MISS_RANGE_BEHIND_M)
+        want = missed_runs_numpy(*args)
+        got = sky_kernels.missed_runs(*args)
+        assert want.any() and not want.all()
+        np.testing.assert_array_equal(got, want)

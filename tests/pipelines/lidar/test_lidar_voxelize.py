@@ -102,6 +102,19 @@ def test_voxelize_equals_dynamic_voxelize_bit_for_bit(compiled):
 
 
 @pytest.mark.usefixtures("kernels")
+@pytest.mark.parametrize("cap", [1, 7])
+def test_voxelize_compiled_and_numpy_alike_with_a_cap(cap):
+    # points outside the grid and not finite among them (so the rows kept are not 0..N-1), dense voxels
+    # well over the cap: each voxel's first `cap` points in input order, the same bits on both paths
+    grid = PRESETS["tiny"].lidar_grid
+    pts = _random_cloud(5)
+    fast, slow = voxelize(pts, grid, cap, compiled=True), voxelize(pts, grid, cap, compiled=False)
+    assert fast.num_points.max() > 10 * cap and fast.counts.max() == cap
+    for field in ("coords", "counts", "num_points", "features"):
+        np.testing.assert_array_equal(getattr(fast, field), getattr(slow, field), err_msg=field)
+
+
+@pytest.mark.usefixtures("kernels")
 def test_voxelize_matches_a_loop_on_the_synthetic_world(nusc, keyframe_tokens):
     agg = aggregate_sweeps(nusc, keyframe_tokens[1])
     pts = agg.points[::7]
@@ -149,7 +162,7 @@ def test_voxel_means_sum_the_first_points_in_input_order():
     pts = np.array([[1, 0], [2, 0], [3, 0], [10, 1], [4, 0]], np.float64)
     keys = np.array([0, 0, 0, 1, 0])
     order, sk = numba_switch.radix_sorted_order(keys)
-    uk, counts, num, feats = voxel_means(sk, order, pts, 3)
+    uk, counts, num, feats = voxel_means(sk, order, np.arange(len(pts)), pts, 3)
     np.testing.assert_array_equal(uk, [0, 1])
     np.testing.assert_array_equal(counts, [3, 1])
     np.testing.assert_array_equal(num, [4, 1])
