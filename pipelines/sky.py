@@ -14,7 +14,8 @@ explain). The mask is computed offline; prep adds two pieces of geometry when it
 - the **lidar's misses**: the directions in which the keyframe's beams met nothing. A surface does not
   continue upwards through them, and a smooth region the lidar's surface runs into is not that
   surface where its colour is nearer the colour at the misses than at the hits (a dark sky beside a
-  dark wall at night: one smooth region, two colours).
+  dark wall at night: one smooth region, two colours), nor, by night, where it is blue and bluer than
+  the surface near it (a city's night sky above the lidar's top ring, beside an unlit canopy).
 
 Without them (a single photo), the mask comes from the image alone. The method, at a reduced working
 resolution (``sky_measures`` measures, ``sky_regions`` decides the regions):
@@ -22,10 +23,11 @@ resolution (``sky_measures`` measures, ``sky_regions`` decides the regions):
 1. **Day or night** is a property of the whole image (or of a keyframe's cameras together): its median
    and bright-end luminance, never the darkness of one region. By day the sky is among the bright parts
    of the image, so a dark canopy or a forested hill reaching the top of the frame is not a candidate
-   however smooth it is; by night it is on the unlit side. A dim image is tried by day first, a night
-   image by night first and then by day (an overcast sky lit by the city is a night image's brightest
-   part); a night image's boundary band is decided on a box-filtered copy (a box half as wide as the
-   night pass's blur), whichever pass found its sky.
+   however smooth it is; by night it is on the unlit side. A dim image is tried by day first (by night
+   when that finds nothing); a night image both by night and by day, and the larger sky is kept (an
+   overcast sky lit by the city is a night image's brightest part); a night image's boundary band is
+   decided on a box-filtered copy (a box half as wide as the night pass's blur), whichever pass found
+   its sky.
 2. **Candidates**: pixels above the horizon, not a lidar surface, smooth (the fine-scale detail below a
    threshold that rises with the image's noise, no colour edge), on the sky's side of the brightness
    split (Otsu on the whole image by day, above the horizon by night, with an absolute floor) and, by
@@ -103,6 +105,8 @@ class SkyMaskConfig:
     lidar_gap_px: int = 5  # gaps between lidar hits up to this many working rows (3 columns) are surface too
     min_surface_px: int = 3  # hits (gaps closed) covering fewer pixels than this are no surface to continue
     lidar_region_frac: float = 0.5  # a smooth region this much of which the lidar shows to be a surface is one
+    night_blue_b: float = -1.0  # by night a pixel of such a region with b* below this ...
+    night_blue_margin: float = 4.0  # ... and this much below the local b* of the lidar's surface is not it
     surface_tolerance: float = 5.0  # a lidar surface continues upwards through pixels this close to its colour
     reference_sigma: float = 6.0  # Gaussian sigma of the local reference colours
     reference_fade: float = 0.05  # the sky's local departures from its field fade where its weight is below this
@@ -310,6 +314,12 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         joins = np.take(surface, lbl) & candidate & ~hit
         if joins.any() and miss.any():
             joins &= ~region.like_misses(lab, solid, miss, cfg.reference_sigma)
+        if night and joins.any():
+            # at night few edges part a dark sky from dark trees and walls, and one smooth region can
+            # span the frame, mostly the lidar's surface; a city's night sky is bluer than what it lights
+            joins &= ~region.bluer_than_surface(
+                lab, solid, cfg.night_blue_b, cfg.night_blue_margin, cfg.reference_sigma
+            )
         hit = hit | joins
     candidate &= ~hit
     # the main seed is smoother still: a surface's texture, faint at this resolution, shows in a window
@@ -413,6 +423,13 @@ def _working_mask(
     out = _pass(f, first, cfg)
     if not out["sky"].any():
         out = _pass(f, not first, cfg)
+    elif first:
+        # a night image's sky may be dark (clear, or clouds the city hardly lights) or the brightest
+        # thing in it (an overcast sky lit from below): the night pass can settle on a dark corner of
+        # the second kind, so the day pass looks too, and the larger sky is kept
+        by_day = _pass(f, False, cfg)
+        if by_day["sky"].sum() > out["sky"].sum():
+            out = by_day
     # a night image is noisy at the pixel level whichever pass found its sky: the band at full
     # resolution is decided on a filtered copy
     out["noisy"] = first

@@ -70,6 +70,17 @@ def like_misses(lab: np.ndarray, surface: np.ndarray, miss: np.ndarray, sigma: f
     return near & (closer | (w_surface < 1e-3))
 
 
+def bluer_than_surface(lab: np.ndarray, surface: np.ndarray, blue_b: float, margin: float, sigma: float) -> np.ndarray:
+    """(h, w) bool: the pixels whose b* is below ``blue_b`` (blue) and ``margin`` below the local b* of
+    the lidar's ``surface`` (its Gaussian-weighted mean with ``sigma``). Lab's b* runs from blue (< 0)
+    to yellow: a night sky lit by a city is blue, the trees, walls and roads its light falls on are not."""
+    weight = surface.astype(np.float32)
+    both = measure.smooth(cv2.merge([lab[..., 2] * weight, weight]), sigma)
+    surface_b = both[..., 0] / np.maximum(both[..., 1], 1e-6)
+    b = lab[..., 2]
+    return (b < blue_b) & (b < surface_b - margin)
+
+
 def surface_above(lab: np.ndarray, surface: np.ndarray, edge: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:
     """(h, w) bool: the pixels above the lidar's top-most surface pixel of each column that continue
     that surface: an unbroken run upwards with no edge and a colour within ``surface_tolerance`` of

@@ -497,3 +497,70 @@ def test_a_noisy_images_band_is_decided_on_a_box_of_half_the_night_blur():
     np.testing.assert_array_equal(sky._redecide(up, band, image, stages, True, cfg), expected)
     wide = sky._redecide(up, band, image, stages, True, replace(cfg, band_box_scale=1.5))
     assert wide.all()
+
+
+def _night_corner_scene(seed: int):
+    """A night scene 320x180 with no edge to part its regions: an unlit wall (Lab about 14.6, -0.6, 3.5)
+    fills the frame but for a dark blue sky in its top right corner (about 13.9, 2.1, -6: 10 Lab units
+    from the wall, a step the night pass's blur leaves below the edge threshold) and a textured road
+    below row 130; lidar rings every 4 rows cross the wall from row 30 down, below the sky."""
+    rng = np.random.default_rng(seed)
+    h, w = 180, 320
+    img = np.zeros((h, w, 3))
+    img[:] = (38, 37, 32)
+    img[:24, 240:] = (34, 35, 44)
+    img[130:] = 30 + rng.uniform(-10, 10, (50, w, 1))
+    img = np.clip(img + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
+    rings = np.array([(u, v) for v in range(30, 128, 4) for u in np.arange(0, w, 0.5)], float)
+    return img, rings
+
+
+@pytest.mark.parametrize("seed", [1, 8])
+def test_a_blue_night_sky_in_one_smooth_region_with_an_unlit_wall_is_not_the_wall(seed):
+    """The wall and the sky are one smooth region at night, most of it the lidar's surface, so the region
+    rule takes it whole and finds no sky; the corner is blue and bluer than the wall the lidar hits by
+    more than ``night_blue_margin``, so it is not that surface, and it is the sky."""
+    from dataclasses import replace
+
+    from tacocc_prep import sky
+
+    img, rings = _night_corner_scene(seed)
+    assert sky.exposure(sky.working_luminance(img)) == "night"
+    colour_blind = replace(sky.SkyMaskConfig(), night_blue_b=-100.0)  # the rule off: no pixel that blue
+    assert not sky_mask(img, colour_blind, lidar_pixels=rings, exposure_class="night").any()
+    mask = sky_mask(img, lidar_pixels=rings, exposure_class="night")
+    assert mask[2:22, 244:318].mean() > 0.97  # the sky, less a margin at its edges
+    assert not mask[:, :232].any() and not mask[30:].any()  # the wall and the road
+
+
+def test_a_night_image_keeps_the_larger_sky_of_its_two_passes(monkeypatch):
+    """A night image is looked at by night and by day (a dark sky or one lit by the city); a dim or day one
+    by its first pass alone when that finds a sky."""
+    from tacocc_prep import sky
+
+    img = np.full((90, 160, 3), 40, np.uint8)
+    cfg = sky.SkyMaskConfig()
+    f = sky._frame(img, None, None, cfg)
+    sizes = {True: 30, False: 0}  # sky pixels the night (True) and the day (False) pass find
+    calls = []
+
+    def fake_pass(frame, night, cfg):
+        calls.append(night)
+        out = np.zeros((90, 160), bool)
+        out.flat[: sizes[night]] = True
+        return {"sky": out, "night": night}
+
+    monkeypatch.setattr(sky, "_pass", fake_pass)
+    for night_px, day_px, kind, want_night, want_calls in [
+        (30, 500, "night", False, [True, False]),  # the day pass's larger sky
+        (500, 30, "night", True, [True, False]),  # the night pass's larger sky
+        (0, 30, "night", False, [True, False]),  # nothing by night: by day
+        (30, 500, "dim", False, [False]),  # a dim image: by day, which found a sky
+        (30, 0, "dim", True, [False, True]),  # ... and by night when it finds none
+        (30, 500, "day", False, [False]),
+    ]:
+        sizes.update({True: night_px, False: day_px})
+        calls.clear()
+        out = sky._working_mask(img, None, None, cfg, kind, f)
+        assert out["night"] is want_night and calls == want_calls, kind
+        assert out["noisy"] is (kind == "night")

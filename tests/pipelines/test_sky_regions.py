@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from tacocc_prep.sky import SkyMaskConfig
+from tacocc_prep import sky_regions as region
 from tacocc_prep.sky_regions import hit_grid, like_misses, miss_lines, surface_above
 
 
@@ -75,3 +76,24 @@ def test_hit_grid_counts_returns_per_working_pixel_by_hand():
     assert grid.dtype == np.int32
     assert hit_grid(None, 20, 40, 5, 10) is None
     np.testing.assert_array_equal(hit_grid(np.zeros((0, 2)), 20, 40, 5, 10), np.zeros((5, 10), np.int32))
+
+
+def test_bluer_than_the_surface_by_hand():
+    # a surface of b* = +4 on the left half; on the right, columns of b* -5 (blue, 9 below: yes),
+    # -0.5 (not blue enough), -3 (blue but 7 below: yes with margin 4, no with margin 8) and +2
+    h, w = 12, 40
+    lab = np.zeros((h, w, 3), np.float32)
+    lab[..., 0] = 15.0
+    lab[:, :20, 2] = 4.0
+    for cols, b in ((slice(20, 25), -5.0), (slice(25, 30), -0.5), (slice(30, 35), -3.0), (slice(35, 40), 2.0)):
+        lab[:, cols, 2] = b
+    surface = np.zeros((h, w), bool)
+    surface[:, :20] = True
+    out = region.bluer_than_surface(lab, surface, blue_b=-1.0, margin=4.0, sigma=6.0)
+    # the surface's local b* is +4 (its weighted mean, near enough for the weight to count): exact thresholds
+    np.testing.assert_array_equal(out[:, 20:25], True)
+    np.testing.assert_array_equal(out[:, 25:30], False)
+    np.testing.assert_array_equal(out[:, 30:35], True)
+    assert not out[:, 35:].any() and not out[:, :20].any()
+    strict = region.bluer_than_surface(lab, surface, blue_b=-1.0, margin=8.0, sigma=6.0)
+    assert strict[:, 20:25].all() and not strict[:, 25:].any()
