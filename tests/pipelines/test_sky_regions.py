@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from tacocc_prep.sky import SkyMaskConfig
 from tacocc_prep import sky_regions as region
+from tacocc_prep.sky import SkyMaskConfig
 from tacocc_prep.sky_regions import hit_grid, like_misses, miss_lines, surface_above
 
 
