@@ -96,8 +96,11 @@ def _horizon_of(K: bytes, camera_to_ego: bytes, width: int, height: int, margin_
 
 
 def _rig_horizon(K: np.ndarray, camera_to_ego: np.ndarray, width: int, height: int, margin_deg: float) -> np.ndarray:
-    """``horizon_rows``, worked out once per calibration: a rig's cameras keep theirs from keyframe to
-    keyframe (the same bytes in, the same rows out)."""
+    """``horizon_rows``, worked out once per camera pose (the same bytes in, the same rows out). Where a
+    camera fires with the lidar (KITTI) a rig's cameras keep their pose from keyframe to keyframe; a
+    nuScenes camera fires tens of milliseconds after the lidar and the vehicle moves in between, so its
+    pose in the keyframe's ego frame, and the key, change every keyframe (a miss costs a hash of 200
+    bytes)."""
     K = np.ascontiguousarray(K, dtype=np.float64)
     T = np.ascontiguousarray(camera_to_ego, dtype=np.float64)
     if K.shape != (3, 3) or T.shape != (4, 4):
