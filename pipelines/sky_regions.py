@@ -74,9 +74,7 @@ def bluer_than_surface(lab: np.ndarray, surface: np.ndarray, blue_b: float, marg
     """(h, w) bool: the pixels whose b* is below ``blue_b`` (blue) and ``margin`` below the local b* of
     the lidar's ``surface`` (its Gaussian-weighted mean with ``sigma``). Lab's b* runs from blue (< 0)
     to yellow: a night sky lit by a city is blue, the trees, walls and roads its light falls on are not."""
-    weight = surface.astype(np.float32)
-    both = measure.smooth(cv2.merge([lab[..., 2] * weight, weight]), sigma)
-    surface_b = both[..., 0] / np.maximum(both[..., 1], 1e-6)
+    surface_b = measure.normalised_blur(lab, surface, sigma)[0][..., 2]
     b = lab[..., 2]
     return (b < blue_b) & (b < surface_b - margin)
 
