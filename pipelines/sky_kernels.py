@@ -254,3 +254,52 @@ def missed_runs(
         int(MISS_RUN_BINS),
         float(MISS_ABOVE_GROUND_M),
     )
+
+
+@_jit
+def _hit_counts(pixels, H, W, h, w, scale_u, scale_v):
+    counts = np.zeros(h * w, np.int32)
+    for i in range(pixels.shape[0]):
+        u, v = np.float64(pixels[i, 0]), np.float64(pixels[i, 1])
+        if u >= 0 and u < W and v >= 0 and v < H:  # (NaN fails every test)
+            counts[min(int(v * scale_v), h - 1) * w + min(int(u * scale_u), w - 1)] += 1
+    return counts.reshape(h, w)
+
+
+def hit_counts(pixels: np.ndarray, H: int, W: int, h: int, w: int) -> np.ndarray:
+    """``sky_regions.hit_grid_numpy`` as one loop: (h, w) int32 count of the (N, 2) pixel (u, v) of an
+    H x W image per working pixel (the same float64 products, so the same cells), without its five
+    temporaries of N values: some seven times faster on the 20,000 returns of a `tiny` image."""
+    if pixels.ndim != 2 or pixels.shape[1] < 2:
+        pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    return _hit_counts(pixels, float(H), float(W), int(h), int(w), w / W, h / H)
+
+
+@_jit
+def _noise_responses(grey, step, scale):
+    H, W = grey.shape
+    n = (H - 3) // step + 1 if H > 2 else 0  # len(range(1, H - 1, step))
+    m = (W - 3) // step + 1 if W > 2 else 0
+    out = np.empty(n * m, np.float32)
+    four, two = np.float32(4.0), np.float32(2.0)
+    k = 0
+    for a in range(n):
+        y = 1 + a * step
+        for b in range(m):
+            x = 1 + b * step
+            c = np.float32(grey[y, x]) * scale
+            up, down = np.float32(grey[y - 1, x]) * scale, np.float32(grey[y + 1, x]) * scale
+            left, right = np.float32(grey[y, x - 1]) * scale, np.float32(grey[y, x + 1]) * scale
+            ul, ur = np.float32(grey[y - 1, x - 1]) * scale, np.float32(grey[y - 1, x + 1]) * scale
+            dl, dr = np.float32(grey[y + 1, x - 1]) * scale, np.float32(grey[y + 1, x + 1]) * scale
+            out[k] = abs(four * c - two * (((up + down) + left) + right) + (((ul + ur) + dl) + dr))
+            k += 1
+    return out
+
+
+def noise_responses(grey: np.ndarray, step: int, scale: np.float32) -> np.ndarray:
+    """(n * m,) float32 |Immerkaer response| of ``sky_measures.noise_sigma`` on the (H, W) uint8 grey image
+    times ``scale`` (float32), at every ``step``-th pixel of every ``step``-th row from (1, 1): the same
+    float32 values in the same order of operations, so the same median, without the nine strided
+    whole-image temporaries."""
+    return _noise_responses(np.ascontiguousarray(grey, dtype=np.uint8), int(step), np.float32(scale))

@@ -138,6 +138,13 @@ def image_noise_sigma(image_rgb: np.ndarray, step: int = 2) -> float:
         )
 
     if step < 4:
+        from . import sky_kernels
+        from .lidar import compiled as numba_switch
+
+        if numba_switch.AVAILABLE:  # the responses in one loop from the grey bytes: the same float32 values
+            grey_u8 = cv2.cvtColor(np.ascontiguousarray(image_rgb), cv2.COLOR_RGB2GRAY)
+            responses = sky_kernels.noise_responses(grey_u8, step, np.float32(100.0 / 255.0))
+            return float(median(responses)) / (6.0 * 0.6745)
         return noise_sigma(grey(image_rgb), step)
     n = len(range(1, H - 1, step))  # centre rows 1, 1 + step, ...; the rows above and below them
     above, centre, below = (grey(image_rgb[k::step][:n]) for k in (0, 1, 2))

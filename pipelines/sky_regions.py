@@ -16,9 +16,21 @@ if TYPE_CHECKING:
 
 
 def hit_grid(lidar_pixels: Optional[np.ndarray], H: int, W: int, h: int, w: int) -> Optional[np.ndarray]:
-    """(h, w) int32 count of lidar hits per working pixel, or None."""
+    """(h, w) int32 count of the lidar hits (N, 2) pixel (u, v) of an H x W image per working pixel, or
+    None. One numba loop (``sky_kernels.hit_counts``) where numba imports, else ``hit_grid_numpy``; the
+    same counts."""
     if lidar_pixels is None:
         return None
+    from . import sky_kernels
+    from .lidar import compiled as numba_switch
+
+    if numba_switch.AVAILABLE:
+        return sky_kernels.hit_counts(np.asarray(lidar_pixels), H, W, h, w)
+    return hit_grid_numpy(lidar_pixels, H, W, h, w)
+
+
+def hit_grid_numpy(lidar_pixels: np.ndarray, H: int, W: int, h: int, w: int) -> np.ndarray:
+    """``hit_grid`` in whole-array steps (the numpy twin of ``sky_kernels.hit_counts``)."""
     p = np.asarray(lidar_pixels)
     # each column to float64 on its own (not the whole (N, 2) array first), the products in place
     u, v = p[:, 0].astype(np.float64), p[:, 1].astype(np.float64)

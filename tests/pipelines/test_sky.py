@@ -387,6 +387,10 @@ def test_image_noise_from_the_pixels_it_reads_is_the_whole_grey_images(shape, st
     img = np.clip(128 + rng.normal(0, 4.0, shape), 0, 255).astype(np.uint8)
     grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(100.0 / 255.0)
     assert measure.image_noise_sigma(img, step) == measure.noise_sigma(grey, step)
+    # and on every grey level and sharp edges (numba's responses against numpy's, where step < 4)
+    rough = rng.integers(0, 256, shape, dtype=np.uint8)
+    grey_rough = cv2.cvtColor(rough, cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(100.0 / 255.0)
+    assert measure.image_noise_sigma(rough, step) == measure.noise_sigma(grey_rough, step)
     if shape[0] >= 144:
         # the three channels' independent noise averages in the grey value (weights 0.299, 0.587, 0.114)
         expected = 4.0 * np.sqrt(0.299**2 + 0.587**2 + 0.114**2) * 100.0 / 255.0

@@ -97,3 +97,23 @@ def test_bluer_than_the_surface_by_hand():
     assert not out[:, 35:].any() and not out[:, :20].any()
     strict = region.bluer_than_surface(lab, surface, blue_b=-1.0, margin=8.0, sigma=6.0)
     assert strict[:, 20:25].all() and not strict[:, 25:].any()
+
+
+def test_hit_grid_numba_and_numpy_alike():
+    """The loop against its numpy twin: pixels inside, on the borders, outside and not finite, float32
+    and float64, at a working size that does not divide the image's."""
+    from tacocc_prep import sky_kernels
+    from tacocc_prep.sky_regions import hit_grid_numpy
+
+    rng = np.random.default_rng(9)
+    for dtype in (np.float32, np.float64):
+        pixels = rng.uniform((-5, -5), (260, 150), (20000, 2)).astype(dtype)
+        pixels[:100] = np.round(pixels[:100])  # on pixel and cell borders
+        pixels[100:110, 0] = 256.0  # u == W: outside
+        pixels[110:120, 1] = np.nextafter(np.float32(144), 0)  # just inside the last row
+        pixels[120:130] = np.nan
+        want = hit_grid_numpy(pixels, 144, 256, 90, 160)
+        got = sky_kernels.hit_counts(pixels, 144, 256, 90, 160)
+        assert got.dtype == np.int32 and got.shape == (90, 160) and want.sum() > 15000
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(sky_kernels.hit_counts(np.zeros((0, 2)), 20, 40, 5, 10), np.zeros((5, 10), np.int32))
