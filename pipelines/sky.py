@@ -312,14 +312,14 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         surface = (seen >= cfg.lidar_region_frac * np.maximum(area, 1)) & (missed < seen)
         surface[0] = False
         joins = np.take(surface, lbl) & candidate & ~hit
-        if joins.any() and miss.any():
-            joins &= ~region.like_misses(lab, solid, miss, cfg.reference_sigma)
-        if night and joins.any():
-            # at night few edges part a dark sky from dark trees and walls, and one smooth region can
-            # span the frame, mostly the lidar's surface; a city's night sky is bluer than what it lights
-            joins &= ~region.bluer_than_surface(
-                lab, solid, cfg.night_blue_b, cfg.night_blue_margin, cfg.reference_sigma
-            )
+        if joins.any() and (night or miss.any()):
+            surface_local = measure.normalised_blur(lab, solid, cfg.reference_sigma)  # for both tests below
+            if miss.any():
+                joins &= ~region.like_misses(lab, surface_local, miss, cfg.reference_sigma)
+            if night and joins.any():
+                # at night few edges part a dark sky from dark trees and walls, and one smooth region can
+                # span the frame, mostly the lidar's surface; a city's night sky is bluer than what it lights
+                joins &= ~region.bluer_than_surface(lab, surface_local[0], cfg.night_blue_b, cfg.night_blue_margin)
         hit = hit | joins
     candidate &= ~hit
     # the main seed is smoother still: a surface's texture, faint at this resolution, shows in a window

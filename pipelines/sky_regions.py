@@ -67,28 +67,29 @@ def miss_lines(misses: np.ndarray, surface: np.ndarray) -> np.ndarray:
     return (closed > 0) & ~surface
 
 
-def like_misses(lab: np.ndarray, surface: np.ndarray, miss: np.ndarray, sigma: float) -> np.ndarray:
+def like_misses(lab: np.ndarray, surface_local, miss: np.ndarray, sigma: float) -> np.ndarray:
     """(h, w) bool: the pixels whose colour is nearer to the local colour where the lidar's beams met
-    nothing (``miss``) than to the local colour of the surface it hit (``surface``), both Gaussian-weighted
+    nothing (``miss``) than to the local colour of the surface it hit (``surface_local``: the
+    ``measure.normalised_blur`` of ``lab`` over the surface, (reference, weight)), both Gaussian-weighted
     means of ``lab`` (h, w, 3) with ``sigma``; False where no miss is near. The lidar labels the pixels it
     samples, and the colours carry the labels to those it does not (a dark sky beside a dark wall at
     night: one smooth region, two colours)."""
     if not miss.any():
         return np.zeros(miss.shape, bool)
     miss_ref, w_miss = measure.normalised_blur(lab, miss, sigma)
-    surface_ref, w_surface = measure.normalised_blur(lab, surface, sigma)
+    surface_ref, w_surface = surface_local
     near = w_miss >= 1e-3
     closer = measure.norm3(lab - miss_ref) < measure.norm3(lab - surface_ref)
     return near & (closer | (w_surface < 1e-3))
 
 
-def bluer_than_surface(lab: np.ndarray, surface: np.ndarray, blue_b: float, margin: float, sigma: float) -> np.ndarray:
+def bluer_than_surface(lab: np.ndarray, surface_ref: np.ndarray, blue_b: float, margin: float) -> np.ndarray:
     """(h, w) bool: the pixels whose b* is below ``blue_b`` (blue) and ``margin`` below the local b* of
-    the lidar's ``surface`` (its Gaussian-weighted mean with ``sigma``). Lab's b* runs from blue (< 0)
-    to yellow: a night sky lit by a city is blue, the trees, walls and roads its light falls on are not."""
-    surface_b = measure.normalised_blur(lab, surface, sigma)[0][..., 2]
+    the lidar's surface (``surface_ref`` (h, w, 3), its local colour, as ``like_misses`` takes it). Lab's
+    b* runs from blue (< 0) to yellow: a night sky lit by a city is blue, the trees, walls and roads its
+    light falls on are not."""
     b = lab[..., 2]
-    return (b < blue_b) & (b < surface_b - margin)
+    return (b < blue_b) & (b < surface_ref[..., 2] - margin)
 
 
 def surface_above(lab: np.ndarray, surface: np.ndarray, edge: np.ndarray, cfg: SkyMaskConfig) -> np.ndarray:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from tacocc_prep import sky_measures as measure
 from tacocc_prep import sky_regions as region
 from tacocc_prep.sky import SkyMaskConfig
 from tacocc_prep.sky_regions import hit_grid, like_misses, miss_lines, surface_above
@@ -50,9 +51,10 @@ def test_pixels_take_the_label_of_the_nearer_colour_the_lidar_sampled():
     miss[3] = True
     surface = np.zeros((20, 24), bool)
     surface[14:] = True
-    out = like_misses(lab, surface, miss, 6.0)
+    local = measure.normalised_blur(lab, surface, 6.0)
+    out = like_misses(lab, local, miss, 6.0)
     assert out[:10].all() and not out[10:].any()
-    assert not like_misses(lab, surface, np.zeros_like(miss), 6.0).any()
+    assert not like_misses(lab, local, np.zeros_like(miss), 6.0).any()
 
 
 def test_hit_grid_counts_returns_per_working_pixel_by_hand():
@@ -89,13 +91,14 @@ def test_bluer_than_the_surface_by_hand():
         lab[:, cols, 2] = b
     surface = np.zeros((h, w), bool)
     surface[:, :20] = True
-    out = region.bluer_than_surface(lab, surface, blue_b=-1.0, margin=4.0, sigma=6.0)
+    local = measure.normalised_blur(lab, surface, 6.0)[0]
+    out = region.bluer_than_surface(lab, local, blue_b=-1.0, margin=4.0)
     # the surface's local b* is +4 (its weighted mean, near enough for the weight to count): exact thresholds
     np.testing.assert_array_equal(out[:, 20:25], True)
     np.testing.assert_array_equal(out[:, 25:30], False)
     np.testing.assert_array_equal(out[:, 30:35], True)
     assert not out[:, 35:].any() and not out[:, :20].any()
-    strict = region.bluer_than_surface(lab, surface, blue_b=-1.0, margin=8.0, sigma=6.0)
+    strict = region.bluer_than_surface(lab, local, blue_b=-1.0, margin=8.0)
     assert strict[:, 20:25].all() and not strict[:, 25:].any()
 
 
