@@ -41,11 +41,15 @@ resolution (``sky_measures`` measures, ``sky_regions`` decides the regions):
    (the sky between clouds), or when it is a white or grey cloud brighter than a blue main seed and
    beside it. By night the seed keeps only its pixels within ``sky_tolerance`` of its own colour field
    and no nearer the local colour of what is surely not sky than that field (the test growth applies:
-   an unlit wall or canopy in one smooth region with a dark sky), connected to the top border.
+   an unlit wall or canopy in one smooth region with a dark sky), connected to the top border (its
+   first ``night_top_rows`` rows), and only its blue parts (an unlit canopy overhead is as dark and
+   smooth as the night sky; a city's night sky is blue).
 4. **Growth**: every pixel gets two reference colours, the local sky colour (a quadratic field fitted
    to the sky plus its local departures: clouds, haze, the gradient from horizon to zenith) and the
    local colour of what is surely not sky. A smooth pixel within ``sky_tolerance`` of its sky reference,
-   nearer to it than to the other and connected to the seeds joins the sky, as does smooth blue by day.
+   nearer to it than to the other and connected to the seeds joins the sky, as does smooth blue by day
+   and, by night, a blue pocket of such pixels that the seeds cannot reach (sky between a crown, its
+   trunk and a facade).
    Holes the sky surrounds that are not textured (a cloud's core, the sun's glare) become sky.
 5. **Full resolution**: the mask is resized; in a band ``refine_band`` working pixels wide around its
    boundary each pixel is re-decided by the same two references and kept when connected to the mask,
@@ -106,7 +110,11 @@ class SkyMaskConfig:
     min_surface_px: int = 3  # hits (gaps closed) covering fewer pixels than this are no surface to continue
     lidar_region_frac: float = 0.5  # a smooth region this much of which the lidar shows to be a surface is one
     night_blue_b: float = -1.0  # by night a pixel of such a region with b* below this ...
-    night_blue_margin: float = 4.0  # ... and this much below the local b* of the lidar's surface is not it
+    night_blue_margin: float = 4.0  # ... and this much below the local b* of the lidar's surface is not it;
+    # by night, too, the seed's parts are blue (mean b* below night_blue_b), and so are the pockets of
+    # growth apart from the seed that join the sky, of night_pocket_px pixels at least
+    night_pocket_px: int = 4
+    night_top_rows: int = 2  # the night seed reaches within this many working rows of the top (the blur's reach)
     surface_tolerance: float = 5.0  # a lidar surface continues upwards through pixels this close to its colour
     reference_sigma: float = 6.0  # Gaussian sigma of the local reference colours
     reference_fade: float = 0.05  # the sky's local departures from its field fade where its weight is below this
@@ -354,10 +362,16 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         other_ref = measure.other_reference(lab, other, cfg)
         d_field = measure.norm3(lab - measure.sky_field(lab, seed, cfg))
         pure = seed & (d_field < cfg.sky_tolerance) & (d_field <= cfg.reference_ratio * measure.norm3(lab - other_ref))
+        # connected to the top border, and blue: an unlit canopy overhead is as dark and smooth as the night
+        # sky, and its own colour field (it can be the larger part), but a city's night sky is blue. "The top"
+        # is a band of rows: where the lidar surface's blurred region takes the top row, a slot of sky
+        # between two crowns starts one row lower
         n, lbl = cv2.connectedComponents(pure.astype(np.uint8), connectivity=4)
-        on_top = np.zeros_like(pure)
-        on_top[0] = pure[0]
-        seed = _keep_labels(lbl, n, on_top)
+        on_top = np.zeros(n, bool)
+        on_top[lbl[: cfg.night_top_rows]] = True
+        on_top &= _mean_per_label(lbl, n, lab[..., 2]) < cfg.night_blue_b
+        on_top[0] = False
+        seed = np.take(on_top, lbl)
     out["seed"] = seed
     if not seed.any():
         return out
@@ -377,6 +391,13 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         inside = inside.astype(np.uint8)
         n, lbl = cv2.connectedComponents(inside, connectivity=4)
         sky = _keep_labels(lbl, n, seed & (inside > 0)) | seed
+        if night:
+            # pockets of the night sky between crowns, trunks and facades that growth cannot reach from
+            # the seed: blue, as the seed is, and not a speck
+            area = np.bincount(lbl.ravel(), minlength=n)
+            pocket = (area >= cfg.night_pocket_px) & (_mean_per_label(lbl, n, lab[..., 2]) < cfg.night_blue_b)
+            pocket[0] = False
+            sky |= np.take(pocket, lbl)
     fillable = above & ~hit & ~textured
     if not night:  # by day a hole must be on the sky's side of the brightness split (blue between clouds is)
         fillable &= L >= min(float(measure.percentile(L[sky], 10)), max(cfg.day_min_l, cfg.day_split_scale * split))
@@ -434,6 +455,13 @@ def _working_mask(
     # resolution is decided on a filtered copy
     out["noisy"] = first
     return out
+
+
+def _mean_per_label(lbl: np.ndarray, n: int, values: np.ndarray) -> np.ndarray:
+    """(n,) float64 mean of ``values`` (h, w) over each label 0..n-1 of ``lbl`` (h, w); 0 for an empty one."""
+    area = np.bincount(lbl.ravel(), minlength=n)
+    total = np.bincount(lbl.ravel(), weights=values.ravel(), minlength=n)
+    return total / np.maximum(area, 1)
 
 
 def _keep_labels(lbl: np.ndarray, n: int, core: np.ndarray) -> np.ndarray:

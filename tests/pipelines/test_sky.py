@@ -537,6 +537,107 @@ def test_a_blue_night_sky_in_one_smooth_region_with_an_unlit_wall_is_not_the_wal
     assert not mask[:, :232].any() and not mask[30:].any()  # the wall and the road
 
 
+def _night_overhead_scene(seed: int, canopy: bool, pocket: bool):
+    """A night scene 320x180: a dark blue sky (Lab about 11.8, 4.0, -10.9) down to a textured road at
+    row 120, and either an unlit canopy overhead (about 6.7, -3.3, 3.9: green-grey, not blue) over
+    its top left 220 x 100 pixels, larger than the sky, or a crown across rows 30-60 on two trunks
+    that encloses a pocket of the sky between them (columns 110-210 down to the road), with lidar
+    rings every 4 rows on the crown and the trunks."""
+    rng = np.random.default_rng(seed)
+    h, w = 180, 320
+    dark = (18, 22, 14)
+    img = np.zeros((h, w, 3))
+    img[:] = (28, 30, 46)
+    rings = []
+    if canopy:
+        img[:100, :220] = dark
+    if pocket:
+        img[30:60, 100:220] = dark
+        img[60:120, 100:110] = dark
+        img[60:120, 210:220] = dark
+        rings = [(u, v) for v in range(31, 60, 4) for u in np.arange(100, 220, 0.5)]
+        rings += [(u, v) for v in range(61, 119, 4) for lo in (100, 210) for u in np.arange(lo, lo + 10, 0.5)]
+    img[120:] = 30 + rng.uniform(-10, 10, (60, w, 1))
+    img = np.clip(img + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
+    return img, (np.array(rings, float) if rings else None), np.full(w, 119.0)
+
+
+@pytest.mark.parametrize("seed", [1, 8])
+def test_an_unlit_canopy_overhead_at_night_is_not_the_sky_seed(seed):
+    """At night an unlit canopy is as smooth as the sky and darker, so it passes the night pass's tests,
+    and larger than the sky it is the main seed, with the blue sky joining it. Only the seed's blue parts
+    (mean b* below ``night_blue_b``) are kept: the sky without the canopy."""
+    from dataclasses import replace
+
+    from tacocc_prep import sky
+
+    img, _, horizon = _night_overhead_scene(seed, canopy=True, pocket=False)
+    assert sky.exposure(sky.working_luminance(img)) == "night"
+    blind = replace(sky.SkyMaskConfig(), night_blue_b=50.0)  # any colour is blue: the rule off
+    before = sky_mask(img, blind, horizon_rows=horizon, exposure_class="night")
+    assert before[:96, :216].all() and before[:116, 224:].all()  # the canopy taken with the sky
+    mask = sky_mask(img, horizon_rows=horizon, exposure_class="night")
+    assert not mask[:96, :216].any()  # the canopy, less a margin at its edges
+    assert mask[:116, 224:].all() and mask[104:116, 4:216].all()  # the sky beside it and below it
+    assert not mask[120:].any()
+
+
+@pytest.mark.parametrize("seed", [1, 3])
+def test_a_blue_pocket_of_the_night_sky_under_a_crown_joins_the_sky(seed):
+    """The sky between two trunks under a crown is cut off from the rest (the crown and the trunks are
+    the lidar's surface, the road is below the horizon), so growth from the seed cannot reach it; by
+    night a blue pocket that passes growth's test is sky too."""
+    from dataclasses import replace
+
+    from tacocc_prep import sky
+
+    img, rings, horizon = _night_overhead_scene(seed, canopy=False, pocket=True)
+    evidence = dict(horizon_rows=horizon, lidar_pixels=rings, exposure_class="night")
+    without = sky_mask(img, replace(sky.SkyMaskConfig(), night_pocket_px=10**6), **evidence)
+    assert not without[64:116, 114:206].any() and without[:26].all()
+    mask = sky_mask(img, **evidence)
+    assert mask[64:116, 114:206].all()  # the pocket, less a margin
+    assert mask[:26].all() and mask[:116, :96].all()  # the sky around the crown
+    assert not mask[34:56, 104:216].any() and not mask[64:116, 102:108].any()  # the crown, a trunk
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_the_night_seed_may_start_just_below_a_lidar_surface_on_the_top_row(seed):
+    """A crown's lower edge overhead, two pixels tall (one working row) and hit by the lidar, takes the
+    top row above a slot of night sky between two crowns: the slot's seed reaches the top border's second
+    row, not its first, and is the sky seed all the same (``night_top_rows`` is 2)."""
+    from dataclasses import replace
+
+    from tacocc_prep import sky
+
+    rng = np.random.default_rng(seed)
+    h, w = 180, 320
+    dark = (18, 22, 14)
+    img = np.zeros((h, w, 3))
+    img[:] = (28, 30, 46)
+    img[:2] = dark
+    img[:100, :60] = dark
+    img[:100, 260:] = dark
+    rings = [(u, v) for v in (0, 1) for u in np.arange(0, w, 0.5)]
+    rings += [(u, v) for v in range(1, 100, 4) for lo in (0, 260) for u in np.arange(lo, lo + 60, 0.5)]
+    img[120:] = 30 + rng.uniform(-10, 10, (60, w, 1))
+    img = np.clip(img + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
+    evidence = dict(horizon_rows=np.full(w, 119.0), lidar_pixels=np.array(rings, float), exposure_class="night")
+    assert not sky_mask(img, replace(sky.SkyMaskConfig(), night_top_rows=1), **evidence).any()
+    mask = sky_mask(img, **evidence)
+    assert mask[4:116, 64:256].all()  # the slot, less a margin
+    assert not mask[:2].any() and not mask[:100, :56].any() and not mask[:100, 264:].any()  # the crowns
+    assert not mask[120:].any()
+
+
+def test_mean_per_label_by_hand():
+    from tacocc_prep import sky
+
+    lbl = np.array([[0, 1, 1], [2, 2, 0]])
+    values = np.array([[5.0, 1.0, 3.0], [-4.0, -2.0, 7.0]])
+    np.testing.assert_allclose(sky._mean_per_label(lbl, 4, values), [6.0, 2.0, -3.0, 0.0])
+
+
 def test_a_night_image_keeps_the_larger_sky_of_its_two_passes(monkeypatch):
     """A night image is looked at by night and by day (a dark sky or one lit by the city); a dim or day one
     by its first pass alone when that finds a sky."""
