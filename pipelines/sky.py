@@ -136,6 +136,8 @@ class SkyMaskConfig:
     refine_steps: int = 4  # an image at least twice this many working widths wide is refined at 1/f of its
     # size first, f the whole number of these it holds, ...
     refine_fine_band: int = 2  # ... and then within this many of that level's pixels of its boundary
+    band_other_sigma: float = 2.0  # Gaussian sigma (working pixels) of the not-sky colour the band meets, ...
+    band_other_weight: float = 0.2  # ... alone where this much weight of it is near, faded into the wide one below
     band_box_scale: float = 0.75  # a noisy image's band is decided on a box filter of half-width this
     # times blur_sigma working pixels (half the night pass's blur: a wider box smears the boundary)
 
@@ -403,8 +405,15 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         fillable &= L >= min(float(measure.percentile(L[sky], 10)), max(cfg.day_min_l, cfg.day_split_scale * split))
     sky = region.fill_holes(sky, fillable, cfg, image_area)
     if sky.any() and sky.sum() <= cfg.max_sky_frac * image_area:
-        # the grown sky's own colours for the band at full resolution; the other side has hardly changed
+        # the grown sky's own colours for the band at full resolution, against the colour of what is surely
+        # not sky right beside it: a wide mean takes in the walls, hills or facades beyond a crown, and tips
+        # the band's blended pixels at the crown's edge. The working cells next to the sky and on an edge are
+        # left out: area averaging blends them with the sky
         sky_ref = measure.sky_reference(lab, sky, cfg)
+        beside = cv2.dilate(sky.view(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        surely_other = other & ~beside & ~edge
+        wide = measure.other_reference(lab, surely_other, cfg)
+        other_ref = measure.near_reference(lab, surely_other, wide, cfg.band_other_sigma, cfg.band_other_weight)
         if h < f.full_h:  # back to the whole working image: nothing below the rows looked at is sky
             rest = f.full_h - h
             sky, out["surface"] = (_pad_rows(m, rest) for m in (sky, surface))

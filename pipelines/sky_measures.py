@@ -293,6 +293,18 @@ def other_reference(lab: np.ndarray, other: np.ndarray, cfg: SkyMaskConfig) -> n
     return ref
 
 
+def near_reference(
+    lab: np.ndarray, region: np.ndarray, wide_ref: np.ndarray, sigma: float, full_weight: float
+) -> np.ndarray:
+    """(h, w, 3) the mean colour of the ``region`` (h, w) pixels close to each pixel of ``lab`` (h, w, 3)
+    (Gaussian-weighted with ``sigma``, a few pixels), faded linearly into ``wide_ref`` (h, w, 3) where
+    their weight is below ``full_weight``: ``wide_ref`` itself where none is near."""
+    ref, weight = normalised_blur(lab, region, sigma)
+    share = np.minimum(weight * np.float32(1.0 / full_weight), np.float32(1.0))
+    planes, wide = cv2.split(ref), cv2.split(wide_ref)  # channel by channel, as in normalised_blur
+    return cv2.merge([share * p + (1 - share) * q for p, q in zip(planes, wide)])
+
+
 def histogram(L: np.ndarray) -> np.ndarray:
     """(512,) counts of L in bins of 100 / 512."""
     return np.bincount(np.clip((L.ravel() * 5.12).astype(np.int64), 0, 511), minlength=512)

@@ -341,6 +341,35 @@ def test_a_wall_the_lidar_hits_is_not_sky_though_it_looks_like_it():
     assert mask[:56, :196].mean() > 0.98
 
 
+def _wall_under_sky_scene(seed: int):
+    """A pale sky (rows 0..130); a grey wall (columns 120..200, rows 60..150) whose top row 59 is 60%
+    sky and 40% wall, as a camera's pixel across the edge is; beside it a facade of almost the sky's
+    colour (columns 200.., rows 40..130). The lidar's rings cross the wall and the facade."""
+    rng = np.random.default_rng(seed)
+    img = _texture(rng, 180, 320, base=90, amplitude=40, block=2)
+    sky, wall = np.array((200.0, 210, 225)), np.array((150.0, 150, 150))
+    img[:130] = sky
+    img[40:130, 200:] = (196, 206, 220)
+    img[60:150, 120:200] = wall
+    img[59, 120:200] = 0.6 * sky + 0.4 * wall
+    hits = np.concatenate([_rings(range(200, 320), range(40, 129, 6)), _rings(range(120, 200), range(62, 150, 6))])
+    return _u8(img, rng, 1.0), hits
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_pixel_mostly_sky_at_a_walls_edge_is_sky(seed):
+    """The band at full resolution weighs a pixel against the sky's colour and the colour of what is
+    surely not sky right beside it. A wide mean of the latter takes in the pale facade and the blended
+    working cells at the wall's top, nearer the sky than the wall is, and lost the row (half of it);
+    it is sky but for the few columns where the facade's closed rings reach."""
+    img, hits = _wall_under_sky_scene(seed)
+    mask = sky_mask(img, lidar_pixels=hits)
+    assert mask[59, 120:190].all()
+    assert not mask[60:150, 120:200].any()
+    assert mask[40:130, 200:].mean() < 0.01
+    assert mask[:56, :196].mean() > 0.98
+
+
 def test_every_pixel_a_return_hits_is_not_sky_and_a_lone_hit_hides_its_pixel_only():
     """Returns scattered over the open sky, 20 px apart (dust, a stray echo, each alone: two within a
     ring's gap of each other would be a surface): their own pixels are not sky, every other pixel of

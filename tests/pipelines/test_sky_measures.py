@@ -154,3 +154,26 @@ def test_other_reference_is_the_local_mean_near_the_not_sky_pixels_and_their_glo
     # the growth's pair of references carries the same one
     np.testing.assert_array_equal(measure.references(lab, ~other, other, CFG)[1], ref)
     assert (measure.other_reference(lab, np.zeros((40, 64), bool), CFG) == np.float32(1e6)).all()
+
+
+def test_near_reference_is_the_near_colour_faded_into_the_wide_one_by_its_weight():
+    """One colour in the left columns: beside them the near reference is that colour, far from them the
+    wide reference, and in between the two mixed in the share weight / full_weight (the weight that
+    ``normalised_blur`` gives), fading monotonically away from the region."""
+    h, w, sigma, full = 20, 60, 2.0, 0.2
+    near, far = np.float32((30.0, 5.0, -5.0)), np.float32((60.0, -10.0, 20.0))
+    lab = np.zeros((h, w, 3), np.float32)
+    lab[:, :10] = near
+    lab[:, 10:] = (90.0, 0.0, 0.0)  # not in the region: never part of the near colour
+    region = np.zeros((h, w), bool)
+    region[:, :10] = True
+    wide = np.broadcast_to(far, (h, w, 3)).copy()
+    ref = measure.near_reference(lab, region, wide, sigma, full)
+    np.testing.assert_allclose(ref[:, :10], np.broadcast_to(near, (h, 10, 3)), atol=1e-3)
+    np.testing.assert_allclose(ref[:, 30:], wide[:, 30:], atol=1e-3)
+    weight = measure.normalised_blur(lab, region, sigma)[1]
+    share = np.minimum(weight / full, 1.0)[..., None]
+    np.testing.assert_allclose(ref, share * near + (1 - share) * far, atol=1e-3)
+    assert 0.05 < share[10, 13, 0] < 0.95  # a pixel really in between
+    L = ref[10, :, 0]
+    assert (np.diff(L) >= -1e-4).all() and L[0] < 30.01 and L[-1] > 59.99
