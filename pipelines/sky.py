@@ -514,8 +514,10 @@ def _redecide(
     up.reshape(R * W)[flat] = test
     n, lbl = cv2.connectedComponents(up.view(np.uint8), connectivity=8)
     kept = _keep_labels(lbl, n, core)
-    if stages["night"] or stages["noisy"]:  # one noisy pixel's test says little: specks the sky surrounds are sky
-        kept = _fill_specks(kept, max(1, int((W / w) * (H / h))))
+    if stages["night"] or stages["noisy"]:
+        # one noisy pixel's test says little, and the box makes its neighbours' tests err with it: specks
+        # the sky surrounds, up to the box's own area, are sky
+        kept = _fill_specks(kept, size * size)
     return kept
 
 

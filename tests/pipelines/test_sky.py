@@ -532,6 +532,35 @@ def test_a_noisy_images_band_is_decided_on_a_box_of_half_the_night_blur():
     assert wide.all()
 
 
+def test_a_noisy_images_band_fills_the_specks_the_sky_surrounds_up_to_its_boxs_area():
+    """The box (5 x 5 pixels here, as above) makes the tests of neighbouring pixels err together, so a
+    hole the sky surrounds of up to the box's area (25 pixels) is filled: a 5 x 5 hole is, a 6 x 6 hole
+    (36) and a 5 x 6 one (30) are not, nor a hole at the border. The holes are left out of the band, so
+    only the filling decides them."""
+    from tacocc_prep import sky
+    from tacocc_prep import sky_measures as measure
+
+    H, W, h, w = 40, 80, 20, 40
+    image = np.full((H, W, 3), 40, np.uint8)
+    stages = {
+        "size": (w, h),
+        "night": True,
+        "noisy": True,
+        "sky_ref": np.broadcast_to(measure.to_lab(np.full((1, 1, 3), 40, np.uint8)), (h, w, 3)).copy(),
+        "other_ref": np.broadcast_to(measure.to_lab(np.full((1, 1, 3), 80, np.uint8)), (h, w, 3)).copy(),
+    }
+    up = np.ones((H, W), bool)
+    holes = {"5x5": (slice(5, 10), slice(5, 10)), "6x6": (slice(5, 11), slice(30, 36))}
+    holes.update({"5x6": (slice(20, 25), slice(5, 11)), "border": (slice(0, 3), slice(60, 63))})
+    for hole in holes.values():
+        up[hole] = False
+    kept = sky._redecide(up, up.astype(np.uint8), image, stages, True, SkyMaskConfig())
+    assert kept[holes["5x5"]].all()
+    for name in ("6x6", "5x6", "border"):
+        assert not kept[holes[name]].any(), name
+    assert kept.sum() == H * W - 36 - 30 - 9
+
+
 def _night_corner_scene(seed: int):
     """A night scene 320x180 with no edge to part its regions: an unlit wall (Lab about 14.6, -0.6, 3.5)
     fills the frame but for a dark blue sky in its top right corner (about 13.9, 2.1, -6: 10 Lab units
