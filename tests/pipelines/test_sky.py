@@ -501,6 +501,17 @@ def test_a_night_seed_keeps_no_part_nearer_the_surely_not_sky_than_the_sky(seed)
     assert not mask[61:].any()  # the wall, but for its top row
 
 
+def _grey_night_stages(h: int, w: int) -> dict:
+    """The stages ``_redecide`` reads, of a night image at an (h, w) working size whose sky is grey 40
+    and whose not-sky is grey 80 everywhere."""
+    from tacocc_prep import sky_measures as measure
+
+    def grey(value: int) -> np.ndarray:
+        return np.broadcast_to(measure.to_lab(np.full((1, 1, 3), value, np.uint8)), (h, w, 3)).copy()
+
+    return {"size": (w, h), "night": True, "noisy": True, "sky_ref": grey(40), "other_ref": grey(80)}
+
+
 def test_a_noisy_images_band_is_decided_on_a_box_of_half_the_night_blur():
     """The band of a night image is re-decided on a box-filtered copy (``band_box_scale`` times
     ``blur_sigma`` working pixels each side: 2 * round(0.75 * 2) + 1 = 5 pixels here, the image being
@@ -511,18 +522,11 @@ def test_a_noisy_images_band_is_decided_on_a_box_of_half_the_night_blur():
     from dataclasses import replace
 
     from tacocc_prep import sky
-    from tacocc_prep import sky_measures as measure
 
     H, W, h, w = 40, 80, 20, 40
     image = np.full((H, W, 3), 40, np.uint8)
     image[:, 38:41] = 80
-    stages = {
-        "size": (w, h),
-        "night": True,
-        "noisy": True,
-        "sky_ref": np.broadcast_to(measure.to_lab(np.full((1, 1, 3), 40, np.uint8)), (h, w, 3)).copy(),
-        "other_ref": np.broadcast_to(measure.to_lab(np.full((1, 1, 3), 80, np.uint8)), (h, w, 3)).copy(),
-    }
+    stages = _grey_night_stages(h, w)
     up, band = np.ones((H, W), bool), np.ones((H, W), np.uint8)
     cfg = SkyMaskConfig()
     expected = np.ones((H, W), bool)
@@ -538,17 +542,10 @@ def test_a_noisy_images_band_fills_the_specks_the_sky_surrounds_up_to_its_boxs_a
     (36) and a 5 x 6 one (30) are not, nor a hole at the border. The holes are left out of the band, so
     only the filling decides them."""
     from tacocc_prep import sky
-    from tacocc_prep import sky_measures as measure
 
     H, W, h, w = 40, 80, 20, 40
     image = np.full((H, W, 3), 40, np.uint8)
-    stages = {
-        "size": (w, h),
-        "night": True,
-        "noisy": True,
-        "sky_ref": np.broadcast_to(measure.to_lab(np.full((1, 1, 3), 40, np.uint8)), (h, w, 3)).copy(),
-        "other_ref": np.broadcast_to(measure.to_lab(np.full((1, 1, 3), 80, np.uint8)), (h, w, 3)).copy(),
-    }
+    stages = _grey_night_stages(h, w)
     up = np.ones((H, W), bool)
     holes = {"5x5": (slice(5, 10), slice(5, 10)), "6x6": (slice(5, 11), slice(30, 36))}
     holes.update({"5x6": (slice(20, 25), slice(5, 11)), "border": (slice(0, 3), slice(60, 63))})
