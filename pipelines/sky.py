@@ -52,8 +52,11 @@ resolution (``sky_measures`` measures, ``sky_regions`` decides the regions):
    trunk and a facade).
    Holes the sky surrounds that are not textured (a cloud's core, the sun's glare) become sky.
 5. **Full resolution**: the mask is resized; in a band ``refine_band`` working pixels wide around its
-   boundary each pixel is re-decided by the same two references and kept when connected to the mask,
-   so a canopy's edge and the sky between twigs land on the pixel. An image at least 2 x
+   boundary each pixel is re-decided by the sky's reference and the colour of what is surely not sky
+   right beside it (``band_other_sigma``; the working cells next to the sky and on an edge left out,
+   which area averaging blends with it) and kept when connected to the mask, so a canopy's edge and
+   the sky between twigs land on the pixel. A night image's band is decided on a box-filtered copy,
+   and holes the sky surrounds up to the box's area are filled. An image at least 2 x
    ``refine_steps`` working widths wide (1600 px: the paper preset) is refined as a pyramid: the band
    at a whole fraction of the size first, then at full size within ``refine_fine_band`` pixels of
    that level's boundary. The horizon and every lidar hit are applied at full resolution too.
@@ -412,8 +415,9 @@ def _pass(f: _Frame, night: bool, cfg: SkyMaskConfig) -> dict:
         sky_ref = measure.sky_reference(lab, sky, cfg)
         beside = cv2.dilate(sky.view(np.uint8), np.ones((3, 3), np.uint8)) > 0
         surely_other = other & ~beside & ~edge
-        wide = measure.other_reference(lab, surely_other, cfg)
-        other_ref = measure.near_reference(lab, surely_other, wide, cfg.band_other_sigma, cfg.band_other_weight)
+        if surely_other.any():  # (else growth's reference stands)
+            wide = measure.other_reference(lab, surely_other, cfg)
+            other_ref = measure.near_reference(lab, surely_other, wide, cfg.band_other_sigma, cfg.band_other_weight)
         if h < f.full_h:  # back to the whole working image: nothing below the rows looked at is sky
             rest = f.full_h - h
             sky, out["surface"] = (_pad_rows(m, rest) for m in (sky, surface))
