@@ -361,7 +361,7 @@ def test_a_pixel_mostly_sky_at_a_walls_edge_is_sky(seed):
     """The band at full resolution weighs a pixel against the sky's colour and the colour of what is
     surely not sky right beside it. A wide mean of the latter takes in the pale facade and the blended
     working cells at the wall's top, nearer the sky than the wall is, and lost the row (half of it);
-    it is sky but for the few columns where the facade's closed rings reach."""
+    it is sky but for the last few columns beside the facade."""
     img, hits = _wall_under_sky_scene(seed)
     mask = sky_mask(img, lidar_pixels=hits)
     assert mask[59, 120:190].all()
